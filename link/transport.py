@@ -1,0 +1,167 @@
+"""The transport interface: unreliable datagrams between addresses, non-blocking.
+
+A transport never blocks and never raises on a peer's misbehaviour: `send` to an unreachable peer is counted
+in `send_errors`, and `receive` returns what has arrived.  Callers poll (one event loop for a whole fleet)
+or use `fileno()` with `selectors` to sleep until data arrives.
+"""
+from __future__ import annotations
+
+import errno
+import socket
+from collections import deque
+from typing import Protocol
+
+Address = tuple[str, int]
+
+
+class TransportError(OSError):
+    """A transport could not be set up (bad address, port in use)."""
+
+
+class DatagramTransport(Protocol):
+    local_address: Address
+
+    def send(self, data: bytes, addr: Address) -> bool:
+        """Queue one datagram; False (and a counted error) when it could not be sent."""
+
+    def receive(self, max_datagrams: int = 1024) -> list[tuple[bytes, Address]]:
+        """Every datagram that has arrived, oldest first (at most max_datagrams)."""
+
+    def fileno(self) -> int | None:
+        """A selectable file descriptor, or None when the transport is not backed by one."""
+
+    def close(self) -> None: ...
+
+
+def parse_host_port(text: str) -> Address:
+    """'HOST:PORT' -> (host, port), with a clear error."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise TransportError(f"expected HOST:PORT, got {text!r}")
+    try:
+        p = int(port)
+    except ValueError:
+        raise TransportError(f"port must be a number in {text!r}") from None
+    if not 0 <= p <= 65535:
+        raise TransportError(f"port out of range in {text!r}")
+    return host, p
+
+
+class UdpTransport:
+    """A non-blocking UDP socket bound to `bind` ('0.0.0.0', port) or an ephemeral port (port 0)."""
+
+    def __init__(self, bind: Address = ("127.0.0.1", 0), *, recv_buffer_bytes: int = 4 << 20) -> None:
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, recv_buffer_bytes)
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, recv_buffer_bytes)
+            self._sock.bind(bind)
+        except OSError as exc:
+            self._sock.close()
+            raise TransportError(f"cannot bind UDP {bind[0]}:{bind[1]}: {exc.strerror or exc}") from None
+        self._sock.setblocking(False)
+        self.local_address: Address = self._sock.getsockname()
+        self.send_errors = 0
+        self.sent = 0
+        self.received = 0
+
+    def send(self, data: bytes, addr: Address) -> bool:
+        try:
+            self._sock.sendto(data, addr)
+        except (BlockingIOError, InterruptedError):
+            self.send_errors += 1
+            return False
+        except OSError as exc:  # unreachable, refused (ICMP from an earlier send), bad address
+            if exc.errno not in (errno.ECONNREFUSED, errno.EHOSTUNREACH, errno.ENETUNREACH, errno.EINVAL,
+                                 errno.EADDRNOTAVAIL, errno.EMSGSIZE, None):
+                pass
+            self.send_errors += 1
+            return False
+        self.sent += 1
+        return True
+
+    def receive(self, max_datagrams: int = 1024) -> list[tuple[bytes, Address]]:
+        out: list[tuple[bytes, Address]] = []
+        recv = self._sock.recvfrom
+        for _ in range(max_datagrams):
+            try:
+                data, addr = recv(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionRefusedError:  # ICMP port unreachable from an earlier sendto: not data
+                continue
+            except OSError:
+                break
+            out.append((data, addr))
+        self.received += len(out)
+        return out
+
+    def fileno(self) -> int | None:
+        return self._sock.fileno()
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self) -> "UdpTransport":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class MemoryNetwork:
+    """An in-memory datagram network for deterministic tests: no sockets, no clocks.
+
+    `endpoint(addr)` creates a transport bound to `addr`; datagrams sent to an address with no endpoint are
+    dropped and counted.  Delivery is immediate and in order (a test steps the parties in turn).
+    """
+
+    def __init__(self) -> None:
+        self._queues: dict[Address, deque[tuple[bytes, Address]]] = {}
+        self.dropped = 0
+
+    def endpoint(self, addr: Address) -> "MemoryTransport":
+        if addr in self._queues:
+            raise TransportError(f"address {addr[0]}:{addr[1]} already bound")
+        self._queues[addr] = deque()
+        return MemoryTransport(self, addr)
+
+    def _deliver(self, data: bytes, src: Address, dst: Address) -> bool:
+        q = self._queues.get(dst)
+        if q is None:
+            self.dropped += 1
+            return False
+        q.append((bytes(data), src))
+        return True
+
+    def _unbind(self, addr: Address) -> None:
+        self._queues.pop(addr, None)
+
+
+class MemoryTransport:
+    def __init__(self, net: MemoryNetwork, addr: Address) -> None:
+        self._net = net
+        self.local_address = addr
+        self.send_errors = 0
+        self.sent = 0
+        self.received = 0
+
+    def send(self, data: bytes, addr: Address) -> bool:
+        ok = self._net._deliver(data, self.local_address, addr)
+        self.sent += ok
+        self.send_errors += not ok
+        return ok
+
+    def receive(self, max_datagrams: int = 1024) -> list[tuple[bytes, Address]]:
+        q = self._net._queues.get(self.local_address)
+        out: list[tuple[bytes, Address]] = []
+        while q and len(out) < max_datagrams:
+            out.append(q.popleft())
+        self.received += len(out)
+        return out
+
+    def fileno(self) -> int | None:
+        return None
+
+    def close(self) -> None:
+        self._net._unbind(self.local_address)
