@@ -46,6 +46,12 @@ _JOIN_TOL_M = 1e-9
 _JOIN_TOL_RAD = 1e-9
 
 
+def _wrap(angle_rad):
+    """`wrap_pi`, but angles already in [-pi, pi) come back bit for bit."""
+    a = np.asarray(angle_rad, dtype=float)
+    return np.where((a >= -np.pi) & (a < np.pi), a, wrap_pi(a))
+
+
 # ---------------------------------------------------------------------------------------------------------
 # validation helpers
 
@@ -418,7 +424,7 @@ class Trajectory:
             vel_ned_m_s=e.vel[0],
             acc_ned_m_s2=e.acc[0],
             jerk_ned_m_s3=e.jerk[0],
-            yaw_rad=float(wrap_pi(e.yaw[0])),
+            yaw_rad=float(_wrap(e.yaw[0])),
             yaw_rate_rad_s=float(e.yaw_rate[0]),
             yaw_acc_rad_s2=float(e.yaw_acc[0]),
         )
@@ -440,7 +446,7 @@ class Trajectory:
             "vel_ned_m_s": e.vel,
             "acc_ned_m_s2": e.acc,
             "jerk_ned_m_s3": e.jerk,
-            "yaw_rad": np.asarray(wrap_pi(e.yaw), dtype=float),
+            "yaw_rad": _wrap(e.yaw),
             "yaw_rate_rad_s": e.yaw_rate,
             "yaw_acc_rad_s2": e.yaw_acc,
         }
