@@ -52,8 +52,6 @@ class Airframe:
     thrust_to_weight: float = 2.0
     motor_time_constant_s: float = 0.02
     gravity_m_s2: float = GRAVITY_M_S2
-    drag_coeff_n_per_m_s: float = 0.0
-    """Linear translational drag of the airframe against the air (N per m/s); 0 = none (the paper)."""
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float) -> None:
@@ -74,8 +72,6 @@ class Airframe:
         # body can: we keep the paper's values (docs/model.md) and so do not enforce it.
         if not (math.isfinite(self.thrust_to_weight) and self.thrust_to_weight > 1.0):
             raise AirframeError(f"airframe thrust_to_weight must exceed 1 to hover, got {self.thrust_to_weight!r}")
-        if not (math.isfinite(self.drag_coeff_n_per_m_s) and self.drag_coeff_n_per_m_s >= 0):
-            raise AirframeError("airframe drag_coeff_n_per_m_s must be >= 0")
         object.__setattr__(self, "inertia_kg_m2", tuple(float(v) for v in self.inertia_kg_m2))
 
     # ---- derived quantities -------------------------------------------------------------------------
