@@ -1,0 +1,301 @@
+"""The fleet as the ground station sees it: discovery by HEARTBEAT and the live state of every vehicle.
+
+State lives in fleet arrays of shape (capacity, ...) indexed by a vehicle's slot, so that the controller reads
+every vehicle's position, velocity and attitude with one fancy index; `Vehicle` carries the rest (identity,
+mode, acks, parameters) and a view of its slot.  Every field has its sample time.
+
+Time.  Every time-stamped message (LOCAL_POSITION_NED, ATTITUDE_QUATERNION, ... time_boot_ms; SERVO_OUTPUT_RAW
+time_usec) is in the vehicle's own clock, which runs at the SITL's speedup.  The fleet maps each vehicle's clock
+onto one *fleet time* ``t_s`` by an offset fixed when the vehicle is first heard with a timestamp (vehicles whose
+clocks agree within `SAME_CLOCK_TOL_S`, such as those of one swarm-sitl process, share the offset exactly), and
+the fleet time is the latest mapped stamp of any live vehicle.  Ages, staleness and loss are measured in fleet
+time, so the GCS behaves the same at any speedup; a wall-clock backstop (`wall_timeout_s`) catches a fleet in
+which nobody sends timestamps any more.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from model import quaternion as quat
+
+NON_VEHICLE_TYPES = frozenset(
+    {
+        mavlink.MAV_TYPE_GCS,
+        mavlink.MAV_TYPE_GIMBAL,
+        mavlink.MAV_TYPE_ADSB,
+        mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+        mavlink.MAV_TYPE_ANTENNA_TRACKER,
+        mavlink.MAV_TYPE_CAMERA,
+        mavlink.MAV_TYPE_SERVO,
+    }
+)
+SAME_CLOCK_TOL_S = 0.25
+REBOOT_JUMP_S = 1.0
+
+
+@dataclasses.dataclass
+class Ack:
+    result: int
+    t_s: float  # fleet time of receipt
+    seq: int  # receipt counter, to tell a fresh ack from an old one
+
+
+@dataclasses.dataclass
+class ParamEcho:
+    value: float
+    param_type: int
+    seq: int
+
+
+@dataclasses.dataclass
+class Vehicle:
+    sysid: int
+    compid: int
+    slot: int
+    autopilot: int
+    mav_type: int
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    armed: bool = False
+    heartbeat_t_s: float = -math.inf
+    heartbeats: int = 0
+    last_seen_t_s: float = -math.inf  # fleet time of the last frame of any kind
+    last_seen_wall_s: float = -math.inf
+    clock_offset_s: float | None = None  # vehicle clock - fleet time
+    last_vehicle_stamp_s: float = -math.inf
+    lost: bool = False
+    landed_state: int = mavlink.MAV_LANDED_STATE_UNDEFINED
+    battery_v: float = math.nan
+    battery_remaining_pct: float = math.nan
+    acks: dict[int, Ack] = dataclasses.field(default_factory=dict)
+    params: dict[str, ParamEcho] = dataclasses.field(default_factory=dict)
+    statustext: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20))
+    frames: int = 0
+
+    @property
+    def is_px4(self) -> bool:
+        return self.autopilot == mavlink.MAV_AUTOPILOT_PX4
+
+    @property
+    def is_ardupilot(self) -> bool:
+        return self.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+
+
+class Fleet:
+    """Discovery and state of every vehicle; `handle(msg)` for each decoded message, then `take_fresh()`."""
+
+    def __init__(
+        self,
+        *,
+        gcs_sysid: int = 255,
+        lost_timeout_s: float = 1.5,
+        wall_timeout_s: float = 5.0,
+        wall_clock: Callable[[], float] = time.monotonic,
+        capacity: int = 8,
+    ) -> None:
+        self.gcs_sysid = gcs_sysid
+        self.lost_timeout_s = lost_timeout_s
+        self.wall_timeout_s = wall_timeout_s
+        self._wall = wall_clock
+        self.vehicles: dict[int, Vehicle] = {}
+        self.by_slot: list[Vehicle] = []
+        self.t_s = 0.0  # fleet time
+        self._has_time = False
+        self._ack_seq = 0
+        self._fresh: list[int] = []
+        self.ignored = 0
+        self.events: deque[str] = deque(maxlen=200)
+        self._alloc(capacity)
+
+    # ---- storage ---------------------------------------------------------------------------------
+    def _alloc(self, cap: int) -> None:
+        def grow(name: str, shape: tuple, fill: float) -> None:
+            new = np.full((cap,) + shape, fill)
+            old = getattr(self, name, None)
+            if old is not None:
+                new[: len(old)] = old
+            setattr(self, name, new)
+
+        grow("pos_ned_m", (3,), math.nan)
+        grow("vel_ned_m_s", (3,), math.nan)
+        grow("pos_t_s", (), -math.inf)
+        grow("q_wxyz", (4,), math.nan)
+        grow("omega_frd_rad_s", (3,), math.nan)
+        grow("att_t_s", (), -math.inf)
+        grow("pwm_us", (8,), math.nan)
+        grow("pwm_t_s", (), -math.inf)
+        self.capacity = cap
+
+    def __len__(self) -> int:
+        return len(self.vehicles)
+
+    def live(self) -> list[Vehicle]:
+        return [v for v in self.by_slot if not v.lost]
+
+    # ---- time ------------------------------------------------------------------------------------
+    def _stamp(self, v: Vehicle, vehicle_t_s: float) -> float:
+        """Map a vehicle-clock stamp to fleet time (and advance the fleet time)."""
+        if v.clock_offset_s is None or vehicle_t_s < v.last_vehicle_stamp_s - REBOOT_JUMP_S:
+            if v.clock_offset_s is not None:
+                self.events.append(f"vehicle {v.sysid}: clock jumped back (reboot?), re-synchronised")
+            v.clock_offset_s = self._offset_for(v, vehicle_t_s)
+        v.last_vehicle_stamp_s = vehicle_t_s
+        t = vehicle_t_s - v.clock_offset_s
+        if t > self.t_s or not self._has_time:
+            self.t_s = t
+            self._has_time = True
+        return t
+
+    def _offset_for(self, v: Vehicle, vehicle_t_s: float) -> float:
+        if not self._has_time:
+            return 0.0  # the first clock heard is the fleet clock
+        for other in self.by_slot:
+            if other is v or other.clock_offset_s is None or other.lost:
+                continue
+            if abs((vehicle_t_s - other.clock_offset_s) - self.t_s) < SAME_CLOCK_TOL_S:
+                return other.clock_offset_s
+        return vehicle_t_s - self.t_s
+
+    # ---- message handling ------------------------------------------------------------------------
+    def handle(self, m: mavlink.MAVLink_message) -> Vehicle | None:
+        src = m.get_srcSystem()
+        if src == self.gcs_sysid:
+            return None
+        mid = m.get_msgId()
+        v = self.vehicles.get(src)
+        if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            if m.type in NON_VEHICLE_TYPES or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                self.ignored += 1
+                return None
+            if m.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1 and v is not None:
+                return v
+            if v is None:
+                v = self._add(src, m.get_srcComponent(), m.autopilot, m.type)
+            v.base_mode = m.base_mode
+            v.custom_mode = m.custom_mode
+            v.system_status = m.system_status
+            v.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            v.autopilot = m.autopilot
+            v.heartbeats += 1
+            v.heartbeat_t_s = self.t_s
+            self._seen(v)
+            return v
+        if v is None:
+            self.ignored += 1
+            return None
+        s = v.slot
+        if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            t = self._stamp(v, m.time_boot_ms * 1e-3)
+            if t > self.pos_t_s[s]:
+                self.pos_ned_m[s] = (m.x, m.y, m.z)
+                self.vel_ned_m_s[s] = (m.vx, m.vy, m.vz)
+                self.pos_t_s[s] = t
+                self._fresh.append(s)
+        elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            t = self._stamp(v, m.time_boot_ms * 1e-3)
+            if t >= self.att_t_s[s]:
+                self.q_wxyz[s] = (m.q1, m.q2, m.q3, m.q4)
+                self.omega_frd_rad_s[s] = (m.rollspeed, m.pitchspeed, m.yawspeed)
+                self.att_t_s[s] = t
+        elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            t = self._stamp(v, m.time_boot_ms * 1e-3)
+            if t > self.att_t_s[s] + 1e-9:  # only when no ATTITUDE_QUATERNION of this instant
+                self.q_wxyz[s] = quat.from_euler(m.roll, m.pitch, m.yaw)
+                self.omega_frd_rad_s[s] = (m.rollspeed, m.pitchspeed, m.yawspeed)
+                self.att_t_s[s] = t
+        elif mid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            if m.port == 0:
+                t = self._stamp(v, m.time_usec * 1e-6)
+                self.pwm_us[s] = (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw,
+                                  m.servo5_raw, m.servo6_raw, m.servo7_raw, m.servo8_raw)
+                self.pwm_t_s[s] = t
+        elif mid in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+                     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET):
+            self._stamp(v, m.time_boot_ms * 1e-3)
+        elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK:
+            self._ack_seq += 1
+            v.acks[m.command] = Ack(m.result, self.t_s, self._ack_seq)
+        elif mid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
+            self._ack_seq += 1
+            name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else m.param_id
+            v.params[name] = ParamEcho(float(m.param_value), m.param_type, self._ack_seq)
+        elif mid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            if m.voltage_battery != 65535:
+                v.battery_v = m.voltage_battery * 1e-3
+            if m.battery_remaining >= 0:
+                v.battery_remaining_pct = float(m.battery_remaining)
+        elif mid == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
+            if m.battery_remaining >= 0:
+                v.battery_remaining_pct = float(m.battery_remaining)
+        elif mid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            v.landed_state = m.landed_state
+        elif mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
+            text = m.text.rstrip("\x00") if isinstance(m.text, str) else str(m.text)
+            v.statustext.append(text)
+            self.events.append(f"vehicle {v.sysid}: {text}")
+        self._seen(v)
+        return v
+
+    def _seen(self, v: Vehicle) -> None:
+        v.frames += 1
+        v.last_seen_t_s = self.t_s
+        v.last_seen_wall_s = self._wall()
+        if v.lost:
+            v.lost = False
+            self.events.append(f"vehicle {v.sysid}: heard again")
+
+    def _add(self, sysid: int, compid: int, autopilot: int, mav_type: int) -> Vehicle:
+        slot = len(self.by_slot)
+        if slot >= self.capacity:
+            self._alloc(2 * self.capacity)
+        v = Vehicle(sysid, compid, slot, autopilot, mav_type)
+        self.vehicles[sysid] = v
+        self.by_slot.append(v)
+        self.events.append(f"vehicle {sysid}: discovered ({autopilot_name(autopilot)}, type {mav_type})")
+        return v
+
+    def take_fresh(self) -> list[int]:
+        """Slots whose position arrived since the last call (each once, oldest first)."""
+        if not self._fresh:
+            return []
+        out = list(dict.fromkeys(self._fresh))
+        self._fresh.clear()
+        return out
+
+    # ---- ages and loss ---------------------------------------------------------------------------
+    def check_lost(self) -> list[Vehicle]:
+        """Declare lost every vehicle silent for lost_timeout_s of fleet time (or wall_timeout_s of wall
+        time); returns the newly lost."""
+        now_wall = self._wall()
+        newly = []
+        for v in self.by_slot:
+            if v.lost:
+                continue
+            if (self.t_s - v.last_seen_t_s > self.lost_timeout_s
+                    or now_wall - v.last_seen_wall_s > self.wall_timeout_s):
+                v.lost = True
+                newly.append(v)
+                self.events.append(f"vehicle {v.sysid}: LOST (silent {self.t_s - v.last_seen_t_s:.1f} s)")
+        return newly
+
+    def position_age_s(self, slots) -> np.ndarray:
+        return self.t_s - self.pos_t_s[slots]
+
+    def attitude_age_s(self, slots) -> np.ndarray:
+        return self.t_s - self.att_t_s[slots]
+
+
+def autopilot_name(autopilot: int) -> str:
+    return {
+        mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ArduPilot",
+        mavlink.MAV_AUTOPILOT_PX4: "PX4",
+        mavlink.MAV_AUTOPILOT_GENERIC: "generic",
+    }.get(autopilot, f"autopilot {autopilot}")

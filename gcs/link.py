@@ -1,0 +1,270 @@
+"""The ground station's MAVLink edge: connection strings, per-peer parsing, routing by sysid, and the tlog.
+
+pymavlink does every encode and decode (``pymavlink.dialects.v20.ardupilotmega``); nothing here builds a frame
+by hand.  Datagrams travel through `link.transport` (UDP today, in-memory for tests, Zenoh later), so nothing
+above this module knows how bytes move.
+
+Connection strings (as MAVProxy's and mavutil's):
+
+    udpin:HOST:PORT    bind HOST:PORT and talk to every peer that sends a valid frame (fan-in; the default
+                       udpin:0.0.0.0:14550, where swarm-sitl and sim_vehicle send)
+    udpout:HOST:PORT   an ephemeral local port that sends to a vehicle listening on HOST:PORT
+
+Routing follows the MAVLink routing guide: a message for sysid S goes on the channel (and to the address) where
+S was last heard; broadcasts go to every known peer and every udpout address.
+
+A .tlog is the sequence of raw frames each preceded by a 64-bit big-endian count of microseconds since the Unix
+epoch (the wall clock: the tlog convention, read by mavlogdump.py); every frame sent and received is logged.
+"""
+from __future__ import annotations
+
+import dataclasses
+import struct
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from link.transport import Address, DatagramTransport, MemoryNetwork, TransportError, UdpTransport
+
+GCS_SYSID_DEFAULT = 255
+GCS_COMPID_DEFAULT = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190, as MAVProxy
+DEFAULT_CONNECTION = "udpin:0.0.0.0:14550"
+
+
+class LinkError(Exception):
+    """A connection string is malformed or a connection cannot be opened (one-line message for users)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ConnectionSpec:
+    kind: str  # "udpin" | "udpout" | "mem"
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.kind}:{self.host}:{self.port}"
+
+
+def parse_connection(text: str) -> ConnectionSpec:
+    """'udpin:HOST:PORT' | 'udpout:HOST:PORT' (| 'mem:HOST:PORT' for an in-memory network) -> spec."""
+    kind, sep, rest = text.partition(":")
+    if not sep or kind not in ("udpin", "udpout", "udp", "mem"):
+        raise LinkError(f"bad connection {text!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+    if kind == "udp":  # mavutil's synonym of udpin
+        kind = "udpin"
+    try:
+        from link.transport import parse_host_port
+
+        host, port = parse_host_port(rest)
+    except TransportError as exc:
+        raise LinkError(f"bad connection {text!r}: {exc}") from None
+    if kind == "udpout" and port == 0:
+        raise LinkError(f"bad connection {text!r}: udpout needs the vehicle's port")
+    return ConnectionSpec(kind, host, port)
+
+
+class Channel:
+    """One transport and the peers it talks to: fixed (udpout) and learned from valid frames (udpin)."""
+
+    def __init__(self, index: int, spec: ConnectionSpec, transport: DatagramTransport) -> None:
+        self.index = index
+        self.spec = spec
+        self.transport = transport
+        self.fixed_peers: list[Address] = [] if spec.kind == "udpin" else [(spec.host, spec.port)]
+        self.learned_peers: dict[Address, None] = {}
+
+    def peers(self) -> list[Address]:
+        out = list(self.fixed_peers)
+        out.extend(a for a in self.learned_peers if a not in out)
+        return out
+
+
+def open_channel(index: int, spec: ConnectionSpec, network: MemoryNetwork | None = None) -> Channel:
+    try:
+        if spec.kind == "mem":
+            if network is None:
+                raise LinkError(f"{spec}: an in-memory connection needs a MemoryNetwork")
+            transport = network.endpoint((spec.host, spec.port))
+        elif spec.kind == "udpin":
+            transport = UdpTransport((spec.host, spec.port))
+        else:
+            if network is not None:
+                raise LinkError(f"{spec}: udpout is not available on an in-memory network")
+            _resolve(spec)
+            transport = UdpTransport(("0.0.0.0", 0))
+    except TransportError as exc:
+        raise LinkError(str(exc)) from None
+    return Channel(index, spec, transport)
+
+
+def _resolve(spec: ConnectionSpec) -> None:
+    import socket
+
+    try:
+        socket.getaddrinfo(spec.host, spec.port, socket.AF_INET, socket.SOCK_DGRAM)
+    except OSError:
+        raise LinkError(f"cannot resolve host {spec.host!r} in {spec}") from None
+
+
+class TlogWriter:
+    """Writes every frame with its 64-bit big-endian wall-clock microsecond timestamp."""
+
+    def __init__(self, path: str | Path, wall_clock: Callable[[], float] = time.time) -> None:
+        self.path = Path(path)
+        self._file = open(self.path, "wb", buffering=1 << 16)
+        self._clock = wall_clock
+        self._pack = struct.Struct(">Q").pack
+        self.frames = 0
+
+    def write(self, frame: bytes | bytearray, t_unix_s: float | None = None) -> None:
+        t = self._clock() if t_unix_s is None else t_unix_s
+        self._file.write(self._pack(int(t * 1e6)))
+        self._file.write(frame)
+        self.frames += 1
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+
+class _Sink:
+    """The 'file' of the encoding MAVLink object: keeps the last packed frame."""
+
+    __slots__ = ("buf",)
+
+    def __init__(self) -> None:
+        self.buf = b""
+
+    def write(self, data: bytes) -> None:
+        self.buf = data
+
+
+@dataclasses.dataclass
+class LinkCounters:
+    frames_received: int = 0
+    frames_sent: int = 0
+    bad_frames: int = 0
+    send_errors: int = 0
+    unroutable: int = 0
+
+
+class GcsLink:
+    """All channels of one ground station, polled from one event loop.
+
+    ``receive()`` returns the decoded messages (pymavlink objects) of every datagram that has arrived, oldest
+    first, with the channel and address each came from; ``send(msg, target_sysid)`` encodes with the GCS's own
+    sysid/compid/sequence and routes.  ``mav`` is the encoding object: build messages with its
+    ``*_encode`` methods.
+    """
+
+    def __init__(
+        self,
+        channels: list[Channel],
+        *,
+        sysid: int = GCS_SYSID_DEFAULT,
+        compid: int = GCS_COMPID_DEFAULT,
+        tlog: TlogWriter | None = None,
+    ) -> None:
+        if not 1 <= sysid <= 255:
+            raise LinkError(f"GCS sysid must be 1..255, got {sysid}")
+        self.channels = channels
+        self.tlog = tlog
+        self._sink = _Sink()
+        self.mav = mavlink.MAVLink(self._sink, srcSystem=sysid, srcComponent=compid)
+        self.sysid = sysid
+        self.compid = compid
+        self._parsers: dict[tuple[int, Address], mavlink.MAVLink] = {}
+        self.routes: dict[int, tuple[Channel, Address]] = {}
+        self.counters = LinkCounters()
+
+    @classmethod
+    def open(cls, connections: list[str], *, network: MemoryNetwork | None = None, **kw) -> "GcsLink":
+        specs = [parse_connection(c) for c in connections]
+        channels: list[Channel] = []
+        try:
+            for i, spec in enumerate(specs):
+                channels.append(open_channel(i, spec, network))
+        except LinkError:
+            for ch in channels:
+                ch.transport.close()
+            raise
+        return cls(channels, **kw)
+
+    def filenos(self) -> list[int]:
+        return [fd for ch in self.channels if (fd := ch.transport.fileno()) is not None]
+
+    # ---- receive ---------------------------------------------------------------------------------
+    def _parser(self, ch: Channel, addr: Address) -> mavlink.MAVLink:
+        key = (ch.index, addr)
+        p = self._parsers.get(key)
+        if p is None:
+            p = mavlink.MAVLink(None)
+            p.robust_parsing = True
+            self._parsers[key] = p
+        return p
+
+    def receive(self, max_datagrams: int = 4096) -> list[tuple[mavlink.MAVLink_message, Channel, Address]]:
+        out: list[tuple[mavlink.MAVLink_message, Channel, Address]] = []
+        tlog = self.tlog
+        now = time.time() if tlog is not None else 0.0
+        bad_cls = mavlink.MAVLink_bad_data
+        for ch in self.channels:
+            for data, addr in ch.transport.receive(max_datagrams):
+                parser = self._parser(ch, addr)
+                try:
+                    msgs = parser.parse_buffer(data)
+                except Exception:  # pymavlink raises MAVError and, on some garbage, struct/index errors
+                    self.counters.bad_frames += 1
+                    continue
+                if not msgs:
+                    continue
+                for m in msgs:
+                    if isinstance(m, bad_cls):
+                        self.counters.bad_frames += 1
+                        continue
+                    self.counters.frames_received += 1
+                    if tlog is not None:
+                        tlog.write(m.get_msgbuf(), now)
+                    src = m.get_srcSystem()
+                    if addr not in ch.learned_peers and addr not in ch.fixed_peers:
+                        ch.learned_peers[addr] = None
+                    if src != self.sysid:
+                        self.routes[src] = (ch, addr)
+                    out.append((m, ch, addr))
+        return out
+
+    # ---- send ------------------------------------------------------------------------------------
+    def pack(self, msg: mavlink.MAVLink_message) -> bytes:
+        self.mav.send(msg)
+        return self._sink.buf
+
+    def send(self, msg: mavlink.MAVLink_message, target_sysid: int = 0) -> bool:
+        """Encode and send to the vehicle `target_sysid` (0: every peer). False if it could not be sent."""
+        if target_sysid:
+            route = self.routes.get(target_sysid)
+            if route is None:
+                self.counters.unroutable += 1
+                return False
+            buf = self.pack(msg)
+            return self._transmit(buf, [route])
+        buf = self.pack(msg)
+        return self._transmit(buf, [(ch, a) for ch in self.channels for a in ch.peers()])
+
+    def _transmit(self, buf: bytes, dests: list[tuple[Channel, Address]]) -> bool:
+        if self.tlog is not None:
+            self.tlog.write(buf)
+        self.counters.frames_sent += 1
+        ok = bool(dests)
+        for ch, addr in dests:
+            if not ch.transport.send(buf, addr):
+                self.counters.send_errors += 1
+                ok = False
+        return ok
+
+    def close(self) -> None:
+        for ch in self.channels:
+            ch.transport.close()
+        if self.tlog is not None:
+            self.tlog.close()

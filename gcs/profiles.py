@@ -1,0 +1,214 @@
+"""Vehicle profiles: how to set up, engage, arm and command an ArduPilot or a PX4 vehicle (REFERENCE.md).
+
+Chosen from the HEARTBEAT's autopilot field.  Both are commanded with SET_ATTITUDE_TARGET (quaternion body ->
+NED, normalised collective thrust); they differ in the rest:
+
+ArduPilot (Copter)
+    GUIDED_NOGPS (20) takes attitude targets without a position estimate.  Thrust is a climb-rate demand unless
+    GUID_OPTIONS bit 3 is set, so the setup reads GUID_OPTIONS, sets bit 3 through PARAM_SET and checks the
+    echo (a refused set echoes the old value).  Modes by DO_SET_MODE(CUSTOM_MODE_ENABLED, number).
+PX4
+    OFFBOARD needs setpoints above 2 Hz for more than 1 s before the switch: the mission streams level, zero-
+    thrust setpoints to a PX4 vehicle while it waits (`needs_stream_before_engage`), then switches.  Modes by
+    DO_SET_MODE(base, main mode, sub mode); custom_mode packs main mode in bits 16..23, sub mode in 24..31.
+
+Newtons -> normalised thrust: thrust_n / max_thrust_n, clipped to [0, 1].  The maximum collective thrust is
+read from the vehicle where it says (hover throttle MOT_THST_HOVER on ArduPilot, MPC_THR_HOVER on PX4, with
+max = m g / hover for the configured mass), else configured (by default the model airframe's).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from gcs.fleet import Vehicle
+from gcs.station import Station
+from gcs.tasks import ProcedureFailed, StepTimeout
+
+# attitude target type_mask bits
+IGNORE_BODY_RATES = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                     | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                     | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+
+ARDUPILOT_MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6,
+                   "CIRCLE": 7, "LAND": 9, "BRAKE": 17, "GUIDED_NOGPS": 20}
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
+PX4_MODES = {  # name -> (main, sub)
+    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "ACRO": (5, 0), "OFFBOARD": (6, 0), "STABILIZED": (7, 0),
+    "READY": (4, 1), "TAKEOFF": (4, 2), "HOLD": (4, 3), "LOITER": (4, 3), "MISSION": (4, 4), "RTL": (4, 5),
+    "LAND": (4, 6),
+}
+GUID_OPTIONS_THRUST_BIT = 1 << 3
+
+
+class Profile:
+    name = "generic"
+    control_mode = ""
+    land_mode = ""
+    hold_mode = ""
+    hover_param = ""
+    needs_stream_before_engage = False
+
+    def __init__(self, max_thrust_n: float, mass_kg: float, gravity_m_s2: float = 9.80665) -> None:
+        if not (math.isfinite(max_thrust_n) and max_thrust_n > 0):
+            raise ValueError(f"max thrust must be positive, got {max_thrust_n!r}")
+        self.max_thrust_n = float(max_thrust_n)
+        self.mass_kg = mass_kg
+        self.gravity_m_s2 = gravity_m_s2
+
+    # ---- modes -----------------------------------------------------------------------------------
+    def mode_params(self, mode: str) -> tuple[float, ...]:
+        raise NotImplementedError
+
+    def mode_name(self, v: Vehicle) -> str:
+        raise NotImplementedError
+
+    def in_mode(self, v: Vehicle, mode: str) -> bool:
+        return self.mode_name(v) == mode.upper()
+
+    def modes(self) -> list[str]:
+        raise NotImplementedError
+
+    def set_mode(self, st: Station, v: Vehicle, mode: str, timeout_s: float = 4.0):
+        mode = mode.upper()
+        if mode not in self.modes():
+            raise ProcedureFailed(f"vehicle {v.sysid}: unknown {self.name} mode {mode!r}")
+        yield from st.command(v, mavlink.MAV_CMD_DO_SET_MODE, self.mode_params(mode), f"mode {mode}",
+                              timeout_s=timeout_s)
+        yield from st.wait_for(lambda: self.in_mode(v, mode), timeout_s,
+                               f"vehicle {v.sysid} to report mode {mode} in its HEARTBEAT")
+
+    # ---- procedures ------------------------------------------------------------------------------
+    def setup(self, st: Station, v: Vehicle, control_hz: float, telemetry_hz: float):
+        """Stream requests (and the profile's parameters)."""
+        streams = [
+            (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, control_hz, True),
+            (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, control_hz, True),
+            (mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, telemetry_hz, False),
+            (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2.0, False),
+            (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0, False),
+        ]
+        for msg_id, hz, required in streams:
+            name = mavlink.mavlink_map[msg_id].msgname
+            accept = (mavlink.MAV_RESULT_ACCEPTED,) if required else tuple(RESULTS_ANY)
+            try:
+                yield from st.command(v, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz),
+                                      f"SET_MESSAGE_INTERVAL {name} {hz:g} Hz", accept=accept)
+            except StepTimeout:
+                if required:
+                    raise
+        yield from self.read_max_thrust(st, v)
+
+    def read_max_thrust(self, st: Station, v: Vehicle):
+        if not self.hover_param:
+            return
+        try:
+            yield from st.param_read(v, self.hover_param, timeout_s=1.0)
+        except StepTimeout:
+            return
+        hover = v.params[self.hover_param].value
+        if 0.05 < hover < 0.95:
+            self.max_thrust_n = self.mass_kg * self.gravity_m_s2 / hover
+
+    def engage(self, st: Station, v: Vehicle):
+        yield from self.set_mode(st, v, self.control_mode)
+
+    def arm(self, st: Station, v: Vehicle, arm: bool = True, force: bool = False, timeout_s: float = 4.0):
+        magic = (2989.0 if arm else 21196.0) if force else 0.0
+        yield from st.command(v, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0, magic),
+                              "arm" if arm else "disarm", timeout_s=timeout_s)
+        yield from st.wait_for(lambda: v.armed == arm, timeout_s,
+                               f"vehicle {v.sysid} to report {'armed' if arm else 'disarmed'}")
+
+    # ---- setpoints -------------------------------------------------------------------------------
+    def thrust_normalised(self, thrust_n: np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(thrust_n, dtype=float) / self.max_thrust_n, 0.0, 1.0)
+
+    def attitude_target(self, st: Station, v: Vehicle, time_boot_ms: int, q_wxyz, thrust_norm: float,
+                        omega_frd_rad_s=None) -> mavlink.MAVLink_set_attitude_target_message:
+        q = [float(c) for c in q_wxyz]
+        n = math.sqrt(sum(c * c for c in q))
+        q = [c / n for c in q]
+        if omega_frd_rad_s is None:
+            mask, rates = IGNORE_BODY_RATES, (0.0, 0.0, 0.0)
+        else:
+            mask, rates = 0, tuple(float(w) for w in omega_frd_rad_s)
+        return st.mav.set_attitude_target_encode(int(time_boot_ms) & 0xFFFFFFFF, v.sysid, v.compid, mask, q,
+                                                 rates[0], rates[1], rates[2], float(thrust_norm))
+
+
+RESULTS_ANY = (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_DENIED,
+               mavlink.MAV_RESULT_UNSUPPORTED, mavlink.MAV_RESULT_FAILED)
+
+
+class ArduPilotProfile(Profile):
+    name = "ArduPilot"
+    control_mode = "GUIDED_NOGPS"
+    land_mode = "LAND"
+    hold_mode = "LOITER"
+    hover_param = "MOT_THST_HOVER"
+
+    def modes(self) -> list[str]:
+        return list(ARDUPILOT_MODES)
+
+    def mode_params(self, mode: str) -> tuple[float, ...]:
+        return (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(ARDUPILOT_MODES[mode]))
+
+    def mode_name(self, v: Vehicle) -> str:
+        for name, number in ARDUPILOT_MODES.items():
+            if number == v.custom_mode:
+                return name
+        return f"MODE({v.custom_mode})"
+
+    def setup(self, st: Station, v: Vehicle, control_hz: float, telemetry_hz: float):
+        yield from super().setup(st, v, control_hz, telemetry_hz)
+        # GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not a climb-rate demand
+        yield from st.param_read(v, "GUID_OPTIONS", timeout_s=3.0)
+        current = int(v.params["GUID_OPTIONS"].value)
+        if not current & GUID_OPTIONS_THRUST_BIT:
+            yield from st.param_set(v, "GUID_OPTIONS", float(current | GUID_OPTIONS_THRUST_BIT),
+                                    mavlink.MAV_PARAM_TYPE_INT32)
+        if not int(v.params["GUID_OPTIONS"].value) & GUID_OPTIONS_THRUST_BIT:
+            raise ProcedureFailed(f"vehicle {v.sysid} did not take GUID_OPTIONS bit 3 (thrust as thrust)")
+
+
+class Px4Profile(Profile):
+    name = "PX4"
+    control_mode = "OFFBOARD"
+    land_mode = "LAND"
+    hold_mode = "HOLD"
+    hover_param = "MPC_THR_HOVER"
+    needs_stream_before_engage = True
+    stream_before_engage_s = 1.5
+
+    def modes(self) -> list[str]:
+        return list(PX4_MODES)
+
+    def mode_params(self, mode: str) -> tuple[float, ...]:
+        main, sub = PX4_MODES[mode]
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        return (float(base), float(main), float(sub))
+
+    def mode_name(self, v: Vehicle) -> str:
+        main = (v.custom_mode >> 16) & 0xFF
+        sub = (v.custom_mode >> 24) & 0xFF
+        for name, (m, s) in PX4_MODES.items():
+            if m == main and (m != 4 or s == sub):
+                return name
+        return f"MODE({main}.{sub})"
+
+    def engage(self, st: Station, v: Vehicle):
+        # the mission streams setpoints from before this procedure starts (needs_stream_before_engage)
+        t0 = st.fleet.t_s
+        yield from st.wait_for(lambda: st.fleet.t_s - t0 >= self.stream_before_engage_s,
+                               self.stream_before_engage_s + 2.0,
+                               f"vehicle {v.sysid}: {self.stream_before_engage_s:g} s of setpoints before OFFBOARD")
+        yield from super().engage(st, v)
+
+
+def profile_for(v: Vehicle, max_thrust_n: float, mass_kg: float) -> Profile:
+    if v.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+        return Px4Profile(max_thrust_n, mass_kg)
+    return ArduPilotProfile(max_thrust_n, mass_kg)

@@ -1,0 +1,150 @@
+"""The ground station's event loop: link + fleet + procedures + its own HEARTBEAT, for any number of vehicles.
+
+`Station.poll()` is one turn of the loop: read every datagram that has arrived, update the fleet, send the
+GCS HEARTBEAT when due (1 Hz of fleet time, and at least 1 Hz of wall time), declare silent vehicles lost, and
+advance the per-vehicle procedures.  It returns the slots whose fresh position arrived, for the controller to
+command at once.  `wait(timeout)` sleeps until a datagram arrives (selectors on the transports' descriptors).
+"""
+from __future__ import annotations
+
+import math
+import selectors
+import time
+from collections.abc import Callable
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from gcs.fleet import Fleet, Vehicle
+from gcs.link import GcsLink
+from gcs.tasks import ProcedureFailed, TaskRunner, Wait
+
+RESULT_NAMES = {
+    mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
+    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
+    mavlink.MAV_RESULT_DENIED: "DENIED",
+    mavlink.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED",
+    mavlink.MAV_RESULT_FAILED: "FAILED",
+    mavlink.MAV_RESULT_IN_PROGRESS: "IN_PROGRESS",
+}
+
+
+class Station:
+    def __init__(
+        self,
+        link: GcsLink,
+        *,
+        lost_timeout_s: float = 1.5,
+        wall_timeout_s: float = 5.0,
+        heartbeat_period_s: float = 1.0,
+        wall_clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.link = link
+        self.mav = link.mav
+        self._wall = wall_clock
+        self.fleet = Fleet(gcs_sysid=link.sysid, lost_timeout_s=lost_timeout_s, wall_timeout_s=wall_timeout_s,
+                           wall_clock=wall_clock)
+        self.tasks = TaskRunner()
+        self.heartbeat_period_s = heartbeat_period_s
+        self._hb_t_s = -math.inf
+        self._hb_wall_s = -math.inf
+        self._confirmation: dict[tuple[int, int], int] = {}
+        self._selector: selectors.BaseSelector | None = None
+        self.on_message: list[Callable[[mavlink.MAVLink_message], None]] = []
+        self.newly_lost: list[Vehicle] = []
+
+    # ---- the loop --------------------------------------------------------------------------------
+    def wall(self) -> float:
+        return self._wall()
+
+    def poll(self) -> list[int]:
+        fleet = self.fleet
+        for m, _ch, _addr in self.link.receive():
+            fleet.handle(m)
+            for cb in self.on_message:
+                cb(m)
+        wall = self._wall()
+        if fleet.t_s - self._hb_t_s >= self.heartbeat_period_s or wall - self._hb_wall_s >= self.heartbeat_period_s:
+            self.send_heartbeat()
+            self._hb_t_s, self._hb_wall_s = fleet.t_s, wall
+        self.newly_lost = fleet.check_lost()
+        self.tasks.step(fleet.t_s, wall)
+        return fleet.take_fresh()
+
+    def wait(self, timeout_s: float) -> None:
+        """Sleep until a datagram arrives on any channel or timeout_s (wall) passes."""
+        fds = self.link.filenos()
+        if not fds:
+            return
+        if self._selector is None:
+            self._selector = selectors.DefaultSelector()
+            for fd in fds:
+                self._selector.register(fd, selectors.EVENT_READ)
+        self._selector.select(max(0.0, timeout_s))
+
+    def close(self) -> None:
+        if self._selector is not None:
+            self._selector.close()
+            self._selector = None
+        self.link.close()
+
+    # ---- sending ---------------------------------------------------------------------------------
+    def send_heartbeat(self) -> None:
+        self.link.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                 mavlink.MAV_STATE_ACTIVE))
+
+    def send_command_long(self, v: Vehicle, command: int, params: tuple[float, ...] = ()) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        key = (v.sysid, command)
+        conf = self._confirmation.get(key, -1) + 1
+        self._confirmation[key] = conf
+        self.link.send(self.mav.command_long_encode(v.sysid, v.compid, command, min(conf, 255), *p[:7]), v.sysid)
+
+    def send_message_interval(self, v: Vehicle, msg_id: int, rate_hz: float) -> None:
+        interval_us = -1 if rate_hz < 0 else (0 if rate_hz == 0 else 1e6 / rate_hz)
+        self.send_command_long(v, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us))
+
+    # ---- procedures (generators of Waits; see gcs.tasks) --------------------------------------------
+    def command(self, v: Vehicle, command: int, params: tuple[float, ...], what: str, *,
+                timeout_s: float = 3.0, accept: tuple[int, ...] = (mavlink.MAV_RESULT_ACCEPTED,)):
+        seq0 = self.fleet._ack_seq
+
+        def done() -> bool:
+            a = v.acks.get(command)
+            return a is not None and a.seq > seq0 and a.result != mavlink.MAV_RESULT_IN_PROGRESS
+
+        yield Wait(done, timeout_s, f"vehicle {v.sysid} to acknowledge {what}",
+                   lambda: self.send_command_long(v, command, params), 0.5)
+        result = v.acks[command].result
+        if result not in accept:
+            raise ProcedureFailed(f"vehicle {v.sysid} refused {what}: {RESULT_NAMES.get(result, result)}")
+
+    def param_read(self, v: Vehicle, name: str, *, timeout_s: float = 2.0):
+        seq0 = self.fleet._ack_seq
+
+        def done() -> bool:
+            e = v.params.get(name)
+            return e is not None and e.seq > seq0
+
+        yield Wait(done, timeout_s, f"vehicle {v.sysid} parameter {name}",
+                   lambda: self.link.send(self.mav.param_request_read_encode(v.sysid, v.compid,
+                                                                             name.encode(), -1), v.sysid), 0.5)
+
+    def param_set(self, v: Vehicle, name: str, value: float, param_type: int, *, timeout_s: float = 3.0,
+                  tol: float = 1e-6):
+        """PARAM_SET, then check the PARAM_VALUE echo carries the new value (a refused set echoes the old)."""
+        seq0 = self.fleet._ack_seq
+
+        def done() -> bool:
+            e = v.params.get(name)
+            return e is not None and e.seq > seq0
+
+        yield Wait(done, timeout_s, f"vehicle {v.sysid} to echo {name}",
+                   lambda: self.link.send(self.mav.param_set_encode(v.sysid, v.compid, name.encode(),
+                                                                    float(value), param_type), v.sysid), 0.5)
+        got = v.params[name].value
+        if abs(got - value) > tol * max(1.0, abs(value)):
+            raise ProcedureFailed(f"vehicle {v.sysid} refused {name}={value:g} (echoed {got:g})")
+
+    def wait_for(self, done: Callable[[], bool], timeout_s: float, what: str,
+                 resend: Callable[[], None] | None = None, every_s: float = 0.5):
+        yield Wait(done, timeout_s, what, resend, every_s)

@@ -1,0 +1,115 @@
+"""Cooperative per-vehicle procedures (set a parameter and check the echo, switch mode, arm) on one event loop.
+
+A procedure is a generator that yields `Wait`s: a condition, a timeout in fleet time, and an optional resend
+action repeated until the condition holds (MAVLink is unreliable: a command or PARAM_SET is repeated, as
+MAVProxy and MAVSDK do).  `TaskRunner.step()` advances every procedure whose condition holds, resends what is
+due, and throws `StepTimeout` into a procedure whose wait expired.  No threads, no sleeps.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Generator
+
+
+class StepTimeout(Exception):
+    pass
+
+
+class ProcedureFailed(Exception):
+    """A vehicle refused or never answered a step; the message is one line for users."""
+
+
+@dataclasses.dataclass
+class Wait:
+    done: Callable[[], bool]
+    timeout_s: float
+    what: str
+    resend: Callable[[], None] | None = None
+    resend_every_s: float = 0.5
+
+
+Procedure = Generator[Wait, None, None]
+
+
+@dataclasses.dataclass
+class _Task:
+    key: object
+    gen: Procedure
+    wait: Wait | None = None
+    t0_s: float = 0.0
+    wall0_s: float = 0.0
+    last_send_t_s: float = -math.inf
+    last_send_wall_s: float = -math.inf
+
+
+class TaskRunner:
+    """Runs procedures keyed (for example) by sysid.  `failed` maps key -> message, `finished` is a set."""
+
+    def __init__(self, wall_backstop_factor: float = 2.0, wall_backstop_extra_s: float = 1.0) -> None:
+        self._tasks: dict[object, _Task] = {}
+        self.failed: dict[object, str] = {}
+        self.finished: set[object] = set()
+        self._factor = wall_backstop_factor
+        self._extra = wall_backstop_extra_s
+
+    def start(self, key: object, gen: Procedure, t_s: float, wall_s: float) -> None:
+        self.failed.pop(key, None)
+        self.finished.discard(key)
+        task = _Task(key, gen)
+        self._tasks[key] = task
+        self._advance(task, t_s, wall_s, None)
+
+    def cancel(self, key: object) -> None:
+        task = self._tasks.pop(key, None)
+        if task is not None:
+            task.gen.close()
+
+    def running(self, key: object | None = None) -> bool:
+        return bool(self._tasks) if key is None else key in self._tasks
+
+    def waiting_on(self, key: object) -> str | None:
+        t = self._tasks.get(key)
+        return t.wait.what if t is not None and t.wait is not None else None
+
+    def _advance(self, task: _Task, t_s: float, wall_s: float, exc: Exception | None) -> None:
+        try:
+            wait = task.gen.throw(exc) if exc is not None else next(task.gen)
+        except StopIteration:
+            self._tasks.pop(task.key, None)
+            self.finished.add(task.key)
+            return
+        except (ProcedureFailed, StepTimeout) as e:
+            self._tasks.pop(task.key, None)
+            self.failed[task.key] = str(e)
+            return
+        task.wait = wait
+        task.t0_s, task.wall0_s = t_s, wall_s
+        task.last_send_t_s = task.last_send_wall_s = -math.inf
+        self._maybe_resend(task, t_s, wall_s)
+
+    def _maybe_resend(self, task: _Task, t_s: float, wall_s: float) -> None:
+        w = task.wait
+        if w is None or w.resend is None:
+            return
+        if t_s - task.last_send_t_s >= w.resend_every_s or wall_s - task.last_send_wall_s >= w.resend_every_s:
+            w.resend()
+            task.last_send_t_s, task.last_send_wall_s = t_s, wall_s
+
+    def step(self, t_s: float, wall_s: float) -> None:
+        for task in list(self._tasks.values()):
+            # a finished wait may immediately be followed by another already satisfied: bounded loop
+            for _ in range(16):
+                w = task.wait
+                if w is None or task.key not in self._tasks:
+                    break
+                if w.done():
+                    self._advance(task, t_s, wall_s, None)
+                    continue
+                fleet_elapsed = t_s - task.t0_s
+                wall_elapsed = wall_s - task.wall0_s
+                if fleet_elapsed > w.timeout_s or wall_elapsed > self._factor * w.timeout_s + self._extra:
+                    self._advance(task, t_s, wall_s, StepTimeout(f"timed out waiting for {w.what}"))
+                    continue
+                self._maybe_resend(task, t_s, wall_s)
+                break
