@@ -1,0 +1,94 @@
+"""swarm-sim: fly a scenario offline (no sockets, deterministic) and write metrics.json, a log and plots.
+
+    swarm-sim run paper-s1 --out out/paper-s1
+    swarm-sim run my.toml --out out/mine --no-plots
+    swarm-sim list
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from model.airframe import AirframeError
+from scenarios.spec import ScenarioError, builtin_names, get_builtin, load
+
+SUMMARY_KEYS = ("leader_tracking_rms_m", "leader_tracking_max_m", "formation_settle_s", "formation_rms_m",
+                "formation_max_m", "recovery_s", "min_pair_distance_m", "min_pair_distance_after_settle_m",
+                "pwm_min_us", "pwm_max_us", "pwm_hover_us", "pwm_saturated_fraction", "energy_ratio", "outcome")
+
+
+def format_summary(metrics: dict, keys=SUMMARY_KEYS) -> str:
+    width = max(len(k) for k in keys)
+    lines = []
+    for k in keys:
+        v = metrics.get(k)
+        if isinstance(v, float):
+            text = f"{v:.4f}" if abs(v) < 100 else f"{v:.1f}"
+        else:
+            text = "-" if v is None else str(v)
+        lines.append(f"  {k:<{width}}  {text}")
+    return "\n".join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-sim", description="Fly a QuadSwarm scenario offline.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="fly a scenario and write metrics.json, log.npz and plots")
+    r.add_argument("scenario", help=f"a built-in name ({', '.join(builtin_names())}) or a .toml file")
+    r.add_argument("--out", required=True, type=Path, help="output directory")
+    r.add_argument("--no-plots", action="store_true", help="skip the figures")
+    r.add_argument("--quiet", action="store_true", help="no progress line")
+    sub.add_parser("list", help="list the built-in scenarios")
+    return p
+
+
+def run(scenario: str, out: Path, *, plots: bool = True, quiet: bool = False) -> dict:
+    """The same as `swarm-sim run`, from Python: returns the metrics."""
+    from scenarios.offline import run_scenario, write_outputs
+
+    spec = load(scenario)
+
+    tty = sys.stderr.isatty()
+
+    def progress(t: float, t_end: float) -> None:
+        if quiet:
+            return
+        if tty:
+            print(f"\r  {spec.name}: t = {t:5.1f} / {t_end:.1f} s", end="", file=sys.stderr, flush=True)
+        elif round(t) % 10 == 0:
+            print(f"  {spec.name}: t = {t:5.1f} / {t_end:.1f} s", file=sys.stderr, flush=True)
+
+    result = run_scenario(spec, progress=progress)
+    if not quiet and tty:
+        print(file=sys.stderr)
+    write_outputs(result, out, plots=plots)
+    return result.metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.cmd == "list":
+        for name in builtin_names():
+            print(f"{name:16s} {get_builtin(name).description}")
+        return 0
+    try:
+        metrics = run(args.scenario, args.out, plots=not args.no_plots, quiet=args.quiet)
+    except (ScenarioError, AirframeError) as exc:
+        print(f"swarm-sim: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"swarm-sim: error: cannot write to {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\nswarm-sim: interrupted", file=sys.stderr)
+        return 130
+    print(f"scenario {args.scenario}: {metrics['outcome']}")
+    print(format_summary(metrics))
+    print(f"metrics: {args.out / 'metrics.json'}")
+    return 0 if metrics["outcome"] == "COMPLETE" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

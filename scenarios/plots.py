@@ -1,0 +1,108 @@
+"""Paper-style figures (the paper's Figs. 7-11): x, y, z of every UAV against time with the references, the
+quaternions, the four PWM signals of every UAV, and a top view.  Matplotlib with the Agg backend, no
+screen needed.  Positions are plotted in the paper's axes (x north, y left, z up: `model.frames`)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from model.frames import ned_to_paper_zup
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wxyz: np.ndarray, pwm_us: np.ndarray,
+                  leader_ref_ned_m: np.ndarray | None = None, follower_target_ned_m: np.ndarray | None = None,
+                  title: str = "", names: list[str] | None = None, motor_labels=("m1 FL", "m2 FR", "m3 RR", "m4 RL"),
+                  pwm_t_s: np.ndarray | None = None) -> list[Path]:
+    """Write trajectory_xyz.png, quaternions.png, pwm.png and top_view.png; return their paths.
+
+    pos_ned_m (K, N, 3), q_wxyz (K, N, 4), pwm_us (K', N, 4) sampled at pwm_t_s (default t_s).
+    """
+    plt = _plt()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n = pos_ned_m.shape[1]
+    names = names or (["leader"] + [f"follower {i}" for i in range(1, n)])
+    p = ned_to_paper_zup(pos_ned_m)
+    ref = ned_to_paper_zup(leader_ref_ned_m) if leader_ref_ned_m is not None else None
+    tgt = ned_to_paper_zup(follower_target_ned_m) if follower_target_ned_m is not None else None
+    written = []
+
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for k, label in enumerate(("x (m)", "y (m)", "z (m)")):
+        ax = axes[k]
+        for i in range(n):
+            ax.plot(t_s, p[:, i, k], label=names[i], lw=1.2)
+        if ref is not None:
+            ax.plot(t_s, ref[:, k], "k--", lw=0.9, label="leader reference")
+        if tgt is not None:
+            for j in range(tgt.shape[1]):
+                ax.plot(t_s, tgt[:, j, k], ":", color="gray", lw=0.9, label="slot" if j == 0 else None)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=7, ncol=3)
+    axes[0].set_title(f"{title}: swarm trajectory along x, y and z (paper Figs. 7-9; z up)")
+    axes[-1].set_xlabel("t (s)")
+    fig.tight_layout()
+    written.append(out_dir / "trajectory_xyz.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(n, 1, figsize=(9, 2.3 * n + 0.6), sharex=True, squeeze=False)
+    for i in range(n):
+        ax = axes[i, 0]
+        for c, lab in enumerate(("q0", "q1", "q2", "q3")):
+            ax.plot(t_s, q_wxyz[:, i, c], label=lab, lw=1.0)
+        ax.set_ylabel(names[i])
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right", fontsize=7, ncol=4)
+    axes[0, 0].set_title(f"{title}: unit quaternions (paper Fig. 10)")
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.tight_layout()
+    written.append(out_dir / "quaternions.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    tp = t_s if pwm_t_s is None else pwm_t_s
+    fig, axes = plt.subplots(n, 1, figsize=(9, 2.3 * n + 0.6), sharex=True, squeeze=False)
+    for i in range(n):
+        ax = axes[i, 0]
+        for c in range(4):
+            ax.plot(tp, pwm_us[:, i, c], label=motor_labels[c], lw=0.8)
+        ax.set_ylabel(f"{names[i]}\nPWM (us)")
+        ax.set_ylim(950, 2050)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right", fontsize=7, ncol=4)
+    axes[0, 0].set_title(f"{title}: ESC inputs, 1000-2000 us (paper Fig. 11)")
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.tight_layout()
+    written.append(out_dir / "pwm.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for i in range(n):
+        ax.plot(p[:, i, 1], p[:, i, 0], label=names[i], lw=1.2)
+        ax.plot(p[0, i, 1], p[0, i, 0], "o", ms=4, color=ax.lines[-1].get_color())
+    if ref is not None:
+        ax.plot(ref[:, 1], ref[:, 0], "k--", lw=0.9, label="leader reference")
+    ax.set_xlabel("y (m, left)")
+    ax.set_ylabel("x (m, north)")
+    ax.invert_xaxis()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(f"{title}: top view (start marked o)")
+    fig.tight_layout()
+    written.append(out_dir / "top_view.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+    return written

@@ -1,0 +1,235 @@
+"""Scenario specifications: built-in names (the paper's scenarios) or TOML files, validated.
+
+A TOML file holds the same keys as `ScenarioSpec` (see docs/scenarios.md); `base = "paper-s1"` starts from a
+built-in and overrides what the file gives.  Every error is a `ScenarioError` with a one-line message.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from flight.planner import PAPER_RECTANGLE_NED_M
+from flight.shapes import SHAPES
+
+SPAWN_LAYOUTS = ("co-located", "line", "grid")
+NOISE_CHANNELS = ("angle", "torque", "force")
+
+
+class ScenarioError(ValueError):
+    """A scenario name, file or value is wrong; the message is one line for the user."""
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseSpec:
+    """Band-limited white noise (Simulink's block): a Gaussian of variance P / Ts held for Ts.
+
+    `power` is in the unit of `power_unit`: "deg2s" (deg^2 s, angle channel), "rad2s", "n2s" (force) or
+    "nm2s" (torque).  The paper's "0.1 PSD" on theta is read as power = 0.1 deg^2 s with Ts = 0.1 s: a held
+    pitch offset of 1 degree RMS, drawn independently for every vehicle (docs/model.md).
+    """
+
+    channel: str = "angle"
+    axis: str = "pitch"
+    power: float = 0.1
+    power_unit: str = "deg2s"
+    sample_time_s: float = 0.1
+    t_start_s: float = 12.0
+    t_end_s: float | None = None
+    common: bool = False
+    vehicles: tuple[int, ...] | None = None
+    seed: int = 12
+
+    def power_si(self) -> float:
+        scale = {"deg2s": (math.pi / 180.0) ** 2, "rad2s": 1.0, "n2s": 1.0, "nm2s": 1.0}
+        if self.power_unit not in scale:
+            raise ScenarioError(f"noise power_unit must be one of {sorted(scale)}, got {self.power_unit!r}")
+        return self.power * scale[self.power_unit]
+
+
+@dataclasses.dataclass(frozen=True)
+class WindSpec:
+    wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    drag_n_per_m_s: float = 0.05
+    gust_sigma_m_s: tuple[float, float, float] | None = None
+    gust_length_m: tuple[float, float, float] = (50.0, 50.0, 10.0)
+    seed: int = 7
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioSpec:
+    name: str = "paper-s1"
+    description: str = ""
+    n_vehicles: int = 3
+    shape: str = "triangle"
+    spacing_m: float = 10.0
+    altitude_m: float = 1.0
+    path_ned_m: tuple[tuple[float, float, float], ...] = PAPER_RECTANGLE_NED_M
+    """Waypoints of the leader's path (NED, m), flown after take-off and spread-out."""
+    path_v_max_m_s: float = 0.5
+    path_a_max_m_s2: float = 0.5
+    climb_v_max_m_s: float = 0.5
+    climb_a_max_m_s2: float = 0.5
+    spread_v_max_m_s: float = 2.0
+    spread_a_max_m_s2: float = 1.0
+    spread_start_fraction: float = 0.5
+    """The followers start moving to their slots when this fraction of the take-off has elapsed."""
+    hold_after_spread_s: float = 1.0
+    hold_after_path_s: float = 2.0
+    ground_hold_s: float = 1.0
+    spawn: str = "co-located"
+    spawn_radius_m: float = 0.8
+    """Co-located start: followers on pads this far from the leader, on their slot bearings (docs/model.md)."""
+    control_hz: float = 200.0
+    physics_hz: float = 400.0
+    seed: int = 1
+    noise: tuple[NoiseSpec, ...] = ()
+    wind: WindSpec | None = None
+    burst: bool = False
+    """True when the noise is a short burst whose recovery time is measured."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    @property
+    def n_followers(self) -> int:
+        return self.n_vehicles - 1
+
+    def replace(self, **changes) -> "ScenarioSpec":
+        return dataclasses.replace(self, **changes)
+
+
+def validate(s: ScenarioSpec) -> None:
+    def positive(name: str, v: Any) -> None:
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+            raise ScenarioError(f"scenario {s.name!r}: {name} must be a positive number, got {v!r}")
+
+    if not isinstance(s.n_vehicles, int) or isinstance(s.n_vehicles, bool) or not 1 <= s.n_vehicles <= 250:
+        raise ScenarioError(f"scenario {s.name!r}: n_vehicles must be an integer from 1 to 250, got {s.n_vehicles!r}")
+    if s.shape not in SHAPES:
+        raise ScenarioError(f"scenario {s.name!r}: unknown shape {s.shape!r}; valid shapes: {', '.join(SHAPES)}")
+    if s.spawn not in SPAWN_LAYOUTS:
+        raise ScenarioError(f"scenario {s.name!r}: unknown spawn {s.spawn!r}; valid: {', '.join(SPAWN_LAYOUTS)}")
+    for name in ("spacing_m", "altitude_m", "path_v_max_m_s", "path_a_max_m_s2", "climb_v_max_m_s",
+                 "climb_a_max_m_s2", "spread_v_max_m_s", "spread_a_max_m_s2", "control_hz", "physics_hz",
+                 "spawn_radius_m"):
+        positive(name, getattr(s, name))
+    for name in ("hold_after_spread_s", "hold_after_path_s", "ground_hold_s"):
+        v = getattr(s, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ScenarioError(f"scenario {s.name!r}: {name} must be >= 0, got {v!r}")
+    if not 0.0 <= s.spread_start_fraction <= 1.0:
+        raise ScenarioError(f"scenario {s.name!r}: spread_start_fraction must be within [0, 1]")
+    ratio = s.physics_hz / s.control_hz
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ScenarioError(f"scenario {s.name!r}: physics_hz must be an integer multiple of control_hz")
+    if len(s.path_ned_m) < 1:
+        raise ScenarioError(f"scenario {s.name!r}: path_ned_m needs at least one waypoint")
+    for w in s.path_ned_m:
+        if len(w) != 3 or not all(isinstance(c, (int, float)) and math.isfinite(c) for c in w):
+            raise ScenarioError(f"scenario {s.name!r}: every waypoint must be three finite numbers, got {w!r}")
+        if w[2] >= 0:
+            raise ScenarioError(f"scenario {s.name!r}: waypoint {w!r} is not above the ground (NED z must be < 0)")
+    for nz in s.noise:
+        if nz.channel not in NOISE_CHANNELS:
+            raise ScenarioError(f"scenario {s.name!r}: noise channel must be one of {NOISE_CHANNELS}")
+        nz.power_si()
+        positive("noise sample_time_s", nz.sample_time_s)
+
+
+PAPER_S2_NOISE = NoiseSpec()
+BUILTIN: dict[str, ScenarioSpec] = {}
+
+
+def _builtin() -> dict[str, ScenarioSpec]:
+    s1 = ScenarioSpec(name="paper-s1", description="3 UAVs, triangle, d = 10 m, co-located start, 1 m rectangle")
+    return {
+        "paper-s1": s1,
+        "paper-s1-d1": s1.replace(name="paper-s1-d1", spacing_m=1.0,
+                                  description="paper-s1 with d = 1 m"),
+        "paper-s2": s1.replace(name="paper-s2", noise=(PAPER_S2_NOISE,),
+                               description="paper-s1 with band-limited white noise on pitch from t = 12 s "
+                                           "(P = 0.1 deg^2 s, Ts = 0.1 s: 1 deg RMS)"),
+        "paper-s2-burst": s1.replace(
+            name="paper-s2-burst", burst=True,
+            noise=(NoiseSpec(power=10.0, t_start_s=16.0, t_end_s=17.0),),
+            description="paper-s1 with a 1 s burst of pitch noise at t = 16 s (P = 10 deg^2 s, Ts = 0.1 s: "
+                        "10 deg RMS)"),
+    }
+
+
+def builtin_names() -> list[str]:
+    return list(_builtin())
+
+
+def _tuple3(v) -> tuple:
+    return tuple(float(c) for c in v)
+
+
+def from_mapping(data: dict[str, Any], *, origin: str) -> ScenarioSpec:
+    data = dict(data)
+    base_name = data.pop("base", None)
+    base = get_builtin(base_name) if base_name else ScenarioSpec(name=str(data.get("name", origin)))
+    fields = {f.name for f in dataclasses.fields(ScenarioSpec)}
+    unknown = sorted(set(data) - fields)
+    if unknown:
+        raise ScenarioError(f"{origin}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
+    changes: dict[str, Any] = {}
+    for key, value in data.items():
+        if key == "path_ned_m":
+            try:
+                changes[key] = tuple(_tuple3(w) for w in value)
+            except (TypeError, ValueError):
+                raise ScenarioError(f"{origin}: path_ned_m must be a list of [north, east, down] numbers") from None
+        elif key == "noise":
+            items = value if isinstance(value, list) else [value]
+            try:
+                changes[key] = tuple(NoiseSpec(**{k: (tuple(v) if k == "vehicles" else v) for k, v in it.items()})
+                                     for it in items)
+            except TypeError as exc:
+                raise ScenarioError(f"{origin}: bad [noise] table: {exc}") from None
+        elif key == "wind":
+            try:
+                w = dict(value)
+                for k in ("wind_ned_m_s", "gust_sigma_m_s", "gust_length_m"):
+                    if k in w and w[k] is not None:
+                        w[k] = _tuple3(w[k])
+                changes[key] = WindSpec(**w)
+            except (TypeError, ValueError) as exc:
+                raise ScenarioError(f"{origin}: bad [wind] table: {exc}") from None
+        else:
+            changes[key] = value
+    if "name" not in changes:
+        changes["name"] = origin
+    try:
+        return dataclasses.replace(base, **changes)
+    except TypeError as exc:
+        raise ScenarioError(f"{origin}: {exc}") from None
+
+
+def get_builtin(name: str) -> ScenarioSpec:
+    b = _builtin()
+    if name not in b:
+        raise ScenarioError(f"unknown scenario {name!r}; built-in scenarios: {', '.join(b)} (or a .toml file)")
+    return b[name]
+
+
+def load(name_or_path: str | Path) -> ScenarioSpec:
+    """A built-in name or a path to a TOML file -> a validated spec."""
+    text = str(name_or_path)
+    if text in _builtin():
+        return _builtin()[text]
+    p = Path(text)
+    if p.suffix.lower() == ".toml" or p.exists():
+        if not p.is_file():
+            raise ScenarioError(f"scenario file {text!r} does not exist")
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError(f"scenario file {text!r} is not valid TOML: {exc}") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ScenarioError(f"cannot read scenario file {text!r}: {exc}") from None
+        return from_mapping(data, origin=p.stem)
+    return get_builtin(text)
