@@ -60,6 +60,19 @@ class MissionPlan:
             s, ds, dds = float(s), float(ds), float(dds)
         return SlotReference(self.spawn_offset_frd_m + s * delta, ds * delta, dds * delta)
 
+    def slot_reference_many(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Slots at many times: offset, rate, acceleration, each (K, M, 3)."""
+        t = np.asarray(t_s, dtype=float)
+        span = self.t_spread_end_s - self.t_spread_start_s
+        delta = self.slot_final_frd_m - self.spawn_offset_frd_m
+        if span <= 0.0:
+            s = (t >= self.t_spread_start_s).astype(float)
+            ds = dds = np.zeros_like(t)
+        else:
+            s, ds, dds, _ = min_jerk_profile(t - self.t_spread_start_s, span)
+        off = self.spawn_offset_frd_m[None] + s[:, None, None] * delta[None]
+        return off, ds[:, None, None] * delta[None], dds[:, None, None] * delta[None]
+
     def phases(self) -> list[tuple[str, float, float]]:
         return [("takeoff", 0.0, self.t_takeoff_end_s),
                 ("spread", self.t_spread_start_s, self.t_spread_end_s),

@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from flight.attitude import AttitudeLqr, AttitudeThrustSetpoint
-from flight.formation import FormationSmc, LeaderState
+from flight.formation import FormationSmc, LeaderState, SlotReference
 from flight.position import PositionLqr, acceleration_to_attitude_thrust
 from model import quaternion as quat
 from model.airframe import Airframe
@@ -68,9 +68,13 @@ def build_disturbances(spec: ScenarioSpec, n: int) -> list:
 
 
 class OfflineSwarm:
-    """Leader (vehicle 0) and followers closed in one process; `step()` advances one control period."""
+    """Leader (vehicle 0) and followers closed in one process; `step()` advances one control period.
 
-    def __init__(self, spec: ScenarioSpec, airframe: Airframe | None = None) -> None:
+    The leader's reference and the followers' slots are tabulated once for every control period of the
+    mission (`horizon_steps`), so a step costs only the control laws and the physics.
+    """
+
+    def __init__(self, spec: ScenarioSpec, airframe: Airframe | None = None, horizon_steps: int | None = None) -> None:
         self.spec = spec
         self.airframe = airframe or Airframe()
         self.plan = build_plan(spec)
@@ -81,42 +85,52 @@ class OfflineSwarm:
         self.position = PositionLqr(self.airframe)
         self.formation = FormationSmc()
         self.armed = np.ones(n, dtype=bool)
-        self.leader_ref = self.plan.leader_trajectory.sample(0.0)
+        if horizon_steps is None:
+            horizon_steps = int(math.ceil(self.plan.t_end_s * spec.control_hz - 1e-9))
+        self.horizon_steps = horizon_steps
+        ts = np.arange(horizon_steps + 1) * self.fleet.dt_s
+        self.ref = self.plan.leader_trajectory.sample_many(ts)
+        self.slot_off, self.slot_rate, self.slot_acc = self.plan.slot_reference_many(ts)
         self.follower_target = np.zeros((n - 1, 3))
+        self._yaw = np.zeros(n)
+        self._acc = np.zeros((n, 3))
 
     def setpoints(self) -> AttitudeThrustSetpoint:
-        t = self.fleet.t_s
+        k = min(self.fleet.steps, self.horizon_steps)
         st = self.fleet.state
-        ref = self.plan.leader_trajectory.sample(t)
-        self.leader_ref = ref
-        acc_l = self.position.acceleration(st.pos_ned_m[:1], st.vel_ned_m_s[:1], ref.pos_ned_m[None],
-                                           ref.vel_ned_m_s[None], ref.acc_ned_m_s2[None])
-        yaw_l = quat.yaw_of(st.q_wxyz[0])
-        acc = np.empty((self.fleet.n, 3))
+        ref = self.ref
+        acc_l = self.position.acceleration(st.pos_ned_m[:1], st.vel_ned_m_s[:1], ref["pos_ned_m"][k:k + 1],
+                                           ref["vel_ned_m_s"][k:k + 1], ref["acc_ned_m_s2"][k:k + 1])
+        q0 = st.q_wxyz[0]
+        yaw_l = math.atan2(2.0 * (q0[0] * q0[3] + q0[1] * q0[2]), 1.0 - 2.0 * (q0[2] * q0[2] + q0[3] * q0[3]))
+        acc, yaw = self._acc, self._yaw
         acc[0] = acc_l[0]
-        yaw = np.full(self.fleet.n, float(yaw_l))
-        yaw[0] = ref.yaw_rad
+        yaw[:] = yaw_l
+        yaw[0] = ref["yaw_rad"][k]
         if self.fleet.n > 1:
-            leader = LeaderState(st.pos_ned_m[0], st.vel_ned_m_s[0], acc_l[0], yaw_l, ref.yaw_rate_rad_s,
-                                 ref.yaw_acc_rad_s2)
-            slots = self.plan.slot_reference(t)
+            leader = LeaderState(st.pos_ned_m[0], st.vel_ned_m_s[0], acc_l[0], yaw_l, ref["yaw_rate_rad_s"][k],
+                                 ref["yaw_acc_rad_s2"][k])
+            slots = SlotReference(self.slot_off[k], self.slot_rate[k], self.slot_acc[k])
             out = self.formation.update(leader, st.pos_ned_m[1:], st.vel_ned_m_s[1:], slots)
             acc[1:] = out.acc_ned_m_s2
-            c, s = math.cos(yaw_l), math.sin(yaw_l)
-            off = slots.offset_frd_m
-            self.follower_target = st.pos_ned_m[0] + np.column_stack(
-                (c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1], off[:, 2]))
+            # p_L + R r_d = p_F + R e, since e = r_d - R^T (p_F - p_L)
+            self.follower_target = st.pos_ned_m[1:] + rotate_yaw_frd(yaw_l, out.error_frd_m)
         return acceleration_to_attitude_thrust(acc, yaw, self.airframe, self.position.limits)
 
     def step(self) -> None:
         sp = self.setpoints()
         st = self.fleet.state
         pwm = self.attitude.update(st.q_wxyz, st.omega_frd_rad_s, sp)
-        t = self.fleet.t_s
-        if t >= self.plan.t_land_end_s:
+        if self.fleet.t_s >= self.plan.t_land_end_s:
             self.armed &= ~self.fleet.on_ground  # disarm once landed after the mission
-        pwm[~self.armed] = 1000.0
+            pwm[~self.armed] = 1000.0
         self.fleet.step(pwm)
+
+
+def rotate_yaw_frd(yaw_rad: float, v_frd: np.ndarray) -> np.ndarray:
+    """Heading-frame vectors (M, 3) -> NED for one heading."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.column_stack((c * v_frd[:, 0] - s * v_frd[:, 1], s * v_frd[:, 0] + c * v_frd[:, 1], v_frd[:, 2]))
 
 
 def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
@@ -124,27 +138,27 @@ def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
     """Fly a scenario offline to its end; returns the log, the metrics and the outcome."""
     swarm = OfflineSwarm(spec, airframe)
     plan, fleet = swarm.plan, swarm.fleet
-    k_steps = int(math.ceil(plan.t_end_s * spec.control_hz - 1e-9))
+    k_steps = swarm.horizon_steps
     n, m = fleet.n, fleet.n - 1
     log = RunLog(t_s=np.zeros(k_steps), pos_ned_m=np.zeros((k_steps, n, 3)), vel_ned_m_s=np.zeros((k_steps, n, 3)),
                  q_wxyz=np.zeros((k_steps, n, 4)), pwm_us=np.zeros((k_steps, n, 4)),
                  rotor_thrust_n=np.zeros((k_steps, n, 4)), armed=np.zeros((k_steps, n), bool),
-                 leader_ref_ned_m=np.zeros((k_steps, 3)), follower_target_ned_m=np.zeros((k_steps, m, 3)))
+                 leader_ref_ned_m=swarm.ref["pos_ned_m"][1:k_steps + 1].copy(),
+                 follower_target_ned_m=np.zeros((k_steps, m, 3)))
     outcome = None
     last_report = -1.0
     for k in range(k_steps):
         swarm.step()
-        st = fleet.state
+        x = fleet.x
         log.t_s[k] = fleet.t_s
-        log.pos_ned_m[k] = st.pos_ned_m
-        log.vel_ned_m_s[k] = st.vel_ned_m_s
-        log.q_wxyz[k] = st.q_wxyz
+        log.pos_ned_m[k] = x[0:3].T
+        log.vel_ned_m_s[k] = x[3:6].T
+        log.q_wxyz[k] = x[6:10].T
         log.pwm_us[k] = fleet.pwm_us
         log.rotor_thrust_n[k] = fleet.rotor_thrust_n
         log.armed[k] = swarm.armed
-        log.leader_ref_ned_m[k] = swarm.plan.leader_trajectory.sample(fleet.t_s).pos_ned_m
         log.follower_target_ned_m[k] = swarm.follower_target
-        if not np.all(np.isfinite(fleet.x)):
+        if not np.isfinite(x).all():
             outcome = RunOutcome.NAN_VALUE
             log = _truncate(log, k + 1)
             break

@@ -106,8 +106,8 @@ def validate(s: ScenarioSpec) -> None:
         if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
             raise ScenarioError(f"scenario {s.name!r}: {name} must be a positive number, got {v!r}")
 
-    if not isinstance(s.n_vehicles, int) or isinstance(s.n_vehicles, bool) or not 1 <= s.n_vehicles <= 250:
-        raise ScenarioError(f"scenario {s.name!r}: n_vehicles must be an integer from 1 to 250, got {s.n_vehicles!r}")
+    if not isinstance(s.n_vehicles, int) or isinstance(s.n_vehicles, bool) or not 1 <= s.n_vehicles <= 10000:
+        raise ScenarioError(f"scenario {s.name!r}: n_vehicles must be an integer from 1 to 10000, got {s.n_vehicles!r}")
     if s.shape not in SHAPES:
         raise ScenarioError(f"scenario {s.name!r}: unknown shape {s.shape!r}; valid shapes: {', '.join(SHAPES)}")
     if s.spawn not in SPAWN_LAYOUTS:
