@@ -58,7 +58,7 @@ class ControlAllocator:
     def allocate(self, thrust_n: np.ndarray, torque_frd_nm: np.ndarray) -> np.ndarray:
         """Collective thrust (N,) and torques (N, 3) -> rotor thrusts (N, 4) within [0, T_max]."""
         t_max = self.t_max
-        base = np.clip(np.asarray(thrust_n, float), 0.0, 4.0 * t_max) / 4.0
+        base = np.minimum(np.maximum(np.asarray(thrust_n, float), 0.0), 4.0 * t_max) * 0.25
         rp = torque_frd_nm[:, 0:2] @ self.col_rp.T  # (N, 4)
         spread = rp.max(axis=1) - rp.min(axis=1)
         scale = np.where(spread > t_max, t_max / np.maximum(spread, 1e-300), 1.0)
@@ -71,8 +71,8 @@ class ControlAllocator:
         # Largest k in [0, 1] with 0 <= t + k yaw <= t_max for every rotor.
         with np.errstate(divide="ignore", invalid="ignore"):
             room = np.where(yaw > 0, (t_max - t) / yaw, np.where(yaw < 0, -t / yaw, np.inf))
-        k = np.clip(np.min(room, axis=1), 0.0, 1.0)
-        return np.clip(t + k[:, None] * yaw, 0.0, t_max)
+        k = np.minimum(np.maximum(np.min(room, axis=1), 0.0), 1.0)
+        return np.minimum(np.maximum(t + k[:, None] * yaw, 0.0), t_max)
 
 
 class AttitudeLqr:
@@ -105,9 +105,14 @@ class AttitudeLqr:
     def torque(self, q_wxyz: np.ndarray, omega_frd_rad_s: np.ndarray, sp: AttitudeThrustSetpoint) -> np.ndarray:
         """Body torques (N, 3), N m."""
         x = self.error_state(q_wxyz, omega_frd_rad_s, sp)
-        jw = omega_frd_rad_s * self._j
-        gyro = np.cross(omega_frd_rad_s, jw)
-        return -(x[:, 0:3] @ self._kq + x[:, 3:6] @ self._kw) + gyro
+        w = omega_frd_rad_s
+        jx, jy, jz = self._j
+        tau = -(x[:, 0:3] @ self._kq + x[:, 3:6] @ self._kw)
+        # + omega x J omega (cancels eq. 9's gyroscopic term)
+        tau[:, 0] += (jz - jy) * w[:, 1] * w[:, 2]
+        tau[:, 1] += (jx - jz) * w[:, 2] * w[:, 0]
+        tau[:, 2] += (jy - jx) * w[:, 0] * w[:, 1]
+        return tau
 
     def rotor_thrusts(self, q_wxyz, omega_frd_rad_s, sp: AttitudeThrustSetpoint) -> np.ndarray:
         return self.allocator.allocate(sp.thrust_n, self.torque(q_wxyz, omega_frd_rad_s, sp))

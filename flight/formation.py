@@ -32,9 +32,6 @@ import numpy as np
 from flight.attitude import AttitudeThrustSetpoint
 from model import quaternion as quat
 
-_J = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-_P = np.array([1.0, 1.0, 0.0])
-
 
 @dataclasses.dataclass(frozen=True)
 class FormationGains:
@@ -88,17 +85,6 @@ class FormationOutput:
     """s = e' + lambda e (M, 3)."""
 
 
-def _rot(yaw: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rz(yaw) v for (M,) yaws and (M, 3) vectors (heading frame -> NED)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack((c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1], v[:, 2]), axis=1)
-
-
-def _rot_t(yaw: np.ndarray, v: np.ndarray) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack((c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1], v[:, 2]), axis=1)
-
-
 class FormationSmc:
     """The follower law of eq. 23 (module docstring), vectorised over M followers."""
 
@@ -107,36 +93,59 @@ class FormationSmc:
 
     def relative(self, leader: LeaderState, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray):
         """(r, r') of every follower in its leader's heading frame, (M, 3) each."""
-        m = pos_ned_m.shape[0]
-        yaw = np.broadcast_to(np.asarray(leader.yaw_rad, float), (m,))
-        yaw_rate = np.broadcast_to(np.asarray(leader.yaw_rate_rad_s, float), (m,))
-        r = _rot_t(yaw, pos_ned_m - leader.pos_ned_m)
-        r_dot = yaw_rate[:, None] * (r @ _J.T) + _rot_t(yaw, vel_ned_m_s - leader.vel_ned_m_s)
-        return r, r_dot
+        c, s, yaw_rate, _ = self._heading(leader)
+        dp = pos_ned_m - leader.pos_ned_m
+        dv = vel_ned_m_s - leader.vel_ned_m_s
+        r = _rot_t_cs(c, s, dp)
+        rv = _rot_t_cs(c, s, dv)
+        # r' = psi' J r + R^T dv, with J r = (r_y, -r_x, 0)
+        rv[:, 0] += yaw_rate * r[:, 1]
+        rv[:, 1] -= yaw_rate * r[:, 0]
+        return r, rv
+
+    @staticmethod
+    def _heading(leader: LeaderState):
+        yaw = np.asarray(leader.yaw_rad, float)  # a scalar, or one per follower (M,)
+        return np.cos(yaw), np.sin(yaw), np.asarray(leader.yaw_rate_rad_s, float), np.asarray(leader.yaw_acc_rad_s2, float)
 
     def update(self, leader: LeaderState, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray,
                slots: SlotReference) -> FormationOutput:
         g = self.gains
         pos = np.asarray(pos_ned_m, float)
         vel = np.asarray(vel_ned_m_s, float)
-        m = pos.shape[0]
-        yaw = np.broadcast_to(np.asarray(leader.yaw_rad, float), (m,))
-        yaw_rate = np.broadcast_to(np.asarray(leader.yaw_rate_rad_s, float), (m,))
-        yaw_acc = np.broadcast_to(np.asarray(leader.yaw_acc_rad_s2, float), (m,))
+        c, s_, yaw_rate, yaw_acc = self._heading(leader)
         r, r_dot = self.relative(leader, pos, vel)
-        rd = np.asarray(slots.offset_frd_m, float)
-        rd_dot = 0.0 if slots.rate_frd_m_s is None else slots.rate_frd_m_s
-        rd_ddot = 0.0 if slots.acc_frd_m_s2 is None else slots.acc_frd_m_s2
-        e = rd - r
-        e_dot = rd_dot - r_dot
+        e = slots.offset_frd_m - r
+        e_dot = -r_dot if slots.rate_frd_m_s is None else slots.rate_frd_m_s - r_dot
         s = e_dot + g.lambda_s * e
-        fb = g.lambda_s * e_dot + g.k_s * s + g.eta_m_s2 * np.clip(s / g.phi_m_s, -1.0, 1.0)
-        n = np.linalg.norm(fb, axis=1)
-        fb = fb * np.where(n > g.acc_max_m_s2, g.acc_max_m_s2 / np.maximum(n, 1e-300), 1.0)[:, None]
-        kin = (yaw_acc[:, None] * (r @ _J.T) + 2.0 * yaw_rate[:, None] * (r_dot @ _J.T)
-               + (yaw_rate * yaw_rate)[:, None] * r * _P)
-        acc = np.asarray(leader.acc_ned_m_s2, float) + _rot(yaw, rd_ddot + fb - kin)
+        sat = np.minimum(np.maximum(s * (1.0 / g.phi_m_s), -1.0), 1.0)
+        fb = g.lambda_s * e_dot + g.k_s * s + g.eta_m_s2 * sat
+        n2 = np.sum(fb * fb, axis=1)
+        if np.any(n2 > g.acc_max_m_s2 ** 2):
+            fb = fb * np.minimum(1.0, g.acc_max_m_s2 / np.sqrt(np.maximum(n2, 1e-300)))[:, None]
+        # psi'' J r + 2 psi' J r' + psi'^2 P r, with J v = (v_y, -v_x, 0)
+        w2 = yaw_rate * yaw_rate
+        kin_x = yaw_acc * r[:, 1] + 2.0 * yaw_rate * r_dot[:, 1] + w2 * r[:, 0]
+        kin_y = -yaw_acc * r[:, 0] - 2.0 * yaw_rate * r_dot[:, 0] + w2 * r[:, 1]
+        rel = fb if slots.acc_frd_m_s2 is None else fb + slots.acc_frd_m_s2
+        rel[:, 0] -= kin_x
+        rel[:, 1] -= kin_y
+        acc = np.asarray(leader.acc_ned_m_s2, float) + _rot_cs(c, s_, rel)
         return FormationOutput(acc_ned_m_s2=acc, error_frd_m=e, sliding_frd_m_s=s)
+
+
+def _rot_cs(c, s, v: np.ndarray) -> np.ndarray:
+    """Rz(psi) v (heading frame -> NED) given cos and sin (scalars or (M,))."""
+    out = np.empty_like(v)
+    out[:, 0] = c * v[:, 0] - s * v[:, 1]
+    out[:, 1] = s * v[:, 0] + c * v[:, 1]
+    out[:, 2] = v[:, 2]
+    return out
+
+
+def _rot_t_cs(c, s, v: np.ndarray) -> np.ndarray:
+    """Rz(psi)^T v (NED -> heading frame)."""
+    return _rot_cs(c, -s, v)
 
 
 class AttitudeCopyLaw:

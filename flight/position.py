@@ -53,30 +53,32 @@ def acceleration_to_attitude_thrust(acc_ned_m_s2: np.ndarray, yaw_rad: np.ndarra
     Non-finite inputs give a level, hover-thrust setpoint for that vehicle (never NaN downstream).
     """
     acc = np.array(acc_ned_m_s2, dtype=float, copy=True)
-    yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=float), acc.shape[:1]).copy()
-    bad = ~np.all(np.isfinite(acc), axis=1) | ~np.isfinite(yaw)
+    yaw = np.array(np.broadcast_to(np.asarray(yaw_rad, dtype=float), acc.shape[:1]))
+    bad = ~np.isfinite(acc).all(axis=1) | ~np.isfinite(yaw)
     if bad.any():
         acc[bad] = 0.0
         yaw[bad] = 0.0
     m, g = airframe.mass_kg, airframe.gravity_m_s2
-    acc[:, 2] = np.minimum(acc[:, 2], limits.descent_acc_max_m_s2)
-    f = m * acc
-    f[:, 2] -= m * g  # thrust vector needed, NED (its z is negative: upwards)
-    fz = f[:, 2]
-    fh = np.hypot(f[:, 0], f[:, 1])
+    fx = m * acc[:, 0]
+    fy = m * acc[:, 1]
+    fz = m * (np.minimum(acc[:, 2], limits.descent_acc_max_m_s2) - g)  # thrust vector needed, NED (fz < 0: up)
+    fh2 = fx * fx + fy * fy
     fh_max = -fz * math.tan(limits.tilt_max_rad)
-    scale = np.where(fh > fh_max, fh_max / np.maximum(fh, 1e-300), 1.0)
-    f[:, 0] *= scale
-    f[:, 1] *= scale
-    thrust = np.sqrt(f[:, 0] ** 2 + f[:, 1] ** 2 + fz * fz)
-    t_cap = limits.thrust_max_fraction * airframe.max_collective_thrust_n
-    thrust_cmd = np.minimum(thrust, t_cap)
-    b3 = -f / thrust[:, None]
+    over = fh2 > fh_max * fh_max
+    if over.any():
+        scale = np.where(over, fh_max / np.sqrt(np.maximum(fh2, 1e-300)), 1.0)
+        fx = fx * scale
+        fy = fy * scale
+        fh2 = fx * fx + fy * fy
+    thrust = np.sqrt(fh2 + fz * fz)
+    thrust_cmd = np.minimum(thrust, limits.thrust_max_fraction * airframe.max_collective_thrust_n)
+    # b3 = -f / |f| in the heading frame: (cos phi sin theta, -sin phi, cos phi cos theta)
     c, s = np.cos(yaw), np.sin(yaw)
-    bx = c * b3[:, 0] + s * b3[:, 1]
-    by = -s * b3[:, 0] + c * b3[:, 1]
-    bz = b3[:, 2]
-    roll = -np.arcsin(np.clip(by, -1.0, 1.0))
+    inv = -1.0 / thrust
+    bx = (c * fx + s * fy) * inv
+    by = (c * fy - s * fx) * inv
+    bz = fz * inv
+    roll = -np.arcsin(np.minimum(np.maximum(by, -1.0), 1.0))
     pitch = np.arctan2(bx, bz)
     q = quat.from_euler(roll, pitch, yaw)
     return AttitudeThrustSetpoint(q_wxyz=q, thrust_n=thrust_cmd, omega_ff_frd_rad_s=omega_ff_frd_rad_s)
