@@ -1,0 +1,189 @@
+"""swarm-gcs: `run SCENARIO --out DIR` flies a scenario; `console` is an interactive ground station.
+
+Every failure the user can cause (unknown scenario, malformed TOML, a bad or busy address, no vehicle, too few
+vehicles, a vehicle refusing a step) ends with one line on stderr and a non-zero exit code, never a
+traceback.  Exit codes: 0 the mission succeeded; 1 it failed or was interrupted; 2 bad usage or input.
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from pathlib import Path
+
+from gcs.link import DEFAULT_CONNECTION, GcsLink, LinkError, TlogWriter
+from gcs.mission import Mission, MissionConfig, MissionError
+from gcs.station import Station
+from scenarios.spec import ScenarioError
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        raise UsageError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="swarm-gcs", description="Centralized leader-follower ground station over MAVLink")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser)
+
+    def common(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--connect", action="append", metavar="CONN",
+                        help=f"udpin:HOST:PORT or udpout:HOST:PORT (repeatable; default {DEFAULT_CONNECTION})")
+        sp.add_argument("--sysid", type=int, default=255, help="the GCS's own MAVLink sysid (default 255)")
+        sp.add_argument("--lost-timeout", type=float, default=1.5, metavar="S",
+                        help="a vehicle silent this long (its own time) is lost (default 1.5)")
+
+    r = sub.add_parser("run", help="fly a scenario")
+    r.add_argument("scenario", help="built-in name (paper-s1, paper-s1-d1, paper-s2, paper-s2-burst) or a .toml")
+    r.add_argument("--out", required=True, type=Path, help="output directory (tlog, metrics.json, plots)")
+    common(r)
+    r.add_argument("--rate", type=float, default=50.0, help="control rate, Hz (default 50, up to 200)")
+    r.add_argument("--telemetry-rate", type=float, default=25.0, help="SERVO_OUTPUT_RAW rate, Hz")
+    r.add_argument("--wait-timeout", type=float, default=30.0, metavar="S", help="wall seconds to find vehicles")
+    r.add_argument("--stale", type=float, default=0.1, metavar="S", help="telemetry staleness bound, s")
+    r.add_argument("--max-thrust-n", type=float, default=None, help="vehicles' max collective thrust, N")
+    r.add_argument("--leader", type=int, default=None, metavar="SYSID", help="leader sysid (default lowest)")
+    r.add_argument("--vehicles", default=None, metavar="IDS", help="comma-separated sysids to fly")
+    r.add_argument("--no-plots", action="store_true", help="skip the plots")
+    r.add_argument("--quiet", action="store_true", help="no progress line")
+
+    c = sub.add_parser("console", help="interactive console (vehicles, arm, mode, formation, param, ...)")
+    common(c)
+    c.add_argument("--rate", type=float, default=50.0, help="control rate, Hz")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except UsageError as exc:
+        print(f"swarm-gcs: error: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+    if args.command is None:
+        print("swarm-gcs: error: a command is required: run SCENARIO --out DIR, or console", file=sys.stderr)
+        return 2
+    try:
+        if args.command == "run":
+            return run_command(args)
+        from gcs.console import console_command
+
+        return console_command(args)
+    except (ScenarioError, LinkError, MissionError, UsageError) as exc:
+        print(f"swarm-gcs: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"swarm-gcs: error: {exc.strerror or exc}{': ' + str(exc.filename) if exc.filename else ''}",
+              file=sys.stderr)
+        return 2
+
+
+class _Interrupts:
+    """SIGINT/SIGTERM set a counter instead of raising (the loop lands the swarm, then exits)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self._old = {}
+
+    def __enter__(self):
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def _handler(self, signum, frame) -> None:
+        self.count += 1
+
+    def __exit__(self, *exc) -> None:
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
+
+
+def run_command(args) -> int:
+    from gcs import report
+    from scenarios.spec import load
+
+    spec = load(args.scenario)
+    if not 1.0 <= args.rate <= 200.0:
+        raise UsageError(f"--rate must be within 1..200 Hz, got {args.rate:g}")
+    sysids = None
+    if args.vehicles:
+        try:
+            sysids = tuple(int(x) for x in args.vehicles.split(","))
+        except ValueError:
+            raise UsageError(f"--vehicles must be comma-separated sysids, got {args.vehicles!r}") from None
+    cfg = MissionConfig(control_hz=args.rate, telemetry_hz=args.telemetry_rate, stale_s=args.stale,
+                        wait_timeout_s=args.wait_timeout, max_thrust_n=args.max_thrust_n,
+                        leader_sysid=args.leader, sysids=sysids)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    tlog_path = out / "flight.tlog"
+    tlog = TlogWriter(tlog_path)
+    try:
+        link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, tlog=tlog)
+    except LinkError:
+        tlog.close()
+        raise
+    station = Station(link, lost_timeout_s=args.lost_timeout)
+    try:
+        mission = Mission(station, spec, cfg)
+        code = fly(station, mission, quiet=args.quiet)
+        metrics, written = report.write_outputs(mission, out, plots=not args.no_plots)
+    finally:
+        station.close()
+    if mission.error:
+        print(f"swarm-gcs: error: {mission.error}", file=sys.stderr)
+    if mission.plan is not None:
+        print(f"\n{spec.name}: {metrics.get('outcome')}  (vehicles {', '.join(map(str, metrics['vehicles']))}"
+              + (f"; lost {', '.join(map(str, mission.lost_ever))}" if mission.lost_ever else "") + ")")
+        print(report.summary_table(metrics))
+        print(f"  log {tlog_path}  metrics {out / 'metrics.json'}"
+              + (f"  plots {out}/*.png" if any(p.suffix == '.png' for p in written) else ""))
+    ok = code == 0 and mission.succeeded and metrics.get("outcome") == "COMPLETE"
+    return 0 if ok else 1
+
+
+def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: float | None = None) -> int:
+    """The event loop: poll, step the mission, show progress; Ctrl-C lands first (twice: LAND mode, exit)."""
+    tty = sys.stdout.isatty()
+    last_print = 0.0
+    t_start = time.monotonic()
+    with _Interrupts() as intr:
+        handled = 0
+        while not mission.finished:
+            fresh = station.poll()
+            mission.step(fresh)
+            if intr.count > handled:
+                handled = intr.count
+                if handled == 1:
+                    print("\nswarm-gcs: interrupted: landing the swarm (Ctrl-C again: LAND mode and exit)",
+                          file=sys.stderr)
+                    mission.request_land()
+                else:
+                    mission._fail("interrupted twice: vehicles switched to LAND")
+                    break
+            now = time.monotonic()
+            if not quiet and now - last_print >= (0.25 if tty else 1.0):
+                last_print = now
+                line = mission.status_line()
+                print(("\r" + line[:150].ljust(150)) if tty else line, end="" if tty else "\n", flush=True)
+            if max_wall_s is not None and now - t_start > max_wall_s:
+                mission._fail(f"did not finish within {max_wall_s:g} wall seconds")
+                break
+            if not fresh:
+                station.wait(0.02)
+    if tty and not quiet:
+        print()
+    return 0 if mission.succeeded else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""The ground station's control math, vectorised across vehicles; pure (no I/O, no clocks, no pymavlink).
+
+    leader:    trajectory sample -> flight.position.PositionLqr -> attitude + thrust (N)
+    followers: leader state + slots -> flight.formation.FormationSmc (eq. 23) -> commanded acceleration
+               -> flight.position.acceleration_to_attitude_thrust -> attitude + thrust (N)
+    hold:      PositionLqr towards a fixed point (a follower whose leader is stale or lost)
+
+The leader's state seen by a follower is the leader's latest telemetry carried to the follower's own sample
+time by the leader's velocity and its reference acceleration (`leader_at`), never further than the
+staleness bound (checked by the caller).
+
+Slot transitions (shape or spacing changed in flight, a follower promoted to leader): the followers are
+reassigned to the new slots by the assignment that minimises the sum of squared displacements
+(scipy.optimize.linear_sum_assignment, as in Turpin, Michael and Kumar's CAPT, 2014), and every slot moves
+with one common minimum-jerk timing, in polar form about the leader (`SlotTransition`): a follower never
+comes closer to the leader than its start or goal radius, and the optimal assignment keeps the followers'
+paths from crossing in the cases we fly (tests check every pair stays > 0.5 m apart).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from flight.attitude import AttitudeThrustSetpoint
+from flight.formation import FormationGains, FormationOutput, FormationSmc, LeaderState, SlotReference
+from flight.planner import min_jerk_profile, timed_for_limits
+from flight.position import PositionLqr, ThrustLimits, acceleration_to_attitude_thrust
+from model.airframe import Airframe
+
+
+class FleetController:
+    def __init__(self, airframe: Airframe | None = None, *, position: PositionLqr | None = None,
+                 formation_gains: FormationGains | None = None, limits: ThrustLimits | None = None) -> None:
+        self.airframe = airframe or Airframe()
+        self.limits = limits or ThrustLimits()
+        self.position = position or PositionLqr(self.airframe, limits=self.limits)
+        self.formation = FormationSmc(formation_gains)
+
+    def track(self, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, ref_pos_ned_m: np.ndarray,
+              ref_vel_ned_m_s: np.ndarray, ref_acc_ned_m_s2: np.ndarray, yaw_rad: np.ndarray) -> AttitudeThrustSetpoint:
+        """Vehicles (K, 3) on their own references (K, 3): the position LQR with feed-forward."""
+        return self.position.update(pos_ned_m, vel_ned_m_s, ref_pos_ned_m, ref_vel_ned_m_s, ref_acc_ned_m_s2,
+                                    yaw_rad)
+
+    def follow(self, leader: LeaderState, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray,
+               slots: SlotReference) -> tuple[AttitudeThrustSetpoint, FormationOutput]:
+        """Followers (M, 3) on their slots: the sliding-mode law, then the exact inversion."""
+        out = self.formation.update(leader, pos_ned_m, vel_ned_m_s, slots)
+        sp = acceleration_to_attitude_thrust(out.acc_ned_m_s2, leader.yaw_rad, self.airframe, self.limits)
+        return sp, out
+
+
+def leader_at(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, acc_ned_m_s2: np.ndarray, dt_s: np.ndarray):
+    """The leader's sample (3,) carried forward by dt_s (M,): constant-acceleration extrapolation."""
+    dt = np.asarray(dt_s, dtype=float)[:, None]
+    pos = pos_ned_m[None, :] + vel_ned_m_s[None, :] * dt + 0.5 * acc_ned_m_s2[None, :] * dt * dt
+    vel = vel_ned_m_s[None, :] + acc_ned_m_s2[None, :] * dt
+    return pos, vel
+
+
+def assign_slots(current_frd_m: np.ndarray, targets_frd_m: np.ndarray) -> np.ndarray:
+    """perm with follower j -> targets[perm[j]], minimising the sum of squared displacements (M <= K)."""
+    if current_frd_m.shape[0] == 0:
+        return np.zeros(0, dtype=int)
+    d = current_frd_m[:, None, :] - targets_frd_m[None, :, :]
+    cost = np.sum(d * d, axis=-1)
+    rows, cols = linear_sum_assignment(cost)
+    perm = np.empty(current_frd_m.shape[0], dtype=int)
+    perm[rows] = cols
+    return perm
+
+
+@dataclasses.dataclass
+class SlotTransition:
+    """Slots moving from `start` to `goal` (M, 3), leader heading frame, on one minimum-jerk timing.
+
+    The horizontal offset is interpolated in polar form about the leader (radius and bearing, the short way
+    round), so that a follower never comes closer to the leader than the smaller of its start and goal radii
+    (a straight chord between two slots on a circle around the leader passes within r cos(delta/2) of it);
+    the height offset is interpolated linearly.
+    """
+
+    start_frd_m: np.ndarray
+    goal_frd_m: np.ndarray
+    t0_s: float
+    duration_s: float
+
+    @classmethod
+    def plan(cls, start_frd_m: np.ndarray, goal_frd_m: np.ndarray, t0_s: float, v_max_m_s: float,
+             a_max_m_s2: float, min_duration_s: float = 1.0) -> "SlotTransition":
+        tr = cls(np.array(start_frd_m, float), np.array(goal_frd_m, float), t0_s, 1.0)
+        if len(goal_frd_m):
+            r0, b0, r1, db = tr._polar()
+            dist = float(np.max(np.abs(r1 - r0) + np.maximum(r0, r1) * np.abs(db)))  # path length bound
+        else:
+            dist = 0.0
+        tr.duration_s = max(min_duration_s, timed_for_limits(dist, v_max_m_s, a_max_m_s2)) if dist > 0 \
+            else min_duration_s
+        return tr
+
+    def _polar(self):
+        a, b = self.start_frd_m, self.goal_frd_m
+        r0 = np.hypot(a[:, 0], a[:, 1])
+        r1 = np.hypot(b[:, 0], b[:, 1])
+        b0 = np.arctan2(a[:, 1], a[:, 0])
+        b1 = np.arctan2(b[:, 1], b[:, 0])
+        db = (b1 - b0 + np.pi) % (2.0 * np.pi) - np.pi
+        return r0, b0, r1, db
+
+    def reference(self, t_s: float) -> SlotReference:
+        s, ds, dds, _ = min_jerk_profile(t_s - self.t0_s, self.duration_s)
+        s, ds, dds = float(s), float(ds), float(dds)
+        r0, b0, r1, db = self._polar()
+        dr = r1 - r0
+        r, rd, rdd = r0 + s * dr, ds * dr, dds * dr
+        b, bd, bdd = b0 + s * db, ds * db, dds * db
+        u = np.stack((np.cos(b), np.sin(b)), axis=1)
+        n = np.stack((-np.sin(b), np.cos(b)), axis=1)
+        dz = self.goal_frd_m[:, 2] - self.start_frd_m[:, 2]
+        pos = np.column_stack((r[:, None] * u, self.start_frd_m[:, 2] + s * dz))
+        vel = np.column_stack((rd[:, None] * u + (r * bd)[:, None] * n, ds * dz))
+        acc = np.column_stack(((rdd - r * bd * bd)[:, None] * u + (2.0 * rd * bd + r * bdd)[:, None] * n, dds * dz))
+        return SlotReference(pos, vel, acc)
+
+    def done(self, t_s: float) -> bool:
+        return t_s >= self.t0_s + self.duration_s

@@ -1,0 +1,585 @@
+"""A scenario flown over MAVLink: wait, set up, engage and arm, fly (take-off with the followers on their pads,
+spread out, form up, the leader's path, landing in formation), disarm.  One object, stepped by the event loop.
+
+The plan is `scenarios.mission.build_plan`, the one the offline runner flies: the leader's trajectory and the
+followers' slots over time (pads at take-off, growing to the formation during the spread).  Every command is
+computed when a vehicle's fresh position arrives, at that sample's own time (mission time = fleet time - t0,
+fleet time coming from the vehicles' own clocks, so speedup does not matter):
+
+* the leader: `plan.leader_trajectory` (shifted, for a promoted leader) through the position LQR;
+* each follower: the sliding-mode law on its own fresh sample and the leader's latest sample carried to the
+  follower's time (at most `stale_s` apart; otherwise the follower holds where it is until the leader is
+  fresh again);
+* before take-off and after landing: level, zero thrust (the setpoint stream PX4 wants before OFFBOARD).
+
+Loss: a follower silent for the fleet's lost timeout is dropped (the others keep their slots); a lost leader
+is replaced by the first live follower, which keeps flying the leader's trajectory shifted to where it is,
+and the remaining followers move to the new formation's slots (`controller.SlotTransition`, optimal
+assignment, one minimum-jerk timing).  `request_land()` (Ctrl-C) replaces the rest of the flight by a
+vertical landing from where the leader is, in formation.
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from flight.formation import LeaderState, SlotReference
+from flight.planner import Trajectory, landing, timed_for_limits
+from flight.shapes import formation_slots
+from gcs.controller import FleetController, SlotTransition, assign_slots, leader_at
+from gcs.fleet import Vehicle
+from gcs.profiles import Profile, profile_for
+from gcs.station import Station
+from model import quaternion as quat
+from model.airframe import Airframe
+from scenarios.mission import MissionPlan, build_plan
+from scenarios.spec import ScenarioSpec
+
+
+class Phase(str, enum.Enum):
+    WAIT = "wait"
+    SETUP = "setup"
+    ENGAGE = "arm"
+    FLY = "fly"
+    DISARM = "disarm"
+    DONE = "done"
+    FAILED = "failed"
+
+
+class MissionError(Exception):
+    """The mission cannot go on; one line for users."""
+
+
+@dataclasses.dataclass
+class MissionConfig:
+    control_hz: float = 50.0
+    telemetry_hz: float = 25.0
+    """SERVO_OUTPUT_RAW rate (plots and PWM metrics)."""
+    stale_s: float = 0.1
+    """Telemetry older than this (fleet time) never commands; a follower's leader sample must be this close."""
+    wait_timeout_s: float = 30.0
+    """Wall seconds to wait for the expected vehicles."""
+    setup_timeout_s: float = 30.0
+    """Fleet/wall seconds for setup, engage and arm of every vehicle."""
+    disarm_timeout_s: float = 10.0
+    max_thrust_n: float | None = None
+    """Collective maximum thrust (N) for normalisation; None: the airframe's (or the vehicle's hover param)."""
+    airframe: Airframe = dataclasses.field(default_factory=Airframe)
+    leader_sysid: int | None = None
+    """None: the lowest sysid leads."""
+    sysids: tuple[int, ...] | None = None
+    """Fly only these vehicles (None: the first n_vehicles discovered, by sysid)."""
+    spread_v_max_m_s: float | None = None
+    record: bool = True
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.control_hz <= 400.0:
+            raise MissionError(f"control rate must be within 1..400 Hz, got {self.control_hz:g}")
+
+
+@dataclasses.dataclass
+class Recording:
+    """Telemetry (fleet time) and leader references (mission time), per sysid."""
+
+    pos: dict[int, list] = dataclasses.field(default_factory=dict)  # (t, x, y, z, vx, vy, vz)
+    att: dict[int, list] = dataclasses.field(default_factory=dict)  # (t, w, x, y, z)
+    pwm: dict[int, list] = dataclasses.field(default_factory=dict)  # (t, p1..p4)
+    armed: dict[int, list] = dataclasses.field(default_factory=dict)  # (t, armed)
+    leader_ref: list = dataclasses.field(default_factory=list)  # (t, x, y, z, yaw, leader sysid)
+    latency_s: list = dataclasses.field(default_factory=list)
+
+
+class Mission:
+    def __init__(self, station: Station, spec: ScenarioSpec, config: MissionConfig | None = None) -> None:
+        self.st = station
+        self.spec = spec
+        self.cfg = config or MissionConfig()
+        self.ctrl = FleetController(self.cfg.airframe)
+        self.phase = Phase.WAIT
+        self.error: str | None = None
+        self.events: list[tuple[float, str]] = []
+        self.profiles: dict[int, Profile] = {}
+        self.participants: list[Vehicle] = []
+        self.initial_order: list[int] = []  # leader, then followers in slot order, at take-off
+        self.leader: Vehicle | None = None
+        self.followers: list[Vehicle] = []  # row j of the slot references
+        self.dropped: list[int] = []
+        self.lost_ever: list[int] = []
+        self.promotions: list[tuple[float, int, int]] = []
+        self.plan: MissionPlan | None = None
+        self.t0_s = math.nan
+        self.t_end_s = math.nan
+        self.trajectory: Trajectory | None = None
+        self.shift_ned_m = np.zeros(3)
+        self.transition: SlotTransition | None = None
+        self._rows: dict[int, int] = {}
+        self.hold_ned_m: dict[int, np.ndarray] = {}
+        self.landing_requested = False
+        self.aborted = False
+        self.idle_from: dict[int, float] = {}
+        self.form_err_m: dict[int, float] = {}
+        self.lead_err_m = math.nan
+        self.rec = Recording()
+        self._wall0 = station.wall()
+        self._phase_wall0 = self._wall0
+        self._phase_t0 = station.fleet.t_s
+        self.ground_ned_m = np.zeros(3)
+        self.commands_sent = 0
+        if self.cfg.record:
+            station.on_message.append(self._record)
+
+    # ---- helpers ---------------------------------------------------------------------------------
+    @property
+    def finished(self) -> bool:
+        return self.phase in (Phase.DONE, Phase.FAILED)
+
+    @property
+    def succeeded(self) -> bool:
+        return self.phase == Phase.DONE and not self.aborted and not self.lost_ever and self.error is None
+
+    def _event(self, text: str) -> None:
+        self.events.append((self.st.fleet.t_s - (self.t0_s if math.isfinite(self.t0_s) else 0.0), text))
+
+    def _fail(self, text: str) -> None:
+        self.error = text
+        self._event("FAILED: " + text)
+        if any(v.armed and not v.lost for v in self.participants):
+            # never leave vehicles armed and unattended: land them where they are by their own firmware
+            for v in self.participants:
+                if not v.lost:
+                    prof = self.profiles.get(v.sysid)
+                    if prof is not None and v.armed:
+                        self.st.send_command_long(v, mavlink.MAV_CMD_DO_SET_MODE, prof.mode_params(prof.land_mode))
+        self.phase = Phase.FAILED
+
+    def _enter(self, phase: Phase) -> None:
+        self.phase = phase
+        self._phase_wall0 = self.st.wall()
+        self._phase_t0 = self.st.fleet.t_s
+        self._event(f"phase {phase.value}")
+
+    def _phase_timed_out(self, timeout_s: float, wall_only: bool = False) -> bool:
+        wall = self.st.wall() - self._phase_wall0
+        if wall_only:
+            return wall > timeout_s
+        return self.st.fleet.t_s - self._phase_t0 > timeout_s or wall > 2.0 * timeout_s + 5.0
+
+    def mission_time(self) -> float:
+        return self.st.fleet.t_s - self.t0_s if math.isfinite(self.t0_s) else 0.0
+
+    def request_land(self) -> None:
+        """Ctrl-C: land now (in formation) if flying, else stop."""
+        if self.landing_requested:
+            return
+        self.landing_requested = True
+        self.aborted = True
+        self._event("landing requested")
+        if self.phase == Phase.FLY:
+            tm = self.mission_time()
+            if self.plan is not None and tm < self.plan.t_land_start_s and self.leader is not None:
+                s = self.leader.slot
+                here = self.st.fleet.pos_ned_m[s].copy()
+                if here[2] < self.ground_ned_m[2] - 0.05:
+                    seg = landing(here, self.spec.climb_v_max_m_s, self.spec.climb_a_max_m_s2,
+                                  ground_z_ned_m=self.ground_ned_m[2], yaw_rad=self._leader_sample(tm)[3])
+                    self.trajectory = Trajectory((seg,), tm)
+                    self.shift_ned_m = np.zeros(3)
+                    self.t_end_s = self.trajectory.t_end_s + self.spec.ground_hold_s
+                else:
+                    self.t_end_s = tm
+        elif self.phase in (Phase.WAIT, Phase.SETUP, Phase.ENGAGE):
+            for v in self.participants:
+                self.st.tasks.cancel(v.sysid)
+            if any(v.armed for v in self.participants):
+                self._start_disarm()
+            else:
+                self._enter(Phase.DONE)
+
+    # ---- the step --------------------------------------------------------------------------------
+    def step(self, fresh: list[int]) -> None:
+        st = self.st
+        for v in st.newly_lost:
+            self._on_lost(v)
+        if self.phase == Phase.WAIT:
+            self._step_wait()
+        elif self.phase == Phase.SETUP:
+            self._step_procedures(Phase.ENGAGE)
+        elif self.phase == Phase.ENGAGE:
+            self._step_procedures(Phase.FLY)
+        elif self.phase == Phase.FLY:
+            if all(v.lost for v in self.participants):
+                self._fail("every vehicle went silent")
+            elif self.mission_time() >= self.t_end_s:
+                self._start_disarm()
+        elif self.phase == Phase.DISARM:
+            self._step_disarm()
+        if fresh and self.phase in (Phase.SETUP, Phase.ENGAGE, Phase.FLY, Phase.DISARM):
+            self._command(fresh)
+
+    def _step_wait(self) -> None:
+        fleet = self.st.fleet
+        n = self.spec.n_vehicles
+        live = [v for v in fleet.live() if self.cfg.sysids is None or v.sysid in self.cfg.sysids]
+        if len(live) >= n:
+            live.sort(key=lambda v: v.sysid)
+            chosen = live[:n]
+            if self.cfg.leader_sysid is not None:
+                lead = [v for v in live if v.sysid == self.cfg.leader_sysid]
+                if not lead:
+                    self._fail(f"leader sysid {self.cfg.leader_sysid} is not among the vehicles "
+                               f"({', '.join(str(v.sysid) for v in live)})")
+                    return
+                chosen = lead + [v for v in live if v is not lead[0]][: n - 1]
+            self.participants = chosen
+            max_t = self.cfg.max_thrust_n or self.cfg.airframe.max_collective_thrust_n
+            for v in chosen:
+                self.profiles[v.sysid] = profile_for(v, max_t, self.cfg.airframe.mass_kg)
+                self.st.tasks.start(v.sysid, self._setup(v), self.st.fleet.t_s, self.st.wall())
+            self._event("vehicles " + ", ".join(f"{v.sysid} ({self.profiles[v.sysid].name})" for v in chosen))
+            self._enter(Phase.SETUP)
+            return
+        if self._phase_timed_out(self.cfg.wait_timeout_s, wall_only=True):
+            if not live:
+                where = ", ".join(str(ch.spec) for ch in self.st.link.channels)
+                self._fail(f"no vehicle heard on {where} within {self.cfg.wait_timeout_s:g} s")
+            else:
+                self._fail(f"scenario {self.spec.name} needs {n} vehicles, found {len(live)} "
+                           f"(sysids {', '.join(str(v.sysid) for v in live)}) within {self.cfg.wait_timeout_s:g} s")
+
+    def _setup(self, v: Vehicle):
+        yield from self.profiles[v.sysid].setup(self.st, v, self.cfg.control_hz, self.cfg.telemetry_hz)
+
+    def _engage(self, v: Vehicle):
+        prof = self.profiles[v.sysid]
+        yield from prof.engage(self.st, v)
+        yield from prof.arm(self.st, v)
+
+    def _step_procedures(self, next_phase: Phase) -> None:
+        tasks = self.st.tasks
+        for v in self.participants:
+            if v.sysid in tasks.failed:
+                self._fail(tasks.failed[v.sysid])
+                return
+        if any(tasks.running(v.sysid) for v in self.participants):
+            if self._phase_timed_out(self.cfg.setup_timeout_s):
+                self._fail(f"{self.phase.value} did not finish within {self.cfg.setup_timeout_s:g} s")
+            return
+        if next_phase == Phase.ENGAGE:
+            self._enter(Phase.ENGAGE)
+            for v in self.participants:
+                tasks.start(v.sysid, self._engage(v), self.st.fleet.t_s, self.st.wall())
+        else:
+            self._start_flight()
+
+    def _start_flight(self) -> None:
+        fleet = self.st.fleet
+        lead = self.participants[0]
+        ground = fleet.pos_ned_m[lead.slot].copy()
+        if not np.all(np.isfinite(ground)):
+            self._fail(f"vehicle {lead.sysid} sends no LOCAL_POSITION_NED")
+            return
+        self.ground_ned_m = ground
+        yaw = float(quat.yaw_of(fleet.q_wxyz[lead.slot])) if np.all(np.isfinite(fleet.q_wxyz[lead.slot])) else 0.0
+        spec = self.spec
+        if self.cfg.spread_v_max_m_s:
+            spec = spec.replace(spread_v_max_m_s=self.cfg.spread_v_max_m_s)
+        plan = build_plan(spec, ground_ned_m=ground, yaw_rad=yaw)
+        self.leader = lead
+        others = self.participants[1:]
+        self.initial_order = [lead.sysid]
+        self.followers = []
+        if others:
+            # where the followers really stand, in the leader's heading frame
+            c, s_ = math.cos(yaw), math.sin(yaw)
+            d = np.array([fleet.pos_ned_m[v.slot] - ground for v in others])
+            start = np.column_stack((c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1], np.zeros(len(d))))
+            if not np.all(np.isfinite(start)):
+                self._fail("a follower sends no LOCAL_POSITION_NED")
+                return
+            # followers -> pads by the assignment closest to where they stand (sysid order does not matter)
+            perm = assign_slots(start, plan.spawn_offset_frd_m)
+            far = float(np.max(np.linalg.norm(start - plan.spawn_offset_frd_m[perm], axis=1)))
+            if far > 0.3:
+                # not on the plan's pads (another spawn layout): spread from where they are, each to the final
+                # slot of the optimal assignment, on one timing (controller.SlotTransition's argument)
+                perm = assign_slots(start, plan.slot_final_frd_m)
+                final = plan.slot_final_frd_m[perm]
+                dist = float(np.max(np.linalg.norm(final - start, axis=1)))
+                spread_s = timed_for_limits(dist, spec.spread_v_max_m_s, spec.spread_a_max_m_s2) if dist > 0 else 0.0
+                extra = max(0.0, plan.t_spread_start_s + spread_s - plan.t_spread_end_s)
+                if extra > 0:
+                    plan = build_plan(spec.replace(hold_after_spread_s=spec.hold_after_spread_s + extra),
+                                      ground_ned_m=ground, yaw_rad=yaw)
+                order = np.argsort(perm)
+                plan = dataclasses.replace(plan, spawn_offset_frd_m=start[order],
+                                           t_spread_end_s=plan.t_spread_start_s + spread_s)
+                self._event(f"followers are not on the scenario's pads (up to {far:.1f} m off): "
+                            f"spreading from where they stand")
+            else:
+                order = np.argsort(perm)
+            self.followers = [others[i] for i in order]
+        self.plan = plan
+        self.trajectory = plan.leader_trajectory
+        self._rows = {f.sysid: j for j, f in enumerate(self.followers)}
+        self.initial_order += [f.sysid for f in self.followers]
+        self.t0_s = fleet.t_s + 0.2
+        self.t_end_s = plan.t_end_s
+        self.phase = Phase.FLY
+        self._phase_wall0 = self.st.wall()
+        self._phase_t0 = fleet.t_s
+        self._event(f"take-off; leader {lead.sysid}, followers {', '.join(str(v.sysid) for v in self.followers)}")
+
+    def _start_disarm(self) -> None:
+        self._enter(Phase.DISARM)
+        for v in self.participants:
+            if not v.lost:
+                self.idle_from[v.sysid] = self.mission_time()
+                self.st.tasks.start(v.sysid, self._disarm(v), self.st.fleet.t_s, self.st.wall())
+
+    def _disarm(self, v: Vehicle):
+        st = self.st
+        # half a second of zero-thrust setpoints on the ground first
+        t0 = st.fleet.t_s
+        yield from st.wait_for(lambda: st.fleet.t_s - t0 >= 0.5, 2.0, "idle on the ground")
+        if v.armed:
+            yield from self.profiles[v.sysid].arm(st, v, arm=False, timeout_s=self.cfg.disarm_timeout_s)
+
+    def _step_disarm(self) -> None:
+        tasks = self.st.tasks
+        for v in self.participants:
+            if v.sysid in tasks.failed and not v.lost:
+                self._fail(tasks.failed[v.sysid])
+                return
+        if not any(tasks.running(v.sysid) for v in self.participants):
+            self._enter(Phase.DONE)
+
+    # ---- loss ------------------------------------------------------------------------------------
+    def _on_lost(self, v: Vehicle) -> None:
+        if v not in self.participants:
+            return
+        self.lost_ever.append(v.sysid)
+        self._event(f"vehicle {v.sysid} lost")
+        self.st.tasks.cancel(v.sysid)
+        if self.phase in (Phase.WAIT, Phase.SETUP, Phase.ENGAGE):
+            self._fail(f"vehicle {v.sysid} went silent during {self.phase.value}")
+            return
+        if self.phase != Phase.FLY:
+            return
+        if v in self.followers:
+            self.followers.remove(v)
+            self.dropped.append(v.sysid)
+            self._event(f"follower {v.sysid} dropped from the formation (the others keep their slots)")
+            return
+        if v is self.leader:
+            live = [f for f in self.followers if not f.lost]
+            if not live:
+                self._event("leader lost and no follower left")
+                self.leader = None
+                return
+            new = live[0]
+            tm = self.mission_time()
+            fleet = self.st.fleet
+            ref = self._leader_sample(tm)
+            self.shift_ned_m = fleet.pos_ned_m[new.slot] - (ref[0] - self.shift_ned_m)
+            self.shift_ned_m[2] = 0.0 if abs(self.shift_ned_m[2]) < 0.3 else self.shift_ned_m[2]
+            self.followers.remove(new)
+            self.leader = new
+            self.promotions.append((tm, v.sysid, new.sysid))
+            self._event(f"leader {v.sysid} lost: follower {new.sysid} promoted to leader")
+            self._reform()
+
+    def _reform(self) -> None:
+        """The remaining followers move to the new formation's slots around the (new) leader."""
+        self.set_formation(self.spec.shape, self.spec.spacing_m)
+
+    def set_formation(self, shape: str, spacing_m: float) -> None:
+        """Move the followers to a new shape/spacing from where they are (console `formation`)."""
+        tm = self.mission_time()
+        fleet = self.st.fleet
+        m = len(self.followers)
+        if self.leader is None or m == 0:
+            return
+        slots = formation_slots(shape, m, spacing_m)
+        goal = np.column_stack((slots.offset_fr_m, slots.dz_m))
+        lp = fleet.pos_ned_m[self.leader.slot]
+        yaw = self._leader_sample(tm)[3]
+        c, s = math.cos(yaw), math.sin(yaw)
+        cur = []
+        for f in self.followers:
+            d = fleet.pos_ned_m[f.slot] - lp
+            cur.append((c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]))
+        cur = np.array(cur)
+        perm = assign_slots(cur, goal)
+        self.transition = SlotTransition.plan(cur, goal[perm], tm, self.spec.spread_v_max_m_s,
+                                              self.spec.spread_a_max_m_s2)
+        self._rows = {f.sysid: j for j, f in enumerate(self.followers)}
+        self._event(f"formation {shape} {spacing_m:g} m over {self.transition.duration_s:.1f} s")
+
+    def _slot_ref(self, tm: float) -> SlotReference:
+        if self.transition is not None:
+            return self.transition.reference(tm)
+        return self.plan.slot_reference(tm)
+
+    def _leader_sample(self, tm: float):
+        s = self.trajectory.sample(tm)
+        return (s.pos_ned_m + self.shift_ned_m, s.vel_ned_m_s, s.acc_ned_m_s2, s.yaw_rad, s.yaw_rate_rad_s,
+                s.yaw_acc_rad_s2)
+
+    # ---- commands --------------------------------------------------------------------------------
+    def _send(self, v: Vehicle, t_fleet_s: float, q_wxyz, thrust_n: float) -> None:
+        prof = self.profiles[v.sysid]
+        tb = int(round((t_fleet_s + (v.clock_offset_s or 0.0)) * 1000.0))
+        msg = prof.attitude_target(self.st, v, tb, q_wxyz, float(prof.thrust_normalised(thrust_n)))
+        self.st.link.send(msg, v.sysid)
+        self.commands_sent += 1
+
+    def _idle(self, v: Vehicle, t_fleet_s: float) -> None:
+        q = self.st.fleet.q_wxyz[v.slot]
+        yaw = float(quat.yaw_of(q)) if np.all(np.isfinite(q)) else 0.0
+        self._send(v, t_fleet_s, quat.from_euler(0.0, 0.0, yaw), 0.0)
+
+    def _command(self, fresh: list[int]) -> None:
+        fleet = self.st.fleet
+        by_slot = fleet.by_slot
+        fresh_v = [by_slot[s] for s in fresh]
+        part = {v.sysid for v in self.participants}
+        fresh_v = [v for v in fresh_v if v.sysid in part and not v.lost
+                   and fleet.t_s - fleet.pos_t_s[v.slot] <= self.cfg.stale_s]
+        if not fresh_v:
+            return
+        if self.phase != Phase.FLY:
+            for v in fresh_v:
+                self._idle(v, fleet.pos_t_s[v.slot])
+            return
+        lead = self.leader
+        if lead is not None and lead in fresh_v:
+            s = lead.slot
+            tm = fleet.pos_t_s[s] - self.t0_s
+            p, vv, a, yaw, _, _ = self._leader_sample(tm)
+            sp = self.ctrl.track(fleet.pos_ned_m[s:s + 1], fleet.vel_ned_m_s[s:s + 1], p[None], vv[None], a[None],
+                                 np.array([yaw]))
+            self._send(lead, fleet.pos_t_s[s], sp.q_wxyz[0], sp.thrust_n[0])
+            self.lead_err_m = float(np.linalg.norm(fleet.pos_ned_m[s] - p))
+            if self.cfg.record:
+                self.rec.leader_ref.append((tm, p[0], p[1], p[2], yaw, lead.sysid))
+        fol = [v for v in fresh_v if v is not lead and v in self.followers]
+        if fol:
+            self._command_followers(fol)
+        for v in fresh_v:  # landed in DISARM handled above; vehicles not in the flight plan idle
+            if v is not lead and v not in self.followers:
+                self._idle(v, fleet.pos_t_s[v.slot])
+
+    def _command_followers(self, fol: list[Vehicle]) -> None:
+        fleet = self.st.fleet
+        lead = self.leader
+        slots = np.array([v.slot for v in fol])
+        t_f = fleet.pos_t_s[slots]
+        ok = np.zeros(len(fol), dtype=bool)
+        if lead is not None and not lead.lost:
+            ok = np.abs(t_f - fleet.pos_t_s[lead.slot]) <= self.cfg.stale_s
+        # followers whose leader is stale hold where they are
+        for j in np.flatnonzero(~ok):
+            v = fol[j]
+            hold = self.hold_ned_m.setdefault(v.sysid, fleet.pos_ned_m[v.slot].copy())
+            sp = self.ctrl.track(fleet.pos_ned_m[v.slot:v.slot + 1], fleet.vel_ned_m_s[v.slot:v.slot + 1],
+                                 hold[None], np.zeros((1, 3)), np.zeros((1, 3)),
+                                 np.array([quat.yaw_of(fleet.q_wxyz[v.slot]) if np.all(np.isfinite(
+                                     fleet.q_wxyz[v.slot])) else 0.0]))
+            self._send(v, t_f[j], sp.q_wxyz[0], sp.thrust_n[0])
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            return
+        for v in (fol[j] for j in idx):
+            self.hold_ned_m.pop(v.sysid, None)
+        rows_map = self._rows
+        ls = lead.slot
+        # group by sample time (followers of one SITL share it): one vectorised call per group
+        for t in np.unique(t_f[idx]):
+            g = idx[t_f[idx] == t]
+            tm = t - self.t0_s
+            lp, lv, la, yaw, yaw_rate, yaw_acc = self._leader_sample(tm)
+            dt = np.full(g.size, t - fleet.pos_t_s[ls])
+            pos_l, vel_l = leader_at(fleet.pos_ned_m[ls], fleet.vel_ned_m_s[ls], la, dt)
+            k = g.size
+            leader = LeaderState(pos_l, vel_l, np.broadcast_to(la, (k, 3)), np.full(k, yaw), np.full(k, yaw_rate),
+                                 np.full(k, yaw_acc))
+            ref = self._slot_ref(tm)
+            rows = np.array([rows_map[fol[j].sysid] for j in g])
+            sref = SlotReference(ref.offset_frd_m[rows],
+                                 None if ref.rate_frd_m_s is None else np.broadcast_to(ref.rate_frd_m_s, ref.offset_frd_m.shape)[rows],
+                                 None if ref.acc_frd_m_s2 is None else np.broadcast_to(ref.acc_frd_m_s2, ref.offset_frd_m.shape)[rows])
+            fs = slots[g]
+            sp, out = self.ctrl.follow(leader, fleet.pos_ned_m[fs], fleet.vel_ned_m_s[fs], sref)
+            err = np.linalg.norm(out.error_frd_m, axis=1)
+            for n_, j in enumerate(g):
+                v = fol[j]
+                self._send(v, t, sp.q_wxyz[n_], sp.thrust_n[n_])
+                self.form_err_m[v.sysid] = float(err[n_])
+
+    # ---- recording -------------------------------------------------------------------------------
+    def _record(self, m) -> None:
+        """Telemetry in fleet time (mission time = fleet time - t0, applied by gcs.report)."""
+        sid = m.get_srcSystem()
+        v = self.st.fleet.vehicles.get(sid)
+        if v is None:
+            return
+        mid = m.get_msgId()
+        s = v.slot
+        fleet = self.st.fleet
+        if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            self.rec.pos.setdefault(sid, []).append((fleet.pos_t_s[s], m.x, m.y, m.z, m.vx, m.vy, m.vz))
+        elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            self.rec.att.setdefault(sid, []).append((fleet.att_t_s[s], m.q1, m.q2, m.q3, m.q4))
+        elif mid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW and m.port == 0:
+            self.rec.pwm.setdefault(sid, []).append((fleet.pwm_t_s[s], m.servo1_raw, m.servo2_raw,
+                                                     m.servo3_raw, m.servo4_raw))
+        elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and v.compid == m.get_srcComponent():
+            lst = self.rec.armed.setdefault(sid, [])
+            if not lst or lst[-1][1] != v.armed:
+                lst.append((fleet.t_s, v.armed))
+
+    # ---- display ---------------------------------------------------------------------------------
+    def phase_label(self) -> str:
+        if self.phase != Phase.FLY or self.plan is None:
+            return self.phase.value
+        tm = self.mission_time()
+        if self.landing_requested:
+            return "land (requested)"
+        p = self.plan
+        if tm < 0:
+            return "take-off"
+        if tm < p.t_spread_start_s:
+            return "take-off"
+        if tm < p.t_spread_end_s:
+            return "spread"
+        if tm < p.t_path_start_s:
+            return "form-up"
+        if tm < p.t_path_end_s:
+            return "path"
+        if tm < p.t_land_start_s:
+            return "hold"
+        return "land"
+
+    def status_line(self) -> str:
+        parts = [f"{self.phase_label():<9}", f"t={self.mission_time():6.1f}s"]
+        if self.phase == Phase.FLY:
+            if self.leader is not None:
+                parts.append(f"leader {self.leader.sysid} err {self.lead_err_m * 100:5.1f}cm")
+            errs = " ".join(f"{sid}:{e * 100:.1f}" for sid, e in sorted(self.form_err_m.items())
+                            if any(f.sysid == sid for f in self.followers))
+            if errs:
+                parts.append(f"formation cm {errs}")
+        elif self.phase in (Phase.SETUP, Phase.ENGAGE, Phase.DISARM):
+            waiting = [self.st.tasks.waiting_on(v.sysid) for v in self.participants]
+            w = next((x for x in waiting if x), None)
+            if w:
+                parts.append(w)
+        elif self.phase == Phase.WAIT:
+            parts.append(f"{len(self.st.fleet.live())}/{self.spec.n_vehicles} vehicles")
+        if self.lost_ever:
+            parts.append("lost " + ",".join(map(str, self.lost_ever)))
+        return "  ".join(parts)

@@ -1,0 +1,183 @@
+"""A flown mission's outputs: time series resampled from telemetry, metrics.json (scenarios.metrics, the same
+figures as the offline runner, but from what the vehicles reported), the paper-style plots (scenarios.plots)
+and a summary table.
+
+Telemetry arrives per vehicle at its own instants; every series is resampled by zero-order hold (the latest
+sample at or before each instant) onto one grid at the control rate, in mission time.  Rotor thrusts for the
+energy ratio come from SERVO_OUTPUT_RAW through the airframe's ESC map (the steady-state thrust of a pulse).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from gcs.mission import Mission
+from scenarios.metrics import RunOutcome, compute_metrics, formation_targets
+
+
+@dataclasses.dataclass
+class GcsLog:
+    t_s: np.ndarray  # (K,) mission time
+    sysids: list[int]  # leader first, then followers in slot order
+    pos_ned_m: np.ndarray  # (K, N, 3)
+    q_wxyz: np.ndarray  # (K, N, 4)
+    pwm_us: np.ndarray  # (K, N, 4)
+    armed: np.ndarray  # (K, N)
+    leader_ref_ned_m: np.ndarray  # (K, 3)
+    leader_yaw_rad: np.ndarray  # (K,)
+
+
+def _zoh(samples: list, grid: np.ndarray, width: int, t0: float, fill=np.nan) -> np.ndarray:
+    out = np.full((grid.size, width), fill, dtype=float)
+    if not samples:
+        return out
+    a = np.asarray(samples, dtype=float)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    ts = a[:, 0] - t0
+    idx = np.searchsorted(ts, grid, side="right") - 1
+    idx = np.clip(idx, 0, len(ts) - 1)  # before the first sample: the first (the vehicle on its pad)
+    return a[idx, 1:1 + width]
+
+
+def build_log(m: Mission, rate_hz: float | None = None) -> GcsLog | None:
+    if m.plan is None or not m.initial_order:
+        return None
+    rate = rate_hz or m.cfg.control_hz
+    t_end = max(0.0, min(m.mission_time(), m.t_end_s + 2.0))
+    grid = np.arange(0.0, t_end + 1e-9, 1.0 / rate)
+    t0 = m.t0_s
+    ids = m.initial_order
+    pos = np.stack([_zoh(m.rec.pos.get(s, []), grid, 3, t0) for s in ids], axis=1)
+    q = np.stack([_zoh(m.rec.att.get(s, []), grid, 4, t0) for s in ids], axis=1)
+    pwm = np.stack([_zoh(m.rec.pwm.get(s, []), grid, 4, t0) for s in ids], axis=1)
+    armed = np.stack([_zoh(m.rec.armed.get(s, []), grid, 1, t0, 0.0)[:, 0] > 0.5 for s in ids], axis=1)
+    if m.rec.leader_ref:
+        ref = _zoh([(r[0] + t0,) + tuple(r[1:5]) for r in m.rec.leader_ref], grid, 4, t0)
+        before = grid < m.rec.leader_ref[0][0]
+        first = m.plan.leader_trajectory.sample(0.0)
+        ref[before, :3] = first.pos_ned_m
+        ref[before, 3] = first.yaw_rad
+    else:
+        s = m.plan.leader_trajectory.sample_many(grid)
+        ref = np.column_stack((s["pos_ned_m"], s["yaw_rad"]))
+    return GcsLog(grid, list(ids), pos, q, pwm, armed, ref[:, :3], ref[:, 3])
+
+
+def compute(m: Mission, log: GcsLog) -> dict:
+    plan = m.plan
+    af = m.cfg.airframe
+    u = np.clip((np.nan_to_num(log.pwm_us, nan=1000.0) - 1000.0) / 1000.0, 0.0, 1.0)
+    rotor = af.max_rotor_thrust_n * u
+    if m.succeeded:
+        outcome = None  # judged from the data (collision, fly-away, NaN)
+    elif m.lost_ever:
+        outcome = RunOutcome.LINK_LOST
+    else:
+        outcome = RunOutcome.ABORTED
+    spec = m.spec
+    burst = None
+    if spec.burst and spec.noise:
+        # swarm-sitl applies disturbances in its own simulated time since start; the leader's clock maps it
+        lead = m.st.fleet.vehicles.get(log.sysids[0])
+        offset = lead.clock_offset_s if lead is not None and lead.clock_offset_s is not None else 0.0
+        burst = min(nz.t_start_s for nz in spec.noise) - (m.t0_s + offset)
+    hover_window = (plan.t_path_end_s + 0.5, plan.t_land_start_s)
+    pos = log.pos_ned_m
+    if not np.all(np.isfinite(pos)):
+        pos = np.nan_to_num(pos, nan=0.0)
+    out = compute_metrics(t=log.t_s, pos_ned_m=pos, leader_ref_ned_m=log.leader_ref_ned_m,
+                          leader_yaw_rad=log.leader_yaw_rad, slots_frd_m=plan.slot_final_frd_m,
+                          pwm_us=log.pwm_us, armed=log.armed, rotor_thrust_n=rotor,
+                          hover_rotor_thrust_n=af.hover_rotor_thrust_n, t_takeoff_end_s=plan.t_takeoff_end_s,
+                          t_land_start_s=plan.t_land_start_s, t_land_end_s=plan.t_land_end_s,
+                          t_hover_window_s=hover_window, burst_onset_s=burst, outcome=outcome)
+    return out
+
+
+def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict | None = None) -> tuple[dict, list[Path]]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    log = build_log(m)
+    if log is None or log.t_s.size < 2:
+        metrics = {"outcome": RunOutcome.ABORTED.value if m.error is None else RunOutcome.LINK_LOST.value
+                   if m.lost_ever else RunOutcome.ABORTED.value}
+    else:
+        metrics = compute(m, log)
+    metrics = dict(metrics)
+    metrics["scenario"] = m.spec.name
+    metrics["hover_pwm_predicted_us"] = m.cfg.airframe.hover_pwm_us
+    metrics["vehicles"] = m.initial_order or [v.sysid for v in m.participants]
+    metrics["lost"] = list(m.lost_ever)
+    metrics["promotions"] = [{"t_s": t, "lost": a, "promoted": b} for t, a, b in m.promotions]
+    metrics["error"] = m.error
+    metrics["events"] = [f"{t:.2f} {text}" for t, text in m.events]
+    if extra:
+        metrics.update(extra)
+    p = out_dir / "metrics.json"
+    p.write_text(json.dumps(_clean(metrics), indent=2) + "\n")
+    written.append(p)
+    if log is not None and log.t_s.size >= 2:
+        npz = out_dir / "log.npz"
+        np.savez_compressed(npz, **{f.name: np.asarray(getattr(log, f.name)) for f in dataclasses.fields(GcsLog)})
+        written.append(npz)
+        if plots:
+            from scenarios import plots as plotting
+
+            tgt = formation_targets(log.leader_ref_ned_m, log.leader_yaw_rad, m.plan.slot_final_frd_m) \
+                if m.plan.n_followers else None
+            written += plotting.paper_figures(
+                out_dir, t_s=log.t_s, pos_ned_m=log.pos_ned_m, q_wxyz=np.nan_to_num(log.q_wxyz, nan=0.0),
+                pwm_us=np.nan_to_num(log.pwm_us, nan=1000.0), leader_ref_ned_m=log.leader_ref_ned_m,
+                follower_target_ned_m=tgt, title=f"{m.spec.name} (swarm-gcs, from telemetry)",
+                names=[f"UAV {s}" + (" (leader)" if k == 0 else "") for k, s in enumerate(log.sysids)])
+    return metrics, written
+
+
+def _clean(v):
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.generic):
+        return _clean(v.item())
+    return v
+
+
+SUMMARY_KEYS = [
+    ("leader_tracking_rms_m", "leader tracking RMS", "cm", 100.0),
+    ("leader_tracking_max_m", "leader tracking max", "cm", 100.0),
+    ("formation_settle_s", "formation settles", "s", 1.0),
+    ("formation_rms_m", "formation RMS", "cm", 100.0),
+    ("formation_max_m", "formation max", "cm", 100.0),
+    ("recovery_s", "recovery", "s", 1.0),
+    ("min_pair_distance_m", "min pair distance", "m", 1.0),
+    ("min_pair_distance_after_settle_m", "min pair distance after settling", "m", 1.0),
+    ("pwm_min_us", "PWM min", "us", 1.0),
+    ("pwm_max_us", "PWM max", "us", 1.0),
+    ("pwm_hover_us", "PWM hover", "us", 1.0),
+    ("pwm_saturated_fraction", "PWM saturated", "%", 100.0),
+    ("energy_ratio", "energy ratio", "", 1.0),
+    ("outcome", "outcome", "", 1.0),
+]
+
+
+def summary_table(metrics: dict) -> str:
+    rows = []
+    for key, label, unit, scale in SUMMARY_KEYS:
+        if key not in metrics:
+            continue
+        v = metrics[key]
+        if v is None:
+            text = "-"
+        elif isinstance(v, str):
+            text = v
+        else:
+            text = f"{v * scale:.3f}" if abs(v * scale) < 100 else f"{v * scale:.1f}"
+        rows.append(f"  {label:<34} {text:>12} {unit}")
+    return "\n".join(rows)
