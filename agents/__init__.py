@@ -1,0 +1,7 @@
+"""The SITL firmware: every simulated quadrotor is a MAVLink system on UDP (``swarm-sitl``).
+
+`agents.swarm.SwarmSitl` owns the fleet (one vectorised physics + attitude-loop step for all vehicles), the
+per-vehicle firmware (`agents.vehicle.Vehicle`: arming, modes, failsafes, parameters, commands), the
+per-vehicle MAVLink endpoints (`agents.mavlink_endpoint`) and the telemetry scheduler (`agents.telemetry`),
+all in simulated time.  `agents.personality` holds what differs between ArduPilot and PX4.  See docs/agents.md.
+"""

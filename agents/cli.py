@@ -1,0 +1,316 @@
+"""``swarm-sitl``: start N simulated MAVLink quadrotors on UDP (see docs/agents.md).
+
+`main(argv)` parses options, builds everything (`build_swarm`) and runs the pacing loop (`run`), the only code
+that reads a clock; the clock and the sleep are injected so a test can drive it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from typing import Callable
+
+import numpy as np
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from agents import personality as P
+from link.transport import TransportError, UdpTransport, parse_host_port
+from model.airframe import Airframe, AirframeError
+
+# agents.swarm (and through it flight/, python-control, scipy.signal, matplotlib) takes about 1.5 s to import:
+# it is imported after the vehicles have announced themselves (see `announce_boot`).
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, non-zero exit
+        self.exit(2, f"swarm-sitl: error: {message}\n")
+
+
+def _positive(kind):
+    def conv(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+        return v
+    return conv
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return v
+
+
+def _triple(text: str) -> tuple[float, float, float]:
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}") from None
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}") from None
+
+
+def make_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="swarm-sitl", description="A swarm of simulated quadrotors, each a MAVLink vehicle on UDP.")
+    p.add_argument("-n", "--count", type=_positive(int), default=1, help="number of vehicles (default 1)")
+    p.add_argument("--personality", default="ardupilot",
+                   help="ardupilot | px4, or a comma list cycled over the vehicles (mixed swarm)")
+    p.add_argument("--sysid-base", type=int, default=1, help="vehicle i gets sysid BASE + i (default 1)")
+    p.add_argument("--gcs", default="127.0.0.1:14550",
+                   help="HOST:PORT every vehicle sends to (default 127.0.0.1:14550; 'none' for no fixed GCS)")
+    p.add_argument("--bind", default="0.0.0.0", help="address the vehicles' sockets bind (default 0.0.0.0)")
+    p.add_argument("--base-port", type=int, default=18570, help="vehicle i listens on BASE + i (default 18570)")
+    p.add_argument("--layout", default="line",
+                   help="colocated | line | grid | FILE (JSON list of [north, east, down] per vehicle)")
+    p.add_argument("--spacing", type=_positive(float), default=2.0, help="metres between vehicles (default 2)")
+    p.add_argument("--control-hz", type=_positive(float), default=200.0, help="control rate (default 200)")
+    p.add_argument("--physics-hz", type=_positive(float), default=400.0, help="physics rate (default 400)")
+    p.add_argument("--speedup", type=_nonneg_float, default=1.0,
+                   help="simulated seconds per wall second (1 = real time; 0 = as fast as possible)")
+    p.add_argument("--duration", type=_nonneg_float, default=0.0, help="stop after this simulated time, s (0 = run)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random disturbances")
+    p.add_argument("--wind", type=_triple, default=None, metavar="N,E,D", help="steady wind, m/s NED")
+    p.add_argument("--gusts", type=_nonneg_float, default=0.0, help="Dryden gust intensity, m/s (0 = none)")
+    p.add_argument("--airframe", default=None, help="JSON file of model.airframe.Airframe fields")
+    p.add_argument("--home", type=_triple, default=(47.397742, 8.545594, 488.0), metavar="LAT,LON,ALT",
+                   help="geodetic position of the world origin")
+    p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                   help="initial parameter value (repeatable)")
+    p.add_argument("--peer-timeout", type=_positive(float), default=30.0,
+                   help="simulated seconds a silent client keeps receiving telemetry (default 30)")
+    p.add_argument("--processes", type=_positive(int), default=1, help="shard the swarm over K processes")
+    p.add_argument("--status-interval", type=_nonneg_float, default=1.0, help="wall s between status lines")
+    p.add_argument("--quiet", action="store_true", help="no table and no status line")
+    p.add_argument("--index-offset", type=int, default=0, help=argparse.SUPPRESS)
+    return p
+
+
+def spawn_layout(kind: str, n: int, spacing_m: float, offset: int = 0) -> np.ndarray:
+    """(n, 3) NED positions on the ground for vehicles offset .. offset + n - 1."""
+    idx = np.arange(offset, offset + n)
+    if kind == "colocated":
+        return np.zeros((n, 3))
+    if kind == "line":
+        return np.stack((np.zeros(n), idx * spacing_m, np.zeros(n)), axis=1)
+    if kind == "grid":
+        total = max(offset + n, 1)
+        side = int(math.ceil(math.sqrt(total)))
+        return np.stack(((idx // side) * spacing_m, (idx % side) * spacing_m, np.zeros(n)), axis=1)
+    try:
+        with open(kind) as f:
+            pts = np.asarray(json.load(f), dtype=float)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"layout must be colocated, line, grid or a JSON file: {kind}: {exc}") from None
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < offset + n or not np.all(np.isfinite(pts)):
+        raise ValueError(f"layout file {kind} must list at least {offset + n} [north, east, down] points")
+    return pts[offset:offset + n]
+
+
+def announce_boot(transports, personalities, sysids, gcs) -> None:
+    """One HEARTBEAT per vehicle with system_status MAV_STATE_BOOT, sent while the firmware initialises (as a
+    real autopilot does), so a ground station discovers the vehicles before the heavy imports finish."""
+    if gcs is None:
+        return
+    for t, pers, sysid in zip(transports, personalities, sysids):
+        mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
+        hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, pers.autopilot,
+                                               mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                               pers.custom_mode(pers.boot_mode), mavlink.MAV_STATE_BOOT, 3)
+        t.send(hb.pack(mav), gcs)
+
+
+def build_swarm(args):
+    names = [s.strip().lower() for s in args.personality.split(",") if s.strip()]
+    bad = [s for s in names if s not in P.PERSONALITIES]
+    if not names or bad:
+        raise ValueError(f"unknown personality {','.join(bad) or args.personality!r}; use ardupilot or px4")
+    personalities = [P.PERSONALITIES[s] for s in names]
+    off = args.index_offset
+    n = args.count
+    personalities = [personalities[(off + i) % len(personalities)] for i in range(n)]
+    if not 1 <= args.sysid_base or args.sysid_base + n - 1 > 250:
+        raise ValueError(f"sysids {args.sysid_base}..{args.sysid_base + n - 1} must lie in 1..250")
+    if not 0 <= args.base_port or args.base_port + n - 1 > 65535 or (args.base_port == 0 and n > 1):
+        raise ValueError("ports out of range (use --base-port 0 only with one vehicle)")
+    gcs = None if args.gcs.lower() == "none" else parse_host_port(args.gcs)
+    airframe = Airframe()
+    if args.airframe:
+        try:
+            with open(args.airframe) as f:
+                fields = json.load(f)
+            airframe = Airframe(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+        except (OSError, ValueError, TypeError, AirframeError) as exc:
+            raise ValueError(f"airframe file {args.airframe}: {exc}") from None
+    if args.physics_hz / args.control_hz != round(args.physics_hz / args.control_hz):
+        raise ValueError("--physics-hz must be an integer multiple of --control-hz")
+    pos0 = spawn_layout(args.layout, n, args.spacing, off)
+    disturbances = []
+    if args.wind is not None or args.gusts > 0:
+        from sim.disturbances import DrydenGusts, WindDrag
+        gusts = DrydenGusts(n, sigma_m_s=(args.gusts,) * 3, seed=args.seed) if args.gusts > 0 else None
+        disturbances.append(WindDrag(n, args.wind or (0.0, 0.0, 0.0), gusts=gusts))
+    transports = []
+    try:
+        for i in range(n):
+            transports.append(UdpTransport((args.bind, args.base_port + i if args.base_port else 0)))
+        announce_boot(transports, personalities, [args.sysid_base + i for i in range(n)], gcs)
+        from agents.swarm import SwarmConfig, SwarmSitl, build_specs
+        specs = build_specs(n, personalities, args.sysid_base, lambda i: transports[i])
+        config = SwarmConfig(control_hz=args.control_hz, physics_hz=args.physics_hz,
+                             home_lat_lon_alt=tuple(args.home), gcs_address=gcs, peer_timeout_s=args.peer_timeout,
+                             param_overrides=dict(args.param))
+        return SwarmSitl(specs, airframe=airframe, config=config, pos0_ned_m=pos0, disturbances=disturbances)
+    except BaseException:
+        for t in transports:
+            t.close()
+        raise
+
+
+def vehicle_table(swarm) -> str:
+    lines = [f"{'sysid':>5}  {'personality':<11}  {'listens on':<21}  {'sends to':<21}  {'spawn NED (m)':<18}"]
+    for v in swarm.vehicles:
+        host, port = v.ep.transport.local_address
+        gcs = v.ep.gcs_address
+        h = swarm.home_ned_m[v.i]
+        lines.append(f"{v.sysid:>5}  {v.p.name:<11}  {host + ':' + str(port):<21}  "
+                     f"{(gcs[0] + ':' + str(gcs[1])) if gcs else '(clients only)':<21}  "
+                     f"{h[0]:6.1f} {h[1]:6.1f} {h[2]:5.1f}")
+    return "\n".join(lines)
+
+
+def status_line(swarm, rtf: float) -> str:
+    t = swarm.totals()
+    return (f"t={swarm.t_s:9.2f} s  x{rtf:5.2f}  armed {t['armed']}/{swarm.n}  flying {t['flying']}  "
+            f"rx {t['rx_messages']}  tx {t['tx_messages']}  rejected {t['rejected']} "
+            f"(crc {t['bad_crc']}, trunc {t['bad_truncated']}, id {t['bad_unknown_id']}, "
+            f"refused {t['refused']}, not-for-us {t['not_for_us']})")
+
+
+def run(swarm, *, speedup: float, duration_s: float = 0.0, should_stop: Callable[[], bool] = lambda: False,
+        clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
+        status: Callable[[str], None] | None = None, status_interval_s: float = 1.0) -> float:
+    """Step the swarm, paced at `speedup` simulated seconds per wall second (0 = unpaced), until `should_stop()`
+    or `duration_s` of simulated time (0 = forever).  Returns the achieved real-time factor."""
+    dt = swarm.fleet.dt_s
+    w0, s0 = clock(), swarm.t_s
+    last_status = w0
+    st0_w, st0_s = w0, s0
+    rtf = 0.0
+    while not should_stop():
+        if duration_s and swarm.t_s >= duration_s - 1e-9:
+            break
+        if speedup > 0:
+            target = w0 + (swarm.t_s + dt - s0) / speedup
+            now = clock()
+            if now < target:
+                sleep(min(target - now, 0.05))
+                continue
+            if now - target > 0.5:  # far behind (overloaded or suspended): do not try to catch up
+                w0, s0 = now, swarm.t_s
+        swarm.step()
+        if status is not None:
+            now = clock()
+            if now - last_status >= status_interval_s:
+                rtf = (swarm.t_s - st0_s) / max(now - st0_w, 1e-9)
+                status(status_line(swarm, rtf))
+                last_status, st0_w, st0_s = now, now, swarm.t_s
+    now = clock()
+    return (swarm.t_s - s0) / max(now - w0, 1e-9)
+
+
+def _run_sharded(args, argv) -> int:
+    """--processes K: K child processes, each a contiguous block of vehicles (its own sysids and ports)."""
+    k = min(args.processes, args.count)
+    sizes = [args.count // k + (1 if j < args.count % k else 0) for j in range(k)]
+    children = []
+    off = 0
+    base = [a for a in argv if a]
+    for j, size in enumerate(sizes):
+        cmd = [sys.executable, "-m", "agents.cli", *base, "--processes", "1", "--count", str(size),
+               "--sysid-base", str(args.sysid_base + off), "--base-port", str(args.base_port + off),
+               "--index-offset", str(args.index_offset + off)]
+        children.append(subprocess.Popen(cmd))
+        off += size
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+        for c in children:
+            if c.poll() is None:
+                c.send_signal(signal.SIGTERM)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        codes = [c.wait() for c in children]
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return 0 if all(c == 0 for c in codes) or stop["flag"] else max(codes)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = make_parser().parse_args(argv)
+    if args.processes > 1 and args.count > 1:
+        return _run_sharded(args, argv)
+    try:
+        swarm = build_swarm(args)
+    except (ValueError, TransportError) as exc:
+        print(f"swarm-sitl: error: {exc}", file=sys.stderr)
+        return 1
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    tty = sys.stdout.isatty()
+    out = sys.stdout
+
+    def status(line: str) -> None:
+        if tty:
+            out.write("\r" + line[: os.get_terminal_size().columns - 1] + "\033[K")
+        else:
+            out.write(line + "\n")
+        out.flush()
+
+    try:
+        if not args.quiet:
+            out.write(vehicle_table(swarm) + "\n")
+            out.flush()
+        rtf = run(swarm, speedup=args.speedup, duration_s=args.duration, should_stop=lambda: stop["flag"],
+                  status=None if args.quiet else status, status_interval_s=args.status_interval or 1.0)
+        if not args.quiet:
+            out.write(("\n" if tty else "") + status_line(swarm, rtf) + "\n")
+            out.flush()
+    finally:
+        swarm.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,184 @@
+"""One vehicle's MAVLink link: pymavlink decoding per peer, encoding, peer tracking and bad-input counters.
+
+This is the only place where bytes become MAVLink messages and back; every frame is built by pymavlink's
+``MAVLink`` objects of the ardupilotmega dialect (MAVLink 2).  A transport (`link.transport`) carries the
+datagrams.
+
+Receiving: each peer address gets its own tolerant parser (``robust_parsing``), so that garbage from one
+peer never corrupts another's stream; a datagram is a unit (MAVLink over UDP never splits a frame across
+datagrams), so the bytes of a truncated frame left at its end are dropped and counted.  Sending: every
+message a vehicle emits in one control tick is packed into as few datagrams as possible (at most
+`MAX_DATAGRAM_BYTES` each, as ArduPilot's UDP driver does) and sent to the configured ground station address
+and to every address that sent a valid frame within `peer_timeout_s` of simulated time.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from link.transport import Address, DatagramTransport
+
+MAX_DATAGRAM_BYTES = 1400
+
+
+@dataclasses.dataclass
+class LinkCounters:
+    """What arrived and what was done with it.  ``bad_*`` are dropped frames; ``refused`` are valid frames whose
+    content a handler refused (NaN, non-unit quaternion, thrust out of range, ...)."""
+
+    rx_datagrams: int = 0
+    rx_bytes: int = 0
+    rx_messages: int = 0
+    bad_crc: int = 0
+    bad_prefix: int = 0
+    bad_truncated: int = 0
+    bad_unknown_id: int = 0
+    bad_other: int = 0
+    not_for_us: int = 0
+    refused: int = 0
+    handler_errors: int = 0
+    tx_messages: int = 0
+    tx_datagrams: int = 0
+
+    @property
+    def bad_frames(self) -> int:
+        return self.bad_crc + self.bad_prefix + self.bad_truncated + self.bad_unknown_id + self.bad_other
+
+    @property
+    def rejected(self) -> int:
+        """Everything that was dropped or refused (shown in the status line and in SYS_STATUS.errors_comm)."""
+        return self.bad_frames + self.refused + self.handler_errors
+
+
+class _Encoder:
+    """A pymavlink MAVLink object used only to pack messages; `file` collects the frames."""
+
+    def __init__(self) -> None:
+        self.frames: list[bytes] = []
+
+    def write(self, buf: bytes) -> None:
+        self.frames.append(bytes(buf))
+
+
+def _reset_parser(mav: mavlink.MAVLink) -> None:
+    """Drop the partial frame a parser holds (the end of a datagram ends every frame)."""
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False
+
+
+class MavlinkEndpoint:
+    """The MAVLink side of one vehicle: ``receive(t_s)`` -> decoded messages, ``send(msg)``, ``flush(t_s)``."""
+
+    def __init__(self, transport: DatagramTransport, sysid: int, compid: int = mavlink.MAV_COMP_ID_AUTOPILOT1,
+                 *, gcs_address: Address | None = None, peer_timeout_s: float = 30.0) -> None:
+        self.transport = transport
+        self.counters = LinkCounters()
+        self._encoder = _Encoder()
+        self.mav = mavlink.MAVLink(self._encoder, srcSystem=sysid, srcComponent=compid)
+        self.gcs_address = gcs_address
+        self.peer_timeout_s = float(peer_timeout_s)
+        self._parsers: dict[Address, mavlink.MAVLink] = {}
+        self.peers: dict[Address, float] = {}
+        """Address -> simulated time of its last valid frame."""
+
+    @property
+    def sysid(self) -> int:
+        return self.mav.srcSystem
+
+    # ---- receiving ----------------------------------------------------------------------------------
+    def _parser(self, addr: Address) -> mavlink.MAVLink:
+        p = self._parsers.get(addr)
+        if p is None:
+            if len(self._parsers) > 64:  # a flood from many source ports: forget the quiet ones
+                self._parsers = {a: q for a, q in self._parsers.items() if a in self.peers}
+            p = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
+            p.robust_parsing = True
+            self._parsers[addr] = p
+        return p
+
+    def receive(self, t_s: float, max_datagrams: int = 256) -> list[tuple[mavlink.MAVLink_message, Address]]:
+        """Decode every datagram that has arrived; bad frames are counted and dropped, never raised."""
+        out: list[tuple[mavlink.MAVLink_message, Address]] = []
+        c = self.counters
+        for data, addr in self.transport.receive(max_datagrams):
+            c.rx_datagrams += 1
+            c.rx_bytes += len(data)
+            parser = self._parser(addr)
+            try:
+                msgs = parser.parse_buffer(data) or ()
+            except Exception:  # noqa: BLE001 - a parser bug must not stop the loop
+                c.bad_other += 1
+                _reset_parser(parser)
+                continue
+            if parser.buf_len() > 0:
+                c.bad_truncated += 1
+                _reset_parser(parser)
+            valid = False
+            for m in msgs:
+                mid = m.get_msgId()
+                if mid == mavlink.MAVLINK_MSG_ID_BAD_DATA:
+                    reason = getattr(m, "reason", "")
+                    if "CRC" in reason:
+                        c.bad_crc += 1
+                    elif "prefix" in reason:
+                        c.bad_prefix += 1
+                    elif "length" in reason or "unpack" in reason.lower():
+                        c.bad_truncated += 1
+                    else:
+                        c.bad_other += 1
+                    continue
+                if isinstance(m, mavlink.MAVLink_unknown) or m.get_type().startswith("UNKNOWN"):
+                    c.bad_unknown_id += 1
+                    continue
+                c.rx_messages += 1
+                valid = True
+                out.append((m, addr))
+            if valid:
+                self.peers[addr] = t_s
+        return out
+
+    # ---- sending ------------------------------------------------------------------------------------
+    def send(self, msg: mavlink.MAVLink_message) -> None:
+        """Pack one message (sequence numbers advance as pymavlink's ``MAVLink.send`` does); sent at `flush`."""
+        self.mav.send(msg)
+
+    def pending(self) -> int:
+        return len(self._encoder.frames)
+
+    def destinations(self, t_s: float) -> list[Address]:
+        stale = [a for a, seen in self.peers.items() if t_s - seen > self.peer_timeout_s]
+        for a in stale:
+            del self.peers[a]
+            self._parsers.pop(a, None)
+        dests = list(self.peers)
+        if self.gcs_address is not None and self.gcs_address not in self.peers:
+            dests.append(self.gcs_address)
+        return dests
+
+    def flush(self, t_s: float) -> int:
+        """Send everything packed since the last flush; returns the number of datagrams sent per destination."""
+        frames = self._encoder.frames
+        if not frames:
+            return 0
+        self._encoder.frames = []
+        self.counters.tx_messages += len(frames)
+        datagrams: list[bytes] = []
+        cur = bytearray()
+        for f in frames:
+            if cur and len(cur) + len(f) > MAX_DATAGRAM_BYTES:
+                datagrams.append(bytes(cur))
+                cur = bytearray()
+            cur += f
+        if cur:
+            datagrams.append(bytes(cur))
+        for addr in self.destinations(t_s):
+            for d in datagrams:
+                self.transport.send(d, addr)
+        self.counters.tx_datagrams += len(datagrams)
+        return len(datagrams)
+
+    def close(self) -> None:
+        self.transport.close()

@@ -1,0 +1,330 @@
+"""`SwarmSitl`: N simulated quadrotors, each a MAVLink vehicle, advanced together one control tick at a time.
+
+One `step()` is the whole firmware + world of every vehicle for one control period:
+
+    1. receive and dispatch every datagram of every vehicle (bad input counted, never raised)
+    2. firmware logic of every vehicle (modes, failsafes, arming) -> its row of the `ControlDemand`
+    3. vectorised onboard loops: reference shaping -> PositionLqr -> (or attitude setpoints, climb-rate loop)
+       -> AttitudeLqr -> ESC pulses (N, 4)
+    4. `Fleet.step(pwm)`: the physics of every vehicle for one control period
+    5. battery (drained by rotor power), then the telemetry due at the new simulated time
+
+No wall clock anywhere: time is the fleet's simulated time.  No module state: build as many swarms as you like
+in one process, on UDP or on a `link.transport.MemoryNetwork`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, Sequence
+
+import numpy as np
+
+from agents import personality as P
+from agents.mavlink_endpoint import MavlinkEndpoint
+from agents.personality import ParamSpec, Personality
+from agents.telemetry import TelemetrySnapshot, encode
+from agents.vehicle import K_ATT, K_ATT_CLIMB, K_IDLE, K_OFF, K_POS, ControlDemand, PlantView, Vehicle
+from flight.attitude import AttitudeLqr, AttitudeLqrWeights, AttitudeThrustSetpoint
+from flight.position import PositionLqr
+from link.transport import Address, DatagramTransport
+from model.airframe import Airframe
+from sim.fleet import Fleet
+
+SPIN_ARM_PWM_US = 1100.0
+"""Armed and idle on the ground: ArduPilot's MOT_SPIN_ARM (0.10 throttle); well below hover."""
+
+CLIMB_KP_S2 = 4.0
+CLIMB_KD_S = 4.0
+"""Vertical loop of the climb-rate thrust semantics (ArduPilot's position controller in z): natural frequency 2
+rad/s, critically damped."""
+
+LQR_PARAMS = (("QS_LQR_Q_ATT", "q_att"), ("QS_LQR_Q_ATT_YAW", "q_att_yaw"), ("QS_LQR_Q_RATE", "q_rate"),
+              ("QS_LQR_Q_RATE_YW", "q_rate_yaw"), ("QS_LQR_R", "r"))
+"""Attitude LQR weights (flight.attitude.AttitudeLqrWeights) as parameters."""
+
+# battery model: 3S LiPo, ideal rotor power / figure of merit
+_CELLS = 3
+_RHO_AIR = 1.225
+_ROTOR_DISC_M2 = math.pi * 0.0635 ** 2  # 5-inch props
+_FIGURE_OF_MERIT = 0.6
+_AVIONICS_W = 2.0
+_R_INTERNAL_OHM = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class VehicleSpec:
+    """Who vehicle i is on the wire."""
+
+    sysid: int
+    personality: Personality
+    transport: DatagramTransport
+
+
+@dataclasses.dataclass(frozen=True)
+class SwarmConfig:
+    control_hz: float = 200.0
+    physics_hz: float = 400.0
+    home_lat_lon_alt: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
+    """Geodetic position of the world's NED origin (GLOBAL_POSITION_INT = this + the world position)."""
+    gcs_address: Address | None = ("127.0.0.1", 14550)
+    peer_timeout_s: float = 30.0
+    param_overrides: dict = dataclasses.field(default_factory=dict)
+
+
+class SwarmSitl:
+    """The vehicles of one process, their fleet, their links."""
+
+    def __init__(self, specs: Sequence[VehicleSpec], *, airframe: Airframe | None = None,
+                 config: SwarmConfig = SwarmConfig(), pos0_ned_m=None, yaw0_rad=None, disturbances=()) -> None:
+        if not specs:
+            raise ValueError("a swarm needs at least one vehicle")
+        sysids = [s.sysid for s in specs]
+        if len(set(sysids)) != len(sysids) or not all(1 <= s <= 250 for s in sysids):
+            raise ValueError("sysids must be distinct and in 1..250")
+        self.config = config
+        self.airframe = airframe or Airframe()
+        n = len(specs)
+        self.n = n
+        self.fleet = Fleet(n, self.airframe, physics_hz=config.physics_hz, control_hz=config.control_hz,
+                           pos0_ned_m=pos0_ned_m, yaw0_rad=yaw0_rad, disturbances=disturbances)
+        self.home_ned_m = self.fleet.state.pos_ned_m.copy()
+        self.demand = ControlDemand(n)
+        st = self.fleet.state
+        self.demand.ref_pos_ned_m[:] = st.pos_ned_m
+        self.demand.goal_pos_ned_m[:] = st.pos_ned_m
+        self.pwm_us = np.full((n, 4), 1000.0)
+        self.att_target_q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+        self.att_target_thrust = np.zeros(n)
+        self.att_target_rates = np.zeros((n, 3))
+        # battery
+        self.batt_capacity_mah = np.full(n, 1000.0)
+        self.batt_used_mah = np.zeros(n)
+        self.batt_energy_j = np.zeros(n)
+        self.batt_v = np.full(n, 4.2 * _CELLS)
+        self.batt_a = np.zeros(n)
+        self.batt_pct = np.full(n, 100.0)
+        self.plant = PlantView(st.pos_ned_m, st.vel_ned_m_s, st.q_wxyz, self.fleet.on_ground, self.batt_pct,
+                               self.home_ned_m)
+        self.position_lqr = PositionLqr(self.airframe)
+        self._lqr_cache: dict[AttitudeLqrWeights, AttitudeLqr] = {}
+        self._vehicle_weights: list[AttitudeLqrWeights] = [AttitudeLqrWeights()] * n
+        self._groups: list[tuple[AttitudeLqr, np.ndarray | None]] = []
+        self._regroup()
+        hover = self.airframe.hover_rotor_thrust_n / self.airframe.max_rotor_thrust_n
+        lqr_specs = [ParamSpec(name, float(getattr(AttitudeLqrWeights(), field)), False, 1e-9, 1e9,
+                               f"attitude LQR weight {field} (flight.attitude.AttitudeLqrWeights)")
+                     for name, field in LQR_PARAMS]
+        self.vehicles: list[Vehicle] = []
+        for i, s in enumerate(specs):
+            ep = MavlinkEndpoint(s.transport, s.sysid, gcs_address=config.gcs_address,
+                                 peer_timeout_s=config.peer_timeout_s)
+            overrides = {"MOT_THST_HOVER": hover, "MPC_THR_HOVER": hover,
+                         "QS_HOME_LAT": config.home_lat_lon_alt[0], "QS_HOME_LON": config.home_lat_lon_alt[1],
+                         "QS_HOME_ALT": config.home_lat_lon_alt[2]}
+            overrides.update(config.param_overrides)
+            v = Vehicle(i, s.sysid, s.personality, ep, self.demand, self.plant, control_hz=config.control_hz,
+                        airframe=self.airframe, home_lat_lon_alt=config.home_lat_lon_alt,
+                        param_overrides=overrides, weights_changed=self._weights_changed)
+            v.add_params(lqr_specs, config.param_overrides)
+            self.batt_capacity_mah[i] = v.params["BATT_CAPACITY"]
+            self.vehicles.append(v)
+            self._vehicle_weights[i] = self._weights_of(v)
+        self._regroup()
+        self.handler_errors = 0
+        self.ticks = 0
+
+    # ---- attitude LQR weights per vehicle (vehicles with the same weights share one vectorised loop) ----
+    @staticmethod
+    def _weights_of(v: Vehicle) -> AttitudeLqrWeights:
+        return AttitudeLqrWeights(**{field: v.params[name] for name, field in LQR_PARAMS})
+
+    def _lqr(self, w: AttitudeLqrWeights) -> AttitudeLqr:
+        lqr = self._lqr_cache.get(w)
+        if lqr is None:
+            lqr = AttitudeLqr(self.airframe, w)
+            if not np.all(np.isfinite(lqr.gain)):
+                raise ValueError("non-finite LQR gain")
+            self._lqr_cache[w] = lqr
+        return lqr
+
+    def _regroup(self) -> None:
+        groups: dict[AttitudeLqrWeights, list[int]] = {}
+        for i, w in enumerate(self._vehicle_weights):
+            groups.setdefault(w, []).append(i)
+        if len(groups) == 1:
+            self._groups = [(self._lqr(next(iter(groups))), None)]
+        else:
+            self._groups = [(self._lqr(w), np.array(idx)) for w, idx in groups.items()]
+
+    def _weights_changed(self, v: Vehicle) -> bool:
+        try:
+            w = self._weights_of(v)
+            self._lqr(w)
+        except Exception:  # noqa: BLE001 - a weight set the Riccati solver rejects is a refused PARAM_SET
+            return False
+        self._vehicle_weights[v.i] = w
+        self._regroup()
+        return True
+
+    # ---- the tick ------------------------------------------------------------------------------------
+    @property
+    def t_s(self) -> float:
+        return self.fleet.t_s
+
+    def step(self) -> None:
+        t = self.fleet.t_s
+        for v in self.vehicles:
+            msgs = v.ep.receive(t)
+            for msg, addr in msgs:
+                try:
+                    v.handle(msg, addr)
+                except Exception:  # noqa: BLE001 - one bad message must never stop the swarm
+                    v.ep.counters.handler_errors += 1
+                    self.handler_errors += 1
+        for v in self.vehicles:
+            v.update(t)
+        self._control()
+        self.fleet.step(self.pwm_us)
+        self._refresh_plant()
+        self._battery()
+        self.ticks += 1
+        self._telemetry(self.fleet.t_s)
+
+    def _control(self) -> None:
+        d, st, dt = self.demand, self.fleet.state, self.fleet.dt_s
+        pos, vel, q = st.pos_ned_m, st.vel_ned_m_s, st.q_wxyz
+        if d.reset_ref.any():
+            r = d.reset_ref
+            d.ref_pos_ned_m[r] = pos[r]
+            d.ref_vel_ned_m_s[r] = vel[r]
+            d.reset_ref[:] = False
+        kind = d.kind
+        active = (kind == K_POS) | (kind == K_ATT_CLIMB)
+        # velocity-mode goals move; the reference moves towards its goal within the speed limits
+        vm = d.vel_mode & (kind == K_POS)
+        if vm.any():
+            d.goal_pos_ned_m[vm] += d.goal_vel_ned_m_s[vm] * dt
+        old = d.ref_pos_ned_m.copy()
+        delta = d.goal_pos_ned_m - old
+        dxy = delta[:, :2]
+        nxy = np.hypot(dxy[:, 0], dxy[:, 1])
+        lim = d.speed_xy_m_s * dt
+        scale = np.where(nxy > lim, lim / np.maximum(nxy, 1e-12), 1.0)
+        new = old.copy()
+        new[:, :2] += dxy * scale[:, None]
+        new[:, 2] += np.clip(delta[:, 2], -d.speed_up_m_s * dt, d.speed_dn_m_s * dt)
+        climb = kind == K_ATT_CLIMB
+        if climb.any():  # the climb-rate demand moves the vertical reference, kept within 1 m of the vehicle
+            zc = old[climb, 2] - d.att_climb_m_s[climb] * dt
+            new[climb, 2] = np.clip(zc, pos[climb, 2] - 1.0, pos[climb, 2] + 1.0)
+            new[climb, :2] = pos[climb, :2]
+        ref_vel = (new - old) / dt
+        d.ref_pos_ned_m[active] = new[active]
+        d.ref_vel_ned_m_s[active] = ref_vel[active]
+        d.ref_pos_ned_m[~active] = pos[~active]
+        d.ref_vel_ned_m_s[~active] = 0.0
+        sp = self.position_lqr.update(pos, vel, d.ref_pos_ned_m, d.ref_vel_ned_m_s, None, d.yaw_rad)
+        q_sp = sp.q_wxyz
+        thrust = sp.thrust_n
+        rates = np.zeros((self.n, 3))
+        att = (kind == K_ATT) | climb
+        if att.any():
+            q_sp = np.where(att[:, None], d.att_q_wxyz, q_sp)
+            rates[att] = d.att_rates_frd_rad_s[att]
+            thrust = np.where(kind == K_ATT, d.att_thrust_n, thrust)
+            if climb.any():
+                m, g = self.airframe.mass_kg, self.airframe.gravity_m_s2
+                ez = pos[climb, 2] - d.ref_pos_ned_m[climb, 2]
+                ev = vel[climb, 2] + d.att_climb_m_s[climb]
+                a_z = -CLIMB_KP_S2 * ez - CLIMB_KD_S * ev  # NED, down positive
+                r22 = 1.0 - 2.0 * (q[climb, 1] ** 2 + q[climb, 2] ** 2)  # cos(tilt)
+                tc = m * (g - a_z) / np.maximum(r22, 0.5)
+                thrust = thrust.copy()
+                thrust[climb] = np.clip(tc, 0.1 * m * g, 0.9 * self.airframe.max_collective_thrust_n)
+        setpoint = AttitudeThrustSetpoint(q_sp, thrust, rates)
+        pwm = np.empty((self.n, 4))
+        for lqr, idx in self._groups:
+            if idx is None:
+                pwm[:] = lqr.update(q, st.omega_frd_rad_s, setpoint)
+            else:
+                sub = AttitudeThrustSetpoint(q_sp[idx], thrust[idx], rates[idx])
+                pwm[idx] = lqr.update(q[idx], st.omega_frd_rad_s[idx], sub)
+        pwm[kind == K_OFF] = 1000.0
+        pwm[kind == K_IDLE] = SPIN_ARM_PWM_US
+        self.pwm_us = pwm
+        self.att_target_q = q_sp
+        self.att_target_thrust = np.clip(thrust / self.airframe.max_collective_thrust_n, 0.0, 1.0)
+        self.att_target_thrust[(kind == K_OFF) | (kind == K_IDLE)] = 0.0
+        self.att_target_rates = rates
+
+    def _refresh_plant(self) -> None:
+        st, pl = self.fleet.state, self.plant  # the fleet replaces its state array each step
+        pl.pos_ned_m, pl.vel_ned_m_s, pl.q_wxyz = st.pos_ned_m, st.vel_ned_m_s, st.q_wxyz
+        pl.on_ground = self.fleet.on_ground
+
+    def _battery(self) -> None:
+        dt = self.fleet.dt_s
+        t = np.maximum(self.fleet.rotor_thrust_n, 0.0)
+        p_rotor = np.sum(t ** 1.5, axis=1) / math.sqrt(2.0 * _RHO_AIR * _ROTOR_DISC_M2) / _FIGURE_OF_MERIT
+        power = p_rotor + _AVIONICS_W
+        used = np.clip(self.batt_used_mah / self.batt_capacity_mah, 0.0, 1.0)
+        v_open = _CELLS * (4.2 - 0.9 * used)
+        amps = power / v_open
+        self.batt_a = amps
+        self.batt_v = v_open - _R_INTERNAL_OHM * amps
+        self.batt_used_mah = self.batt_used_mah + amps * dt / 3.6
+        self.batt_energy_j = self.batt_energy_j + power * dt
+        self.batt_pct[:] = 100.0 * (1.0 - np.clip(self.batt_used_mah / self.batt_capacity_mah, 0.0, 1.0))
+
+    def _telemetry(self, t: float) -> None:
+        snap = None
+        for i, v in enumerate(self.vehicles):
+            due = v.streams.due(t)
+            if v.once:
+                due = due + v.once
+                v.once = []
+            if due:
+                if snap is None:
+                    snap = self.snapshot(t)
+                for msgid in due:
+                    msg = encode(msgid, snap, i, v)
+                    if msg is not None:
+                        v.ep.send(msg)
+            if v.ep.pending():
+                v.ep.flush(t)
+
+    def snapshot(self, t: float | None = None) -> TelemetrySnapshot:
+        st = self.fleet.state
+        return TelemetrySnapshot.build(
+            self.fleet.t_s if t is None else t, st.pos_ned_m, self.home_ned_m, st.vel_ned_m_s,
+            self.fleet.acc_ned_m_s2, st.q_wxyz, st.omega_frd_rad_s, self.fleet.pwm_us,
+            self.config.home_lat_lon_alt, self.att_target_q, self.att_target_thrust, self.att_target_rates,
+            self.batt_v, self.batt_a, self.batt_used_mah, self.batt_pct, self.batt_energy_j)
+
+    # ---- reporting -------------------------------------------------------------------------------------
+    def totals(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for v in self.vehicles:
+            for k, val in dataclasses.asdict(v.ep.counters).items():
+                out[k] = out.get(k, 0) + val
+            out["rejected"] = out.get("rejected", 0) + v.ep.counters.rejected
+        out["armed"] = sum(v.armed for v in self.vehicles)
+        out["flying"] = sum(v.flying for v in self.vehicles)
+        return out
+
+    def close(self) -> None:
+        for v in self.vehicles:
+            try:
+                v.ep.close()
+            except OSError:
+                pass
+
+
+def build_specs(n: int, personalities: Sequence[Personality], sysid_base: int,
+                make_transport: Callable[[int], DatagramTransport]) -> list[VehicleSpec]:
+    """Vehicle i: sysid `sysid_base` + i, personality i mod len(personalities), its own transport."""
+    return [VehicleSpec(sysid_base + i, personalities[i % len(personalities)], make_transport(i)) for i in range(n)]
+
+
+__all__ = ["SwarmSitl", "SwarmConfig", "VehicleSpec", "build_specs", "P"]

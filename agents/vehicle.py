@@ -1,0 +1,934 @@
+"""One vehicle's firmware: arming, modes, failsafes, parameters and command handling, in simulated time.
+
+A `Vehicle` is cheap Python state; it never touches physics.  Each control tick it writes its row of the
+swarm's `ControlDemand` (what the vectorised onboard loops should do for it), and the swarm advances every
+vehicle at once.  Messages arrive decoded (pymavlink objects) from `agents.mavlink_endpoint`; replies are
+pymavlink messages built here and packed by the endpoint.
+
+Behaviours (the personality maps its modes onto them):
+
+    POSHOLD        hold the position held on entry (ArduPilot LOITER/BRAKE, PX4 POSCTL/HOLD)
+    GUIDED         position targets (SET_POSITION_TARGET_LOCAL_NED, NAV_TAKEOFF) or attitude targets
+    ATTITUDE_ONLY  attitude targets only; level with zero climb rate without them (GUIDED_NOGPS)
+    OFFBOARD       PX4 offboard: the latest attitude or position setpoint stream
+    TAKEOFF        PX4 AUTO.TAKEOFF: climb to the takeoff altitude, then HOLD
+    LAND           descend at the landing speed, then (auto-)disarm
+    RTL            climb to the return altitude, fly home, land
+    STABILIZE      no RC is simulated: level with zero climb rate (on the ground: idle)
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from agents import personality as P
+from agents.mavlink_endpoint import MavlinkEndpoint
+from agents.personality import ParamSpec, Personality
+from agents.telemetry import StreamScheduler, TelemetrySnapshot
+from model.quaternion import from_euler, yaw_of
+
+# ---- control demand kinds (one per vehicle row) -----------------------------------------------------------
+K_OFF = 0  # motors stopped (disarmed)
+K_IDLE = 1  # armed on the ground, motors at spin-arm
+K_POS = 2  # position reference -> PositionLqr
+K_ATT = 3  # attitude + thrust setpoint straight to the attitude loop
+K_ATT_CLIMB = 4  # attitude setpoint + climb-rate demand (ArduPilot's default thrust semantics)
+
+ARM_FORCE_MAGIC = 2989
+DISARM_FORCE_MAGIC = 21196
+LAND_DETECT_S = 1.0
+"""Time on the ground (descending or idle) before a landing counts as complete (ArduPilot's land detector)."""
+
+ATT_MASK_RATES = 0b0000_0111
+ATT_MASK_THROTTLE_IGNORE = 1 << 6
+ATT_MASK_ATTITUDE_IGNORE = 1 << 7
+GUID_OPTIONS_THRUST_BIT = 1 << 3
+
+POS_MASK_POS = 0b0000_0000_0111
+POS_MASK_VEL = 0b0000_0011_1000
+POS_MASK_ACC = 0b0001_1100_0000
+POS_MASK_YAW = 1 << 10
+POS_MASK_YAW_RATE = 1 << 11
+
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
+"""What the firmware really does (no missions, no MAVFTP, no terrain, no signing)."""
+
+
+class ControlDemand:
+    """Per-vehicle rows telling the vectorised loops what to do (written by `Vehicle.update`)."""
+
+    def __init__(self, n: int) -> None:
+        self.kind = np.zeros(n, dtype=np.int8)
+        self.goal_pos_ned_m = np.zeros((n, 3))
+        """Where the shaped position reference moves to (world NED)."""
+        self.goal_vel_ned_m_s = np.zeros((n, 3))
+        """Velocity mode: the goal itself moves at this velocity."""
+        self.vel_mode = np.zeros(n, dtype=bool)
+        self.ref_pos_ned_m = np.zeros((n, 3))
+        """The shaped reference the position loop tracks (moved towards the goal at the speed limits)."""
+        self.ref_vel_ned_m_s = np.zeros((n, 3))
+        self.yaw_rad = np.zeros(n)
+        self.speed_xy_m_s = np.full(n, 5.0)
+        self.speed_up_m_s = np.full(n, 2.5)
+        self.speed_dn_m_s = np.full(n, 1.5)
+        self.att_q_wxyz = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+        self.att_thrust_n = np.zeros(n)
+        self.att_rates_frd_rad_s = np.zeros((n, 3))
+        self.att_climb_m_s = np.zeros(n)
+        """K_ATT_CLIMB: climb rate demand, m/s, positive up."""
+        self.reset_ref = np.zeros(n, dtype=bool)
+        """Set by a vehicle to snap its shaped reference to its current position next tick."""
+
+
+@dataclasses.dataclass
+class PlantView:
+    """What a vehicle may know of its body (views into the swarm's arrays, row i)."""
+
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    q_wxyz: np.ndarray
+    on_ground: np.ndarray
+    battery_pct: np.ndarray
+    home_ned_m: np.ndarray
+
+
+def _finite(*xs) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+class Vehicle:
+    """The firmware of vehicle row `index`."""
+
+    def __init__(self, index: int, sysid: int, personality: Personality, endpoint: MavlinkEndpoint,
+                 demand: ControlDemand, plant: PlantView, *, control_hz: float, airframe, home_lat_lon_alt,
+                 param_overrides: dict[str, float] | None = None, weights_changed=None,
+                 unix_epoch_s: float = 1_767_225_600.0) -> None:
+        self.i = index
+        self.sysid = sysid
+        self.compid = mavlink.MAV_COMP_ID_AUTOPILOT1
+        self.p = personality
+        self.ep = endpoint
+        self.d = demand
+        self.plant = plant
+        self.airframe = airframe
+        self.control_hz = control_hz
+        self.home_lat_lon_alt = home_lat_lon_alt
+        self.unix_epoch_s = unix_epoch_s
+        self._weights_changed = weights_changed
+        self.specs: dict[str, ParamSpec] = dict(personality.param_specs())
+        self.param_names: list[str] = []
+        self.params: dict[str, float] = {}
+        self._extra_specs = list(getattr(personality, "_extra", ()))
+        for spec in personality.params:
+            self._add_param(spec)
+        for name, value in (param_overrides or {}).items():
+            if name in self.specs:
+                self.params[name] = float(value)
+        self.params[personality.sysid_param] = float(sysid)
+        self.streams = StreamScheduler(personality.default_streams_hz, control_hz)
+        if personality.name == "ardupilot":
+            for group, (pname, msgids) in P.ARDUPILOT_STREAM_GROUPS.items():
+                self.streams.set_group_hz(msgids, self.params[pname])
+        elif "QS_STREAM_HZ" in self.params:
+            self._apply_px4_stream_hz(self.params["QS_STREAM_HZ"])
+        # firmware state
+        self.t_s = 0.0
+        self.armed = False
+        self.mode = personality.boot_mode
+        self.flying = False
+        self.airborne_intent = False
+        """Armed on the ground: whether the current behaviour asks to lift off (else motors idle)."""
+        self.landed_state = "on_ground"
+        self.ground_since_s = 0.0
+        self.armed_at_s = 0.0
+        self.rtl_phase = 0
+        self.takeoff_alt_m = 0.0
+        self.att_sp_t_s = -math.inf
+        self.sp_t_s = -math.inf
+        self.att_sp_active = False
+        self.taking_off = False
+        self.once: list[int] = []
+        """Message ids asked for once (REQUEST_MESSAGE and friends), sent with this tick's telemetry."""
+        self._att_pending = None
+        self._pos_pending = None
+        self._px4_land_disarm_at: float | None = None
+        self.att_stream_start_s = -math.inf
+        self.pos_sp_t_s = -math.inf
+        self.sp_kind = None  # "att" | "pos" | None (the guided / offboard sub-mode)
+        self.gcs_seen_s: float | None = None
+        self.gcs_failsafe = False
+        self.offboard_lost_s: float | None = None
+        self.system_status = mavlink.MAV_STATE_STANDBY
+        self.events: list[str] = []
+        """STATUSTEXTs sent (for the status log)."""
+        self.set_mode(self.mode, announce=False)
+
+    # ---- parameters --------------------------------------------------------------------------------
+    def _add_param(self, spec: ParamSpec) -> None:
+        self.specs[spec.name] = spec
+        if spec.name not in self.params:
+            self.param_names.append(spec.name)
+        self.params[spec.name] = spec.default
+
+    def add_params(self, specs, values: dict[str, float]) -> None:
+        for s in specs:
+            self._add_param(s)
+            if s.name in values:
+                self.params[s.name] = float(values[s.name])
+
+    def param(self, name: str) -> float:
+        return self.params[name]
+
+    def _param_value_msg(self, name: str) -> mavlink.MAVLink_message:
+        spec = self.specs[name]
+        return mavlink.MAVLink_param_value_message(
+            name.encode(), self.p.encode_param_value(spec, self.params[name]), spec.mav_type,
+            len(self.param_names), self.param_names.index(name))
+
+    def set_param(self, name: str, value: float) -> bool:
+        """Apply a PARAM_SET; False (value unchanged) when refused."""
+        spec = self.specs.get(name)
+        if spec is None or not spec.accepts(value):
+            return False
+        old = self.params[name]
+        self.params[name] = float(value)
+        if not self._apply_param(name, old):
+            self.params[name] = old
+            return False
+        if spec.reboot and value != old:
+            self.statustext(mavlink.MAV_SEVERITY_INFO, f"{name} takes effect after reboot")
+        return True
+
+    def _apply_param(self, name: str, old: float) -> bool:
+        if name.startswith("SR0_") and self.p.name == "ardupilot":
+            for pname, msgids in P.ARDUPILOT_STREAM_GROUPS.values():
+                if pname == name:
+                    self.streams.set_group_hz(msgids, self.params[name])
+        elif name == "QS_STREAM_HZ":
+            self._apply_px4_stream_hz(self.params[name])
+        elif name.startswith("QS_LQR_") and self._weights_changed is not None:
+            return self._weights_changed(self)
+        return True
+
+    def _apply_px4_stream_hz(self, hz: float) -> None:
+        for m, rate in self.p.default_streams_hz.items():
+            if rate == 50.0:
+                self.streams.set_default_hz(m, hz)
+
+    # ---- outgoing helpers ----------------------------------------------------------------------------
+    def send(self, msg) -> None:
+        self.ep.send(msg)
+
+    def statustext(self, severity: int, text: str) -> None:
+        self.events.append(f"{self.t_s:9.3f} s  {text}")
+        del self.events[:-20]
+        self.send(mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
+
+    def unix_time_us(self, t_s: float) -> int:
+        return int((self.unix_epoch_s + t_s) * 1e6)
+
+    def heartbeat_message(self):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.p.behaviour[self.mode] in ("GUIDED", "ATTITUDE_ONLY", "OFFBOARD", "TAKEOFF", "LAND", "RTL",
+                                           "POSHOLD"):
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.p.behaviour[self.mode] in ("TAKEOFF", "LAND", "RTL") or self.mode == "HOLD":
+            base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, self.p.autopilot, base,
+                                                 self.p.custom_mode(self.mode), self.system_status, 3)
+
+    def sys_status_message(self, snap: TelemetrySnapshot, i: int):
+        sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                   | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+                   | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+                   | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+                   | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+                   | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+                   | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
+        c = self.ep.counters
+        drop = int(min(10000, 10000 * c.rejected / max(1, c.rx_messages + c.rejected)))
+        return mavlink.MAVLink_sys_status_message(
+            sensors, sensors, sensors, 0, int(min(65535, max(0, snap.battery_v[i] * 1000))),
+            int(min(32767, max(-1, snap.battery_a[i] * 100))), int(max(0, min(100, snap.battery_remaining_pct[i]))),
+            drop, min(65535, c.rejected), min(65535, c.bad_crc), min(65535, c.bad_truncated + c.bad_prefix),
+            min(65535, c.bad_unknown_id), min(65535, c.refused), 0, 0, 0)
+
+    def home_position_message(self):
+        lat0, lon0, alt0 = self.home_lat_lon_alt
+        h = self.plant.home_ned_m[self.i]
+        lat = lat0 + math.degrees(h[0] / 6378137.0)
+        lon = lon0 + math.degrees(h[1] / (6378137.0 * math.cos(math.radians(lat0))))
+        return mavlink.MAVLink_home_position_message(int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                                     int(round((alt0 - h[2]) * 1000)), 0.0, 0.0, 0.0,
+                                                     [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                                     int(self.t_s * 1e6))
+
+    def autopilot_version_message(self):
+        caps = CAPABILITIES | (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if self.p.param_bytewise
+                               else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+        return mavlink.MAVLink_autopilot_version_message(
+            caps, self.p.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5153,
+            0x5153_0000_0000_0000 | self.sysid, [0] * 18)
+
+    # ---- incoming -------------------------------------------------------------------------------------
+    def _addressed_to_me(self, msg) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        return ts in (0, self.sysid) and tc in (0, self.compid)
+
+    def handle(self, msg, addr) -> None:
+        """Act on one decoded message (the swarm wraps this so that nothing raised can stop the loop)."""
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT":
+            if (msg.type == mavlink.MAV_TYPE_GCS
+                    and msg.get_srcSystem() == int(self.params.get("MAV_GCS_SYSID", 255))):
+                self.gcs_seen_s = self.t_s
+            return
+        handler = _HANDLERS.get(mtype)
+        if handler is None:
+            return  # a valid message we do not act on (COMMAND_ACK, RC_CHANNELS_OVERRIDE, ...)
+        if not self._addressed_to_me(msg):
+            self.ep.counters.not_for_us += 1
+            return
+        handler(self, msg)
+
+    def refuse(self) -> None:
+        self.ep.counters.refused += 1
+
+    # parameters
+    def _on_param_request_list(self, msg) -> None:
+        for name in self.param_names:
+            self.send(self._param_value_msg(name))
+
+    def _on_param_request_read(self, msg) -> None:
+        if msg.param_index >= 0:
+            if msg.param_index < len(self.param_names):
+                self.send(self._param_value_msg(self.param_names[msg.param_index]))
+            return
+        name = _param_name(msg.param_id)
+        if name in self.specs:
+            self.send(self._param_value_msg(name))
+
+    def _on_param_set(self, msg) -> None:
+        name = _param_name(msg.param_id)
+        spec = self.specs.get(name)
+        if spec is None:
+            self.refuse()
+            return  # unknown parameter: no reply (as ArduPilot and PX4)
+        value = self.p.decode_param_value(spec, msg.param_value, msg.param_type)
+        if not self.set_param(name, value):
+            self.refuse()
+        self.send(self._param_value_msg(name))  # the new value, or the old one when refused
+
+    # streams
+    def _on_request_data_stream(self, msg) -> None:
+        if self.p.name != "ardupilot":
+            return  # PX4 ignores the deprecated REQUEST_DATA_STREAM
+        groups = (P.ARDUPILOT_STREAM_GROUPS if msg.req_stream_id == mavlink.MAV_DATA_STREAM_ALL
+                  else {k: v for k, v in P.ARDUPILOT_STREAM_GROUPS.items() if k == msg.req_stream_id})
+        hz = float(msg.req_message_rate) if msg.start_stop else 0.0
+        for pname, msgids in groups.values():
+            self.params[pname] = min(hz, 400.0)
+            self.streams.set_group_hz(msgids, self.params[pname])
+
+    def _on_timesync(self, msg) -> None:
+        if msg.tc1 == 0:
+            self.send(mavlink.MAVLink_timesync_message(int(self.t_s * 1e9), msg.ts1))
+
+    def _on_file_transfer_protocol(self, msg) -> None:
+        # MAVFTP is not implemented: NAK every request (error FileNotFound for opens, UnknownCommand otherwise),
+        # so that MAVProxy and QGroundControl fall back to the PARAM_* protocol at once.
+        req = bytes(msg.payload)
+        seq = int.from_bytes(req[0:2], "little")
+        opcode = req[3] if len(req) > 3 else 0
+        err = 10 if opcode in (4, 5, 6, 11) else 7
+        payload = bytearray(251)
+        payload[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        payload[2] = req[2] if len(req) > 2 else 0
+        payload[3] = 129  # NAK
+        payload[4] = 1
+        payload[5] = opcode
+        payload[12] = err
+        self.send(mavlink.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                                                 list(payload)))
+
+    def _on_mission_request_list(self, msg) -> None:
+        self.send(mavlink.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                                                        getattr(msg, "mission_type", 0), 0))
+
+    def _on_set_mode(self, msg) -> None:
+        if self.p.name == "px4":
+            main, sub = (msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF
+            name = self.p.decode_do_set_mode(msg.base_mode | 1, main, sub)
+        else:
+            name = self.p.decode_do_set_mode(msg.base_mode | 1, msg.custom_mode, 0)
+        if name is None or not self.request_mode(name):
+            self.refuse()
+
+    # commands
+    def _on_command_long(self, msg) -> None:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        self._command(msg, msg.command, params)
+
+    def _on_command_int(self, msg) -> None:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z)
+        self._command(msg, msg.command, params)
+
+    def _command(self, msg, command: int, params) -> None:
+        handler = _COMMANDS.get(command)
+        if handler is None:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+        elif not all(math.isfinite(v) for v in params if command != mavlink.MAV_CMD_NAV_TAKEOFF):
+            result = mavlink.MAV_RESULT_DENIED
+            self.refuse()
+        else:
+            result = handler(self, params)
+        self.send(mavlink.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(),
+                                                      msg.get_srcComponent()))
+
+    def _cmd_arm_disarm(self, params) -> int:
+        arm = params[0] == 1.0
+        force = int(params[1]) == (ARM_FORCE_MAGIC if arm else DISARM_FORCE_MAGIC)
+        if params[0] not in (0.0, 1.0):
+            return mavlink.MAV_RESULT_DENIED
+        if arm:
+            if self.armed:
+                return mavlink.MAV_RESULT_ACCEPTED
+            reason = None if force else self.prearm_failure()
+            if reason is not None:
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"PreArm: {reason}")
+                return (mavlink.MAV_RESULT_FAILED if self.p.name == "ardupilot"
+                        else mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+            self.arm()
+            return mavlink.MAV_RESULT_ACCEPTED
+        if not self.armed:
+            return mavlink.MAV_RESULT_ACCEPTED
+        if self.flying and not force:
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Disarm denied: flying")
+            return (mavlink.MAV_RESULT_FAILED if self.p.name == "ardupilot"
+                    else mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+        self.disarm("commanded" if not force else "forced")
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_set_mode(self, params) -> int:
+        name = self.p.decode_do_set_mode(params[0], params[1], params[2])
+        if name is None:
+            return mavlink.MAV_RESULT_DENIED if self.p.name == "px4" else mavlink.MAV_RESULT_FAILED
+        if self.request_mode(name):
+            return mavlink.MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_TEMPORARILY_REJECTED if self.p.name == "px4" else mavlink.MAV_RESULT_FAILED
+
+    def _cmd_takeoff(self, params) -> int:
+        if self.p.name == "ardupilot":
+            alt = params[6]
+            if self.mode != "GUIDED" or not self.armed or self.flying or not math.isfinite(alt) or alt <= 0:
+                return mavlink.MAV_RESULT_FAILED
+            self.takeoff(alt)
+            return mavlink.MAV_RESULT_ACCEPTED
+        # PX4: param7 is an AMSL altitude; NaN takes MIS_TAKEOFF_ALT.  Switches to AUTO.TAKEOFF (also disarmed).
+        amsl = params[6]
+        home_amsl = self.home_lat_lon_alt[2] - self.plant.home_ned_m[self.i][2]
+        alt = amsl - home_amsl if math.isfinite(amsl) else self.params["MIS_TAKEOFF_ALT"]
+        if self.flying or alt <= 0:
+            return mavlink.MAV_RESULT_DENIED
+        self.takeoff_alt_m = alt
+        self.set_mode("TAKEOFF")
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_land(self, params) -> int:
+        return mavlink.MAV_RESULT_ACCEPTED if self.request_mode(self.p.land_mode) else mavlink.MAV_RESULT_FAILED
+
+    def _cmd_rtl(self, params) -> int:
+        return mavlink.MAV_RESULT_ACCEPTED if self.request_mode("RTL") else mavlink.MAV_RESULT_FAILED
+
+    def _cmd_set_message_interval(self, params) -> int:
+        msgid = int(params[0])
+        if msgid not in P.STREAMABLE:
+            return mavlink.MAV_RESULT_FAILED if self.p.name == "ardupilot" else mavlink.MAV_RESULT_DENIED
+        self.streams.set_interval_us(msgid, params[1])
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_get_message_interval(self, params) -> int:
+        msgid = int(params[0])
+        self.send(mavlink.MAVLink_message_interval_message(msgid, self.streams.interval_us(msgid)))
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_request_message(self, params) -> int:
+        msgid = int(params[0])
+        if msgid in (mavlink.MAVLINK_MSG_ID_PARAM_VALUE,):
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if msgid not in P.STREAMABLE and msgid not in P.ONCE_ONLY:
+            return mavlink.MAV_RESULT_FAILED if self.p.name == "ardupilot" else mavlink.MAV_RESULT_DENIED
+        self.once.append(msgid)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_autopilot_capabilities(self, params) -> int:
+        self.once.append(P.MSG_AUTOPILOT_VERSION)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_get_home(self, params) -> int:
+        self.once.append(P.MSG_HOME_POSITION)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    # setpoints
+    def _on_set_attitude_target(self, msg) -> None:
+        q = (msg.q[0], msg.q[1], msg.q[2], msg.q[3])
+        rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+        mask = msg.type_mask
+        thrust = msg.thrust
+        if not _finite(*q, thrust) or not _finite(*rates):
+            self.refuse()
+            return
+        rates_ignored = mask & ATT_MASK_RATES
+        att_ignored = bool(mask & ATT_MASK_ATTITUDE_IGNORE)
+        norm = math.sqrt(sum(c * c for c in q))
+        if self.p.name == "ardupilot":
+            if self.mode not in self.p.attitude_modes:
+                self.refuse()
+                return  # ignored silently outside GUIDED / GUIDED_NOGPS
+            if mask & ATT_MASK_THROTTLE_IGNORE or rates_ignored not in (0, ATT_MASK_RATES):
+                self.refuse()
+                return
+            use_thrust = bool(int(self.params["GUID_OPTIONS"]) & GUID_OPTIONS_THRUST_BIT)
+            lo = -1.0 if use_thrust else 0.0
+        else:
+            lo = 0.0
+            use_thrust = True
+        if not (lo <= thrust <= 1.0) or (not att_ignored and abs(norm - 1.0) > 1e-3):
+            self.refuse()
+            return
+        if att_ignored and rates_ignored == ATT_MASK_RATES:
+            self.refuse()
+            return
+        self._store_attitude_sp(q if not att_ignored else None, rates if not rates_ignored else (0.0, 0.0, 0.0),
+                                thrust, use_thrust, rate_only=att_ignored)
+
+    def _store_attitude_sp(self, q, rates, thrust, use_thrust, rate_only) -> None:
+        i, d = self.i, self.d
+        self._setpoint_arrived()
+        self.att_sp_t_s = self.t_s
+        if rate_only:
+            q_now = d.att_q_wxyz[i] if self.sp_kind == "att" else self.plant.q_wxyz[i]
+            q = tuple(q_now)
+            self._rate_only = True
+        else:
+            self._rate_only = False
+        self._att_pending = (q, rates, thrust, use_thrust)
+        if self.p.behaviour[self.mode] in ("GUIDED", "ATTITUDE_ONLY", "OFFBOARD"):
+            self._engage_attitude()
+
+    def _setpoint_arrived(self) -> None:
+        now = self.t_s
+        if now - self.sp_t_s > 0.5:  # the stream was interrupted: a new one starts (PX4 needs > 2 Hz)
+            self.att_stream_start_s = now
+        self.sp_t_s = now
+
+    def _engage_attitude(self) -> None:
+        q, rates, thrust, use_thrust = self._att_pending
+        i, d = self.i, self.d
+        d.att_q_wxyz[i] = q
+        d.att_rates_frd_rad_s[i] = rates
+        if use_thrust:
+            d.kind[i] = K_ATT
+            d.att_thrust_n[i] = max(0.0, thrust) * self.airframe.max_collective_thrust_n
+            lift = d.att_thrust_n[i] > self.airframe.weight_n * 1.02
+        else:
+            d.kind[i] = K_ATT_CLIMB
+            if thrust >= 0.5:
+                climb = (thrust - 0.5) * 2.0 * self.params["WPNAV_SPEED_UP"] / 100.0
+            else:
+                climb = -(0.5 - thrust) * 2.0 * self.params["WPNAV_SPEED_DN"] / 100.0
+            d.att_climb_m_s[i] = climb
+            lift = climb > 0.05
+        if self.sp_kind != "att":
+            d.reset_ref[i] = True
+        self.sp_kind = "att"
+        self.att_sp_active = True
+        if self.armed and not self.flying and lift:
+            self.airborne_intent = True
+
+    def _on_set_position_target_local_ned(self, msg) -> None:
+        mask = msg.type_mask
+        use_pos = not mask & POS_MASK_POS
+        use_vel = not mask & POS_MASK_VEL
+        vals = (msg.x, msg.y, msg.z) if use_pos else ()
+        vals += (msg.vx, msg.vy, msg.vz) if use_vel else ()
+        if (not use_pos and not use_vel) or not _finite(*vals) or (not mask & POS_MASK_YAW and
+                                                                  not _finite(msg.yaw)):
+            self.refuse()
+            return
+        if msg.coordinate_frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+                                        mavlink.MAV_FRAME_BODY_OFFSET_NED, mavlink.MAV_FRAME_BODY_NED):
+            self.refuse()
+            return
+        if self.p.name == "px4":
+            self._setpoint_arrived()  # PX4 takes setpoints in any mode; they act in OFFBOARD
+            self.pos_sp_t_s = self.t_s
+            if self.mode not in self.p.position_target_modes:
+                self._pos_pending = msg
+                return
+        elif self.mode not in self.p.position_target_modes:
+            self.refuse()
+            return
+        self._apply_position_target(msg)
+
+    def _apply_position_target(self, msg) -> None:
+        mask = msg.type_mask
+        use_pos = not mask & POS_MASK_POS
+        frame = msg.coordinate_frame
+        i = self.i
+        here = self.plant.pos_ned_m[i]
+        home = self.plant.home_ned_m[i]
+        yaw = self.d.yaw_rad[i]
+        c, s = math.cos(yaw), math.sin(yaw)
+        if frame == mavlink.MAV_FRAME_LOCAL_NED:
+            base, rot = home, False
+        elif frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
+            base, rot = here, False
+        elif frame == mavlink.MAV_FRAME_BODY_OFFSET_NED:
+            base, rot = here, True
+        elif frame == mavlink.MAV_FRAME_BODY_NED:
+            base, rot = home, True
+        else:
+            return
+        d = self.d
+        if self.sp_kind != "pos":
+            d.reset_ref[i] = True
+        self.sp_kind = "pos"
+        d.kind[i] = K_POS
+        if use_pos:
+            x, y, z = msg.x, msg.y, msg.z
+            if rot:
+                x, y = c * x - s * y, s * x + c * y
+            d.goal_pos_ned_m[i] = (base[0] + x, base[1] + y, base[2] + z)
+            d.vel_mode[i] = False
+            d.goal_vel_ned_m_s[i] = 0.0
+        else:
+            vx, vy, vz = msg.vx, msg.vy, msg.vz
+            if rot:
+                vx, vy = c * vx - s * vy, s * vx + c * vy
+            if not d.vel_mode[i]:
+                d.goal_pos_ned_m[i] = here
+            d.vel_mode[i] = True
+            d.goal_vel_ned_m_s[i] = (vx, vy, vz)
+        if not mask & POS_MASK_YAW:
+            d.yaw_rad[i] = msg.yaw
+        if self.armed and not self.flying and (d.goal_pos_ned_m[i][2] < -0.05 or (d.vel_mode[i] and
+                                                                                    d.goal_vel_ned_m_s[i][2] < 0)):
+            self.airborne_intent = True
+
+    # ---- modes ----------------------------------------------------------------------------------------
+    def mode_allows_arming(self, name: str) -> bool:
+        b = self.p.behaviour[name]
+        if b in ("LAND", "RTL"):
+            return False
+        if b == "OFFBOARD":
+            return self.offboard_signal_ok()
+        return True
+
+    def offboard_signal_ok(self) -> bool:
+        now = self.t_s
+        return now - self.sp_t_s <= 0.5 and now - self.att_stream_start_s >= 1.0
+
+    def request_mode(self, name: str) -> bool:
+        if name not in self.p.modes:
+            return False
+        if name == self.mode:
+            return True
+        b = self.p.behaviour[name]
+        if b == "OFFBOARD" and not self.offboard_signal_ok():
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
+            return False
+        if b in ("LAND", "RTL", "TAKEOFF") and not self.armed and self.p.name == "ardupilot":
+            return False
+        self.set_mode(name)
+        return True
+
+    def set_mode(self, name: str, announce: bool = True) -> None:
+        """Enter a mode: each starts from holding where the vehicle is."""
+        self.mode = name
+        b = self.p.behaviour[name]
+        i, d = self.i, self.d
+        here = self.plant.pos_ned_m[i]
+        d.goal_pos_ned_m[i] = here
+        d.goal_vel_ned_m_s[i] = 0.0
+        d.vel_mode[i] = False
+        d.reset_ref[i] = True
+        d.yaw_rad[i] = float(yaw_of(self.plant.q_wxyz[i]))
+        self.sp_kind = None
+        self.att_sp_active = False
+        self.offboard_lost_s = None
+        self.rtl_phase = 0
+        self._apply_speeds()
+        if b == "TAKEOFF":
+            d.goal_pos_ned_m[i, 2] = self.plant.home_ned_m[i][2] - self.takeoff_alt_m \
+                if not self.flying else min(here[2], self.plant.home_ned_m[i][2] - self.takeoff_alt_m)
+            if self.armed:
+                self.airborne_intent = True
+        elif b == "OFFBOARD":
+            if self._pos_pending is not None and self.pos_sp_t_s >= self.att_sp_t_s:
+                self._apply_position_target(self._pos_pending)
+            elif self._att_pending is not None:
+                self._engage_attitude()
+        self.taking_off = b == "TAKEOFF"
+        if announce:
+            self.statustext(mavlink.MAV_SEVERITY_INFO, f"Mode {name}")
+
+    def _apply_speeds(self) -> None:
+        i, d, pr = self.i, self.d, self.params
+        if self.p.name == "ardupilot":
+            d.speed_xy_m_s[i] = pr["WPNAV_SPEED"] / 100.0
+            d.speed_up_m_s[i] = pr["WPNAV_SPEED_UP"] / 100.0
+            d.speed_dn_m_s[i] = pr["WPNAV_SPEED_DN"] / 100.0
+        else:
+            d.speed_xy_m_s[i] = pr["MPC_XY_CRUISE"]
+            d.speed_up_m_s[i] = pr["MPC_Z_VEL_MAX_UP"]
+            d.speed_dn_m_s[i] = pr["MPC_Z_VEL_MAX_DN"]
+
+    def takeoff(self, alt_m: float) -> None:
+        i, d = self.i, self.d
+        self.takeoff_alt_m = alt_m
+        d.kind[i] = K_POS
+        self.sp_kind = "pos"
+        d.goal_pos_ned_m[i] = self.plant.pos_ned_m[i]
+        d.goal_pos_ned_m[i, 2] = self.plant.home_ned_m[i][2] - alt_m
+        d.vel_mode[i] = False
+        d.reset_ref[i] = True
+        self.airborne_intent = True
+        self.taking_off = True
+
+    # ---- arming ---------------------------------------------------------------------------------------
+    def prearm_failure(self) -> str | None:
+        i = self.i
+        if not self.mode_allows_arming(self.mode):
+            return f"mode {self.mode} does not allow arming"
+        if not bool(self.plant.on_ground[i]):
+            return "vehicle not on the ground"
+        v = self.plant.vel_ned_m_s[i]
+        if float(np.linalg.norm(v)) > 0.5:
+            return "vehicle moving"
+        if self.plant.battery_pct[i] < 10.0:
+            return "battery low"
+        return None
+
+    def arm(self) -> None:
+        self.armed = True
+        self.armed_at_s = self.t_s
+        self.ground_since_s = self.t_s
+        self.airborne_intent = self.p.behaviour[self.mode] == "TAKEOFF"
+        self.system_status = mavlink.MAV_STATE_ACTIVE
+        self.d.reset_ref[self.i] = True
+        self.statustext(mavlink.MAV_SEVERITY_INFO, "Arming motors")
+
+    def disarm(self, why: str) -> None:
+        self.armed = False
+        self.airborne_intent = False
+        self.flying = False
+        self.system_status = mavlink.MAV_STATE_STANDBY
+        self.gcs_failsafe = False
+        self.statustext(mavlink.MAV_SEVERITY_INFO, f"Disarming motors ({why})")
+
+    # ---- the tick ---------------------------------------------------------------------------------------
+    def update(self, t_s: float) -> None:
+        """Firmware logic for one control tick: ground/air state, failsafes, auto-disarm, the demand row."""
+        self.t_s = t_s
+        i, d = self.i, self.d
+        on_ground = bool(self.plant.on_ground[i])
+        if not self.armed:
+            d.kind[i] = K_OFF
+            self.flying = False
+            self.landed_state = "on_ground" if on_ground else "in_air"
+            return
+        b = self.p.behaviour[self.mode]
+        # air/ground (the land detector: on the ground for LAND_DETECT_S)
+        if on_ground:
+            if self.flying and t_s - self.ground_since_s >= LAND_DETECT_S:
+                self.flying = False
+                self.airborne_intent = False
+                self.taking_off = False
+                self.statustext(mavlink.MAV_SEVERITY_INFO, "Landed")
+                self._on_landed()
+                if not self.armed:
+                    self.landed_state = "on_ground"
+                    d.kind[i] = K_OFF
+                    return
+        else:
+            self.ground_since_s = t_s
+            self.flying = True
+        if self.taking_off and self.flying and self.sp_kind == "pos" and b == "GUIDED":
+            if abs(self.plant.pos_ned_m[i][2] - d.goal_pos_ned_m[i][2]) < 0.1:
+                self.taking_off = False
+        if not self.flying:
+            self.landed_state = "on_ground"
+        elif b == "LAND" or (b == "RTL" and self.rtl_phase >= 3):
+            self.landed_state = "landing"
+        elif self.taking_off:
+            self.landed_state = "takeoff"
+        else:
+            self.landed_state = "in_air"
+        # auto-disarm on the ground without takeoff
+        if not self.flying and not self.airborne_intent:
+            delay = self.params["DISARM_DELAY"] if self.p.name == "ardupilot" else self.params["COM_DISARM_PRFLT"]
+            if delay > 0 and t_s - max(self.armed_at_s, self.ground_since_s) >= delay:
+                self.disarm("auto-disarm")
+                d.kind[i] = K_OFF
+                return
+        self._failsafes(t_s, b)
+        b = self.p.behaviour[self.mode]
+        self._behave(t_s, b, on_ground)
+
+    def _on_landed(self) -> None:
+        b = self.p.behaviour[self.mode]
+        if self.p.name == "ardupilot":
+            if b in ("LAND", "RTL"):
+                self.disarm("landed")
+            else:
+                self.armed_at_s = self.t_s  # DISARM_DELAY counts from touchdown
+        else:
+            self.armed_at_s = self.t_s
+            self._px4_land_disarm_at = self.t_s + max(0.0, self.params["COM_DISARM_LAND"] - LAND_DETECT_S)
+
+    def _failsafes(self, t_s: float, b: str) -> None:
+        # PX4 landed auto-disarm (COM_DISARM_LAND counts from touchdown)
+        at = self._px4_land_disarm_at
+        if at is not None:
+            if self.flying or self.params["COM_DISARM_LAND"] <= 0:
+                self._px4_land_disarm_at = None
+            elif t_s >= at:
+                self._px4_land_disarm_at = None
+                self.disarm("landed")
+                self.d.kind[self.i] = K_OFF
+                return
+        # setpoint timeout
+        if self.sp_kind == "att" and self.att_sp_active:
+            if self.p.name == "ardupilot":
+                if t_s - self.att_sp_t_s > self.params["GUID_TIMEOUT"]:
+                    self.att_sp_active = False
+                    d, i = self.d, self.i
+                    yaw = float(yaw_of(d.att_q_wxyz[i]))
+                    d.att_q_wxyz[i] = from_euler(0.0, 0.0, yaw)
+                    d.att_rates_frd_rad_s[i] = 0.0
+                    d.att_climb_m_s[i] = 0.0
+                    if d.kind[i] == K_ATT:
+                        d.reset_ref[i] = True
+                    d.kind[i] = K_ATT_CLIMB
+                    self.statustext(mavlink.MAV_SEVERITY_WARNING, "Guided setpoint timeout: level, hold alt")
+        if b == "OFFBOARD" and t_s - self.sp_t_s > self.params["COM_OF_LOSS_T"]:
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, hold")
+            self.set_mode("HOLD", announce=False)
+            self.offboard_lost_s = t_s
+        if self.offboard_lost_s is not None and self.mode == "HOLD" and self.flying:
+            if t_s - self.offboard_lost_s >= self.params["QS_OFL_LAND_T"]:
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, land")
+                self.set_mode("LAND", announce=False)
+        # ground station heartbeat loss
+        enable = self.params["FS_GCS_ENABLE"] if self.p.name == "ardupilot" else self.params["NAV_DLL_ACT"]
+        timeout = self.params["FS_GCS_TIMEOUT"] if self.p.name == "ardupilot" else self.params["COM_DL_LOSS_T"]
+        if self.gcs_seen_s is not None:
+            lost = t_s - self.gcs_seen_s > timeout
+            if lost and enable and self.flying and not self.gcs_failsafe:
+                self.gcs_failsafe = True
+                self.system_status = mavlink.MAV_STATE_CRITICAL
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: GCS lost, land")
+                if self.p.behaviour[self.mode] != "LAND":
+                    self.set_mode(self.p.land_mode, announce=False)
+            elif not lost and self.gcs_failsafe:
+                self.gcs_failsafe = False
+                self.system_status = mavlink.MAV_STATE_ACTIVE
+                self.statustext(mavlink.MAV_SEVERITY_INFO, "GCS link regained")
+
+    def _behave(self, t_s: float, b: str, on_ground: bool) -> None:
+        i, d = self.i, self.d
+        if not self.flying and not self.airborne_intent:
+            d.kind[i] = K_IDLE
+            return
+        if b in ("POSHOLD",):
+            d.kind[i] = K_POS
+        elif b in ("GUIDED", "OFFBOARD"):
+            if self.sp_kind is None:
+                d.kind[i] = K_POS
+        elif b in ("ATTITUDE_ONLY", "STABILIZE"):
+            if self.sp_kind != "att":
+                d.att_q_wxyz[i] = from_euler(0.0, 0.0, d.yaw_rad[i])
+                d.att_rates_frd_rad_s[i] = 0.0
+                d.att_climb_m_s[i] = 0.0
+                if d.kind[i] != K_ATT_CLIMB:
+                    d.reset_ref[i] = True
+                d.kind[i] = K_ATT_CLIMB
+                if b == "STABILIZE":
+                    self.sp_kind = "level"
+        elif b == "TAKEOFF":
+            d.kind[i] = K_POS
+            if self.flying and abs(self.plant.pos_ned_m[i][2] - d.goal_pos_ned_m[i][2]) < 0.15:
+                self.statustext(mavlink.MAV_SEVERITY_INFO, "Takeoff complete")
+                self.set_mode("HOLD", announce=False)
+        elif b == "LAND":
+            d.kind[i] = K_POS
+            height = self.plant.home_ned_m[i][2] - self.plant.pos_ned_m[i][2]
+            if self.p.name == "ardupilot":
+                v = self.params["LAND_SPEED"] / 100.0 if height < 10.0 else self.params["WPNAV_SPEED_DN"] / 100.0
+            else:
+                v = self.params["MPC_LAND_SPEED"]
+            if not d.vel_mode[i]:
+                d.goal_pos_ned_m[i] = d.ref_pos_ned_m[i]
+            d.vel_mode[i] = True
+            d.goal_vel_ned_m_s[i] = (0.0, 0.0, v)
+            d.speed_dn_m_s[i] = max(v, 0.1)
+        elif b == "RTL":
+            d.kind[i] = K_POS
+            home = self.plant.home_ned_m[i]
+            here = self.plant.pos_ned_m[i]
+            rtl_alt = (self.params["RTL_ALT"] / 100.0 if self.p.name == "ardupilot"
+                       else self.params["RTL_RETURN_ALT"])
+            z_ret = min(here[2], home[2] - rtl_alt) if self.rtl_phase == 0 else d.goal_pos_ned_m[i][2]
+            if self.rtl_phase == 0:
+                d.goal_pos_ned_m[i] = (here[0], here[1], z_ret)
+                self.rtl_phase = 1
+            elif self.rtl_phase == 1 and abs(here[2] - d.goal_pos_ned_m[i][2]) < 0.3:
+                d.goal_pos_ned_m[i] = (home[0], home[1], d.goal_pos_ned_m[i][2])
+                self.rtl_phase = 2
+            elif self.rtl_phase == 2 and math.hypot(here[0] - home[0], here[1] - home[1]) < 0.5:
+                self.rtl_phase = 3
+                self.set_mode(self.p.land_mode, announce=True)
+
+
+def _param_name(raw) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).split("\x00", 1)[0].strip()
+
+
+_HANDLERS = {
+    "PARAM_REQUEST_LIST": Vehicle._on_param_request_list,
+    "PARAM_REQUEST_READ": Vehicle._on_param_request_read,
+    "PARAM_SET": Vehicle._on_param_set,
+    "REQUEST_DATA_STREAM": Vehicle._on_request_data_stream,
+    "TIMESYNC": Vehicle._on_timesync,
+    "FILE_TRANSFER_PROTOCOL": Vehicle._on_file_transfer_protocol,
+    "MISSION_REQUEST_LIST": Vehicle._on_mission_request_list,
+    "SET_MODE": Vehicle._on_set_mode,
+    "COMMAND_LONG": Vehicle._on_command_long,
+    "COMMAND_INT": Vehicle._on_command_int,
+    "SET_ATTITUDE_TARGET": Vehicle._on_set_attitude_target,
+    "SET_POSITION_TARGET_LOCAL_NED": Vehicle._on_set_position_target_local_ned,
+}
+
+_COMMANDS = {
+    mavlink.MAV_CMD_COMPONENT_ARM_DISARM: Vehicle._cmd_arm_disarm,
+    mavlink.MAV_CMD_DO_SET_MODE: Vehicle._cmd_set_mode,
+    mavlink.MAV_CMD_NAV_TAKEOFF: Vehicle._cmd_takeoff,
+    mavlink.MAV_CMD_NAV_LAND: Vehicle._cmd_land,
+    mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: Vehicle._cmd_rtl,
+    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: Vehicle._cmd_set_message_interval,
+    mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: Vehicle._cmd_get_message_interval,
+    mavlink.MAV_CMD_REQUEST_MESSAGE: Vehicle._cmd_request_message,
+    mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: Vehicle._cmd_autopilot_capabilities,
+    mavlink.MAV_CMD_GET_HOME_POSITION: Vehicle._cmd_get_home,
+}
