@@ -194,6 +194,7 @@ ARDUPILOT = Personality(
         _p("MOT_THST_HOVER", 0.5, False, 0.125, 0.6875, "hover thrust, normalised (from the airframe)"),
         _p("SYSID_THISMAV", 1, True, 1, 255, "this vehicle's MAVLink system id", reboot=True),
         _p("MAV_GCS_SYSID", 255, True, 1, 255, "ground station sysid whose HEARTBEATs refresh the GCS failsafe"),
+        _p("ARMING_CHECK", 1, True, 0, 0x7FFFFFFF, "pre-arm checks: 0 none, otherwise all of ours"),
         _p("GUID_TIMEOUT", 3.0, False, 0.1, 5.0, "s without SET_ATTITUDE_TARGET before GUIDED levels and holds"),
         _p("GUID_OPTIONS", 0, True, 0, 2047, "bit 3 (8): SET_ATTITUDE_TARGET thrust is normalised thrust"),
         _p("WPNAV_SPEED", 500, False, 20, 2000, "horizontal speed of guided/RTL moves, cm/s"),

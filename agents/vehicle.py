@@ -709,6 +709,8 @@ class Vehicle:
         i = self.i
         if not self.mode_allows_arming(self.mode):
             return f"mode {self.mode} does not allow arming"
+        if self.params.get("ARMING_CHECK", 1) == 0:
+            return None
         if not bool(self.plant.on_ground[i]):
             return "vehicle not on the ground"
         v = self.plant.vel_ned_m_s[i]

@@ -295,3 +295,84 @@ def test_bad_options_give_one_line_and_non_zero_exit():
     r = subprocess.run([sys.executable, "-m", "agents.cli", "--speedup", "fast"], cwd=ROOT,
                        capture_output=True, text=True, timeout=20)
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1
+
+
+# ---- 3. bad input ---------------------------------------------------------------------------------------------
+def _bad_frames(enc, sysid: int, count: int, seed: int = 3) -> list[bytes]:
+    """Random bytes, mutated and truncated valid frames, bad CRCs, unknown ids and valid frames with NaN,
+    infinite, non-unit or out-of-range content."""
+    import random
+    rng = random.Random(seed)
+    nan, inf = float("nan"), float("inf")
+    harmless = [
+        enc.heartbeat_encode(6, 8, 0, 0, 0).pack(enc),
+        enc.timesync_encode(0, 42).pack(enc),
+        enc.param_request_read_encode(sysid, 1, b"GUID_TIMEOUT", -1).pack(enc),
+        enc.command_long_encode(sysid, 1, mavlink.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0).pack(enc),
+    ]
+    semantic = [
+        enc.set_attitude_target_encode(0, sysid, 1, 0b111, [nan, 0, 0, 0], 0, 0, 0, 0.5).pack(enc),
+        enc.set_attitude_target_encode(0, sysid, 1, 0b111, [0.5, 0.5, 0, 0], 0, 0, 0, 0.5).pack(enc),
+        enc.set_attitude_target_encode(0, sysid, 1, 0b111, [1, 0, 0, 0], 0, 0, 0, 7.0).pack(enc),
+        enc.set_attitude_target_encode(0, sysid, 1, 0, [1, 0, 0, 0], inf, 0, 0, 0.5).pack(enc),
+        enc.set_position_target_local_ned_encode(0, sysid, 1, 1, 0b110111111000, inf, 0, -1, 0, 0, 0, 0, 0, 0,
+                                                 0, 0).pack(enc),
+        enc.command_long_encode(sysid, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, nan, 21196, 0, 0, 0, 0,
+                                0).pack(enc),
+        enc.param_set_encode(sysid, 1, b"GUID_TIMEOUT", inf, mavlink.MAV_PARAM_TYPE_REAL32).pack(enc),
+    ]
+    out = []
+    for k in range(count):
+        kind = k % 6
+        if kind == 0:
+            out.append(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 280))))
+        elif kind == 1:  # 1-3 bytes of a valid frame changed
+            f = bytearray(rng.choice(harmless))
+            for _ in range(rng.randint(1, 3)):
+                j = rng.randrange(1, len(f))
+                f[j] ^= rng.randint(1, 255)
+            out.append(bytes(f))
+        elif kind == 2:  # truncated
+            f = rng.choice(harmless)
+            out.append(f[: rng.randint(1, len(f) - 1)])
+        elif kind == 3:  # bad CRC
+            f = bytearray(rng.choice(harmless))
+            f[-1] ^= 0x5A
+            out.append(bytes(f))
+        elif kind == 4:  # unknown message id, well-formed MAVLink 2
+            payload = bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 40)))
+            msgid = rng.randint(0xF0000, 0xFFFFFF)
+            hdr = bytes([0xFD, len(payload), 0, 0, rng.randint(0, 255), 255, 190, msgid & 0xFF,
+                         (msgid >> 8) & 0xFF, msgid >> 16])
+            out.append(hdr + payload + bytes([rng.getrandbits(8), rng.getrandbits(8)]))
+        else:
+            out.append(rng.choice(semantic))
+    return out
+
+
+@pytest.mark.timeout(90)
+def test_10000_bad_frames_at_a_flying_vehicle_are_counted_and_it_keeps_flying(sitl):
+    s = sitl
+    v = AP2
+    set_rate(s, v, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20)
+    set_rate(s, v, mavlink.MAVLINK_MSG_ID_SYS_STATUS, 5)
+    assert s.command(v, mavlink.MAV_CMD_DO_SET_MODE, 1, 4) == 0
+    assert s.command(v, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+    assert s.command(v, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == 0
+    s.wait_for(v, lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.z < -0.95, 5.0, what="1 m")
+    before = s.wait_for(v, lambda m: m.get_type() == "SYS_STATUS", 1.0).errors_comm
+    frames = _bad_frames(s.enc, v, 10000)
+    zs = []
+    for k in range(0, len(frames), 250):
+        for f in frames[k:k + 250]:
+            s.send_raw(v, f)
+        zs += [m.z for m in s.collect(v, 0.02) if m.get_type() == "LOCAL_POSITION_NED"]
+    zs += [m.z for m in s.collect(v, 1.0) if m.get_type() == "LOCAL_POSITION_NED"]
+    assert zs and all(abs(z + 1.0) < 0.1 for z in zs)
+    st = s.wait_for(v, lambda m: m.get_type() == "SYS_STATUS", 1.0)
+    assert st.errors_comm - before >= 9500, (before, st.errors_comm)
+    assert st.errors_count1 > 1000 and st.errors_count3 > 1000 and st.errors_count4 > 1000  # crc, ids, refused
+    assert armed(s, v) and mode_of(s, v) == 4
+    assert s.proc.poll() is None
+    # the counters also reach the status line and the log at exit (checked in the fixture's output)
+    assert s.command(v, mavlink.MAV_CMD_NAV_LAND) == 0
