@@ -6,9 +6,17 @@ mode, acks, parameters) and a view of its slot.  Every field has its sample time
 
 Time.  Every time-stamped message (LOCAL_POSITION_NED, ATTITUDE_QUATERNION, ... time_boot_ms; SERVO_OUTPUT_RAW
 time_usec) is in the vehicle's own clock, which runs at the SITL's speedup.  The fleet maps each vehicle's clock
-onto one *fleet time* ``t_s`` by an offset fixed when the vehicle is first heard with a timestamp (vehicles whose
+onto one *fleet time* ``t_s`` (0 when the first timestamp arrives, then running with the first vehicle's clock)
+by an offset fixed when the vehicle is first heard with a timestamp (vehicles whose
 clocks agree within `SAME_CLOCK_TOL_S`, such as those of one swarm-sitl process, share the offset exactly), and
-the fleet time is the latest mapped stamp of any live vehicle.  Ages, staleness and loss are measured in fleet
+the fleet time is the latest mapped stamp of any live vehicle.
+
+Space.  Every vehicle reports LOCAL_POSITION_NED about its own origin (its EKF origin, its home: a real
+ArduPilot or PX4 instance does, and so does swarm-sitl), so the fleet puts every vehicle into one common NED
+frame: the origin is the first HOME_POSITION heard, and each vehicle's local origin sits at its home's
+flat-earth offset from it, minus the home's own local coordinates.  `pos_ned_m` is in that common frame;
+`local_ned_m` is what the vehicle said.  HOME_POSITION carries lat/lon in 1e-7 degrees, so the offsets are
+quantised to about 1.1 cm (MAVLink's own resolution).  Ages, staleness and loss are measured in fleet
 time, so the GCS behaves the same at any speedup; a wall-clock backstop (`wall_timeout_s`) catches a fleet in
 which nobody sends timestamps any more.
 """
@@ -37,6 +45,7 @@ NON_VEHICLE_TYPES = frozenset(
     }
 )
 SAME_CLOCK_TOL_S = 0.25
+EARTH_RADIUS_M = 6378137.0
 REBOOT_JUMP_S = 1.0
 
 
@@ -111,6 +120,7 @@ class Fleet:
         self._has_time = False
         self._ack_seq = 0
         self._fresh: list[int] = []
+        self.reference_lla: tuple[float, float, float] | None = None  # common frame origin, deg, deg, m
         self.ignored = 0
         self.events: deque[str] = deque(maxlen=200)
         self._alloc(capacity)
@@ -125,6 +135,9 @@ class Fleet:
             setattr(self, name, new)
 
         grow("pos_ned_m", (3,), math.nan)
+        grow("local_ned_m", (3,), math.nan)
+        grow("origin_ned_m", (3,), 0.0)
+        grow("home_known", (), 0.0)
         grow("vel_ned_m_s", (3,), math.nan)
         grow("pos_t_s", (), -math.inf)
         grow("q_wxyz", (4,), math.nan)
@@ -149,14 +162,19 @@ class Fleet:
             v.clock_offset_s = self._offset_for(v, vehicle_t_s)
         v.last_vehicle_stamp_s = vehicle_t_s
         t = vehicle_t_s - v.clock_offset_s
-        if t > self.t_s or not self._has_time:
-            self.t_s = t
+        if not self._has_time:
+            # the fleet clock starts: what was heard before it (heartbeats only) was heard "now"
             self._has_time = True
+            self.t_s = t
+            for other in self.by_slot:
+                other.last_seen_t_s = t
+        elif t > self.t_s:
+            self.t_s = t
         return t
 
     def _offset_for(self, v: Vehicle, vehicle_t_s: float) -> float:
         if not self._has_time:
-            return 0.0  # the first clock heard is the fleet clock
+            return vehicle_t_s - self.t_s  # the first clock heard is the fleet clock, continuing from now
         for other in self.by_slot:
             if other is v or other.clock_offset_s is None or other.lost:
                 continue
@@ -195,7 +213,8 @@ class Fleet:
         if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             t = self._stamp(v, m.time_boot_ms * 1e-3)
             if t > self.pos_t_s[s]:
-                self.pos_ned_m[s] = (m.x, m.y, m.z)
+                self.local_ned_m[s] = (m.x, m.y, m.z)
+                self.pos_ned_m[s] = self.local_ned_m[s] + self.origin_ned_m[s]
                 self.vel_ned_m_s[s] = (m.vx, m.vy, m.vz)
                 self.pos_t_s[s] = t
                 self._fresh.append(s)
@@ -220,6 +239,15 @@ class Fleet:
         elif mid in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
                      mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET):
             self._stamp(v, m.time_boot_ms * 1e-3)
+        elif mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            lat, lon, alt = m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3
+            if self.reference_lla is None:
+                self.reference_lla = (lat, lon, alt)
+            home = self.lla_to_ned(lat, lon, alt)
+            self.origin_ned_m[s] = home - np.array([m.x, m.y, m.z])
+            self.home_known[s] = 1.0
+            if np.all(np.isfinite(self.local_ned_m[s])):
+                self.pos_ned_m[s] = self.local_ned_m[s] + self.origin_ned_m[s]
         elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK:
             self._ack_seq += 1
             v.acks[m.command] = Ack(m.result, self.t_s, self._ack_seq)
@@ -261,6 +289,13 @@ class Fleet:
         self.by_slot.append(v)
         self.events.append(f"vehicle {sysid}: discovered ({autopilot_name(autopilot)}, type {mav_type})")
         return v
+
+    def lla_to_ned(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
+        """Flat-earth NED (m) of a geodetic point from the fleet's reference (the first home heard)."""
+        lat0, lon0, alt0 = self.reference_lla
+        return np.array([math.radians(lat_deg - lat0) * EARTH_RADIUS_M,
+                         math.radians(lon_deg - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0)),
+                         alt0 - alt_m])
 
     def take_fresh(self) -> list[int]:
         """Slots whose position arrived since the last call (each once, oldest first)."""

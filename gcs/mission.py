@@ -34,10 +34,14 @@ from gcs.controller import FleetController, SlotTransition, assign_slots, leader
 from gcs.fleet import Vehicle
 from gcs.profiles import Profile, profile_for
 from gcs.station import Station
+from gcs.tasks import ProcedureFailed, StepTimeout
 from model import quaternion as quat
 from model.airframe import Airframe
 from scenarios.mission import MissionPlan, build_plan
 from scenarios.spec import ScenarioSpec
+
+
+IDLE_THRUST_FRACTION = 0.05
 
 
 class Phase(str, enum.Enum):
@@ -223,7 +227,8 @@ class Mission:
     def _step_wait(self) -> None:
         fleet = self.st.fleet
         n = self.spec.n_vehicles
-        live = [v for v in fleet.live() if self.cfg.sysids is None or v.sysid in self.cfg.sysids]
+        live = [v for v in fleet.live() if (self.cfg.sysids is None or v.sysid in self.cfg.sysids)
+                and v.system_status not in (mavlink.MAV_STATE_UNINIT, mavlink.MAV_STATE_BOOT)]
         if len(live) >= n:
             live.sort(key=lambda v: v.sysid)
             chosen = live[:n]
@@ -341,12 +346,21 @@ class Mission:
                 self.st.tasks.start(v.sysid, self._disarm(v), self.st.fleet.t_s, self.st.wall())
 
     def _disarm(self, v: Vehicle):
+        """Zero thrust on the ground, then disarm; a vehicle that says it is still flying (its landing
+        detector needs a moment) is asked again every second; one that disarms itself is done."""
         st = self.st
-        # half a second of zero-thrust setpoints on the ground first
         t0 = st.fleet.t_s
         yield from st.wait_for(lambda: st.fleet.t_s - t0 >= 0.5, 2.0, "idle on the ground")
-        if v.armed:
-            yield from self.profiles[v.sysid].arm(st, v, arm=False, timeout_s=self.cfg.disarm_timeout_s)
+        prof = self.profiles[v.sysid]
+        while v.armed:
+            if st.fleet.t_s - t0 > self.cfg.disarm_timeout_s:
+                raise ProcedureFailed(f"vehicle {v.sysid} did not disarm within {self.cfg.disarm_timeout_s:g} s")
+            try:
+                yield from prof.arm(st, v, arm=False, timeout_s=2.0)
+            except (ProcedureFailed, StepTimeout):
+                t1 = st.fleet.t_s
+                yield from st.wait_for(lambda: not v.armed or st.fleet.t_s - t1 >= 1.0, 3.0,
+                                       f"vehicle {v.sysid} to allow disarming")
 
     def _step_disarm(self) -> None:
         tasks = self.st.tasks
@@ -438,9 +452,12 @@ class Mission:
         self.commands_sent += 1
 
     def _idle(self, v: Vehicle, t_fleet_s: float) -> None:
+        """Level at the current heading; zero thrust, or a spin-up idle (IDLE_THRUST_FRACTION) when armed,
+        as ArduPilot's MOT_SPIN_ARM: the motors turn, the vehicle stays on the ground."""
         q = self.st.fleet.q_wxyz[v.slot]
         yaw = float(quat.yaw_of(q)) if np.all(np.isfinite(q)) else 0.0
-        self._send(v, t_fleet_s, quat.from_euler(0.0, 0.0, yaw), 0.0)
+        thrust = IDLE_THRUST_FRACTION * self.profiles[v.sysid].max_thrust_n if v.armed else 0.0
+        self._send(v, t_fleet_s, quat.from_euler(0.0, 0.0, yaw), thrust)
 
     def _command(self, fresh: list[int]) -> None:
         fleet = self.st.fleet
@@ -530,12 +547,15 @@ class Mission:
         mid = m.get_msgId()
         s = v.slot
         fleet = self.st.fleet
+        off = v.clock_offset_s or 0.0
         if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            self.rec.pos.setdefault(sid, []).append((fleet.pos_t_s[s], m.x, m.y, m.z, m.vx, m.vy, m.vz))
+            o = fleet.origin_ned_m[s]
+            self.rec.pos.setdefault(sid, []).append((m.time_boot_ms * 1e-3 - off, m.x + o[0], m.y + o[1],
+                                                     m.z + o[2], m.vx, m.vy, m.vz))
         elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            self.rec.att.setdefault(sid, []).append((fleet.att_t_s[s], m.q1, m.q2, m.q3, m.q4))
+            self.rec.att.setdefault(sid, []).append((m.time_boot_ms * 1e-3 - off, m.q1, m.q2, m.q3, m.q4))
         elif mid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW and m.port == 0:
-            self.rec.pwm.setdefault(sid, []).append((fleet.pwm_t_s[s], m.servo1_raw, m.servo2_raw,
+            self.rec.pwm.setdefault(sid, []).append((m.time_usec * 1e-6 - off, m.servo1_raw, m.servo2_raw,
                                                      m.servo3_raw, m.servo4_raw))
         elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and v.compid == m.get_srcComponent():
             lst = self.rec.armed.setdefault(sid, [])

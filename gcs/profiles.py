@@ -99,7 +99,19 @@ class Profile:
             except StepTimeout:
                 if required:
                     raise
+        yield from self.read_home(st, v)
         yield from self.read_max_thrust(st, v)
+
+    def read_home(self, st: Station, v: Vehicle):
+        """HOME_POSITION (REQUEST_MESSAGE 242), which places the vehicle's local frame in the fleet's."""
+        fleet = st.fleet
+        yield from st.command(v, mavlink.MAV_CMD_REQUEST_MESSAGE, (mavlink.MAVLINK_MSG_ID_HOME_POSITION,),
+                              "REQUEST_MESSAGE HOME_POSITION", accept=tuple(RESULTS_ANY))
+        if v.acks[mavlink.MAV_CMD_REQUEST_MESSAGE].result != mavlink.MAV_RESULT_ACCEPTED:
+            yield from st.command(v, mavlink.MAV_CMD_GET_HOME_POSITION, (), "GET_HOME_POSITION")
+        yield from st.wait_for(lambda: fleet.home_known[v.slot] > 0, 3.0, f"vehicle {v.sysid} HOME_POSITION",
+                               lambda: st.send_command_long(v, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                                            (mavlink.MAVLINK_MSG_ID_HOME_POSITION,)), 1.0)
 
     def read_max_thrust(self, st: Station, v: Vehicle):
         if not self.hover_param:

@@ -61,6 +61,8 @@ class FakeSwarm:
             self.dec.append(p)
         self.t_s = 0.0
         self.pos = np.zeros((n, 3)) if spawn_ned_m is None else np.array(spawn_ned_m, dtype=float)
+        self.home = self.pos.copy()  # LOCAL_POSITION_NED is about each vehicle's home, as on real autopilots
+        self.origin_lla = (47.397742, 8.545594, 488.0)
         self.vel = np.zeros((n, 3))
         self.q = np.tile(quat.IDENTITY_WXYZ, (n, 1))
         self.q_cmd = self.q.copy()
@@ -175,6 +177,12 @@ class FakeSwarm:
             elif interval > 0:
                 self.rates[i][mid] = 1e6 / interval
             self._ack(i, c, mavlink.MAV_RESULT_ACCEPTED)
+        elif c == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            if int(m.param1) == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+                self._ack(i, c, mavlink.MAV_RESULT_ACCEPTED)
+                self._send(i, self._home(i))
+            else:
+                self._ack(i, c, mavlink.MAV_RESULT_UNSUPPORTED)
         elif c == mavlink.MAV_CMD_DO_SET_MODE:
             if self.personalities[i] == "px4":
                 main, sub = int(m.param2), int(m.param3)
@@ -240,10 +248,19 @@ class FakeSwarm:
                 due[mid] = max(nd + 1.0 / hz, self.t_s + 0.5 / hz)
                 self._send(i, self._encode(i, mid, tb))
 
+    def _home(self, i: int):
+        lat0, lon0, alt0 = self.origin_lla
+        h = self.home[i]
+        lat = lat0 + math.degrees(h[0] / 6378137.0)
+        lon = lon0 + math.degrees(h[1] / (6378137.0 * math.cos(math.radians(lat0))))
+        return self.enc[i].home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                                int(round((alt0 - h[2]) * 1000)), 0.0, 0.0, 0.0,
+                                                [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+
     def _encode(self, i: int, mid: int, tb: int):
         e = self.enc[i]
         if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            p, v = self.pos[i], self.vel[i]
+            p, v = self.pos[i] - self.home[i], self.vel[i]
             return e.local_position_ned_encode(tb, p[0], p[1], p[2], v[0], v[1], v[2])
         if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             return e.attitude_quaternion_encode(tb, *[float(c) for c in self.q[i]], 0.0, 0.0, 0.0)
