@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import select
 from typing import Callable, Sequence
 
 import numpy as np
@@ -133,6 +134,15 @@ class SwarmSitl:
         self._regroup()
         self.handler_errors = 0
         self.ticks = 0
+        # one poll() per tick tells which sockets have data (instead of one recvfrom per vehicle per tick)
+        self._poller = None
+        self._fd_vehicle: dict[int, Vehicle] = {}
+        fds = [v.ep.transport.fileno() for v in self.vehicles]
+        if all(fd is not None for fd in fds) and hasattr(select, "poll"):
+            self._poller = select.poll()
+            for fd, v in zip(fds, self.vehicles):
+                self._poller.register(fd, select.POLLIN)
+                self._fd_vehicle[fd] = v
 
     # ---- attitude LQR weights per vehicle (vehicles with the same weights share one vectorised loop) ----
     @staticmethod
@@ -174,7 +184,11 @@ class SwarmSitl:
 
     def step(self) -> None:
         t = self.fleet.t_s
-        for v in self.vehicles:
+        if self._poller is not None:
+            ready = [self._fd_vehicle[fd] for fd, _ev in self._poller.poll(0) if fd in self._fd_vehicle]
+        else:
+            ready = self.vehicles
+        for v in ready:
             msgs = v.ep.receive(t)
             for msg, addr in msgs:
                 try:
@@ -314,6 +328,7 @@ class SwarmSitl:
         return out
 
     def close(self) -> None:
+        self._poller = None
         for v in self.vehicles:
             try:
                 v.ep.close()
