@@ -1,0 +1,196 @@
+"""The offline scenario runner against the issue's acceptance thresholds (each built-in scenario flown once per
+session), determinism, metrics.json, and the swarm-sim CLI (outputs, and clean errors on bad input)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from model.airframe import Airframe
+from scenarios import cli
+from scenarios.offline import run_scenario
+from scenarios.spec import load
+
+METRIC_KEYS = ("leader_tracking_rms_m", "leader_tracking_max_m", "formation_settle_s", "formation_rms_m",
+               "formation_max_m", "recovery_s", "min_pair_distance_m", "min_pair_distance_after_settle_m",
+               "pwm_min_us", "pwm_max_us", "pwm_hover_us", "pwm_saturated_fraction", "energy_ratio", "outcome")
+PNGS = ("trajectory_xyz.png", "quaternions.png", "pwm.png", "top_view.png")
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """name -> RunResult, each scenario flown at most once in the module."""
+    cache: dict = {}
+
+    def get(name: str):
+        if name not in cache:
+            cache[name] = run_scenario(load(name))
+        return cache[name]
+
+    return get
+
+
+def _check_paper_s1_family(result, spacing_m: float, settle_within_s: float) -> None:
+    m = result.metrics
+    assert result.spec.spacing_m == spacing_m
+    assert m["outcome"] == "COMPLETE"
+    assert m["leader_tracking_rms_m"] < 0.01
+    assert m["leader_tracking_max_m"] < 0.03
+    assert m["formation_settle_s"] is not None and m["formation_settle_s"] < settle_within_s
+    assert m["formation_rms_m"] < 0.01
+    assert m["formation_max_m"] < 0.05
+    assert m["min_pair_distance_after_settle_m"] > spacing_m - 0.15
+    assert abs(m["pwm_hover_us"] - Airframe().hover_pwm_us) < 20.0
+    assert m["pwm_saturated_fraction"] < 0.005
+    assert m["energy_ratio"] < 1.01
+    assert m["min_pair_distance_m"] > 0.5  # the co-located start never ends in a collision
+    assert m["recovery_s"] is None
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_paper_s1_thresholds(runs):
+    r = runs("paper-s1")
+    assert r.spec.spawn == "co-located" and r.spec.n_vehicles == 3 and r.spec.shape == "triangle"
+    _check_paper_s1_family(r, 10.0, 15.0)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_paper_s1_d1_thresholds(runs):
+    _check_paper_s1_family(runs("paper-s1-d1"), 1.0, 5.0)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_paper_s2_thresholds(runs):
+    r = runs("paper-s2")
+    m = r.metrics
+    assert r.spec.noise, "paper-s2 must carry its documented default noise"
+    assert m["outcome"] == "COMPLETE"
+    assert m["leader_tracking_rms_m"] < 0.02
+    assert m["leader_tracking_max_m"] < 0.05
+    assert m["formation_rms_m"] < 0.03
+    assert m["formation_max_m"] < 0.10
+    assert m["min_pair_distance_m"] > 0.5
+    # the noise really acted: the formation is rougher than without it
+    assert m["formation_max_m"] > 2.0 * runs("paper-s1").metrics["formation_max_m"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_paper_s2_burst_recovers_within_5_s(runs):
+    r = runs("paper-s2-burst")
+    m = r.metrics
+    assert r.spec.burst
+    assert m["outcome"] == "COMPLETE"
+    assert m["recovery_s"] is not None
+    assert 0.0 <= m["recovery_s"] < 5.0
+    assert m["min_pair_distance_m"] > 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_runs_are_deterministic(runs):
+    a = runs("paper-s1-d1")
+    b = run_scenario(load("paper-s1-d1"))
+    assert a.metrics == b.metrics
+    np.testing.assert_array_equal(a.log.pos_ned_m, b.log.pos_ned_m)
+    np.testing.assert_array_equal(a.log.pwm_us, b.log.pwm_us)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_cli_run_writes_metrics_and_figures(runs, tmp_path, capsys):
+    rc = cli.main(["run", "paper-s1-d1", "--out", str(tmp_path), "--quiet"])
+    assert rc == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    for key in METRIC_KEYS:
+        assert key in metrics, key
+    assert metrics["outcome"] == "COMPLETE"
+    assert metrics["hover_pwm_predicted_us"] == pytest.approx(Airframe().hover_pwm_us)
+    # the CLI flies the same run as the Python entry point, to the last bit
+    ref = runs("paper-s1-d1").metrics
+    for key in METRIC_KEYS:
+        assert metrics[key] == ref[key], key
+    for png in PNGS:
+        data = (tmp_path / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000, png
+    out = capsys.readouterr()
+    assert "COMPLETE" in out.out
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_every_metric_key_is_present_in_every_run(runs):
+    for name in ("paper-s1", "paper-s1-d1", "paper-s2", "paper-s2-burst"):
+        m = runs(name).metrics
+        assert set(METRIC_KEYS) <= set(m), name
+        for key in METRIC_KEYS:
+            v = m[key]
+            assert v is None or isinstance(v, (int, float, str)), (name, key)
+        json.dumps(m)  # serialisable
+
+
+# ---- bad input ---------------------------------------------------------------------------------------------
+def _expect_clean_error(capsys, argv) -> str:
+    rc = cli.main(argv)
+    out = capsys.readouterr()
+    assert rc == 2
+    err = out.err.strip()
+    assert err, "an error message is expected on stderr"
+    assert "\n" not in err, err
+    assert "Traceback" not in out.err
+    assert err.startswith("swarm-sim: error:")
+    return err
+
+
+@pytest.mark.timeout(30)
+def test_cli_unknown_scenario(tmp_path, capsys):
+    err = _expect_clean_error(capsys, ["run", "no-such-scenario", "--out", str(tmp_path / "o"), "--quiet"])
+    assert "no-such-scenario" in err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("text, hint", [
+    ("a = [\n", "TOML"),
+    ('shape = "hexagon"\n', "hexagon"),
+    ('path_ned_m = [[0.0, "a", -1.0]]\n', "path_ned_m"),
+    ('path_ned_m = [[0.0, 0.0]]\n', "waypoint"),
+    ('spacing_m = "ten"\n', "spacing_m"),
+    ('unknown_key = 1\n', "unknown_key"),
+], ids=["malformed-toml", "unknown-shape", "non-numeric-waypoint", "short-waypoint", "non-numeric-spacing",
+        "unknown-key"])
+def test_cli_bad_toml(tmp_path, capsys, text, hint):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    err = _expect_clean_error(capsys, ["run", str(f), "--out", str(tmp_path / "o"), "--quiet", "--no-plots"])
+    assert hint in err
+
+
+@pytest.mark.timeout(30)
+def test_cli_missing_toml_file(tmp_path, capsys):
+    _expect_clean_error(capsys, ["run", str(tmp_path / "absent.toml"), "--out", str(tmp_path / "o"), "--quiet"])
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.xfail(strict=True, reason="BUG: scenarios/spec.py from_mapping assumes every [noise] entry is a table: "
+                                       "`noise = 5` raises AttributeError (traceback, no exit code 2)")
+def test_cli_noise_not_a_table(tmp_path, capsys):
+    f = tmp_path / "bad.toml"
+    f.write_text("noise = 5\n")
+    _expect_clean_error(capsys, ["run", str(f), "--out", str(tmp_path / "o"), "--quiet", "--no-plots"])
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.xfail(strict=True, reason="BUG: scenarios/spec.py accepts a boolean waypoint coordinate as 1.0 "
+                                       "(float(True)); a non-numeric waypoint must be rejected")
+def test_spec_rejects_boolean_waypoint(tmp_path):
+    from scenarios.spec import ScenarioError
+
+    f = tmp_path / "bad.toml"
+    f.write_text("path_ned_m = [[0.0, true, -1.0]]\n")
+    with pytest.raises(ScenarioError):
+        load(str(f))
