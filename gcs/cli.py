@@ -136,7 +136,10 @@ def run_command(args) -> int:
     try:
         mission = Mission(station, spec, cfg)
         code = fly(station, mission, quiet=args.quiet)
-        metrics, written = report.write_outputs(mission, out, plots=not args.no_plots)
+        c = link.counters
+        metrics, written = report.write_outputs(mission, out, plots=not args.no_plots, extra={
+            "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
+            "tlog_frames": tlog.frames})
     finally:
         station.close()
     if mission.error:

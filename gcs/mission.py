@@ -450,6 +450,10 @@ class Mission:
         msg = prof.attitude_target(self.st, v, tb, q_wxyz, float(prof.thrust_normalised(thrust_n)))
         self.st.link.send(msg, v.sysid)
         self.commands_sent += 1
+        if self.cfg.record and self.phase == Phase.FLY:
+            # how far the fleet's clock had run past the sample when its command left: the GCS's lag in
+            # the vehicles' time (grows when the SITL runs faster than the GCS can follow)
+            self.rec.latency_s.append(self.st.fleet.t_s - t_fleet_s)
 
     def _idle(self, v: Vehicle, t_fleet_s: float) -> None:
         """Level at the current heading; zero thrust, or a spin-up idle (IDLE_THRUST_FRACTION) when armed,

@@ -47,7 +47,7 @@ def build_log(m: Mission, rate_hz: float | None = None) -> GcsLog | None:
     if m.plan is None or not m.initial_order:
         return None
     rate = rate_hz or m.cfg.control_hz
-    t_end = max(0.0, min(m.mission_time(), m.t_end_s + 2.0))
+    t_end = max(0.0, min(m.mission_time(), m.t_end_s))  # the flight: up to the disarm phase
     grid = np.arange(0.0, t_end + 1e-9, 1.0 / rate)
     t0 = m.t0_s
     ids = m.initial_order
@@ -114,6 +114,11 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
     metrics["lost"] = list(m.lost_ever)
     metrics["promotions"] = [{"t_s": t, "lost": a, "promoted": b} for t, a, b in m.promotions]
     metrics["error"] = m.error
+    if m.rec.latency_s:
+        lag = np.asarray(m.rec.latency_s)
+        metrics["gcs_command_lag_p50_s"] = float(np.percentile(lag, 50))
+        metrics["gcs_command_lag_p99_s"] = float(np.percentile(lag, 99))
+    metrics["gcs_commands_sent"] = m.commands_sent
     metrics["events"] = [f"{t:.2f} {text}" for t, text in m.events]
     if extra:
         metrics.update(extra)
@@ -163,6 +168,7 @@ SUMMARY_KEYS = [
     ("pwm_hover_us", "PWM hover", "us", 1.0),
     ("pwm_saturated_fraction", "PWM saturated", "%", 100.0),
     ("energy_ratio", "energy ratio", "", 1.0),
+    ("gcs_command_lag_p99_s", "GCS lag behind the vehicles, p99", "ms", 1000.0),
     ("outcome", "outcome", "", 1.0),
 ]
 

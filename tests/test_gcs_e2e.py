@@ -1,0 +1,108 @@
+"""swarm-gcs against swarm-sitl, separate processes over real UDP on 127.0.0.1 (the issue's acceptance):
+a mixed ArduPilot/PX4 swarm flies paper-s1 at a speedup; the metrics meet the core issue's thresholds with 2x
+slack; the tlog is read by mavlogdump.py and holds every frame sent and received.
+
+The SITL is started as a subprocess (`python -m agents.cli`): the GCS never imports agents."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from gcs.cli import main
+from scenarios.mission import build_plan
+from scenarios.spec import load
+
+pytestmark = pytest.mark.network
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_port_block(n: int) -> int:
+    for _ in range(50):
+        base = free_udp_port()
+        if base + n > 65535:
+            continue
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free block of UDP ports")
+
+
+def start_sitl(tmp_path: Path, scenario: str, gcs_port: int, speedup: float, personality: str):
+    spec = load(scenario)
+    pads = tmp_path / "pads.json"
+    pads.write_text(json.dumps(build_plan(spec).spawn_ned_m.tolist()))
+    base = free_port_block(spec.n_vehicles)
+    cmd = [sys.executable, "-m", "agents.cli", "-n", str(spec.n_vehicles), "--gcs", f"127.0.0.1:{gcs_port}",
+           "--bind", "127.0.0.1", "--base-port", str(base), "--layout", str(pads), "--speedup", str(speedup),
+           "--personality", personality, "--quiet", "--duration", "400"]
+    log = open(tmp_path / "sitl.log", "w")
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+
+@pytest.mark.timeout(120)
+def test_paper_s1_mixed_swarm_over_udp_meets_thresholds(tmp_path, capsys):
+    gcs_port = free_udp_port()
+    sitl = start_sitl(tmp_path, "paper-s1", gcs_port, 10.0, "ardupilot,px4")
+    out = tmp_path / "run"
+    try:
+        code = main(["run", "paper-s1", "--out", str(out), "--connect", f"udpin:127.0.0.1:{gcs_port}",
+                     "--quiet", "--no-plots", "--wait-timeout", "30"])
+    finally:
+        stop(sitl)
+    text = capsys.readouterr()
+    assert code == 0, text.err + (tmp_path / "sitl.log").read_text()[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["outcome"] == "COMPLETE"
+    # the core issue's paper-s1 thresholds, with the acceptance's 2x slack on the error figures
+    assert m["leader_tracking_rms_m"] < 2 * 0.01 and m["leader_tracking_max_m"] < 2 * 0.03
+    assert m["formation_settle_s"] < 2 * 15.0
+    assert m["formation_rms_m"] < 2 * 0.01 and m["formation_max_m"] < 2 * 0.05
+    assert m["min_pair_distance_after_settle_m"] > 10.0 - 0.15
+    assert m["min_pair_distance_m"] > 0.5  # the co-located start (pads) included
+    assert m["pwm_saturated_fraction"] < 0.005
+    # the tlog: mavlogdump.py reads it, and it holds every frame sent and received
+    tlog = out / "flight.tlog"
+    dump = subprocess.run([sys.executable, str(Path(sys.executable).parent / "mavlogdump.py"), "--quiet",
+                           "--types", "HEARTBEAT", str(tlog)], capture_output=True, text=True, timeout=60)
+    assert dump.returncode == 0, dump.stderr
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")
+    n, types = 0, set()
+    while (msg := log.recv_match(blocking=False)) is not None:
+        n += 1
+        types.add((msg.get_type(), msg.get_srcSystem()))
+    assert n > 1000 and n == m["tlog_frames"] == m["frames_sent"] + m["frames_received"]
+    assert ("SET_ATTITUDE_TARGET", 255) in types and ("LOCAL_POSITION_NED", 2) in types
