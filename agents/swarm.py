@@ -35,9 +35,9 @@ from sim.fleet import Fleet
 SPIN_ARM_PWM_US = 1100.0
 """Armed and idle on the ground: ArduPilot's MOT_SPIN_ARM (0.10 throttle); well below hover."""
 
-CLIMB_KP_S2 = 4.0
-CLIMB_KD_S = 4.0
-"""Vertical loop of the climb-rate thrust semantics (ArduPilot's position controller in z): natural frequency 2
+CLIMB_KP_S2 = 16.0
+CLIMB_KD_S = 8.0
+"""Vertical loop of the climb-rate thrust semantics (ArduPilot's position controller in z): natural frequency 4
 rad/s, critically damped."""
 
 LQR_PARAMS = (("QS_LQR_Q_ATT", "q_att"), ("QS_LQR_Q_ATT_YAW", "q_att_yaw"), ("QS_LQR_Q_RATE", "q_rate"),

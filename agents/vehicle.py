@@ -594,8 +594,8 @@ class Vehicle:
             base, rot = here, False
         elif frame == mavlink.MAV_FRAME_BODY_OFFSET_NED:
             base, rot = here, True
-        elif frame == mavlink.MAV_FRAME_BODY_NED:
-            base, rot = home, True
+        elif frame == mavlink.MAV_FRAME_BODY_NED:  # ArduCopter: an offset from here, rotated by the heading
+            base, rot = here, True
         else:
             return
         d = self.d

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from test_agents_support import ROOT, free_port_block
+from tests.test_agents_support import ROOT, free_port_block
 
 pytestmark = pytest.mark.network
 
@@ -63,12 +63,8 @@ def test_mavproxy_sees_a_copter_sets_guided_and_arms(tmp_path):
         assert "Arming checks disabled" not in text
     finally:
         if mp.poll() is None:
-            mp.terminate()
-            try:
-                mp.wait(10)
-            except subprocess.TimeoutExpired:
-                mp.kill()
-                mp.wait()
+            mp.kill()  # MAVProxy ignores SIGTERM for seconds; it is only our test client
+            mp.wait()
         sitl.terminate()
         try:
             rc = sitl.wait(10)

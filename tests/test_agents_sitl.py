@@ -12,7 +12,7 @@ import sys
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from test_agents_support import ROOT, Sitl
+from tests.test_agents_support import ROOT, Sitl
 
 pytestmark = pytest.mark.network
 

@@ -1,0 +1,205 @@
+"""swarm-sitl in one test process on an in-memory network (no sockets, no clocks): firmware semantics."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from agents import personality as P
+from agents.cli import run, spawn_layout
+from agents.swarm import SwarmConfig, SwarmSitl, build_specs
+from agents.telemetry import SERVO_FROM_MOTOR, StreamScheduler
+from link.transport import MemoryNetwork
+
+
+class Harness:
+    """A swarm on a MemoryNetwork and a pymavlink ground station, stepped in turn."""
+
+    def __init__(self, n=1, personalities=(P.ARDUPILOT,), **config):
+        self.net = MemoryNetwork()
+        self.gcs = self.net.endpoint(("gcs", 14550))
+        cfg = SwarmConfig(gcs_address=("gcs", 14550), **config)
+        self.swarm = SwarmSitl(build_specs(n, list(personalities), 1, lambda i: self.net.endpoint(("v", i))),
+                               config=cfg, pos0_ned_m=spawn_layout("line", n, 2.0))
+        self.enc = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        self.parser = mavlink.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.msgs: list = []
+
+    def send(self, msg, sysid=1):
+        self.gcs.send(msg.pack(self.enc), ("v", sysid - 1))
+
+    def step(self, seconds: float, every=None):
+        for _ in range(int(round(seconds * self.swarm.config.control_hz))):
+            if every is not None:
+                every()
+            self.swarm.step()
+            for data, _ in self.gcs.receive():
+                self.msgs.extend(self.parser.parse_buffer(data) or ())
+
+    def command(self, sysid, cmd, *params):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.msgs.clear()
+        self.send(self.enc.command_long_encode(sysid, 1, cmd, 0, *p), sysid)
+        self.step(0.01)
+        acks = [m for m in self.msgs if m.get_type() == "COMMAND_ACK" and m.command == cmd]
+        assert len(acks) == 1
+        return acks[0].result
+
+    def vehicle(self, sysid=1):
+        return self.swarm.vehicles[sysid - 1]
+
+    def z(self, sysid=1):
+        return float(self.swarm.fleet.state.pos_ned_m[sysid - 1, 2])
+
+    def vz(self, sysid=1):
+        return float(self.swarm.fleet.state.vel_ned_m_s[sysid - 1, 2])
+
+
+@pytest.mark.timeout(10)
+def test_scheduler_rates_are_exact_in_simulated_time_and_capped_at_the_control_rate():
+    s = StreamScheduler({P.MSG_HEARTBEAT: 1.0}, control_hz=200.0)
+    s.set_interval_us(P.MSG_ATTITUDE, 20000)
+    s.set_interval_us(P.MSG_SERVO_OUTPUT_RAW, 1000)  # 1 kHz asked: capped at 200 Hz
+    s.set_interval_us(P.MSG_LOCAL_POSITION_NED, 1e6 / 30)
+    counts: dict[int, int] = {}
+    for k in range(200):
+        for m in s.due(k * 0.005):
+            counts[m] = counts.get(m, 0) + 1
+    assert counts[P.MSG_ATTITUDE] == 50 and counts[P.MSG_SERVO_OUTPUT_RAW] == 200
+    assert counts[P.MSG_LOCAL_POSITION_NED] == 30 and counts[P.MSG_HEARTBEAT] == 1
+    s.set_interval_us(P.MSG_HEARTBEAT, -1)
+    s.set_interval_us(P.MSG_ATTITUDE, 0)  # back to its default: none
+    assert not [m for k in range(200, 400) for m in s.due(k * 0.005) if m in (P.MSG_HEARTBEAT, P.MSG_ATTITUDE)]
+    assert s.interval_us(P.MSG_ATTITUDE) == -1 and s.interval_us(P.MSG_SERVO_OUTPUT_RAW) == 5000
+
+
+def test_servo_order_is_the_autopilots_quad_x():
+    # paper motor order (FL, FR, RR, RL) -> servo1 FR, servo2 RL, servo3 FL, servo4 RR
+    motors = ["FL", "FR", "RR", "RL"]
+    assert [motors[k] for k in SERVO_FROM_MOTOR] == ["FR", "RL", "FL", "RR"]
+
+
+def test_px4_custom_mode_packing_matches_pymavlink():
+    from pymavlink import mavutil
+    for name in ("OFFBOARD", "POSCTL", "TAKEOFF", "LAND", "RTL"):
+        base, main, sub = mavutil.px4_map[name]
+        assert P.PX4.decode_do_set_mode(base, main, sub) == name
+    assert P.PX4.decode_do_set_mode(*mavutil.px4_map["LOITER"]) == "HOLD"
+    assert mavutil.interpret_px4_mode(0, P.PX4.custom_mode("HOLD")) == "LOITER"
+
+
+@pytest.mark.timeout(30)
+def test_guid_options_bit_3_switches_climb_rate_to_normalised_thrust():
+    h = Harness()
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 20) == 0  # GUIDED_NOGPS
+    assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+    level = [1.0, 0.0, 0.0, 0.0]
+    sp = lambda thrust: h.send(h.enc.set_attitude_target_encode(0, 1, 1, 0b111, level, 0, 0, 0, thrust))
+    h.step(2.0, every=lambda: sp(0.75))  # climb-rate semantics: 0.75 -> 0.5 * WPNAV_SPEED_UP = 1.25 m/s
+    assert h.vz() == pytest.approx(-1.25, abs=0.1)
+    h.step(1.5, every=lambda: sp(0.5))  # 0.5 holds height
+    assert h.vz() == pytest.approx(0.0, abs=0.1)
+    h.send(h.enc.param_set_encode(1, 1, b"GUID_OPTIONS", 8, mavlink.MAV_PARAM_TYPE_INT32))
+    h.step(0.05, every=lambda: sp(0.5))
+    v0 = h.vz()
+    h.step(1.0, every=lambda: sp(0.6))  # normalised: 0.6 of 2 W -> 0.2 g upwards
+    assert (h.vz() - v0) == pytest.approx(-0.2 * 9.80665, rel=0.15)
+    refused = h.vehicle().ep.counters.refused
+    sp(1.5)
+    h.step(0.01)
+    assert h.vehicle().ep.counters.refused == refused + 1
+
+
+@pytest.mark.timeout(30)
+def test_gcs_failsafe_lands_after_fs_gcs_timeout():
+    h = Harness(param_overrides={"FS_GCS_ENABLE": 1})
+    hb = lambda: h.send(h.enc.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)
+    h.step(4.0, every=hb)
+    assert h.z() == pytest.approx(-2.0, abs=0.05)
+    hb()
+    t_last = h.swarm.t_s
+    while h.vehicle().mode != "LAND":
+        h.step(0.005)
+        assert h.swarm.t_s < t_last + 10
+    assert h.swarm.t_s - t_last == pytest.approx(5.0, abs=0.05)
+    assert h.vehicle().system_status == mavlink.MAV_STATE_CRITICAL
+    assert any("GCS lost" in e for e in h.vehicle().events)
+
+
+@pytest.mark.timeout(30)
+def test_px4_takeoff_then_hold_then_land_and_disarm_after_com_disarm_land():
+    h = Harness(personalities=(P.PX4,))
+    assert h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float("nan")) == 0
+    assert h.vehicle().mode == "TAKEOFF"
+    assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+    h.step(4.0)
+    assert h.vehicle().mode == "HOLD" and h.z() == pytest.approx(-2.5, abs=0.15)
+    assert h.command(1, mavlink.MAV_CMD_NAV_LAND) == 0
+    while h.z() < 0.0:
+        h.step(0.005)
+        assert h.swarm.t_s < 30
+    t_touch = h.swarm.t_s
+    while h.vehicle().armed:
+        h.step(0.005)
+        assert h.swarm.t_s < t_touch + 5
+    assert h.swarm.t_s - t_touch == pytest.approx(2.0, abs=0.05)  # COM_DISARM_LAND
+    ext = [m for m in h.msgs if m.get_type() == "EXTENDED_SYS_STATE"]
+    assert ext and ext[-1].landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+
+
+@pytest.mark.timeout(30)
+def test_only_messages_for_the_vehicle_or_broadcast_are_acted_on_and_bad_commands_denied():
+    h = Harness(n=2, personalities=(P.ARDUPILOT, P.PX4))
+    hbs = {}
+    h.step(0.1)
+    for m in h.msgs:
+        if m.get_type() == "HEARTBEAT":
+            hbs[m.get_srcSystem()] = m.autopilot
+    assert hbs == {1: mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 2: mavlink.MAV_AUTOPILOT_PX4}
+    h.send(h.enc.command_long_encode(2, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0), 1)
+    h.step(0.02)
+    assert not h.vehicle(1).armed and h.vehicle(1).ep.counters.not_for_us == 1
+    assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, float("nan")) == mavlink.MAV_RESULT_DENIED
+    h.send(h.enc.command_long_encode(0, 0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0), 1)
+    h.step(0.02)
+    assert h.vehicle(1).armed  # broadcast
+    # pre-arm: a vehicle cannot arm in LAND (ArduPilot) - FAILED with a PreArm STATUSTEXT
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 5)  # LOITER
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 9) == mavlink.MAV_RESULT_FAILED  # LAND disarmed: refused
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 99) == mavlink.MAV_RESULT_FAILED  # unknown mode
+    assert h.command(2, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+
+
+@pytest.mark.timeout(30)
+def test_attitude_lqr_weights_are_parameters_per_vehicle():
+    h = Harness(n=2)
+    h.send(h.enc.param_set_encode(1, 1, b"QS_LQR_Q_ATT", 400.0, mavlink.MAV_PARAM_TYPE_REAL32), 1)
+    h.step(0.01)
+    assert len(h.swarm._groups) == 2  # two weight sets, two vectorised attitude loops
+    h.send(h.enc.param_set_encode(1, 1, b"QS_LQR_Q_ATT", 250.0, mavlink.MAV_PARAM_TYPE_REAL32), 1)
+    h.step(0.01)
+    assert len(h.swarm._groups) == 1
+
+
+def test_pacing_loop_follows_the_injected_clock():
+    h = Harness()
+    now = [100.0]
+
+    def sleep(s):
+        now[0] += s
+
+    def clock():
+        return now[0]
+
+    rtf = run(h.swarm, speedup=2.0, duration_s=3.0, clock=clock, sleep=sleep)
+    assert h.swarm.t_s == pytest.approx(3.0)
+    assert now[0] - 100.0 == pytest.approx(1.5, abs=0.01)
+    assert rtf == pytest.approx(2.0, rel=0.01)
+    assert math.isfinite(float(np.sum(h.swarm.fleet.state.pos_ned_m)))
