@@ -60,6 +60,13 @@ class ControlAllocator:
         t_max = self.t_max
         base = np.minimum(np.maximum(np.asarray(thrust_n, float), 0.0), 4.0 * t_max) * 0.25
         rp = torque_frd_nm[:, 0:2] @ self.col_rp.T  # (N, 4)
+        yaw = torque_frd_nm[:, 2:3] * self.col_yaw[None, :]  # (N, 4)
+        exact = base[:, None] + rp + yaw
+        tol = 1e-9 * t_max
+        feasible = ((exact >= -tol) & (exact <= t_max + tol)).all(axis=1)
+        exact = np.minimum(np.maximum(exact, 0.0), t_max)
+        if feasible.all():
+            return exact  # every demand feasible: met exactly (to rounding)
         spread = rp.max(axis=1) - rp.min(axis=1)
         scale = np.where(spread > t_max, t_max / np.maximum(spread, 1e-300), 1.0)
         rp = rp * scale[:, None]
@@ -67,12 +74,12 @@ class ControlAllocator:
         hi = t_max - rp.max(axis=1)
         base = np.minimum(np.maximum(base, lo), hi)
         t = base[:, None] + rp
-        yaw = torque_frd_nm[:, 2:3] * self.col_yaw[None, :]  # (N, 4)
         # Largest k in [0, 1] with 0 <= t + k yaw <= t_max for every rotor.
         with np.errstate(divide="ignore", invalid="ignore"):
             room = np.where(yaw > 0, (t_max - t) / yaw, np.where(yaw < 0, -t / yaw, np.inf))
         k = np.minimum(np.maximum(np.min(room, axis=1), 0.0), 1.0)
-        return np.minimum(np.maximum(t + k[:, None] * yaw, 0.0), t_max)
+        prioritised = np.minimum(np.maximum(t + k[:, None] * yaw, 0.0), t_max)
+        return np.where(feasible[:, None], exact, prioritised)
 
 
 class AttitudeLqr:

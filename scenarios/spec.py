@@ -165,6 +165,8 @@ def builtin_names() -> list[str]:
 
 
 def _tuple3(v) -> tuple:
+    if isinstance(v, (str, bytes)) or len(v) != 3 or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in v):
+        raise ValueError(f"expected three numbers, got {v!r}")
     return tuple(float(c) for c in v)
 
 
@@ -182,9 +184,11 @@ def from_mapping(data: dict[str, Any], *, origin: str) -> ScenarioSpec:
             try:
                 changes[key] = tuple(_tuple3(w) for w in value)
             except (TypeError, ValueError):
-                raise ScenarioError(f"{origin}: path_ned_m must be a list of [north, east, down] numbers") from None
+                raise ScenarioError(f"{origin}: path_ned_m: every waypoint must be three numbers [north, east, down]") from None
         elif key == "noise":
             items = value if isinstance(value, list) else [value]
+            if not all(isinstance(it, dict) for it in items):
+                raise ScenarioError(f"{origin}: noise must be a table or an array of tables ([[noise]])")
             try:
                 changes[key] = tuple(NoiseSpec(**{k: (tuple(v) if k == "vehicles" else v) for k, v in it.items()})
                                      for it in items)
@@ -231,5 +235,10 @@ def load(name_or_path: str | Path) -> ScenarioSpec:
             raise ScenarioError(f"scenario file {text!r} is not valid TOML: {exc}") from None
         except (OSError, UnicodeDecodeError) as exc:
             raise ScenarioError(f"cannot read scenario file {text!r}: {exc}") from None
-        return from_mapping(data, origin=p.stem)
+        try:
+            return from_mapping(data, origin=p.stem)
+        except ScenarioError:
+            raise
+        except (TypeError, ValueError, AttributeError) as exc:  # a value of the wrong type deep in a table
+            raise ScenarioError(f"scenario file {text!r}: bad value: {exc}") from None
     return get_builtin(text)

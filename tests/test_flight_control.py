@@ -105,9 +105,6 @@ def test_allocator_meets_interior_demands_exactly():
 
 
 @pytest.mark.timeout(20)
-@pytest.mark.xfail(strict=True, reason="BUG: ControlAllocator.allocate clips the collective to the range left by "
-                                       "roll/pitch alone before adding yaw, so feasible demands are not met "
-                                       "(flight/attitude.py, allocate)")
 def test_allocator_meets_every_feasible_demand_exactly():
     al = ControlAllocator(AF)
     t_max = AF.max_rotor_thrust_n

@@ -176,8 +176,6 @@ def test_cli_missing_toml_file(tmp_path, capsys):
 
 
 @pytest.mark.timeout(30)
-@pytest.mark.xfail(strict=True, reason="BUG: scenarios/spec.py from_mapping assumes every [noise] entry is a table: "
-                                       "`noise = 5` raises AttributeError (traceback, no exit code 2)")
 def test_cli_noise_not_a_table(tmp_path, capsys):
     f = tmp_path / "bad.toml"
     f.write_text("noise = 5\n")
@@ -185,8 +183,6 @@ def test_cli_noise_not_a_table(tmp_path, capsys):
 
 
 @pytest.mark.timeout(30)
-@pytest.mark.xfail(strict=True, reason="BUG: scenarios/spec.py accepts a boolean waypoint coordinate as 1.0 "
-                                       "(float(True)); a non-numeric waypoint must be rejected")
 def test_spec_rejects_boolean_waypoint(tmp_path):
     from scenarios.spec import ScenarioError
 
