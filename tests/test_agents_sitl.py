@@ -31,7 +31,14 @@ def sitl():
         yield s
     finally:
         rc = s.stop()
-        assert rc == 0, f"swarm-sitl exited {rc} on SIGTERM:\n{s.output()[-2000:]}"
+        out = s.output()
+        assert rc == 0, f"swarm-sitl exited {rc} on SIGTERM:\n{out[-2000:]}"
+        if bad_input_sent[0]:  # the counters reach the final status line
+            last = [ln for ln in out.splitlines() if "rejected" in ln][-1]
+            assert int(last.split("rejected ")[1].split()[0]) >= 9500, last
+
+
+bad_input_sent = [False]
 
 
 def local_z(s: Sitl, sysid: int, sim_s: float = 0.3) -> float:
@@ -362,6 +369,7 @@ def test_10000_bad_frames_at_a_flying_vehicle_are_counted_and_it_keeps_flying(si
     s.wait_for(v, lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.z < -0.95, 5.0, what="1 m")
     before = s.wait_for(v, lambda m: m.get_type() == "SYS_STATUS", 1.0).errors_comm
     frames = _bad_frames(s.enc, v, 10000)
+    bad_input_sent[0] = True
     zs = []
     for k in range(0, len(frames), 250):
         for f in frames[k:k + 250]:
@@ -376,3 +384,20 @@ def test_10000_bad_frames_at_a_flying_vehicle_are_counted_and_it_keeps_flying(si
     assert s.proc.poll() is None
     # the counters also reach the status line and the log at exit (checked in the fixture's output)
     assert s.command(v, mavlink.MAV_CMD_NAV_LAND) == 0
+
+
+@pytest.mark.timeout(30)
+def test_sigint_ends_cleanly_and_shards_run_as_processes(tmp_path):
+    import signal
+    s = Sitl(2, "--processes", "2", speedup=1.0, log_dir=tmp_path)
+    try:
+        import time
+        end = time.monotonic() + 15
+        while len([h for h in s.heartbeats.values() if h.system_status == mavlink.MAV_STATE_STANDBY]) < 2:
+            assert time.monotonic() < end and s.proc.poll() is None, s.output()
+            s.poll(0.05)
+        s.proc.send_signal(signal.SIGINT)
+        assert s.proc.wait(15) == 0, s.output()
+        assert s.output().count("rejected") >= 2  # each shard's final status line
+    finally:
+        s.stop()

@@ -203,3 +203,32 @@ def test_pacing_loop_follows_the_injected_clock():
     assert now[0] - 100.0 == pytest.approx(1.5, abs=0.01)
     assert rtf == pytest.approx(2.0, rel=0.01)
     assert math.isfinite(float(np.sum(h.swarm.fleet.state.pos_ned_m)))
+
+
+@pytest.mark.timeout(30)
+def test_px4_offboard_loss_holds_after_com_of_loss_t_then_lands():
+    h = Harness(personalities=(P.PX4,))
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    sp = lambda: h.send(h.enc.set_position_target_local_ned_encode(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
+                                                                   0b110111111000, 0, 0, -1.5, 0, 0, 0, 0, 0, 0, 0, 0))
+    k = [0]
+
+    def every():  # 20 Hz of simulated time
+        k[0] += 1
+        if k[0] % 10 == 0:
+            sp()
+
+    h.step(1.2, every=every)
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0) == 0
+    h.step(3.0, every=every)
+    assert h.vehicle().mode == "OFFBOARD" and h.z() == pytest.approx(-1.5, abs=0.05)
+    h.step(0.05, every=every)
+    t_last = h.vehicle().sp_t_s
+    while h.vehicle().mode == "OFFBOARD":
+        h.step(0.005)
+    assert h.swarm.t_s - t_last == pytest.approx(1.0, abs=0.02)  # COM_OF_LOSS_T
+    assert h.vehicle().mode == "HOLD"
+    h.step(4.9)
+    assert h.vehicle().mode == "HOLD" and h.z() == pytest.approx(-1.5, abs=0.05)
+    h.step(0.2)
+    assert h.vehicle().mode == "LAND"  # QS_OFL_LAND_T after the loss
