@@ -20,9 +20,9 @@ Equations (NED, so gravity is +g on z and thrust acts along -z_body):
 with [U1, tau_u] = M T from the mixer of eq. 11 (model.airframe).  F_ext and tau_ext come from the disturbances
 (sim.disturbances), wind drag among them.
 
-Every bilinear term is written as a constant matrix times an outer product (q q^T, q omega^T, omega omega^T)
-so one derivative costs about twenty numpy calls whatever N is: numpy call overhead, not arithmetic, sets
-the pace of a small fleet.
+Every bilinear term (the body z axis from q q^T, q' from q omega^T, the gyroscopic term from omega omega^T)
+is one constant matrix times the outer product of z = [q, omega] with itself, so one derivative costs about
+fifteen numpy calls whatever N is: numpy call overhead, not arithmetic, sets the pace of a small fleet.
 """
 from __future__ import annotations
 
@@ -95,31 +95,38 @@ class Dynamics:
         self.zq = _body_z_matrix() * (-self.inv_mass)
         self.gyro = _gyro_matrix(self.j)
         self.gravity = np.array([0.0, 0.0, self.g])[:, None]
+        # One (10, 49) matrix on vec(z z^T), z = [q (4), omega (3)]: rows 0-2 body z axis * (-1/m), rows 3-6 q',
+        # rows 7-9 omega x J omega.
+        big = np.zeros((10, 7, 7))
+        big[0:3, 0:4, 0:4] = self.zq.reshape(3, 4, 4)
+        big[3:7, 0:4, 4:7] = self.cq.reshape(4, 4, 3)
+        big[7:10, 4:7, 4:7] = self.gyro.reshape(3, 3, 3)
+        self.bilinear = big.reshape(10, 49)
+        self.mixer_kt = self.mixer * self.kt
 
     def rotor_thrusts_n(self, rotor_speed_rad_s: np.ndarray) -> np.ndarray:
         return self.kt * rotor_speed_rad_s * rotor_speed_rad_s
 
     def derivative(self, x: np.ndarray, u: Inputs) -> np.ndarray:
         n = x.shape[1]
-        q = x[6:10]
-        w = x[10:13]
+        z = x[6:13]  # q (4) and omega (3), contiguous rows
+        bil = self.bilinear @ (z[:, None, :] * z[None, :, :]).reshape(49, n)  # (10, N)
         rotor = x[13:17]
-        wrench = self.mixer @ (self.kt * rotor * rotor)  # (4, N): U1, tau_x, tau_y, tau_z
-        acc = (self.zq @ (q[:, None, :] * q[None, :, :]).reshape(16, n)) * wrench[0] + self.gravity
+        wrench = self.mixer_kt @ (rotor * rotor)  # (4, N): U1, tau_x, tau_y, tau_z from T_i = kT w_i^2
+        dx = np.empty_like(x)
+        dx[0:3] = x[3:6]
+        acc = dx[3:6]
+        np.multiply(bil[0:3], wrench[0], out=acc)
+        acc += self.gravity
         if u.force_ned_n is not None:
-            acc = acc + u.force_ned_n * self.inv_mass
-        tau = wrench[1:4] - self.gyro @ (w[:, None, :] * w[None, :, :]).reshape(9, n)
+            acc += u.force_ned_n * self.inv_mass
+        dx[6:10] = bil[3:7]
+        tau = wrench[1:4] - bil[7:10]
         if u.torque_frd_nm is not None:
-            tau = tau + u.torque_frd_nm
-        return np.concatenate(
-            (
-                x[3:6],
-                acc,
-                self.cq @ (q[:, None, :] * w[None, :, :]).reshape(12, n),
-                tau * self.inv_j,
-                (u.rotor_speed_cmd_rad_s - rotor) * self.inv_tau_m,
-            )
-        )
+            tau += u.torque_frd_nm
+        np.multiply(tau, self.inv_j, out=dx[10:13])
+        np.multiply(u.rotor_speed_cmd_rad_s - rotor, self.inv_tau_m, out=dx[13:17])
+        return dx
 
     def rk4_step(self, x: np.ndarray, u: Inputs, dt: float) -> np.ndarray:
         """One classical Runge-Kutta step of length dt with inputs held; the quaternion is renormalised."""
