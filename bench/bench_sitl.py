@@ -189,19 +189,19 @@ def main(argv: list[str] | None = None) -> int:
                     break  # larger swarms are slower still
     finally:
         drained = drain_proc.close()
-    # beyond 250 vehicles there are no distinct sysids left; N x (real-time factor) of the largest run estimates
-    # the compute limit (cost per vehicle-step is about flat in N at these sizes)
+    # beyond 250 vehicles there are no distinct sysids left: the CPU bound of one core, 1 / (control rate x CPU
+    # per vehicle-step of the largest run), estimates how far the loop itself would go
     extrapolated = {}
     for hz in (50.0, 200.0):
         rs = [r for r in rows if r["telemetry_hz"] == hz]
         if rs:
             big = max(rs, key=lambda r: r["n"])
-            extrapolated[str(int(hz))] = int(big["n"] * big["real_time_factor"])
+            extrapolated[str(int(hz))] = int(1e6 / (args.control_hz * big["cpu_us_per_vehicle_step"]))
     result = {
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
         "physics_hz": args.physics_hz, "control_hz": args.control_hz, "telemetry": TELEMETRY,
         "runs": rows, "largest_real_time_n": {str(int(k)): v for k, v in best.items()},
-        "extrapolated_real_time_n": extrapolated,
+        "one_core_cpu_bound_n": extrapolated,
         "pymavlink_raw": raw, "drained": drained,
     }
     print()
@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['real_time_factor']:>12.2f} {r['tx_messages_per_cpu_s']:>13.0f}")
     for hz in (50.0, 200.0):
         print(f"largest N measured in real time, telemetry {hz:.0f} Hz: {best.get(hz, 0)}  "
-              f"(compute limit N x rtf: {extrapolated.get(str(int(hz)), 0)})")
+              f"(one-core CPU bound: {extrapolated.get(str(int(hz)), 0)})")
     print(f"pymavlink raw encode ({raw['crc']}): {raw['encode_msgs_per_s']:.0f} msgs/s; "
           f"encode+sendto {raw['encode_sendto_msgs_per_s']:.0f} msgs/s (one core)")
     print(f"drain client received {drained['datagrams']} datagrams, {drained['bytes']} bytes")
