@@ -154,7 +154,8 @@ def run_command(args) -> int:
     return 0 if ok else 1
 
 
-def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: float | None = None) -> int:
+def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: float | None = None,
+        on_step=None) -> int:
     """The event loop: poll, step the mission, show progress; Ctrl-C lands first (twice: LAND mode, exit)."""
     tty = sys.stdout.isatty()
     last_print = 0.0
@@ -164,6 +165,8 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
         while not mission.finished:
             fresh = station.poll()
             mission.step(fresh)
+            if on_step is not None:
+                on_step(mission)
             if intr.count > handled:
                 handled = intr.count
                 if handled == 1:

@@ -44,7 +44,34 @@ NON_VEHICLE_TYPES = frozenset(
         mavlink.MAV_TYPE_SERVO,
     }
 )
-SAME_CLOCK_TOL_S = 0.25
+SAME_CLOCK_TOL_S = 0.0015
+CLOCK_TRACK_GAIN = 0.02
+REFERENCE_SILENT_WALL_S = 0.25
+
+
+class ClockDomain:
+    """Vehicles whose clocks tick together (one simulator process, or one real vehicle): the offset of
+    their clock from fleet time, and the rate at which it runs against the wall clock (the speedup)."""
+
+    def __init__(self, offset_s: float) -> None:
+        self.offset_s = offset_s
+        self.latest_stamp_s = -math.inf
+        self.latest_wall_s = -math.inf
+        self.rate = 1.0
+        self._anchor: tuple[float, float] | None = None
+        self._rated = False
+
+    def observe(self, stamp_s: float, wall_s: float) -> None:
+        self.latest_stamp_s, self.latest_wall_s = stamp_s, wall_s
+        if self._anchor is None:
+            self._anchor = (stamp_s, wall_s)
+            return
+        s0, w0 = self._anchor
+        if wall_s - w0 >= 0.5:
+            r = (stamp_s - s0) / (wall_s - w0)
+            self.rate = r if not self._rated else 0.7 * self.rate + 0.3 * r
+            self._rated = True
+            self._anchor = (stamp_s, wall_s)
 EARTH_RADIUS_M = 6378137.0
 REBOOT_JUMP_S = 1.0
 
@@ -78,7 +105,7 @@ class Vehicle:
     heartbeats: int = 0
     last_seen_t_s: float = -math.inf  # fleet time of the last frame of any kind
     last_seen_wall_s: float = -math.inf
-    clock_offset_s: float | None = None  # vehicle clock - fleet time
+    domain: "ClockDomain | None" = None
     last_vehicle_stamp_s: float = -math.inf
     lost: bool = False
     landed_state: int = mavlink.MAV_LANDED_STATE_UNDEFINED
@@ -88,6 +115,11 @@ class Vehicle:
     params: dict[str, ParamEcho] = dataclasses.field(default_factory=dict)
     statustext: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20))
     frames: int = 0
+
+    @property
+    def clock_offset_s(self) -> float | None:
+        """Vehicle clock - fleet time (s), None before its first timestamp."""
+        return None if self.domain is None else self.domain.offset_s
 
     @property
     def is_px4(self) -> bool:
@@ -120,6 +152,7 @@ class Fleet:
         self._has_time = False
         self._ack_seq = 0
         self._fresh: list[int] = []
+        self._reference: ClockDomain | None = None
         self.reference_lla: tuple[float, float, float] | None = None  # common frame origin, deg, deg, m
         self.ignored = 0
         self.events: deque[str] = deque(maxlen=200)
@@ -156,12 +189,24 @@ class Fleet:
     # ---- time ------------------------------------------------------------------------------------
     def _stamp(self, v: Vehicle, vehicle_t_s: float) -> float:
         """Map a vehicle-clock stamp to fleet time (and advance the fleet time)."""
-        if v.clock_offset_s is None or vehicle_t_s < v.last_vehicle_stamp_s - REBOOT_JUMP_S:
-            if v.clock_offset_s is not None:
+        d = v.domain
+        if d is None or vehicle_t_s < v.last_vehicle_stamp_s - REBOOT_JUMP_S:
+            if d is not None:
                 self.events.append(f"vehicle {v.sysid}: clock jumped back (reboot?), re-synchronised")
-            v.clock_offset_s = self._offset_for(v, vehicle_t_s)
-        v.last_vehicle_stamp_s = vehicle_t_s
-        t = vehicle_t_s - v.clock_offset_s
+            d = v.domain = self._domain_for(v, vehicle_t_s)
+        v.last_vehicle_stamp_s = max(v.last_vehicle_stamp_s, vehicle_t_s)
+        wall = self._wall()
+        if self._reference is not None and wall - self._reference.latest_wall_s > REFERENCE_SILENT_WALL_S:
+            self._reference = d  # the reference clock went silent (its process died): this one leads now
+        if vehicle_t_s > d.latest_stamp_s:
+            if d is not self._reference and self._reference is not None and d.latest_stamp_s > -math.inf:
+                # track an independent clock's drift against the reference (speedups of two SITL processes
+                # differ under load): the reference's time now, extrapolated by wall time at its rate
+                r = self._reference
+                now_ref = r.latest_stamp_s - r.offset_s + r.rate * min(wall - r.latest_wall_s, 0.1)
+                d.offset_s += CLOCK_TRACK_GAIN * ((vehicle_t_s - now_ref) - d.offset_s)
+            d.observe(vehicle_t_s, wall)
+        t = vehicle_t_s - d.offset_s
         if not self._has_time:
             # the fleet clock starts: what was heard before it (heartbeats only) was heard "now"
             self._has_time = True
@@ -172,15 +217,23 @@ class Fleet:
             self.t_s = t
         return t
 
-    def _offset_for(self, v: Vehicle, vehicle_t_s: float) -> float:
-        if not self._has_time:
-            return vehicle_t_s - self.t_s  # the first clock heard is the fleet clock, continuing from now
+    def _domain_for(self, v: Vehicle, vehicle_t_s: float) -> "ClockDomain":
         for other in self.by_slot:
-            if other is v or other.clock_offset_s is None or other.lost:
+            if other is v or other.domain is None or other.lost:
                 continue
-            if abs((vehicle_t_s - other.clock_offset_s) - self.t_s) < SAME_CLOCK_TOL_S:
-                return other.clock_offset_s
-        return vehicle_t_s - self.t_s
+            # the same tick of the same simulator: the other's latest stamp reads the same, to the ms
+            if abs(vehicle_t_s - other.last_vehicle_stamp_s) < SAME_CLOCK_TOL_S:
+                return other.domain
+        if self._reference is None or all(o.lost or o.domain is not self._reference for o in self.by_slot
+                                          if o is not v):
+            # the first clock heard (or the only one left) is the fleet clock, continuing from now
+            d = ClockDomain(vehicle_t_s - self.t_s)
+            self._reference = d
+            return d
+        # an independent clock: aligned on arrival, then tracked (`_stamp`)
+        r = self._reference
+        now_ref = r.latest_stamp_s - r.offset_s + r.rate * min(self._wall() - r.latest_wall_s, 0.1)
+        return ClockDomain(vehicle_t_s - now_ref)
 
     # ---- message handling ------------------------------------------------------------------------
     def handle(self, m: mavlink.MAVLink_message) -> Vehicle | None:
