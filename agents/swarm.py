@@ -133,6 +133,8 @@ class SwarmSitl:
             self._vehicle_weights[i] = self._weights_of(v)
         self._regroup()
         self.handler_errors = 0
+        self.last_handler_error = ""
+        """The last exception a message handler raised (a firmware bug: counted, logged, never fatal)."""
         self.ticks = 0
         # one poll() per tick tells which sockets have data (instead of one recvfrom per vehicle per tick)
         self._poller = None
@@ -193,9 +195,10 @@ class SwarmSitl:
             for msg, addr in msgs:
                 try:
                     v.handle(msg, addr)
-                except Exception:  # noqa: BLE001 - one bad message must never stop the swarm
+                except Exception as exc:  # noqa: BLE001 - one bad message must never stop the swarm
                     v.ep.counters.handler_errors += 1
                     self.handler_errors += 1
+                    self.last_handler_error = f"{msg.get_type()}: {type(exc).__name__}: {exc}"[:200]
         for v in self.vehicles:
             v.update(t)
         self._control()

@@ -457,6 +457,8 @@ class Vehicle:
 
     def _cmd_get_message_interval(self, params) -> int:
         msgid = int(params[0])
+        if not 0 <= msgid <= 0xFFFF:
+            return mavlink.MAV_RESULT_DENIED
         self.send(mavlink.MAVLink_message_interval_message(msgid, self.streams.interval_us(msgid)))
         return mavlink.MAV_RESULT_ACCEPTED
 

@@ -5,6 +5,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agents import personality as P
@@ -76,12 +78,14 @@ def test_scheduler_rates_are_exact_in_simulated_time_and_capped_at_the_control_r
     assert s.interval_us(P.MSG_ATTITUDE) == -1 and s.interval_us(P.MSG_SERVO_OUTPUT_RAW) == 5000
 
 
+@pytest.mark.timeout(10)
 def test_servo_order_is_the_autopilots_quad_x():
     # paper motor order (FL, FR, RR, RL) -> servo1 FR, servo2 RL, servo3 FL, servo4 RR
     motors = ["FL", "FR", "RR", "RL"]
     assert [motors[k] for k in SERVO_FROM_MOTOR] == ["FR", "RL", "FL", "RR"]
 
 
+@pytest.mark.timeout(10)
 def test_px4_custom_mode_packing_matches_pymavlink():
     from pymavlink import mavutil
     for name in ("OFFBOARD", "POSCTL", "TAKEOFF", "LAND", "RTL"):
@@ -188,6 +192,7 @@ def test_attitude_lqr_weights_are_parameters_per_vehicle():
     assert len(h.swarm._groups) == 1
 
 
+@pytest.mark.timeout(10)
 def test_pacing_loop_follows_the_injected_clock():
     h = Harness()
     now = [100.0]
@@ -232,3 +237,50 @@ def test_px4_offboard_loss_holds_after_com_of_loss_t_then_lands():
     assert h.vehicle().mode == "HOLD" and h.z() == pytest.approx(-1.5, abs=0.05)
     h.step(0.2)
     assert h.vehicle().mode == "LAND"  # QS_OFL_LAND_T after the loss
+
+
+_FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32), st.sampled_from([0.0, 0.5, 1.0, -1.0]))
+_COMMANDS = [400, 176, 22, 21, 20, 511, 510, 512, 520, 410, 246, 0, 65535]
+_PARAMS = [b"GUID_TIMEOUT", b"GUID_OPTIONS", b"QS_LQR_R", b"QS_LQR_Q_RATE", b"SR0_POSITION", b"DISARM_DELAY",
+           b"WPNAV_SPEED", b"BATT_CAPACITY", b"NOPE"]
+
+
+def _random_message(draw, enc):
+    kind = draw(st.integers(0, 5))
+    f = lambda: draw(_FLOATS)
+    tgt = draw(st.sampled_from([0, 1, 2]))
+    if kind == 0:
+        q = [f(), f(), f(), f()] if draw(st.booleans()) else [1.0, 0.0, 0.0, 0.0]
+        return enc.set_attitude_target_encode(0, tgt, 1, draw(st.integers(0, 255)), q, f(), f(), f(), f())
+    if kind == 1:
+        return enc.set_position_target_local_ned_encode(0, tgt, 1, draw(st.sampled_from([1, 7, 8, 9, 3, 0])),
+                                                        draw(st.integers(0, 0xFFFF)), *[f() for _ in range(11)])
+    if kind == 2:
+        return enc.command_long_encode(tgt, 1, draw(st.sampled_from(_COMMANDS)), 0, *[f() for _ in range(7)])
+    if kind == 3:
+        return enc.param_set_encode(tgt, 1, draw(st.sampled_from(_PARAMS)), f(), draw(st.sampled_from([6, 9])))
+    if kind == 4:
+        return enc.request_data_stream_encode(tgt, 1, draw(st.integers(0, 12)), draw(st.integers(0, 65535)),
+                                              draw(st.integers(0, 1)))
+    return enc.set_mode_encode(tgt, draw(st.integers(0, 255)), draw(st.integers(0, 2**32 - 1)))
+
+
+@pytest.mark.timeout(60)
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_random_valid_messages_never_raise_and_never_poison_the_loops(data):
+    h = Harness(n=2, personalities=(P.ARDUPILOT, P.PX4))
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0)
+    h.step(0.5)
+    for _ in range(30):
+        msg = _random_message(data.draw, h.enc)
+        h.send(msg, data.draw(st.sampled_from([1, 2])))
+        h.step(0.01)
+    h.step(0.2)
+    assert h.swarm.handler_errors == 0, h.swarm.last_handler_error
+    st_ = h.swarm.fleet.state
+    assert np.all(np.isfinite(st_.pos_ned_m)) and np.all(np.isfinite(st_.q_wxyz))
+    assert np.all(np.isfinite(h.swarm.pwm_us))
+    assert np.all(np.isfinite(h.swarm.demand.ref_pos_ned_m))
