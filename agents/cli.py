@@ -10,6 +10,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -155,11 +156,18 @@ def build_swarm(args):
     if not 0 <= args.base_port or args.base_port + n - 1 > 65535 or (args.base_port == 0 and n > 1):
         raise ValueError("ports out of range (use --base-port 0 only with one vehicle)")
     gcs = None if args.gcs.lower() == "none" else parse_host_port(args.gcs)
+    if gcs is not None:
+        try:
+            gcs = (socket.gethostbyname(gcs[0]), gcs[1])
+        except OSError:
+            raise ValueError(f"cannot resolve the ground station host {gcs[0]!r}") from None
     airframe = Airframe()
     if args.airframe:
         try:
             with open(args.airframe) as f:
                 fields = json.load(f)
+            if not isinstance(fields, dict):
+                raise ValueError("expected a JSON object of Airframe fields")
             airframe = Airframe(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
         except (OSError, ValueError, TypeError, AirframeError) as exc:
             raise ValueError(f"airframe file {args.airframe}: {exc}") from None
@@ -205,7 +213,8 @@ def status_line(swarm, rtf: float) -> str:
     return (f"t={swarm.t_s:9.2f} s  x{rtf:5.2f}  armed {t['armed']}/{swarm.n}  flying {t['flying']}  "
             f"rx {t['rx_messages']}  tx {t['tx_messages']}  rejected {t['rejected']} "
             f"(crc {t['bad_crc']}, trunc {t['bad_truncated']}, id {t['bad_unknown_id']}, "
-            f"refused {t['refused']}, not-for-us {t['not_for_us']})")
+            f"refused {t['refused']}, not-for-us {t['not_for_us']})"
+            + (f"  handler errors {swarm.handler_errors}: {swarm.last_handler_error}" if swarm.handler_errors else ""))
 
 
 def run(swarm, *, speedup: float, duration_s: float = 0.0, should_stop: Callable[[], bool] = lambda: False,

@@ -284,3 +284,27 @@ def test_random_valid_messages_never_raise_and_never_poison_the_loops(data):
     assert np.all(np.isfinite(st_.pos_ned_m)) and np.all(np.isfinite(st_.q_wxyz))
     assert np.all(np.isfinite(h.swarm.pwm_us))
     assert np.all(np.isfinite(h.swarm.demand.ref_pos_ned_m))
+
+
+@pytest.mark.timeout(20)
+def test_global_position_and_home_are_the_world_origin_plus_the_spawn_point():
+    h = Harness(n=2)
+    for sysid in (1, 2):
+        h.command(sysid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1e5)
+        h.command(sysid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e5)
+        h.command(sysid, mavlink.MAV_CMD_GET_HOME_POSITION)
+    h.msgs.clear()
+    h.step(0.3)
+    for sysid in (1, 2):
+        glob = [m for m in h.msgs if m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == sysid][-1]
+        local = [m for m in h.msgs if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == sysid][-1]
+        assert (local.x, local.y, local.z) == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)  # about its own home
+        east_m = (glob.lon * 1e-7 - 8.545594) * math.radians(1) * 6378137.0 * math.cos(math.radians(47.397742))
+        assert east_m == pytest.approx(2.0 * (sysid - 1), abs=0.02)  # the line layout, 2 m apart
+        assert glob.relative_alt == 0 and glob.alt == 488000
+    homes = [m for m in h.msgs if m.get_type() == "HOME_POSITION"]
+    assert len(homes) == 0  # asked before the clear; a new request answers once
+    assert h.command(2, mavlink.MAV_CMD_GET_HOME_POSITION) == 0
+    h.step(0.02)
+    home = [m for m in h.msgs if m.get_type() == "HOME_POSITION"][-1]
+    assert home.longitude == glob.lon and home.latitude == glob.lat
