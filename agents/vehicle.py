@@ -28,7 +28,7 @@ from agents import personality as P
 from agents.mavlink_endpoint import MavlinkEndpoint
 from agents.personality import ParamSpec, Personality
 from agents.telemetry import StreamScheduler, TelemetrySnapshot
-from model.quaternion import from_euler, yaw_of
+from model.quaternion import from_euler, to_euler, yaw_of
 
 # ---- control demand kinds (one per vehicle row) -----------------------------------------------------------
 K_OFF = 0  # motors stopped (disarmed)
@@ -535,6 +535,8 @@ class Vehicle:
     def _engage_attitude(self) -> None:
         q, rates, thrust, use_thrust = self._att_pending
         i, d = self.i, self.d
+        if self.p.name == "ardupilot":  # ArduCopter limits the lean of attitude targets to ANGLE_MAX
+            q = _limit_tilt(q, math.radians(self.params["ANGLE_MAX"] / 100.0))
         d.att_q_wxyz[i] = q
         d.att_rates_frd_rad_s[i] = rates
         if use_thrust:
@@ -901,6 +903,18 @@ class Vehicle:
             elif self.rtl_phase == 2 and math.hypot(here[0] - home[0], here[1] - home[1]) < 0.5:
                 self.rtl_phase = 3
                 self.set_mode(self.p.land_mode, announce=True)
+
+
+def _limit_tilt(q, max_tilt_rad: float):
+    """q_wxyz with its tilt (angle of the body z axis from the vertical) scaled down to at most max_tilt_rad."""
+    w, x, y, z = q
+    cz = 1.0 - 2.0 * (x * x + y * y)
+    tilt = math.acos(max(-1.0, min(1.0, cz)))
+    if tilt <= max_tilt_rad:
+        return q
+    roll, pitch, yaw = to_euler(np.asarray(q, dtype=float))
+    k = max_tilt_rad / tilt
+    return tuple(from_euler(float(roll) * k, float(pitch) * k, float(yaw)))
 
 
 def _param_name(raw) -> str:

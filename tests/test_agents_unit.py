@@ -308,3 +308,18 @@ def test_global_position_and_home_are_the_world_origin_plus_the_spawn_point():
     h.step(0.02)
     home = [m for m in h.msgs if m.get_type() == "HOME_POSITION"][-1]
     assert home.longitude == glob.lon and home.latitude == glob.lat
+
+
+@pytest.mark.timeout(20)
+def test_ardupilot_limits_attitude_targets_to_angle_max():
+    h = Harness(param_overrides={"ANGLE_MAX": 2000})
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0)
+    h.step(3.0)
+    pitch = math.radians(-40)
+    q = [math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0]
+    h.step(0.5, every=lambda: h.send(h.enc.set_attitude_target_encode(0, 1, 1, 0b111, q, 0, 0, 0, 0.5)))
+    from model.quaternion import to_euler
+    _, p, _ = to_euler(h.swarm.fleet.state.q_wxyz[0])
+    assert float(p) == pytest.approx(math.radians(-20), abs=math.radians(1.5))
