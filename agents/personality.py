@@ -173,7 +173,7 @@ def _version(major: int, minor: int, patch: int) -> int:
 
 
 _COMMON_PARAMS = (
-    _p("BATT_CAPACITY", 1000, True, 100, 100000, "battery capacity, mAh"),
+    _p("BATT_CAPACITY", 1000, True, 1, 100000, "battery capacity, mAh"),
     _p("QS_HOME_LAT", 47.397742, False, -90, 90, "home latitude, deg (GLOBAL_POSITION_INT origin)", reboot=True),
     _p("QS_HOME_LON", 8.545594, False, -180, 180, "home longitude, deg", reboot=True),
     _p("QS_HOME_ALT", 488.0, False, -500, 9000, "home altitude AMSL, m", reboot=True),

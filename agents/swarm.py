@@ -106,7 +106,7 @@ class SwarmSitl:
         self.batt_a = np.zeros(n)
         self.batt_pct = np.full(n, 100.0)
         self.plant = PlantView(st.pos_ned_m, st.vel_ned_m_s, st.q_wxyz, self.fleet.on_ground, self.batt_pct,
-                               self.home_ned_m)
+                               self.home_ned_m, self.batt_capacity_mah)
         self.position_lqr = PositionLqr(self.airframe)
         self._lqr_cache: dict[AttitudeLqrWeights, AttitudeLqr] = {}
         self._vehicle_weights: list[AttitudeLqrWeights] = [AttitudeLqrWeights()] * n

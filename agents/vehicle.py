@@ -95,6 +95,7 @@ class PlantView:
     on_ground: np.ndarray
     battery_pct: np.ndarray
     home_ned_m: np.ndarray
+    battery_capacity_mah: np.ndarray
 
 
 def _finite(*xs) -> bool:
@@ -164,6 +165,7 @@ class Vehicle:
         self.gcs_failsafe = False
         self.offboard_lost_s: float | None = None
         self.system_status = mavlink.MAV_STATE_STANDBY
+        self.battery_warned = 0  # 0 none, 1 low (< 10 %), 2 critical (<= 2 %)
         self.events: list[str] = []
         """STATUSTEXTs sent (for the status log)."""
         self.set_mode(self.mode, announce=False)
@@ -213,6 +215,8 @@ class Vehicle:
             self._apply_px4_stream_hz(self.params[name])
         elif name.startswith("QS_LQR_") and self._weights_changed is not None:
             return self._weights_changed(self)
+        elif name == "BATT_CAPACITY":
+            self.plant.battery_capacity_mah[self.i] = self.params[name]
         return True
 
     def _apply_px4_stream_hz(self, hz: float) -> None:
@@ -801,7 +805,20 @@ class Vehicle:
             self.armed_at_s = self.t_s
             self._px4_land_disarm_at = self.t_s + max(0.0, self.params["COM_DISARM_LAND"] - LAND_DETECT_S)
 
+    def _battery_check(self) -> None:
+        """Battery: CRITICAL below 10 %, EMERGENCY at 2 % (announced; no action, as ArduPilot's FS_*_ACT = 0)."""
+        pct = self.plant.battery_pct[self.i]
+        level = 2 if pct <= 2.0 else 1 if pct < 10.0 else 0
+        if level > self.battery_warned:
+            self.battery_warned = level
+            self.statustext(mavlink.MAV_SEVERITY_EMERGENCY if level == 2 else mavlink.MAV_SEVERITY_CRITICAL,
+                            f"Battery {'critical' if level == 2 else 'low'}: {pct:.0f}%")
+        if self.armed and level:
+            self.system_status = mavlink.MAV_STATE_EMERGENCY if level == 2 else max(self.system_status,
+                                                                                   mavlink.MAV_STATE_CRITICAL)
+
     def _failsafes(self, t_s: float, b: str) -> None:
+        self._battery_check()
         # PX4 landed auto-disarm (COM_DISARM_LAND counts from touchdown)
         at = self._px4_land_disarm_at
         if at is not None:
@@ -848,6 +865,7 @@ class Vehicle:
             elif not lost and self.gcs_failsafe:
                 self.gcs_failsafe = False
                 self.system_status = mavlink.MAV_STATE_ACTIVE
+                self._battery_check()
                 self.statustext(mavlink.MAV_SEVERITY_INFO, "GCS link regained")
 
     def _behave(self, t_s: float, b: str, on_ground: bool) -> None:

@@ -323,3 +323,23 @@ def test_ardupilot_limits_attitude_targets_to_angle_max():
     from model.quaternion import to_euler
     _, p, _ = to_euler(h.swarm.fleet.state.q_wxyz[0])
     assert float(p) == pytest.approx(math.radians(-20), abs=math.radians(1.5))
+
+
+@pytest.mark.timeout(30)
+def test_battery_drains_with_rotor_power_and_reports_critical_then_emergency():
+    h = Harness()
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0)
+    h.step(2.0)
+    amps = float(h.swarm.batt_a[0])
+    assert 1.0 < amps < 10.0  # about 26 W hover on 3S
+    h.send(h.enc.param_set_encode(1, 1, b"BATT_CAPACITY", 2, mavlink.MAV_PARAM_TYPE_INT32))
+    h.step(0.01)
+    t0 = h.swarm.t_s
+    while h.vehicle().system_status != mavlink.MAV_STATE_EMERGENCY:
+        h.step(0.1)
+        assert h.swarm.t_s < t0 + 10
+    assert any("Battery low" in e for e in h.vehicle().events)
+    assert any("Battery critical" in e for e in h.vehicle().events)
+    assert h.swarm.batt_v[0] < 12.0
