@@ -90,7 +90,7 @@ class ParamEcho:
     seq: int
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(eq=False)  # identity: vehicles are compared and hashed by object
 class Vehicle:
     sysid: int
     compid: int

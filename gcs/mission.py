@@ -487,11 +487,12 @@ class Mission:
             self.lead_err_m = float(np.linalg.norm(fleet.pos_ned_m[s] - p))
             if self.cfg.record:
                 self.rec.leader_ref.append((tm, p[0], p[1], p[2], yaw, lead.sysid))
-        fol = [v for v in fresh_v if v is not lead and v in self.followers]
+        followers = set(self.followers)
+        fol = [v for v in fresh_v if v is not lead and v in followers]
         if fol:
             self._command_followers(fol)
-        for v in fresh_v:  # landed in DISARM handled above; vehicles not in the flight plan idle
-            if v is not lead and v not in self.followers:
+        for v in fresh_v:  # participants out of the formation (none, normally) idle
+            if v is not lead and v not in followers:
                 self._idle(v, fleet.pos_t_s[v.slot])
 
     def _command_followers(self, fol: list[Vehicle]) -> None:

@@ -85,7 +85,8 @@ class Profile:
         """Stream requests (and the profile's parameters)."""
         streams = [
             (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, control_hz, True),
-            (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, control_hz, True),
+            # attitude is not fed back by the GCS (the loop onboard closes it): telemetry rate, for logs/plots
+            (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, min(control_hz, telemetry_hz), True),
             (mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, telemetry_hz, False),
             (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2.0, False),
             (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0, False),
@@ -135,8 +136,9 @@ class Profile:
                                f"vehicle {v.sysid} to report {'armed' if arm else 'disarmed'}")
 
     # ---- setpoints -------------------------------------------------------------------------------
-    def thrust_normalised(self, thrust_n: np.ndarray) -> np.ndarray:
-        return np.clip(np.asarray(thrust_n, dtype=float) / self.max_thrust_n, 0.0, 1.0)
+    def thrust_normalised(self, thrust_n: float) -> float:
+        u = float(thrust_n) / self.max_thrust_n
+        return 0.0 if not u > 0.0 else (1.0 if u > 1.0 else u)  # NaN -> 0
 
     def attitude_target(self, st: Station, v: Vehicle, time_boot_ms: int, q_wxyz, thrust_norm: float,
                         omega_frd_rad_s=None) -> mavlink.MAVLink_set_attitude_target_message:

@@ -1,0 +1,229 @@
+"""swarm-gcs benchmark: CPU per vehicle-update, telemetry-to-setpoint latency, the largest real-time fleet and
+the highest speedup of paper-s1, each against pymavlink's raw decode throughput measured in the same run.
+
+    python -m bench.bench_gcs --out bench/results/gcs.json [--quick] [--speedups 10,20,40]
+
+1. Fleet load (N = 3, 50, 200, and more up to 250 for the real-time search), at 50 and 200 Hz: N fake
+   vehicles (gcs.testing.FakeSwarm, each on its own UDP socket on 127.0.0.1) flying the scenario's formation
+   (the leader on its trajectory, N-1 followers on a circle), the GCS's real code path: UDP receive, pymavlink
+   decode of LOCAL_POSITION_NED + ATTITUDE_QUATERNION (+ SERVO_OUTPUT_RAW at 25 Hz, HEARTBEAT, ...), fleet
+   update, vectorised LQR + SMC, SET_ATTITUDE_TARGET encode and send, recording.  Vehicles and GCS are stepped in
+   turn in one process; only the GCS's poll + mission step is timed (process CPU time).
+   - CPU per vehicle-update: GCS CPU / (ticks x N); one vehicle-update = one fresh position -> one setpoint.
+   - latency: from the end of a tick's telemetry burst to each vehicle's setpoint leaving the GCS (wall), p50/p99;
+     the GCS's own processing delay (the kernel's loopback hop is not included).
+   - real time: the GCS holds N at a rate when its CPU per tick is below the period (20 ms at 50 Hz, 5 ms at
+     200 Hz); reported is the largest N measured that does (sysids limit N to 250).
+2. pymavlink raw decode: parse_buffer of pre-encoded LOCAL_POSITION_NED frames, one per call, msgs/s.
+3. The highest speedup of paper-s1 with 3 vehicles over UDP: swarm-sitl (its own process) and swarm-gcs run at
+   each speedup of --speedups; a speedup is held when the mission completes within the core issue's thresholds
+   with the acceptance's 2x slack.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def raw_decode_rate(seconds: float = 1.0) -> float:
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    frames = [enc.local_position_ned_encode(i, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3).pack(enc) for i in range(1000)]
+    dec = mavlink.MAVLink(None)
+    dec.robust_parsing = True
+    n = 0
+    t0 = time.process_time()
+    while time.process_time() - t0 < seconds:
+        for f in frames:
+            dec.parse_buffer(f)
+        n += len(frames)
+    return n / (time.process_time() - t0)
+
+
+def fleet_load(n: int, rate_hz: float, ticks: int) -> dict:
+    from gcs.link import GcsLink
+    from gcs.mission import Mission, MissionConfig, Phase
+    from gcs.station import Station
+    from gcs.testing import FakeSwarm
+    from link.transport import UdpTransport
+    from scenarios.mission import build_plan
+    from scenarios.spec import load
+
+    spec = load("paper-s1").replace(n_vehicles=n, shape="triangle" if n <= 3 else "circle", spacing_m=2.0,
+                                    control_hz=200.0, physics_hz=400.0)
+    plan = build_plan(spec)
+    clock = [0.0]
+    link = GcsLink.open(["udpin:127.0.0.1:0"])
+    gcs_addr = ("127.0.0.1", link.channels[0].transport.local_address[1])
+    st = Station(link, wall_clock=lambda: clock[0], lost_timeout_s=5.0, wall_timeout_s=60.0)
+    vehicles = [UdpTransport(("127.0.0.1", 0)) for _ in range(n)]
+    swarm = FakeSwarm(vehicles, gcs_addr, spawn_ned_m=plan.spawn_ned_m)
+    m = Mission(st, spec, MissionConfig(control_hz=rate_hz, telemetry_hz=25.0, wait_timeout_s=60.0,
+                                        setup_timeout_s=60.0))
+    sent_at: dict[int, float] = {}
+    orig_send = link.send
+
+    def send(msg, target=0):
+        if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+            sent_at[target] = time.perf_counter()
+        return orig_send(msg, target)
+
+    link.send = send
+    dt = 1.0 / rate_hz
+    try:
+        # set up, arm and take off (not timed); bounded
+        for _ in range(int(60.0 / dt)):
+            swarm.step(dt)
+            clock[0] = swarm.t_s
+            m.step(st.poll())
+            if m.phase == Phase.FLY and m.mission_time() > 0.5 or m.finished:
+                break
+        if m.phase != Phase.FLY:
+            return {"n": n, "rate_hz": rate_hz, "error": m.error or f"not flying ({m.phase.value})"}
+        cpu = 0.0
+        lat: list[float] = []
+        updates = 0
+        for _ in range(ticks):
+            swarm.step(dt)
+            clock[0] = swarm.t_s
+            sent_at.clear()
+            t_burst = time.perf_counter()
+            c0 = time.process_time()
+            fresh = st.poll()
+            m.step(fresh)
+            cpu += time.process_time() - c0
+            updates += len(fresh)
+            lat.extend(t - t_burst for t in sent_at.values())
+        lat_a = np.array(lat) if lat else np.array([np.nan])
+        per_tick = cpu / ticks
+        return {"n": n, "rate_hz": rate_hz, "ticks": ticks, "vehicle_updates": updates,
+                "cpu_us_per_vehicle_update": 1e6 * cpu / max(updates, 1),
+                "cpu_ms_per_tick": 1e3 * per_tick, "period_ms": 1e3 * dt,
+                "real_time": per_tick < dt,
+                "latency_p50_ms": 1e3 * float(np.percentile(lat_a, 50)),
+                "latency_p99_ms": 1e3 * float(np.percentile(lat_a, 99)),
+                "phase": m.phase_label()}
+    finally:
+        st.close()
+        for tr in vehicles:
+            tr.close()
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def speedup_run(speedup: float, work: Path) -> dict:
+    from scenarios.mission import build_plan
+    from scenarios.spec import load
+
+    spec = load("paper-s1")
+    pads = work / "pads.json"
+    pads.write_text(json.dumps(build_plan(spec).spawn_ned_m.tolist()))
+    port = free_udp_port()
+    base = free_udp_port()
+    sitl = subprocess.Popen([sys.executable, "-m", "agents.cli", "-n", "3", "--gcs", f"127.0.0.1:{port}",
+                             "--bind", "127.0.0.1", "--base-port", str(base), "--layout", str(pads),
+                             "--speedup", str(speedup), "--quiet", "--duration", "300"],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    out = work / f"s{speedup:g}"
+    t0 = time.perf_counter()
+    try:
+        gcs = subprocess.run([sys.executable, "-m", "gcs.cli", "run", "paper-s1", "--out", str(out), "--connect",
+                              f"udpin:127.0.0.1:{port}", "--quiet", "--no-plots", "--wait-timeout", "30"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=300)
+    finally:
+        sitl.terminate()
+        try:
+            sitl.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            sitl.kill()
+    wall = time.perf_counter() - t0
+    try:
+        mt = json.loads((out / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return {"speedup": speedup, "held": False, "error": gcs.stderr.strip()[-200:]}
+    ok = (gcs.returncode == 0 and mt.get("outcome") == "COMPLETE"
+          and (mt.get("leader_tracking_rms_m") or 1) < 0.02 and (mt.get("leader_tracking_max_m") or 1) < 0.06
+          and (mt.get("formation_settle_s") or 99) < 30 and (mt.get("formation_rms_m") or 1) < 0.02
+          and (mt.get("formation_max_m") or 1) < 0.10)
+    keys = ("leader_tracking_rms_m", "leader_tracking_max_m", "formation_settle_s", "formation_rms_m",
+            "formation_max_m", "min_pair_distance_m", "gcs_command_lag_p99_s", "outcome")
+    return {"speedup": speedup, "held": bool(ok), "wall_s": wall, **{k: mt.get(k) for k in keys}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bench_gcs")
+    p.add_argument("--out", type=Path, default=Path("bench/results/gcs.json"))
+    p.add_argument("--quick", action="store_true", help="fewer ticks, N = 3, 50, 200 only, no speedup runs")
+    p.add_argument("--speedups", default="10,20,40", help="paper-s1 speedups to try over UDP ('' for none)")
+    args = p.parse_args(argv)
+    ticks = 100 if args.quick else 300
+    result: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                                "load_avg": os.getloadavg()}}
+    decode = raw_decode_rate(0.5 if args.quick else 1.0)
+    result["pymavlink_raw_decode_msgs_per_s"] = decode
+    rows = []
+    sizes = [3, 50, 200] if args.quick else [3, 50, 100, 200, 250]
+    for rate in (50.0, 200.0):
+        for n in sizes:
+            r = fleet_load(n, rate, ticks if n <= 50 else max(60, ticks // 3))
+            if "cpu_us_per_vehicle_update" in r:
+                r["vs_raw_decode"] = (1e6 / r["cpu_us_per_vehicle_update"]) / decode
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+    result["fleet"] = rows
+    for rate in (50.0, 200.0):
+        held = [r["n"] for r in rows if r["rate_hz"] == rate and r.get("real_time")]
+        result[f"largest_real_time_n_at_{rate:g}hz"] = max(held) if held else 0
+    speedups = [float(s) for s in args.speedups.split(",") if s.strip()] if not args.quick else []
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for s in speedups:
+            r = speedup_run(s, Path(tmp))
+            runs.append(r)
+            print(json.dumps(r), flush=True)
+    result["paper_s1_speedups"] = runs
+    held = [r["speedup"] for r in runs if r["held"]]
+    result["highest_speedup_held"] = max(held) if held else None
+
+    print()
+    print(f"pymavlink raw decode: {decode / 1e3:.0f} k msgs/s (one core)")
+    print(f"{'N':>4} {'Hz':>4} {'us/vehicle-update':>18} {'updates/s':>10} {'x raw decode':>12} {'ms/tick':>8} "
+          f"{'period':>6} {'RT':>3} {'lat p50 ms':>10} {'p99 ms':>7}")
+    for r in rows:
+        if "error" in r:
+            print(f"{r['n']:>4} {r['rate_hz']:>4.0f}  error: {r['error']}")
+            continue
+        ups = 1e6 / r["cpu_us_per_vehicle_update"]
+        print(f"{r['n']:>4} {r['rate_hz']:>4.0f} {r['cpu_us_per_vehicle_update']:>18.1f} {ups:>10.0f} "
+              f"{r['vs_raw_decode']:>12.3f} {r['cpu_ms_per_tick']:>8.2f} {r['period_ms']:>6.1f} "
+              f"{'yes' if r['real_time'] else 'no':>3} {r['latency_p50_ms']:>10.2f} {r['latency_p99_ms']:>7.2f}")
+    print(f"largest N in real time: {result['largest_real_time_n_at_50hz']} at 50 Hz, "
+          f"{result['largest_real_time_n_at_200hz']} at 200 Hz (of those measured)")
+    for r in runs:
+        print(f"paper-s1 at {r['speedup']:g}x over UDP: {'held' if r['held'] else 'NOT held'}  "
+              + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()
+                          if k not in ("speedup", "held")))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"written {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
