@@ -203,6 +203,8 @@ ARDUPILOT = Personality(
         _p("LAND_SPEED", 50, False, 30, 200, "final descent rate of LAND, cm/s"),
         _p("RTL_ALT", 1500, False, 30, 300000, "RTL return altitude, cm"),
         _p("ANGLE_MAX", 3000, False, 1000, 8000, "largest lean angle, cdeg"),
+        _p("RC_OVERRIDE_TIME", 3.0, False, -1.0, 120.0, "s an RC_CHANNELS_OVERRIDE lasts"),
+        _p("PILOT_Y_RATE", 202.5, False, 1.0, 500.0, "yaw rate at full yaw stick, deg/s"),
         _p("DISARM_DELAY", 10, True, 0, 127, "s on the ground armed and idle before auto-disarm (0 = never)"),
         _p("FS_GCS_ENABLE", 0, True, 0, 7, "GCS failsafe: 0 off, 1/5 land (any non-zero lands here)"),
         _p("FS_GCS_TIMEOUT", 5.0, False, 2.0, 120.0, "s without GCS HEARTBEAT before the GCS failsafe"),

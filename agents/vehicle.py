@@ -156,6 +156,8 @@ class Vehicle:
         self.once: list[int] = []
         """Message ids asked for once (REQUEST_MESSAGE and friends), sent with this tick's telemetry."""
         self._att_pending = None
+        self.rc_override: tuple[int, int, int, int] | None = None
+        self.rc_override_t_s = -math.inf
         self._pos_pending = None
         self._px4_land_disarm_at: float | None = None
         self.att_stream_start_s = -math.inf
@@ -362,6 +364,12 @@ class Vehicle:
         payload[12] = err
         self.send(mavlink.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(),
                                                                  list(payload)))
+
+    def _on_rc_channels_override(self, msg) -> None:
+        if self.p.name != "ardupilot":
+            return  # PX4 takes MANUAL_CONTROL, which is not simulated
+        self.rc_override = (msg.chan1_raw, msg.chan2_raw, msg.chan3_raw, msg.chan4_raw)
+        self.rc_override_t_s = self.t_s
 
     def _on_mission_request_list(self, msg) -> None:
         self.send(mavlink.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
@@ -719,6 +727,9 @@ class Vehicle:
             return f"mode {self.mode} does not allow arming"
         if self.params.get("ARMING_CHECK", 1) == 0:
             return None
+        sticks = self._sticks(self.t_s) if self.p.behaviour[self.mode] == "STABILIZE" else None
+        if sticks is not None and self.mode == "STABILIZE" and sticks[3] > 0.05:
+            return "throttle too high"
         if not bool(self.plant.on_ground[i]):
             return "vehicle not on the ground"
         v = self.plant.vel_ned_m_s[i]
@@ -868,8 +879,57 @@ class Vehicle:
                 self._battery_check()
                 self.statustext(mavlink.MAV_SEVERITY_INFO, "GCS link regained")
 
+    def _sticks(self, t_s: float):
+        """RC_CHANNELS_OVERRIDE sticks (ArduPilot, within RC_OVERRIDE_TIME): roll, pitch, yaw (rad, rad, rad/s)
+        and throttle 0..1; None when no override is active."""
+        rc = self.rc_override
+        timeout = self.params["RC_OVERRIDE_TIME"]
+        if rc is None or (timeout >= 0 and t_s - self.rc_override_t_s > timeout):
+            return None
+        ch = [1500 if v in (0, 65535) else min(2000, max(1000, v)) for v in rc[:4]]
+        ch[2] = 1000 if rc[2] in (0, 65535) else ch[2]
+        lean = math.radians(self.params["ANGLE_MAX"] / 100.0)
+        return ((ch[0] - 1500) / 500.0 * lean, (ch[1] - 1500) / 500.0 * lean,
+                (ch[3] - 1500) / 500.0 * math.radians(self.params["PILOT_Y_RATE"]), (ch[2] - 1000) / 1000.0)
+
+    def _stick_flight(self, t_s: float, sticks) -> None:
+        """STABILIZE: sticks are lean angles and throttle (mid-stick = hover); ALT_HOLD: throttle is a climb rate
+        (dead band +-10 % around mid-stick, WPNAV_SPEED_UP / WPNAV_SPEED_DN at the ends)."""
+        i, d = self.i, self.d
+        roll, pitch, yaw_rate, thr = sticks
+        d.yaw_rad[i] = (d.yaw_rad[i] + yaw_rate / self.control_hz + math.pi) % (2 * math.pi) - math.pi
+        d.att_q_wxyz[i] = from_euler(roll, pitch, d.yaw_rad[i])
+        d.att_rates_frd_rad_s[i] = (0.0, 0.0, yaw_rate)
+        if self.mode == "STABILIZE":
+            hover = self.params["MOT_THST_HOVER"]
+            frac = thr / 0.5 * hover if thr <= 0.5 else hover + (thr - 0.5) / 0.5 * (1.0 - hover)
+            d.att_thrust_n[i] = frac * self.airframe.max_collective_thrust_n
+            d.kind[i] = K_ATT
+            lift = frac > hover * 1.02
+        else:
+            if thr > 0.6:
+                climb = (thr - 0.6) / 0.4 * self.params["WPNAV_SPEED_UP"] / 100.0
+            elif thr < 0.4:
+                climb = -(0.4 - thr) / 0.4 * self.params["WPNAV_SPEED_DN"] / 100.0
+            else:
+                climb = 0.0
+            if d.kind[i] != K_ATT_CLIMB:
+                d.reset_ref[i] = True
+            d.att_climb_m_s[i] = climb
+            d.kind[i] = K_ATT_CLIMB
+            lift = climb > 0.05
+        self.sp_kind = "sticks"
+        if not self.flying:
+            self.airborne_intent = lift
+
     def _behave(self, t_s: float, b: str, on_ground: bool) -> None:
         i, d = self.i, self.d
+        if b == "STABILIZE" and self.p.name == "ardupilot":
+            sticks = self._sticks(t_s)
+            if sticks is not None:
+                self._stick_flight(t_s, sticks)
+            elif self.sp_kind == "sticks":
+                self.sp_kind = None  # override released: level, climb rate 0 (below)
         if not self.flying and not self.airborne_intent:
             d.kind[i] = K_IDLE
             return
@@ -879,7 +939,7 @@ class Vehicle:
             if self.sp_kind is None:
                 d.kind[i] = K_POS
         elif b in ("ATTITUDE_ONLY", "STABILIZE"):
-            if self.sp_kind != "att":
+            if self.sp_kind not in ("att", "sticks"):
                 d.att_q_wxyz[i] = from_euler(0.0, 0.0, d.yaw_rad[i])
                 d.att_rates_frd_rad_s[i] = 0.0
                 d.att_climb_m_s[i] = 0.0
@@ -949,6 +1009,7 @@ _HANDLERS = {
     "TIMESYNC": Vehicle._on_timesync,
     "FILE_TRANSFER_PROTOCOL": Vehicle._on_file_transfer_protocol,
     "MISSION_REQUEST_LIST": Vehicle._on_mission_request_list,
+    "RC_CHANNELS_OVERRIDE": Vehicle._on_rc_channels_override,
     "SET_MODE": Vehicle._on_set_mode,
     "COMMAND_LONG": Vehicle._on_command_long,
     "COMMAND_INT": Vehicle._on_command_int,

@@ -343,3 +343,21 @@ def test_battery_drains_with_rotor_power_and_reports_critical_then_emergency():
     assert any("Battery low" in e for e in h.vehicle().events)
     assert any("Battery critical" in e for e in h.vehicle().events)
     assert h.swarm.batt_v[0] < 12.0
+
+
+@pytest.mark.timeout(30)
+def test_rc_override_flies_stabilize_and_alt_hold_by_sticks():
+    h = Harness()
+    rc = lambda r, p, t, y: h.send(h.enc.rc_channels_override_encode(1, 1, r, p, t, y, 0, 0, 0, 0))
+    assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0  # STABILIZE
+    h.step(1.0, every=lambda: rc(1500, 1500, 1000, 1500))
+    assert h.z() == 0.0  # throttle low: idle on the ground
+    h.step(1.0, every=lambda: rc(1500, 1500, 1580, 1500))  # above mid-stick = above hover: climbs
+    assert h.z() < -0.3
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 2)  # ALT_HOLD: mid-stick holds height
+    h.step(2.5, every=lambda: rc(1500, 1500, 1500, 1500))
+    assert h.vz() == pytest.approx(0.0, abs=0.1)
+    x0 = float(h.swarm.fleet.state.pos_ned_m[0, 0])
+    h.step(1.5, every=lambda: rc(1500, 1300, 1500, 1500))  # pitch stick forward (low): nose down, north
+    assert float(h.swarm.fleet.state.vel_ned_m_s[0, 0]) > 0.5 and float(h.swarm.fleet.state.pos_ned_m[0, 0]) > x0
+    assert h.vz() == pytest.approx(0.0, abs=0.15)
