@@ -28,7 +28,7 @@ from agents import personality as P
 from agents.mavlink_endpoint import MavlinkEndpoint
 from agents.personality import ParamSpec, Personality
 from agents.telemetry import StreamScheduler, TelemetrySnapshot
-from model.quaternion import from_euler, to_euler, yaw_of
+from model.quaternion import from_euler, from_rotation_vector, multiply, normalize, to_euler, yaw_of
 
 # ---- control demand kinds (one per vehicle row) -----------------------------------------------------------
 K_OFF = 0  # motors stopped (disarmed)
@@ -124,7 +124,6 @@ class Vehicle:
         self.specs: dict[str, ParamSpec] = dict(personality.param_specs())
         self.param_names: list[str] = []
         self.params: dict[str, float] = {}
-        self._extra_specs = list(getattr(personality, "_extra", ()))
         for spec in personality.params:
             self._add_param(spec)
         for name, value in (param_overrides or {}).items():
@@ -156,6 +155,8 @@ class Vehicle:
         self.once: list[int] = []
         """Message ids asked for once (REQUEST_MESSAGE and friends), sent with this tick's telemetry."""
         self._att_pending = None
+        self.rate_only = False
+        """The attitude setpoint gave body rates only: the target attitude integrates them each tick."""
         self.rc_override: tuple[int, int, int, int] | None = None
         self.rc_override_t_s = -math.inf
         self._pos_pending = None
@@ -531,9 +532,9 @@ class Vehicle:
         if rate_only:
             q_now = d.att_q_wxyz[i] if self.sp_kind == "att" else self.plant.q_wxyz[i]
             q = tuple(q_now)
-            self._rate_only = True
+            self.rate_only = True
         else:
-            self._rate_only = False
+            self.rate_only = False
         self._att_pending = (q, rates, thrust, use_thrust)
         if self.p.behaviour[self.mode] in ("GUIDED", "ATTITUDE_ONLY", "OFFBOARD"):
             self._engage_attitude()
@@ -924,6 +925,9 @@ class Vehicle:
 
     def _behave(self, t_s: float, b: str, on_ground: bool) -> None:
         i, d = self.i, self.d
+        if self.rate_only and self.sp_kind == "att" and self.att_sp_active:
+            w = d.att_rates_frd_rad_s[i] / self.control_hz  # q <- q (x) exp(omega dt / 2), body rates
+            d.att_q_wxyz[i] = normalize(multiply(d.att_q_wxyz[i], from_rotation_vector(w)))
         if b == "STABILIZE" and self.p.name == "ardupilot":
             sticks = self._sticks(t_s)
             if sticks is not None:

@@ -361,3 +361,21 @@ def test_rc_override_flies_stabilize_and_alt_hold_by_sticks():
     h.step(1.5, every=lambda: rc(1500, 1300, 1500, 1500))  # pitch stick forward (low): nose down, north
     assert float(h.swarm.fleet.state.vel_ned_m_s[0, 0]) > 0.5 and float(h.swarm.fleet.state.pos_ned_m[0, 0]) > x0
     assert h.vz() == pytest.approx(0.0, abs=0.15)
+
+
+@pytest.mark.timeout(20)
+def test_body_rate_only_setpoints_turn_the_vehicle_at_that_rate():
+    from model.quaternion import yaw_of
+    h = Harness()
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)
+    h.step(3.0)
+    mask = 0b1000_0000  # attitude ignored, all three body rates given
+    sp = lambda: h.send(h.enc.set_attitude_target_encode(0, 1, 1, mask, [1, 0, 0, 0], 0, 0, 0.5, 0.5))
+    h.step(0.5, every=sp)
+    y0 = float(yaw_of(h.swarm.fleet.state.q_wxyz[0]))
+    h.step(1.0, every=sp)
+    y1 = float(yaw_of(h.swarm.fleet.state.q_wxyz[0]))
+    assert y1 - y0 == pytest.approx(0.5, abs=0.05)
+    assert h.z() == pytest.approx(-2.0, abs=0.1)
