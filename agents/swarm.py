@@ -21,7 +21,6 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from agents import personality as P
 from agents.mavlink_endpoint import MavlinkEndpoint
 from agents.personality import ParamSpec, Personality
 from agents.telemetry import TelemetrySnapshot, encode
@@ -345,4 +344,4 @@ def build_specs(n: int, personalities: Sequence[Personality], sysid_base: int,
     return [VehicleSpec(sysid_base + i, personalities[i % len(personalities)], make_transport(i)) for i in range(n)]
 
 
-__all__ = ["SwarmSitl", "SwarmConfig", "VehicleSpec", "build_specs", "P"]
+__all__ = ["SwarmSitl", "SwarmConfig", "VehicleSpec", "build_specs"]
