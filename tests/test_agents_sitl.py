@@ -204,7 +204,7 @@ def test_ardupilot_attitude_target_semantics_pitch_north_servos_and_timeout(sitl
     s = sitl
     v = AP3
     for mid, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 50),
-                    (mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 200), (mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, 50)):
+                    (mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 200), (mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, 100)):
         set_rate(s, v, mid, hz)
     assert s.command(v, mavlink.MAV_CMD_DO_SET_MODE, 1, 4) == 0
     assert s.command(v, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
@@ -228,10 +228,9 @@ def test_ardupilot_attitude_target_semantics_pitch_north_servos_and_timeout(sitl
     s.collect(v, 0.3)
     x0 = [m for m in s.collect(v, 0.1) if m.get_type() == "LOCAL_POSITION_NED"][-1].x
     got = []
-    last_sent_ms = 0
-    for _ in range(15):  # 10 Hz for 1.5 s of simulated time
-        s.send(v, att_sp(nose_down))
-        last_sent_ms = s.time_ms[v]
+    last = [math.cos(math.radians(-5.5) / 2), 0.0, math.sin(math.radians(-5.5) / 2), 0.0]
+    for k in range(15):  # 10 Hz for 1.5 s of simulated time; the last setpoint is told apart by its pitch
+        s.send(v, att_sp(nose_down if k < 14 else last))
         got += s.collect(v, 0.1)
     servos = [m for m in got if m.get_type() == "SERVO_OUTPUT_RAW"][:40]  # the first 0.2 s: pitching down
     rear_minus_front = [(m.servo2_raw + m.servo4_raw) - (m.servo1_raw + m.servo3_raw) for m in servos]
@@ -242,11 +241,16 @@ def test_ardupilot_attitude_target_semantics_pitch_north_servos_and_timeout(sitl
     pos = [m for m in got if m.get_type() == "LOCAL_POSITION_NED"]
     assert pos[-1].x - x0 > 0.3 and pos[-1].vx > 0.5 and abs(pos[-1].y) < 0.2
     assert abs(pos[-1].z + 1.0) < 0.2
-    # setpoint timeout: GUID_TIMEOUT (3 s) after the last setpoint the target levels, then the vehicle levels
+    # setpoint timeout: GUID_TIMEOUT (3 s) after the last setpoint the target levels, then the vehicle levels.
+    # Both instants are read in the vehicle's time, from its 100 Hz ATTITUDE_TARGET.
+    target_pitch = lambda m: 2 * math.asin(m.q[2])
+    applied = [m for m in got if m.get_type() == "ATTITUDE_TARGET" and abs(target_pitch(m) - math.radians(-5.5)) < 1e-3]
+    assert applied, "the last setpoint never showed in ATTITUDE_TARGET"
     tgt = s.wait_for(v, lambda m: m.get_type() == "ATTITUDE_TARGET" and abs(2 * math.asin(m.q[2])) < 1e-3, 4.0,
                      what="level target")
-    fired = tgt.time_boot_ms / 1e3 - last_sent_ms / 1e3
+    fired = (tgt.time_boot_ms - applied[0].time_boot_ms) / 1e3
     assert fired == pytest.approx(3.0, abs=0.1)
+    assert fired == pytest.approx(3.0, abs=0.025)  # in fact to within two telemetry periods
     after = [m for m in s.collect(v, 2.0) if m.get_type() in ("ATTITUDE", "LOCAL_POSITION_NED")]
     atts = [m for m in after if m.get_type() == "ATTITUDE"]
     assert max(abs(m.pitch) for m in atts[-20:]) < math.radians(1.0)
