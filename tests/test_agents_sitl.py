@@ -104,16 +104,14 @@ def test_stream_rates_within_10_percent_in_simulated_time(sitl):
     assert rate("LOCAL_POSITION_NED", lambda m: m.time_boot_ms / 1e3) == pytest.approx(10.0, rel=0.1)
     assert rate("GLOBAL_POSITION_INT", lambda m: m.time_boot_ms / 1e3) == pytest.approx(10.0, rel=0.1)
     # REQUEST_MESSAGE sends once
-    acks = []
-    got = sitl.collect(AP1, 0.0)
     assert sitl.command(AP1, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == 0
     got = sitl.collect(AP1, 1.0)
     versions = [m for m in got if m.get_type() == "AUTOPILOT_VERSION"]
     assert len(versions) == 1
     caps = versions[0].capabilities
-    assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 and caps & mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
     assert not caps & mavlink.MAV_PROTOCOL_CAPABILITY_FTP and not caps & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-    del acks
     # stop a stream with -1
     assert sitl.command(AP1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, -1) == 0
     sitl.collect(AP1, 0.2)
@@ -218,7 +216,7 @@ def test_ardupilot_attitude_target_semantics_pitch_north_servos_and_timeout(sitl
 
     # outside GUIDED (LOITER) it is ignored
     assert s.command(v, mavlink.MAV_CMD_DO_SET_MODE, 1, 5) == 0
-    got = s.collect(v, 0.5, on_msg=None)
+    got = s.collect(v, 0.5)
     for _ in range(5):
         s.send(v, att_sp(nose_down))
         got += s.collect(v, 0.1)
@@ -281,10 +279,8 @@ def test_px4_offboard_needs_a_setpoint_stream_and_falls_back_to_hold(sitl):
         s.send(v, att_sp(0.55))
         s.collect(v, 0.1)
     assert s.command(v, mavlink.MAV_CMD_DO_SET_MODE, px4, 6, 0) == mavlink.MAV_RESULT_ACCEPTED
-    last_ms = 0
     for _ in range(10):  # thrust 0.55 > hover 0.5: it climbs
         s.send(v, att_sp(0.55))
-        last_ms = s.time_ms[v]
         s.collect(v, 0.1)
     s.wait_for(v, lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == offboard, 1.0)
     z_air = local_z(s, v, 0.05)
@@ -293,7 +289,6 @@ def test_px4_offboard_needs_a_setpoint_stream_and_falls_back_to_hold(sitl):
                     what="HOLD after offboard loss")
     assert hb.base_mode & ARMED
     assert any("offboard lost" in t for sid, _, t in s.statustexts if sid == v)
-    del last_ms
     # PX4 holds, then lands after QS_OFL_LAND_T and disarms after COM_DISARM_LAND
     s.wait_for(v, lambda m: m.get_type() == "HEARTBEAT" and not m.base_mode & ARMED, 20.0, what="land + disarm")
 
