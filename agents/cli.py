@@ -284,17 +284,19 @@ def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
     if args.processes > 1 and args.count > 1:
         return _run_sharded(args, argv)
-    try:
-        swarm = build_swarm(args)
-    except (ValueError, TransportError) as exc:
-        print(f"swarm-sitl: error: {exc}", file=sys.stderr)
-        return 1
     stop = {"flag": False}
 
     def on_signal(signum, frame):
         stop["flag"] = True
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}  # also during the build
+    try:
+        swarm = build_swarm(args)
+    except (ValueError, TransportError) as exc:
+        print(f"swarm-sitl: error: {exc}", file=sys.stderr)
+        for s, h in old.items():
+            signal.signal(s, h)
+        return 1
     tty = sys.stdout.isatty()
     out = sys.stdout
 
