@@ -83,6 +83,8 @@ class MavlinkEndpoint:
         self._parsers: dict[Address, mavlink.MAVLink] = {}
         self.peers: dict[Address, float] = {}
         """Address -> simulated time of its last valid frame."""
+        self._dests: list[Address] | None = None
+        self._dests_until = 0.0
 
     @property
     def sysid(self) -> int:
@@ -137,6 +139,8 @@ class MavlinkEndpoint:
                 valid = True
                 out.append((m, addr))
             if valid:
+                if addr not in self.peers:
+                    self._dests = None  # a new client: send to it from now on
                 self.peers[addr] = t_s
         return out
 
@@ -149,6 +153,10 @@ class MavlinkEndpoint:
         return len(self._encoder.frames)
 
     def destinations(self, t_s: float) -> list[Address]:
+        """The GCS address and every peer heard within peer_timeout_s (the list is rebuilt when a peer appears
+        and otherwise once per simulated second, dropping the silent ones)."""
+        if self._dests is not None and t_s < self._dests_until:
+            return self._dests
         stale = [a for a, seen in self.peers.items() if t_s - seen > self.peer_timeout_s]
         for a in stale:
             del self.peers[a]
@@ -156,6 +164,7 @@ class MavlinkEndpoint:
         dests = list(self.peers)
         if self.gcs_address is not None and self.gcs_address not in self.peers:
             dests.append(self.gcs_address)
+        self._dests, self._dests_until = dests, t_s + 1.0
         return dests
 
     def flush(self, t_s: float) -> int:
@@ -165,15 +174,18 @@ class MavlinkEndpoint:
             return 0
         self._encoder.frames = []
         self.counters.tx_messages += len(frames)
-        datagrams: list[bytes] = []
-        cur = bytearray()
-        for f in frames:
-            if cur and len(cur) + len(f) > MAX_DATAGRAM_BYTES:
+        if sum(map(len, frames)) <= MAX_DATAGRAM_BYTES:
+            datagrams = [b"".join(frames)]
+        else:
+            datagrams = []
+            cur = bytearray()
+            for f in frames:
+                if cur and len(cur) + len(f) > MAX_DATAGRAM_BYTES:
+                    datagrams.append(bytes(cur))
+                    cur = bytearray()
+                cur += f
+            if cur:
                 datagrams.append(bytes(cur))
-                cur = bytearray()
-            cur += f
-        if cur:
-            datagrams.append(bytes(cur))
         for addr in self.destinations(t_s):
             for d in datagrams:
                 self.transport.send(d, addr)
