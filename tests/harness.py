@@ -1,0 +1,79 @@
+"""The deterministic harness: the real vehicle firmware (agents.SwarmSitl: physics, onboard attitude LQR,
+personalities) and the real ground station (gcs Station + Mission) wired by an in-memory MAVLink byte link
+(link.MemoryNetwork) and stepped in turn, with no sockets and no wall clock.  Every frame goes through
+pymavlink's real encoding and decoding on both sides, so a scenario flown here is an exact regression of what
+flies over UDP, minus the network's timing.
+
+It lives in tests/ because it is the one place allowed to import both agents and gcs.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from agents.personality import PERSONALITIES
+from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
+from gcs.link import GcsLink, TlogWriter
+from gcs.mission import Mission, MissionConfig
+from gcs.station import Station
+from link.transport import MemoryNetwork
+from scenarios.mission import build_plan
+from scenarios.spec import ScenarioSpec
+
+GCS_ADDRESS = ("gcs", 14550)
+
+
+class SimClock:
+    """The ground station's clock, driven by the simulated time of the swarm."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@dataclasses.dataclass
+class Harness:
+    swarm: SwarmSitl
+    station: Station
+    mission: Mission
+    clock: SimClock
+    network: MemoryNetwork
+    positions: list
+
+    def run(self, t_max_s: float, *, record_every: int = 4) -> np.ndarray:
+        """Step vehicles and ground station in turn until the mission ends or t_max_s of simulated time."""
+        steps = int(t_max_s * self.swarm.config.control_hz)
+        for k in range(steps):
+            self.swarm.step()
+            self.clock.t = self.swarm.t_s
+            self.mission.step(self.station.poll())
+            if k % record_every == 0:
+                self.positions.append(self.swarm.fleet.state.pos_ned_m.copy())
+            if self.mission.finished:
+                break
+        return np.array(self.positions)
+
+    def close(self) -> None:
+        self.station.close()
+        self.swarm.close()
+
+
+def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_path=None,
+          mission_config: MissionConfig | None = None) -> Harness:
+    net = MemoryNetwork()
+    clock = SimClock()
+    n = spec.n_vehicles
+    names = personalities or ["ardupilot"] * n
+    specs = [VehicleSpec(sysid=1 + i, personality=PERSONALITIES[names[i % len(names)]],
+                         transport=net.endpoint(("veh", 18570 + i))) for i in range(n)]
+    swarm = SwarmSitl(specs, config=SwarmConfig(control_hz=spec.control_hz, physics_hz=spec.physics_hz,
+                                                gcs_address=GCS_ADDRESS),
+                      pos0_ned_m=build_plan(spec).spawn_ned_m)
+    tlog = TlogWriter(tlog_path, wall_clock=clock) if tlog_path is not None else None
+    station = Station(GcsLink.open([f"mem:{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"], network=net, tlog=tlog),
+                      wall_clock=clock)
+    mission = Mission(station, spec, mission_config or MissionConfig(control_hz=50.0))
+    return Harness(swarm, station, mission, clock, net, [])

@@ -1,0 +1,49 @@
+"""Scenarios flown by the real firmware and the real ground station through the real MAVLink encoding, on
+the in-memory link (tests/harness.py): deterministic, no sockets, no wall clock."""
+from __future__ import annotations
+
+import pytest
+
+from gcs import report
+from scenarios.metrics import pair_distances
+from scenarios.spec import load
+from tests import harness
+
+KEYS = ("leader_tracking_rms_m", "leader_tracking_max_m", "formation_settle_s", "formation_rms_m",
+        "formation_max_m", "min_pair_distance_m", "pwm_hover_us", "energy_ratio", "outcome")
+
+
+def fly(name: str, tmp_path, personalities=None):
+    spec = load(name)
+    h = harness.build(spec, personalities=personalities)
+    pos = h.run(90.0)
+    assert h.mission.finished and h.mission.succeeded, (h.mission.error, h.mission.events[-3:])
+    metrics, _ = report.write_outputs(h.mission, tmp_path, plots=False)
+    h.close()
+    return spec, metrics, pos
+
+
+@pytest.mark.timeout(240)
+def test_paper_s1_d1_through_the_real_firmware_is_exact_and_meets_thresholds(tmp_path):
+    spec, m1, pos = fly("paper-s1-d1", tmp_path / "a")
+    _, m2, _ = fly("paper-s1-d1", tmp_path / "b")
+    assert {k: m1[k] for k in KEYS} == {k: m2[k] for k in KEYS}  # bit-for-bit the same run
+    assert m1["outcome"] == "COMPLETE"
+    # issue 4: the core thresholds with at most 2x slack on the error figures
+    assert m1["leader_tracking_rms_m"] < 0.02 and m1["leader_tracking_max_m"] < 0.06
+    assert m1["formation_settle_s"] < 5.0 * 2
+    assert m1["formation_rms_m"] < 0.02 and m1["formation_max_m"] < 0.10
+    assert m1["min_pair_distance_after_settle_m"] > spec.spacing_m - 0.3
+    assert pair_distances(pos).min() > 0.5  # the co-located start included
+
+
+@pytest.mark.timeout(240)
+def test_paper_s1_mixed_personalities_through_the_real_firmware(tmp_path):
+    spec, m, pos = fly("paper-s1", tmp_path, personalities=["ardupilot", "px4", "ardupilot"])
+    assert m["outcome"] == "COMPLETE"
+    assert m["leader_tracking_rms_m"] < 0.02 and m["leader_tracking_max_m"] < 0.06
+    assert m["formation_settle_s"] < 15.0 * 2
+    assert m["formation_rms_m"] < 0.02 and m["formation_max_m"] < 0.10
+    assert m["min_pair_distance_after_settle_m"] > spec.spacing_m - 0.3
+    assert abs(m["pwm_hover_us"] - 1500.0) < 20.0
+    assert pair_distances(pos).min() > 0.5
