@@ -73,6 +73,32 @@ def _param(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}") from None
 
 
+def _noise(text: str) -> dict:
+    """CHANNEL:AXIS:POWER:TS:START[:END] -> band-limited white noise settings (sim.disturbances).
+
+    POWER is in SI (rad^2 s, N^2 m^2 s or N^2 s) or, with the suffix deg2s, in deg^2 s (angle channel);
+    e.g. the paper's scenario 2: angle:pitch:0.1deg2s:0.1:12 (1 degree RMS from t = 12 s).
+    """
+    parts = text.split(":")
+    if len(parts) not in (5, 6):
+        raise argparse.ArgumentTypeError(f"expected CHANNEL:AXIS:POWER:TS:START[:END], got {text!r}")
+    channel, axis, power = parts[0], parts[1], parts[2]
+    scale = 1.0
+    if power.endswith("deg2s"):
+        power, scale = power[:-5], (math.pi / 180.0) ** 2
+    try:
+        vals = [float(power) * scale] + [float(x) for x in parts[3:]]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"noise POWER, TS, START and END must be numbers in {text!r}") from None
+    if not all(math.isfinite(v) for v in vals) or vals[0] < 0 or vals[1] <= 0:
+        raise argparse.ArgumentTypeError(f"noise power must be >= 0 and TS > 0 in {text!r}")
+    from sim.disturbances import CHANNELS
+    if channel not in CHANNELS:
+        raise argparse.ArgumentTypeError(f"noise channel must be one of {', '.join(CHANNELS)}, got {channel!r}")
+    return {"channel": channel, "axis": axis, "power": vals[0], "sample_time_s": vals[1], "t_start_s": vals[2],
+            "t_end_s": vals[3] if len(vals) > 3 else None}
+
+
 def make_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="swarm-sitl", description="A swarm of simulated quadrotors, each a MAVLink vehicle on UDP.")
     p.add_argument("-n", "--count", type=_positive(int), default=1, help="number of vehicles (default 1)")
@@ -94,6 +120,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the random disturbances")
     p.add_argument("--wind", type=_triple, default=None, metavar="N,E,D", help="steady wind, m/s NED")
     p.add_argument("--gusts", type=_nonneg_float, default=0.0, help="Dryden gust intensity, m/s (0 = none)")
+    p.add_argument("--noise", type=_noise, action="append", default=[], metavar="CH:AXIS:P:TS:START[:END]",
+                   help="band-limited white noise, e.g. angle:pitch:0.1deg2s:0.1:12 (repeatable)")
     p.add_argument("--airframe", default=None, help="JSON file of model.airframe.Airframe fields")
     p.add_argument("--home", type=_triple, default=(47.397742, 8.545594, 488.0), metavar="LAT,LON,ALT",
                    help="geodetic position of the world origin")
@@ -179,6 +207,13 @@ def build_swarm(args):
         from sim.disturbances import DrydenGusts, WindDrag
         gusts = DrydenGusts(n, sigma_m_s=(args.gusts,) * 3, seed=args.seed) if args.gusts > 0 else None
         disturbances.append(WindDrag(n, args.wind or (0.0, 0.0, 0.0), gusts=gusts))
+    for k, nz in enumerate(args.noise):
+        from sim.disturbances import BandLimitedWhiteNoise
+        try:
+            disturbances.append(BandLimitedWhiteNoise(n, seed=args.seed + 1000 * k + 100003 * args.index_offset,
+                                                      **nz))
+        except ValueError as exc:
+            raise ValueError(f"--noise: {exc}") from None
     transports = []
     try:
         for i in range(n):
