@@ -31,7 +31,7 @@ def test_mavproxy_sees_a_copter_sets_guided_and_arms(tmp_path):
     exe = str(MAVPROXY) if MAVPROXY.exists() else shutil.which("mavproxy.py")
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     mp = subprocess.Popen([sys.executable, exe, f"--master=udpout:127.0.0.1:{port}",
-                           "--default-modules=cmdlong,param,mode,arm,misc", f"--state-basedir={tmp_path}"],
+                           "--default-modules=cmdlong,param,mode,arm,misc,ftp", f"--state-basedir={tmp_path}"],
                           cwd=tmp_path, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           env=env)
     text = ""
@@ -53,7 +53,7 @@ def test_mavproxy_sees_a_copter_sets_guided_and_arms(tmp_path):
     try:
         wait_output("Detected vehicle 1:1")
         wait_output("STABILIZE>")  # MAVProxy knows it as an ArduCopter (its Copter mode table)
-        wait_output("parameters")  # the PARAM_* download after the MAVFTP NAK
+        wait_output("parameters")  # the PARAM_* download after the MAVFTP NAK (the ftp module tries first)
         send("mode GUIDED")
         wait_output("DO_SET_MODE: ACCEPTED")
         wait_output("GUIDED>")

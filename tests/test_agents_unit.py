@@ -379,3 +379,24 @@ def test_body_rate_only_setpoints_turn_the_vehicle_at_that_rate():
     y1 = float(yaw_of(h.swarm.fleet.state.q_wxyz[0]))
     assert y1 - y0 == pytest.approx(0.5, abs=0.05)
     assert h.z() == pytest.approx(-2.0, abs=0.1)
+
+
+@pytest.mark.timeout(20)
+def test_mavftp_requests_get_a_nak_and_px4_ignores_request_data_stream():
+    h = Harness(n=2, personalities=(P.ARDUPILOT, P.PX4))
+    req = bytearray(251)
+    req[0:2] = (7).to_bytes(2, "little")
+    req[3] = 4  # OpenFileRO
+    h.msgs.clear()
+    h.send(h.enc.file_transfer_protocol_encode(0, 1, 1, list(req)), 1)
+    h.step(0.01)
+    nak = [m for m in h.msgs if m.get_type() == "FILE_TRANSFER_PROTOCOL"]
+    assert len(nak) == 1 and nak[0].target_system == 255
+    payload = bytes(nak[0].payload)
+    assert int.from_bytes(payload[0:2], "little") == 8 and payload[3] == 129 and payload[5] == 4
+    assert payload[12] == 10  # FileNotFound
+    h.send(h.enc.request_data_stream_encode(2, 1, mavlink.MAV_DATA_STREAM_ALL, 10, 1), 2)
+    h.step(0.01)
+    assert h.vehicle(2).streams.interval_us(P.MSG_SYS_STATUS) == 1_000_000  # PX4's default, unchanged
+    assert h.command(1, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, P.MSG_SYS_STATUS) == 0
+    assert [m.interval_us for m in h.msgs if m.get_type() == "MESSAGE_INTERVAL"] == [-1]  # ArduPilot: off
