@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
                 "--bind", "127.0.0.1", "--base-port", str(base_port), "--layout", str(layout),
                 "--speedup", str(args.speedup), "--personality", args.personality,
                 "--control-hz", str(spec.control_hz), "--physics-hz", str(spec.physics_hz)]
+    for nz in spec.noise:
+        sitl_cmd += ["--noise", nz.sitl_arg(), "--seed", str(nz.seed)]
     gcs_cmd = [py, "-m", "gcs.cli", "run", args.scenario, "--out", str(out),
                "--connect", f"udpin:127.0.0.1:{gcs_port}"]
     print(f"demo: swarm-sitl: {spec.n_vehicles} vehicles on 127.0.0.1:{base_port}..{base_port + spec.n_vehicles - 1}"

@@ -42,6 +42,11 @@ class NoiseSpec:
     vehicles: tuple[int, ...] | None = None
     seed: int = 12
 
+    def sitl_arg(self) -> str:
+        """This noise as swarm-sitl's --noise CH:AXIS:P:TS:START[:END] (P in SI units)."""
+        end = "" if self.t_end_s is None else f":{self.t_end_s!r}"
+        return f"{self.channel}:{self.axis}:{self.power_si()!r}:{self.sample_time_s!r}:{self.t_start_s!r}{end}"
+
     def power_si(self) -> float:
         scale = {"deg2s": (math.pi / 180.0) ** 2, "rad2s": 1.0, "n2s": 1.0, "nm2s": 1.0}
         if self.power_unit not in scale:
@@ -154,9 +159,9 @@ def _builtin() -> dict[str, ScenarioSpec]:
                                            "(P = 0.1 deg^2 s, Ts = 0.1 s: 1 deg RMS)"),
         "paper-s2-burst": s1.replace(
             name="paper-s2-burst", burst=True,
-            noise=(NoiseSpec(power=10.0, t_start_s=16.0, t_end_s=17.0),),
-            description="paper-s1 with a 1 s burst of pitch noise at t = 16 s (P = 10 deg^2 s, Ts = 0.1 s: "
-                        "10 deg RMS)"),
+            noise=(NoiseSpec(power=40.0, t_start_s=16.0, t_end_s=17.0),),
+            description="paper-s1 with a 1 s burst of pitch noise at t = 16 s (P = 40 deg^2 s, Ts = 0.1 s: "
+                        "20 deg RMS)"),
     }
 
 

@@ -19,6 +19,7 @@ from gcs.mission import Mission, MissionConfig
 from gcs.station import Station
 from link.transport import MemoryNetwork
 from scenarios.mission import build_plan
+from scenarios.offline import build_disturbances
 from scenarios.spec import ScenarioSpec
 
 GCS_ADDRESS = ("gcs", 14550)
@@ -71,7 +72,7 @@ def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_pa
                          transport=net.endpoint(("veh", 18570 + i))) for i in range(n)]
     swarm = SwarmSitl(specs, config=SwarmConfig(control_hz=spec.control_hz, physics_hz=spec.physics_hz,
                                                 gcs_address=GCS_ADDRESS),
-                      pos0_ned_m=build_plan(spec).spawn_ned_m)
+                      pos0_ned_m=build_plan(spec).spawn_ned_m, disturbances=build_disturbances(spec, n))
     tlog = TlogWriter(tlog_path, wall_clock=clock) if tlog_path is not None else None
     station = Station(GcsLink.open([f"mem:{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"], network=net, tlog=tlog),
                       wall_clock=clock)

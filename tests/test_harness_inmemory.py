@@ -47,3 +47,13 @@ def test_paper_s1_mixed_personalities_through_the_real_firmware(tmp_path):
     assert m["min_pair_distance_after_settle_m"] > spec.spacing_m - 0.3
     assert abs(m["pwm_hover_us"] - 1500.0) < 20.0
     assert pair_distances(pos).min() > 0.5
+
+
+@pytest.mark.timeout(240)
+def test_paper_s2_noise_through_the_real_firmware(tmp_path):
+    """paper-s2's pitch noise acts on the SITL's vehicles; thresholds of the core issue with 2x slack."""
+    spec, m, pos = fly("paper-s2", tmp_path)
+    assert m["outcome"] == "COMPLETE"
+    assert m["leader_tracking_rms_m"] < 0.04 and m["leader_tracking_max_m"] < 0.10
+    assert m["formation_rms_m"] < 0.06 and m["formation_max_m"] < 0.20
+    assert pair_distances(pos).min() > 0.5
