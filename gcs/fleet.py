@@ -47,6 +47,9 @@ NON_VEHICLE_TYPES = frozenset(
 SAME_CLOCK_TOL_S = 0.0015
 CLOCK_TRACK_GAIN = 0.02
 REFERENCE_SILENT_WALL_S = 0.25
+CONTEMPORARY_WALL_S = 0.003
+SAME_CLOCK_WINDOW_S = 0.025
+DOMAIN_SPLIT_S = 0.1
 
 
 class ClockDomain:
@@ -194,16 +197,26 @@ class Fleet:
             if d is not None:
                 self.events.append(f"vehicle {v.sysid}: clock jumped back (reboot?), re-synchronised")
             d = v.domain = self._domain_for(v, vehicle_t_s)
-        v.last_vehicle_stamp_s = max(v.last_vehicle_stamp_s, vehicle_t_s)
         wall = self._wall()
+        if (vehicle_t_s > v.last_vehicle_stamp_s and d.latest_stamp_s > -math.inf
+                and abs(vehicle_t_s - d.latest_stamp_s) > DOMAIN_SPLIT_S
+                and wall - d.latest_wall_s <= CONTEMPORARY_WALL_S
+                and sum(1 for o in self.by_slot if o.domain is d) > 1):
+            # not the same clock after all (two simulator processes whose clocks once agreed): split it off
+            self.events.append(f"vehicle {v.sysid}: clock left its domain by {vehicle_t_s - d.latest_stamp_s:+.3f} s")
+            r = self._reference
+            now_ref = r.latest_stamp_s - r.offset_s + r.rate * (wall - r.latest_wall_s)
+            d = v.domain = ClockDomain(vehicle_t_s - now_ref)
+        v.last_vehicle_stamp_s = max(v.last_vehicle_stamp_s, vehicle_t_s)
         if self._reference is not None and wall - self._reference.latest_wall_s > REFERENCE_SILENT_WALL_S:
             self._reference = d  # the reference clock went silent (its process died): this one leads now
         if vehicle_t_s > d.latest_stamp_s:
-            if d is not self._reference and self._reference is not None and d.latest_stamp_s > -math.inf:
+            r = self._reference
+            if (d is not r and r is not None and d.latest_stamp_s > -math.inf
+                    and wall - r.latest_wall_s <= CONTEMPORARY_WALL_S):
                 # track an independent clock's drift against the reference (speedups of two SITL processes
-                # differ under load): the reference's time now, extrapolated by wall time at its rate
-                r = self._reference
-                now_ref = r.latest_stamp_s - r.offset_s + r.rate * min(wall - r.latest_wall_s, 0.1)
+                # differ under load), from samples that arrived together with the reference's latest
+                now_ref = r.latest_stamp_s - r.offset_s + r.rate * (wall - r.latest_wall_s)
                 d.offset_s += CLOCK_TRACK_GAIN * ((vehicle_t_s - now_ref) - d.offset_s)
             d.observe(vehicle_t_s, wall)
         t = vehicle_t_s - d.offset_s
@@ -221,8 +234,13 @@ class Fleet:
         for other in self.by_slot:
             if other is v or other.domain is None or other.lost:
                 continue
-            # the same tick of the same simulator: the other's latest stamp reads the same, to the ms
-            if abs(vehicle_t_s - other.last_vehicle_stamp_s) < SAME_CLOCK_TOL_S:
+            # the same simulator: the other's latest stamp reads the same (to the ms), or, arrived together with
+            # this one, within a telemetry period (streams of one process started at different ticks).  Two
+            # independent clocks that happen to agree that closely are joined at no worse an error than
+            # arrival alignment would give.
+            dt = abs(vehicle_t_s - other.last_vehicle_stamp_s)
+            if dt < SAME_CLOCK_TOL_S or (dt <= SAME_CLOCK_WINDOW_S
+                                         and self._wall() - other.domain.latest_wall_s <= CONTEMPORARY_WALL_S):
                 return other.domain
         if self._reference is None or all(o.lost or o.domain is not self._reference for o in self.by_slot
                                           if o is not v):

@@ -1,5 +1,6 @@
 """swarm-gcs against swarm-sitl, separate processes over real UDP on 127.0.0.1 (the issue's acceptance):
-a mixed ArduPilot/PX4 swarm flies paper-s1 at a speedup; the metrics meet the core issue's thresholds with 2x
+a mixed ArduPilot/PX4 swarm flies paper-s1 and paper-s1-d1 at 5x (the highest speedups held are measured by
+bench/bench_gcs.py; on this shared machine a 40 ms scheduling stall at 10x is 0.4 s without commands); the metrics meet the core issue's thresholds with 2x
 slack; the tlog is read by mavlogdump.py and holds every frame sent and received.
 
 The SITL is started as a subprocess (`python -m agents.cli`): the GCS never imports agents."""
@@ -74,7 +75,7 @@ def stop(proc: subprocess.Popen) -> None:
 @pytest.mark.timeout(120)
 def test_paper_s1_mixed_swarm_over_udp_meets_thresholds(tmp_path, capsys):
     gcs_port = free_udp_port()
-    sitl = start_sitl(tmp_path, "paper-s1", gcs_port, 10.0, "ardupilot,px4")
+    sitl = start_sitl(tmp_path, "paper-s1", gcs_port, 5.0, "ardupilot,px4")
     out = tmp_path / "run"
     try:
         code = main(["run", "paper-s1", "--out", str(out), "--connect", f"udpin:127.0.0.1:{gcs_port}",
@@ -106,3 +107,23 @@ def test_paper_s1_mixed_swarm_over_udp_meets_thresholds(tmp_path, capsys):
         types.add((msg.get_type(), msg.get_srcSystem()))
     assert n > 1000 and n == m["tlog_frames"] == m["frames_sent"] + m["frames_received"]
     assert ("SET_ATTITUDE_TARGET", 255) in types and ("LOCAL_POSITION_NED", 2) in types
+
+
+@pytest.mark.timeout(120)
+def test_paper_s1_d1_over_udp_meets_thresholds(tmp_path, capsys):
+    gcs_port = free_udp_port()
+    sitl = start_sitl(tmp_path, "paper-s1-d1", gcs_port, 5.0, "px4,ardupilot")
+    out = tmp_path / "run"
+    try:
+        code = main(["run", "paper-s1-d1", "--out", str(out), "--connect", f"udpin:127.0.0.1:{gcs_port}",
+                     "--quiet", "--no-plots", "--wait-timeout", "30"])
+    finally:
+        stop(sitl)
+    text = capsys.readouterr()
+    m = json.loads((out / "metrics.json").read_text())
+    assert code == 0, text.err + json.dumps(m)
+    assert m["leader_tracking_rms_m"] < 2 * 0.01 and m["leader_tracking_max_m"] < 2 * 0.03
+    assert m["formation_settle_s"] < 2 * 5.0
+    assert m["formation_rms_m"] < 2 * 0.01 and m["formation_max_m"] < 2 * 0.05
+    assert m["min_pair_distance_after_settle_m"] > 1.0 - 0.15
+    assert m["min_pair_distance_m"] > 0.5
