@@ -129,12 +129,25 @@ class Dynamics:
         return dx
 
     def rk4_step(self, x: np.ndarray, u: Inputs, dt: float) -> np.ndarray:
-        """One classical Runge-Kutta step of length dt with inputs held; the quaternion is renormalised."""
-        k1 = self.derivative(x, u)
-        k2 = self.derivative(x + (0.5 * dt) * k1, u)
-        k3 = self.derivative(x + (0.5 * dt) * k2, u)
-        k4 = self.derivative(x + dt * k3, u)
-        out = x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-        q = out[6:10]
+        """One classical Runge-Kutta step of length dt with inputs held; the quaternion is renormalised.
+
+        x + dt/6 (k1 + 2 k2 + 2 k3 + k4), accumulated in place (fewer temporaries for a large fleet).
+        """
+        half = 0.5 * dt
+        k = self.derivative(x, u)
+        total = k.copy()
+        stage = x + half * k
+        k = self.derivative(stage, u)
+        total += 2.0 * k
+        np.multiply(k, half, out=stage)
+        stage += x
+        k = self.derivative(stage, u)
+        total += 2.0 * k
+        np.multiply(k, dt, out=stage)
+        stage += x
+        total += self.derivative(stage, u)
+        total *= dt / 6.0
+        total += x
+        q = total[6:10]
         q /= np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        return out
+        return total
