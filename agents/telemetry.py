@@ -209,6 +209,20 @@ def encode(msgid: int, snap: TelemetrySnapshot, i: int, vehicle) -> mavlink.MAVL
         hdg = _clamp_i(math.degrees(snap.euler_rad[i][2]) % 360.0, 0, 359)
         thr = _clamp_i(100.0 * snap.att_target_thrust[i], 0, 100)
         return mavlink.MAVLink_vfr_hud_message(gs, gs, hdg, thr, snap.alt_amsl_m[i], -vz)
+    if msgid == P.MSG_GPS_RAW_INT:  # a perfect 3D fix (the telemetry is the true state)
+        vx, vy, _vz = snap.vel_ned_m_s[i]
+        cog = math.degrees(math.atan2(vy, vx)) % 360.0 if math.hypot(vx, vy) > 0.05 else 0.0
+        return mavlink.MAVLink_gps_raw_int_message(
+            int(snap.t_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, _clamp_i(snap.lat_deg[i] * 1e7, -900000000, 900000000),
+            _clamp_i(snap.lon_deg[i] * 1e7, -1800000000, 1800000000),
+            _clamp_i(snap.alt_amsl_m[i] * 1000.0, -2**31, 2**31 - 1), 80, 120,
+            _clamp_i(math.hypot(vx, vy) * 100.0, 0, 65534), _clamp_i(cog * 100.0, 0, 35999), 12,
+            _clamp_i(snap.alt_amsl_m[i] * 1000.0, -2**31, 2**31 - 1), 300, 500, 100, 0, 0)
+    if msgid == P.MSG_EKF_STATUS_REPORT:
+        flags = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT
+                 | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS
+                 | mavlink.EKF_PRED_POS_HORIZ_REL | mavlink.EKF_PRED_POS_HORIZ_ABS)
+        return mavlink.MAVLink_ekf_status_report_message(flags, 0.01, 0.01, 0.01, 0.01, 0.0, 0.0)
     if msgid == P.MSG_SYS_STATUS:
         return vehicle.sys_status_message(snap, i)
     if msgid == P.MSG_BATTERY_STATUS:

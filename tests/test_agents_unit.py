@@ -400,3 +400,18 @@ def test_mavftp_requests_get_a_nak_and_px4_ignores_request_data_stream():
     assert h.vehicle(2).streams.interval_us(P.MSG_SYS_STATUS) == 1_000_000  # PX4's default, unchanged
     assert h.command(1, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, P.MSG_SYS_STATUS) == 0
     assert [m.interval_us for m in h.msgs if m.get_type() == "MESSAGE_INTERVAL"] == [-1]  # ArduPilot: off
+
+
+@pytest.mark.timeout(20)
+@pytest.mark.parametrize("pers", [P.ARDUPILOT, P.PX4], ids=["ardupilot", "px4"])
+def test_every_streamable_message_encodes(pers):
+    h = Harness(personalities=(pers,))
+    for msgid in P.STREAMABLE:
+        assert h.command(1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, 1e5) == 0
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    h.msgs.clear()
+    h.step(0.5)
+    seen = {m.get_msgId() for m in h.msgs}
+    assert set(P.STREAMABLE) <= seen, set(P.STREAMABLE) - seen
+    gps = [m for m in h.msgs if m.get_type() == "GPS_RAW_INT"][-1]
+    assert gps.fix_type == mavlink.GPS_FIX_TYPE_3D_FIX and gps.lat == 473977420
