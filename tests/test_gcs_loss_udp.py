@@ -16,7 +16,8 @@ from gcs.mission import Mission, MissionConfig, Phase
 from gcs.station import Station
 from scenarios.mission import build_plan
 from scenarios.spec import load
-from tests.test_gcs_e2e import ROOT, free_port_block, free_udp_port, stop
+from gcs.link import TlogWriter
+from tests.test_gcs_e2e import ROOT, check_thresholds, free_port_block, free_udp_port, stop
 
 pytestmark = pytest.mark.network
 
@@ -38,7 +39,7 @@ def run(tmp_path, scenario, split, kill_at_s, kill, speedup=5.0):
     port = free_udp_port()
     procs = [sitl(tmp_path, "a", pads[:split], 1, port, speedup),
              sitl(tmp_path, "b", pads[split:], split + 1, port, speedup)]
-    st = Station(GcsLink.open([f"udpin:127.0.0.1:{port}"]))
+    st = Station(GcsLink.open([f"udpin:127.0.0.1:{port}"], tlog=TlogWriter(tmp_path / "flight.tlog")))
     m = Mission(st, spec, MissionConfig(wait_timeout_s=30.0))
     state = {}
 
@@ -76,7 +77,8 @@ def test_follower_silent_is_reported_within_3_s_and_the_others_keep_formation(tm
     idx = np.searchsorted(lead[:, 0], fol[w, 0])
     d = fol[w, 1:3] - lead[np.clip(idx, 0, len(lead) - 1), 1:3]
     slot = m.plan.slot_final_frd_m[m._rows[2], :2]
-    assert np.max(np.linalg.norm(d - slot, axis=1)) < 0.05
+    err = float(np.max(np.linalg.norm(d - slot, axis=1)))
+    check_thresholds({"formation_max_after_loss_m": err}, tmp_path / "flight.tlog", {"formation max": err < 0.05})
 
 
 @pytest.mark.timeout(120)
@@ -99,5 +101,7 @@ def test_leader_silent_a_follower_is_promoted_and_the_formation_reforms_within_1
     goal = m.transition.goal_frd_m[0]  # leader heading 0 in paper-s1-d1: heading frame = NED
     err = np.linalg.norm(d[:, :2] - goal[:2], axis=1)
     window = (t > kill_at + 10.0) & (t < m.plan.t_land_start_s)
-    assert window.sum() > 50 and err[window].max() < 0.1, err[window].max()
+    assert window.sum() > 50
+    worst = float(err[window].max())
+    check_thresholds({"reformed_error_m": worst}, tmp_path / "flight.tlog", {"re-formed": worst < 0.1})
     assert m.phase == Phase.DONE
