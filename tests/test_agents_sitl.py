@@ -21,8 +21,9 @@ ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 
 @pytest.fixture(scope="module")
-def sitl():
-    s = Sitl(5, "--personality", "ardupilot,ardupilot,ardupilot,px4,px4", speedup=4.0)
+def sitl(tmp_path_factory):
+    s = Sitl(5, "--personality", "ardupilot,ardupilot,ardupilot,px4,px4", speedup=4.0,
+             log_dir=tmp_path_factory.mktemp("swarm-sitl"))
     try:
         import time
         end = time.monotonic() + 20.0

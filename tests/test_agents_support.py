@@ -51,7 +51,10 @@ class Sitl:
         self.enc = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         self.parser = mavlink.MAVLink(None)
         self.parser.robust_parsing = True
-        self.log = open((log_dir or Path("/tmp")) / f"swarm-sitl-{os.getpid()}-{self.base_port}.log", "w+")
+        if log_dir is None:
+            import tempfile
+            log_dir = Path(tempfile.gettempdir())
+        self.log = open(log_dir / f"swarm-sitl-{os.getpid()}-{self.base_port}.log", "w+")
         gcs_arg = f"127.0.0.1:{self.sock.getsockname()[1]}" if gcs else "none"
         cmd = [sys.executable, "-m", "agents.cli", "-n", str(n), "--bind", "127.0.0.1", "--base-port",
                str(self.base_port), "--gcs", gcs_arg, "--speedup", str(speedup), "--status-interval", "5", *extra]
