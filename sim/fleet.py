@@ -19,7 +19,8 @@ from sim.dynamics import STATE_SIZE, Dynamics, Inputs
 
 @dataclasses.dataclass
 class FleetState:
-    """Views into the fleet's state array (shape (N, ...)); writing to them writes the fleet."""
+    """Views into the fleet's state array (shape (N, ...)); writing to them writes the fleet, and they stay
+    valid across steps (the fleet updates its state array in place)."""
 
     pos_ned_m: np.ndarray
     vel_ned_m_s: np.ndarray
@@ -122,8 +123,8 @@ class Fleet:
                 u = Inputs(w_cmd, dist.force_ned_n.T, dist.torque_frd_nm.T)
             else:
                 u = Inputs(w_cmd)
-            v_before = self.x[3:6]
-            self.x = self.dynamics.rk4_step(self.x, u, dt)
+            v_before = self.x[3:6].copy()
+            self.x[...] = self.dynamics.rk4_step(self.x, u, dt)  # in place: `state` views stay valid
             if self.ground:
                 self._ground_contact()
         self.acc_ned_m_s2 = ((self.x[3:6] - v_before) / dt).T

@@ -298,3 +298,17 @@ def test_fleet_of_n_equals_n_single_vehicle_runs():
     # the runs did something: attitudes reached their different setpoints
     assert np.degrees(quat.angle_between(big.state.q_wxyz, qd)).max() < 2.0
     assert np.degrees(quat.angle_between(q0, qd)).min() > 2.0
+
+
+@pytest.mark.timeout(20)
+def test_state_views_stay_valid_across_steps():
+    """Fleet.state returns views that follow the fleet as it steps (the state array is updated in place)."""
+    from sim.fleet import Fleet, hover_pwm
+
+    f = Fleet(2, pos0_ned_m=np.array([[0.0, 0.0, -5.0], [1.0, 0.0, -5.0]]))
+    st = f.state
+    for _ in range(20):
+        f.step(np.full((2, 4), 1000.0))
+    assert np.array_equal(st.pos_ned_m, f.state.pos_ned_m)
+    assert st.pos_ned_m[0, 2] > -5.0  # it fell, and the old view saw it
+    assert hover_pwm(f).shape == (2, 4)
