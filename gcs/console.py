@@ -6,8 +6,8 @@ Commands (TARGET is a sysid or `all`, default all):
     status                        link counters, fleet time, a running mission's progress
     arm [TARGET] / disarm [TARGET]
     mode MODE [TARGET]            ArduPilot or PX4 mode names (GUIDED, GUIDED_NOGPS, LOITER, LAND, OFFBOARD, ...)
-    takeoff ALT [TARGET]          the vehicle's own take-off (ArduPilot: GUIDED, arm, NAV_TAKEOFF; PX4: arm,
-                                  NAV_TAKEOFF)
+    takeoff ALT [TARGET]          the vehicle's own take-off (ArduPilot: GUIDED, arm, NAV_TAKEOFF above home;
+                                  PX4: arm, NAV_TAKEOFF with param7 AMSL = home + ALT)
     land [TARGET]                 LAND mode (or, during a formation flight, land in formation)
     goto N E D [TARGET]           SET_POSITION_TARGET_LOCAL_NED (fleet NED, m) to the vehicle's position hold
     formation SHAPE SPACING       change a flying formation (smooth, pairs kept apart), or set the next path's
@@ -148,10 +148,15 @@ class Console:
             def proc(v=v, prof=prof):
                 if isinstance(prof, ArduPilotProfile):
                     yield from prof.set_mode(self.st, v, "GUIDED")
+                    param7 = alt  # ArduPilot: above home
+                else:
+                    if v.home_lla is None:
+                        yield from prof.read_home(self.st, v)
+                    param7 = v.home_lla[2] + alt  # PX4: AMSL
                 if not v.armed:
                     yield from prof.arm(self.st, v)
-                yield from self.st.command(v, mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan, alt),
-                                           f"take-off to {alt:g} m")
+                yield from self.st.command(v, mavlink.MAV_CMD_NAV_TAKEOFF,
+                                           (0, 0, 0, math.nan, math.nan, math.nan, param7), f"take-off to {alt:g} m")
 
             self._run(v, f"take-off to {alt:g} m", proc())
 

@@ -118,6 +118,7 @@ class Vehicle:
     params: dict[str, ParamEcho] = dataclasses.field(default_factory=dict)
     statustext: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20))
     frames: int = 0
+    home_lla: tuple[float, float, float] | None = None  # deg, deg, m AMSL (HOME_POSITION)
 
     @property
     def clock_offset_s(self) -> float | None:
@@ -312,6 +313,7 @@ class Fleet:
             self._stamp(v, m.time_boot_ms * 1e-3)
         elif mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
             lat, lon, alt = m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3
+            v.home_lla = (lat, lon, alt)
             if self.reference_lla is None:
                 self.reference_lla = (lat, lon, alt)
             home = self.lla_to_ned(lat, lon, alt)
