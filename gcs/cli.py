@@ -160,6 +160,7 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
     tty = sys.stdout.isatty()
     last_print = 0.0
     t_start = time.monotonic()
+    n_events = 0
     with _Interrupts() as intr:
         handled = 0
         while not mission.finished:
@@ -176,6 +177,13 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
                 else:
                     mission._fail("interrupted twice: vehicles switched to LAND")
                     break
+            while n_events < len(mission.events):
+                t_ev, text = mission.events[n_events]
+                n_events += 1
+                if not quiet and ("lost" in text or "promoted" in text or "dropped" in text
+                                  or "FAILED" in text or "warning" in text or "not on the" in text):
+                    print(("\r" if tty else "") + f"swarm-gcs: t={t_ev:.1f}s {text}".ljust(150 if tty else 0),
+                          flush=True)
             now = time.monotonic()
             if not quiet and now - last_print >= (0.25 if tty else 1.0):
                 last_print = now
