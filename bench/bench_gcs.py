@@ -17,7 +17,8 @@ the highest speedup of paper-s1, each against pymavlink's raw decode throughput 
 2. pymavlink raw decode: parse_buffer of pre-encoded LOCAL_POSITION_NED frames, one per call, msgs/s.
 3. The highest speedup of paper-s1 with 3 vehicles over UDP: swarm-sitl (its own process) and swarm-gcs run at
    each speedup of --speedups; a speedup is held when the mission completes within the core issue's thresholds
-   with the acceptance's 2x slack.
+   with the acceptance's 2x slack; the speedup reported is the one achieved (the leader's telemetry stamps
+   against their arrival times in the tlog), which falls below the requested one when the SITL cannot keep up.
 """
 from __future__ import annotations
 
@@ -161,9 +162,32 @@ def speedup_run(speedup: float, work: Path) -> dict:
           and (mt.get("leader_tracking_rms_m") or 1) < 0.02 and (mt.get("leader_tracking_max_m") or 1) < 0.06
           and (mt.get("formation_settle_s") or 99) < 30 and (mt.get("formation_rms_m") or 1) < 0.02
           and (mt.get("formation_max_m") or 1) < 0.10)
+    achieved = achieved_speedup(out / "flight.tlog")
     keys = ("leader_tracking_rms_m", "leader_tracking_max_m", "formation_settle_s", "formation_rms_m",
             "formation_max_m", "min_pair_distance_m", "gcs_command_lag_p99_s", "outcome")
-    return {"speedup": speedup, "held": bool(ok), "wall_s": wall, **{k: mt.get(k) for k in keys}}
+    return {"speedup": speedup, "achieved_speedup": achieved, "held": bool(ok), "wall_s": wall,
+            **{k: mt.get(k) for k in keys}}
+
+
+def achieved_speedup(tlog: Path) -> float | None:
+    """Simulated seconds per wall second actually run: the leader's LOCAL_POSITION_NED stamps against their
+    arrival times in the tlog (the SITL runs below the requested speedup when the machine cannot keep up)."""
+    from pymavlink import mavutil
+
+    try:
+        log = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")
+    except OSError:
+        return None
+    first = last = None
+    while (m := log.recv_match(type="LOCAL_POSITION_NED", blocking=False)) is not None:
+        if m.get_srcSystem() != 1:
+            continue
+        if first is None:
+            first = (m.time_boot_ms, m._timestamp)
+        last = (m.time_boot_ms, m._timestamp)
+    if first is None or last[1] <= first[1]:
+        return None
+    return (last[0] - first[0]) * 1e-3 / (last[1] - first[1])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -198,8 +222,8 @@ def main(argv: list[str] | None = None) -> int:
             runs.append(r)
             print(json.dumps(r), flush=True)
     result["paper_s1_speedups"] = runs
-    held = [r["speedup"] for r in runs if r["held"]]
-    result["highest_speedup_held"] = max(held) if held else None
+    held = [r["achieved_speedup"] or 0.0 for r in runs if r["held"]]
+    result["highest_speedup_held"] = max(held) if held else None  # achieved, not requested
 
     print()
     print(f"pymavlink raw decode: {decode / 1e3:.0f} k msgs/s (one core)")
@@ -216,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"largest N in real time: {result['largest_real_time_n_at_50hz']} at 50 Hz, "
           f"{result['largest_real_time_n_at_200hz']} at 200 Hz (of those measured)")
     for r in runs:
-        print(f"paper-s1 at {r['speedup']:g}x over UDP: {'held' if r['held'] else 'NOT held'}  "
+        print(f"paper-s1 at {r['speedup']:g}x requested over UDP: {'held' if r['held'] else 'NOT held'}  "
               + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()
                           if k not in ("speedup", "held")))
     args.out.parent.mkdir(parents=True, exist_ok=True)

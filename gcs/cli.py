@@ -82,6 +82,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swarm-gcs: error: {exc.strerror or exc}{': ' + str(exc.filename) if exc.filename else ''}",
               file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("swarm-gcs: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # never a traceback; SWARM_GCS_DEBUG=1 shows it
+        import os
+
+        if os.environ.get("SWARM_GCS_DEBUG"):
+            raise
+        print(f"swarm-gcs: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
 
 
 class _Interrupts:
@@ -135,7 +145,12 @@ def run_command(args) -> int:
     station = Station(link, lost_timeout_s=args.lost_timeout)
     try:
         mission = Mission(station, spec, cfg)
-        code = fly(station, mission, quiet=args.quiet)
+        try:
+            code = fly(station, mission, quiet=args.quiet)
+        except Exception as exc:  # a bug of ours: never leave the swarm armed and unattended
+            if not mission.finished:
+                mission._fail(f"internal error ({type(exc).__name__}: {exc}); vehicles switched to LAND")
+            code = 1
         c = link.counters
         metrics, written = report.write_outputs(mission, out, plots=not args.no_plots, extra={
             "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
