@@ -154,3 +154,34 @@ def test_paper_s1_d1_over_udp_meets_thresholds(tmp_path, capsys):
         "settle": (m["formation_settle_s"] or 99) < 2 * 5.0,
         "formation RMS": (m["formation_rms_m"] or 1) < 2 * 0.01, "formation max": (m["formation_max_m"] or 1) < 2 * 0.05,
         "pairs after settling": (m["min_pair_distance_after_settle_m"] or 0) > 1.0 - 0.15})
+
+
+@pytest.mark.timeout(90)
+def test_ctrl_c_lands_the_swarm_then_exits_non_zero(tmp_path):
+    """SIGINT to a running `swarm-gcs run` (its own process): it lands in formation, disarms, writes its
+    outputs and exits 1 with one line on stderr."""
+    import signal
+
+    gcs_port = free_udp_port()
+    sitl = start_sitl(tmp_path, "paper-s1", gcs_port, 5.0, "ardupilot")
+    out = tmp_path / "run"
+    gcs = subprocess.Popen([sys.executable, "-m", "gcs.cli", "run", "paper-s1", "--out", str(out), "--connect",
+                            f"udpin:127.0.0.1:{gcs_port}", "--no-plots", "--wait-timeout", "30"], cwd=ROOT,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # interrupt once the flight is on (the progress line says so), bounded by the test's timeout
+        for line in gcs.stdout:
+            if line.startswith(("spread", "take-off")) and "t=" in line and float(line.split("t=")[1].split("s")[0]) > 3:
+                break
+        gcs.send_signal(signal.SIGINT)
+        _, err = gcs.communicate(timeout=60)
+    finally:
+        if gcs.poll() is None:
+            gcs.kill()
+        stop(sitl)
+    assert gcs.returncode == 1
+    assert "Traceback" not in err and "interrupted: landing the swarm" in err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["outcome"] == "ABORTED"
+    events = " ".join(m["events"])
+    assert "landing requested" in events and "phase done" in events
