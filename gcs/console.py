@@ -215,6 +215,8 @@ class Console:
         n = len(self.st.fleet.live())
         if n < spec.n_vehicles:
             raise ValueError(f"{spec.name} needs {spec.n_vehicles} vehicles, {n} live")
+        if self.mission is not None:
+            self.mission.close()
         self.mission = Mission(self.st, spec, MissionConfig(control_hz=self.control_hz, wait_timeout_s=5.0))
         self.out(f"flying {spec.name} with {spec.n_vehicles} vehicles")
 

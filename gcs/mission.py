@@ -136,6 +136,11 @@ class Mission:
         if self.cfg.record:
             station.on_message.append(self._record)
 
+    def close(self) -> None:
+        """Stop recording (the station outlives missions in the console)."""
+        if self._record in self.st.on_message:
+            self.st.on_message.remove(self._record)
+
     # ---- helpers ---------------------------------------------------------------------------------
     @property
     def finished(self) -> bool:
