@@ -167,3 +167,25 @@ def test_shape_change_in_flight_keeps_pairs_apart():
     fly(st, swarm, clock, m, 30.0, hook=hook)
     assert state["min_d"] > 0.5
     assert state["err"] < 0.05
+
+
+@pytest.mark.timeout(60)
+def test_single_vehicle_and_extra_vehicles_left_alone():
+    # one vehicle: the leader alone flies the path
+    spec = load("paper-s1").replace(n_vehicles=1)
+    st, swarm, clock, m = rig(spec)
+    fly(st, swarm, clock, m, 60.0)
+    assert m.succeeded, (m.error, m.events[-3:])
+    log = report.build_log(m)
+    assert report.compute(m, log)["leader_tracking_max_m"] < 0.03
+    # four vehicles heard, the scenario needs three: the fourth is never commanded nor armed
+    spec = load("paper-s1-d1")
+    spawn = np.vstack((build_plan(spec).spawn_ned_m, [[5.0, 5.0, 0.0]]))
+    net = MemoryNetwork()
+    clock = SimClock()
+    st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=clock)
+    swarm = FakeSwarm([net.endpoint(("veh", 18570 + i)) for i in range(4)], ("gcs", 14550), spawn_ned_m=spawn)
+    m = Mission(st, spec, MissionConfig(control_hz=50.0))
+    fly(st, swarm, clock, m, 60.0)
+    assert m.succeeded and [v.sysid for v in m.participants] == [1, 2, 3]
+    assert swarm.setpoints[3] == 0 and swarm.mode[3] == 0 and swarm.params[3]["GUID_OPTIONS"] == 0.0
