@@ -181,7 +181,8 @@ class Mission:
         return self.st.fleet.t_s - self.t0_s if math.isfinite(self.t0_s) else 0.0
 
     def request_land(self) -> None:
-        """Ctrl-C: land now (in formation) if flying, else stop."""
+        """Ctrl-C: land now, vertically from where the leader is, the followers holding their current slots;
+        before take-off: stop (disarming whoever is armed)."""
         if self.landing_requested:
             return
         self.landing_requested = True
@@ -197,6 +198,10 @@ class Mission:
                                   ground_z_ned_m=self.ground_ned_m[2], yaw_rad=self._leader_sample(tm)[3])
                     self.trajectory = Trajectory((seg,), tm)
                     self.shift_ned_m = np.zeros(3)
+                    # the followers stop where their slots are now (a spread or a reshaping stops too)
+                    if self.followers:
+                        now = self._slot_ref(tm).offset_frd_m.copy()
+                        self.transition = SlotTransition(now, now, tm, 1e-3)
                     self.t_end_s = self.trajectory.t_end_s + self.spec.ground_hold_s
                 else:
                     self.t_end_s = tm

@@ -189,3 +189,20 @@ def test_single_vehicle_and_extra_vehicles_left_alone():
     fly(st, swarm, clock, m, 60.0)
     assert m.succeeded and [v.sysid for v in m.participants] == [1, 2, 3]
     assert swarm.setpoints[3] == 0 and swarm.mode[3] == 0 and swarm.params[3]["GUID_OPTIONS"] == 0.0
+
+
+@pytest.mark.timeout(30)
+def test_ctrl_c_during_the_spread_freezes_the_slots():
+    spec = load("paper-s1")
+    st, swarm, clock, m = rig(spec)
+    state = {}
+
+    def hook(m, swarm):
+        if m.phase == Phase.FLY and m.mission_time() > 4.0 and not m.landing_requested:
+            m.request_land()
+            state["d"] = np.linalg.norm(swarm.pos[1:, :2] - swarm.pos[0, :2], axis=1)
+
+    fly(st, swarm, clock, m, 40.0, hook=hook)
+    assert m.phase == Phase.DONE and not swarm.armed.any()
+    final = np.linalg.norm(swarm.pos[1:, :2] - swarm.pos[0, :2], axis=1)
+    assert np.all(final < state["d"] + 0.5) and np.all(final < 5.0)  # stopped spreading (10 m otherwise)
