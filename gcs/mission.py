@@ -604,10 +604,13 @@ class Mission:
         if self.phase == Phase.FLY:
             if self.leader is not None:
                 parts.append(f"leader {self.leader.sysid} err {self.lead_err_m * 100:5.1f}cm")
-            errs = " ".join(f"{sid}:{e * 100:.1f}" for sid, e in sorted(self.form_err_m.items())
-                            if any(f.sysid == sid for f in self.followers))
-            if errs:
-                parts.append(f"formation cm {errs}")
+            live = {f.sysid for f in self.followers}
+            errs = sorted((sid, e) for sid, e in self.form_err_m.items() if sid in live)
+            if len(errs) > 8:
+                worst = max(errs, key=lambda x: x[1])
+                parts.append(f"formation cm worst {worst[0]}:{worst[1] * 100:.1f} of {len(errs)}")
+            elif errs:
+                parts.append("formation cm " + " ".join(f"{sid}:{e * 100:.1f}" for sid, e in errs))
         elif self.phase in (Phase.SETUP, Phase.ENGAGE, Phase.DISARM):
             waiting = [self.st.tasks.waiting_on(v.sysid) for v in self.participants]
             w = next((x for x in waiting if x), None)
