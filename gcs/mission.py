@@ -121,6 +121,7 @@ class Mission:
         self.shift_ned_m = np.zeros(3)
         self.transition: SlotTransition | None = None
         self._rows: dict[int, int] = {}
+        self._sample_cache = None
         self.hold_ned_m: dict[int, np.ndarray] = {}
         self.landing_requested = False
         self.aborted = False
@@ -449,9 +450,16 @@ class Mission:
         return self.plan.slot_reference(tm)
 
     def _leader_sample(self, tm: float):
+        """The leader's reference at mission time tm (the last one is kept: leader and followers of one
+        simulator ask for the same instant)."""
+        key = (tm, id(self.trajectory), self.shift_ned_m.tobytes())
+        if self._sample_cache is not None and self._sample_cache[0] == key:
+            return self._sample_cache[1]
         s = self.trajectory.sample(tm)
-        return (s.pos_ned_m + self.shift_ned_m, s.vel_ned_m_s, s.acc_ned_m_s2, s.yaw_rad, s.yaw_rate_rad_s,
-                s.yaw_acc_rad_s2)
+        out = (s.pos_ned_m + self.shift_ned_m, s.vel_ned_m_s, s.acc_ned_m_s2, s.yaw_rad, s.yaw_rate_rad_s,
+               s.yaw_acc_rad_s2)
+        self._sample_cache = (key, out)
+        return out
 
     # ---- commands --------------------------------------------------------------------------------
     def _send(self, v: Vehicle, t_fleet_s: float, q_wxyz, thrust_n: float) -> None:
