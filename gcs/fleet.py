@@ -394,6 +394,14 @@ class Fleet:
                 self.events.append(f"vehicle {v.sysid}: LOST (silent {self.t_s - v.last_seen_t_s:.1f} s)")
         return newly
 
+    def own_age_s(self, v: Vehicle) -> float:
+        """How far the vehicle's latest position lags the latest stamp of its own clock domain (the GCS's
+        backlog on it), s; independent of how other domains are aligned."""
+        d = v.domain
+        if d is None:
+            return math.inf
+        return (d.latest_stamp_s - d.offset_s) - float(self.pos_t_s[v.slot])
+
     def position_age_s(self, slots) -> np.ndarray:
         return self.t_s - self.pos_t_s[slots]
 

@@ -64,7 +64,12 @@ class MissionConfig:
     telemetry_hz: float = 25.0
     """SERVO_OUTPUT_RAW rate (plots and PWM metrics)."""
     stale_s: float = 0.1
-    """Telemetry older than this (fleet time) never commands; a follower's leader sample must be this close."""
+    """Telemetry older than this (in its own clock) never commands; a follower's leader sample of the same clock
+    must be this close."""
+    cross_domain_stale_s: float = 0.5
+    """Between independent clocks (other simulator processes, real vehicles), whose alignment jitters with their
+    pacing: the bound on a sample's lag behind the fleet time and on a leader sample's distance from its
+    follower's (the leader is carried there at constant acceleration)."""
     wait_timeout_s: float = 30.0
     """Wall seconds to wait for the expected vehicles."""
     setup_timeout_s: float = 30.0
@@ -487,7 +492,8 @@ class Mission:
         fresh_v = [by_slot[s] for s in fresh]
         part = {v.sysid for v in self.participants}
         fresh_v = [v for v in fresh_v if v.sysid in part and not v.lost
-                   and fleet.t_s - fleet.pos_t_s[v.slot] <= self.cfg.stale_s]
+                   and fleet.own_age_s(v) <= self.cfg.stale_s
+                   and fleet.t_s - fleet.pos_t_s[v.slot] <= self.cfg.cross_domain_stale_s]
         if not fresh_v:
             return
         if self.phase != Phase.FLY:
@@ -520,7 +526,9 @@ class Mission:
         t_f = fleet.pos_t_s[slots]
         ok = np.zeros(len(fol), dtype=bool)
         if lead is not None and not lead.lost:
-            ok = np.abs(t_f - fleet.pos_t_s[lead.slot]) <= self.cfg.stale_s
+            bound = np.array([self.cfg.stale_s if v.domain is lead.domain else self.cfg.cross_domain_stale_s
+                              for v in fol])
+            ok = np.abs(t_f - fleet.pos_t_s[lead.slot]) <= bound
         # followers whose leader is stale hold where they are
         for j in np.flatnonzero(~ok):
             v = fol[j]
