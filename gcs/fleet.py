@@ -394,6 +394,12 @@ class Fleet:
                 self.events.append(f"vehicle {v.sysid}: LOST (silent {self.t_s - v.last_seen_t_s:.1f} s)")
         return newly
 
+    def set_reference(self, v: Vehicle) -> None:
+        """Make v's clock the reference (its offset stops being adjusted): the mission runs on the leader's
+        clock, so the leader's reference trajectory is sampled at its own, unjittered times."""
+        if v.domain is not None:
+            self._reference = v.domain
+
     def own_age_s(self, v: Vehicle) -> float:
         """How far the vehicle's latest position lags the latest stamp of its own clock domain (the GCS's
         backlog on it), s; independent of how other domains are aligned."""

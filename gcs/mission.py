@@ -345,6 +345,7 @@ class Mission:
             self.followers = [others[i] for i in order]
         self.plan = plan
         self.trajectory = plan.leader_trajectory
+        fleet.set_reference(lead)
         self._rows = {f.sysid: j for j, f in enumerate(self.followers)}
         self.initial_order += [f.sysid for f in self.followers]
         self.t0_s = fleet.t_s + 0.2
@@ -418,6 +419,7 @@ class Mission:
             self.shift_ned_m[2] = 0.0 if abs(self.shift_ned_m[2]) < 0.3 else self.shift_ned_m[2]
             self.followers.remove(new)
             self.leader = new
+            fleet.set_reference(new)
             self.promotions.append((tm, v.sysid, new.sysid))
             self._event(f"leader {v.sysid} lost: follower {new.sysid} promoted to leader")
             self._reform()
