@@ -1,5 +1,5 @@
 """swarm-gcs against swarm-sitl, separate processes over real UDP on 127.0.0.1 (the issue's acceptance):
-a mixed ArduPilot/PX4 swarm flies paper-s1 and paper-s1-d1 at 5x (the highest speedups held are measured by
+a mixed ArduPilot/PX4 swarm flies paper-s1, paper-s1-d1 and paper-s2 (its noise given to the SITL) at 5x (the highest speedups held are measured by
 bench/bench_gcs.py; on this shared machine a 40 ms scheduling stall at 10x is 0.4 s without commands); the metrics meet the core issue's thresholds with 2x
 slack; the tlog is read by mavlogdump.py and holds every frame sent and received.
 
@@ -58,6 +58,8 @@ def start_sitl(tmp_path: Path, scenario: str, gcs_port: int, speedup: float, per
     cmd = [sys.executable, "-m", "agents.cli", "-n", str(spec.n_vehicles), "--gcs", f"127.0.0.1:{gcs_port}",
            "--bind", "127.0.0.1", "--base-port", str(base), "--layout", str(pads), "--speedup", str(speedup),
            "--personality", personality, "--quiet", "--duration", "400"]
+    for nz in spec.noise:  # the scenario's disturbance happens in the SITL's world
+        cmd += ["--noise", nz.sitl_arg(), "--seed", str(nz.seed)]
     log = open(tmp_path / "sitl.log", "w")
     return subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
 
@@ -185,3 +187,24 @@ def test_ctrl_c_lands_the_swarm_then_exits_non_zero(tmp_path):
     assert m["outcome"] == "ABORTED"
     events = " ".join(m["events"])
     assert "landing requested" in events and "phase done" in events
+
+
+@pytest.mark.timeout(120)
+def test_paper_s2_with_its_noise_over_udp_meets_thresholds(tmp_path, capsys):
+    gcs_port = free_udp_port()
+    sitl = start_sitl(tmp_path, "paper-s2", gcs_port, 5.0, "ardupilot,px4")
+    out = tmp_path / "run"
+    try:
+        code = main(["run", "paper-s2", "--out", str(out), "--connect", f"udpin:127.0.0.1:{gcs_port}",
+                     "--quiet", "--no-plots", "--wait-timeout", "30"])
+    finally:
+        stop(sitl)
+    text = capsys.readouterr()
+    m = json.loads((out / "metrics.json").read_text())
+    assert code == 0, text.err + json.dumps(m)
+    assert m["min_pair_distance_m"] > 0.5
+    # paper-s2 thresholds (documented default noise) with 2x slack
+    check_thresholds(m, out / "flight.tlog", {
+        "leader RMS": m["leader_tracking_rms_m"] < 2 * 0.02, "leader max": m["leader_tracking_max_m"] < 2 * 0.05,
+        "formation RMS": (m["formation_rms_m"] or 1) < 2 * 0.03,
+        "formation max": (m["formation_max_m"] or 1) < 2 * 0.10})
