@@ -258,6 +258,7 @@ def run(swarm, *, speedup: float, duration_s: float = 0.0, should_stop: Callable
     """Step the swarm, paced at `speedup` simulated seconds per wall second (0 = unpaced), until `should_stop()`
     or `duration_s` of simulated time (0 = forever).  Returns the achieved real-time factor."""
     dt = swarm.fleet.dt_s
+    max_lag_s = max(0.02, 4.0 * dt / speedup) if speedup > 0 else 0.0
     w0, s0 = clock(), swarm.t_s
     last_status = w0
     st0_w, st0_s = w0, s0
@@ -271,7 +272,10 @@ def run(swarm, *, speedup: float, duration_s: float = 0.0, should_stop: Callable
             if now < target:
                 sleep(min(target - now, 0.05))
                 continue
-            if now - target > 0.5:  # far behind (overloaded or suspended): do not try to catch up
+            if now - target > max_lag_s:
+                # Behind (the host stalled, or the speedup is more than the CPU holds): never burst to catch
+                # up, since a burst runs the vehicles without their ground station's commands.  Simulated time
+                # simply pauses with the host, which no client can tell from its timestamps.
                 w0, s0 = now, swarm.t_s
         swarm.step()
         if status is not None:

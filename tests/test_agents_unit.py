@@ -415,3 +415,37 @@ def test_every_streamable_message_encodes(pers):
     assert set(P.STREAMABLE) <= seen, set(P.STREAMABLE) - seen
     gps = [m for m in h.msgs if m.get_type() == "GPS_RAW_INT"][-1]
     assert gps.fix_type == mavlink.GPS_FIX_TYPE_3D_FIX and gps.lat == 473977420
+
+
+@pytest.mark.timeout(30)
+def test_pacing_never_bursts_after_a_host_stall():
+    """A 0.4 s stall of the host (wall clock jumps) must not make the SITL run a burst of steps to catch up:
+    simulated time pauses with the host, and the vehicles keep being paced (at most a few ticks at once)."""
+    h = Harness()
+    now = [100.0]
+    steps_since_sleep = [0]
+    worst = [0]
+    stalled = [False]
+
+    def sleep(s):
+        worst[0] = max(worst[0], steps_since_sleep[0])
+        steps_since_sleep[0] = 0
+        now[0] += s
+
+    def clock():
+        if not stalled[0] and h.swarm.t_s >= 1.0:
+            stalled[0] = True
+            now[0] += 0.4  # the host froze for 0.4 wall seconds
+        return now[0]
+
+    real_step = h.swarm.step
+
+    def counting_step():
+        steps_since_sleep[0] += 1
+        real_step()
+
+    h.swarm.step = counting_step
+    run(h.swarm, speedup=2.0, duration_s=2.0, clock=clock, sleep=sleep)
+    assert stalled[0] and h.swarm.t_s == pytest.approx(2.0)
+    assert worst[0] <= 10  # 4 ticks of lag at most, never the 160 ticks a catch-up would run
+    assert now[0] - 100.0 == pytest.approx(2.0 / 2.0 + 0.4, abs=0.05)  # paced before and after the stall

@@ -84,10 +84,9 @@ def starved_s(tlog: Path) -> float:
 def check_thresholds(m: dict, tlog: Path, checks: dict[str, bool]) -> None:
     failed = [name for name, ok in checks.items() if not ok]
     if failed:
-        gap = starved_s(tlog)
-        if gap > 0.1:
-            pytest.skip(f"machine starved the processes for {gap * 1e3:.0f} ms wall; missed: {', '.join(failed)}")
-        raise AssertionError(f"missed {', '.join(failed)}: {json.dumps(m)}")
+        gap = starved_s(tlog)  # reported, never excused: swarm-sitl pauses with a stalled host, it never bursts
+        raise AssertionError(f"missed {', '.join(failed)} (longest telemetry gap {gap * 1e3:.0f} ms wall): "
+                             f"{json.dumps(m)}")
 
 
 def stop(proc: subprocess.Popen) -> None:
@@ -137,10 +136,11 @@ def test_paper_s1_mixed_swarm_over_udp_meets_thresholds(tmp_path, capsys):
         "formation max": m["formation_max_m"] < 2 * 0.05, "saturation": m["pwm_saturated_fraction"] < 0.005})
 
 
-@pytest.mark.timeout(120)
-def test_paper_s1_d1_over_udp_meets_thresholds(tmp_path, capsys):
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("speedup", [1.0, 5.0], ids=["real-time", "5x"])
+def test_paper_s1_d1_over_udp_meets_thresholds(tmp_path, capsys, speedup):
     gcs_port = free_udp_port()
-    sitl = start_sitl(tmp_path, "paper-s1-d1", gcs_port, 5.0, "px4,ardupilot")
+    sitl = start_sitl(tmp_path, "paper-s1-d1", gcs_port, speedup, "px4,ardupilot")
     out = tmp_path / "run"
     try:
         code = main(["run", "paper-s1-d1", "--out", str(out), "--connect", f"udpin:127.0.0.1:{gcs_port}",
