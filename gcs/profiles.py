@@ -213,13 +213,26 @@ class Px4Profile(Profile):
                 return name
         return f"MODE({main}.{sub})"
 
+    engage_attempts = 3
+
     def engage(self, st: Station, v: Vehicle):
+        """Stream setpoints, then switch to OFFBOARD.  PX4 answers TEMPORARILY_REJECTED while it has not seen
+        a > 2 Hz stream for 1 s (a gap on a loaded machine restarts its count): keep streaming and ask again,
+        up to `engage_attempts` times; any other refusal ends the procedure at once."""
         # the mission streams setpoints from before this procedure starts (needs_stream_before_engage)
-        t0 = st.fleet.t_s
-        yield from st.wait_for(lambda: st.fleet.t_s - t0 >= self.stream_before_engage_s,
-                               self.stream_before_engage_s + 2.0,
-                               f"vehicle {v.sysid}: {self.stream_before_engage_s:g} s of setpoints before OFFBOARD")
-        yield from super().engage(st, v)
+        for attempt in range(self.engage_attempts):
+            t0 = st.fleet.t_s
+            yield from st.wait_for(lambda: st.fleet.t_s - t0 >= self.stream_before_engage_s,
+                                   self.stream_before_engage_s + 2.0,
+                                   f"vehicle {v.sysid}: {self.stream_before_engage_s:g} s of setpoints before OFFBOARD")
+            try:
+                yield from super().engage(st, v)
+                return
+            except ProcedureFailed:
+                ack = v.acks.get(mavlink.MAV_CMD_DO_SET_MODE)
+                if ack is None or ack.result != mavlink.MAV_RESULT_TEMPORARILY_REJECTED \
+                        or attempt == self.engage_attempts - 1:
+                    raise
 
 
 def profile_for(v: Vehicle, max_thrust_n: float, mass_kg: float) -> Profile:

@@ -57,3 +57,21 @@ def test_paper_s2_noise_through_the_real_firmware(tmp_path):
     assert m["leader_tracking_rms_m"] < 0.04 and m["leader_tracking_max_m"] < 0.10
     assert m["formation_rms_m"] < 0.06 and m["formation_max_m"] < 0.20
     assert pair_distances(pos).min() > 0.5
+
+
+@pytest.mark.timeout(240)
+def test_px4_offboard_temporarily_rejected_is_asked_again(tmp_path, monkeypatch):
+    """With too short a setpoint stream before the switch (0.6 s < PX4's 1 s), the real PX4 firmware answers
+    TEMPORARILY_REJECTED; the ground station keeps streaming and asks again, and the mission flies.  With a
+    single attempt allowed the same mission fails: the retry is what saves it."""
+    from gcs.profiles import Px4Profile
+
+    monkeypatch.setattr(Px4Profile, "stream_before_engage_s", 0.6)
+    spec, m, _ = fly("paper-s1-d1", tmp_path / "retry", personalities=["px4"])
+    assert m["outcome"] == "COMPLETE"
+    monkeypatch.setattr(Px4Profile, "engage_attempts", 1)
+    h = harness.build(load("paper-s1-d1"), personalities=["px4"])
+    h.run(30.0)
+    assert h.mission.finished and not h.mission.succeeded
+    assert "TEMPORARILY_REJECTED" in (h.mission.error or "")
+    h.close()
