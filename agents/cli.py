@@ -136,11 +136,16 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
+COLOCATED_PAD_M = 0.8
+
+
 def spawn_layout(kind: str, n: int, spacing_m: float, offset: int = 0) -> np.ndarray:
     """(n, 3) NED positions on the ground for vehicles offset .. offset + n - 1."""
     idx = np.arange(offset, offset + n)
     if kind == "colocated":
-        return np.zeros((n, 3))
+        # "co-located" as in the paper's scenario 1: two vehicles cannot share a point, so they stand on pads
+        # 0.8 m apart around the origin (a grid of that pitch, as scenarios.mission's pads).
+        kind, spacing_m = "grid", COLOCATED_PAD_M
     if kind == "line":
         return np.stack((np.zeros(n), idx * spacing_m, np.zeros(n)), axis=1)
     if kind == "grid":

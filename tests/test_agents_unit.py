@@ -449,3 +449,13 @@ def test_pacing_never_bursts_after_a_host_stall():
     assert stalled[0] and h.swarm.t_s == pytest.approx(2.0)
     assert worst[0] <= 10  # 4 ticks of lag at most, never the 160 ticks a catch-up would run
     assert now[0] - 100.0 == pytest.approx(2.0 / 2.0 + 0.4, abs=0.05)  # paced before and after the stall
+
+
+@pytest.mark.timeout(20)
+def test_colocated_layout_puts_vehicles_on_pads_never_on_one_point():
+    from agents.cli import COLOCATED_PAD_M, spawn_layout
+
+    for n in range(2, 60):
+        p = spawn_layout("colocated", n, 5.0)
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1)[np.triu_indices(n, 1)]
+        assert d.min() == pytest.approx(COLOCATED_PAD_M) and np.all(p[:, 2] == 0.0)
