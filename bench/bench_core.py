@@ -11,32 +11,43 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 from scenarios.offline import OfflineSwarm
 from scenarios.spec import get_builtin
 
 
+REPEATS = 3
+"""Each figure is the median of this many timed runs (a shared 2-core machine is noisy)."""
+
+
 def _rate(swarm: OfflineSwarm, steps: int) -> float:
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        swarm.step()
-    wall = time.perf_counter() - t0
-    return steps * swarm.fleet.dt_s / wall
+    rates = []
+    for _ in range(REPEATS):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            swarm.step()
+        rates.append(steps * swarm.fleet.dt_s / (time.perf_counter() - t0))
+    return float(np.median(rates))
 
 
 def closed_loop(n: int, physics_hz: float, sim_s: float) -> dict:
     spec = get_builtin("paper-s1").replace(name=f"bench-{n}", n_vehicles=n, shape="circle" if n > 3 else "triangle",
                                            spacing_m=2.0, physics_hz=physics_hz)
     steps = int(sim_s * spec.control_hz)
-    swarm = OfflineSwarm(spec, horizon_steps=steps + 2)
+    swarm = OfflineSwarm(spec, horizon_steps=REPEATS * steps + 40)
     for _ in range(20):  # warm up, past the take-off's first instants
         swarm.step()
     rt = _rate(swarm, steps)
     fleet = swarm.fleet
     pwm = fleet.pwm_us.copy()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        fleet.step(pwm)
-    phys = steps * fleet.dt_s / (time.perf_counter() - t0)
+    phys_rates = []
+    for _ in range(REPEATS):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            fleet.step(pwm)
+        phys_rates.append(steps * fleet.dt_s / (time.perf_counter() - t0))
+    phys = float(np.median(phys_rates))
     return {"n": n, "physics_hz": physics_hz, "closed_loop_x_realtime": rt, "physics_only_x_realtime": phys,
             "us_per_vehicle_step": 1e6 / (rt * spec.control_hz * n)}
 
@@ -54,7 +65,7 @@ def pymavlink_encode_rate(count: int = 20000) -> float:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_core")
     p.add_argument("--out", type=Path, default=Path("bench/results/core.json"))
-    p.add_argument("--sim-seconds", type=float, default=4.0)
+    p.add_argument("--sim-seconds", type=float, default=2.0, help="simulated seconds per timed run")
     args = p.parse_args(argv)
     enc = pymavlink_encode_rate()
     rows = []
