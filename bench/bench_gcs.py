@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import platform
-import socket
 import subprocess
 import sys
 import tempfile
@@ -35,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from link.transport import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -120,12 +121,6 @@ def fleet_load(n: int, rate_hz: float, ticks: int) -> dict:
         st.close()
         for tr in vehicles:
             tr.close()
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def speedup_run(speedup: float, work: Path) -> dict:

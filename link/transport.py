@@ -47,6 +47,34 @@ def parse_host_port(text: str) -> Address:
     return host, p
 
 
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port free on `host` now (the kernel's choice; another process may take it before you bind)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port_block(n: int, host: str = "127.0.0.1", attempts: int = 50) -> int:
+    """A base port such that base .. base + n - 1 are all free on `host` now (best effort, bounded tries)."""
+    for _ in range(attempts):
+        base = free_udp_port(host)
+        if base + n > 65536:
+            continue
+        socks: list[socket.socket] = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind((host, base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise TransportError(f"no block of {n} free UDP ports on {host}")
+
+
 class UdpTransport:
     """A non-blocking UDP socket bound to `bind` ('0.0.0.0', port) or an ephemeral port (port 0)."""
 

@@ -10,38 +10,14 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from link.transport import free_udp_port, free_udp_port_block
 from scenarios.mission import build_plan
 from scenarios.spec import ScenarioError, load
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_port_block(n: int) -> int:
-    """A base port such that base .. base + n - 1 are free on 127.0.0.1 now (best effort)."""
-    for base in range(18570, 60000, 97):
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free block of UDP ports on 127.0.0.1")
 
 
 def stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
@@ -73,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     layout = out / "layout.json"
     layout.write_text(json.dumps(plan.spawn_ned_m.tolist()))
     gcs_port = free_udp_port()
-    base_port = free_port_block(spec.n_vehicles)
+    base_port = free_udp_port_block(spec.n_vehicles)
     py = sys.executable
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     sitl_cmd = [py, "-m", "agents.cli", "-n", str(spec.n_vehicles), "--gcs", f"127.0.0.1:{gcs_port}",

@@ -6,7 +6,6 @@ Pipeline of one control period (ArduPilot SITL's order): ESC map (PWM -> rotor s
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Sequence
 
 import numpy as np

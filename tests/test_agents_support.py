@@ -15,27 +15,13 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from link.transport import free_udp_port_block
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def free_port_block(n: int, start: int = 20000) -> int:
-    """A base port with n consecutive free UDP ports on 127.0.0.1 (best effort)."""
-    base = start + (os.getpid() * 37) % 20000
-    for attempt in range(200):
-        b = base + attempt * (n + 3)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", b + k))
-            return b
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
+def free_port_block(n: int) -> int:
+    return free_udp_port_block(n)
 
 
 class Sitl:

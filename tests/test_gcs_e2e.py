@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from gcs.cli import main
+from link.transport import free_udp_port, free_udp_port_block
 from scenarios.mission import build_plan
 from scenarios.spec import load
 
@@ -24,30 +24,7 @@ pytestmark = pytest.mark.network
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_port_block(n: int) -> int:
-    for _ in range(50):
-        base = free_udp_port()
-        if base + n > 65535:
-            continue
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free block of UDP ports")
+free_port_block = free_udp_port_block  # the name other test modules import
 
 
 def start_sitl(tmp_path: Path, scenario: str, gcs_port: int, speedup: float, personality: str):
