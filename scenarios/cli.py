@@ -80,12 +80,16 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"swarm-sim: error: cannot write to {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # outside the flight loop (the loop itself keeps what it flew: outcome ABORTED)
         print("\nswarm-sim: interrupted", file=sys.stderr)
         return 130
+    if metrics["outcome"] == "ABORTED":
+        print(f"\nswarm-sim: interrupted: the run so far is in {args.out}", file=sys.stderr)
     print(f"scenario {args.scenario}: {metrics['outcome']}")
     print(format_summary(metrics))
     print(f"metrics: {args.out / 'metrics.json'}")
+    if metrics["outcome"] == "ABORTED":
+        return 130
     return 0 if metrics["outcome"] == "COMPLETE" else 1
 
 

@@ -135,7 +135,9 @@ def rotate_yaw_frd(yaw_rad: float, v_frd: np.ndarray) -> np.ndarray:
 
 def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
                  progress: Callable[[float, float], None] | None = None) -> RunResult:
-    """Fly a scenario offline to its end; returns the log, the metrics and the outcome."""
+    """Fly a scenario offline to its end; returns the log, the metrics and the outcome.
+
+    A KeyboardInterrupt (Ctrl-C) ends the run early with outcome ABORTED and everything flown so far kept."""
     swarm = OfflineSwarm(spec, airframe)
     plan, fleet = swarm.plan, swarm.fleet
     k_steps = swarm.horizon_steps
@@ -147,24 +149,30 @@ def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
                  follower_target_ned_m=np.zeros((k_steps, m, 3)))
     outcome = None
     last_report = -1.0
-    for k in range(k_steps):
-        swarm.step()
-        x = fleet.x
-        log.t_s[k] = fleet.t_s
-        log.pos_ned_m[k] = x[0:3].T
-        log.vel_ned_m_s[k] = x[3:6].T
-        log.q_wxyz[k] = x[6:10].T
-        log.pwm_us[k] = fleet.pwm_us
-        log.rotor_thrust_n[k] = fleet.rotor_thrust_n
-        log.armed[k] = swarm.armed
-        log.follower_target_ned_m[k] = swarm.follower_target
-        if not np.isfinite(x).all():
-            outcome = RunOutcome.NAN_VALUE
-            log = _truncate(log, k + 1)
-            break
-        if progress is not None and fleet.t_s - last_report >= 1.0:
-            last_report = fleet.t_s
-            progress(fleet.t_s, plan.t_end_s)
+    done = 0
+    try:
+        for k in range(k_steps):
+            swarm.step()
+            x = fleet.x
+            log.t_s[k] = fleet.t_s
+            log.pos_ned_m[k] = x[0:3].T
+            log.vel_ned_m_s[k] = x[3:6].T
+            log.q_wxyz[k] = x[6:10].T
+            log.pwm_us[k] = fleet.pwm_us
+            log.rotor_thrust_n[k] = fleet.rotor_thrust_n
+            log.armed[k] = swarm.armed
+            log.follower_target_ned_m[k] = swarm.follower_target
+            done = k + 1
+            if not np.isfinite(x).all():
+                outcome = RunOutcome.NAN_VALUE
+                break
+            if progress is not None and fleet.t_s - last_report >= 1.0:
+                last_report = fleet.t_s
+                progress(fleet.t_s, plan.t_end_s)
+    except KeyboardInterrupt:  # Ctrl-C: keep what was flown, with the outcome saying so
+        outcome = RunOutcome.ABORTED
+    if done < k_steps:
+        log = _truncate(log, done)
     metrics = metrics_of(spec, plan, log, swarm.airframe, outcome)
     return RunResult(spec, plan, log, metrics, RunOutcome(metrics["outcome"]))
 

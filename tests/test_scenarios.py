@@ -190,3 +190,29 @@ def test_spec_rejects_boolean_waypoint(tmp_path):
     f.write_text("path_ned_m = [[0.0, true, -1.0]]\n")
     with pytest.raises(ScenarioError):
         load(str(f))
+
+
+@pytest.mark.timeout(60)
+def test_ctrl_c_keeps_the_run_so_far(tmp_path):
+    """Ctrl-C in the middle of an offline run ends it with outcome ABORTED and keeps every sample flown."""
+    from scenarios.offline import run_scenario, write_outputs
+
+    def interrupt_at_5_s(t, t_end):
+        if t >= 5.0:
+            raise KeyboardInterrupt
+
+    r = run_scenario(load("paper-s1-d1"), progress=interrupt_at_5_s)
+    assert r.outcome.value == "ABORTED" and r.metrics["outcome"] == "ABORTED"
+    n = r.log.t_s.size
+    assert 5.0 <= r.log.t_s[-1] < 5.1
+    np.testing.assert_allclose(r.log.t_s, np.arange(1, n + 1) / 200.0)  # every control period, none padded
+    assert r.log.pos_ned_m[-1, 0, 2] == pytest.approx(-1.0, abs=0.02)  # it was flying
+    write_outputs(r, tmp_path, plots=False)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["outcome"] == "ABORTED"
+
+    def interrupt_at_once(t, t_end):
+        raise KeyboardInterrupt
+
+    early = run_scenario(load("paper-s1-d1"), progress=interrupt_at_once)
+    assert early.outcome.value == "ABORTED" and early.log.t_s.size == 1
