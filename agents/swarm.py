@@ -217,47 +217,57 @@ class SwarmSitl:
             d.reset_ref[:] = False
         kind = d.kind
         active = (kind == K_POS) | (kind == K_ATT_CLIMB)
-        # velocity-mode goals move; the reference moves towards its goal within the speed limits
-        vm = d.vel_mode & (kind == K_POS)
-        if vm.any():
-            d.goal_pos_ned_m[vm] += d.goal_vel_ned_m_s[vm] * dt
-        old = d.ref_pos_ned_m.copy()
-        delta = d.goal_pos_ned_m - old
-        dxy = delta[:, :2]
-        nxy = np.hypot(dxy[:, 0], dxy[:, 1])
-        lim = d.speed_xy_m_s * dt
-        scale = np.where(nxy > lim, lim / np.maximum(nxy, 1e-12), 1.0)
-        new = old.copy()
-        new[:, :2] += dxy * scale[:, None]
-        new[:, 2] += np.clip(delta[:, 2], -d.speed_up_m_s * dt, d.speed_dn_m_s * dt)
-        climb = kind == K_ATT_CLIMB
-        if climb.any():  # the climb-rate demand moves the vertical reference, kept within 1 m of the vehicle
-            zc = old[climb, 2] - d.att_climb_m_s[climb] * dt
-            new[climb, 2] = np.clip(zc, pos[climb, 2] - 1.0, pos[climb, 2] + 1.0)
-            new[climb, :2] = pos[climb, :2]
-        ref_vel = (new - old) / dt
-        d.ref_pos_ned_m[active] = new[active]
-        d.ref_vel_ned_m_s[active] = ref_vel[active]
-        d.ref_pos_ned_m[~active] = pos[~active]
-        d.ref_vel_ned_m_s[~active] = 0.0
-        sp = self.position_lqr.update(pos, vel, d.ref_pos_ned_m, d.ref_vel_ned_m_s, None, d.yaw_rad)
-        q_sp = sp.q_wxyz
-        thrust = sp.thrust_n
-        rates = np.zeros((self.n, 3))
-        att = (kind == K_ATT) | climb
-        if att.any():
-            q_sp = np.where(att[:, None], d.att_q_wxyz, q_sp)
-            rates[att] = d.att_rates_frd_rad_s[att]
-            thrust = np.where(kind == K_ATT, d.att_thrust_n, thrust)
-            if climb.any():
-                m, g = self.airframe.mass_kg, self.airframe.gravity_m_s2
-                ez = pos[climb, 2] - d.ref_pos_ned_m[climb, 2]
-                ev = vel[climb, 2] + d.att_climb_m_s[climb]
-                a_z = -CLIMB_KP_S2 * ez - CLIMB_KD_S * ev  # NED, down positive
-                r22 = 1.0 - 2.0 * (q[climb, 1] ** 2 + q[climb, 2] ** 2)  # cos(tilt)
-                tc = m * (g - a_z) / np.maximum(r22, 0.5)
-                thrust = thrust.copy()
-                thrust[climb] = np.clip(tc, 0.1 * m * g, 0.9 * self.airframe.max_collective_thrust_n)
+        if not active.any():
+            # No vehicle needs the onboard position loop this tick (stopped, idling, or flying its ground
+            # station's attitude setpoints): skip the reference shaping and the position LQR.
+            d.ref_pos_ned_m[:] = pos
+            d.ref_vel_ned_m_s[:] = 0.0
+            att = kind == K_ATT
+            q_sp = np.where(att[:, None], d.att_q_wxyz, q)
+            thrust = np.where(att, d.att_thrust_n, 0.0)
+            rates = np.where(att[:, None], d.att_rates_frd_rad_s, 0.0)
+        else:
+            # velocity-mode goals move; the reference moves towards its goal within the speed limits
+            vm = d.vel_mode & (kind == K_POS)
+            if vm.any():
+                d.goal_pos_ned_m[vm] += d.goal_vel_ned_m_s[vm] * dt
+            old = d.ref_pos_ned_m.copy()
+            delta = d.goal_pos_ned_m - old
+            dxy = delta[:, :2]
+            nxy = np.hypot(dxy[:, 0], dxy[:, 1])
+            lim = d.speed_xy_m_s * dt
+            scale = np.where(nxy > lim, lim / np.maximum(nxy, 1e-12), 1.0)
+            new = old.copy()
+            new[:, :2] += dxy * scale[:, None]
+            new[:, 2] += np.clip(delta[:, 2], -d.speed_up_m_s * dt, d.speed_dn_m_s * dt)
+            climb = kind == K_ATT_CLIMB
+            if climb.any():  # the climb-rate demand moves the vertical reference, kept within 1 m of the vehicle
+                zc = old[climb, 2] - d.att_climb_m_s[climb] * dt
+                new[climb, 2] = np.clip(zc, pos[climb, 2] - 1.0, pos[climb, 2] + 1.0)
+                new[climb, :2] = pos[climb, :2]
+            ref_vel = (new - old) / dt
+            d.ref_pos_ned_m[active] = new[active]
+            d.ref_vel_ned_m_s[active] = ref_vel[active]
+            d.ref_pos_ned_m[~active] = pos[~active]
+            d.ref_vel_ned_m_s[~active] = 0.0
+            sp = self.position_lqr.update(pos, vel, d.ref_pos_ned_m, d.ref_vel_ned_m_s, None, d.yaw_rad)
+            q_sp = sp.q_wxyz
+            thrust = sp.thrust_n
+            rates = np.zeros((self.n, 3))
+            att = (kind == K_ATT) | climb
+            if att.any():
+                q_sp = np.where(att[:, None], d.att_q_wxyz, q_sp)
+                rates[att] = d.att_rates_frd_rad_s[att]
+                thrust = np.where(kind == K_ATT, d.att_thrust_n, thrust)
+                if climb.any():
+                    m, g = self.airframe.mass_kg, self.airframe.gravity_m_s2
+                    ez = pos[climb, 2] - d.ref_pos_ned_m[climb, 2]
+                    ev = vel[climb, 2] + d.att_climb_m_s[climb]
+                    a_z = -CLIMB_KP_S2 * ez - CLIMB_KD_S * ev  # NED, down positive
+                    r22 = 1.0 - 2.0 * (q[climb, 1] ** 2 + q[climb, 2] ** 2)  # cos(tilt)
+                    tc = m * (g - a_z) / np.maximum(r22, 0.5)
+                    thrust = thrust.copy()
+                    thrust[climb] = np.clip(tc, 0.1 * m * g, 0.9 * self.airframe.max_collective_thrust_n)
         setpoint = AttitudeThrustSetpoint(q_sp, thrust, rates)
         pwm = np.empty((self.n, 4))
         for lqr, idx in self._groups:
