@@ -76,19 +76,27 @@ def stop(proc: subprocess.Popen) -> None:
             proc.wait(timeout=5)
 
 
-@pytest.mark.timeout(120)
-def test_paper_s1_mixed_swarm_over_udp_meets_thresholds(tmp_path, capsys):
+def fly_over_udp(tmp_path: Path, capsys, scenario: str, speedup: float, personality: str) -> tuple[dict, Path]:
+    """swarm-sitl in its own process, `swarm-gcs run SCENARIO` against it; the run's metrics and output dir.
+    Asserts the ground station exited 0 (with its stderr, the metrics and the SITL's log tail otherwise)."""
     gcs_port = free_udp_port()
-    sitl = start_sitl(tmp_path, "paper-s1", gcs_port, 5.0, "ardupilot,px4")
+    sitl = start_sitl(tmp_path, scenario, gcs_port, speedup, personality)
     out = tmp_path / "run"
     try:
-        code = main(["run", "paper-s1", "--out", str(out), "--connect", f"udpin:127.0.0.1:{gcs_port}",
+        code = main(["run", scenario, "--out", str(out), "--connect", f"udpin:127.0.0.1:{gcs_port}",
                      "--quiet", "--no-plots", "--wait-timeout", "30"])
     finally:
         stop(sitl)
     text = capsys.readouterr()
-    assert code == 0, text.err + (tmp_path / "sitl.log").read_text()[-2000:]
-    m = json.loads((out / "metrics.json").read_text())
+    metrics_file = out / "metrics.json"
+    m = json.loads(metrics_file.read_text()) if metrics_file.exists() else {}
+    assert code == 0, text.err + json.dumps(m) + (tmp_path / "sitl.log").read_text()[-2000:]
+    return m, out
+
+
+@pytest.mark.timeout(120)
+def test_paper_s1_mixed_swarm_over_udp_meets_thresholds(tmp_path, capsys):
+    m, out = fly_over_udp(tmp_path, capsys, "paper-s1", 5.0, "ardupilot,px4")
     assert m["outcome"] == "COMPLETE"
     assert m["min_pair_distance_after_settle_m"] > 10.0 - 0.15
     assert m["min_pair_distance_m"] > 0.5  # the co-located start (pads) included
@@ -116,17 +124,7 @@ def test_paper_s1_mixed_swarm_over_udp_meets_thresholds(tmp_path, capsys):
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize("speedup", [1.0, 5.0], ids=["real-time", "5x"])
 def test_paper_s1_d1_over_udp_meets_thresholds(tmp_path, capsys, speedup):
-    gcs_port = free_udp_port()
-    sitl = start_sitl(tmp_path, "paper-s1-d1", gcs_port, speedup, "px4,ardupilot")
-    out = tmp_path / "run"
-    try:
-        code = main(["run", "paper-s1-d1", "--out", str(out), "--connect", f"udpin:127.0.0.1:{gcs_port}",
-                     "--quiet", "--no-plots", "--wait-timeout", "30"])
-    finally:
-        stop(sitl)
-    text = capsys.readouterr()
-    m = json.loads((out / "metrics.json").read_text())
-    assert code == 0, text.err + json.dumps(m)
+    m, out = fly_over_udp(tmp_path, capsys, "paper-s1-d1", speedup, "px4,ardupilot")
     assert m["min_pair_distance_m"] > 0.5
     check_thresholds(m, out / "flight.tlog", {
         "leader RMS": m["leader_tracking_rms_m"] < 2 * 0.01, "leader max": m["leader_tracking_max_m"] < 2 * 0.03,
@@ -168,17 +166,7 @@ def test_ctrl_c_lands_the_swarm_then_exits_non_zero(tmp_path):
 
 @pytest.mark.timeout(120)
 def test_paper_s2_with_its_noise_over_udp_meets_thresholds(tmp_path, capsys):
-    gcs_port = free_udp_port()
-    sitl = start_sitl(tmp_path, "paper-s2", gcs_port, 5.0, "ardupilot,px4")
-    out = tmp_path / "run"
-    try:
-        code = main(["run", "paper-s2", "--out", str(out), "--connect", f"udpin:127.0.0.1:{gcs_port}",
-                     "--quiet", "--no-plots", "--wait-timeout", "30"])
-    finally:
-        stop(sitl)
-    text = capsys.readouterr()
-    m = json.loads((out / "metrics.json").read_text())
-    assert code == 0, text.err + json.dumps(m)
+    m, out = fly_over_udp(tmp_path, capsys, "paper-s2", 5.0, "ardupilot,px4")
     assert m["min_pair_distance_m"] > 0.5
     # paper-s2 thresholds (documented default noise) with 2x slack
     check_thresholds(m, out / "flight.tlog", {
