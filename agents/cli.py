@@ -21,7 +21,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agents import personality as P
-from link.transport import TransportError, UdpTransport, parse_host_port
+from link.transport import RealtimeGc, TransportError, UdpTransport, parse_host_port
 from model.airframe import Airframe, AirframeError
 
 # agents.swarm (and through it flight/, python-control, scipy.signal, matplotlib) takes about 1.5 s to import:
@@ -262,6 +262,12 @@ def run(swarm, *, speedup: float, duration_s: float = 0.0, should_stop: Callable
         status: Callable[[str], None] | None = None, status_interval_s: float = 1.0) -> float:
     """Step the swarm, paced at `speedup` simulated seconds per wall second (0 = unpaced), until `should_stop()`
     or `duration_s` of simulated time (0 = forever).  Returns the achieved real-time factor."""
+    with RealtimeGc():
+        return _run_paced(swarm, speedup=speedup, duration_s=duration_s, should_stop=should_stop, clock=clock,
+                          sleep=sleep, status=status, status_interval_s=status_interval_s)
+
+
+def _run_paced(swarm, *, speedup, duration_s, should_stop, clock, sleep, status, status_interval_s) -> float:
     dt = swarm.fleet.dt_s
     max_lag_s = max(0.02, 4.0 * dt / speedup) if speedup > 0 else 0.0
     w0, s0 = clock(), swarm.t_s

@@ -15,6 +15,7 @@ from pathlib import Path
 from gcs.link import DEFAULT_CONNECTION, GcsLink, LinkError, TlogWriter
 from gcs.mission import Mission, MissionConfig, MissionError
 from gcs.station import Station
+from link.transport import RealtimeGc
 from scenarios.spec import ScenarioError
 
 
@@ -176,7 +177,7 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
     last_print = 0.0
     t_start = time.monotonic()
     n_events = 0
-    with _Interrupts() as intr:
+    with _Interrupts() as intr, RealtimeGc():
         handled = 0
         while not mission.finished:
             fresh = station.poll()

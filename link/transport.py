@@ -75,6 +75,25 @@ def free_udp_port_block(n: int, host: str = "127.0.0.1", attempts: int = 50) -> 
     raise TransportError(f"no block of {n} free UDP ports on {host}")
 
 
+class RealtimeGc:
+    """Context manager for a soft-real-time loop: collect once, then freeze every object that exists, so the
+    cyclic garbage collector never pauses the loop to scan a large heap that was there before it started
+    (a full collection of a few million objects takes hundreds of milliseconds: longer than a vehicle's
+    setpoint-loss failsafe at a high speedup).  Unfrozen on exit."""
+
+    def __enter__(self) -> "RealtimeGc":
+        import gc
+
+        gc.collect()
+        gc.freeze()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import gc
+
+        gc.unfreeze()
+
+
 class UdpTransport:
     """A non-blocking UDP socket bound to `bind` ('0.0.0.0', port) or an ephemeral port (port 0)."""
 

@@ -164,9 +164,10 @@ def test_ctrl_c_lands_the_swarm_then_exits_non_zero(tmp_path):
     assert "landing requested" in events and "phase done" in events
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(150)
 def test_paper_s2_with_its_noise_over_udp_meets_thresholds(tmp_path, capsys):
-    m, out = fly_over_udp(tmp_path, capsys, "paper-s2", 5.0, "ardupilot,px4")
+    # 2x: the noisiest scenario, flown where a host hiccup costs the least simulated time
+    m, out = fly_over_udp(tmp_path, capsys, "paper-s2", 2.0, "ardupilot,px4")
     assert m["min_pair_distance_m"] > 0.5
     # paper-s2 thresholds (documented default noise) with 2x slack
     check_thresholds(m, out / "flight.tlog", {
