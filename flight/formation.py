@@ -143,6 +143,12 @@ def _rot_cs(c, s, v: np.ndarray) -> np.ndarray:
     return out
 
 
+def heading_to_ned(yaw_rad, v_frd: np.ndarray) -> np.ndarray:
+    """Vectors (M, 3) in a heading frame (forward, right, down) -> NED, for one heading or one per row."""
+    yaw = np.asarray(yaw_rad, float)
+    return _rot_cs(np.cos(yaw), np.sin(yaw), np.asarray(v_frd, float))
+
+
 def _rot_t_cs(c, s, v: np.ndarray) -> np.ndarray:
     """Rz(psi)^T v (NED -> heading frame)."""
     return _rot_cs(c, -s, v)

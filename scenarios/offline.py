@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from flight.attitude import AttitudeLqr, AttitudeThrustSetpoint
-from flight.formation import FormationSmc, LeaderState, SlotReference
+from flight.formation import FormationSmc, LeaderState, SlotReference, heading_to_ned
 from flight.position import PositionLqr, acceleration_to_attitude_thrust
 from model import quaternion as quat
 from model.airframe import Airframe
@@ -114,7 +114,7 @@ class OfflineSwarm:
             out = self.formation.update(leader, st.pos_ned_m[1:], st.vel_ned_m_s[1:], slots)
             acc[1:] = out.acc_ned_m_s2
             # p_L + R r_d = p_F + R e, since e = r_d - R^T (p_F - p_L)
-            self.follower_target = st.pos_ned_m[1:] + rotate_yaw_frd(yaw_l, out.error_frd_m)
+            self.follower_target = st.pos_ned_m[1:] + heading_to_ned(yaw_l, out.error_frd_m)
         return acceleration_to_attitude_thrust(acc, yaw, self.airframe, self.position.limits)
 
     def step(self) -> None:
@@ -125,12 +125,6 @@ class OfflineSwarm:
             self.armed &= ~self.fleet.on_ground  # disarm once landed after the mission
             pwm[~self.armed] = 1000.0
         self.fleet.step(pwm)
-
-
-def rotate_yaw_frd(yaw_rad: float, v_frd: np.ndarray) -> np.ndarray:
-    """Heading-frame vectors (M, 3) -> NED for one heading."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.column_stack((c * v_frd[:, 0] - s * v_frd[:, 1], s * v_frd[:, 0] + c * v_frd[:, 1], v_frd[:, 2]))
 
 
 def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,

@@ -19,6 +19,21 @@ def _plt():
     return plt
 
 
+def _per_vehicle_figure(plt, n: int, draw, title: str, path: Path) -> Path:
+    """One panel per vehicle, stacked, sharing the time axis; `draw(ax, i)` fills panel i."""
+    fig, axes = plt.subplots(n, 1, figsize=(9, 2.3 * n + 0.6), sharex=True, squeeze=False)
+    for i in range(n):
+        draw(axes[i, 0], i)
+        axes[i, 0].grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right", fontsize=7, ncol=4)
+    axes[0, 0].set_title(title)
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wxyz: np.ndarray, pwm_us: np.ndarray,
                   leader_ref_ned_m: np.ndarray | None = None, follower_target_ned_m: np.ndarray | None = None,
                   title: str = "", names: list[str] | None = None, motor_labels=("m1 FL", "m2 FR", "m3 RR", "m4 RL"),
@@ -56,37 +71,23 @@ def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wx
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
 
-    fig, axes = plt.subplots(n, 1, figsize=(9, 2.3 * n + 0.6), sharex=True, squeeze=False)
-    for i in range(n):
-        ax = axes[i, 0]
+    def quaternions(ax, i):
         for c, lab in enumerate(("q0", "q1", "q2", "q3")):
             ax.plot(t_s, q_wxyz[:, i, c], label=lab, lw=1.0)
         ax.set_ylabel(names[i])
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(loc="upper right", fontsize=7, ncol=4)
-    axes[0, 0].set_title(f"{title}: unit quaternions (paper Fig. 10)")
-    axes[-1, 0].set_xlabel("t (s)")
-    fig.tight_layout()
-    written.append(out_dir / "quaternions.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
 
     tp = t_s if pwm_t_s is None else pwm_t_s
-    fig, axes = plt.subplots(n, 1, figsize=(9, 2.3 * n + 0.6), sharex=True, squeeze=False)
-    for i in range(n):
-        ax = axes[i, 0]
+
+    def pwm(ax, i):
         for c in range(4):
             ax.plot(tp, pwm_us[:, i, c], label=motor_labels[c], lw=0.8)
         ax.set_ylabel(f"{names[i]}\nPWM (us)")
         ax.set_ylim(950, 2050)
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(loc="upper right", fontsize=7, ncol=4)
-    axes[0, 0].set_title(f"{title}: ESC inputs, 1000-2000 us (paper Fig. 11)")
-    axes[-1, 0].set_xlabel("t (s)")
-    fig.tight_layout()
-    written.append(out_dir / "pwm.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+
+    written.append(_per_vehicle_figure(plt, n, quaternions, f"{title}: unit quaternions (paper Fig. 10)",
+                                       out_dir / "quaternions.png"))
+    written.append(_per_vehicle_figure(plt, n, pwm, f"{title}: ESC inputs, 1000-2000 us (paper Fig. 11)",
+                                       out_dir / "pwm.png"))
 
     fig, ax = plt.subplots(figsize=(7, 7))
     for i in range(n):
