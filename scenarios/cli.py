@@ -62,7 +62,11 @@ def run(scenario: str, out: Path, *, plots: bool = True, quiet: bool = False) ->
     result = run_scenario(spec, progress=progress)
     if not quiet and tty:
         print(file=sys.stderr)
-    write_outputs(result, out, plots=plots)
+    try:
+        write_outputs(result, out, plots=plots)
+    except MemoryError:  # metrics.json and log.npz are written first
+        print(f"swarm-sim: out of memory while drawing the plots: metrics.json and log.npz are in {out}",
+              file=sys.stderr)
     return result.metrics
 
 
@@ -84,7 +88,9 @@ def main(argv: list[str] | None = None) -> int:
         print("\nswarm-sim: interrupted", file=sys.stderr)
         return 130
     if metrics["outcome"] == "ABORTED":
-        print(f"\nswarm-sim: interrupted: the run so far is in {args.out}", file=sys.stderr)
+        why = "out of memory" if metrics.get("aborted_by") == "out of memory" else "interrupted"
+        print(f"\nswarm-sim: {why} at t = {metrics['sim_duration_s']:.2f} s: the run so far is in {args.out}",
+              file=sys.stderr)
     print(f"scenario {args.scenario}: {metrics['outcome']}")
     print(format_summary(metrics))
     print(f"metrics: {args.out / 'metrics.json'}")

@@ -65,14 +65,85 @@ def settle_time(t: np.ndarray, err: np.ndarray, threshold: float, t_from: float,
 
 
 def pair_distances(pos: np.ndarray) -> np.ndarray:
-    """(K, N, 3) -> (K,) smallest pairwise distance at each sample (inf for one vehicle)."""
-    k, n, _ = pos.shape
-    if n < 2:
-        return np.full(k, np.inf)
-    d = pos[:, :, None, :] - pos[:, None, :, :]
-    dist = np.sqrt(np.sum(d * d, axis=-1))
-    iu = np.triu_indices(n, 1)
-    return np.min(dist[:, iu[0], iu[1]], axis=1)
+    """(K, N, 3) -> (K,) smallest pairwise distance at each sample (inf for one vehicle), O(N) memory per
+    sample (`PairMinimum`)."""
+    pos = np.asarray(pos, dtype=float)
+    return PairMinimum(pos.shape[1]).add(pos)
+
+
+class PairMinimum:
+    """The smallest distance between any two of N vehicles at each sample, exact, never all pairs at once
+    for a large fleet.
+
+    Up to `DIRECT_MAX_N` vehicles every pair is measured.  Above, only candidate pairs are: those closer than
+    d0 + 2 m at the last rebuild (scipy's cKDTree), d0 being the closest pair's distance then and m
+    `margin_m`.  While no vehicle has moved more than m / 2 since the rebuild, every other pair is farther
+    than d0 + m and the closest candidate nearer than that, so the minimum over the candidates is the
+    minimum over all pairs; past that the candidates are rebuilt.  A sample with a non-finite position gives
+    NaN, as the all-pairs minimum would.  Both ways measure a pair the same way (bit for bit).
+    """
+
+    DIRECT_MAX_N = 32
+
+    def __init__(self, n: int, margin_m: float = 1.0, direct: bool | None = None) -> None:
+        self.n = n
+        self.margin_m = margin_m
+        self.direct = n <= self.DIRECT_MAX_N if direct is None else direct
+        self._iu = np.triu_indices(n, 1) if self.direct else None
+        self._ref: np.ndarray | None = None  # positions at the last rebuild
+        self._i = self._j = None
+
+    def add(self, pos: np.ndarray) -> np.ndarray:
+        """(B, N, 3) -> (B,)."""
+        b = pos.shape[0]
+        if self.n < 2:
+            return np.full(b, np.inf)
+        if self.direct:
+            rows = max(1, 1_000_000 // (self.n * self.n))
+            return np.concatenate([self._direct(pos[k:k + rows]) for k in range(0, b, rows)]) if b else np.zeros(0)
+        return self._indexed(pos)
+
+    def _direct(self, pos: np.ndarray) -> np.ndarray:
+        d = pos[:, :, None, :] - pos[:, None, :, :]
+        dist = np.sqrt(np.sum(d * d, axis=-1))
+        return np.min(dist[:, self._iu[0], self._iu[1]], axis=1)
+
+    def _indexed(self, pos: np.ndarray) -> np.ndarray:
+        out = np.empty(pos.shape[0])
+        limit = (0.5 * self.margin_m) ** 2
+        i = 0
+        while i < pos.shape[0]:
+            if self._ref is None:
+                if not np.isfinite(pos[i]).all():
+                    out[i] = math.nan
+                    i += 1
+                    continue
+                self._rebuild(pos[i])
+            seg = pos[i:i + 64]  # a bounded look-ahead: a rebuild re-examines at most this many samples
+            x, y, z = np.ascontiguousarray(seg.transpose(2, 0, 1))  # coordinate-major: contiguous gathers
+            ref = self._ref
+            mx, my, mz = x - ref[:, 0], y - ref[:, 1], z - ref[:, 2]
+            ok = np.max(mx * mx + my * my + mz * mz, axis=1) <= limit  # False for NaN too
+            end = int(np.argmin(ok)) if not ok.all() else ok.size
+            if end == 0:
+                self._ref = None
+                continue
+            a, b = self._i, self._j
+            dx, dy, dz = x[:end, a] - x[:end, b], y[:end, a] - y[:end, b], z[:end, a] - z[:end, b]
+            # (dx^2 + dy^2) + dz^2 is numpy's sum over the last axis of three; sqrt is monotonic, so the root
+            # of the smallest square is the smallest root, bit for bit
+            out[i:i + end] = np.sqrt(np.min(dx * dx + dy * dy + dz * dz, axis=1))
+            i += end
+        return out
+
+    def _rebuild(self, p: np.ndarray) -> None:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(p)
+        d0 = float(tree.query(p, k=2)[0][:, 1].min())
+        pairs = tree.query_pairs(d0 + 2.0 * self.margin_m, output_type="ndarray")
+        self._i, self._j = pairs[:, 0], pairs[:, 1]
+        self._ref = p.copy()
 
 
 def formation_targets(leader_pos_ned_m: np.ndarray, leader_yaw_rad: np.ndarray, slots_frd_m: np.ndarray) -> np.ndarray:
@@ -83,76 +154,179 @@ def formation_targets(leader_pos_ned_m: np.ndarray, leader_yaw_rad: np.ndarray, 
     return leader_pos_ned_m[:, None, :] + np.stack((north, east, np.broadcast_to(slots_frd_m[None, :, 2], north.shape)), axis=-1)
 
 
+class MetricsStream:
+    """Every figure of metrics.json from samples fed in time order, a chunk at a time (`add`), then `result()`.
+
+    Memory per sample: its time, the leader's tracking error, the closest pair's distance and every
+    follower's formation error, K (M + 3) floats for K samples and M followers; the PWM is kept only over
+    the hover window; every other figure is a running reduction.  The figures are the same, bit for bit,
+    as the same reductions over the whole arrays at once (tests/test_metrics.py).
+    """
+
+    def __init__(self, *, capacity: int, n_vehicles: int, slots_frd_m: np.ndarray, hover_rotor_thrust_n: float,
+                 t_takeoff_end_s: float, t_land_start_s: float, t_land_end_s: float,
+                 t_hover_window_s: tuple[float, float], burst_onset_s: float | None, leader_index: int = 0) -> None:
+        self.n = n_vehicles
+        self.slots_frd_m = np.asarray(slots_frd_m, dtype=float)
+        self.leader_index = leader_index
+        self.followers = [i for i in range(n_vehicles) if i != leader_index]
+        self.hover_rotor_thrust_n = hover_rotor_thrust_n
+        self.t_takeoff_end_s, self.t_land_start_s, self.t_land_end_s = t_takeoff_end_s, t_land_start_s, t_land_end_s
+        self.t_hover_window_s = t_hover_window_s
+        self.burst_onset_s = burst_onset_s
+        self.k = 0
+        self.t = np.zeros(capacity)
+        self.leader_err = np.zeros(capacity)
+        self.formation_err = np.zeros((capacity, len(self.followers)))
+        self.pair_dist = np.zeros(capacity)
+        self.pairs = PairMinimum(n_vehicles)
+        self.finite = True
+        self._pwm_min = self._pwm_max = None
+        self._armed_pwm_count = self._saturated_count = 0
+        self._hover_pwm: list[np.ndarray] = []
+        self._energy_prev: tuple[float, np.ndarray] | None = None  # last in-window (t, sum T^2) sample
+        self._energy_t0: float | None = None
+        self._energy_samples = 0
+        self._energy_integral: np.ndarray | None = None
+
+    def add(self, *, t: np.ndarray, pos_ned_m: np.ndarray, leader_ref_ned_m: np.ndarray, leader_yaw_rad: np.ndarray,
+            pwm_us: np.ndarray, armed: np.ndarray, rotor_thrust_n: np.ndarray) -> None:
+        """A chunk of B samples: t (B,), pos (B, N, 3), leader reference (B, 3), leader yaw (B,), pwm (B, N, 4),
+        armed (B, N), rotor thrusts (B, N, 4)."""
+        k0, k1 = self.k, self.k + t.shape[0]
+        if k1 > self.t.shape[0]:
+            raise ValueError(f"more samples than the stream's capacity ({self.t.shape[0]})")
+        # everything computed first and committed at the end, so an interrupted call leaves no half-added chunk
+        leader = pos_ned_m[:, self.leader_index]
+        lerr = np.linalg.norm(leader - leader_ref_ned_m, axis=1)
+        ferr = None
+        if self.followers:
+            target = formation_targets(leader, leader_yaw_rad, self.slots_frd_m)
+            ferr = np.linalg.norm(pos_ned_m[:, self.followers] - target, axis=2)
+        pd = self.pairs.add(pos_ned_m)
+        armed_pwm = pwm_us[armed]
+        lo = hi = None
+        saturated = 0
+        if armed_pwm.size:
+            lo, hi = np.min(armed_pwm), np.max(armed_pwm)
+            if self._pwm_min is not None:
+                lo, hi = np.minimum(self._pwm_min, lo), np.maximum(self._pwm_max, hi)
+            saturated = int(np.count_nonzero((armed_pwm <= 1000.5) | (armed_pwm >= 1999.5)))
+        wh = _window(t, *self.t_hover_window_s)
+        energy = self._energy_step(t, rotor_thrust_n, _window(t, 0.0, self.t_land_end_s))
+        finite = bool(np.all(np.isfinite(pos_ned_m)))
+        self.t[k0:k1] = t
+        self.leader_err[k0:k1] = lerr
+        if ferr is not None:
+            self.formation_err[k0:k1] = ferr
+        self.pair_dist[k0:k1] = pd
+        if lo is not None:
+            self._pwm_min, self._pwm_max = lo, hi
+            self._saturated_count += saturated
+            self._armed_pwm_count += armed_pwm.size
+        if wh.any():
+            self._hover_pwm.append(pwm_us[wh])
+        if energy is not None:
+            self._energy_t0, self._energy_prev, self._energy_samples, self._energy_integral = energy
+        self.finite = self.finite and finite
+        self.k = k1
+
+    def _energy_step(self, t: np.ndarray, rotor_thrust_n: np.ndarray, wf: np.ndarray):
+        """The trapezoid rule of numpy.trapezoid, accumulated sample after sample in the same order; returns
+        the new (t0, last sample, sample count, integral), or None when no sample is in the window."""
+        if not wf.any():
+            return None
+        tt = t[wf]
+        p2 = np.sum(rotor_thrust_n[wf] ** 2, axis=2)  # (B', N)
+        t0 = self._energy_t0
+        if self._energy_prev is not None:
+            tt = np.concatenate(([self._energy_prev[0]], tt))
+            p2 = np.concatenate((self._energy_prev[1][None], p2))
+        else:
+            t0 = float(tt[0])
+        integral = None if self._energy_integral is None else self._energy_integral.copy()
+        for row in np.diff(tt)[:, None] * (p2[1:] + p2[:-1]) / 2.0:
+            if integral is None:
+                integral = row.copy()
+            else:
+                integral += row
+        return t0, (float(tt[-1]), p2[-1].copy()), self._energy_samples + int(np.count_nonzero(wf)), integral
+
+    def result(self, outcome: RunOutcome | None = None) -> dict:
+        """Every figure (module docstring); None where a figure is undefined or not finite."""
+        k = self.k
+        t, lerr, ferr, pd = self.t[:k], self.leader_err[:k], self.formation_err[:k], self.pair_dist[:k]
+        out: dict = {}
+        w_lead = _window(t, self.t_takeoff_end_s, self.t_land_end_s)
+        out["leader_tracking_rms_m"], out["leader_tracking_max_m"] = _rms_max(lerr[w_lead])
+        if self.followers:
+            settle = settle_time(t, ferr, SETTLE_THRESHOLD_M, 0.0, self.t_land_start_s)
+            out["formation_settle_s"] = settle
+            if settle is not None:
+                w = _window(t, settle + 2.0, self.t_land_start_s)
+                worst = np.max(ferr[w], axis=1) if w.any() else np.zeros(0)
+                rms = (max(float(np.sqrt(np.mean(ferr[w][:, j] ** 2))) for j in range(len(self.followers)))
+                       if w.any() else None)
+                out["formation_rms_m"], out["formation_max_m"] = rms, (float(worst.max()) if worst.size else None)
+            else:
+                out["formation_rms_m"] = out["formation_max_m"] = None
+        else:
+            out["formation_settle_s"] = out["formation_rms_m"] = out["formation_max_m"] = None
+        if self.burst_onset_s is not None:
+            both = np.column_stack((lerr, ferr))
+            rec = settle_time(t, both, RECOVERY_THRESHOLD_M, self.burst_onset_s, self.t_land_start_s)
+            out["recovery_s"] = None if rec is None else max(0.0, rec - self.burst_onset_s)
+        else:
+            out["recovery_s"] = None
+        out["min_pair_distance_m"] = float(pd.min()) if np.isfinite(pd).any() else None
+        settle = out["formation_settle_s"]
+        if settle is not None and np.isfinite(pd).any():
+            w = _window(t, settle, self.t_land_start_s)
+            out["min_pair_distance_after_settle_m"] = float(pd[w].min()) if w.any() else None
+        else:
+            out["min_pair_distance_after_settle_m"] = None
+        out["pwm_min_us"] = None if self._pwm_min is None else float(self._pwm_min)
+        out["pwm_max_us"] = None if self._pwm_max is None else float(self._pwm_max)
+        out["pwm_hover_us"] = float(np.mean(np.concatenate(self._hover_pwm))) if self._hover_pwm else None
+        out["pwm_saturated_fraction"] = (self._saturated_count / self._armed_pwm_count
+                                         if self._armed_pwm_count else None)
+        if self._energy_samples > 1:
+            hover = 4.0 * self.hover_rotor_thrust_n ** 2 * (self._energy_prev[0] - self._energy_t0)
+            out["energy_ratio"] = float(np.max(self._energy_integral / hover))
+        else:
+            out["energy_ratio"] = None
+        if outcome is None:
+            spacing = float(np.max(np.linalg.norm(self.slots_frd_m, axis=1), initial=0.0))
+            outcome = judge_outcome(self.finite, lerr, ferr, pd, spacing)
+        out["outcome"] = outcome.value
+        return {key: (None if isinstance(v, float) and not math.isfinite(v) else v) for key, v in out.items()}
+
+
 def compute_metrics(*, t: np.ndarray, pos_ned_m: np.ndarray, leader_ref_ned_m: np.ndarray, leader_yaw_rad: np.ndarray,
                     slots_frd_m: np.ndarray, pwm_us: np.ndarray, armed: np.ndarray, rotor_thrust_n: np.ndarray,
                     hover_rotor_thrust_n: float, t_takeoff_end_s: float, t_land_start_s: float,
                     t_land_end_s: float, t_hover_window_s: tuple[float, float], burst_onset_s: float | None,
                     leader_index: int = 0, outcome: RunOutcome | None = None) -> dict:
-    """Every figure of metrics.json (module docstring); arrays are sampled at times t (K,)."""
-    out: dict = {}
-    leader = pos_ned_m[:, leader_index]
-    lerr = np.linalg.norm(leader - leader_ref_ned_m, axis=1)
-    w_lead = _window(t, t_takeoff_end_s, t_land_end_s)
-    out["leader_tracking_rms_m"], out["leader_tracking_max_m"] = _rms_max(lerr[w_lead])
-    followers = [i for i in range(pos_ned_m.shape[1]) if i != leader_index]
-    if followers:
-        target = formation_targets(leader, leader_yaw_rad, slots_frd_m)
-        ferr = np.linalg.norm(pos_ned_m[:, followers] - target, axis=2)  # (K, M)
-        settle = settle_time(t, ferr, SETTLE_THRESHOLD_M, 0.0, t_land_start_s)
-        out["formation_settle_s"] = settle
-        if settle is not None:
-            w = _window(t, settle + 2.0, t_land_start_s)
-            worst = np.max(ferr[w], axis=1) if w.any() else np.zeros(0)
-            rms = max(float(np.sqrt(np.mean(ferr[w][:, j] ** 2))) for j in range(len(followers))) if w.any() else None
-            out["formation_rms_m"], out["formation_max_m"] = rms, (float(worst.max()) if worst.size else None)
-        else:
-            out["formation_rms_m"] = out["formation_max_m"] = None
-    else:
-        ferr = np.zeros((t.size, 0))
-        out["formation_settle_s"] = out["formation_rms_m"] = out["formation_max_m"] = None
-    if burst_onset_s is not None:
-        both = np.column_stack((lerr, ferr))
-        rec = settle_time(t, both, RECOVERY_THRESHOLD_M, burst_onset_s, t_land_start_s)
-        out["recovery_s"] = None if rec is None else max(0.0, rec - burst_onset_s)
-    else:
-        out["recovery_s"] = None
-    pd = pair_distances(pos_ned_m)
-    out["min_pair_distance_m"] = float(pd.min()) if np.isfinite(pd).any() else None
-    settle = out["formation_settle_s"]
-    if settle is not None and np.isfinite(pd).any():
-        w = _window(t, settle, t_land_start_s)
-        out["min_pair_distance_after_settle_m"] = float(pd[w].min()) if w.any() else None
-    else:
-        out["min_pair_distance_after_settle_m"] = None
-    armed_pwm = pwm_us[armed]
-    out["pwm_min_us"] = float(armed_pwm.min()) if armed_pwm.size else None
-    out["pwm_max_us"] = float(armed_pwm.max()) if armed_pwm.size else None
-    wh = _window(t, *t_hover_window_s)
-    out["pwm_hover_us"] = float(np.mean(pwm_us[wh])) if wh.any() else None
-    if armed_pwm.size:
-        sat = (armed_pwm <= 1000.5) | (armed_pwm >= 1999.5)
-        out["pwm_saturated_fraction"] = float(np.mean(sat))
-    else:
-        out["pwm_saturated_fraction"] = None
-    wf = _window(t, 0.0, t_land_end_s)
-    if wf.sum() > 1:
-        tt = t[wf]
-        p2 = np.sum(rotor_thrust_n[wf] ** 2, axis=2)  # (K, N)
-        integral = np.trapezoid(p2, tt, axis=0)
-        hover = 4.0 * hover_rotor_thrust_n ** 2 * (tt[-1] - tt[0])
-        out["energy_ratio"] = float(np.max(integral / hover))
-    else:
-        out["energy_ratio"] = None
-    if outcome is None:
-        outcome = judge_outcome(pos_ned_m, lerr, ferr, pd, float(np.max(np.linalg.norm(slots_frd_m, axis=1), initial=0.0)))
-    out["outcome"] = outcome.value
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
+    """Every figure of metrics.json (module docstring) from whole arrays sampled at times t (K,)."""
+    stream = MetricsStream(capacity=t.shape[0], n_vehicles=pos_ned_m.shape[1], slots_frd_m=slots_frd_m,
+                           hover_rotor_thrust_n=hover_rotor_thrust_n, t_takeoff_end_s=t_takeoff_end_s,
+                           t_land_start_s=t_land_start_s, t_land_end_s=t_land_end_s,
+                           t_hover_window_s=t_hover_window_s, burst_onset_s=burst_onset_s, leader_index=leader_index)
+    for k in range(0, t.shape[0], CHUNK_SAMPLES):
+        s = slice(k, k + CHUNK_SAMPLES)
+        stream.add(t=t[s], pos_ned_m=pos_ned_m[s], leader_ref_ned_m=leader_ref_ned_m[s],
+                   leader_yaw_rad=leader_yaw_rad[s], pwm_us=pwm_us[s], armed=armed[s], rotor_thrust_n=rotor_thrust_n[s])
+    return stream.result(outcome)
 
 
-def judge_outcome(pos_ned_m, leader_err, formation_err, pair_dist, spacing_m: float = 0.0) -> RunOutcome:
-    """NAN_VALUE, COLLISION (a pair closer than 0.3 m), FLY_AWAY (leader 10 m off its reference, or a
-    follower 10 m farther from its slot than the spacing), else COMPLETE."""
-    if not np.all(np.isfinite(pos_ned_m)):
+CHUNK_SAMPLES = 256
+"""Samples per `MetricsStream.add` call from a whole array (bounds the temporaries)."""
+
+
+def judge_outcome(finite: bool, leader_err, formation_err, pair_dist, spacing_m: float = 0.0) -> RunOutcome:
+    """NAN_VALUE (a non-finite position), COLLISION (a pair closer than 0.3 m), FLY_AWAY (leader 10 m off its
+    reference, or a follower 10 m farther from its slot than the spacing), else COMPLETE."""
+    if not finite:
         return RunOutcome.NAN_VALUE
     if np.isfinite(pair_dist).any() and np.min(pair_dist) < COLLISION_DISTANCE_M:
         return RunOutcome.COLLISION

@@ -52,26 +52,28 @@ class MissionPlan:
     def slot_reference(self, t_s: float) -> SlotReference:
         """The followers' slots at time t, with rates, for the formation law."""
         span = self.t_spread_end_s - self.t_spread_start_s
-        delta = self.slot_final_frd_m - self.spawn_offset_frd_m
         if span <= 0.0:
             s, ds, dds = (1.0 if t_s >= self.t_spread_start_s else 0.0), 0.0, 0.0
         else:
             s, ds, dds, _ = min_jerk_profile(t_s - self.t_spread_start_s, span)
             s, ds, dds = float(s), float(ds), float(dds)
-        return SlotReference(self.spawn_offset_frd_m + s * delta, ds * delta, dds * delta)
+        return self.slot_reference_at(s, ds, dds)
 
-    def slot_reference_many(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Slots at many times: offset, rate, acceleration, each (K, M, 3)."""
+    def slot_profile_many(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The spread's progress s(t) in [0, 1] and its first two derivatives at many times, each (K,):
+        the slots are spawn + s delta, their rate s' delta and acceleration s'' delta (`slot_reference_at`)."""
         t = np.asarray(t_s, dtype=float)
         span = self.t_spread_end_s - self.t_spread_start_s
-        delta = self.slot_final_frd_m - self.spawn_offset_frd_m
         if span <= 0.0:
             s = (t >= self.t_spread_start_s).astype(float)
-            ds = dds = np.zeros_like(t)
-        else:
-            s, ds, dds, _ = min_jerk_profile(t - self.t_spread_start_s, span)
-        off = self.spawn_offset_frd_m[None] + s[:, None, None] * delta[None]
-        return off, ds[:, None, None] * delta[None], dds[:, None, None] * delta[None]
+            return s, np.zeros_like(t), np.zeros_like(t)
+        s, ds, dds, _ = min_jerk_profile(t - self.t_spread_start_s, span)
+        return s, ds, dds
+
+    def slot_reference_at(self, s: float, ds: float, dds: float) -> SlotReference:
+        """The slots for one point (s, s', s'') of the spread's profile (`slot_profile_many`)."""
+        delta = self.slot_final_frd_m - self.spawn_offset_frd_m
+        return SlotReference(self.spawn_offset_frd_m + s * delta, ds * delta, dds * delta)
 
     def phases(self) -> list[tuple[str, float, float]]:
         return [("takeoff", 0.0, self.t_takeoff_end_s),

@@ -12,26 +12,40 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import time
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from flight.attitude import AttitudeLqr, AttitudeThrustSetpoint
-from flight.formation import FormationSmc, LeaderState, SlotReference, heading_to_ned
+from flight.formation import FormationSmc, LeaderState, heading_to_ned
 from flight.position import PositionLqr, acceleration_to_attitude_thrust
 from model import quaternion as quat
 from model.airframe import Airframe
-from scenarios.metrics import RunOutcome, compute_metrics
+from scenarios.metrics import MetricsStream, RunOutcome
 from scenarios.mission import MissionPlan, build_plan
 from scenarios.spec import ScenarioSpec
 from sim.disturbances import BandLimitedWhiteNoise, DrydenGusts, WindDrag
 from sim.fleet import Fleet
 
 
+LOG_MAX_VEHICLE_SAMPLES = 500_000
+"""log.npz keeps every control period while (periods x vehicles) stays within this (about 85 MB); beyond, every
+d-th period (`log_decimation`).  The metrics always see every period."""
+
+CHUNK_STEPS = 256
+"""Control periods buffered before they go to the metrics in one call."""
+
+
+def log_decimation(k_steps: int, n: int, budget: int = LOG_MAX_VEHICLE_SAMPLES) -> int:
+    """The d of 'every d-th control period' for a log of k_steps periods of n vehicles."""
+    return max(1, math.ceil(k_steps * n / budget))
+
+
 @dataclasses.dataclass
 class RunLog:
-    """Time series of a run, sampled every control period (after each step); K samples."""
+    """Time series of a run, sampled after every `every`-th control step (`log_decimation`); K samples."""
 
     t_s: np.ndarray  # (K,)
     pos_ned_m: np.ndarray  # (K, N, 3)
@@ -43,6 +57,13 @@ class RunLog:
     leader_ref_ned_m: np.ndarray  # (K, 3)
     follower_target_ned_m: np.ndarray  # (K, M, 3) the moving slot the law tracks
 
+    @classmethod
+    def empty(cls, k: int, n: int, leader_ref_ned_m: np.ndarray) -> "RunLog":
+        return cls(t_s=np.zeros(k), pos_ned_m=np.zeros((k, n, 3)), vel_ned_m_s=np.zeros((k, n, 3)),
+                   q_wxyz=np.zeros((k, n, 4)), pwm_us=np.zeros((k, n, 4)), rotor_thrust_n=np.zeros((k, n, 4)),
+                   armed=np.zeros((k, n), bool), leader_ref_ned_m=leader_ref_ned_m,
+                   follower_target_ned_m=np.zeros((k, n - 1, 3)))
+
 
 @dataclasses.dataclass
 class RunResult:
@@ -51,6 +72,8 @@ class RunResult:
     log: RunLog
     metrics: dict
     outcome: RunOutcome
+    wall_s: float = 0.0
+    """Wall time of the run (plan, flight and metrics)."""
 
 
 def build_disturbances(spec: ScenarioSpec, n: int) -> list:
@@ -90,7 +113,7 @@ class OfflineSwarm:
         self.horizon_steps = horizon_steps
         ts = np.arange(horizon_steps + 1) * self.fleet.dt_s
         self.ref = self.plan.leader_trajectory.sample_many(ts)
-        self.slot_off, self.slot_rate, self.slot_acc = self.plan.slot_reference_many(ts)
+        self.slot_s, self.slot_ds, self.slot_dds = self.plan.slot_profile_many(ts)
         self.follower_target = np.zeros((n - 1, 3))
         self._yaw = np.zeros(n)
         self._acc = np.zeros((n, 3))
@@ -110,7 +133,7 @@ class OfflineSwarm:
         if self.fleet.n > 1:
             leader = LeaderState(st.pos_ned_m[0], st.vel_ned_m_s[0], acc_l[0], yaw_l, ref["yaw_rate_rad_s"][k],
                                  ref["yaw_acc_rad_s2"][k])
-            slots = SlotReference(self.slot_off[k], self.slot_rate[k], self.slot_acc[k])
+            slots = self.plan.slot_reference_at(self.slot_s[k], self.slot_ds[k], self.slot_dds[k])
             out = self.formation.update(leader, st.pos_ned_m[1:], st.vel_ned_m_s[1:], slots)
             acc[1:] = out.acc_ned_m_s2
             # p_L + R r_d = p_F + R e, since e = r_d - R^T (p_F - p_L)
@@ -128,35 +151,45 @@ class OfflineSwarm:
 
 
 def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
-                 progress: Callable[[float, float], None] | None = None) -> RunResult:
+                 progress: Callable[[float, float], None] | None = None,
+                 log_max_vehicle_samples: int = LOG_MAX_VEHICLE_SAMPLES) -> RunResult:
     """Fly a scenario offline to its end; returns the log, the metrics and the outcome.
 
-    A KeyboardInterrupt (Ctrl-C) ends the run early with outcome ABORTED and everything flown so far kept."""
+    The metrics see every control period as it is flown (`MetricsStream`); the log keeps every d-th one
+    (`log_decimation`), so memory grows as O(N) per period.  A KeyboardInterrupt (Ctrl-C) or running out of
+    memory ends the run early with outcome ABORTED (and `metrics["aborted_by"]` saying which), everything
+    flown so far kept."""
+    wall0 = time.perf_counter()
     swarm = OfflineSwarm(spec, airframe)
     plan, fleet = swarm.plan, swarm.fleet
     k_steps = swarm.horizon_steps
-    n, m = fleet.n, fleet.n - 1
-    log = RunLog(t_s=np.zeros(k_steps), pos_ned_m=np.zeros((k_steps, n, 3)), vel_ned_m_s=np.zeros((k_steps, n, 3)),
-                 q_wxyz=np.zeros((k_steps, n, 4)), pwm_us=np.zeros((k_steps, n, 4)),
-                 rotor_thrust_n=np.zeros((k_steps, n, 4)), armed=np.zeros((k_steps, n), bool),
-                 leader_ref_ned_m=swarm.ref["pos_ned_m"][1:k_steps + 1].copy(),
-                 follower_target_ned_m=np.zeros((k_steps, m, 3)))
+    n = fleet.n
+    every = log_decimation(k_steps, n, log_max_vehicle_samples)
+    log = RunLog.empty((k_steps + every - 1) // every, n, swarm.ref["pos_ned_m"][1:k_steps + 1:every].copy())
+    stream = metrics_stream(spec, plan, swarm.airframe, capacity=k_steps)
+    chunk = _Chunk(min(CHUNK_STEPS, max(k_steps, 1)), n)
     outcome = None
+    aborted_by = None
     last_report = -1.0
-    done = 0
+    done = rows = 0
     try:
         for k in range(k_steps):
             swarm.step()
             x = fleet.x
-            log.t_s[k] = fleet.t_s
-            log.pos_ned_m[k] = x[0:3].T
-            log.vel_ned_m_s[k] = x[3:6].T
-            log.q_wxyz[k] = x[6:10].T
-            log.pwm_us[k] = fleet.pwm_us
-            log.rotor_thrust_n[k] = fleet.rotor_thrust_n
-            log.armed[k] = swarm.armed
-            log.follower_target_ned_m[k] = swarm.follower_target
+            chunk.put(fleet, swarm.armed)
+            if k % every == 0:
+                log.t_s[rows] = fleet.t_s
+                log.pos_ned_m[rows] = x[0:3].T
+                log.vel_ned_m_s[rows] = x[3:6].T
+                log.q_wxyz[rows] = x[6:10].T
+                log.pwm_us[rows] = fleet.pwm_us
+                log.rotor_thrust_n[rows] = fleet.rotor_thrust_n
+                log.armed[rows] = swarm.armed
+                log.follower_target_ned_m[rows] = swarm.follower_target
+                rows += 1
             done = k + 1
+            if chunk.full():
+                chunk.flush(stream, swarm.ref["pos_ned_m"])
             if not np.isfinite(x).all():
                 outcome = RunOutcome.NAN_VALUE
                 break
@@ -164,29 +197,70 @@ def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
                 last_report = fleet.t_s
                 progress(fleet.t_s, plan.t_end_s)
     except KeyboardInterrupt:  # Ctrl-C: keep what was flown, with the outcome saying so
-        outcome = RunOutcome.ABORTED
-    if done < k_steps:
-        log = _truncate(log, done)
-    metrics = metrics_of(spec, plan, log, swarm.airframe, outcome)
-    return RunResult(spec, plan, log, metrics, RunOutcome(metrics["outcome"]))
+        outcome, aborted_by = RunOutcome.ABORTED, "interrupt"
+    except MemoryError:
+        outcome, aborted_by = RunOutcome.ABORTED, "out of memory"
+    chunk.flush(stream, swarm.ref["pos_ned_m"], upto=done)
+    if rows < log.t_s.shape[0]:
+        log = _truncate(log, rows)
+    metrics = stream.result(outcome)
+    metrics["sim_duration_s"] = done * fleet.dt_s
+    if aborted_by is not None:
+        metrics["aborted_by"] = aborted_by
+    return RunResult(spec, plan, log, metrics, RunOutcome(metrics["outcome"]), time.perf_counter() - wall0)
+
+
+class _Chunk:
+    """The last few control periods, as the metrics need them, until they go to the stream in one call."""
+
+    def __init__(self, size: int, n: int) -> None:
+        self.t_s = np.zeros(size)
+        self.pos_ned_m = np.zeros((size, n, 3))
+        self.leader_q_wxyz = np.zeros((size, 4))
+        self.pwm_us = np.zeros((size, n, 4))
+        self.rotor_thrust_n = np.zeros((size, n, 4))
+        self.armed = np.zeros((size, n), bool)
+        self.count = 0
+        self.first_step = 0  # the control step of row 0
+
+    def put(self, fleet: Fleet, armed: np.ndarray) -> None:
+        i = self.count
+        x = fleet.x
+        self.t_s[i] = fleet.t_s
+        self.pos_ned_m[i] = x[0:3].T
+        self.leader_q_wxyz[i] = x[6:10, 0]
+        self.pwm_us[i] = fleet.pwm_us
+        self.rotor_thrust_n[i] = fleet.rotor_thrust_n
+        self.armed[i] = armed
+        self.count = i + 1
+
+    def full(self) -> bool:
+        return self.count == self.t_s.shape[0]
+
+    def flush(self, stream: MetricsStream, leader_ref_ned_m: np.ndarray, upto: int | None = None) -> None:
+        """Hand the buffered periods to the stream; `upto` (periods flown in all) drops a period cut short."""
+        b = self.count if upto is None else min(self.count, upto - self.first_step)
+        if b > 0:
+            k0 = self.first_step
+            stream.add(t=self.t_s[:b], pos_ned_m=self.pos_ned_m[:b], leader_ref_ned_m=leader_ref_ned_m[k0 + 1:k0 + 1 + b],
+                       leader_yaw_rad=quat.yaw_of(self.leader_q_wxyz[:b]), pwm_us=self.pwm_us[:b],
+                       armed=self.armed[:b], rotor_thrust_n=self.rotor_thrust_n[:b])
+        self.first_step += self.count
+        self.count = 0
 
 
 def _truncate(log: RunLog, k: int) -> RunLog:
     return RunLog(**{f.name: getattr(log, f.name)[:k] for f in dataclasses.fields(RunLog)})
 
 
-def metrics_of(spec: ScenarioSpec, plan: MissionPlan, log: RunLog, airframe: Airframe,
-               outcome: RunOutcome | None = None) -> dict:
-    yaw_l = quat.yaw_of(log.q_wxyz[:, 0])
+def metrics_stream(spec: ScenarioSpec, plan: MissionPlan, airframe: Airframe, capacity: int) -> MetricsStream:
+    """The metrics of a scenario's run, fed period by period."""
     burst = min((nz.t_start_s for nz in spec.noise), default=None) if spec.burst else None
     hover_window = (plan.t_path_end_s + 0.5, plan.t_land_start_s)
-    return compute_metrics(t=log.t_s, pos_ned_m=log.pos_ned_m, leader_ref_ned_m=log.leader_ref_ned_m,
-                           leader_yaw_rad=yaw_l, slots_frd_m=plan.slot_final_frd_m, pwm_us=log.pwm_us,
-                           armed=log.armed, rotor_thrust_n=log.rotor_thrust_n,
-                           hover_rotor_thrust_n=airframe.hover_rotor_thrust_n,
-                           t_takeoff_end_s=plan.t_takeoff_end_s, t_land_start_s=plan.t_land_start_s,
-                           t_land_end_s=plan.t_land_end_s, t_hover_window_s=hover_window, burst_onset_s=burst,
-                           outcome=outcome)
+    return MetricsStream(capacity=capacity, n_vehicles=spec.n_vehicles, slots_frd_m=plan.slot_final_frd_m,
+                         hover_rotor_thrust_n=airframe.hover_rotor_thrust_n, t_takeoff_end_s=plan.t_takeoff_end_s,
+                         t_land_start_s=plan.t_land_start_s, t_land_end_s=plan.t_land_end_s,
+                         t_hover_window_s=hover_window, burst_onset_s=burst)
 
 
 def write_outputs(result: RunResult, out_dir: Path, *, plots: bool = True) -> list[Path]:
@@ -195,12 +269,13 @@ def write_outputs(result: RunResult, out_dir: Path, *, plots: bool = True) -> li
     m = dict(result.metrics)
     m["scenario"] = result.spec.name
     m["hover_pwm_predicted_us"] = Airframe().hover_pwm_us
+    m["wall_s"] = result.wall_s
     p = out_dir / "metrics.json"
     p.write_text(json.dumps(m, indent=2) + "\n")
     written.append(p)
     log = result.log
     npz = out_dir / "log.npz"
-    np.savez_compressed(npz, **{f.name: getattr(log, f.name) for f in dataclasses.fields(RunLog)})
+    np.savez(npz, **{f.name: getattr(log, f.name) for f in dataclasses.fields(RunLog)})  # floats hardly compress
     written.append(npz)
     if plots:
         from scenarios import plots as plotting

@@ -10,6 +10,14 @@ import numpy as np
 from model.frames import ned_to_paper_zup
 
 
+MAX_PANELS = 8
+"""Vehicles shown in the per-vehicle figures (quaternions, PWM)."""
+MAX_TRACES = 24
+"""Vehicles shown in the x, y, z time series."""
+MAX_POINTS = 2000
+"""Samples drawn per curve at most (every d-th sample of a longer series)."""
+
+
 def _plt():
     import matplotlib
 
@@ -40,12 +48,24 @@ def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wx
                   pwm_t_s: np.ndarray | None = None) -> list[Path]:
     """Write trajectory_xyz.png, quaternions.png, pwm.png and top_view.png; return their paths.
 
-    pos_ned_m (K, N, 3), q_wxyz (K, N, 4), pwm_us (K', N, 4) sampled at pwm_t_s (default t_s).
+    pos_ned_m (K, N, 3), q_wxyz (K, N, 4), pwm_us (K', N, 4) sampled at pwm_t_s (default t_s).  A large fleet
+    shows its first MAX_PANELS vehicles in the per-vehicle figures and its first MAX_TRACES in the time
+    series (the top view shows every vehicle).
     """
     plt = _plt()
     out_dir.mkdir(parents=True, exist_ok=True)
-    n = pos_ned_m.shape[1]
-    names = names or (["leader"] + [f"follower {i}" for i in range(1, n)])
+    every = max(1, -(-t_s.shape[0] // MAX_POINTS))  # what is only drawn is decimated
+    t_s, pos_ned_m, q_wxyz = t_s[::every], pos_ned_m[::every], q_wxyz[::every]
+    leader_ref_ned_m = None if leader_ref_ned_m is None else leader_ref_ned_m[::every]
+    follower_target_ned_m = None if follower_target_ned_m is None else follower_target_ned_m[::every]
+    every_pwm = max(1, -(-pwm_us.shape[0] // MAX_POINTS))
+    pwm_us = pwm_us[::every_pwm]
+    pwm_t_s = None if pwm_t_s is None else pwm_t_s[::every_pwm]
+    n_all = pos_ned_m.shape[1]
+    names = names or (["leader"] + [f"follower {i}" for i in range(1, n_all)])
+    n = min(n_all, MAX_TRACES)
+    n_panels = min(n_all, MAX_PANELS)
+    shown = "" if n_all <= MAX_PANELS else f" (the first {n_panels} of {n_all} vehicles)"
     p = ned_to_paper_zup(pos_ned_m)
     ref = ned_to_paper_zup(leader_ref_ned_m) if leader_ref_ned_m is not None else None
     tgt = ned_to_paper_zup(follower_target_ned_m) if follower_target_ned_m is not None else None
@@ -59,12 +79,13 @@ def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wx
         if ref is not None:
             ax.plot(t_s, ref[:, k], "k--", lw=0.9, label="leader reference")
         if tgt is not None:
-            for j in range(tgt.shape[1]):
+            for j in range(min(tgt.shape[1], n - 1)):
                 ax.plot(t_s, tgt[:, j, k], ":", color="gray", lw=0.9, label="slot" if j == 0 else None)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=7, ncol=3)
-    axes[0].set_title(f"{title}: swarm trajectory along x, y and z (paper Figs. 7-9; z up)")
+    traces = "" if n_all <= MAX_TRACES else f", the first {n} of {n_all} vehicles"
+    axes[0].set_title(f"{title}: swarm trajectory along x, y and z (paper Figs. 7-9; z up{traces})")
     axes[-1].set_xlabel("t (s)")
     fig.tight_layout()
     written.append(out_dir / "trajectory_xyz.png")
@@ -84,13 +105,13 @@ def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wx
         ax.set_ylabel(f"{names[i]}\nPWM (us)")
         ax.set_ylim(950, 2050)
 
-    written.append(_per_vehicle_figure(plt, n, quaternions, f"{title}: unit quaternions (paper Fig. 10)",
+    written.append(_per_vehicle_figure(plt, n_panels, quaternions, f"{title}: unit quaternions (paper Fig. 10){shown}",
                                        out_dir / "quaternions.png"))
-    written.append(_per_vehicle_figure(plt, n, pwm, f"{title}: ESC inputs, 1000-2000 us (paper Fig. 11)",
-                                       out_dir / "pwm.png"))
+    written.append(_per_vehicle_figure(plt, n_panels, pwm,
+                                       f"{title}: ESC inputs, 1000-2000 us (paper Fig. 11){shown}", out_dir / "pwm.png"))
 
     fig, ax = plt.subplots(figsize=(7, 7))
-    for i in range(n):
+    for i in range(n_all):
         ax.plot(p[:, i, 1], p[:, i, 0], label=names[i], lw=1.2)
         ax.plot(p[0, i, 1], p[0, i, 0], "o", ms=4, color=ax.lines[-1].get_color())
     if ref is not None:
@@ -100,7 +121,8 @@ def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wx
     ax.invert_xaxis()
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    if n_all <= MAX_TRACES:
+        ax.legend(fontsize=7)
     ax.set_title(f"{title}: top view (start marked o)")
     fig.tight_layout()
     written.append(out_dir / "top_view.png")

@@ -3,6 +3,7 @@ session), determinism, metrics.json, and the swarm-sim CLI (outputs, and clean e
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -131,6 +132,50 @@ def test_every_metric_key_is_present_in_every_run(runs):
             v = m[key]
             assert v is None or isinstance(v, (int, float, str)), (name, key)
         json.dumps(m)  # serialisable
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_streamed_metrics_equal_the_whole_array_oracle(runs):
+    """The runner's metrics, fed period by period, are bit for bit the whole-array figures of its full-rate log."""
+    from model import quaternion as quat
+    from tests.metrics_oracle import batch_metrics
+
+    for name in ("paper-s1", "paper-s1-d1", "paper-s2", "paper-s2-burst"):
+        r = runs(name)
+        spec, plan, log = r.spec, r.plan, r.log
+        assert log.t_s.size == int(round(r.metrics["sim_duration_s"] * spec.control_hz))  # every period logged
+        burst = min(nz.t_start_s for nz in spec.noise) if spec.burst else None
+        expected = batch_metrics(
+            t=log.t_s, pos_ned_m=log.pos_ned_m, leader_ref_ned_m=log.leader_ref_ned_m,
+            leader_yaw_rad=quat.yaw_of(log.q_wxyz[:, 0]), slots_frd_m=plan.slot_final_frd_m, pwm_us=log.pwm_us,
+            armed=log.armed, rotor_thrust_n=log.rotor_thrust_n, hover_rotor_thrust_n=Airframe().hover_rotor_thrust_n,
+            t_takeoff_end_s=plan.t_takeoff_end_s, t_land_start_s=plan.t_land_start_s, t_land_end_s=plan.t_land_end_s,
+            t_hover_window_s=(plan.t_path_end_s + 0.5, plan.t_land_start_s), burst_onset_s=burst)
+        assert {k: r.metrics[k] for k in expected} == expected, name
+        assert r.metrics["sim_duration_s"] == pytest.approx(plan.t_end_s, abs=1.0 / spec.control_hz)
+
+
+@pytest.mark.timeout(60)
+def test_a_long_log_is_decimated_and_the_metrics_are_not(tmp_path):
+    """Past the log's budget the log keeps every d-th period; the metrics still see every period."""
+    from scenarios.offline import run_scenario, write_outputs
+
+    def stop_at_3_s(t, t_end):
+        if t >= 3.0:
+            raise KeyboardInterrupt
+
+    full = run_scenario(load("paper-s1-d1"), progress=stop_at_3_s)
+    thin = run_scenario(load("paper-s1-d1"), progress=stop_at_3_s, log_max_vehicle_samples=3000)
+    every = math.ceil(math.ceil(full.plan.t_end_s * 200 - 1e-9) * 3 / 3000)
+    assert every > 1 and thin.metrics == full.metrics
+    np.testing.assert_array_equal(thin.log.t_s, full.log.t_s[::every])
+    np.testing.assert_array_equal(thin.log.pos_ned_m, full.log.pos_ned_m[::every])
+    np.testing.assert_array_equal(thin.log.leader_ref_ned_m, full.log.leader_ref_ned_m[::every])
+    write_outputs(thin, tmp_path, plots=False)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["sim_duration_s"] == pytest.approx(3.0, abs=0.02) and saved["wall_s"] > 0.0
+    assert saved["aborted_by"] == "interrupt"
 
 
 # ---- bad input ---------------------------------------------------------------------------------------------
