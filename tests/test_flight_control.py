@@ -56,6 +56,40 @@ def test_position_lqr_gain_matches_riccati_solution():
     assert np.all(poles.real < 0)
 
 
+@pytest.mark.timeout(60)
+def test_cached_gains_are_control_lqr_s_and_cover_the_default_designs():
+    """Every cached design is a default one, and its gain is what control.lqr computes now."""
+    from flight.lqr import CACHED_GAINS, _design_key, _solve
+
+    defaults = [(*attitude_model(AF.inertia_diag), *AttitudeLqrWeights().matrices()),
+                (*position_model(), *PositionLqrWeights().matrices())]
+    assert set(CACHED_GAINS) == {_design_key(*d) for d in defaults}
+    for d in defaults:
+        np.testing.assert_allclose(lqr_gain(*d), _solve(*d), rtol=1e-12, atol=1e-15)
+        assert lqr_gain(*d).shape == (3, 6)
+    assert AttitudeLqr(AF).gain.tolist() == lqr_gain(*defaults[0]).tolist()
+
+
+@pytest.mark.timeout(60)
+def test_start_up_does_not_import_python_control():
+    """The vehicles', the ground station's and the offline runner's start-up designs come from the cache."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "import agents.cli, gcs.cli, scenarios.cli\n"
+            "from gcs.controller import FleetController\n"
+            "FleetController()\n"
+            "from scenarios.offline import OfflineSwarm\n"
+            "from scenarios.spec import load\n"
+            "sw = agents.cli.build_swarm(agents.cli.make_parser().parse_args(['-n', '2', '--gcs', 'none']))\n"
+            "OfflineSwarm(load('paper-s1'))\n"
+            "print('control' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=50)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "False"
+
+
 @pytest.mark.timeout(20)
 def test_scalar_lqr_closed_form():
     rng = np.random.default_rng(20)
