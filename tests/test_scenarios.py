@@ -19,6 +19,15 @@ METRIC_KEYS = ("leader_tracking_rms_m", "leader_tracking_max_m", "formation_sett
 PNGS = ("trajectory_xyz.png", "quaternions.png", "pwm.png", "top_view.png")
 
 
+def interrupt_at(t_stop_s: float):
+    """A progress callback that presses Ctrl-C once the run reaches t_stop_s."""
+    def progress(t, t_end):
+        if t >= t_stop_s:
+            raise KeyboardInterrupt
+
+    return progress
+
+
 @pytest.fixture(scope="module")
 def runs():
     """name -> RunResult, each scenario flown at most once in the module."""
@@ -161,12 +170,8 @@ def test_a_long_log_is_decimated_and_the_metrics_are_not(tmp_path):
     """Past the log's budget the log keeps every d-th period; the metrics still see every period."""
     from scenarios.offline import run_scenario, write_outputs
 
-    def stop_at_3_s(t, t_end):
-        if t >= 3.0:
-            raise KeyboardInterrupt
-
-    full = run_scenario(load("paper-s1-d1"), progress=stop_at_3_s)
-    thin = run_scenario(load("paper-s1-d1"), progress=stop_at_3_s, log_max_vehicle_samples=3000)
+    full = run_scenario(load("paper-s1-d1"), progress=interrupt_at(3.0))
+    thin = run_scenario(load("paper-s1-d1"), progress=interrupt_at(3.0), log_max_vehicle_samples=3000)
     every = math.ceil(math.ceil(full.plan.t_end_s * 200 - 1e-9) * 3 / 3000)
     assert every > 1 and thin.metrics == full.metrics
     np.testing.assert_array_equal(thin.log.t_s, full.log.t_s[::every])
@@ -242,11 +247,7 @@ def test_ctrl_c_keeps_the_run_so_far(tmp_path):
     """Ctrl-C in the middle of an offline run ends it with outcome ABORTED and keeps every sample flown."""
     from scenarios.offline import run_scenario, write_outputs
 
-    def interrupt_at_5_s(t, t_end):
-        if t >= 5.0:
-            raise KeyboardInterrupt
-
-    r = run_scenario(load("paper-s1-d1"), progress=interrupt_at_5_s)
+    r = run_scenario(load("paper-s1-d1"), progress=interrupt_at(5.0))
     assert r.outcome.value == "ABORTED" and r.metrics["outcome"] == "ABORTED"
     n = r.log.t_s.size
     assert 5.0 <= r.log.t_s[-1] < 5.1
