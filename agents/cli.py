@@ -133,7 +133,37 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--status-interval", type=_nonneg_float, default=1.0, help="wall s between status lines")
     p.add_argument("--quiet", action="store_true", help="no table and no status line")
     p.add_argument("--index-offset", type=int, default=0, help=argparse.SUPPRESS)
+    z = p.add_argument_group("Zenoh (instead of UDP; docs/architecture.md)")
+    z.add_argument("--zenoh", action="append", default=[], metavar="ENDPOINT",
+                   help="connect the vehicles over Zenoh to a router or peer, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    z.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+                   help="listen for ground stations (peer mode), e.g. tcp/127.0.0.1:7447 (repeatable)")
+    z.add_argument("--group", default=None, help="the vehicles' Zenoh group (default swarm)")
+    z.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config (TLS, ACL, ...)")
+    z.add_argument("--zenoh-mode", default=None, choices=("peer", "client"),
+                   help="default: client when only connecting, peer when listening")
+    z.add_argument("--zenoh-lease", type=_positive(float), default=1.0, metavar="S",
+                   help="lease the vehicles announce: a hung process is declared lost within it (default 1)")
+    z.add_argument("--zenoh-open-timeout", type=_positive(float), default=5.0, metavar="S",
+                   help="give up connecting after this many seconds (default 5)")
     return p
+
+
+def zenoh_link(args):
+    """The process's Zenoh link when --zenoh/--zenoh-listen/--zenoh-config is given, else None."""
+    if not (args.zenoh or args.zenoh_listen or args.zenoh_config):
+        if args.group is not None:
+            raise ValueError("--group needs --zenoh, --zenoh-listen or --zenoh-config")
+        return None
+    from link.zenoh_transport import DEFAULT_GROUP, ZenohOptions, ZenohVehicleLink, parse_endpoints
+
+    def eps(texts):
+        return tuple(e for t in texts for e in parse_endpoints(t))
+
+    opts = ZenohOptions(connect=eps(args.zenoh), listen=eps(args.zenoh_listen), mode=args.zenoh_mode,
+                        config_file=args.zenoh_config, open_timeout_s=args.zenoh_open_timeout,
+                        lease_s=args.zenoh_lease)
+    return ZenohVehicleLink(opts, args.group or DEFAULT_GROUP)
 
 
 COLOCATED_PAD_M = 0.8
@@ -220,9 +250,13 @@ def build_swarm(args):
         except ValueError as exc:
             raise ValueError(f"--noise: {exc}") from None
     transports = []
+    zlink = zenoh_link(args)
+    if zlink is not None:
+        gcs = zlink.gcs_address
     try:
         for i in range(n):
-            transports.append(UdpTransport((args.bind, args.base_port + i if args.base_port else 0)))
+            transports.append(zlink.transport(args.sysid_base + i) if zlink is not None else
+                              UdpTransport((args.bind, args.base_port + i if args.base_port else 0)))
         announce_boot(transports, personalities, [args.sysid_base + i for i in range(n)], gcs)
         from agents.swarm import SwarmConfig, SwarmSitl, build_specs
         specs = build_specs(n, personalities, args.sysid_base, lambda i: transports[i])
@@ -233,6 +267,8 @@ def build_swarm(args):
     except BaseException:
         for t in transports:
             t.close()
+        if zlink is not None:
+            zlink.close()
         raise
 
 
@@ -333,6 +369,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = make_parser().parse_args(argv)
     if args.processes > 1 and args.count > 1:
+        if args.zenoh_listen:
+            print("swarm-sitl: error: --zenoh-listen needs --processes 1 (shards cannot share a listener; "
+                  "connect them to a swarm-router instead)", file=sys.stderr)
+            return 2
         return _run_sharded(args, argv)
     stop = {"flag": False}
 

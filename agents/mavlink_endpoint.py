@@ -105,6 +105,7 @@ class MavlinkEndpoint:
         """Decode every datagram that has arrived; bad frames are counted and dropped, never raised."""
         out: list[tuple[mavlink.MAVLink_message, Address]] = []
         c = self.counters
+        stream = getattr(self.transport, "stream", False)
         for data, addr in self.transport.receive(max_datagrams):
             c.rx_datagrams += 1
             c.rx_bytes += len(data)
@@ -115,7 +116,7 @@ class MavlinkEndpoint:
                 c.bad_other += 1
                 _reset_parser(parser)
                 continue
-            if parser.buf_len() > 0:
+            if parser.buf_len() > 0 and not stream:  # a datagram ends every frame; a stream's sample need not
                 c.bad_truncated += 1
                 _reset_parser(parser)
             valid = False

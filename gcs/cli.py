@@ -34,7 +34,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--connect", action="append", metavar="CONN",
-                        help=f"udpin:HOST:PORT or udpout:HOST:PORT (repeatable; default {DEFAULT_CONNECTION})")
+                        help=f"udpin:HOST:PORT, udpout:HOST:PORT or zenoh:[GROUP@]ENDPOINT[,ENDPOINT] "
+                             f"(repeatable; default {DEFAULT_CONNECTION})")
+        sp.add_argument("--zenoh-config", default=None, metavar="FILE",
+                        help="a Zenoh JSON5 config for the zenoh: connections (TLS, access control)")
+        sp.add_argument("--zenoh-open-timeout", type=float, default=5.0, metavar="S",
+                        help="zenoh: give up connecting after this many seconds (default 5)")
         sp.add_argument("--sysid", type=int, default=255, help="the GCS's own MAVLink sysid (default 255)")
         sp.add_argument("--lost-timeout", type=float, default=1.5, metavar="S",
                         help="a vehicle silent this long (its own time) is lost (default 1.5)")
@@ -139,7 +144,8 @@ def run_command(args) -> int:
     tlog_path = out / "flight.tlog"
     tlog = TlogWriter(tlog_path)
     try:
-        link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, tlog=tlog)
+        link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, tlog=tlog,
+                            zenoh_config=args.zenoh_config, zenoh_open_timeout_s=args.zenoh_open_timeout)
     except LinkError:
         tlog.close()
         raise

@@ -262,7 +262,8 @@ class Console:
 
 
 def console_command(args) -> int:
-    link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid)
+    link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, zenoh_config=args.zenoh_config,
+                        zenoh_open_timeout_s=args.zenoh_open_timeout)
     st = Station(link, lost_timeout_s=args.lost_timeout)
     con = Console(st, control_hz=args.rate)
     sel = selectors.DefaultSelector()

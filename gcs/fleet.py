@@ -160,6 +160,7 @@ class Fleet:
         self.reference_lla: tuple[float, float, float] | None = None  # common frame origin, deg, deg, m
         self.ignored = 0
         self.events: deque[str] = deque(maxlen=200)
+        self._link_lost: list[Vehicle] = []
         self._alloc(capacity)
 
     # ---- storage ---------------------------------------------------------------------------------
@@ -383,7 +384,7 @@ class Fleet:
         """Declare lost every vehicle silent for lost_timeout_s of fleet time (or wall_timeout_s of wall
         time); returns the newly lost."""
         now_wall = self._wall()
-        newly = []
+        newly, self._link_lost = self._link_lost, []
         for v in self.by_slot:
             if v.lost:
                 continue
@@ -393,6 +394,15 @@ class Fleet:
                 newly.append(v)
                 self.events.append(f"vehicle {v.sysid}: LOST (silent {self.t_s - v.last_seen_t_s:.1f} s)")
         return newly
+
+    def mark_lost(self, sysid: int, why: str) -> None:
+        """Declare a vehicle lost now on its link's word (its Zenoh liveliness token went); `check_lost`
+        returns it with the silent ones.  A frame heard later brings it back, as for a silent vehicle."""
+        v = self.vehicles.get(sysid)
+        if v is not None and not v.lost:
+            v.lost = True
+            self._link_lost.append(v)
+            self.events.append(f"vehicle {v.sysid}: LOST ({why})")
 
     def set_reference(self, v: Vehicle) -> None:
         """Make v's clock the reference (its offset stops being adjusted): the mission runs on the leader's

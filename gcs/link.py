@@ -9,6 +9,9 @@ Connection strings (as MAVProxy's and mavutil's):
     udpin:HOST:PORT    bind HOST:PORT and talk to every peer that sends a valid frame (fan-in; the default
                        udpin:0.0.0.0:14550, where swarm-sitl and sim_vehicle send)
     udpout:HOST:PORT   an ephemeral local port that sends to a vehicle listening on HOST:PORT
+    zenoh:[GROUP@]ENDPOINT[,ENDPOINT...]   the vehicles of one Zenoh group (default group swarm) through a
+                       router or a listening peer (link.zenoh_transport): the key is the vehicle's binding,
+                       and a vehicle whose liveliness token goes is reported lost at once
 
 Routing follows the MAVLink routing guide: a message for sysid S goes on the channel (and to the address) where
 S was last heard; broadcasts go to every known peer and every udpout address.
@@ -39,19 +42,27 @@ class LinkError(Exception):
 
 @dataclasses.dataclass(frozen=True)
 class ConnectionSpec:
-    kind: str  # "udpin" | "udpout" | "mem"
-    host: str
+    kind: str  # "udpin" | "udpout" | "mem" | "zenoh"
+    host: str  # zenoh: "[GROUP@]ENDPOINT[,ENDPOINT...]"
     port: int
 
     def __str__(self) -> str:
-        return f"{self.kind}:{self.host}:{self.port}"
+        return f"{self.kind}:{self.host}" if self.kind == "zenoh" else f"{self.kind}:{self.host}:{self.port}"
 
 
 def parse_connection(text: str) -> ConnectionSpec:
     """'udpin:HOST:PORT' | 'udpout:HOST:PORT' (| 'mem:HOST:PORT' for an in-memory network) -> spec."""
     kind, sep, rest = text.partition(":")
+    if kind == "zenoh" and sep:
+        from link.zenoh_transport import parse_target
+
+        try:
+            parse_target(rest)
+        except TransportError as exc:
+            raise LinkError(f"bad connection {text!r}: {exc}") from None
+        return ConnectionSpec("zenoh", rest, 0)
     if not sep or kind not in ("udpin", "udpout", "udp", "mem"):
-        raise LinkError(f"bad connection {text!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+        raise LinkError(f"bad connection {text!r}: expected udpin:HOST:PORT, udpout:HOST:PORT or zenoh:ENDPOINT")
     if kind == "udp":  # mavutil's synonym of udpin
         kind = "udpin"
     try:
@@ -73,17 +84,27 @@ class Channel:
         self.spec = spec
         self.transport = transport
         self.fixed_peers: list[Address] = [] if spec.kind == "udpin" else [(spec.host, spec.port)]
+        self.keyed = spec.kind == "zenoh"
+        """One key per vehicle (Zenoh): the address is (group prefix, sysid), fixed_peers the group's broadcast."""
+        if self.keyed:
+            self.fixed_peers = [transport.local_address]
         self.learned_peers: dict[Address, None] = {}
 
     def peers(self) -> list[Address]:
+        if self.keyed:  # one put reaches every vehicle of the group
+            return self.fixed_peers
         out = list(self.fixed_peers)
         out.extend(a for a in self.learned_peers if a not in out)
         return out
 
 
-def open_channel(index: int, spec: ConnectionSpec, network: MemoryNetwork | None = None) -> Channel:
+def open_channel(index: int, spec: ConnectionSpec, network: MemoryNetwork | None = None, *,
+                 zenoh=None, gcs_sysid: int = GCS_SYSID_DEFAULT) -> Channel:
+    """`zenoh`: a link.zenoh_transport.ZenohOptions whose config file and timeouts apply to zenoh: channels."""
     try:
-        if spec.kind == "mem":
+        if spec.kind == "zenoh":
+            transport = _open_zenoh(spec, zenoh, gcs_sysid)
+        elif spec.kind == "mem":
             if network is None:
                 raise LinkError(f"{spec}: an in-memory connection needs a MemoryNetwork")
             transport = network.endpoint((spec.host, spec.port))
@@ -97,6 +118,14 @@ def open_channel(index: int, spec: ConnectionSpec, network: MemoryNetwork | None
     except TransportError as exc:
         raise LinkError(str(exc)) from None
     return Channel(index, spec, transport)
+
+
+def _open_zenoh(spec: ConnectionSpec, options, gcs_sysid: int) -> DatagramTransport:
+    from link.zenoh_transport import ZenohGroupTransport, ZenohOptions, parse_target
+
+    group, endpoints = parse_target(spec.host)
+    opts = dataclasses.replace(options or ZenohOptions(), connect=endpoints)
+    return ZenohGroupTransport(opts, group, gcs_sysid)
 
 
 def _resolve(spec: ConnectionSpec) -> None:
@@ -148,6 +177,8 @@ class LinkCounters:
     bad_frames: int = 0
     send_errors: int = 0
     unroutable: int = 0
+    wrong_key: int = 0
+    """Frames on a vehicle's Zenoh key whose sysid is another's: dropped (the key is the binding)."""
 
 
 class GcsLink:
@@ -180,12 +211,20 @@ class GcsLink:
         self.counters = LinkCounters()
 
     @classmethod
-    def open(cls, connections: list[str], *, network: MemoryNetwork | None = None, **kw) -> "GcsLink":
+    def open(cls, connections: list[str], *, network: MemoryNetwork | None = None,
+             zenoh_config: str | None = None, zenoh_open_timeout_s: float = 5.0, **kw) -> "GcsLink":
+        """`zenoh_config` (a Zenoh JSON5 file) and `zenoh_open_timeout_s` apply to every zenoh: connection."""
         specs = [parse_connection(c) for c in connections]
+        zenoh = None
+        if any(s.kind == "zenoh" for s in specs):
+            from link.zenoh_transport import ZenohOptions
+
+            zenoh = ZenohOptions(config_file=zenoh_config, open_timeout_s=zenoh_open_timeout_s)
         channels: list[Channel] = []
         try:
             for i, spec in enumerate(specs):
-                channels.append(open_channel(i, spec, network))
+                channels.append(open_channel(i, spec, network, zenoh=zenoh,
+                                             gcs_sysid=kw.get("sysid", GCS_SYSID_DEFAULT)))
         except LinkError:
             for ch in channels:
                 ch.transport.close()
@@ -224,15 +263,31 @@ class GcsLink:
                     if isinstance(m, bad_cls):
                         self.counters.bad_frames += 1
                         continue
+                    src = m.get_srcSystem()
+                    if ch.keyed and src != addr[1]:
+                        self.counters.wrong_key += 1
+                        continue
                     self.counters.frames_received += 1
                     if tlog is not None:
                         tlog.write(m.get_msgbuf(), now)
-                    src = m.get_srcSystem()
-                    if addr not in ch.learned_peers and addr not in ch.fixed_peers:
+                    if not ch.keyed and addr not in ch.learned_peers and addr not in ch.fixed_peers:
                         ch.learned_peers[addr] = None
                     if src != self.sysid:
                         self.routes[src] = (ch, addr)
                     out.append((m, ch, addr))
+        return out
+
+    def take_lost(self) -> list[int]:
+        """Sysids whose transport reported them gone (a Zenoh liveliness token) since the last call, for the
+        vehicles still routed through the channel that reported it."""
+        out = []
+        for ch in self.channels:
+            take = getattr(ch.transport, "take_lost", None)
+            if take is None:
+                continue
+            for addr in take():
+                if self.routes.get(addr[1]) == (ch, addr):
+                    out.append(addr[1])
         return out
 
     # ---- send ------------------------------------------------------------------------------------

@@ -66,6 +66,8 @@ class Station:
         if fleet.t_s - self._hb_t_s >= self.heartbeat_period_s or wall - self._hb_wall_s >= self.heartbeat_period_s:
             self.send_heartbeat()
             self._hb_t_s, self._hb_wall_s = fleet.t_s, wall
+        for sysid in self.link.take_lost():
+            fleet.mark_lost(sysid, "its liveliness token went")
         self.newly_lost = fleet.check_lost()
         self.tasks.step(fleet.t_s, wall)
         return fleet.take_fresh()

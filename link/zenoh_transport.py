@@ -1,0 +1,434 @@
+"""MAVLink bytes over Eclipse Zenoh: the swarm across hosts, through the same `DatagramTransport` seam as UDP.
+
+Key layout (one Zenoh key space per swarm; `<group>` is one MAVLink network, `<sysid>` 1..250):
+
+    quadswarm/<group>/<sysid>/up     vehicle -> ground stations: one or more whole MAVLink frames of that vehicle
+    quadswarm/<group>/<sysid>/down   ground station -> vehicle; a frame whose target is 0 is put once on
+                                     quadswarm/<group>/*/down and reaches every vehicle of the group
+    quadswarm/<group>/<sysid>        liveliness token of a vehicle (while its process and session live)
+    quadswarm/<group>/gcs/<sysid>    liveliness token of a ground station
+
+Receivers parse samples as a byte stream (a sample may carry a tick's worth of frames).  The key is the
+binding: the ground station drops (and counts) a frame on `<sysid>/up` whose MAVLink sysid is another.
+
+Addresses: the seam speaks `(host, port)`; here the host is the group's prefix `quadswarm/<group>` and the
+port is the vehicle's sysid (0: the whole group), so the ground station's routing by address is routing by key.
+
+Safe defaults (`build_config`): multicast scouting off, no listener unless asked (and then the ones given),
+explicit connect endpoints, a bounded open timeout (one-line `TransportError`, never a hang), a 1 s lease
+announced by vehicle sessions (a hung process is declared gone within it).  Zenoh callbacks run on Zenoh's
+threads: they only append to a bounded deque (and poke a pipe so a selector wakes), never block, never call
+Zenoh.  Never fork after `open_session`; close every session in `finally` (a session with callbacks keeps a
+process alive).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+from collections import deque
+
+from link.transport import Address, TransportError
+
+KEY_ROOT = "quadswarm"
+DEFAULT_GROUP = "swarm"
+MAX_QUEUED_SAMPLES = 1 << 16
+_GROUP_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def check_group(name: str) -> str:
+    """A group name is one key chunk of letters, digits, '_', '-', '.' (no wildcards, no '/')."""
+    if not _GROUP_RE.match(name or ""):
+        raise TransportError(f"bad group name {name!r}: use 1-64 letters, digits, '_', '-' or '.'")
+    return name
+
+
+def group_prefix(group: str) -> str:
+    return f"{KEY_ROOT}/{group}"
+
+
+def up_key(group: str, sysid: int) -> str:
+    return f"{KEY_ROOT}/{group}/{sysid}/up"
+
+
+def down_key(group: str, sysid: int) -> str:
+    """The down key of one vehicle; sysid 0 is the whole group (`*`)."""
+    return f"{KEY_ROOT}/{group}/{sysid or '*'}/down"
+
+
+def vehicle_token(group: str, sysid: int) -> str:
+    return f"{KEY_ROOT}/{group}/{sysid}"
+
+
+def gcs_token(group: str, sysid: int) -> str:
+    return f"{KEY_ROOT}/{group}/gcs/{sysid}"
+
+
+@dataclasses.dataclass(frozen=True)
+class ZenohOptions:
+    """How to open a session.  `mode` None: 'client' when only connecting (to a router or a listening peer),
+    'peer' when listening.  `config_file`: a Zenoh JSON5 config (TLS, access control, ...) taken as the base;
+    what it sets away from Zenoh's defaults is kept, the options given here are applied over it."""
+
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: str | None = None
+    config_file: str | None = None
+    open_timeout_s: float = 5.0
+    lease_s: float | None = None
+
+
+def build_config(opts: ZenohOptions):
+    import zenoh
+
+    base = zenoh.Config()
+    if opts.config_file:
+        try:
+            cfg = zenoh.Config.from_file(opts.config_file)
+        except Exception as exc:  # noqa: BLE001 - zenoh raises ZError / OSError / ValueError
+            raise TransportError(f"zenoh config {opts.config_file}: {_one_line(exc)}") from None
+    else:
+        cfg = zenoh.Config()
+
+    def default(key: str) -> bool:  # the file left this key at Zenoh's default
+        return cfg.get_json(key) == base.get_json(key)
+
+    def put(key: str, value) -> None:
+        try:
+            cfg.insert_json5(key, json.dumps(value))
+        except Exception as exc:  # noqa: BLE001
+            raise TransportError(f"zenoh option {key}={value!r}: {_one_line(exc)}") from None
+
+    if not (opts.connect or opts.listen) and default("connect/endpoints") and default("listen/endpoints"):
+        raise TransportError("zenoh needs an endpoint to connect to or listen on (e.g. tcp/127.0.0.1:7447)")
+    if default("scouting/multicast/enabled"):
+        put("scouting/multicast/enabled", False)
+    mode = opts.mode or (json.loads(cfg.get_json("mode")) if not default("mode") else None)
+    if mode is None:
+        mode = "peer" if opts.listen or not default("listen/endpoints") else "client"
+    if mode not in ("peer", "client", "router"):
+        raise TransportError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    put("mode", mode)
+    if opts.listen:
+        put("listen/endpoints", list(opts.listen))
+    elif default("listen/endpoints"):
+        put("listen/endpoints", [])  # never Zenoh's default of every interface
+    if opts.connect:
+        put("connect/endpoints", list(opts.connect))
+    if opts.connect or not default("connect/endpoints"):
+        if default("connect/timeout_ms"):
+            put("connect/timeout_ms", int(opts.open_timeout_s * 1000))
+        if default("connect/exit_on_failure"):
+            put("connect/exit_on_failure", True)
+    if opts.lease_s is not None and default("transport/link/tx/lease"):
+        put("transport/link/tx/lease", max(100, int(opts.lease_s * 1000)))
+    return cfg
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return text.split(" at /")[0]  # drop the Rust source location
+
+
+def open_session(opts: ZenohOptions):
+    """A Zenoh session, or a one-line `TransportError` (bad config, unreachable endpoint after the open timeout)."""
+    import zenoh
+
+    cfg = build_config(opts)
+    try:
+        return zenoh.open(cfg)
+    except Exception as exc:  # noqa: BLE001 - ZError on an unreachable endpoint, a bad locator, a TLS failure
+        where = ", ".join(opts.connect or opts.listen) or "the configured endpoints"
+        raise TransportError(f"zenoh: cannot open a session ({where}): {_one_line(exc)}") from None
+
+
+def _payload(sample) -> bytes:
+    return sample.payload.to_bytes()
+
+
+class _Wakeup:
+    """A pipe a selector can wait on; `poke` (from a Zenoh thread) writes one byte only when none is pending."""
+
+    def __init__(self) -> None:
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._r, False)
+        os.set_blocking(self._w, False)
+        self._pending = False
+
+    def poke(self) -> None:
+        if not self._pending:
+            self._pending = True
+            try:
+                os.write(self._w, b"\0")
+            except OSError:  # full (a byte is pending anyway) or closed during shutdown
+                pass
+
+    def clear(self) -> None:
+        self._pending = False
+        try:
+            while os.read(self._r, 4096):
+                pass
+        except OSError:
+            pass
+
+    def fileno(self) -> int:
+        return self._r
+
+    def close(self) -> None:
+        for fd in (self._r, self._w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class _Shared:
+    """A session shared by several transports of one process: closed with the last of them."""
+
+    def __init__(self, session) -> None:
+        self.session = session
+        self.users = 0
+
+    def release(self) -> None:
+        self.users -= 1
+        if self.users <= 0 and self.session is not None:
+            s, self.session = self.session, None
+            try:
+                s.close()
+            except Exception:  # noqa: BLE001 - closing twice or after a failed open
+                pass
+
+
+class ZenohVehicleLink:
+    """One process's vehicles of one group on one session: `transport(sysid)` per vehicle.
+
+    Closing every transport (as `SwarmSitl.close` does) closes the session; `close()` does it at once."""
+
+    def __init__(self, opts: ZenohOptions, group: str) -> None:
+        self.group = check_group(group)
+        self._shared = _Shared(open_session(opts))
+        self.gcs_address: Address = (group_prefix(group), 0)
+        """The one destination a vehicle's endpoint sends to: the group's ground stations, whoever they are."""
+
+    def transport(self, sysid: int) -> "ZenohVehicleTransport":
+        if not 1 <= sysid <= 250:
+            raise TransportError(f"sysid {sysid} out of 1..250")
+        if self._shared.session is None:
+            raise TransportError("zenoh session already closed")
+        return ZenohVehicleTransport(self._shared, self.group, sysid, self.gcs_address)
+
+    def close(self) -> None:
+        self._shared.users = 0
+        self._shared.release()
+
+
+class ZenohVehicleTransport:
+    """A vehicle's end: sends on `<sysid>/up` (whatever the address), receives `<sysid>/down` and the group's
+    broadcasts, holds the vehicle's liveliness token.  `stream`: a sample may end inside a frame."""
+
+    stream = True
+
+    def __init__(self, shared: _Shared, group: str, sysid: int, gcs_address: Address) -> None:
+        s = shared.session
+        self._shared = shared
+        self._gcs = gcs_address
+        self.local_address: Address = (f"{group_prefix(group)}/{sysid}", 0)
+        self._q: deque[bytes] = deque()
+        self.send_errors = 0
+        self.sent = 0
+        self.received = 0
+        self.dropped = 0
+        self._pub = s.declare_publisher(up_key(group, sysid))
+        # a put on the group's quadswarm/<group>/*/down intersects this key: broadcasts arrive here too
+        self._subs = [s.declare_subscriber(down_key(group, sysid), self._on_sample)]
+        self._token = s.liveliness().declare_token(vehicle_token(group, sysid))
+        shared.users += 1
+        self._closed = False
+
+    def _on_sample(self, sample) -> None:  # a Zenoh thread: append only
+        if len(self._q) >= MAX_QUEUED_SAMPLES:
+            self.dropped += 1
+            return
+        self._q.append(_payload(sample))
+
+    def send(self, data: bytes, addr: Address) -> bool:
+        if self._closed:
+            self.send_errors += 1
+            return False
+        try:
+            self._pub.put(data)
+        except Exception:  # noqa: BLE001 - a session closing under us
+            self.send_errors += 1
+            return False
+        self.sent += 1
+        return True
+
+    def receive(self, max_datagrams: int = 1024) -> list[tuple[bytes, Address]]:
+        q, out, gcs = self._q, [], self._gcs
+        while q and len(out) < max_datagrams:
+            out.append((q.popleft(), gcs))
+        self.received += len(out)
+        return out
+
+    def fileno(self) -> int | None:
+        return None
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for e in (self._token, *self._subs, self._pub):
+            try:
+                e.undeclare()
+            except Exception:  # noqa: BLE001 - the session is already closed
+                pass
+        self._shared.release()
+
+
+class ZenohGroupTransport:
+    """A ground station's end of one group: every vehicle's `up`, their liveliness, its own token.
+
+    `receive()` yields (bytes, (prefix, sysid)); `send(data, (prefix, sysid))` puts on that vehicle's down key
+    (sysid 0: the group's broadcast key).  `take_lost()` returns the addresses whose liveliness token went
+    away since the last call; frames of a vehicle after its token went are dropped (`after_loss`) until the
+    token comes back, so the loss is not undone by a frame still in flight.  `fileno()` wakes a selector."""
+
+    stream = True
+
+    def __init__(self, opts: ZenohOptions, group: str, gcs_sysid: int = 255) -> None:
+        self.group = check_group(group)
+        self.prefix = group_prefix(group)
+        self.local_address: Address = (self.prefix, 0)
+        self.send_errors = 0
+        self.sent = 0
+        self.received = 0
+        self.dropped = 0
+        self.bad_keys = 0
+        self.after_loss = 0
+        self._q: deque[tuple[bytes, Address]] = deque()
+        self._lost: deque[Address] = deque()
+        self._gone: set[int] = set()
+        self.alive: set[int] = set()
+        self._wake = _Wakeup()
+        self._pubs: dict[int, object] = {}
+        self._entities: list = []
+        try:
+            self._session = open_session(opts)
+        except BaseException:
+            self._wake.close()
+            raise
+        try:
+            s = self._session
+            self._entities.append(s.declare_subscriber(f"{self.prefix}/*/up", self._on_sample))
+            self._entities.append(s.liveliness().declare_subscriber(f"{self.prefix}/*", self._on_token,
+                                                                    history=True))
+            self._entities.append(s.liveliness().declare_token(gcs_token(group, gcs_sysid)))
+        except BaseException:
+            self.close()
+            raise
+
+    def _sysid(self, key: str) -> int:
+        chunk = key[len(self.prefix) + 1:].split("/", 1)[0]
+        return int(chunk) if chunk.isdigit() and 1 <= int(chunk) <= 250 else 0
+
+    def _on_sample(self, sample) -> None:  # a Zenoh thread: append only
+        sysid = self._sysid(str(sample.key_expr))
+        if not sysid:
+            self.bad_keys += 1
+            return
+        if sysid in self._gone:
+            self.after_loss += 1
+            return
+        if len(self._q) >= MAX_QUEUED_SAMPLES:
+            self.dropped += 1
+            return
+        self._q.append((_payload(sample), (self.prefix, sysid)))
+        self._wake.poke()
+
+    def _on_token(self, sample) -> None:  # a Zenoh thread
+        import zenoh
+
+        sysid = self._sysid(str(sample.key_expr))
+        if not sysid:
+            return  # another ground station's token, or a foreign key
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.alive.discard(sysid)
+            self._gone.add(sysid)
+            if len(self._lost) < 1024:
+                self._lost.append((self.prefix, sysid))
+        else:
+            self.alive.add(sysid)
+            self._gone.discard(sysid)
+        self._wake.poke()
+
+    def take_lost(self) -> list[Address]:
+        out = []
+        while self._lost:
+            out.append(self._lost.popleft())
+        return out
+
+    def send(self, data: bytes, addr: Address) -> bool:
+        sysid = addr[1] if addr[0] == self.prefix else -1
+        if not 0 <= sysid <= 250 or self._session is None:
+            self.send_errors += 1
+            return False
+        pub = self._pubs.get(sysid)
+        try:
+            if pub is None:
+                pub = self._pubs[sysid] = self._session.declare_publisher(down_key(self.group, sysid))
+            pub.put(data)
+        except Exception:  # noqa: BLE001 - a session closing under us
+            self.send_errors += 1
+            return False
+        self.sent += 1
+        return True
+
+    def receive(self, max_datagrams: int = 4096) -> list[tuple[bytes, Address]]:
+        self._wake.clear()
+        q, out = self._q, []
+        while q and len(out) < max_datagrams:
+            out.append(q.popleft())
+        if q:
+            self._wake.poke()
+        self.received += len(out)
+        return out
+
+    def fileno(self) -> int | None:
+        return self._wake.fileno()
+
+    def close(self) -> None:
+        s, self._session = getattr(self, "_session", None), None
+        if s is not None:
+            try:
+                s.close()  # undeclares every subscriber, publisher and token
+            except Exception:  # noqa: BLE001
+                pass
+        self._pubs.clear()
+        self._entities.clear()
+        self._wake.close()
+
+
+def parse_endpoints(text: str) -> tuple[str, ...]:
+    """'tcp/127.0.0.1:7447,tls/host:7448' -> endpoints, each checked to look like PROTO/ADDRESS."""
+    eps = tuple(e.strip() for e in text.split(",") if e.strip())
+    for e in eps:
+        proto, sep, rest = e.partition("/")
+        if not sep or not proto.isalnum() or not rest:
+            raise TransportError(f"bad zenoh endpoint {e!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447")
+    if not eps:
+        raise TransportError("expected at least one zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    return eps
+
+
+def parse_target(text: str) -> tuple[str, tuple[str, ...]]:
+    """'[GROUP@]ENDPOINT[,ENDPOINT...]' (a ground station's zenoh: connection) -> (group, endpoints)."""
+    group, sep, rest = text.partition("@")
+    if not sep:
+        group, rest = DEFAULT_GROUP, text
+    return check_group(group), parse_endpoints(rest)
+
+
+__all__ = ["DEFAULT_GROUP", "ZenohGroupTransport", "ZenohOptions", "ZenohVehicleLink", "ZenohVehicleTransport",
+           "build_config", "check_group", "down_key", "gcs_token", "open_session", "parse_endpoints",
+           "parse_target", "up_key", "vehicle_token"]

@@ -1,0 +1,91 @@
+"""Helpers of the Zenoh tests: free TCP ports, a swarm-router process, a TLS certificate made with openssl.
+
+Every session a test opens is closed in `finally`; every process it starts is stopped (and reaped) in `finally`.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def stop(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
+    """SIGCONT (a stopped process cannot act on SIGTERM), SIGTERM, then SIGKILL; always reaped."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGCONT)
+            proc.terminate()
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=timeout_s)
+
+
+@contextlib.contextmanager
+def router(tmp_path: Path, endpoint: str | None = None, config: Path | None = None):
+    """A `swarm-router` process listening on `endpoint` (default a free tcp/127.0.0.1 port); yields the
+    endpoint once the router says it listens."""
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_tcp_port()}"
+    cmd = [sys.executable, "-m", "link.zenoh_router", "--listen", endpoint]
+    if config is not None:
+        cmd += ["--zenoh-config", str(config)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = proc.stdout.readline()  # bounded by the test's timeout
+        assert line.startswith("swarm-router: listening on"), line + proc.stdout.read()
+        yield endpoint
+    finally:
+        stop(proc)
+        proc.stdout.close()
+
+
+def make_tls(tmp_path: Path) -> tuple[Path, Path, Path]:
+    """A CA and a server certificate for localhost / 127.0.0.1 signed by it: (ca.pem, server.pem, server.key)."""
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        import pytest
+
+        pytest.skip("openssl is not installed (apt-get install openssl)")
+    d = tmp_path / "tls"
+    d.mkdir(exist_ok=True)
+
+    def run(*args: str) -> None:
+        subprocess.run([openssl, *args], cwd=d, check=True, capture_output=True, timeout=60)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
+        "-subj", "/CN=quadswarm test CA")
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "server.key", "-out", "server.csr",
+        "-subj", "/CN=localhost")
+    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run("x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+        "-out", "server.pem", "-days", "2", "-extfile", "ext.cnf")
+    return d / "ca.pem", d / "server.pem", d / "server.key"
+
+
+def tls_configs(tmp_path: Path) -> tuple[Path, Path]:
+    """(router config, client config) JSON5 files for a TLS router and the sessions that trust its CA."""
+    ca, cert, key = make_tls(tmp_path)
+    server = tmp_path / "router.json5"
+    server.write_text('{ transport: { link: { tls: { listen_certificate: "%s", listen_private_key: "%s" } } } }\n'
+                      % (cert, key))
+    client = tmp_path / "client.json5"
+    client.write_text('{ transport: { link: { tls: { root_ca_certificate: "%s" } } } }\n' % ca)
+    return server, client
+
+
+def env() -> dict:
+    return dict(os.environ)
