@@ -218,7 +218,10 @@ def build_swarm(args):
         raise ValueError(f"sysids {args.sysid_base}..{args.sysid_base + n - 1} must lie in 1..250")
     if not 0 <= args.base_port or args.base_port + n - 1 > 65535 or (args.base_port == 0 and n > 1):
         raise ValueError("ports out of range (use --base-port 0 only with one vehicle)")
-    gcs = None if args.gcs.lower() == "none" else parse_host_port(args.gcs)
+    try:
+        gcs = None if args.gcs.lower() == "none" else parse_host_port(args.gcs)
+    except TransportError as exc:
+        raise ValueError(f"--gcs: {exc} (or 'none')") from None
     if gcs is not None:
         try:
             gcs = (socket.gethostbyname(gcs[0]), gcs[1])
@@ -383,10 +386,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         swarm = build_swarm(args)
     except (ValueError, TransportError) as exc:
+        # a bad argument value (ValueError) exits 2, as argparse does; a setup error (a port in use) exits 1
         print(f"swarm-sitl: error: {exc}", file=sys.stderr)
         for s, h in old.items():
             signal.signal(s, h)
-        return 1
+        return 1 if isinstance(exc, TransportError) else 2
     tty = sys.stdout.isatty()
     out = sys.stdout
 

@@ -304,6 +304,27 @@ def test_bad_options_give_one_line_and_non_zero_exit():
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.timeout(60)
+def test_every_bad_argument_value_exits_2_and_a_busy_port_exits_1():
+    """docs/agents.md: 2 for argument errors (argparse's own and bad values found later), 1 for setup errors."""
+    import socket
+
+    bad = [["-n", "300"], ["--personality", "foo"], ["--gcs", "nonsense"], ["--gcs", "127.0.0.1:70000"],
+           ["--sysid-base", "0"], ["--layout", "/nonexistent/pads.json"], ["--physics-hz", "333"],
+           ["--noise", "wind:x:1:0.1:0"], ["-n", "two"]]
+    for args in bad:
+        r = subprocess.run([sys.executable, "-m", "agents.cli", *args, "--quiet", "--duration", "0.01",
+                            "--bind", "127.0.0.1", "--base-port", "0"], cwd=ROOT, capture_output=True, text=True, timeout=20)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (args, r.returncode, r.stderr)
+        assert r.stderr.startswith("swarm-sitl: error: "), (args, r.stderr)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        r = subprocess.run([sys.executable, "-m", "agents.cli", "--bind", "127.0.0.1", "--base-port",
+                            str(busy.getsockname()[1]), "--quiet", "--duration", "0.01"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=20)
+    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, (r.returncode, r.stderr)
+
+
 # ---- 3. bad input ---------------------------------------------------------------------------------------------
 def _bad_frames(enc, sysid: int, count: int, seed: int = 3) -> list[bytes]:
     """Random bytes, mutated and truncated valid frames, bad CRCs, unknown ids and valid frames with NaN,
