@@ -127,6 +127,8 @@ class Personality:
     """Modes in which SET_ATTITUDE_TARGET is acted on."""
     position_target_modes: tuple[str, ...]
     """Modes in which SET_POSITION_TARGET_LOCAL_NED is acted on."""
+    gcs_loss_actions: dict[int, str] = dataclasses.field(default_factory=dict)
+    """GCS-loss failsafe parameter value -> a mode name, or DISARM (motors stop); values not listed: no action."""
 
     def custom_mode(self, mode_name: str) -> int:
         return self.modes[mode_name]
@@ -209,7 +211,7 @@ ARDUPILOT = Personality(
         _p("RC_OVERRIDE_TIME", 3.0, False, -1.0, 120.0, "s an RC_CHANNELS_OVERRIDE lasts"),
         _p("PILOT_Y_RATE", 202.5, False, 1.0, 500.0, "yaw rate at full yaw stick, deg/s"),
         _p("DISARM_DELAY", 10, True, 0, 127, "s on the ground armed and idle before auto-disarm (0 = never)"),
-        _p("FS_GCS_ENABLE", 0, True, 0, 7, "GCS failsafe: 0 off, 1/5 land (any non-zero lands here)"),
+        _p("FS_GCS_ENABLE", 0, True, 0, 7, "GCS failsafe: 0 off, 1/2/3/6 RTL, 4/5 LAND, 7 BRAKE"),
         _p("FS_GCS_TIMEOUT", 5.0, False, 2.0, 120.0, "s without GCS HEARTBEAT before the GCS failsafe"),
         _p("SR0_EXT_STAT", 0, True, 0, 400, "stream rate EXTENDED_STATUS (SYS_STATUS), Hz"),
         _p("SR0_POSITION", 0, True, 0, 400, "stream rate POSITION (GLOBAL_POSITION_INT, LOCAL_POSITION_NED), Hz"),
@@ -223,6 +225,9 @@ ARDUPILOT = Personality(
     flight_sw_version=_version(4, 5, 7),
     attitude_modes=("GUIDED", "GUIDED_NOGPS"),
     position_target_modes=("GUIDED",),
+    # ArduCopter's failsafe_gcs_on_event: 1 RTL, 2 RTL (outside AUTO), 3 SmartRTL or RTL, 4 SmartRTL or LAND,
+    # 5 LAND, 6 DO_LAND_START or RTL, 7 BRAKE or LAND (no SmartRTL path or DO_LAND_START here: the fallbacks)
+    gcs_loss_actions={1: "RTL", 2: "RTL", 3: "RTL", 4: "LAND", 5: "LAND", 6: "RTL", 7: "BRAKE"},
 )
 
 _PX4_FAST = 50.0
@@ -259,7 +264,7 @@ PX4 = Personality(
         _p("QS_OFL_LAND_T", 5.0, False, 0.0, 600.0, "QuadSwarm: s of hold after offboard loss before landing"),
         _p("COM_DISARM_LAND", 2.0, False, -1.0, 20.0, "s after landing before auto-disarm (<= 0 never)"),
         _p("COM_DISARM_PRFLT", 10.0, False, -1.0, 20.0, "s armed on the ground without takeoff before disarm"),
-        _p("NAV_DLL_ACT", 0, True, 0, 6, "data-link loss action: 0 off, non-zero lands"),
+        _p("NAV_DLL_ACT", 0, True, 0, 6, "data-link loss action: 0 off, 1 hold, 2 return, 3 land, 5 terminate, 6 disarm"),
         _p("COM_DL_LOSS_T", 10.0, False, 5.0, 300.0, "s without GCS HEARTBEAT before data-link loss"),
         _p("MAV_GCS_SYSID", 255, True, 1, 255, "QuadSwarm: GCS sysid whose HEARTBEATs refresh the link"),
         _p("MIS_TAKEOFF_ALT", 2.5, False, 0.0, 80.0, "takeoff altitude when NAV_TAKEOFF gives none, m"),
@@ -276,6 +281,9 @@ PX4 = Personality(
     flight_sw_version=_version(1, 15, 0),
     attitude_modes=("OFFBOARD",),
     position_target_modes=("OFFBOARD",),
+    # PX4 commander's failsafe (fromNavDllOrRclActParam): 0 disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate,
+    # 6 Disarm (lockdown); any other value: no action.  Termination stops the motors as a disarm does here.
+    gcs_loss_actions={1: "HOLD", 2: "RTL", 3: "LAND", 5: "DISARM", 6: "DISARM"},
 )
 
 PERSONALITIES = {"ardupilot": ARDUPILOT, "px4": PX4}

@@ -868,12 +868,17 @@ class Vehicle:
         timeout = self.params["FS_GCS_TIMEOUT"] if self.p.name == "ardupilot" else self.params["COM_DL_LOSS_T"]
         if self.gcs_seen_s is not None:
             lost = t_s - self.gcs_seen_s > timeout
-            if lost and enable and self.flying and not self.gcs_failsafe:
+            action = self.p.gcs_loss_actions.get(int(enable))
+            if lost and action and self.flying and not self.gcs_failsafe \
+                    and self.p.behaviour[self.mode] != "LAND":  # a landing goes on (PX4 ignores it in LAND)
                 self.gcs_failsafe = True
                 self.system_status = mavlink.MAV_STATE_CRITICAL
-                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: GCS lost, land")
-                if self.p.behaviour[self.mode] != "LAND":
-                    self.set_mode(self.p.land_mode, announce=False)
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: GCS lost, {action.lower()}")
+                if action == "DISARM":
+                    self.disarm("GCS lost")
+                    self.d.kind[self.i] = K_OFF
+                    return
+                self.set_mode(action, announce=False)
             elif not lost and self.gcs_failsafe:
                 self.gcs_failsafe = False
                 self.system_status = mavlink.MAV_STATE_ACTIVE

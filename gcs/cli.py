@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from gcs.link import DEFAULT_CONNECTION, GcsLink, LinkError, TlogWriter
-from gcs.mission import Mission, MissionConfig, MissionError
+from gcs.mission import Mission, MissionConfig, MissionError, Phase
 from gcs.station import Station
 from link.transport import RealtimeGc
 from scenarios.spec import ScenarioError
@@ -55,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-thrust-n", type=float, default=None, help="vehicles' max collective thrust, N")
     r.add_argument("--leader", type=int, default=None, metavar="SYSID", help="leader sysid (default lowest)")
     r.add_argument("--vehicles", default=None, metavar="IDS", help="comma-separated sysids to fly")
+    r.add_argument("--keep-failsafes", action="store_true",
+                   help="leave the vehicles' GCS-loss failsafe as it is (default: set it to land during setup)")
     r.add_argument("--no-plots", action="store_true", help="skip the plots")
     r.add_argument("--quiet", action="store_true", help="no progress line")
 
@@ -138,30 +140,30 @@ def run_command(args) -> int:
             raise UsageError(f"--vehicles must be comma-separated sysids, got {args.vehicles!r}") from None
     cfg = MissionConfig(control_hz=args.rate, telemetry_hz=args.telemetry_rate, stale_s=args.stale,
                         wait_timeout_s=args.wait_timeout, max_thrust_n=args.max_thrust_n,
-                        leader_sysid=args.leader, sysids=sysids)
+                        leader_sysid=args.leader, sysids=sysids, set_gcs_loss_failsafe=not args.keep_failsafes)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    # outputs are opened only once the link is up, and the tlog (kept in memory until then) only once the
+    # mission has its vehicles: a start that fails never touches an earlier flight's files in `out`
+    link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, zenoh_config=args.zenoh_config,
+                        zenoh_open_timeout_s=args.zenoh_open_timeout)
     tlog_path = out / "flight.tlog"
-    tlog = TlogWriter(tlog_path)
-    try:
-        link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, tlog=tlog,
-                            zenoh_config=args.zenoh_config, zenoh_open_timeout_s=args.zenoh_open_timeout)
-    except LinkError:
-        tlog.close()
-        raise
     station = Station(link, lost_timeout_s=args.lost_timeout)
+    metrics: dict = {}
     try:
+        out.mkdir(parents=True, exist_ok=True)
+        tlog = link.tlog = TlogWriter(tlog_path, deferred=True)
         mission = Mission(station, spec, cfg)
-        try:
-            code = fly(station, mission, quiet=args.quiet)
-        except Exception as exc:  # a bug of ours: never leave the swarm armed and unattended
-            if not mission.finished:
-                mission._fail(f"internal error ({type(exc).__name__}: {exc}); vehicles switched to LAND")
-            code = 1
+
+        def commit_outputs(m: Mission) -> None:
+            if tlog.deferred and m.participants:
+                tlog.commit()
+
+        code = fly(station, mission, quiet=args.quiet, on_step=commit_outputs)
         c = link.counters
-        metrics, written = report.write_outputs(mission, out, plots=not args.no_plots, extra={
-            "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
-            "tlog_frames": tlog.frames})
+        if not tlog.deferred:
+            metrics, written = report.write_outputs(mission, out, plots=not args.no_plots, extra={
+                "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
+                "tlog_frames": tlog.frames})
     finally:
         station.close()
     if mission.error:
@@ -178,32 +180,50 @@ def run_command(args) -> int:
 
 def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: float | None = None,
         on_step=None) -> int:
-    """The event loop: poll, step the mission, show progress; Ctrl-C lands first (twice: LAND mode, exit)."""
+    """The event loop: poll, step the mission, show progress.  Whatever ends the mission early (a failure, an
+    internal error, `max_wall_s`) lands every vehicle first (Mission's LAND phase); Ctrl-C lands the formation,
+    a second Ctrl-C switches every vehicle to LAND and leaves once each shows it, a third leaves at once."""
     tty = sys.stdout.isatty()
     last_print = 0.0
     t_start = time.monotonic()
     n_events = 0
+    errors = 0
     with _Interrupts() as intr, RealtimeGc():
         handled = 0
         while not mission.finished:
-            fresh = station.poll()
-            mission.step(fresh)
-            if on_step is not None:
-                on_step(mission)
+            try:
+                fresh = station.poll()
+                mission.step(fresh)
+                if on_step is not None:
+                    on_step(mission)
+                errors = 0
+            except Exception as exc:  # a bug of ours: never leave the swarm unattended, land it first
+                errors += 1
+                if errors > 100:  # the landing loop itself keeps failing: nothing more this process can do
+                    mission.error = (mission.error or "") + f"; gave up landing: {type(exc).__name__}: {exc}"
+                    break
+                if mission.phase != Phase.LAND:
+                    mission._fail(f"internal error ({type(exc).__name__}: {exc}); landing every vehicle")
+                fresh = []
             if intr.count > handled:
                 handled = intr.count
                 if handled == 1:
                     print("\nswarm-gcs: interrupted: landing the swarm (Ctrl-C again: LAND mode and exit)",
                           file=sys.stderr)
                     mission.request_land()
+                elif handled == 2:
+                    print("\nswarm-gcs: interrupted twice: LAND mode for every vehicle, exit once each shows it "
+                          "(Ctrl-C again: exit now)", file=sys.stderr)
+                    mission.land_now("interrupted twice: vehicles switched to LAND")
                 else:
-                    mission._fail("interrupted twice: vehicles switched to LAND")
+                    mission.error = (mission.error or "interrupted") + "; left at once (third Ctrl-C)"
                     break
             while n_events < len(mission.events):
                 t_ev, text = mission.events[n_events]
                 n_events += 1
                 if not quiet and ("lost" in text or "promoted" in text or "dropped" in text
-                                  or "FAILED" in text or "warning" in text or "not on the" in text):
+                                  or "FAILED" in text or "warning" in text or "not on the" in text
+                                  or "failsafe" in text):
                     print(("\r" if tty else "") + f"swarm-gcs: t={t_ev:.1f}s {text}".ljust(150 if tty else 0),
                           flush=True)
             now = time.monotonic()
@@ -211,9 +231,8 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
                 last_print = now
                 line = mission.status_line()
                 print(("\r" + line[:150].ljust(150)) if tty else line, end="" if tty else "\n", flush=True)
-            if max_wall_s is not None and now - t_start > max_wall_s:
+            if max_wall_s is not None and now - t_start > max_wall_s and mission.phase != Phase.LAND:
                 mission._fail(f"did not finish within {max_wall_s:g} wall seconds")
-                break
             if not fresh:
                 station.wait(0.02)
     if tty and not quiet:

@@ -22,6 +22,7 @@ epoch (the wall clock: the tlog convention, read by mavlogdump.py); every frame 
 from __future__ import annotations
 
 import dataclasses
+import os
 import struct
 import time
 from collections.abc import Callable
@@ -138,24 +139,75 @@ def _resolve(spec: ConnectionSpec) -> None:
 
 
 class TlogWriter:
-    """Writes every frame with its 64-bit big-endian wall-clock microsecond timestamp."""
+    """Writes every frame with its 64-bit big-endian wall-clock microsecond timestamp, so that a SIGKILL loses at
+    most the last `flush_interval_s` of wall time and never leaves half a record.
 
-    def __init__(self, path: str | Path, wall_clock: Callable[[], float] = time.time) -> None:
+    Each record (timestamp + frame) is appended whole to an in-memory buffer; the buffer goes to the file in one
+    `os.write` of whole records when a write finds the last flush `flush_interval_s` (50 ms) old, and on
+    `poll()` (the station's loop calls it every turn, so a quiet link is flushed too), `flush()` and `close()`.
+    What the kernel has is what survives a SIGKILL: every record up to at most 50 ms (plus one loop turn)
+    before the kill.  The file is created only at the first flush; `deferred=True` keeps records in memory until
+    `commit()` (swarm-gcs commits once the mission has its vehicles, so a start that fails never truncates an
+    earlier flight's tlog)."""
+
+    def __init__(self, path: str | Path, wall_clock: Callable[[], float] = time.time, *,
+                 monotonic: Callable[[], float] = time.monotonic, flush_interval_s: float = 0.05,
+                 deferred: bool = False) -> None:
         self.path = Path(path)
-        self._file = open(self.path, "wb", buffering=1 << 16)
+        self._fd: int | None = None
+        self._buf = bytearray()
         self._clock = wall_clock
+        self._monotonic = monotonic
+        self.flush_interval_s = flush_interval_s
+        self.deferred = deferred
+        self._flushed_s = monotonic()
         self._pack = struct.Struct(">Q").pack
+        self._closed = False
         self.frames = 0
 
     def write(self, frame: bytes | bytearray, t_unix_s: float | None = None) -> None:
         t = self._clock() if t_unix_s is None else t_unix_s
-        self._file.write(self._pack(int(t * 1e6)))
-        self._file.write(frame)
+        self._buf += self._pack(int(t * 1e6)) + frame  # one whole record
         self.frames += 1
+        if self._monotonic() - self._flushed_s >= self.flush_interval_s:
+            self.flush()
+
+    def poll(self) -> None:
+        """Flush if the last flush is `flush_interval_s` old (called every loop turn)."""
+        if self._buf and self._monotonic() - self._flushed_s >= self.flush_interval_s:
+            self.flush()
+
+    def commit(self) -> None:
+        """Open the file from now on (a deferred writer), writing what was kept in memory."""
+        self.deferred = False
+        self.flush()
+
+    def flush(self) -> None:
+        self._flushed_s = self._monotonic()
+        if self.deferred or self._closed or not self._buf:
+            return
+        if self._fd is None:
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        view = memoryview(self._buf)
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
+        view.release()
+        self._buf.clear()
+
+    @property
+    def opened(self) -> bool:
+        """Whether the file was created (False for a deferred writer never committed)."""
+        return self._fd is not None
 
     def close(self) -> None:
-        if not self._file.closed:
-            self._file.close()
+        if self._closed:
+            return
+        self.flush()
+        self._closed = True
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 class _Sink:
@@ -248,6 +300,8 @@ class GcsLink:
         out: list[tuple[mavlink.MAVLink_message, Channel, Address]] = []
         tlog = self.tlog
         now = time.time() if tlog is not None else 0.0
+        if tlog is not None:
+            tlog.poll()
         bad_cls = mavlink.MAVLink_bad_data
         for ch in self.channels:
             for data, addr in ch.transport.receive(max_datagrams):
@@ -308,10 +362,12 @@ class GcsLink:
         return self._transmit(buf, [(ch, a) for ch in self.channels for a in ch.peers()])
 
     def _transmit(self, buf: bytes, dests: list[tuple[Channel, Address]]) -> bool:
+        if not dests:  # nobody to send to (no peer heard yet): not traffic, not logged
+            return False
         if self.tlog is not None:
             self.tlog.write(buf)
         self.counters.frames_sent += 1
-        ok = bool(dests)
+        ok = True
         for ch, addr in dests:
             if not ch.transport.send(buf, addr):
                 self.counters.send_errors += 1

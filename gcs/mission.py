@@ -50,6 +50,9 @@ class Phase(str, enum.Enum):
     ENGAGE = "arm"
     FLY = "fly"
     DISARM = "disarm"
+    LAND = "land"
+    """After a failure: every armed vehicle lands by its own LAND mode; the mission ends (FAILED) when each is
+    disarmed or lost."""
     DONE = "done"
     FAILED = "failed"
 
@@ -75,6 +78,11 @@ class MissionConfig:
     setup_timeout_s: float = 30.0
     """Fleet/wall seconds for setup, engage and arm of every vehicle."""
     disarm_timeout_s: float = 10.0
+    land_timeout_s: float = 120.0
+    """After a failure: fleet seconds (twice as many wall seconds at most) for every vehicle to land and disarm."""
+    airborne_height_m: float = 0.15
+    """Higher than this above its home (LOCAL_POSITION_NED), a vehicle is airborne: it never gets zero or idle
+    thrust, only its own LAND mode."""
     max_thrust_n: float | None = None
     """Collective maximum thrust (N) for normalisation; None: the airframe's (or the vehicle's hover param)."""
     airframe: Airframe = dataclasses.field(default_factory=Airframe)
@@ -84,6 +92,8 @@ class MissionConfig:
     """Fly only these vehicles (None: the first n_vehicles discovered, by sysid)."""
     spread_v_max_m_s: float | None = None
     record: bool = True
+    set_gcs_loss_failsafe: bool = True
+    """During setup, set every vehicle's GCS-loss failsafe to land (False: leave it as it is, --keep-failsafes)."""
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.control_hz <= 400.0:
@@ -130,6 +140,8 @@ class Mission:
         self.hold_ned_m: dict[int, np.ndarray] = {}
         self.landing_requested = False
         self.aborted = False
+        self.leave_when_acknowledged = False  # a second Ctrl-C: leave once every LAND is acknowledged
+        self.end_state: dict[int, str] = {}  # sysid -> how the GCS left it (disarmed, lost, LAND mode, armed)
         self.idle_from: dict[int, float] = {}
         self.form_err_m: dict[int, float] = {}
         self.lead_err_m = math.nan
@@ -160,16 +172,101 @@ class Mission:
         self.events.append((self.st.fleet.t_s - (self.t0_s if math.isfinite(self.t0_s) else 0.0), text))
 
     def _fail(self, text: str) -> None:
-        self.error = text
+        """The mission cannot go on: every vehicle still armed lands by its own LAND mode (phase LAND), re-sent
+        until its HEARTBEAT shows it, and the mission ends (FAILED) only when each is disarmed or lost."""
+        if self.error is None:
+            self.error = text
         self._event("FAILED: " + text)
-        if any(v.armed and not v.lost for v in self.participants):
-            # never leave vehicles armed and unattended: land them where they are by their own firmware
+        if self.phase == Phase.LAND:
+            return
+        for v in self.participants:
+            self.st.tasks.cancel(v.sysid)
+        self._enter(Phase.LAND)
+        self._step_land()
+
+    def land_now(self, why: str) -> None:
+        """A second Ctrl-C: every armed vehicle to its LAND mode; leave once each HEARTBEAT shows it."""
+        self.leave_when_acknowledged = True
+        self.aborted = True
+        if self.phase != Phase.LAND:
+            self._fail(why)
+            return
+        self._event("FAILED: " + why)
+        for v in self.participants:  # the landings go on with the weaker end condition
+            self.st.tasks.cancel(v.sysid)
+        self._step_land()
+
+    def airborne(self, v: Vehicle) -> bool:
+        """Armed and above its home (or, with no position, not reported on the ground): never idle thrust."""
+        if not v.armed:
+            return False
+        h = -float(self.st.fleet.local_ned_m[v.slot, 2])
+        if math.isfinite(h):
+            return h > self.cfg.airborne_height_m
+        return v.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
+
+    def _land_by_firmware(self, v: Vehicle, until_disarmed: bool = True):
+        """LAND mode, re-sent until the vehicle's HEARTBEAT shows it; then (until_disarmed) wait for it to touch
+        down and disarm (ArduPilot's LAND disarms at touchdown, PX4 after COM_DISARM_LAND), asking again if its
+        mode changes while it is still in the air, and disarming it once it is on the ground."""
+        st = self.st
+        prof = self.profiles[v.sysid]
+
+        def in_land() -> bool:
+            return prof.in_mode(v, prof.land_mode)
+
+        def ask_land() -> None:
+            st.send_command_long(v, mavlink.MAV_CMD_DO_SET_MODE, prof.mode_params(prof.land_mode))
+
+        self._event(f"vehicle {v.sysid}: {prof.land_mode} mode")
+        timeout = self.cfg.land_timeout_s
+        yield from st.wait_for(lambda: not v.armed or in_land(), timeout,
+                               f"vehicle {v.sysid} to report {prof.land_mode} in its HEARTBEAT", ask_land, 0.5)
+        if not until_disarmed:
+            return
+
+        def nudge() -> None:
+            if self.airborne(v):
+                if not in_land():
+                    ask_land()
+            elif v.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND or not in_land():
+                st.send_command_long(v, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0.0))
+
+        yield from st.wait_for(lambda: not v.armed, timeout, f"vehicle {v.sysid} to land and disarm", nudge, 1.0)
+
+    def _step_land(self) -> None:
+        """Start (or restart, for a vehicle found again) the landing of every armed participant; end when none
+        is left armed and reachable (or, after a second Ctrl-C, when every LAND is acknowledged)."""
+        tasks = self.st.tasks
+        pending = []
+        for v in self.participants:
+            if v.lost or not v.armed or v.sysid not in self.profiles:
+                continue
+            if self.leave_when_acknowledged and self.profiles[v.sysid].in_mode(v, self.profiles[v.sysid].land_mode):
+                continue
+            pending.append(v)
+            if not tasks.running(v.sysid):
+                tasks.start(v.sysid, self._land_by_firmware(v, not self.leave_when_acknowledged),
+                            self.st.fleet.t_s, self.st.wall())
+        if not pending:
             for v in self.participants:
-                if not v.lost:
-                    prof = self.profiles.get(v.sysid)
-                    if prof is not None and v.armed:
-                        self.st.send_command_long(v, mavlink.MAV_CMD_DO_SET_MODE, prof.mode_params(prof.land_mode))
-        self.phase = Phase.FAILED
+                tasks.cancel(v.sysid)
+            self._finish(Phase.FAILED)
+        elif self._phase_timed_out(self.cfg.land_timeout_s):
+            self.error = (self.error or "") + (f"; vehicles {', '.join(str(v.sysid) for v in pending)} "
+                                               f"still armed after {self.cfg.land_timeout_s:g} s")
+            for v in self.participants:
+                tasks.cancel(v.sysid)
+            self._finish(Phase.FAILED)
+
+    def _finish(self, phase: Phase) -> None:
+        """The end: how each vehicle was left (`end_state`, in metrics.json)."""
+        for v in self.participants:
+            prof = self.profiles.get(v.sysid)
+            self.end_state[v.sysid] = ("lost" if v.lost else "disarmed" if not v.armed
+                                       else f"armed in {prof.land_mode}" if prof and prof.in_mode(v, prof.land_mode)
+                                       else "armed")
+        self._enter(phase)
 
     def _enter(self, phase: Phase) -> None:
         self.phase = phase
@@ -217,7 +314,7 @@ class Mission:
             if any(v.armed for v in self.participants):
                 self._start_disarm()
             else:
-                self._enter(Phase.DONE)
+                self._finish(Phase.DONE)
 
     # ---- the step --------------------------------------------------------------------------------
     def step(self, fresh: list[int]) -> None:
@@ -237,7 +334,9 @@ class Mission:
                 self._start_disarm()
         elif self.phase == Phase.DISARM:
             self._step_disarm()
-        if fresh and self.phase in (Phase.SETUP, Phase.ENGAGE, Phase.FLY, Phase.DISARM):
+        elif self.phase == Phase.LAND:
+            self._step_land()
+        if fresh and self.phase in (Phase.SETUP, Phase.ENGAGE, Phase.FLY, Phase.DISARM, Phase.LAND):
             self._command(fresh)
 
     def _step_wait(self) -> None:
@@ -272,7 +371,10 @@ class Mission:
                            f"(sysids {', '.join(str(v.sysid) for v in live)}) within {self.cfg.wait_timeout_s:g} s")
 
     def _setup(self, v: Vehicle):
-        yield from self.profiles[v.sysid].setup(self.st, v, self.cfg.control_hz, self.cfg.telemetry_hz)
+        prof = self.profiles[v.sysid]
+        yield from prof.setup(self.st, v, self.cfg.control_hz, self.cfg.telemetry_hz)
+        if self.cfg.set_gcs_loss_failsafe:
+            yield from prof.set_gcs_loss_failsafe(self.st, v)
 
     def _engage(self, v: Vehicle):
         prof = self.profiles[v.sysid]
@@ -290,6 +392,10 @@ class Mission:
                 self._fail(f"{self.phase.value} did not finish within {self.cfg.setup_timeout_s:g} s")
             return
         if next_phase == Phase.ENGAGE:
+            if self.cfg.set_gcs_loss_failsafe:
+                self._event("GCS-loss failsafe set to land: " + ", ".join(
+                    f"vehicle {v.sysid} {self.profiles[v.sysid].gcs_loss_text()}" for v in self.participants)
+                    + " (--keep-failsafes leaves them)")
             self._enter(Phase.ENGAGE)
             for v in self.participants:
                 tasks.start(v.sysid, self._engage(v), self.st.fleet.t_s, self.st.wall())
@@ -357,6 +463,11 @@ class Mission:
 
     def _start_disarm(self) -> None:
         self._enter(Phase.DISARM)
+        up = [v.sysid for v in self.participants if not v.lost and self.airborne(v)]
+        if up:  # the flight ended early (never a clean completion): they land by their own LAND mode
+            self.aborted = True
+            self._event(f"warning: vehicles {', '.join(map(str, up))} still in the air at the end of the flight: "
+                        f"landing by their LAND mode")
         for v in self.participants:
             if not v.lost:
                 self.idle_from[v.sysid] = self.mission_time()
@@ -364,8 +475,12 @@ class Mission:
 
     def _disarm(self, v: Vehicle):
         """Zero thrust on the ground, then disarm; a vehicle that says it is still flying (its landing
-        detector needs a moment) is asked again every second; one that disarms itself is done."""
+        detector needs a moment) is asked again every second; one that disarms itself is done.  A vehicle still
+        in the air (the flight ended early) lands by its own LAND mode instead: never idle thrust in the air."""
         st = self.st
+        if self.airborne(v):
+            yield from self._land_by_firmware(v)
+            return
         t0 = st.fleet.t_s
         yield from st.wait_for(lambda: st.fleet.t_s - t0 >= 0.5, 2.0, "idle on the ground")
         prof = self.profiles[v.sysid]
@@ -386,7 +501,7 @@ class Mission:
                 self._fail(tasks.failed[v.sysid])
                 return
         if not any(tasks.running(v.sysid) for v in self.participants):
-            self._enter(Phase.DONE)
+            self._finish(Phase.DONE)
 
     # ---- loss ------------------------------------------------------------------------------------
     def _on_lost(self, v: Vehicle) -> None:
@@ -488,6 +603,16 @@ class Mission:
         thrust = IDLE_THRUST_FRACTION * self.profiles[v.sysid].max_thrust_n if v.armed else 0.0
         self._send(v, t_fleet_s, quat.from_euler(0.0, 0.0, yaw), thrust)
 
+    def _hold(self, v: Vehicle, t_fleet_s: float) -> None:
+        """Hold where the vehicle was when it began holding (position LQR, level, its heading)."""
+        fleet = self.st.fleet
+        s = v.slot
+        hold = self.hold_ned_m.setdefault(v.sysid, fleet.pos_ned_m[s].copy())
+        yaw = quat.yaw_of(fleet.q_wxyz[s]) if np.all(np.isfinite(fleet.q_wxyz[s])) else 0.0
+        sp = self.ctrl.track(fleet.pos_ned_m[s:s + 1], fleet.vel_ned_m_s[s:s + 1], hold[None], np.zeros((1, 3)),
+                             np.zeros((1, 3)), np.array([yaw]))
+        self._send(v, t_fleet_s, sp.q_wxyz[0], sp.thrust_n[0])
+
     def _command(self, fresh: list[int]) -> None:
         fleet = self.st.fleet
         by_slot = fleet.by_slot
@@ -500,7 +625,10 @@ class Mission:
             return
         if self.phase != Phase.FLY:
             for v in fresh_v:
-                self._idle(v, fleet.pos_t_s[v.slot])
+                if not self.airborne(v):
+                    self._idle(v, fleet.pos_t_s[v.slot])
+                elif not self.profiles[v.sysid].in_mode(v, self.profiles[v.sysid].land_mode):
+                    self._hold(v, fleet.pos_t_s[v.slot])  # until its LAND mode shows: hold where it is
             return
         lead = self.leader
         if lead is not None and lead in fresh_v:
@@ -533,13 +661,7 @@ class Mission:
             ok = np.abs(t_f - fleet.pos_t_s[lead.slot]) <= bound
         # followers whose leader is stale hold where they are
         for j in np.flatnonzero(~ok):
-            v = fol[j]
-            hold = self.hold_ned_m.setdefault(v.sysid, fleet.pos_ned_m[v.slot].copy())
-            sp = self.ctrl.track(fleet.pos_ned_m[v.slot:v.slot + 1], fleet.vel_ned_m_s[v.slot:v.slot + 1],
-                                 hold[None], np.zeros((1, 3)), np.zeros((1, 3)),
-                                 np.array([quat.yaw_of(fleet.q_wxyz[v.slot]) if np.all(np.isfinite(
-                                     fleet.q_wxyz[v.slot])) else 0.0]))
-            self._send(v, t_f[j], sp.q_wxyz[0], sp.thrust_n[0])
+            self._hold(fol[j], t_f[j])
         idx = np.flatnonzero(ok)
         if idx.size == 0:
             return

@@ -19,6 +19,7 @@ max = m g / hover for the configured mass), else configured (by default the mode
 from __future__ import annotations
 
 import math
+import struct
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -40,6 +41,9 @@ PX4_MODES = {  # name -> (main, sub)
     "LAND": (4, 6),
 }
 GUID_OPTIONS_THRUST_BIT = 1 << 3
+INT_PARAM_TYPES = frozenset({mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8, mavlink.MAV_PARAM_TYPE_INT16,
+                             mavlink.MAV_PARAM_TYPE_UINT16, mavlink.MAV_PARAM_TYPE_INT32,
+                             mavlink.MAV_PARAM_TYPE_UINT32})
 
 
 class Profile:
@@ -49,6 +53,12 @@ class Profile:
     hold_mode = ""
     hover_param = ""
     needs_stream_before_engage = False
+    gcs_loss_param = ""
+    """The GCS-loss failsafe's action parameter (only GCS HEARTBEATs refresh it) and its value for 'land'."""
+    gcs_loss_land = 0
+    gcs_loss_timeout_param = ""
+    int_params_bytewise = False
+    """PX4 sends an integer parameter's bytes in PARAM_VALUE's float (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)."""
 
     def __init__(self, max_thrust_n: float, mass_kg: float, gravity_m_s2: float = 9.80665) -> None:
         if not (math.isfinite(max_thrust_n) and max_thrust_n > 0):
@@ -56,6 +66,8 @@ class Profile:
         self.max_thrust_n = float(max_thrust_n)
         self.mass_kg = mass_kg
         self.gravity_m_s2 = gravity_m_s2
+        self.gcs_loss_was: int | None = None  # the GCS-loss failsafe value found at setup
+        self.gcs_loss_timeout_s = math.nan
 
     # ---- modes -----------------------------------------------------------------------------------
     def mode_params(self, mode: str) -> tuple[float, ...]:
@@ -127,6 +139,44 @@ class Profile:
     def engage(self, st: Station, v: Vehicle):
         yield from self.set_mode(st, v, self.control_mode)
 
+    # ---- parameters ------------------------------------------------------------------------------
+    def int_param(self, v: Vehicle, name: str) -> int:
+        e = v.params[name]
+        if self.int_params_bytewise and e.param_type in INT_PARAM_TYPES:
+            return struct.unpack("<i", struct.pack("<f", e.value))[0]
+        return int(round(e.value))
+
+    def int_wire(self, value: int, param_type: int) -> float:
+        if self.int_params_bytewise and param_type in INT_PARAM_TYPES:
+            return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        return float(value)
+
+    def set_gcs_loss_failsafe(self, st: Station, v: Vehicle):
+        """Set the vehicle's GCS-loss failsafe to land (ArduPilot FS_GCS_ENABLE = 5, PX4 NAV_DLL_ACT = 3), of
+        the type the vehicle reports, checked in the PARAM_VALUE echo; read its timeout (kept as it is)."""
+        name = self.gcs_loss_param
+        try:
+            yield from st.param_read(v, name, timeout_s=3.0)
+        except StepTimeout:
+            raise ProcedureFailed(f"vehicle {v.sysid} has no {name} (--keep-failsafes does without it)") from None
+        self.gcs_loss_was = self.int_param(v, name)
+        if self.gcs_loss_was != self.gcs_loss_land:
+            ptype = v.params[name].param_type
+            yield from st.param_set(v, name, self.int_wire(self.gcs_loss_land, ptype), ptype)
+            got = self.int_param(v, name)
+            if got != self.gcs_loss_land:
+                raise ProcedureFailed(f"vehicle {v.sysid} refused {name}={self.gcs_loss_land} (echoed {got})")
+        try:
+            yield from st.param_read(v, self.gcs_loss_timeout_param, timeout_s=2.0)
+            self.gcs_loss_timeout_s = float(v.params[self.gcs_loss_timeout_param].value)
+        except StepTimeout:
+            pass
+
+    def gcs_loss_text(self) -> str:
+        t = self.gcs_loss_timeout_s
+        return (f"{self.gcs_loss_param}={self.gcs_loss_land}" + (f" after {t:g} s" if math.isfinite(t) else "")
+                + (f" (was {self.gcs_loss_was})" if self.gcs_loss_was not in (None, self.gcs_loss_land) else ""))
+
     def arm(self, st: Station, v: Vehicle, arm: bool = True, force: bool = False, timeout_s: float = 4.0):
         magic = (2989.0 if arm else 21196.0) if force else 0.0
         yield from st.command(v, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0, magic),
@@ -162,6 +212,9 @@ class ArduPilotProfile(Profile):
     land_mode = "LAND"
     hold_mode = "LOITER"
     hover_param = "MOT_THST_HOVER"
+    gcs_loss_param = "FS_GCS_ENABLE"
+    gcs_loss_land = 5  # "Always Land" (ArduCopter's FS_GCS_ENABLE_ALWAYS_LAND)
+    gcs_loss_timeout_param = "FS_GCS_TIMEOUT"
 
     def modes(self) -> list[str]:
         return list(ARDUPILOT_MODES)
@@ -194,6 +247,10 @@ class Px4Profile(Profile):
     hold_mode = "HOLD"
     hover_param = "MPC_THR_HOVER"
     needs_stream_before_engage = True
+    gcs_loss_param = "NAV_DLL_ACT"
+    gcs_loss_land = 3  # Land mode (PX4's gcs_connection_loss_failsafe_mode::Land_mode)
+    gcs_loss_timeout_param = "COM_DL_LOSS_T"
+    int_params_bytewise = True
     stream_before_engage_s = 1.5
 
     def modes(self) -> list[str]:

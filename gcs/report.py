@@ -114,6 +114,7 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
     metrics["lost"] = list(m.lost_ever)
     metrics["promotions"] = [{"t_s": t, "lost": a, "promoted": b} for t, a, b in m.promotions]
     metrics["error"] = m.error
+    metrics["end_state"] = {str(sid): state for sid, state in m.end_state.items()}
     if m.rec.latency_s:
         lag = np.asarray(m.rec.latency_s)
         metrics["gcs_command_lag_p50_s"] = float(np.percentile(lag, 50))

@@ -72,7 +72,8 @@ class FakeSwarm:
         self.tau = attitude_tau_s
         self.armed = np.zeros(n, dtype=bool)
         self.mode = np.array([0 if p == "ardupilot" else (3 << 16) for p in self.personalities], dtype=np.int64)
-        self.params = [{"GUID_OPTIONS": 0.0, "SYSID_THISMAV": float(s)} for s in self.sysids]
+        self.params = [{"GUID_OPTIONS": 0.0, "SYSID_THISMAV": float(s), "FS_GCS_ENABLE": 0.0, "FS_GCS_TIMEOUT": 5.0,
+                        "NAV_DLL_ACT": 0.0, "COM_DL_LOSS_T": 10.0} for s in self.sysids]
         self.refuse = set(refuse_params)
         self.silent = np.zeros(n, dtype=bool)
         self.deaf = np.zeros(n, dtype=bool)

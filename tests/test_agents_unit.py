@@ -119,7 +119,7 @@ def test_guid_options_bit_3_switches_climb_rate_to_normalised_thrust():
 
 @pytest.mark.timeout(30)
 def test_gcs_failsafe_lands_after_fs_gcs_timeout():
-    h = Harness(param_overrides={"FS_GCS_ENABLE": 1})
+    h = Harness(param_overrides={"FS_GCS_ENABLE": 5})
     hb = lambda: h.send(h.enc.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
     h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
     h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -134,6 +134,33 @@ def test_gcs_failsafe_lands_after_fs_gcs_timeout():
     assert h.swarm.t_s - t_last == pytest.approx(5.0, abs=0.05)
     assert h.vehicle().system_status == mavlink.MAV_STATE_CRITICAL
     assert any("GCS lost" in e for e in h.vehicle().events)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("personality,value,expect", [
+    ("px4", 0, "HOLD"), ("px4", 2, "RTL"), ("px4", 3, "LAND"), ("px4", 6, "disarmed"), ("ardupilot", 1, "RTL")])
+def test_gcs_loss_action_follows_the_autopilots_code(personality, value, expect):
+    """PX4's NAV_DLL_ACT as its commander's failsafe maps it (0 off, 1 Hold, 2 Return, 3 Land, 5 Terminate,
+    6 Disarm; 4 nothing), ArduCopter's FS_GCS_ENABLE as failsafe_gcs_on_event (1 RTL, 7 Brake): after the
+    timeout without GCS HEARTBEAT, a vehicle hovering in its hold mode does that (or nothing)."""
+    pers = P.PX4 if personality == "px4" else P.ARDUPILOT
+    name, timeout = ("NAV_DLL_ACT", "COM_DL_LOSS_T") if personality == "px4" else ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT")
+    h = Harness(personalities=(pers,), param_overrides={name: value, timeout: 5.0})
+    hb = lambda: h.send(h.enc.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+    if personality == "px4":
+        h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float("nan"))
+    else:
+        h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    if personality == "ardupilot":
+        h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)
+    h.step(5.0, every=hb)
+    hold = h.vehicle().mode
+    assert h.vehicle().flying and hold in ("HOLD", "GUIDED")
+    hb()
+    h.step(5.5)
+    v = h.vehicle()
+    assert (("disarmed" if not v.armed else v.mode) == (hold if expect == "HOLD" else expect)), (v.mode, v.armed)
 
 
 @pytest.mark.timeout(30)
