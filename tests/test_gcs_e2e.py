@@ -114,11 +114,15 @@ def test_paper_s1_mixed_swarm_over_udp_meets_thresholds(tmp_path, capsys):
         types.add((msg.get_type(), msg.get_srcSystem()))
     assert n > 1000 and n == m["tlog_frames"] == m["frames_sent"] + m["frames_received"]
     assert ("SET_ATTITUDE_TARGET", 255) in types and ("LOCAL_POSITION_NED", 2) in types
-    # the core issue's paper-s1 thresholds, with the acceptance's 2x slack on the error figures
-    check_thresholds(m, out / "flight.tlog", {
+    check_thresholds(m, out / "flight.tlog", paper_s1_checks(m))
+
+
+def paper_s1_checks(m: dict) -> dict[str, bool]:
+    """The core issue's paper-s1 thresholds, with the acceptance's 2x slack on the error figures."""
+    return {
         "leader RMS": m["leader_tracking_rms_m"] < 2 * 0.01, "leader max": m["leader_tracking_max_m"] < 2 * 0.03,
         "settle": m["formation_settle_s"] < 2 * 15.0, "formation RMS": m["formation_rms_m"] < 2 * 0.01,
-        "formation max": m["formation_max_m"] < 2 * 0.05, "saturation": m["pwm_saturated_fraction"] < 0.005})
+        "formation max": m["formation_max_m"] < 2 * 0.05, "saturation": m["pwm_saturated_fraction"] < 0.005}
 
 
 @pytest.mark.timeout(150)

@@ -7,7 +7,6 @@ closed in `finally`."""
 from __future__ import annotations
 
 import json
-import selectors
 import subprocess
 import sys
 import time
@@ -19,7 +18,7 @@ from gcs.link import GcsLink, LinkError, parse_connection
 from link.transport import TransportError
 from link.zenoh_transport import (ZenohGroupTransport, ZenohOptions, ZenohVehicleLink, build_config, down_key,
                                   open_session, parse_target, up_key)
-from tests.zenoh_support import ROOT, free_tcp_port
+from tests.zenoh_support import ROOT, free_tcp_port, wait_until as _wait
 
 pytestmark = pytest.mark.network
 
@@ -71,27 +70,6 @@ def _frames(sysid: int, n: int, compid: int = 1) -> list[bytes]:
     mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
     return [mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, i, 3, 3)
             .pack(mav) for i in range(n)]
-
-
-def _wait(cond, what: str, transport=None, timeout_s: float = 5.0):
-    """Until cond() is true, sleeping on the transport's descriptor (or in 5 ms steps) up to timeout_s."""
-    sel = selectors.DefaultSelector()
-    fd = transport.fileno() if transport is not None else None
-    if fd is not None:
-        sel.register(fd, selectors.EVENT_READ)
-    deadline = time.monotonic() + timeout_s
-    try:
-        while not (r := cond()):
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise AssertionError(f"timed out waiting for {what}")
-            if fd is not None:
-                sel.select(min(left, 0.05))
-            else:
-                time.sleep(min(left, 0.005))
-        return r
-    finally:
-        sel.close()
 
 
 @pytest.fixture

@@ -5,12 +5,13 @@ Every session a test opens is closed in `finally`; every process it starts is st
 from __future__ import annotations
 
 import contextlib
-import os
+import selectors
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,5 +88,22 @@ def tls_configs(tmp_path: Path) -> tuple[Path, Path]:
     return server, client
 
 
-def env() -> dict:
-    return dict(os.environ)
+def wait_until(cond, what: str, transport=None, timeout_s: float = 5.0):
+    """Until cond() is true, sleeping on the transport's descriptor (or in 5 ms steps) up to timeout_s."""
+    sel = selectors.DefaultSelector()
+    fd = transport.fileno() if transport is not None else None
+    if fd is not None:
+        sel.register(fd, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while not (r := cond()):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError(f"timed out waiting for {what}")
+            if fd is not None:
+                sel.select(min(left, 0.05))
+            else:
+                time.sleep(min(left, 0.005))
+        return r
+    finally:
+        sel.close()

@@ -1,0 +1,148 @@
+"""swarm-gcs against swarm-sitl over Zenoh on one host (the issue's sections 1, 3 and 6): paper-s1 through a
+`swarm-router` on a TLS endpoint (a certificate the test makes) meets the UDP figures; Zenoh and UDP vehicles in
+one ground station; a SITL process killed mid-flight is reported lost within 50 ms of wall time by its
+liveliness token and the mission promotes a follower; a hung (SIGSTOPped) one within the lease it announced.
+
+SITL and router run as subprocesses (the GCS never imports agents); every process is stopped and every session
+closed in `finally`."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gcs.cli import fly, main
+from gcs.link import GcsLink, TlogWriter
+from gcs.mission import Mission, MissionConfig, Phase
+from gcs.station import Station
+from link.transport import free_udp_port
+from scenarios.mission import build_plan
+from scenarios.spec import load
+from tests.test_gcs_e2e import check_thresholds, free_port_block, paper_s1_checks
+from tests.zenoh_support import ROOT, free_tcp_port, router, stop, tls_configs, wait_until
+
+pytestmark = pytest.mark.network
+
+
+def sitl(tmp_path: Path, name: str, scenario: str, first: int, count: int, link_args: list[str],
+         speedup: float = 5.0, personality: str = "ardupilot,px4") -> subprocess.Popen:
+    """Vehicles first .. first + count - 1 (0-based) of the scenario's pads, sysids from first + 1."""
+    pads = tmp_path / "pads.json"
+    if not pads.exists():
+        pads.write_text(json.dumps(build_plan(load(scenario)).spawn_ned_m.tolist()))
+    cmd = [sys.executable, "-m", "agents.cli", "-n", str(count), "--sysid-base", str(first + 1),
+           "--index-offset", str(first), "--layout", str(pads), "--speedup", str(speedup),
+           "--personality", personality, "--quiet", "--duration", "400", *link_args]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=open(tmp_path / f"{name}.log", "w"), stderr=subprocess.STDOUT)
+
+
+def fly_run(tmp_path: Path, capsys, scenario: str, connects: list[str], procs, extra=()) -> tuple[dict, Path]:
+    out = tmp_path / "run"
+    try:
+        code = main(["run", scenario, "--out", str(out), *[a for c in connects for a in ("--connect", c)],
+                     "--quiet", "--no-plots", "--wait-timeout", "30", *extra])
+    finally:
+        for p in procs:
+            stop(p)
+    text = capsys.readouterr()
+    f = out / "metrics.json"
+    m = json.loads(f.read_text()) if f.exists() else {}
+    logs = "".join((tmp_path / n).read_text()[-1500:] for n in ("a.log", "b.log") if (tmp_path / n).exists())
+    assert code == 0, text.err + json.dumps(m) + logs
+    return m, out
+
+
+@pytest.mark.timeout(120)
+def test_paper_s1_over_zenoh_tls_through_swarm_router_meets_the_udp_figures(tmp_path, capsys):
+    server_cfg, client_cfg = tls_configs(tmp_path)
+    port = free_tcp_port()
+    with router(tmp_path, f"tls/127.0.0.1:{port}", server_cfg):
+        ep = f"tls/localhost:{port}"  # the certificate's name
+        a = sitl(tmp_path, "a", "paper-s1", 0, 3, ["--zenoh", ep, "--group", "s1", "--zenoh-config", str(client_cfg)])
+        m, out = fly_run(tmp_path, capsys, "paper-s1", [f"zenoh:s1@{ep}"], [a], ["--zenoh-config", str(client_cfg)])
+    assert m["outcome"] == "COMPLETE" and m["min_pair_distance_m"] > 0.5
+    assert m["min_pair_distance_after_settle_m"] > 10.0 - 0.15
+    assert m["bad_frames"] == 0 and m["tlog_frames"] == m["frames_sent"] + m["frames_received"] > 1000
+    check_thresholds(m, out / "flight.tlog", paper_s1_checks(m))
+
+
+@pytest.mark.timeout(120)
+def test_zenoh_and_udp_vehicles_in_one_ground_station(tmp_path, capsys):
+    """The leader and follower 2 over Zenoh (peer to peer: the SITL listens), follower 3 over UDP.  Two SITL
+    processes are two simulated clocks: follower 3's formation figures are those of two swarm-sitl shards
+    (docs/gcs.md: no common instant between independent worlds), not the one-process ones."""
+    zport, uport = free_tcp_port(), free_udp_port()
+    a = sitl(tmp_path, "a", "paper-s1", 0, 2, ["--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--group", "mix"])
+    b = sitl(tmp_path, "b", "paper-s1", 2, 1, ["--gcs", f"127.0.0.1:{uport}", "--bind", "127.0.0.1",
+                                                "--base-port", str(free_port_block(1))])
+    m, out = fly_run(tmp_path, capsys, "paper-s1", [f"zenoh:mix@tcp/127.0.0.1:{zport}", f"udpin:127.0.0.1:{uport}"],
+                     [a, b])
+    assert m["outcome"] == "COMPLETE" and m["vehicles"] == [1, 2, 3] and m["min_pair_distance_m"] > 0.5
+    checks = paper_s1_checks(m)
+    checks["formation RMS"] = m["formation_rms_m"] < 0.03  # two clocks: the sharded figures (2.4 cm, 8.8 cm)
+    checks["formation max"] = m["formation_max_m"] < 0.10
+    check_thresholds(m, out / "flight.tlog", checks)
+
+
+@pytest.mark.timeout(120)
+def test_killed_sitl_is_lost_within_50_ms_and_a_follower_is_promoted(tmp_path):
+    """The leader's process (A) is SIGKILLed in flight: its token goes, the ground station reports it lost
+    within 50 ms of wall time (the MAVLink silence timeout is 1.5 s) and promotes a follower of process B."""
+    spec = load("paper-s1-d1")
+    with router(tmp_path) as ep:
+        procs = [sitl(tmp_path, "a", "paper-s1-d1", 0, 1, ["--zenoh", ep, "--group", "k"]),
+                 sitl(tmp_path, "b", "paper-s1-d1", 1, 2, ["--zenoh", ep, "--group", "k"])]
+        st = Station(GcsLink.open([f"zenoh:k@{ep}"], tlog=TlogWriter(tmp_path / "flight.tlog")))
+        m = Mission(st, spec, MissionConfig(wait_timeout_s=30.0))
+        state: dict = {}
+
+        def hook(m):
+            if m.phase == Phase.FLY and m.mission_time() >= 6.0 and "killed" not in state:
+                state["killed"] = time.monotonic()
+                procs[0].send_signal(signal.SIGKILL)
+            if "killed" in state and "lost" not in state and 1 in m.lost_ever:
+                state["lost"] = time.monotonic()
+
+        try:
+            fly(st, m, quiet=True, max_wall_s=90.0, on_step=hook)
+        finally:
+            st.close()
+            for p in procs:
+                stop(p)
+    assert "lost" in state, m.events
+    assert m.lost_ever == [1] and m.promotions and m.promotions[0][1:] == (1, 2), m.events
+    assert state["lost"] - state["killed"] < 0.050, f"reported lost {1e3 * (state['lost'] - state['killed']):.1f} ms"
+    assert m.phase == Phase.DONE, m.error
+    print(f"kill -> lost: {1e3 * (state['lost'] - state['killed']):.1f} ms wall")
+
+
+@pytest.mark.timeout(60)
+def test_hung_sitl_is_lost_within_its_lease(tmp_path):
+    """SIGSTOP: the process holds its TCP connection but stops answering; the router expires its session after
+    the lease it announced (--zenoh-lease 1) and the ground station's link reports both vehicles lost."""
+    with router(tmp_path) as ep:
+        a = sitl(tmp_path, "a", "paper-s1", 0, 2, ["--zenoh", ep, "--group", "h", "--zenoh-lease", "1"])
+        link = GcsLink.open([f"zenoh:h@{ep}"])
+        try:
+            tr = link.channels[0].transport
+            # both heard, so both routed here (their loss is this link's to report)
+            wait_until(lambda: link.receive() is not None and {1, 2} <= set(link.routes), "both vehicles", tr, 30.0)
+            a.send_signal(signal.SIGSTOP)
+            t0 = time.monotonic()
+            lost: list[int] = []
+            wait_until(lambda: link.receive() is not None and lost.extend(link.take_lost()) is None
+                       and len(lost) >= 2, "both losses", tr, 10.0)
+            dt = time.monotonic() - t0
+        finally:
+            link.close()
+            stop(a)
+    assert sorted(lost) == [1, 2] and not tr.alive
+    # not before the lease (a stopped process is not a dead one) and within it, with Zenoh's lease check
+    # period and the machine's load as the margin
+    assert 0.5 < dt < 1.5, f"lost after {dt:.2f} s"
+    print(f"SIGSTOP -> lost: {dt * 1e3:.0f} ms wall (lease 1 s)")
