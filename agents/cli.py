@@ -18,9 +18,8 @@ from typing import Callable
 
 import numpy as np
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
-
 from agents import personality as P
+from agents.boot import BootResponder
 from link.transport import RealtimeGc, TransportError, UdpTransport, parse_host_port
 from model.airframe import Airframe, AirframeError
 
@@ -133,6 +132,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--status-interval", type=_nonneg_float, default=1.0, help="wall s between status lines")
     p.add_argument("--quiet", action="store_true", help="no table and no status line")
     p.add_argument("--index-offset", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--boot-delay", type=_nonneg_float, default=0.0, help=argparse.SUPPRESS)  # tests: a slow boot
     z = p.add_argument_group("Zenoh (instead of UDP; docs/architecture.md)")
     z.add_argument("--zenoh", action="append", default=[], metavar="ENDPOINT",
                    help="connect the vehicles over Zenoh to a router or peer, e.g. tcp/127.0.0.1:7447 (repeatable)")
@@ -192,17 +192,11 @@ def spawn_layout(kind: str, n: int, spacing_m: float, offset: int = 0) -> np.nda
     return pts[offset:offset + n]
 
 
-def announce_boot(transports, personalities, sysids, gcs) -> None:
-    """One HEARTBEAT per vehicle with system_status MAV_STATE_BOOT, sent while the firmware initialises (as a
-    real autopilot does), so a ground station discovers the vehicles before the heavy imports finish."""
-    if gcs is None:
-        return
-    for t, pers, sysid in zip(transports, personalities, sysids):
-        mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
-        hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, pers.autopilot,
-                                               mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                               pers.custom_mode(pers.boot_mode), mavlink.MAV_STATE_BOOT, 3)
-        t.send(hb.pack(mav), gcs)
+def announce_boot(transports, personalities, sysids, gcs) -> BootResponder:
+    """HEARTBEATs (MAV_STATE_BOOT) at 1 Hz and TEMPORARILY_REJECTED for every command while the firmware
+    initialises, as a real autopilot does (agents.boot); the caller stops it when the swarm is built."""
+    return BootResponder(transports, [p.autopilot for p in personalities],
+                         [p.custom_mode(p.boot_mode) for p in personalities], sysids, gcs).start()
 
 
 def build_swarm(args):
@@ -260,13 +254,20 @@ def build_swarm(args):
         for i in range(n):
             transports.append(zlink.transport(args.sysid_base + i) if zlink is not None else
                               UdpTransport((args.bind, args.base_port + i if args.base_port else 0)))
-        announce_boot(transports, personalities, [args.sysid_base + i for i in range(n)], gcs)
-        from agents.swarm import SwarmConfig, SwarmSitl, build_specs
-        specs = build_specs(n, personalities, args.sysid_base, lambda i: transports[i])
-        config = SwarmConfig(control_hz=args.control_hz, physics_hz=args.physics_hz,
-                             home_lat_lon_alt=tuple(args.home), gcs_address=gcs, peer_timeout_s=args.peer_timeout,
-                             param_overrides=dict(args.param))
-        return SwarmSitl(specs, airframe=airframe, config=config, pos0_ned_m=pos0, disturbances=disturbances)
+        boot = announce_boot(transports, personalities, [args.sysid_base + i for i in range(n)], gcs)
+        try:
+            if args.boot_delay:
+                time.sleep(args.boot_delay)
+            from agents.swarm import SwarmConfig, SwarmSitl, build_specs
+            specs = build_specs(n, personalities, args.sysid_base, lambda i: transports[i])
+            config = SwarmConfig(control_hz=args.control_hz, physics_hz=args.physics_hz,
+                                 home_lat_lon_alt=tuple(args.home), gcs_address=gcs,
+                                 peer_timeout_s=args.peer_timeout, param_overrides=dict(args.param))
+            swarm = SwarmSitl(specs, airframe=airframe, config=config, pos0_ned_m=pos0, disturbances=disturbances)
+        finally:
+            boot.stop()
+        swarm.take_over_boot(boot.peers, boot.held)
+        return swarm
     except BaseException:
         for t in transports:
             t.close()

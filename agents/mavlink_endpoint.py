@@ -90,6 +90,12 @@ class MavlinkEndpoint:
     def sysid(self) -> int:
         return self.mav.srcSystem
 
+    def add_peer(self, addr: Address, t_s: float) -> None:
+        """Send to `addr` from now on (as if it had sent a valid frame at simulated time t_s)."""
+        if addr not in self.peers:
+            self._dests = None
+        self.peers[addr] = t_s
+
     # ---- receiving ----------------------------------------------------------------------------------
     def _parser(self, addr: Address) -> mavlink.MAVLink:
         p = self._parsers.get(addr)
@@ -140,9 +146,7 @@ class MavlinkEndpoint:
                 valid = True
                 out.append((m, addr))
             if valid:
-                if addr not in self.peers:
-                    self._dests = None  # a new client: send to it from now on
-                self.peers[addr] = t_s
+                self.add_peer(addr, t_s)  # a new client: sent to from now on
         return out
 
     # ---- sending ------------------------------------------------------------------------------------

@@ -78,6 +78,9 @@ class ParamSpec:
     doc: str = ""
     reboot: bool = False
     """The value is stored at once but acts only after a reboot (as SYSID_THISMAV / MAV_SYS_ID)."""
+    int_type: int = mavlink.MAV_PARAM_TYPE_INT32
+    """An integer parameter's MAV_PARAM_TYPE, the firmware's own (ArduPilot's AP_Int8 / AP_Int16 / AP_Int32;
+    PX4 has INT32 only)."""
 
     def __post_init__(self) -> None:
         if not 0 < len(self.name) <= 16:
@@ -85,7 +88,7 @@ class ParamSpec:
 
     @property
     def mav_type(self) -> int:
-        return mavlink.MAV_PARAM_TYPE_INT32 if self.is_int else mavlink.MAV_PARAM_TYPE_REAL32
+        return self.int_type if self.is_int else mavlink.MAV_PARAM_TYPE_REAL32
 
     def accepts(self, value: float) -> bool:
         if value != value or value in (float("inf"), float("-inf")):
@@ -95,8 +98,12 @@ class ParamSpec:
         return self.min <= value <= self.max
 
 
-def _p(name, default, is_int=False, lo=float("-inf"), hi=float("inf"), doc="", reboot=False) -> ParamSpec:
-    return ParamSpec(name, float(default), is_int, float(lo), float(hi), doc, reboot)
+_INT8, _INT16 = mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_INT16
+
+
+def _p(name, default, is_int=False, lo=float("-inf"), hi=float("inf"), doc="", reboot=False,
+       int_type=mavlink.MAV_PARAM_TYPE_INT32) -> ParamSpec:
+    return ParamSpec(name, float(default), is_int, float(lo), float(hi), doc, reboot, int_type)
 
 
 # ---- the personality --------------------------------------------------------------------------------------
@@ -120,6 +127,8 @@ class Personality:
     default_streams_hz: dict[int, float]
     params: tuple[ParamSpec, ...]
     sysid_param: str
+    capacity_param: str
+    """The battery capacity parameter, mAh (ArduPilot BATT_CAPACITY, an integer; PX4 BAT1_CAPACITY, a float)."""
     param_bytewise: bool
     """PX4 sends INT32 parameters byte-wise in the float field; ArduPilot casts them (MAVLink param protocol)."""
     flight_sw_version: int
@@ -178,7 +187,6 @@ def _version(major: int, minor: int, patch: int) -> int:
 
 
 _COMMON_PARAMS = (
-    _p("BATT_CAPACITY", 1000, True, 1, 100000, "battery capacity, mAh"),
     _p("QS_HOME_LAT", 47.397742, False, -90, 90, "home latitude, deg (GLOBAL_POSITION_INT origin)", reboot=True),
     _p("QS_HOME_LON", 8.545594, False, -180, 180, "home longitude, deg", reboot=True),
     _p("QS_HOME_ALT", 488.0, False, -500, 9000, "home altitude AMSL, m", reboot=True),
@@ -197,30 +205,36 @@ ARDUPILOT = Personality(
     default_streams_hz={MSG_HEARTBEAT: 1.0},
     params=(
         _p("MOT_THST_HOVER", 0.5, False, 0.125, 0.6875, "hover thrust, normalised (from the airframe)"),
-        _p("SYSID_THISMAV", 1, True, 1, 255, "this vehicle's MAVLink system id", reboot=True),
-        _p("MAV_GCS_SYSID", 255, True, 1, 255, "ground station sysid whose HEARTBEATs refresh the GCS failsafe"),
+        _p("SYSID_THISMAV", 1, True, 1, 255, "this vehicle's MAVLink system id", reboot=True, int_type=_INT16),
+        _p("MAV_GCS_SYSID", 255, True, 1, 255, "ground station sysid whose HEARTBEATs refresh the GCS failsafe",
+           int_type=_INT16),
         _p("ARMING_CHECK", 1, True, 0, 0x7FFFFFFF, "pre-arm checks: 0 none, otherwise all of ours"),
         _p("GUID_TIMEOUT", 3.0, False, 0.1, 5.0, "s without SET_ATTITUDE_TARGET before GUIDED levels and holds"),
         _p("GUID_OPTIONS", 0, True, 0, 2047, "bit 3 (8): SET_ATTITUDE_TARGET thrust is normalised thrust"),
         _p("WPNAV_SPEED", 500, False, 20, 2000, "horizontal speed of guided/RTL moves, cm/s"),
         _p("WPNAV_SPEED_UP", 250, False, 10, 1000, "climb rate at thrust 1 (climb-rate semantics), cm/s"),
         _p("WPNAV_SPEED_DN", 150, False, 10, 500, "descent rate at thrust 0 (climb-rate semantics), cm/s"),
-        _p("LAND_SPEED", 50, False, 30, 200, "final descent rate of LAND, cm/s"),
-        _p("RTL_ALT", 1500, False, 30, 300000, "RTL return altitude, cm"),
-        _p("ANGLE_MAX", 3000, False, 1000, 8000, "largest lean angle, cdeg"),
+        _p("LAND_SPEED", 50, True, 30, 200, "final descent rate of LAND, cm/s", int_type=_INT16),
+        _p("RTL_ALT", 1500, True, 30, 300000, "RTL return altitude, cm"),
+        _p("ANGLE_MAX", 3000, True, 1000, 8000, "largest lean angle, cdeg", int_type=_INT16),
         _p("RC_OVERRIDE_TIME", 3.0, False, -1.0, 120.0, "s an RC_CHANNELS_OVERRIDE lasts"),
         _p("PILOT_Y_RATE", 202.5, False, 1.0, 500.0, "yaw rate at full yaw stick, deg/s"),
-        _p("DISARM_DELAY", 10, True, 0, 127, "s on the ground armed and idle before auto-disarm (0 = never)"),
-        _p("FS_GCS_ENABLE", 0, True, 0, 7, "GCS failsafe: 0 off, 1/2/3/6 RTL, 4/5 LAND, 7 BRAKE"),
+        _p("DISARM_DELAY", 10, True, 0, 127, "s on the ground armed and idle before auto-disarm (0 = never)",
+           int_type=_INT8),
+        _p("FS_GCS_ENABLE", 0, True, 0, 7, "GCS failsafe: 0 off, 1/2/3/6 RTL, 4/5 LAND, 7 BRAKE", int_type=_INT8),
         _p("FS_GCS_TIMEOUT", 5.0, False, 2.0, 120.0, "s without GCS HEARTBEAT before the GCS failsafe"),
-        _p("SR0_EXT_STAT", 0, True, 0, 400, "stream rate EXTENDED_STATUS (SYS_STATUS), Hz"),
-        _p("SR0_POSITION", 0, True, 0, 400, "stream rate POSITION (GLOBAL_POSITION_INT, LOCAL_POSITION_NED), Hz"),
-        _p("SR0_RC_CHAN", 0, True, 0, 400, "stream rate RC_CHANNELS (SERVO_OUTPUT_RAW), Hz"),
-        _p("SR0_EXTRA1", 0, True, 0, 400, "stream rate EXTRA1 (ATTITUDE), Hz"),
-        _p("SR0_EXTRA2", 0, True, 0, 400, "stream rate EXTRA2 (VFR_HUD), Hz"),
-        _p("SR0_EXTRA3", 0, True, 0, 400, "stream rate EXTRA3 (SYSTEM_TIME, BATTERY_STATUS, EXTENDED_SYS_STATE), Hz"),
+    ) + tuple(_p(name, 0, True, 0, 400, f"stream rate {doc}, Hz", int_type=_INT16) for name, doc in (
+        ("SR0_EXT_STAT", "EXTENDED_STATUS (SYS_STATUS)"),
+        ("SR0_POSITION", "POSITION (GLOBAL_POSITION_INT, LOCAL_POSITION_NED)"),
+        ("SR0_RC_CHAN", "RC_CHANNELS (SERVO_OUTPUT_RAW)"),
+        ("SR0_EXTRA1", "EXTRA1 (ATTITUDE)"),
+        ("SR0_EXTRA2", "EXTRA2 (VFR_HUD)"),
+        ("SR0_EXTRA3", "EXTRA3 (SYSTEM_TIME, BATTERY_STATUS, EXTENDED_SYS_STATE)"),
+    )) + (
+        _p("BATT_CAPACITY", 1000, True, 1, 100000, "battery capacity, mAh"),
     ) + _COMMON_PARAMS,
     sysid_param="SYSID_THISMAV",
+    capacity_param="BATT_CAPACITY",
     param_bytewise=False,
     flight_sw_version=_version(4, 5, 7),
     attitude_modes=("GUIDED", "GUIDED_NOGPS"),
@@ -260,12 +274,14 @@ PX4 = Personality(
         _p("MPC_THR_HOVER", 0.5, False, 0.1, 0.8, "hover thrust, normalised (from the airframe)"),
         _p("MAV_SYS_ID", 1, True, 1, 250, "this vehicle's MAVLink system id", reboot=True),
         _p("COM_OF_LOSS_T", 1.0, False, 0.0, 60.0, "s without offboard setpoints before the offboard failsafe"),
+        _p("QS_OF_STRICT", 0, True, 0, 1, "QuadSwarm: 1 = OFFBOARD only after > 1 s of setpoints at > 2 Hz (PX4's "
+           "documented rule); 0 = one setpoint newer than COM_OF_LOSS_T (PX4's code)"),
         _p("COM_OBL_RC_ACT", 0, True, 0, 7, "offboard-loss action (all values: hold, then land)"),
         _p("QS_OFL_LAND_T", 5.0, False, 0.0, 600.0, "QuadSwarm: s of hold after offboard loss before landing"),
         _p("COM_DISARM_LAND", 2.0, False, -1.0, 20.0, "s after landing before auto-disarm (<= 0 never)"),
         _p("COM_DISARM_PRFLT", 10.0, False, -1.0, 20.0, "s armed on the ground without takeoff before disarm"),
         _p("NAV_DLL_ACT", 0, True, 0, 6, "data-link loss action: 0 off, 1 hold, 2 return, 3 land, 5 terminate, 6 disarm"),
-        _p("COM_DL_LOSS_T", 10.0, False, 5.0, 300.0, "s without GCS HEARTBEAT before data-link loss"),
+        _p("COM_DL_LOSS_T", 10, True, 5, 300, "s without GCS HEARTBEAT before data-link loss"),
         _p("MAV_GCS_SYSID", 255, True, 1, 255, "QuadSwarm: GCS sysid whose HEARTBEATs refresh the link"),
         _p("MIS_TAKEOFF_ALT", 2.5, False, 0.0, 80.0, "takeoff altitude when NAV_TAKEOFF gives none, m"),
         _p("MPC_XY_CRUISE", 5.0, False, 0.5, 20.0, "horizontal speed of auto moves, m/s"),
@@ -275,8 +291,10 @@ PX4 = Personality(
         _p("MPC_TILTMAX_AIR", 45.0, False, 20.0, 89.0, "largest lean angle, deg"),
         _p("RTL_RETURN_ALT", 60.0, False, 0.0, 150.0, "RTL return altitude, m"),
         _p("QS_STREAM_HZ", _PX4_FAST, False, 0.0, 400.0, "QuadSwarm: rate of the default fast GCS-link streams"),
+        _p("BAT1_CAPACITY", 1000, False, 1, 100000, "battery capacity, mAh"),
     ) + _COMMON_PARAMS,
     sysid_param="MAV_SYS_ID",
+    capacity_param="BAT1_CAPACITY",
     param_bytewise=True,
     flight_sw_version=_version(1, 15, 0),
     attitude_modes=("OFFBOARD",),

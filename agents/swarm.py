@@ -17,9 +17,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import select
+import sys
 from typing import Callable, Sequence
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agents.mavlink_endpoint import MavlinkEndpoint
 from agents.personality import ParamSpec, Personality
@@ -76,7 +78,8 @@ class SwarmSitl:
     """The vehicles of one process, their fleet, their links."""
 
     def __init__(self, specs: Sequence[VehicleSpec], *, airframe: Airframe | None = None,
-                 config: SwarmConfig = SwarmConfig(), pos0_ned_m=None, yaw0_rad=None, disturbances=()) -> None:
+                 config: SwarmConfig = SwarmConfig(), pos0_ned_m=None, yaw0_rad=None, disturbances=(),
+                 log: Callable[[str], None] | None = None) -> None:
         if not specs:
             raise ValueError("a swarm needs at least one vehicle")
         sysids = [s.sysid for s in specs]
@@ -112,8 +115,8 @@ class SwarmSitl:
         self._groups: list[tuple[AttitudeLqr, np.ndarray | None]] = []
         self._regroup()
         hover = self.airframe.hover_rotor_thrust_n / self.airframe.max_rotor_thrust_n
-        lqr_specs = [ParamSpec(name, float(getattr(AttitudeLqrWeights(), field)), False, 1e-9, 1e9,
-                               f"attitude LQR weight {field} (flight.attitude.AttitudeLqrWeights)")
+        lqr_specs = [ParamSpec(name, float(getattr(AttitudeLqrWeights(), field)), min=1e-9, max=1e9,
+                               doc=f"attitude LQR weight {field} (flight.attitude.AttitudeLqrWeights)")
                      for name, field in LQR_PARAMS]
         self.vehicles: list[Vehicle] = []
         for i, s in enumerate(specs):
@@ -127,14 +130,17 @@ class SwarmSitl:
                         airframe=self.airframe, home_lat_lon_alt=config.home_lat_lon_alt,
                         param_overrides=overrides, weights_changed=self._weights_changed)
             v.add_params(lqr_specs, config.param_overrides)
-            self.batt_capacity_mah[i] = v.params["BATT_CAPACITY"]
+            self.batt_capacity_mah[i] = v.params[s.personality.capacity_param]
             self.vehicles.append(v)
             self._vehicle_weights[i] = self._weights_of(v)
         self._regroup()
         self.handler_errors = 0
+        self._handler_errors_seen: set[tuple[str, str]] = set()
+        self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.last_handler_error = ""
         """The last exception a message handler raised (a firmware bug: counted, logged, never fatal)."""
         self.ticks = 0
+        self._boot_backlog: dict[int, list] = {}
         # one poll() per tick tells which sockets have data (instead of one recvfrom per vehicle per tick)
         self._poller = None
         self._fd_vehicle: dict[int, Vehicle] = {}
@@ -178,6 +184,27 @@ class SwarmSitl:
         self._regroup()
         return True
 
+    def _handler_failed(self, v: Vehicle, msg, exc: Exception) -> None:
+        """A message handler raised (a firmware bug): counted, and each distinct failure logged once (stderr)
+        and announced once to the ground station (STATUSTEXT ERROR), so that it is never silently swallowed."""
+        v.ep.counters.handler_errors += 1
+        self.handler_errors += 1
+        self.last_handler_error = f"{msg.get_type()}: {type(exc).__name__}: {exc}"[:200]
+        key = (msg.get_type(), type(exc).__name__)
+        if key not in self._handler_errors_seen and len(self._handler_errors_seen) < 100:
+            self._handler_errors_seen.add(key)
+            self._log(f"swarm-sitl: vehicle {v.sysid}: handler error (counted, logged once): "
+                      f"{self.last_handler_error}")
+            v.statustext(mavlink.MAV_SEVERITY_ERROR, f"Internal error: {msg.get_type()} {type(exc).__name__}")
+
+    def take_over_boot(self, peers, held) -> None:
+        """What arrived while the firmware booted (agents.boot): per vehicle, the peers heard (they receive its
+        telemetry from now on) and the messages to act on in the first tick."""
+        for v, addrs, msgs in zip(self.vehicles, peers, held):
+            for addr in addrs:
+                v.ep.add_peer(addr, self.t_s)
+            self._boot_backlog[v.i] = list(msgs)
+
     # ---- the tick ------------------------------------------------------------------------------------
     @property
     def t_s(self) -> float:
@@ -189,15 +216,15 @@ class SwarmSitl:
             ready = [self._fd_vehicle[fd] for fd, _ev in self._poller.poll(0) if fd in self._fd_vehicle]
         else:
             ready = self.vehicles
+        if self._boot_backlog:
+            ready = self.vehicles
         for v in ready:
-            msgs = v.ep.receive(t)
+            msgs = self._boot_backlog.pop(v.i, []) + v.ep.receive(t)
             for msg, addr in msgs:
                 try:
                     v.handle(msg, addr)
                 except Exception as exc:  # noqa: BLE001 - one bad message must never stop the swarm
-                    v.ep.counters.handler_errors += 1
-                    self.handler_errors += 1
-                    self.last_handler_error = f"{msg.get_type()}: {type(exc).__name__}: {exc}"[:200]
+                    self._handler_failed(v, msg, exc)
         for v in self.vehicles:
             v.update(t)
         self._control()

@@ -218,7 +218,7 @@ class Vehicle:
             self._apply_px4_stream_hz(self.params[name])
         elif name.startswith("QS_LQR_") and self._weights_changed is not None:
             return self._weights_changed(self)
-        elif name == "BATT_CAPACITY":
+        elif name == self.p.capacity_param:
             self.plant.battery_capacity_mah[self.i] = self.params[name]
         return True
 
@@ -259,10 +259,14 @@ class Vehicle:
                    | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
                    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
                    | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
+        # pre-arm checks: present and enabled, healthy while they pass (or armed), as both firmwares report
+        present = sensors | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        health = sensors | (mavlink.MAV_SYS_STATUS_PREARM_CHECK
+                            if self.armed or self.prearm_failure() is None else 0)
         c = self.ep.counters
         drop = int(min(10000, 10000 * c.rejected / max(1, c.rx_messages + c.rejected)))
         return mavlink.MAVLink_sys_status_message(
-            sensors, sensors, sensors, 0, int(min(65535, max(0, snap.battery_v[i] * 1000))),
+            present, present, health, 0, int(min(65535, max(0, snap.battery_v[i] * 1000))),
             int(min(32767, max(-1, snap.battery_a[i] * 100))), int(max(0, min(100, snap.battery_remaining_pct[i]))),
             drop, min(65535, c.rejected), min(65535, c.bad_crc), min(65535, c.bad_truncated + c.bad_prefix),
             min(65535, c.bad_unknown_id), min(65535, c.refused), 0, 0, 0)
@@ -398,7 +402,9 @@ class Vehicle:
         handler = _COMMANDS.get(command)
         if handler is None:
             result = mavlink.MAV_RESULT_UNSUPPORTED
-        elif not all(math.isfinite(v) for v in params if command != mavlink.MAV_CMD_NAV_TAKEOFF):
+        elif not all(math.isfinite(params[k]) for k in _NEEDS_FINITE.get(command, ())):
+            # NaN means "unused / keep the current value" in MAVLink's command definitions: only a parameter
+            # the command reads (as the firmware reads it) must be a number
             result = mavlink.MAV_RESULT_DENIED
             self.refuse()
         else:
@@ -407,10 +413,11 @@ class Vehicle:
                                                       msg.get_srcComponent()))
 
     def _cmd_arm_disarm(self, params) -> int:
+        if params[0] not in (0.0, 1.0):  # NaN too: ArduPilot answers UNSUPPORTED, PX4's commander DENIED
+            self.refuse()
+            return mavlink.MAV_RESULT_UNSUPPORTED if self.p.name == "ardupilot" else mavlink.MAV_RESULT_DENIED
         arm = params[0] == 1.0
-        force = int(params[1]) == (ARM_FORCE_MAGIC if arm else DISARM_FORCE_MAGIC)
-        if params[0] not in (0.0, 1.0):
-            return mavlink.MAV_RESULT_DENIED
+        force = math.isfinite(params[1]) and round(params[1]) == (ARM_FORCE_MAGIC if arm else DISARM_FORCE_MAGIC)
         if arm:
             if self.armed:
                 return mavlink.MAV_RESULT_ACCEPTED
@@ -431,7 +438,8 @@ class Vehicle:
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_set_mode(self, params) -> int:
-        name = self.p.decode_do_set_mode(params[0], params[1], params[2])
+        sub = params[2] if math.isfinite(params[2]) else 0.0  # PX4: NaN sub mode = none
+        name = self.p.decode_do_set_mode(params[0], params[1], sub)
         if name is None:
             return mavlink.MAV_RESULT_DENIED if self.p.name == "px4" else mavlink.MAV_RESULT_FAILED
         if self.request_mode(name):
@@ -651,8 +659,13 @@ class Vehicle:
         return True
 
     def offboard_signal_ok(self) -> bool:
+        """PX4's commander: OFFBOARD is available while a setpoint newer than COM_OF_LOSS_T has arrived (one is
+        enough).  QS_OF_STRICT 1 asks for what PX4's documentation says instead: a stream above 2 Hz (no gap
+        over 0.5 s) for more than 1 s."""
         now = self.t_s
-        return now - self.sp_t_s <= 0.5 and now - self.att_stream_start_s >= 1.0
+        if self.params.get("QS_OF_STRICT", 0):
+            return now - self.sp_t_s <= 0.5 and now - self.att_stream_start_s >= 1.0
+        return now - self.sp_t_s <= self.params["COM_OF_LOSS_T"]
 
     def request_mode(self, name: str) -> bool:
         if name not in self.p.modes:
@@ -889,8 +902,10 @@ class Vehicle:
         """RC_CHANNELS_OVERRIDE sticks (ArduPilot, within RC_OVERRIDE_TIME): roll, pitch, yaw (rad, rad, rad/s)
         and throttle 0..1; None when no override is active."""
         rc = self.rc_override
+        if rc is None:  # (never set on PX4, which has no RC_OVERRIDE_TIME)
+            return None
         timeout = self.params["RC_OVERRIDE_TIME"]
-        if rc is None or (timeout >= 0 and t_s - self.rc_override_t_s > timeout):
+        if timeout >= 0 and t_s - self.rc_override_t_s > timeout:
             return None
         ch = [1500 if v in (0, 65535) else min(2000, max(1000, v)) for v in rc[:4]]
         ch[2] = 1000 if rc[2] in (0, 65535) else ch[2]
@@ -1025,6 +1040,17 @@ _HANDLERS = {
     "SET_ATTITUDE_TARGET": Vehicle._on_set_attitude_target,
     "SET_POSITION_TARGET_LOCAL_NED": Vehicle._on_set_position_target_local_ned,
 }
+
+_NEEDS_FINITE = {
+    mavlink.MAV_CMD_DO_SET_MODE: (0, 1),
+    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: (0, 1),
+    mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: (0,),
+    mavlink.MAV_CMD_REQUEST_MESSAGE: (0,),
+}
+"""Command -> the parameters (0-based) it reads as numbers, where NaN is DENIED.  Every other parameter may be
+NaN ("unused / keep current"): arming checks its param1 itself (0 or 1), NAV_TAKEOFF's NaN altitude is
+MIS_TAKEOFF_ALT on PX4 (refused by ArduCopter), NAV_LAND and NAV_RETURN_TO_LAUNCH read nothing, DO_REPOSITION's
+NaN position or yaw keeps the current one (PX4's navigator, ArduCopter's handle_command_int_do_reposition)."""
 
 _COMMANDS = {
     mavlink.MAV_CMD_COMPONENT_ARM_DISARM: Vehicle._cmd_arm_disarm,

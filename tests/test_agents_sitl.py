@@ -27,7 +27,7 @@ def sitl(tmp_path_factory):
     try:
         import time
         end = time.monotonic() + 20.0
-        while len(s.heartbeats) < 5 and time.monotonic() < end and s.proc.poll() is None:
+        while len(s.booted()) < 5 and time.monotonic() < end and s.proc.poll() is None:
             s.poll(0.05)
         yield s
     finally:
@@ -260,11 +260,18 @@ def test_ardupilot_attitude_target_semantics_pitch_north_servos_and_timeout(sitl
 
 @pytest.mark.timeout(90)
 def test_px4_offboard_needs_a_setpoint_stream_and_falls_back_to_hold(sitl):
+    """With QS_OF_STRICT 1, PX4's documented rule (> 1 s of setpoints at > 2 Hz); the default, PX4's code (one
+    setpoint newer than COM_OF_LOSS_T), is tested in tests/test_agents_groundstation.py."""
     s = sitl
     v = PX1
     offboard = (6 << 16)
     px4 = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert s.command(v, mavlink.MAV_CMD_DO_SET_MODE, px4, 6, 0) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    one = struct.unpack("<f", struct.pack("<i", 1))[0]  # PX4's INT32 parameters travel byte-wise
+    s.send(v, s.enc.param_set_encode(v, 1, b"QS_OF_STRICT", one, mavlink.MAV_PARAM_TYPE_INT32))
+    echo = s.wait_for(v, lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "QS_OF_STRICT", 2.0,
+                      what="QS_OF_STRICT echo")
+    assert struct.unpack("<i", struct.pack("<f", echo.param_value))[0] == 1
     assert s.command(v, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
     level = [1.0, 0.0, 0.0, 0.0]
 

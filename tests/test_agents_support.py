@@ -92,6 +92,10 @@ class Sitl:
                 out.append(m)
         return out
 
+    def booted(self) -> list[int]:
+        """The sysids whose last HEARTBEAT is past MAV_STATE_BOOT (their firmware runs)."""
+        return [sid for sid, hb in self.heartbeats.items() if hb.system_status != mavlink.MAV_STATE_BOOT]
+
     def sim_s(self, sysid: int) -> float:
         return self.time_ms.get(sysid, 0) / 1000.0
 

@@ -196,7 +196,9 @@ def test_only_messages_for_the_vehicle_or_broadcast_are_acted_on_and_bad_command
     h.send(h.enc.command_long_encode(2, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0), 1)
     h.step(0.02)
     assert not h.vehicle(1).armed and h.vehicle(1).ep.counters.not_for_us == 1
-    assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, float("nan")) == mavlink.MAV_RESULT_DENIED
+    # ArduCopter arms on param1 1 and disarms on 0, anything else (NaN too) is UNSUPPORTED; PX4's commander DENIES
+    assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, float("nan")) == mavlink.MAV_RESULT_UNSUPPORTED
+    assert h.command(2, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, float("nan")) == mavlink.MAV_RESULT_DENIED
     h.send(h.enc.command_long_encode(0, 0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0), 1)
     h.step(0.02)
     assert h.vehicle(1).armed  # broadcast

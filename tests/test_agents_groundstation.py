@@ -1,0 +1,254 @@
+"""What real ground stations (MAVSDK, QGroundControl, MAVProxy) rely on, in memory (no sockets, no clocks):
+NaN command parameters, PX4's OFFBOARD entry, SYS_STATUS pre-arm bits, parameter types, boot heartbeats,
+DO_REPOSITION and the mission protocol (issue 8)."""
+from __future__ import annotations
+
+import math
+import struct
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from agents import personality as P
+from agents.boot import BootResponder
+from link.transport import MemoryNetwork
+from tests.test_agents_unit import Harness
+
+NAN = float("nan")
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+T = mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_INT16, \
+    mavlink.MAV_PARAM_TYPE_INT32
+REAL32, INT8, INT16, INT32 = T
+
+
+def nan_command(h: Harness, sysid: int, cmd: int, **given) -> int:
+    """A COMMAND_LONG as MAVSDK sends it towards PX4: every parameter not given is NaN."""
+    p = [NAN] * 7
+    for k, v in given.items():
+        p[int(k[1:]) - 1] = v
+    return h.command(sysid, cmd, *p)
+
+
+# ---- 1. NaN parameters: refused only where the command reads them ---------------------------------------
+@pytest.mark.timeout(30)
+def test_nan_in_unused_command_parameters_is_accepted_as_px4_and_ardupilot_do():
+    h = Harness(n=2, personalities=(P.PX4, P.ARDUPILOT))
+    px4, ap = 1, 2
+    cmd = mavlink
+    assert nan_command(h, px4, cmd.MAV_CMD_SET_MESSAGE_INTERVAL, p1=cmd.MAVLINK_MSG_ID_SYS_STATUS, p2=2e5) == ACCEPTED
+    assert nan_command(h, px4, cmd.MAV_CMD_REQUEST_MESSAGE, p1=cmd.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == ACCEPTED
+    assert nan_command(h, px4, cmd.MAV_CMD_COMPONENT_ARM_DISARM, p1=1.0) == ACCEPTED
+    assert h.vehicle(px4).armed
+    assert nan_command(h, px4, cmd.MAV_CMD_NAV_TAKEOFF) == ACCEPTED  # NaN altitude: MIS_TAKEOFF_ALT
+    h.step(2.5)
+    assert h.z(px4) < -1.5
+    # hold (DO_SET_MODE base, main, sub: the rest NaN), land (NaN yaw), return to launch
+    assert nan_command(h, px4, cmd.MAV_CMD_DO_SET_MODE, p1=29, p2=4, p3=3) == ACCEPTED
+    assert h.vehicle(px4).mode == "HOLD"
+    assert nan_command(h, px4, cmd.MAV_CMD_NAV_RETURN_TO_LAUNCH) == ACCEPTED
+    assert h.vehicle(px4).mode == "RTL"
+    assert nan_command(h, px4, cmd.MAV_CMD_NAV_LAND) == ACCEPTED
+    assert h.vehicle(px4).mode == "LAND"
+    # ArduPilot: MAVSDK sends 0 for unused parameters but NaN for LAND's yaw
+    assert h.command(ap, cmd.MAV_CMD_DO_SET_MODE, 1, 4) == ACCEPTED
+    assert h.command(ap, cmd.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+    assert h.command(ap, cmd.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0) == ACCEPTED
+    h.step(2.0)
+    assert h.command(ap, cmd.MAV_CMD_NAV_LAND, 0, 0, 0, NAN, 0, 0, 0) == ACCEPTED
+    assert h.vehicle(ap).mode == "LAND"
+
+
+@pytest.mark.timeout(30)
+def test_nan_where_the_command_needs_the_value_is_refused_per_firmware():
+    h = Harness(n=2, personalities=(P.PX4, P.ARDUPILOT))
+    px4, ap = 1, 2
+    refused = h.vehicle(px4).ep.counters.refused
+    assert nan_command(h, px4, mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == mavlink.MAV_RESULT_DENIED
+    assert h.command(ap, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, NAN) == mavlink.MAV_RESULT_UNSUPPORTED
+    assert nan_command(h, px4, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, p2=1e5) == mavlink.MAV_RESULT_DENIED
+    assert nan_command(h, px4, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                       p1=mavlink.MAVLINK_MSG_ID_ATTITUDE) == mavlink.MAV_RESULT_DENIED
+    assert nan_command(h, px4, mavlink.MAV_CMD_REQUEST_MESSAGE) == mavlink.MAV_RESULT_DENIED
+    assert nan_command(h, px4, mavlink.MAV_CMD_DO_SET_MODE, p1=29) == mavlink.MAV_RESULT_DENIED
+    # ArduCopter's takeoff needs its altitude; PX4 takes MIS_TAKEOFF_ALT for NaN
+    h.command(ap, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    h.command(ap, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert h.command(ap, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, NAN) == mavlink.MAV_RESULT_FAILED
+    assert not h.vehicle(px4).armed and h.vehicle(px4).mode == "HOLD"
+    assert h.vehicle(px4).ep.counters.refused - refused == 5
+    assert h.swarm.handler_errors == 0
+
+
+# ---- 2. PX4 OFFBOARD entry --------------------------------------------------------------------------------
+def _position_sp(h: Harness, z: float):
+    h.send(h.enc.set_position_target_local_ned_encode(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                                      0, 0, z, 0, 0, 0, 0, 0, 0, 0, 0))
+
+
+@pytest.mark.timeout(30)
+def test_px4_offboard_starts_after_one_setpoint_newer_than_com_of_loss_t_as_px4s_code():
+    h = Harness(personalities=(P.PX4,))
+    px4_offboard = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, P.PX4_MAIN_OFFBOARD, 0)
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, *px4_offboard) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    _position_sp(h, -1.0)  # one setpoint, then start (MAVSDK's offboard pattern)
+    h.step(0.02)
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, *px4_offboard) == ACCEPTED
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 29, 4, 3) == ACCEPTED  # back to HOLD
+    h.step(1.1)  # the setpoint is now older than COM_OF_LOSS_T (1 s)
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, *px4_offboard) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+
+
+@pytest.mark.timeout(30)
+def test_px4_offboard_strict_rule_is_a_parameter_and_off_by_default():
+    assert dict((s.name, s.default) for s in P.PX4.params)["QS_OF_STRICT"] == 0
+    h = Harness(personalities=(P.PX4,), param_overrides={"QS_OF_STRICT": 1})
+    px4_offboard = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, P.PX4_MAIN_OFFBOARD, 0)
+    k = [0]
+
+    def every():  # 10 Hz of simulated time
+        k[0] += 1
+        if k[0] % 20 == 0:
+            _position_sp(h, -1.0)
+
+    h.step(0.5, every=every)
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, *px4_offboard) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    h.step(0.7, every=every)
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, *px4_offboard) == ACCEPTED
+
+
+# ---- 6. SYS_STATUS: pre-arm check and sensors -----------------------------------------------------------
+def _sys_status(h: Harness, sysid: int):
+    h.command(sysid, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_SYS_STATUS)
+    h.step(0.02)
+    got = [m for m in h.msgs if m.get_type() == "SYS_STATUS" and m.get_srcSystem() == sysid]
+    assert got
+    return got[-1]
+
+
+@pytest.mark.timeout(30)
+def test_sys_status_reports_prearm_check_present_enabled_and_healthy_as_arming_would_go():
+    h = Harness(n=2, personalities=(P.ARDUPILOT, P.PX4))
+    pre = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    imu = mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL \
+        | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    for sysid in (1, 2):
+        s = _sys_status(h, sysid)  # the very first SYS_STATUS: every sensor healthy, armable
+        for field in (s.onboard_control_sensors_present, s.onboard_control_sensors_enabled,
+                      s.onboard_control_sensors_health):
+            assert field & pre and field & imu == imu
+    # a mode that does not allow arming: the pre-arm check is unhealthy (PX4 in RTL, disarmed)
+    assert h.command(2, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH) == ACCEPTED
+    s = _sys_status(h, 2)
+    assert s.onboard_control_sensors_present & pre and not s.onboard_control_sensors_health & pre
+    assert h.command(2, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) != ACCEPTED
+    h.command(2, mavlink.MAV_CMD_DO_SET_MODE, 29, 4, 3)
+    assert _sys_status(h, 2).onboard_control_sensors_health & pre
+    assert h.command(2, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+
+
+# ---- 7. parameter types -----------------------------------------------------------------------------------
+ARDUCOPTER_TYPES = {
+    # ArduCopter 4.5 (Parameters.h, AP_Arming, AP_BattMonitor, AC_WPNav, AP_Motors, RC_Channels, GCS_MAVLink)
+    "MOT_THST_HOVER": REAL32, "SYSID_THISMAV": INT16, "MAV_GCS_SYSID": INT16, "ARMING_CHECK": INT32,
+    "GUID_TIMEOUT": REAL32, "GUID_OPTIONS": INT32, "WPNAV_SPEED": REAL32, "WPNAV_SPEED_UP": REAL32,
+    "WPNAV_SPEED_DN": REAL32, "LAND_SPEED": INT16, "RTL_ALT": INT32, "ANGLE_MAX": INT16, "RC_OVERRIDE_TIME": REAL32,
+    "PILOT_Y_RATE": REAL32, "DISARM_DELAY": INT8, "FS_GCS_ENABLE": INT8, "FS_GCS_TIMEOUT": REAL32,
+    "SR0_EXT_STAT": INT16, "SR0_POSITION": INT16, "SR0_RC_CHAN": INT16, "SR0_EXTRA1": INT16, "SR0_EXTRA2": INT16,
+    "SR0_EXTRA3": INT16, "BATT_CAPACITY": INT32,
+}
+PX4_TYPES = {
+    # PX4 1.15 module.yaml / *_params.c: PX4 has INT32 and FLOAT only
+    "MPC_THR_HOVER": REAL32, "MAV_SYS_ID": INT32, "COM_OF_LOSS_T": REAL32, "COM_OBL_RC_ACT": INT32,
+    "COM_DISARM_LAND": REAL32, "COM_DISARM_PRFLT": REAL32, "NAV_DLL_ACT": INT32, "COM_DL_LOSS_T": INT32,
+    "MIS_TAKEOFF_ALT": REAL32, "MPC_XY_CRUISE": REAL32, "MPC_Z_VEL_MAX_UP": REAL32, "MPC_Z_VEL_MAX_DN": REAL32,
+    "MPC_LAND_SPEED": REAL32, "MPC_TILTMAX_AIR": REAL32, "RTL_RETURN_ALT": REAL32, "BAT1_CAPACITY": REAL32,
+}
+OURS_TYPES = {  # QuadSwarm's own (no firmware counterpart): QS_*
+    "QS_HOME_LAT": REAL32, "QS_HOME_LON": REAL32, "QS_HOME_ALT": REAL32, "QS_STREAM_HZ": REAL32,
+    "QS_OFL_LAND_T": REAL32, "QS_OF_STRICT": INT32, "QS_LQR_Q_ATT": REAL32, "QS_LQR_Q_ATT_YAW": REAL32,
+    "QS_LQR_Q_RATE": REAL32, "QS_LQR_Q_RATE_YW": REAL32, "QS_LQR_R": REAL32,
+}
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("pers,firmware", [(P.ARDUPILOT, ARDUCOPTER_TYPES), (P.PX4, PX4_TYPES)],
+                         ids=["ardupilot", "px4"])
+def test_every_advertised_parameter_has_the_imitated_firmwares_type(pers, firmware):
+    h = Harness(personalities=(pers,))
+    h.send(h.enc.param_request_list_encode(1, 1))
+    h.step(0.05)
+    got = {m.param_id: m for m in h.msgs if m.get_type() == "PARAM_VALUE"}
+    want = dict(firmware)
+    want.update({k: v for k, v in OURS_TYPES.items() if k in got})
+    if pers is P.PX4:
+        want["MAV_GCS_SYSID"] = INT32  # ours on PX4 (the GCS-failsafe sysid filter)
+    assert {k: m.param_type for k, m in got.items()} == want
+    for name, m in got.items():  # the value decodes per the firmware's encoding
+        if m.param_type == REAL32 or not pers.param_bytewise:
+            value = m.param_value
+        else:
+            value = struct.unpack("<i", struct.pack("<f", m.param_value))[0]
+        assert value == pytest.approx(h.vehicle().params[name], rel=1e-6), name
+
+
+@pytest.mark.timeout(30)
+def test_integer_parameters_set_as_mavsdk_does_and_refuse_fractions():
+    h = Harness()
+    h.send(h.enc.param_set_encode(1, 1, b"RTL_ALT", 2500.0, INT32))  # ArduPilot: C-cast into the float
+    h.send(h.enc.param_set_encode(1, 1, b"LAND_SPEED", 60.0, INT16))
+    h.send(h.enc.param_set_encode(1, 1, b"LAND_SPEED", 60.5, INT16))  # not an integer: refused, old value echoed
+    h.step(0.02)
+    echoes = [(m.param_id, m.param_value, m.param_type) for m in h.msgs if m.get_type() == "PARAM_VALUE"]
+    assert echoes == [("RTL_ALT", 2500.0, INT32), ("LAND_SPEED", 60.0, INT16), ("LAND_SPEED", 60.0, INT16)]
+
+
+# ---- 4. boot: heartbeats at 1 Hz and commands answered ---------------------------------------------------
+@pytest.mark.timeout(10)
+def test_boot_responder_heartbeats_and_rejects_commands_and_hands_over_the_rest():
+    net = MemoryNetwork()
+    gcs, client = net.endpoint(("gcs", 1)), net.endpoint(("client", 2))
+    veh = [net.endpoint(("v", 0)), net.endpoint(("v", 1))]
+    now = [0.0]
+    boot = BootResponder(veh, [mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_AUTOPILOT_PX4], [0, 4 << 16 | 3 << 24],
+                         [1, 2], ("gcs", 1), clock=lambda: now[0])
+    enc = mavlink.MAVLink(None, srcSystem=245, srcComponent=190)
+    parser = mavlink.MAVLink(None)
+    boot.beat()
+    hbs = [m for d, _ in gcs.receive() for m in parser.parse_buffer(d) or ()]
+    assert [(m.get_srcSystem(), m.system_status) for m in hbs] == [(1, mavlink.MAV_STATE_BOOT),
+                                                                   (2, mavlink.MAV_STATE_BOOT)]
+    client.send(enc.command_long_encode(2, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, *[NAN] * 6).pack(enc),
+                ("v", 1))
+    client.send(enc.command_long_encode(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, *[0] * 6).pack(enc),
+                ("v", 1))  # for vehicle 1, sent to vehicle 2's socket: not answered
+    client.send(enc.param_request_list_encode(2, 1).pack(enc), ("v", 1))
+    boot.poll()
+    acks = [m for d, _ in client.receive() for m in parser.parse_buffer(d) or ()]
+    assert [(m.get_srcSystem(), m.command, m.result) for m in acks] == [
+        (2, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)]
+    assert [m.get_type() for m, _ in boot.held[1]] == ["COMMAND_LONG", "PARAM_REQUEST_LIST"]
+    boot.beat()  # the client now hears the HEARTBEATs too
+    assert len([m for d, _ in client.receive() for m in parser.parse_buffer(d) or ()]) == 1
+    assert list(boot.peers[1]) == [("client", 2)] and boot.rejected_commands == 1
+
+
+# ---- 3. the mission protocol ------------------------------------------------------------------------------
+@pytest.mark.timeout(30)
+def test_a_raising_handler_is_counted_logged_once_and_announced(monkeypatch):
+    lines: list[str] = []
+    h = Harness()
+    h.swarm._log = lines.append
+    from agents import vehicle as V
+
+    def boom(self, msg):
+        raise RuntimeError("broken")
+
+    monkeypatch.setitem(V._HANDLERS, "PARAM_REQUEST_LIST", boom)
+    for _ in range(3):
+        h.send(h.enc.param_request_list_encode(1, 1))
+        h.step(0.01)
+    assert h.swarm.handler_errors == 3 and h.vehicle().ep.counters.handler_errors == 3
+    assert len(lines) == 1 and "PARAM_REQUEST_LIST: RuntimeError: broken" in lines[0]
+    texts = [m.text for m in h.msgs if m.get_type() == "STATUSTEXT"]
+    assert texts.count("Internal error: PARAM_REQUEST_LIST RuntimeError") == 1
+    assert math.isfinite(h.z())
