@@ -429,3 +429,38 @@ def test_sigint_ends_cleanly_and_shards_run_as_processes(tmp_path):
         assert s.output().count("rejected") >= 2  # each shard's final status line
     finally:
         s.stop()
+
+
+@pytest.mark.timeout(40)
+def test_a_booting_vehicle_heartbeats_at_1_hz_answers_commands_and_keeps_the_rest(tmp_path):
+    """A real autopilot heartbeats from the moment it starts (MAVSDK declares a vehicle lost after 3 s of
+    silence): a 3 s boot (--boot-delay) shows HEARTBEATs in MAV_STATE_BOOT about 1 s apart, a command answered
+    TEMPORARILY_REJECTED at once, and a PARAM_REQUEST_READ sent during boot answered once the firmware runs."""
+    import time
+    s = Sitl(1, "--personality", "px4", "--boot-delay", "3", speedup=1.0, log_dir=tmp_path)
+    try:
+        boot_hb: list[float] = []
+        sent = ack = value = None
+        end = time.monotonic() + 30
+        while value is None:
+            assert time.monotonic() < end and s.proc.poll() is None, s.output()[-2000:]
+            for m in s.poll(0.01):
+                now = time.monotonic()
+                if m.get_type() == "HEARTBEAT" and m.system_status == mavlink.MAV_STATE_BOOT:
+                    boot_hb.append(now)
+                elif m.get_type() == "COMMAND_ACK" and ack is None:
+                    ack = (m.result, now)
+                elif m.get_type() == "PARAM_VALUE":
+                    value = m
+            if boot_hb and sent is None:
+                sent = time.monotonic()
+                s.send(1, s.enc.command_long_encode(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, *[0.0] * 6))
+                s.send(1, s.enc.param_request_read_encode(1, 1, b"MPC_XY_CRUISE", -1))
+        assert len(boot_hb) >= 3, boot_hb
+        gaps = [b - a for a, b in zip(boot_hb, boot_hb[1:])]
+        assert max(gaps) < 1.6, gaps
+        assert ack is not None and ack[0] == mavlink.MAV_RESULT_TEMPORARILY_REJECTED and ack[1] - sent < 0.5, ack
+        assert value.param_id == "MPC_XY_CRUISE" and value.param_value == pytest.approx(5.0)
+        assert value.param_type == mavlink.MAV_PARAM_TYPE_REAL32
+    finally:
+        s.stop()
