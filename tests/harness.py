@@ -63,7 +63,7 @@ class Harness:
 
 
 def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_path=None,
-          mission_config: MissionConfig | None = None) -> Harness:
+          mission_config: MissionConfig | None = None, param_overrides: dict | None = None) -> Harness:
     net = MemoryNetwork()
     clock = SimClock()
     n = spec.n_vehicles
@@ -71,7 +71,7 @@ def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_pa
     specs = [VehicleSpec(sysid=1 + i, personality=PERSONALITIES[names[i % len(names)]],
                          transport=net.endpoint(("veh", 18570 + i))) for i in range(n)]
     swarm = SwarmSitl(specs, config=SwarmConfig(control_hz=spec.control_hz, physics_hz=spec.physics_hz,
-                                                gcs_address=GCS_ADDRESS),
+                                                gcs_address=GCS_ADDRESS, param_overrides=param_overrides or {}),
                       pos0_ned_m=build_plan(spec).spawn_ned_m, disturbances=build_disturbances(spec, n))
     tlog = TlogWriter(tlog_path, wall_clock=clock) if tlog_path is not None else None
     station = Station(GcsLink.open([f"mem:{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"], network=net, tlog=tlog),

@@ -13,9 +13,9 @@ KEYS = ("leader_tracking_rms_m", "leader_tracking_max_m", "formation_settle_s", 
         "formation_max_m", "min_pair_distance_m", "pwm_hover_us", "energy_ratio", "outcome")
 
 
-def fly(name: str, tmp_path, personalities=None):
+def fly(name: str, tmp_path, personalities=None, **build):
     spec = load(name)
-    h = harness.build(spec, personalities=personalities)
+    h = harness.build(spec, personalities=personalities, **build)
     pos = h.run(90.0)
     assert h.mission.finished and h.mission.succeeded, (h.mission.error, h.mission.events[-3:])
     metrics, _ = report.write_outputs(h.mission, tmp_path, plots=False)
@@ -61,16 +61,18 @@ def test_paper_s2_noise_through_the_real_firmware(tmp_path):
 
 @pytest.mark.timeout(240)
 def test_px4_offboard_temporarily_rejected_is_asked_again(tmp_path, monkeypatch):
-    """With too short a setpoint stream before the switch (0.6 s < PX4's 1 s), the real PX4 firmware answers
-    TEMPORARILY_REJECTED; the ground station keeps streaming and asks again, and the mission flies.  With a
-    single attempt allowed the same mission fails: the retry is what saves it."""
+    """With PX4's documented rule (QS_OF_STRICT 1: more than 1 s of setpoints) and too short a setpoint stream
+    before the switch (0.6 s), the real PX4 firmware answers TEMPORARILY_REJECTED; the ground station keeps
+    streaming and asks again, and the mission flies.  With a single attempt allowed the same mission fails: the
+    retry is what saves it.  (With the default rule, PX4's code, the other PX4 scenarios here fly.)"""
     from gcs.profiles import Px4Profile
 
+    strict = {"QS_OF_STRICT": 1}
     monkeypatch.setattr(Px4Profile, "stream_before_engage_s", 0.6)
-    spec, m, _ = fly("paper-s1-d1", tmp_path / "retry", personalities=["px4"])
+    spec, m, _ = fly("paper-s1-d1", tmp_path / "retry", personalities=["px4"], param_overrides=strict)
     assert m["outcome"] == "COMPLETE"
     monkeypatch.setattr(Px4Profile, "engage_attempts", 1)
-    h = harness.build(load("paper-s1-d1"), personalities=["px4"])
+    h = harness.build(load("paper-s1-d1"), personalities=["px4"], param_overrides=strict)
     h.run(30.0)
     assert h.mission.finished and not h.mission.succeeded
     assert "TEMPORARILY_REJECTED" in (h.mission.error or "")
