@@ -170,7 +170,9 @@ def run_command(args) -> int:
         print(f"swarm-gcs: error: {mission.error}", file=sys.stderr)
     if mission.plan is not None:
         print(f"\n{spec.name}: {metrics.get('outcome')}  (vehicles {', '.join(map(str, metrics['vehicles']))}"
-              + (f"; lost {', '.join(map(str, mission.lost_ever))}" if mission.lost_ever else "") + ")")
+              + (f"; lost {', '.join(map(str, mission.lost_ever))}" if mission.lost_ever else "")
+            + (f"; taken out by interference {', '.join(map(str, mission.taken_out))}" if mission.taken_out else "")
+            + ")")
         print(report.summary_table(metrics))
         print(f"  log {tlog_path}  metrics {out / 'metrics.json'}"
               + (f"  plots {out}/*.png" if any(p.suffix == '.png' for p in written) else ""))

@@ -118,6 +118,11 @@ class Console:
         c = self.st.link.counters
         self.out(f"fleet time {self.st.fleet.t_s:.2f} s, {len(self.st.fleet.live())}/{len(self.st.fleet)} live; "
                  f"frames rx {c.frames_received} tx {c.frames_sent} bad {c.bad_frames}")
+        dropped = {k: n for k, n in self.st.dropped().items() if n}
+        if dropped:
+            self.out("dropped (untrusted): " + ", ".join(f"{k} {n}" for k, n in sorted(dropped.items())))
+        for text in self.st.fleet.warnings[-5:]:
+            self.out("  " + text)
         if self.mission is not None:
             self.out("mission: " + self.mission.status_line())
         for text in list(self.st.fleet.events)[-5:]:

@@ -19,13 +19,29 @@ flat-earth offset from it, minus the home's own local coordinates.  `pos_ned_m` 
 quantised to about 1.1 cm (MAVLink's own resolution).  Ages, staleness and loss are measured in fleet
 time, so the GCS behaves the same at any speedup; a wall-clock backstop (`wall_timeout_s`) catches a fleet in
 which nobody sends timestamps any more.
+
+Trust.  No single frame is believed for more than it can prove (every drop is counted in `dropped`, by reason):
+
+* Binding: a vehicle is bound to the source (channel, address) of the HEARTBEAT that discovered it; a frame for
+  its sysid from any other source is dropped (`foreign_source`) and reported once per source.  A second source
+  that sends vehicle HEARTBEATs of its own (`DUPLICATE_HEARTBEATS` of them, none a copy of a recent one of the
+  bound source, `ECHO_HEARTBEATS`) while the bound one is alive is a duplicate sysid: `Vehicle.duplicate` says where, and the mission takes the vehicle out.  The vehicle is re-bound only
+  to a vehicle HEARTBEAT from a new source after its bound source has been silent for the loss timeout (it is
+  lost); its clock is then learnt afresh.
+* Clock: a stamp of a frame from the bound source is dropped if it is behind the vehicle's latest stamp by more
+  than `STAMP_BEHIND_S` (`stamp_far`), behind the latest stamp of its own message type (`stamp_backwards`: a
+  replayed or reordered frame), or ahead of the latest by more than the wall time since then times the clock's
+  rate bound plus `STAMP_AHEAD_SLACK_S` (`stamp_ahead`).  A dropped stamp never moves fleet time, mission time,
+  staleness or loss (a dropped frame does not count as hearing the vehicle).  A clock that really jumped (a
+  reboot) is re-learnt when only its new stamps arrive, consistently, for `RESYNC_FRAMES` frames and
+  `RESYNC_WALL_S` of wall time with none of the old clock in between.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 
 import numpy as np
@@ -76,7 +92,22 @@ class ClockDomain:
             self._rated = True
             self._anchor = (stamp_s, wall_s)
 EARTH_RADIUS_M = 6378137.0
-REBOOT_JUMP_S = 1.0
+STAMP_BEHIND_S = 0.25
+"""A stamp this far (vehicle seconds) behind the vehicle's latest is far from its recent stamps."""
+STAMP_AHEAD_SLACK_S = 0.1
+"""Vehicle seconds a stamp may run ahead of what the wall clock allows since the latest (frames of one sender
+that were queued together arrive together: one telemetry step each, a few after losses)."""
+MAX_CLOCK_RATE = 50.0
+"""The rate bound (vehicle seconds per wall second) before a clock's rate is measured (0.5 s after its first
+stamp); then 1.5 x the measured rate + 0.5."""
+RESYNC_FRAMES = 10
+RESYNC_WALL_S = 0.5
+DUPLICATE_HEARTBEATS = 2
+"""Vehicle HEARTBEATs from a second source that make it a duplicate sysid (one frame is only a warning)."""
+MAX_OTHER_SOURCES = 16
+ECHO_HEARTBEATS = 32
+"""A HEARTBEAT from another source that repeats, byte for byte, one of the bound source's last this many is an
+echo or a replay (a looped link, a forwarder), not a second vehicle: dropped, but no duplicate."""
 
 
 @dataclasses.dataclass
@@ -110,6 +141,14 @@ class Vehicle:
     last_seen_wall_s: float = -math.inf
     domain: "ClockDomain | None" = None
     last_vehicle_stamp_s: float = -math.inf
+    last_stamp_wall_s: float = -math.inf  # wall time when last_vehicle_stamp_s arrived
+    last_accept_wall_s: float = -math.inf  # wall time of the latest stamp accepted
+    type_stamps: dict[int, float] = dataclasses.field(default_factory=dict)  # msg id -> latest stamp, s
+    clock_candidate: list | None = None  # [first wall, latest stamp, latest wall, frames] of rejected stamps
+    source: tuple | None = None  # (channel index, address) it is bound to
+    other_sources: dict = dataclasses.field(default_factory=dict)  # source -> vehicle HEARTBEATs from it
+    duplicate: str | None = None  # a second live source of this sysid, described
+    recent_heartbeats: deque = dataclasses.field(default_factory=lambda: deque(maxlen=ECHO_HEARTBEATS))
     lost: bool = False
     landed_state: int = mavlink.MAV_LANDED_STATE_UNDEFINED
     battery_v: float = math.nan
@@ -159,8 +198,10 @@ class Fleet:
         self._reference: ClockDomain | None = None
         self.reference_lla: tuple[float, float, float] | None = None  # common frame origin, deg, deg, m
         self.ignored = 0
+        self.dropped: Counter[str] = Counter()
         self.events: deque[str] = deque(maxlen=200)
         self._link_lost: list[Vehicle] = []
+        self.warnings: list[str] = []  # trust events (second sources, clock re-synchronisations), all kept
         self._alloc(capacity)
 
     # ---- storage ---------------------------------------------------------------------------------
@@ -192,14 +233,64 @@ class Fleet:
         return [v for v in self.by_slot if not v.lost]
 
     # ---- time ------------------------------------------------------------------------------------
-    def _stamp(self, v: Vehicle, vehicle_t_s: float) -> float:
-        """Map a vehicle-clock stamp to fleet time (and advance the fleet time)."""
+    def _warn(self, text: str) -> None:
+        self.events.append(text)
+        self.warnings.append(text)
+
+    def _rate_bound(self, v: Vehicle) -> float:
         d = v.domain
-        if d is None or vehicle_t_s < v.last_vehicle_stamp_s - REBOOT_JUMP_S:
-            if d is not None:
-                self.events.append(f"vehicle {v.sysid}: clock jumped back (reboot?), re-synchronised")
+        return 1.5 * d.rate + 0.5 if d is not None and d._rated else MAX_CLOCK_RATE
+
+    def _admit(self, v: Vehicle, mid: int, vehicle_t_s: float) -> bool:
+        """The clock check (module docstring): False, counted, for a stamp the vehicle's clock cannot have
+        given; a consistent run of rejected stamps with no accepted one among them re-learns the clock."""
+        last = v.last_vehicle_stamp_s
+        if last == -math.inf:
+            return True
+        wall = self._wall()
+        rate = self._rate_bound(v)
+        if vehicle_t_s < last - STAMP_BEHIND_S:
+            reason = "stamp_far"
+        elif vehicle_t_s < v.type_stamps.get(mid, -math.inf):
+            reason = "stamp_backwards"
+        elif vehicle_t_s > last + rate * max(0.0, wall - v.last_stamp_wall_s) + STAMP_AHEAD_SLACK_S:
+            reason = "stamp_ahead"
+        else:
+            return True
+        self.dropped[reason] += 1
+        c = v.clock_candidate
+        if (c is None or v.last_accept_wall_s > c[0] or vehicle_t_s < c[1]
+                or vehicle_t_s > c[1] + rate * max(0.0, wall - c[2]) + STAMP_AHEAD_SLACK_S):
+            v.clock_candidate = [wall, vehicle_t_s, wall, 1]
+            return False
+        c[1], c[2], c[3] = vehicle_t_s, wall, c[3] + 1
+        if c[3] < RESYNC_FRAMES or wall - c[0] < RESYNC_WALL_S:
+            return False
+        self._warn(f"vehicle {v.sysid}: clock jumped {vehicle_t_s - last:+.3f} s and kept to it (reboot?): "
+                   f"re-synchronised")
+        self._forget_clock(v)
+        return True
+
+    def _forget_clock(self, v: Vehicle) -> None:
+        v.domain = None
+        v.last_vehicle_stamp_s = v.last_stamp_wall_s = -math.inf
+        v.type_stamps.clear()
+        v.clock_candidate = None
+
+    def _stamp(self, v: Vehicle, vehicle_t_s: float, mid: int) -> float | None:
+        """Map a vehicle-clock stamp to fleet time (and advance the fleet time); None for a stamp dropped by
+        the clock check."""
+        if not self._admit(v, mid, vehicle_t_s):
+            return None
+        d = v.domain
+        if d is None:
             d = v.domain = self._domain_for(v, vehicle_t_s)
         wall = self._wall()
+        v.last_accept_wall_s = wall
+        if vehicle_t_s > v.type_stamps.get(mid, -math.inf):
+            v.type_stamps[mid] = vehicle_t_s
+        if vehicle_t_s > v.last_vehicle_stamp_s:
+            v.last_stamp_wall_s = wall
         if (vehicle_t_s > v.last_vehicle_stamp_s and d.latest_stamp_s > -math.inf
                 and abs(vehicle_t_s - d.latest_stamp_s) > DOMAIN_SPLIT_S
                 and wall - d.latest_wall_s <= CONTEMPORARY_WALL_S
@@ -256,12 +347,27 @@ class Fleet:
         return ClockDomain(vehicle_t_s - now_ref)
 
     # ---- message handling ------------------------------------------------------------------------
-    def handle(self, m: mavlink.MAVLink_message) -> Vehicle | None:
+    def handle(self, m: mavlink.MAVLink_message, source: tuple | None = None) -> Vehicle | None:
+        """Update the fleet from one decoded frame that came from `source` (channel index, address; None: a
+        trusted caller); the vehicle it was accepted for, or None (ignored or dropped)."""
         src = m.get_srcSystem()
         if src == self.gcs_sysid:
             return None
         mid = m.get_msgId()
         v = self.vehicles.get(src)
+        vehicle_hb = (mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and m.type not in NON_VEHICLE_TYPES
+                      and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+                      and m.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1)
+        if v is not None and source is not None and v.source is not None and source != v.source:
+            if not (v.lost and vehicle_hb):
+                self._foreign(v, source, vehicle_hb and bytes(m.get_msgbuf()) not in v.recent_heartbeats)
+                return None
+            self._warn(f"vehicle {v.sysid}: re-bound to {source_name(source)} (its bound source "
+                       f"{source_name(v.source)} fell silent)")
+            v.source = source
+            v.other_sources.pop(source, None)
+            v.duplicate = None
+            self._forget_clock(v)
         if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             if m.type in NON_VEHICLE_TYPES or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
                 self.ignored += 1
@@ -270,6 +376,8 @@ class Fleet:
                 return v
             if v is None:
                 v = self._add(src, m.get_srcComponent(), m.autopilot, m.type)
+                v.source = source
+            v.recent_heartbeats.append(bytes(m.get_msgbuf()))
             v.base_mode = m.base_mode
             v.custom_mode = m.custom_mode
             v.system_status = m.system_status
@@ -284,7 +392,9 @@ class Fleet:
             return None
         s = v.slot
         if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            t = self._stamp(v, m.time_boot_ms * 1e-3)
+            t = self._stamp(v, m.time_boot_ms * 1e-3, mid)
+            if t is None:
+                return None
             if t > self.pos_t_s[s]:
                 self.local_ned_m[s] = (m.x, m.y, m.z)
                 self.pos_ned_m[s] = self.local_ned_m[s] + self.origin_ned_m[s]
@@ -292,26 +402,33 @@ class Fleet:
                 self.pos_t_s[s] = t
                 self._fresh.append(s)
         elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            t = self._stamp(v, m.time_boot_ms * 1e-3)
+            t = self._stamp(v, m.time_boot_ms * 1e-3, mid)
+            if t is None:
+                return None
             if t >= self.att_t_s[s]:
                 self.q_wxyz[s] = (m.q1, m.q2, m.q3, m.q4)
                 self.omega_frd_rad_s[s] = (m.rollspeed, m.pitchspeed, m.yawspeed)
                 self.att_t_s[s] = t
         elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
-            t = self._stamp(v, m.time_boot_ms * 1e-3)
+            t = self._stamp(v, m.time_boot_ms * 1e-3, mid)
+            if t is None:
+                return None
             if t > self.att_t_s[s] + 1e-9:  # only when no ATTITUDE_QUATERNION of this instant
                 self.q_wxyz[s] = quat.from_euler(m.roll, m.pitch, m.yaw)
                 self.omega_frd_rad_s[s] = (m.rollspeed, m.pitchspeed, m.yawspeed)
                 self.att_t_s[s] = t
         elif mid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
             if m.port == 0:
-                t = self._stamp(v, m.time_usec * 1e-6)
+                t = self._stamp(v, m.time_usec * 1e-6, mid)
+                if t is None:
+                    return None
                 self.pwm_us[s] = (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw,
                                   m.servo5_raw, m.servo6_raw, m.servo7_raw, m.servo8_raw)
                 self.pwm_t_s[s] = t
         elif mid in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
                      mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET):
-            self._stamp(v, m.time_boot_ms * 1e-3)
+            if self._stamp(v, m.time_boot_ms * 1e-3, mid) is None:
+                return None
         elif mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
             lat, lon, alt = m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3
             v.home_lla = (lat, lon, alt)
@@ -345,6 +462,23 @@ class Fleet:
             self.events.append(f"vehicle {v.sysid}: {text}")
         self._seen(v)
         return v
+
+    def _foreign(self, v: Vehicle, source: tuple, vehicle_hb: bool) -> None:
+        """A frame for v's sysid from a source it is not bound to: dropped; the first from a source is a
+        warning, DUPLICATE_HEARTBEATS vehicle HEARTBEATs from it while v is alive make v a duplicate."""
+        self.dropped["foreign_source"] += 1
+        n = v.other_sources.get(source)
+        if n is None:
+            if len(v.other_sources) >= MAX_OTHER_SOURCES:
+                return
+            n = 0
+            self._warn(f"vehicle {v.sysid}: warning: frames for it from a second source {source_name(source)} "
+                       f"(bound to {source_name(v.source)}) are dropped")
+        n += vehicle_hb
+        v.other_sources[source] = n
+        if n >= DUPLICATE_HEARTBEATS and v.duplicate is None and not v.lost:
+            v.duplicate = f"two sources for sysid {v.sysid}: {source_name(v.source)} and {source_name(source)}"
+            self._warn(f"vehicle {v.sysid}: DUPLICATE SYSID: {v.duplicate}")
 
     def _seen(self, v: Vehicle) -> None:
         v.frames += 1
@@ -423,6 +557,13 @@ class Fleet:
 
     def attitude_age_s(self, slots) -> np.ndarray:
         return self.t_s - self.att_t_s[slots]
+
+
+def source_name(source: tuple | None) -> str:
+    if source is None:
+        return "?"
+    ch, addr = source
+    return f"link {ch} {addr[0]}:{addr[1]}"
 
 
 def autopilot_name(autopilot: int) -> str:

@@ -14,7 +14,14 @@ Connection strings (as MAVProxy's and mavutil's):
                        and a vehicle whose liveliness token goes is reported lost at once
 
 Routing follows the MAVLink routing guide: a message for sysid S goes on the channel (and to the address) where
-S was last heard; broadcasts go to every known peer and every udpout address.
+S was first heard, or where the fleet has bound the vehicle S (`bind`: a frame from elsewhere never moves a
+route); broadcasts go to every known peer and every udpout address.
+
+Sequence numbers: each stream (channel, source address, sysid, compid) has its window (`gcs.trust.SeqWindow`);
+a frame whose number was delivered in it with the same checksum (a duplicating link, a replayed recent frame) is
+counted (`duplicates`) and dropped by `is_duplicate`; `delivered` records a frame the fleet accepted.  On a datagram channel a frame
+never spans datagrams: what is left of a datagram after its frames (a truncated frame) is a bad frame, and the
+peer's parser starts the next datagram afresh.
 
 A .tlog is the sequence of raw frames each preceded by a 64-bit big-endian count of microseconds since the Unix
 epoch (the wall clock: the tlog convention, read by mavlogdump.py); every frame sent and received is logged.
@@ -30,6 +37,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from gcs.trust import SeqWindow
 from link.transport import Address, DatagramTransport, MemoryNetwork, TransportError, UdpTransport
 
 GCS_SYSID_DEFAULT = 255
@@ -89,6 +97,7 @@ class Channel:
         """One key per vehicle (Zenoh): the address is (group prefix, sysid), fixed_peers the group's broadcast."""
         if self.keyed:
             self.fixed_peers = [transport.local_address]
+        self.datagram = True  # one or more whole frames per datagram (UDP, in-memory)
         self.learned_peers: dict[Address, None] = {}
 
     def peers(self) -> list[Address]:
@@ -231,6 +240,8 @@ class LinkCounters:
     unroutable: int = 0
     wrong_key: int = 0
     """Frames on a vehicle's Zenoh key whose sysid is another's: dropped (the key is the binding)."""
+    duplicates: int = 0
+    """frames dropped because their stream had already delivered their sequence number"""
 
 
 class GcsLink:
@@ -259,6 +270,7 @@ class GcsLink:
         self.sysid = sysid
         self.compid = compid
         self._parsers: dict[tuple[int, Address], mavlink.MAVLink] = {}
+        self._seqs: dict[tuple[int, Address, int, int], SeqWindow] = {}
         self.routes: dict[int, tuple[Channel, Address]] = {}
         self.counters = LinkCounters()
 
@@ -311,6 +323,10 @@ class GcsLink:
                 except Exception:  # pymavlink raises MAVError and, on some garbage, struct/index errors
                     self.counters.bad_frames += 1
                     continue
+                if ch.datagram and parser.buf_len():  # a truncated frame: never joined to the next datagram
+                    self.counters.bad_frames += 1
+                    parser.buf, parser.buf_index = bytearray(), 0
+                    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
                 if not msgs:
                     continue
                 for m in msgs:
@@ -326,7 +342,7 @@ class GcsLink:
                         tlog.write(m.get_msgbuf(), now)
                     if not ch.keyed and addr not in ch.learned_peers and addr not in ch.fixed_peers:
                         ch.learned_peers[addr] = None
-                    if src != self.sysid:
+                    if src != self.sysid and src not in self.routes:
                         self.routes[src] = (ch, addr)
                     out.append((m, ch, addr))
         return out
@@ -343,6 +359,27 @@ class GcsLink:
                 if self.routes.get(addr[1]) == (ch, addr):
                     out.append(addr[1])
         return out
+
+    def _window(self, m: mavlink.MAVLink_message, ch: Channel, addr: Address) -> SeqWindow:
+        key = (ch.index, addr, m.get_srcSystem(), m.get_srcComponent())
+        w = self._seqs.get(key)
+        if w is None:
+            w = self._seqs[key] = SeqWindow()
+        return w
+
+    def is_duplicate(self, m: mavlink.MAVLink_message, ch: Channel, addr: Address) -> bool:
+        """Its stream delivered its sequence number already (counted)."""
+        if self._window(m, ch, addr).seen(m.get_seq(), m.get_crc()):
+            self.counters.duplicates += 1
+            return True
+        return False
+
+    def delivered(self, m: mavlink.MAVLink_message, ch: Channel, addr: Address) -> None:
+        self._window(m, ch, addr).mark(m.get_seq(), m.get_crc())
+
+    def bind(self, sysid: int, channel_index: int, addr: Address) -> None:
+        """Route sysid to where the fleet bound it (its discovery, or a re-binding)."""
+        self.routes[sysid] = (self.channels[channel_index], addr)
 
     # ---- send ------------------------------------------------------------------------------------
     def pack(self, msg: mavlink.MAVLink_message) -> bytes:

@@ -17,6 +17,14 @@ is replaced by the first live follower, which keeps flying the leader's trajecto
 and the remaining followers move to the new formation's slots (`controller.SlotTransition`, optimal
 assignment, one minimum-jerk timing).  `request_land()` (Ctrl-C) replaces the rest of the flight by a
 vertical landing from where the leader is, in formation.
+
+Interference: from take-off to touchdown, a participant that is no longer flying what the GCS commands is taken
+out of the formation as a lost one is (a follower dropped, a leader replaced by promotion) and never commanded
+again: disarmed, or in another mode than the profile's control mode, in `HEARTBEAT_PERSIST` consecutive
+HEARTBEATs (one frame is not enough); an attitude departing from every recent command (`gcs.trust.AttitudeWatch`:
+tolerance and persistence); a duplicate sysid (two live sources, `gcs.fleet`).  A vehicle still in our control
+mode (attitude override, duplicate) is switched to its LAND mode; one that another party disarmed or switched
+is left to it.  The mission goes on with the others and its outcome is INTERFERENCE, never COMPLETE.
 """
 from __future__ import annotations
 
@@ -35,6 +43,7 @@ from gcs.fleet import Vehicle
 from gcs.profiles import Profile, profile_for
 from gcs.station import Station
 from gcs.tasks import ProcedureFailed, StepTimeout
+from gcs.trust import AttitudeWatch
 from model import quaternion as quat
 from model.airframe import Airframe
 from scenarios.mission import MissionPlan, build_plan
@@ -42,6 +51,8 @@ from scenarios.spec import ScenarioSpec
 
 
 IDLE_THRUST_FRACTION = 0.05
+HEARTBEAT_PERSIST = 2
+"""Consecutive HEARTBEATs showing a foreign armed state or mode that make it interference."""
 
 
 class Phase(str, enum.Enum):
@@ -151,6 +162,12 @@ class Mission:
         self._phase_t0 = station.fleet.t_s
         self.ground_ned_m = np.zeros(3)
         self.commands_sent = 0
+        self.interference: list[tuple[float, int, str]] = []  # (mission time, sysid, what)
+        self.taken_out: dict[int, str] = {}  # sysid -> why: never commanded again
+        self.watch: dict[int, AttitudeWatch] = {}
+        self._hb_departures: dict[int, tuple[int, int]] = {}  # sysid -> (heartbeats seen, consecutive departures)
+        self._att_checked: dict[int, float] = {}
+        self._n_warnings = len(station.fleet.warnings)
         if self.cfg.record:
             station.on_message.append(self._record)
 
@@ -166,7 +183,8 @@ class Mission:
 
     @property
     def succeeded(self) -> bool:
-        return self.phase == Phase.DONE and not self.aborted and not self.lost_ever and self.error is None
+        return (self.phase == Phase.DONE and not self.aborted and not self.lost_ever and self.error is None
+                and not self.interference)
 
     def _event(self, text: str) -> None:
         self.events.append((self.st.fleet.t_s - (self.t0_s if math.isfinite(self.t0_s) else 0.0), text))
@@ -319,8 +337,15 @@ class Mission:
     # ---- the step --------------------------------------------------------------------------------
     def step(self, fresh: list[int]) -> None:
         st = self.st
+        warnings = st.fleet.warnings
+        while self._n_warnings < len(warnings):
+            text = warnings[self._n_warnings]
+            self._n_warnings += 1
+            self._event(text if "warning" in text else "warning: " + text)
         for v in st.newly_lost:
             self._on_lost(v)
+        if self.phase == Phase.FLY:
+            self._check_interference()
         if self.phase == Phase.WAIT:
             self._step_wait()
         elif self.phase == Phase.SETUP:
@@ -469,7 +494,7 @@ class Mission:
             self._event(f"warning: vehicles {', '.join(map(str, up))} still in the air at the end of the flight: "
                         f"landing by their LAND mode")
         for v in self.participants:
-            if not v.lost:
+            if not v.lost and v.sysid not in self.taken_out:  # a taken-out vehicle is not ours to disarm
                 self.idle_from[v.sysid] = self.mission_time()
                 self.st.tasks.start(v.sysid, self._disarm(v), self.st.fleet.t_s, self.st.wall())
 
@@ -515,6 +540,11 @@ class Mission:
             return
         if self.phase != Phase.FLY:
             return
+        self._leave_formation(v, "lost")
+
+    def _leave_formation(self, v: Vehicle, why: str) -> None:
+        """A follower is dropped (the others keep their slots); the leader is replaced by the first live
+        follower, and the others re-form about it."""
         if v in self.followers:
             self.followers.remove(v)
             self.dropped.append(v.sysid)
@@ -523,7 +553,7 @@ class Mission:
         if v is self.leader:
             live = [f for f in self.followers if not f.lost]
             if not live:
-                self._event("leader lost and no follower left")
+                self._event(f"leader {why} and no follower left")
                 self.leader = None
                 return
             new = live[0]
@@ -536,8 +566,49 @@ class Mission:
             self.leader = new
             fleet.set_reference(new)
             self.promotions.append((tm, v.sysid, new.sysid))
-            self._event(f"leader {v.sysid} lost: follower {new.sysid} promoted to leader")
+            self._event(f"leader {v.sysid} {why}: follower {new.sysid} promoted to leader")
             self._reform()
+
+    # ---- interference ----------------------------------------------------------------------------
+    def _check_interference(self) -> None:
+        """Every flying participant against what the GCS commanded (module docstring)."""
+        tm = self.mission_time()
+        if self.plan is None or tm > self.t_end_s - self.spec.ground_hold_s:
+            return  # on the ground again: disarming (or the firmware's own auto-disarm) is expected
+        fleet = self.st.fleet
+        for v in self.participants:
+            if v.lost or v.sysid in self.taken_out:
+                continue
+            prof = self.profiles[v.sysid]
+            why = None
+            if v.duplicate is not None:
+                why = v.duplicate
+            seen, n = self._hb_departures.get(v.sysid, (v.heartbeats, 0))
+            if why is None and v.heartbeats != seen:
+                foreign = not v.armed or not prof.in_mode(v, prof.control_mode)
+                n = n + 1 if foreign else 0
+                if n >= HEARTBEAT_PERSIST:
+                    why = ("disarmed by another sender" if not v.armed
+                           else f"mode {prof.mode_name(v)} set by another sender")
+            self._hb_departures[v.sysid] = (v.heartbeats, n)
+            t_att = float(fleet.att_t_s[v.slot])
+            if why is None and t_att > self._att_checked.get(v.sysid, -math.inf):
+                self._att_checked[v.sysid] = t_att
+                err = self.watch[v.sysid].observe(t_att, fleet.q_wxyz[v.slot]) if v.sysid in self.watch else None
+                if err is not None:
+                    why = f"attitude {math.degrees(err):.0f} deg off the commanded for {self.watch[v.sysid].persist_s:g} s"
+            if why is not None:
+                self._take_out(v, why)
+
+    def _take_out(self, v: Vehicle, why: str) -> None:
+        self.interference.append((self.mission_time(), v.sysid, why))
+        self.taken_out[v.sysid] = why
+        self._event(f"warning: vehicle {v.sysid} interference: {why}: taken out of the formation")
+        self._leave_formation(v, "taken out")
+        prof = self.profiles[v.sysid]
+        if v.armed and prof.in_mode(v, prof.control_mode):
+            self.st.send_command_long(v, mavlink.MAV_CMD_DO_SET_MODE, prof.mode_params(prof.land_mode))
+            self._event(f"vehicle {v.sysid}: {prof.land_mode} mode sent")
 
     def _reform(self) -> None:
         """The remaining followers move to the new formation's slots around the (new) leader."""
@@ -590,6 +661,10 @@ class Mission:
         msg = prof.attitude_target(self.st, v, tb, q_wxyz, float(prof.thrust_normalised(thrust_n)))
         self.st.link.send(msg, v.sysid)
         self.commands_sent += 1
+        w = self.watch.get(v.sysid)
+        if w is None:
+            w = self.watch[v.sysid] = AttitudeWatch()
+        w.commanded(t_fleet_s, msg.q)
         if self.cfg.record and self.phase == Phase.FLY:
             # how far the fleet's clock had run past the sample when its command left: the GCS's lag in
             # the vehicles' time (grows when the SITL runs faster than the GCS can follow)
@@ -618,7 +693,7 @@ class Mission:
         by_slot = fleet.by_slot
         fresh_v = [by_slot[s] for s in fresh]
         part = {v.sysid for v in self.participants}
-        fresh_v = [v for v in fresh_v if v.sysid in part and not v.lost
+        fresh_v = [v for v in fresh_v if v.sysid in part and not v.lost and v.sysid not in self.taken_out
                    and fleet.own_age_s(v) <= self.cfg.stale_s
                    and fleet.t_s - fleet.pos_t_s[v.slot] <= self.cfg.cross_domain_stale_s]
         if not fresh_v:
@@ -760,4 +835,9 @@ class Mission:
             parts.append(f"{len(self.st.fleet.live())}/{self.spec.n_vehicles} vehicles")
         if self.lost_ever:
             parts.append("lost " + ",".join(map(str, self.lost_ever)))
+        if self.taken_out:
+            parts.append("interference " + ",".join(map(str, self.taken_out)))
+        dup = [v.sysid for v in self.st.fleet.by_slot if v.duplicate]
+        if dup:
+            parts.append("DUPLICATE sysid " + ",".join(map(str, dup)))
         return "  ".join(parts)

@@ -74,6 +74,8 @@ def compute(m: Mission, log: GcsLog) -> dict:
     rotor = af.max_rotor_thrust_n * u
     if m.succeeded:
         outcome = None  # judged from the data (collision, fly-away, NaN)
+    elif m.interference:
+        outcome = RunOutcome.INTERFERENCE
     elif m.lost_ever:
         outcome = RunOutcome.LINK_LOST
     else:
@@ -115,6 +117,11 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
     metrics["promotions"] = [{"t_s": t, "lost": a, "promoted": b} for t, a, b in m.promotions]
     metrics["error"] = m.error
     metrics["end_state"] = {str(sid): state for sid, state in m.end_state.items()}
+    metrics["interference"] = [{"t_s": t, "sysid": sid, "what": what} for t, sid, what in m.interference]
+    metrics["dropped"] = m.st.dropped()
+    metrics["trust_warnings"] = list(m.st.fleet.warnings)
+    watches = [w.worst_rad for sid, w in m.watch.items() if sid not in m.taken_out]
+    metrics["attitude_departure_max_deg"] = math.degrees(max(watches)) if watches else None
     if m.rec.latency_s:
         lag = np.asarray(m.rec.latency_s)
         metrics["gcs_command_lag_p50_s"] = float(np.percentile(lag, 50))
@@ -187,4 +194,10 @@ def summary_table(metrics: dict) -> str:
         else:
             text = f"{v * scale:.3f}" if abs(v * scale) < 100 else f"{v * scale:.1f}"
         rows.append(f"  {label:<34} {text:>12} {unit}")
+    dropped = {k: n for k, n in (metrics.get("dropped") or {}).items() if n}
+    if "dropped" in metrics:
+        rows.append(f"  {'frames dropped (untrusted)':<34} {sum(dropped.values()):>12}"
+                    + ("  " + ", ".join(f"{k} {n}" for k, n in sorted(dropped.items())) if dropped else ""))
+    for item in metrics.get("interference") or []:
+        rows.append(f"  interference: vehicle {item['sysid']} at t={item['t_s']:.1f} s: {item['what']}")
     return "\n".join(rows)

@@ -58,8 +58,17 @@ class Station:
 
     def poll(self) -> list[int]:
         fleet = self.fleet
-        for m, _ch, _addr in self.link.receive():
-            fleet.handle(m)
+        link = self.link
+        for m, ch, addr in link.receive():
+            if link.is_duplicate(m, ch, addr):
+                continue
+            v = fleet.handle(m, (ch.index, addr))
+            if v is None:
+                continue  # ignored, or dropped by the fleet's trust checks: nobody else sees it
+            link.delivered(m, ch, addr)
+            route = self.link.routes.get(v.sysid)
+            if route is None or (route[0].index, route[1]) != v.source:
+                self.link.bind(v.sysid, *v.source)
             for cb in self.on_message:
                 cb(m)
         wall = self._wall()
@@ -71,6 +80,12 @@ class Station:
         self.newly_lost = fleet.check_lost()
         self.tasks.step(fleet.t_s, wall)
         return fleet.take_fresh()
+
+    def dropped(self) -> dict[str, int]:
+        """Frames dropped by reason: duplicates (link), and the fleet's trust checks."""
+        out = {"duplicate": self.link.counters.duplicates}
+        out.update(self.fleet.dropped)
+        return out
 
     def wait(self, timeout_s: float) -> None:
         """Sleep until a datagram arrives on any channel or timeout_s (wall) passes."""

@@ -31,6 +31,7 @@ class RunOutcome(str, enum.Enum):
     NAN_VALUE = "NAN_VALUE"
     LINK_LOST = "LINK_LOST"
     ABORTED = "ABORTED"
+    INTERFERENCE = "INTERFERENCE"  # a vehicle was taken over by another sender, or its sysid had two sources
 
 
 COLLISION_DISTANCE_M = 0.3

@@ -1,0 +1,113 @@
+"""What the ground station believes of the wire, and what it does not: pure helpers, no I/O, no clocks.
+
+* `SeqWindow`: the MAVLink sequence numbers of one stream (one source address, sysid and compid: every
+  component has its own counter) and their frames' checksums, which catch a frame that arrives twice (a
+  duplicating link, a replay of a recent frame).  `seq` is 8 bits and wraps at 256; the window remembers the last `SEQ_WINDOW` numbers behind
+  the newest one.
+* `AttitudeWatch`: whether a vehicle flies the attitude the GCS commands, within a tolerance and for a
+  persistence, so that another sender's SET_ATTITUDE_TARGET is noticed and tracking lag and noise are not.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+SEQ_WINDOW = 128
+"""Sequence numbers remembered behind the newest: a frame up to this far behind is a duplicate if its number
+was seen, else a late (reordered) frame; one further ahead than 255 - SEQ_WINDOW is a new run of the counter."""
+
+
+class SeqWindow:
+    """One stream's recent sequence numbers, each with its frame's checksum.  `seen(seq, crc)`: was this very
+    frame delivered already (a duplicate: the same number and the same checksum)?  `mark(seq, crc)` records a
+    delivered frame.  The ground station marks only frames its checks accepted, so a forged frame that was
+    dropped cannot shadow the genuine frame of the same number; a frame that reuses a number with other content
+    (a sender's counter restarted, a boot heartbeat) is not a duplicate."""
+
+    __slots__ = ("newest", "_seen", "_crc")
+
+    def __init__(self) -> None:
+        self.newest: int | None = None
+        self._seen = 0  # bit k: newest - k was seen
+        self._crc: list[int | None] = [None] * 256
+
+    def seen(self, seq: int, crc: int | None = None) -> bool:
+        if self.newest is None or self._crc[seq] != crc:
+            return False
+        ahead = (seq - self.newest) & 0xFF
+        if ahead == 0:
+            return True
+        if ahead < 256 - SEQ_WINDOW:  # newer (a gap is frames lost on the way)
+            return False
+        return bool(self._seen & (1 << (256 - ahead)))  # 1 .. SEQ_WINDOW behind: late, or a copy
+
+    def mark(self, seq: int, crc: int | None = None) -> None:
+        self._crc[seq] = crc
+        if self.newest is None:
+            self.newest, self._seen = seq, 1
+            return
+        ahead = (seq - self.newest) & 0xFF
+        if 0 < ahead < 256 - SEQ_WINDOW:
+            self._seen = ((self._seen << ahead) | 1) & ((1 << SEQ_WINDOW) - 1)
+            self.newest = seq
+        elif ahead:
+            self._seen |= 1 << (256 - ahead)
+
+    def accept(self, seq: int, crc: int | None = None) -> bool:
+        """seen + mark: True (and recorded) for a frame not delivered before."""
+        if self.seen(seq, crc):
+            return False
+        self.mark(seq, crc)
+        return True
+
+
+ATTITUDE_TOL_RAD = math.radians(12.0)
+"""A reported attitude further than this from every attitude the GCS commanded over the last
+`ATTITUDE_LAG_S` departs from it."""
+ATTITUDE_LAG_S = 0.4
+"""The attitude loop's tracking lag allowed (vehicle time): the commands of this window are all candidates."""
+ATTITUDE_PERSIST_S = 0.5
+"""A departure must last this long (every attitude sample departing, vehicle time) to be interference."""
+
+
+def angle_between(q1_wxyz, q2_wxyz) -> float:
+    """The rotation angle (rad) between two unit quaternions (sign-agnostic)."""
+    d = abs(float(np.dot(q1_wxyz, q2_wxyz)))
+    return 2.0 * math.acos(min(1.0, d))
+
+
+class AttitudeWatch:
+    """Commands sent to one vehicle (time, attitude) against its reported attitude samples."""
+
+    def __init__(self, tol_rad: float = ATTITUDE_TOL_RAD, lag_s: float = ATTITUDE_LAG_S,
+                 persist_s: float = ATTITUDE_PERSIST_S) -> None:
+        self.tol_rad, self.lag_s, self.persist_s = tol_rad, lag_s, persist_s
+        self._cmds: deque[tuple[float, np.ndarray]] = deque()
+        self._since: float | None = None
+        self.worst_rad = 0.0  # the largest departure seen in a sample (for the record)
+
+    def commanded(self, t_s: float, q_wxyz) -> None:
+        self._cmds.append((t_s, np.asarray(q_wxyz, dtype=float)))
+        while len(self._cmds) > 2 and self._cmds[1][0] < t_s - 2.0 * self.lag_s:
+            self._cmds.popleft()
+
+    def reset(self) -> None:
+        self._cmds.clear()
+        self._since = None
+
+    def observe(self, t_s: float, q_wxyz) -> float | None:
+        """A reported attitude at t_s (same clock as the commands); the departure (rad) once it has persisted
+        for persist_s, else None."""
+        cands = [q for t, q in self._cmds if t_s - self.lag_s <= t <= t_s]
+        if not cands or not np.all(np.isfinite(q_wxyz)):
+            return None  # nothing commanded for this instant (not flying under our setpoints yet)
+        err = min(angle_between(q_wxyz, q) for q in cands)
+        self.worst_rad = max(self.worst_rad, err)
+        if err <= self.tol_rad:
+            self._since = None
+            return None
+        if self._since is None:
+            self._since = t_s
+        return err if t_s - self._since >= self.persist_s else None

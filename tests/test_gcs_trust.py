@@ -1,0 +1,376 @@
+"""Issue 7, input trust: no single frame moves the fleet.  The ground station's link and fleet fed frames by hand
+on an in-memory network with a driven clock (sources are forged with the network's delivery, as anyone on a UDP
+link can): sequence windows, binding to the discovery source, the clock checks; then flights against
+gcs.testing's fake vehicles under attack (forged, stale, replayed, truncated and mutated frames at high rate)
+and with a foreign sender disarming a follower and switching the leader to LAND."""
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from gcs import report
+from gcs.link import GcsLink
+from gcs.mission import Mission, MissionConfig, Phase
+from gcs.station import Station
+from gcs.testing import FakeSwarm
+from gcs.trust import SEQ_WINDOW, SeqWindow
+from link.transport import MemoryNetwork
+from scenarios.metrics import pair_distances
+from scenarios.mission import build_plan
+from scenarios.spec import load
+
+GCS = ("gcs", 14550)
+LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class Sender:
+    """A MAVLink system at an address of the network; `forge` sends as if from another address."""
+
+    def __init__(self, net: MemoryNetwork, addr, sysid: int, compid: int = 1) -> None:
+        self.net, self.addr = net, addr
+        self.tr = net.endpoint(addr)
+        self.enc = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+
+    def frame(self, msg) -> bytes:
+        buf = msg.pack(self.enc)
+        self.enc.seq = (self.enc.seq + 1) % 256
+        return buf
+
+    def send(self, msg) -> bytes:
+        buf = self.frame(msg)
+        self.tr.send(buf, GCS)
+        return buf
+
+    def forge(self, buf: bytes, addr) -> None:
+        self.net._deliver(buf, addr, GCS)
+
+    def heartbeat(self, armed: bool = False) -> bytes:
+        return self.send(self.enc.heartbeat_encode(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), 4,
+            mavlink.MAV_STATE_ACTIVE))
+
+    def lpn(self, t_ms: int, x: float = 0.0) -> bytes:
+        return self.send(self.enc.local_position_ned_encode(int(t_ms), x, 0.0, -1.0, 0.0, 0.0, 0.0))
+
+    def lpn_frame(self, t_ms: int, x: float = 0.0) -> bytes:
+        return self.frame(self.enc.local_position_ned_encode(int(t_ms), x, 0.0, -1.0, 0.0, 0.0, 0.0))
+
+
+def station_rig():
+    net = MemoryNetwork()
+    clock = Clock()
+    st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=clock)
+    return net, clock, st
+
+
+class Vehicle1:
+    """A genuine vehicle (sysid 1) streaming LOCAL_POSITION_NED at 50 Hz of its clock, 1x, heartbeat 1 Hz."""
+
+    def __init__(self, net, clock, st, addr=("veh", 1), sysid=1) -> None:
+        self.s = Sender(net, addr, sysid)
+        self.clock, self.st = clock, st
+        self.t_ms = 5000
+        self.s.heartbeat(armed=True)
+        st.poll()
+
+    def run(self, seconds: float, between=None) -> None:
+        for k in range(int(round(seconds * 50))):
+            self.clock.t += 0.02
+            self.t_ms += 20
+            if self.t_ms % 1000 == 0:
+                self.s.heartbeat(armed=True)
+            self.s.lpn(self.t_ms, x=self.t_ms * 1e-3)
+            if between is not None:
+                between(k)
+            self.st.poll()
+
+
+# ---- sequence numbers ------------------------------------------------------------------------------
+@pytest.mark.timeout(10)
+def test_seq_window_duplicates_wrap_and_late_frames():
+    w = SeqWindow()
+    seqs = [k % 256 for k in range(1000)]  # in order, wrapping three times: all new
+    assert all(w.accept(s) for s in seqs)
+    assert not w.accept(seqs[-1]) and not w.accept(seqs[-5]) and not w.accept((seqs[-1] - SEQ_WINDOW + 1) % 256)
+    w = SeqWindow()
+    w.accept(10)
+    assert w.accept(14) and w.accept(12) and w.accept(11) and w.accept(13)  # reordered: late, not duplicates
+    assert not any(w.accept(s) for s in (10, 11, 12, 13, 14))
+    rng = random.Random(7)  # a duplicating link: every frame once or twice, in order; only the copies go
+    w, dropped, copies = SeqWindow(), 0, 0
+    for k in range(2000):
+        n = rng.choice((1, 2))
+        copies += n - 1
+        dropped += sum(not w.accept(k % 256) for _ in range(n))
+    assert dropped == copies
+
+
+@pytest.mark.timeout(10)
+def test_link_drops_duplicates_per_stream_and_components_count_apart():
+    net, clock, st = station_rig()
+    v = Vehicle1(net, clock, st)
+    v.run(0.2)
+    frame = v.s.lpn_frame(v.t_ms + 20, x=1.0)
+    for _ in range(3):
+        v.s.tr.send(frame, GCS)  # a duplicating link
+    st.poll()
+    # the same sysid's other component, from the same address, numbers its frames with its own counter
+    other = mavlink.MAVLink(None, srcSystem=1, srcComponent=154)
+    other.seq = (v.s.enc.seq - 1) % 256
+    v.s.forge(other.statustext_encode(6, b"camera ready").pack(other), ("veh", 1))
+    st.poll()
+    assert st.link.counters.duplicates == 2
+    assert st.fleet.vehicles[1].frames == 1 + 10 + 1 + 1
+    assert st.dropped()["duplicate"] == 2
+
+
+# ---- binding ---------------------------------------------------------------------------------------
+@pytest.mark.timeout(10)
+def test_spoofing_source_is_dropped_warned_once_and_never_routed():
+    net, clock, st = station_rig()
+    v = Vehicle1(net, clock, st)
+    v.run(0.5)
+    spoof = Sender(net, ("spoofer", 9), 1)
+    fleet = st.fleet
+    t_before, x_before = fleet.t_s, fleet.pos_ned_m[0, 0]
+    for k in range(20):
+        spoof.lpn(v.t_ms + 20 * k, x=50.0)
+        spoof.send(spoof.enc.command_ack_encode(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0))
+    spoof.heartbeat(armed=False)  # one heartbeat: a warning, not yet a duplicate
+    st.poll()
+    veh = fleet.vehicles[1]
+    assert fleet.dropped["foreign_source"] == 41
+    assert fleet.t_s == t_before and fleet.pos_ned_m[0, 0] == x_before and veh.armed
+    assert mavlink.MAV_CMD_COMPONENT_ARM_DISARM not in veh.acks
+    assert st.link.routes[1][1] == ("veh", 1)
+    assert len(fleet.warnings) == 1 and "second source link 0 spoofer:9" in fleet.warnings[0]
+    assert veh.duplicate is None
+    v.run(1.0, between=lambda k: spoof.heartbeat() if k == 10 else None)  # a second heartbeat: a duplicate
+    assert veh.duplicate is not None and "spoofer:9" in veh.duplicate and not veh.lost
+    assert any("DUPLICATE SYSID" in w for w in fleet.warnings)
+
+
+@pytest.mark.timeout(10)
+def test_rebinding_only_after_the_bound_source_fell_silent_for_the_loss_timeout():
+    net, clock, st = station_rig()
+    v = Vehicle1(net, clock, st)
+    v.run(0.5)
+    moved = Vehicle1.__new__(Vehicle1)
+    moved.s, moved.clock, moved.st, moved.t_ms = Sender(net, ("veh", 77), 1), clock, st, 90000
+    moved.run(1.0)  # the vehicle on another link while its bound source still speaks... (no heartbeat: dropped)
+    assert st.fleet.dropped["foreign_source"] > 0 and st.fleet.vehicles[1].source == (0, ("veh", 1))
+    # the bound source falls silent: lost after the loss timeout (of wall time: nobody moves fleet time)
+    clock.t += 6.0
+    st.poll()
+    veh = st.fleet.vehicles[1]
+    assert veh.lost
+    moved.s.heartbeat(armed=True)
+    moved.run(1.0)
+    assert veh.source == (0, ("veh", 77)) and not veh.lost and st.link.routes[1][1] == ("veh", 77)
+    assert any("re-bound" in w for w in st.fleet.warnings)
+    assert st.fleet.pos_ned_m[veh.slot, 0] == pytest.approx(moved.t_ms * 1e-3)  # its own clock, learnt afresh
+
+
+# ---- clocks ----------------------------------------------------------------------------------------
+@pytest.mark.timeout(10)
+def test_forged_and_stale_stamps_from_the_bound_source_are_dropped_and_move_nothing():
+    net, clock, st = station_rig()
+    v = Vehicle1(net, clock, st)
+    v.run(1.0)  # the clock's rate is measured (1x)
+    fleet = st.fleet
+    v.run(6.0)
+    cases = {
+        "stamp_ahead": [4_000_000_000, v.t_ms + 1000],  # the issue's 4e9 ms; a second ahead at once
+        "stamp_far": [0, v.t_ms - 3000],  # zero; a stamp of three seconds ago
+        "stamp_backwards": [v.t_ms - 40],  # behind the latest LOCAL_POSITION_NED
+    }
+    for reason, stamps in cases.items():
+        for t_ms in stamps:
+            t_before, x_before, pos_t = fleet.t_s, fleet.pos_ned_m[0, 0], fleet.pos_t_s[0]
+            v.s.forge(v.s.lpn_frame(t_ms, x=-99.0), ("veh", 1))  # from the bound address, with a fresh seq
+            assert st.poll() == []
+            assert fleet.t_s == t_before and fleet.pos_ned_m[0, 0] == x_before and fleet.pos_t_s[0] == pos_t
+        assert fleet.dropped[reason] == len(stamps), reason
+    # a replay of an earlier genuine frame: its stamp is old (the seq window has long wrapped)
+    old = v.s.lpn_frame(v.t_ms - 5000)
+    v.run(0.1)
+    v.s.forge(old, ("veh", 1))
+    st.poll()
+    assert fleet.dropped["stamp_far"] == 3
+    # the genuine stream goes on, undisturbed: nothing lost, fleet time follows the vehicle
+    v.run(3.0)
+    veh = fleet.vehicles[1]
+    assert not veh.lost and fleet.t_s == pytest.approx(v.t_ms * 1e-3 - veh.clock_offset_s)
+    assert fleet.pos_ned_m[0, 0] == pytest.approx(v.t_ms * 1e-3)
+    assert not fleet.warnings
+
+
+@pytest.mark.timeout(10)
+def test_a_reboot_is_relearnt_but_interleaved_forged_stamps_never_are():
+    net, clock, st = station_rig()
+    v = Vehicle1(net, clock, st)
+    v.run(2.0)
+    fleet = st.fleet
+    # forged zero-epoch frames interleaved with the genuine stream, for 2 s: all dropped, no re-sync
+    forged = iter(range(1000))
+    v.run(2.0, between=lambda k: v.s.forge(v.s.lpn_frame(20 * next(forged), x=-5.0), ("veh", 1)))
+    assert fleet.dropped["stamp_far"] == 100 and not fleet.warnings and fleet.pos_ned_m[0, 0] > 0
+    t_before = fleet.t_s
+    # the vehicle reboots: its clock restarts near zero, and only the new clock is heard
+    v.t_ms = 0
+    v.run(1.0)
+    assert len(fleet.warnings) == 1 and "re-synchronised" in fleet.warnings[0]
+    assert fleet.pos_ned_m[0, 0] == pytest.approx(1.0)  # positions of the new clock are taken again
+    assert fleet.t_s >= t_before and not fleet.vehicles[1].lost  # fleet time never went back
+
+
+# ---- flights -----------------------------------------------------------------------------------------
+class SimClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def fake_rig(spec, personalities=None):
+    net = MemoryNetwork()
+    clock = SimClock()
+    st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=clock)
+    n = spec.n_vehicles
+    swarm = FakeSwarm([net.endpoint(("veh", 18570 + i)) for i in range(n)], GCS,
+                      personalities=personalities, spawn_ned_m=build_plan(spec).spawn_ned_m)
+    return net, st, swarm, clock, Mission(st, spec, MissionConfig(control_hz=50.0))
+
+
+def fly(st, swarm, clock, m, t_max_s, hook, dt_s=0.005):
+    positions = []
+    for k in range(int(t_max_s / dt_s)):
+        swarm.step(dt_s)
+        clock.t = swarm.t_s
+        hook(m, swarm)
+        m.step(st.poll())
+        if k % 4 == 0:
+            positions.append(swarm.pos.copy())
+        if m.finished:
+            break
+    return np.array(positions)
+
+
+@pytest.mark.timeout(60)
+def test_flight_under_forged_stale_replayed_and_mutated_frames_completes_within_thresholds(tmp_path):
+    """The issue's attacks during the path, from the vehicles' own addresses and from a spoofer: forged stamps
+    (4e9 ms, 0, backwards), replays of earlier genuine frames, and truncated and mutated copies of genuine
+    frames, about 2000 frames/s for 6 s: the mission completes as a clean one does."""
+    spec = load("paper-s1-d1")
+    net, st, swarm, clock, m = fake_rig(spec)
+    rng = random.Random(1)
+    genuine: list[tuple[bytes, tuple]] = []
+    sent = {"n": 0}
+    orig_send = [tr.send for tr in swarm.transports]
+
+    def tap(i):
+        def send(data, addr):
+            genuine.append((bytes(data), swarm.transports[i].local_address))
+            del genuine[:-2000]
+            return orig_send[i](data, addr)
+        return send
+
+    for i, tr in enumerate(swarm.transports):
+        tr.send = tap(i)
+    forger = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def hook(m, swarm):
+        tm = m.mission_time()
+        if m.phase != Phase.FLY or not 6.0 < tm < 12.0 or len(genuine) < 1500:
+            return
+        for _ in range(10):
+            data, src = genuine[rng.randrange(len(genuine) - 1000)]  # a copy from 1.5-5 s ago
+            kind = rng.randrange(6)
+            if kind == 0:
+                data = data[:rng.randrange(1, len(data))]  # truncated
+            elif kind == 1:
+                b = bytearray(data)
+                b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)  # one bit flipped
+                data = bytes(b)
+            elif kind == 2:  # a forged stamp from the leader's address, with a fresh seq
+                forger.seq = rng.randrange(256)
+                forger.srcSystem = rng.choice((1, 2, 3))
+                t_ms = rng.choice((4_000_000_000, 0, int((swarm.t_s - 1.0) * 1000)))
+                data = forger.local_position_ned_encode(t_ms, 9.0, 9.0, -9.0, 0, 0, 0).pack(forger)
+                src = swarm.transports[forger.srcSystem - 1].local_address
+            elif kind == 3:
+                src = ("spoofer", 6)  # a genuine frame re-sent from elsewhere
+            net._deliver(data, src, GCS)
+            sent["n"] += 1
+
+    pos = fly(st, swarm, clock, m, 60.0, hook)
+    assert sent["n"] > 10000
+    assert m.phase == Phase.DONE and m.succeeded, (m.error, m.events[-5:])
+    metrics, _ = report.write_outputs(m, tmp_path, plots=False)
+    st.close()
+    assert metrics["outcome"] == "COMPLETE" and not metrics["lost"]
+    assert metrics["leader_tracking_rms_m"] < 0.01 and metrics["leader_tracking_max_m"] < 0.03
+    assert metrics["formation_rms_m"] < 0.01 and metrics["formation_max_m"] < 0.05
+    assert pair_distances(pos).min() > 0.5
+    d = metrics["dropped"]
+    assert d["duplicate"] > 0 and d["foreign_source"] > 0
+    assert d["stamp_ahead"] > 0 and d["stamp_far"] > 0
+    assert st.link.counters.bad_frames > 0
+    assert not any("re-synchronised" in w for w in metrics["trust_warnings"])
+    assert not swarm.armed.any()
+
+
+@pytest.mark.timeout(60)
+def test_foreign_disarm_and_mode_change_take_vehicles_out_and_the_rest_fly_on(tmp_path):
+    """Another GCS disarms a follower in flight, then switches the leader to LAND: each is an interference
+    event within two heartbeats, the vehicle leaves the formation (the leader by promotion), the remaining
+    vehicle lands and disarms, and the outcome is INTERFERENCE, not COMPLETE."""
+    spec = load("paper-s1-d1")
+    net, st, swarm, clock, m = fake_rig(spec, personalities=["ardupilot", "ardupilot", "px4"])
+    intruder = Sender(net, ("other-gcs", 1), 250, compid=190)
+    state = {}
+
+    def hook(m, swarm):
+        tm = m.mission_time()
+        if m.phase != Phase.FLY:
+            return
+        if tm > 8.0 and "disarm" not in state:
+            victim = m.followers[0]
+            state["disarm"] = (tm, victim.sysid)
+            intruder.tr.send(intruder.frame(intruder.enc.command_long_encode(
+                victim.sysid, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)),
+                ("veh", 18570 + victim.sysid - 1))
+        if tm > 12.0 and "land" not in state:
+            lead = m.leader
+            state["land"] = (tm, lead.sysid)
+            intruder.tr.send(intruder.frame(intruder.enc.command_long_encode(
+                lead.sysid, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 9, 0, 0, 0, 0, 0)),
+                ("veh", 18570 + lead.sysid - 1))
+
+    fly(st, swarm, clock, m, 60.0, hook)
+    (t_dis, dis), (t_land, land) = state["disarm"], state["land"]
+    found = {sid: (t, what) for t, sid, what in m.interference}
+    assert set(found) == {dis, land}
+    assert "disarmed" in found[dis][1] and found[dis][0] - t_dis <= 2.05
+    assert "mode LAND" in found[land][1] and found[land][0] - t_land <= 2.05
+    assert m.promotions and m.promotions[0][1] == land
+    assert m.phase == Phase.DONE and not m.succeeded
+    metrics, _ = report.write_outputs(m, tmp_path, plots=False)
+    assert metrics["outcome"] == "INTERFERENCE" and len(metrics["interference"]) == 2
+    survivor = next(sid for sid in (1, 2, 3) if sid not in (dis, land))
+    assert not swarm.armed[survivor - 1] and swarm.pos[survivor - 1, 2] > -0.05  # landed and disarmed
+    st.close()
+
