@@ -97,7 +97,9 @@ class Channel:
         """One key per vehicle (Zenoh): the address is (group prefix, sysid), fixed_peers the group's broadcast."""
         if self.keyed:
             self.fixed_peers = [transport.local_address]
-        self.datagram = True  # one or more whole frames per datagram (UDP, in-memory)
+        self.datagram = spec.kind in ("udpin", "udpout", "mem")
+        """Whole frames in every datagram (UDP, in-memory); other transports are byte streams (a frame may span
+        reads), whose parser keeps a partial frame for the next read."""
         self.learned_peers: dict[Address, None] = {}
 
     def peers(self) -> list[Address]:
