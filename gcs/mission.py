@@ -488,7 +488,7 @@ class Mission:
 
     def _start_disarm(self) -> None:
         self._enter(Phase.DISARM)
-        up = [v.sysid for v in self.participants if not v.lost and self.airborne(v)]
+        up = [v.sysid for v in self.participants if not v.lost and v.sysid not in self.taken_out and self.airborne(v)]
         if up:  # the flight ended early (never a clean completion): they land by their own LAND mode
             self.aborted = True
             self._event(f"warning: vehicles {', '.join(map(str, up))} still in the air at the end of the flight: "
