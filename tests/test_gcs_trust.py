@@ -374,3 +374,96 @@ def test_foreign_disarm_and_mode_change_take_vehicles_out_and_the_rest_fly_on(tm
     assert not swarm.armed[survivor - 1] and swarm.pos[survivor - 1, 2] > -0.05  # landed and disarmed
     st.close()
 
+
+
+# ---- through the real firmware (tests/harness.py) --------------------------------------------------------
+def _step_harness(h, t_max_s: float, hook) -> np.ndarray:
+    positions = []
+    for k in range(int(t_max_s * h.swarm.config.control_hz)):
+        h.swarm.step()
+        h.clock.t = h.swarm.t_s
+        hook(h)
+        h.mission.step(h.station.poll())
+        if k % 4 == 0:
+            positions.append(h.swarm.fleet.state.pos_ned_m.copy())
+        if h.mission.finished:
+            break
+    return np.array(positions)
+
+
+@pytest.mark.timeout(120)
+def test_foreign_attitude_override_of_the_leader_is_noticed_and_a_follower_promoted(tmp_path):
+    """Another sender streams SET_ATTITUDE_TARGET (25 deg of roll) to the leader for 2 s during the path: the
+    attitude departs from every recent command, the leader is taken out and switched to LAND (it lands and
+    disarms), a follower is promoted and the formation flies on; outcome INTERFERENCE."""
+    from tests import harness
+
+    spec = load("paper-s1")
+    h = harness.build(spec)
+    intruder = Sender(h.network, ("intruder", 1), 250, compid=190)
+    q_roll = [float(np.cos(np.radians(12.5))), float(np.sin(np.radians(12.5))), 0.0, 0.0]
+    state = {}
+
+    def hook(h):
+        m = h.mission
+        tm = m.mission_time()
+        if m.phase == Phase.FLY and 14.0 <= tm < 16.0:
+            state.setdefault("start", (tm, m.leader.sysid))
+            sid = state["start"][1]
+            intruder.tr.send(intruder.frame(intruder.enc.set_attitude_target_encode(
+                int(h.swarm.t_s * 1000), sid, 1, 0b111, q_roll, 0, 0, 0, 0.5)), ("veh", 18570 + sid - 1))
+
+    pos = _step_harness(h, 90.0, hook)
+    m = h.mission
+    t0, victim = state["start"]
+    assert [(sid, "attitude" in what) for _t, sid, what in m.interference] == [(victim, True)]
+    assert m.interference[0][0] - t0 < 1.5  # noticed within 1.5 s of the first foreign setpoint
+    assert m.promotions and m.promotions[0][1] == victim
+    assert m.phase == Phase.DONE and not m.succeeded and m.error is None
+    metrics, _ = report.write_outputs(m, tmp_path, plots=False)
+    assert metrics["outcome"] == "INTERFERENCE"
+    assert all(not v.armed for v in h.swarm.vehicles)  # the victim landed by LAND, the others by the mission
+    assert h.swarm.vehicles[victim - 1].mode == "LAND"
+    others = [i for i in range(3) if i != victim - 1]
+    assert pair_distances(pos[:, others]).min() > 0.5 and pair_distances(pos).min() > 0.5
+    h.close()
+
+
+@pytest.mark.timeout(120)
+def test_a_second_sitl_with_the_same_sysid_is_reported_within_1_s_and_that_vehicle_landed(tmp_path):
+    """A second swarm-sitl whose vehicle has sysid 3 starts sending to the GCS's port during the path: a warning
+    on its first frame, a duplicate sysid on its second heartbeat; the GCS takes vehicle 3 out (LAND by its bound
+    source: the vehicle it flew lands and disarms) and flies on with the others; outcome INTERFERENCE, and the
+    disarm phase ends on the flown vehicles' own heartbeats (every one of them disarmed)."""
+    from agents.personality import PERSONALITIES
+    from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
+    from tests import harness
+
+    spec = load("paper-s1-d1")
+    h = harness.build(spec)
+    state = {}
+
+    def hook(h):
+        m = h.mission
+        if m.phase == Phase.FLY and m.mission_time() >= 8.0 and "dup" not in state:
+            state["dup"] = SwarmSitl([VehicleSpec(3, PERSONALITIES["ardupilot"], h.network.endpoint(("dup", 1)))],
+                                     config=SwarmConfig(control_hz=spec.control_hz, physics_hz=spec.physics_hz,
+                                                        gcs_address=harness.GCS_ADDRESS),
+                                     pos0_ned_m=np.array([[30.0, 30.0, 0.0]]))
+            state["t0"] = m.mission_time()
+        if "dup" in state:
+            state["dup"].step()
+
+    _step_harness(h, 90.0, hook)
+    m = h.mission
+    warn = [t for t, text in m.events if "second source" in text and "dup:1" in text]
+    assert warn and warn[0] - state["t0"] < 1.0
+    assert [(sid, "two sources" in what) for _t, sid, what in m.interference] == [(3, True)]
+    assert m.phase == Phase.DONE and not m.succeeded
+    metrics, _ = report.write_outputs(m, tmp_path, plots=False)
+    assert metrics["outcome"] == "INTERFERENCE" and "DUPLICATE SYSID" in " ".join(metrics["trust_warnings"])
+    assert metrics["dropped"]["foreign_source"] > 0
+    assert all(not v.armed for v in h.swarm.vehicles) and h.swarm.vehicles[2].mode == "LAND"
+    assert "interference: vehicle 3" in report.summary_table(metrics)
+    state["dup"].close()
+    h.close()
