@@ -15,6 +15,8 @@ from pathlib import Path
 from gcs.link import DEFAULT_CONNECTION, GcsLink, LinkError, TlogWriter
 from gcs.mission import Mission, MissionConfig, MissionError, Phase
 from gcs.station import Station
+from gcs.web import WebError
+from gcs.web import commands as web_commands
 from link.transport import RealtimeGc
 from scenarios.spec import ScenarioError
 
@@ -59,10 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave the vehicles' GCS-loss failsafe as it is (default: set it to land during setup)")
     r.add_argument("--no-plots", action="store_true", help="skip the plots")
     r.add_argument("--quiet", action="store_true", help="no progress line")
+    web_commands.add_web_option(r)
 
     c = sub.add_parser("console", help="interactive console (vehicles, arm, mode, formation, param, ...)")
     common(c)
     c.add_argument("--rate", type=float, default=50.0, help="control rate, Hz")
+    web_commands.add_web_option(c)
+    web_commands.add_subcommands(sub, common)
     return p
 
 
@@ -75,15 +80,20 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
     if args.command is None:
-        print("swarm-gcs: error: a command is required: run SCENARIO --out DIR, or console", file=sys.stderr)
+        print("swarm-gcs: error: a command is required: run SCENARIO --out DIR, console, watch or replay",
+              file=sys.stderr)
         return 2
     try:
         if args.command == "run":
             return run_command(args)
+        if args.command == "watch":
+            return web_commands.watch_command(args)
+        if args.command == "replay":
+            return web_commands.replay_command(args)
         from gcs.console import console_command
 
         return console_command(args)
-    except (ScenarioError, LinkError, MissionError, UsageError) as exc:
+    except (ScenarioError, LinkError, MissionError, UsageError, WebError) as exc:
         print(f"swarm-gcs: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
@@ -149,22 +159,31 @@ def run_command(args) -> int:
     tlog_path = out / "flight.tlog"
     station = Station(link, lost_timeout_s=args.lost_timeout)
     metrics: dict = {}
+    web = None
     try:
         out.mkdir(parents=True, exist_ok=True)
         tlog = link.tlog = TlogWriter(tlog_path, deferred=True)
         mission = Mission(station, spec, cfg)
+        if args.web is not None:
+            web = web_commands.start_view(station, args.web, mission=lambda: mission)
 
         def commit_outputs(m: Mission) -> None:
             if tlog.deferred and m.participants:
                 tlog.commit()
+            if web is not None:
+                web.tick()
 
         code = fly(station, mission, quiet=args.quiet, on_step=commit_outputs)
+        if web is not None:
+            web_commands.finish_view(station, web)
         c = link.counters
         if not tlog.deferred:
             metrics, written = report.write_outputs(mission, out, plots=not args.no_plots, extra={
                 "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
                 "tlog_frames": tlog.frames})
     finally:
+        if web is not None:
+            web.close()
         station.close()
     if mission.error:
         print(f"swarm-gcs: error: {mission.error}", file=sys.stderr)

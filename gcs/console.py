@@ -271,6 +271,15 @@ def console_command(args) -> int:
                         zenoh_open_timeout_s=args.zenoh_open_timeout)
     st = Station(link, lost_timeout_s=args.lost_timeout)
     con = Console(st, control_hz=args.rate)
+    web = None
+    if getattr(args, "web", None) is not None:
+        from gcs.web.commands import start_view
+
+        try:
+            web = start_view(st, args.web, mission=lambda: con.mission)
+        except Exception:
+            st.close()
+            raise
     sel = selectors.DefaultSelector()
     interactive = sys.stdin.isatty()
     sel.register(sys.stdin, selectors.EVENT_READ)
@@ -292,6 +301,8 @@ def console_command(args) -> int:
                     if interactive:
                         print("> ", end="", flush=True)
             con.step()
+            if web is not None:
+                web.tick()
     except KeyboardInterrupt:
         if con.mission is not None and con.mission.phase == Phase.FLY:
             con.mission.request_land()
@@ -303,6 +314,8 @@ def console_command(args) -> int:
             except KeyboardInterrupt:
                 pass
     finally:
+        if web is not None:
+            web.close()
         sel.close()
         st.close()
     return 0

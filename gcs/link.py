@@ -313,7 +313,7 @@ class GcsLink:
     def receive(self, max_datagrams: int = 4096) -> list[tuple[mavlink.MAVLink_message, Channel, Address]]:
         out: list[tuple[mavlink.MAVLink_message, Channel, Address]] = []
         tlog = self.tlog
-        now = time.time() if tlog is not None else 0.0
+        now = tlog._clock() if tlog is not None else 0.0  # the tlog's own clock (the harness's simulated one)
         if tlog is not None:
             tlog.poll()
         bad_cls = mavlink.MAVLink_bad_data

@@ -286,6 +286,16 @@ class Mission:
                                        else "armed")
         self._enter(phase)
 
+    def hand_over(self, text: str) -> None:
+        """Stop commanding at once, without landing: the operator gave the vehicles to a firmware mode (the
+        web view's hold or RTL)."""
+        self.aborted = True
+        self.error = text
+        self._event(text)
+        for v in self.participants:
+            self.st.tasks.cancel(v.sysid)
+        self.phase = Phase.FAILED
+
     def _enter(self, phase: Phase) -> None:
         self.phase = phase
         self._phase_wall0 = self.st.wall()

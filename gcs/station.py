@@ -35,7 +35,7 @@ class Station:
         *,
         lost_timeout_s: float = 1.5,
         wall_timeout_s: float = 5.0,
-        heartbeat_period_s: float = 1.0,
+        heartbeat_period_s: float | None = 1.0,  # None: send no HEARTBEAT (swarm-gcs watch)
         wall_clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.link = link
@@ -72,7 +72,8 @@ class Station:
             for cb in self.on_message:
                 cb(m)
         wall = self._wall()
-        if fleet.t_s - self._hb_t_s >= self.heartbeat_period_s or wall - self._hb_wall_s >= self.heartbeat_period_s:
+        if self.heartbeat_period_s is not None and (fleet.t_s - self._hb_t_s >= self.heartbeat_period_s
+                                                    or wall - self._hb_wall_s >= self.heartbeat_period_s):
             self.send_heartbeat()
             self._hb_t_s, self._hb_wall_s = fleet.t_s, wall
         for sysid in self.link.take_lost():

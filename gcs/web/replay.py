@@ -1,0 +1,209 @@
+"""Replay of a recorded flight (a .tlog: every frame with its 64-bit big-endian microsecond stamp) in the web view.
+
+The tlog's frames are decoded by pymavlink and fed, at their recorded instants, through the ground station's own
+`gcs.fleet.Fleet` (discovery, clocks, the common NED frame, loss) and the same snapshot builder as a live view,
+so a replay shows what the GCS saw.  Snapshots are taken every `KEYFRAME_S` of recorded time in one pass at
+start; playing, pausing, the speed and the time slider then only pick which one the page gets.  The frames the
+GCS sent (its own sysid) are ignored, except that they are counted.
+
+When the tlog lies beside the `log.npz` that swarm-gcs run writes, the leader's recorded reference path is drawn
+too.
+"""
+from __future__ import annotations
+
+import bisect
+import dataclasses
+import math
+import struct
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from gcs.fleet import Fleet
+from gcs.web import WebError
+from gcs.web.server import WebServer
+from gcs.web.snapshot import Snapshot, SnapshotBuilder, encode
+
+KEYFRAME_S = 0.1
+SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+_STAMP = struct.Struct(">Q")
+
+
+class ReplayError(WebError):
+    """The tlog cannot be replayed (missing, empty, not a tlog); one line for users."""
+
+
+def read_tlog(path: Path) -> tuple[list[tuple[float, bytes]], int]:
+    """(unix seconds, frame) records of a tlog, and how many bytes could not be parsed (skipped)."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise ReplayError(f"cannot read {path}: {exc.strerror or exc}") from None
+    out: list[tuple[float, bytes]] = []
+    i, n, bad = 0, len(data), 0
+    while i + 9 <= n:
+        magic = data[i + 8]
+        if magic == 0xFD and i + 10 <= n:  # MAVLink 2: 10 header + payload + 2 crc (+ 13 signature)
+            size = 12 + data[i + 9] + (13 if i + 10 < n and data[i + 10] & 0x01 else 0)
+        elif magic == 0xFE:  # MAVLink 1: 6 header + payload + 2 crc
+            size = 8 + data[i + 9]
+        else:
+            bad += 1
+            i += 1  # resynchronise byte by byte
+            continue
+        if i + 8 + size > n:
+            bad += n - i
+            break
+        out.append((_STAMP.unpack_from(data, i)[0] * 1e-6, data[i + 8:i + 8 + size]))
+        i += 8 + size
+    bad += n - i if i < n and i + 9 > n else 0
+    return out, bad
+
+
+class _ReplayStation:
+    """What the snapshot builder reads of a station: the fleet, the (recorded) wall clock, message hooks."""
+
+    def __init__(self, wall) -> None:
+        self.wall = wall
+        self.fleet = Fleet(wall_clock=wall)
+        self.on_message: list = []
+        self.newly_lost: list = []
+
+
+@dataclasses.dataclass
+class Recording:
+    t_s: list[float]  # keyframe times, s from the first frame
+    frames: list[Snapshot]
+    end_s: float
+    decoded: int
+    bad: int
+    gcs_frames: int
+
+
+def load(path: Path, keyframe_s: float = KEYFRAME_S) -> Recording:
+    records, bad = read_tlog(path)
+    if not records:
+        raise ReplayError(f"{path}: no MAVLink frame in it (not a tlog?)")
+    t_first = records[0][0]
+    now = [t_first]
+    st = _ReplayStation(lambda: now[0])
+    builder = SnapshotBuilder(st, kind="replay")
+    ref = _reference_path(Path(path).with_name("log.npz"))
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    times: list[float] = []
+    frames: list[Snapshot] = []
+    decoded = gcs = 0
+    next_t = 0.0
+    for t_unix, frame in records:
+        now[0] = max(now[0], t_unix)
+        try:
+            msgs = parser.parse_buffer(frame) or []
+        except mavlink.MAVError:
+            bad += 1
+            continue
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                bad += 1
+                continue
+            decoded += 1
+            if st.fleet.handle(m) is None and m.get_srcSystem() == st.fleet.gcs_sysid:
+                gcs += 1
+            for cb in st.on_message:
+                cb(m)
+        st.fleet.check_lost()
+        while now[0] - t_first >= next_t:
+            times.append(next_t)
+            frames.append(_with_ref(builder.build(), ref))
+            next_t += keyframe_s
+    end = now[0] - t_first
+    if not times or times[-1] < end:
+        times.append(end)
+        frames.append(_with_ref(builder.build(), ref))
+    return Recording(times, frames, end, decoded, bad, gcs)
+
+
+def _reference_path(npz: Path) -> np.ndarray | None:
+    try:
+        with np.load(npz) as z:
+            ref = np.asarray(z["leader_ref_ned_m"], dtype=float)
+    except (OSError, KeyError, ValueError):
+        return None
+    if ref.ndim != 2 or ref.shape[1] != 3 or not len(ref):
+        return None
+    step = max(1, len(ref) // 400)
+    ref = ref[::step, :2]
+    return ref[np.all(np.isfinite(ref), axis=1)]
+
+
+def _with_ref(snap: Snapshot, ref: np.ndarray | None) -> Snapshot:
+    if ref is not None:
+        snap.ref_path_ne_m, snap.ref_version = ref, 1
+    snap.phase = "replay"
+    return snap
+
+
+class Player:
+    """Play, pause, speed and seek over a recording; `tick()` (its own thread's loop) publishes the frame due."""
+
+    def __init__(self, rec: Recording, server: WebServer, *, wall=time.monotonic, speed: float = 1.0,
+                 playing: bool = False) -> None:
+        self.rec = rec
+        self.server = server
+        self._wall = wall
+        self.t_s = 0.0
+        self.speed = speed
+        self.playing = playing
+        self._controls: deque = deque(maxlen=64)
+        self._last_wall = wall()
+        self._seeked = False
+        self._last_published: tuple | None = None
+        server.on_control = self._controls.append  # server thread -> this loop
+
+    def _apply(self, msg: dict) -> None:
+        action = msg.get("action")
+        if action == "play":
+            if self.t_s >= self.rec.end_s:
+                self.t_s, self._seeked = 0.0, True
+            self.playing = True
+        elif action == "pause":
+            self.playing = False
+        elif action == "speed":
+            v = float(msg["value"])
+            if not (math.isfinite(v) and 0.01 <= v <= 1000.0):
+                return
+            self.speed = v
+        elif action == "seek":
+            v = float(msg["t_s"])
+            if math.isfinite(v):
+                self.t_s = min(max(v, 0.0), self.rec.end_s)
+                self._seeked = True
+
+    def tick(self) -> None:
+        while self._controls:
+            try:
+                self._apply(self._controls.popleft())
+            except (KeyError, TypeError, ValueError):
+                self.server.counters["bad_messages"] += 1
+        wall = self._wall()
+        if self.playing:
+            self.t_s = min(self.rec.end_s, self.t_s + (wall - self._last_wall) * self.speed)
+            if self.t_s >= self.rec.end_s:
+                self.playing = False
+        self._last_wall = wall
+        i = max(0, bisect.bisect_right(self.rec.t_s, self.t_s + 1e-9) - 1)
+        key = (i, self.playing, self.speed, self._seeked, round(self.t_s, 2))
+        if key == self._last_published:
+            return
+        self._last_published = key
+        extra = {"t_s": self.t_s, "end_s": self.rec.end_s, "playing": self.playing, "speed": self.speed,
+                 "seeked": self._seeked}
+        self._seeked = False
+        self.server.slot.put(dataclasses.replace(self.rec.frames[i], extra=extra))
+
+
+def make_server(host: str, port: int, rate_hz: float = 20.0) -> WebServer:
+    return WebServer(host, port, encode=encode, token=None, rate_hz=rate_hz)

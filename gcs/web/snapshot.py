@@ -1,0 +1,291 @@
+"""Snapshots of the ground station for the web view: read-only, taken on the GCS thread, encoded elsewhere.
+
+`SnapshotBuilder.build()` copies what the page shows out of the station (fleet arrays, vehicle fields) and the
+mission (phase, roles, errors, slots, reference path) into a `Snapshot` that nothing else references, so the
+server thread can encode it to JSON while the GCS goes on flying.  The copy is columnar and vectorised (about
+a few microseconds per vehicle); the JSON encoding (`encode`) runs on the server thread.
+
+Frames and units: positions are the fleet's common NED frame, metres; yaw is degrees from north, clockwise
+(NED heading); times are seconds of mission time once a mission flies (fleet time before, and in `watch`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from gcs.fleet import autopilot_name
+from gcs.profiles import profile_for
+
+ERROR_HISTORY_MAX = 4000
+EVENTS_SENT = 60
+REF_PATH_POINTS = 240
+RATE_WINDOW_S = 1.0
+SEVERITY_NAMES = ("EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO", "DEBUG")
+
+
+@dataclasses.dataclass
+class Snapshot:
+    kind: str  # "live" | "watch" | "replay"
+    t_s: float  # the time shown: mission time once flying, else fleet time
+    fleet_t_s: float
+    phase: str
+    scenario: str
+    leader: int | None
+    sysid: list[int]
+    pos_ned_m: np.ndarray  # (N, 3)
+    yaw_deg: np.ndarray  # (N,)
+    autopilot: list[str]
+    mode: list[str]
+    armed: list[bool]
+    battery_pct: list[float]
+    link_age_s: np.ndarray
+    rate_hz: list[float]
+    err_m: list[float]  # the leader's tracking error, a follower's formation error
+    role: list[str]
+    lost: list[bool]
+    slots_ned_m: np.ndarray | None  # (M, 3) where the followers should be
+    ref_version: int
+    ref_path_ne_m: np.ndarray | None  # (K, 2) the leader's reference path
+    obstacles: list[tuple[float, float, float]]  # (north, east, radius) m
+    events: tuple  # (id, t_s, kind, text) the latest EVENTS_SENT
+    hist: list  # (t_s, formation error max m, leader error m), append-only
+    hist_len: int
+    extra: dict = dataclasses.field(default_factory=dict)  # replay: t, end, playing, speed
+
+
+def yaw_deg_of(q_wxyz: np.ndarray) -> np.ndarray:
+    """NED heading (deg, clockwise from north) of (N, 4) quaternions body -> NED; NaN where unknown."""
+    w, x, y, z = q_wxyz[:, 0], q_wxyz[:, 1], q_wxyz[:, 2], q_wxyz[:, 3]
+    return np.degrees(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
+def _obstacles(spec) -> list[tuple[float, float, float]]:
+    """(north, east, radius) of the scenario's obstacles, when its spec has any (duck-typed: a sequence of
+    objects or mappings with a centre/position in NED and a radius)."""
+    out = []
+    for ob in getattr(spec, "obstacles", None) or ():
+        get = ob.get if isinstance(ob, dict) else (lambda k, d=None, ob=ob: getattr(ob, k, d))
+        c = next((get(k) for k in ("center_ned_m", "centre_ned_m", "pos_ned_m", "center") if get(k) is not None),
+                 None)
+        r = next((get(k) for k in ("radius_m", "radius") if get(k) is not None), None)
+        try:
+            out.append((float(c[0]), float(c[1]), float(r)))
+        except (TypeError, ValueError, IndexError):
+            continue
+    return out
+
+
+class SnapshotBuilder:
+    """Builds snapshots of one station and (optionally) the mission it flies.
+
+    mission: a callable returning the current Mission or None (the console replaces its mission).  The
+    builder listens to STATUSTEXT through `station.on_message` (one id comparison per message) and notices
+    losses itself, so `watch` (no mission) has an event log too.
+    """
+
+    def __init__(self, station, mission: Callable[[], object] | None = None, *, kind: str = "live") -> None:
+        self.st = station
+        self._mission = mission or (lambda: None)
+        self.kind = kind
+        self.events: deque = deque(maxlen=500)
+        self._event_id = 0
+        self._mission_seen: tuple[int, int] | None = None  # (id(mission), events consumed)
+        self._lost: dict[int, bool] = {}
+        self._frames: dict[int, tuple[float, int]] = {}
+        self._rate: dict[int, float] = {}
+        self._hist: list = []
+        self._ref: tuple[object, int, np.ndarray | None] = (None, 0, None)
+        self._mode_names: dict[tuple[int, int], str] = {}
+        self._statustext: list = []
+        self._obstacles: tuple[object, list] = (None, [])
+        station.on_message.append(self._on_message)
+
+    def close(self) -> None:
+        if self._on_message in self.st.on_message:
+            self.st.on_message.remove(self._on_message)
+
+    # ---- event log ---------------------------------------------------------------------------------
+    def event(self, kind: str, text: str, t_s: float | None = None) -> None:
+        self._event_id += 1
+        self.events.append((self._event_id, self._now() if t_s is None else t_s, kind, text))
+
+    def _on_message(self, m) -> None:
+        if m.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
+            self._statustext.append((m.get_srcSystem(), m.severity, m.text))
+
+    def _now(self) -> float:
+        m = self._mission()
+        t0 = getattr(m, "t0_s", math.nan)
+        return self.st.fleet.t_s - t0 if m is not None and math.isfinite(t0) else self.st.fleet.t_s
+
+    def _collect_events(self, mission) -> None:
+        for sid, severity, text in self._statustext:
+            text = text.rstrip("\x00") if isinstance(text, str) else str(text)
+            sev = SEVERITY_NAMES[severity] if 0 <= severity < len(SEVERITY_NAMES) else str(severity)
+            kind = "failsafe" if severity <= mavlink.MAV_SEVERITY_WARNING or "failsafe" in text.lower() else "status"
+            self.event(kind, f"vehicle {sid} {sev}: {text}")
+        self._statustext.clear()
+        for v in self.st.fleet.by_slot:
+            was = self._lost.get(v.sysid, False)
+            if v.lost != was:
+                self._lost[v.sysid] = v.lost
+                self.event("loss" if v.lost else "found",
+                           f"vehicle {v.sysid} LOST" if v.lost else f"vehicle {v.sysid} heard again")
+        if mission is None:
+            return
+        key = id(mission)
+        if self._mission_seen is None or self._mission_seen[0] != key:
+            self._mission_seen = (key, 0)
+        done = self._mission_seen[1]
+        evs = mission.events
+        for t, text in evs[done:]:
+            if text.startswith("vehicle ") and text.endswith(" lost"):
+                continue  # the builder's own loss event says it
+            low = text.lower()
+            kind = ("promotion" if "promoted" in low else "refusal" if ("refused" in low or "failed" in low)
+                    else "phase" if low.startswith("phase ") else "mission")
+            self.event(kind, text, t)
+        self._mission_seen = (key, len(evs))
+
+    # ---- the snapshot ------------------------------------------------------------------------------
+    def build(self, extra: dict | None = None) -> Snapshot:
+        st = self.st
+        fleet = st.fleet
+        mission = self._mission()
+        self._collect_events(mission)
+        vs = fleet.by_slot
+        n = len(vs)
+        pos = fleet.pos_ned_m[:n].copy()
+        yaw = yaw_deg_of(fleet.q_wxyz[:n])
+        wall = st.wall()
+        rates = []
+        for v in vs:
+            prev = self._frames.get(v.sysid)
+            if prev is None:
+                self._frames[v.sysid] = (wall, v.frames)
+            elif wall - prev[0] >= RATE_WINDOW_S:
+                self._rate[v.sysid] = (v.frames - prev[1]) / (wall - prev[0])
+                self._frames[v.sysid] = (wall, v.frames)
+            rates.append(0.0 if v.lost else self._rate.get(v.sysid, math.nan))
+        modes = []
+        for v in vs:
+            key = (v.autopilot, v.custom_mode)
+            name = self._mode_names.get(key)
+            if name is None:
+                name = self._mode_names[key] = profile_for(v, 1.0, 1.0).mode_name(v)
+            modes.append(name)
+        last_seen = np.array([v.last_seen_t_s for v in vs], dtype=float)
+        leader = None
+        roles = [""] * n
+        errs = [math.nan] * n
+        slots = None
+        phase = "watch" if self.kind == "watch" else "idle"
+        scenario = ""
+        t_show = fleet.t_s
+        if mission is not None:
+            phase = mission.phase_label()
+            scenario = mission.spec.name
+            t_show = self._now()
+            if mission.leader is not None:
+                leader = mission.leader.sysid
+            part = {v.sysid for v in mission.participants}
+            fol = {f.sysid for f in mission.followers}
+            fly = mission.phase.value == "fly"
+            for i, v in enumerate(vs):
+                if v.sysid == leader:
+                    roles[i] = "leader"
+                    errs[i] = mission.lead_err_m if fly else math.nan
+                elif v.sysid in fol:
+                    roles[i] = "follower"
+                    errs[i] = mission.form_err_m.get(v.sysid, math.nan) if fly else math.nan
+                elif v.sysid in mission.dropped:
+                    roles[i] = "dropped"
+                elif v.sysid in part:
+                    roles[i] = "participant"
+            if fly and mission.plan is not None:
+                slots = self._slots(mission, t_show)
+                fe = [mission.form_err_m.get(f.sysid, math.nan) for f in mission.followers]
+                fe = [e for e in fe if math.isfinite(e)]
+                self._push_hist((t_show, max(fe) if fe else math.nan, mission.lead_err_m))
+            self._update_ref(mission)
+            if self._obstacles[0] is not mission.spec:
+                self._obstacles = (mission.spec, _obstacles(mission.spec))
+        return Snapshot(
+            kind=self.kind, t_s=t_show, fleet_t_s=fleet.t_s, phase=phase, scenario=scenario, leader=leader,
+            sysid=[v.sysid for v in vs], pos_ned_m=pos, yaw_deg=yaw,
+            autopilot=[autopilot_name(v.autopilot) for v in vs], mode=modes, armed=[v.armed for v in vs],
+            battery_pct=[v.battery_remaining_pct for v in vs], link_age_s=fleet.t_s - last_seen, rate_hz=rates,
+            err_m=errs, role=roles, lost=[v.lost for v in vs], slots_ned_m=slots, ref_version=self._ref[1],
+            ref_path_ne_m=self._ref[2], obstacles=self._obstacles[1], events=tuple(self.events)[-EVENTS_SENT:],
+            hist=self._hist, hist_len=len(self._hist), extra=dict(extra or {}))
+
+    def _push_hist(self, point: tuple) -> None:
+        if self._hist and point[0] <= self._hist[-1][0]:
+            return
+        if len(self._hist) >= ERROR_HISTORY_MAX:
+            self._hist = self._hist[::2]  # a new list: snapshots already taken keep theirs
+        self._hist.append(point)
+
+    def _slots(self, mission, tm: float) -> np.ndarray | None:
+        lead = mission.leader
+        if lead is None or not mission.followers:
+            return None
+        try:
+            ref = mission._slot_ref(tm)
+            yaw = mission._leader_sample(tm)[3]
+        except (AttributeError, TypeError, ValueError):
+            return None
+        rows = [mission._rows.get(f.sysid) for f in mission.followers]
+        rows = [r for r in rows if r is not None and r < len(ref.offset_frd_m)]
+        off = np.asarray(ref.offset_frd_m)[rows]
+        c, s = math.cos(yaw), math.sin(yaw)
+        lp = self.st.fleet.pos_ned_m[lead.slot]
+        return np.column_stack((lp[0] + c * off[:, 0] - s * off[:, 1], lp[1] + s * off[:, 0] + c * off[:, 1],
+                                lp[2] + off[:, 2]))
+
+    def _update_ref(self, mission) -> None:
+        traj = mission.trajectory
+        key = (id(traj), mission.shift_ned_m.tobytes()) if traj is not None else None
+        if key == self._ref[0]:
+            return
+        path = None
+        if traj is not None:
+            t = np.linspace(traj.t0_s, traj.t_end_s, REF_PATH_POINTS)
+            p = traj.sample_many(t)["pos_ned_m"] + mission.shift_ned_m
+            path = p[:, :2].copy()
+        self._ref = (key, self._ref[1] + 1, path)
+
+
+def _num(a, nd: int = 3) -> list:
+    return [round(x, nd) if math.isfinite(x) else None for x in np.asarray(a, dtype=float).ravel().tolist()]
+
+
+def encode(snap: Snapshot, full: bool) -> dict:
+    """The JSON message of a snapshot (server thread).  `full` adds what a client needs once: the reference
+    path (also sent whenever it changes, by version) and the formation-error history."""
+    n = len(snap.sysid)
+    pos = snap.pos_ned_m.reshape(n, 3) if n else np.zeros((0, 3))
+    msg = {
+        "type": "snapshot", "kind": snap.kind, "t_s": snap.t_s, "fleet_t_s": snap.fleet_t_s, "phase": snap.phase,
+        "scenario": snap.scenario, "leader": snap.leader,
+        "v": {"sysid": snap.sysid, "n": _num(pos[:, 0]), "e": _num(pos[:, 1]), "d": _num(pos[:, 2]),
+              "yaw_deg": _num(snap.yaw_deg, 1), "autopilot": snap.autopilot, "mode": snap.mode,
+              "armed": snap.armed, "battery_pct": _num(snap.battery_pct, 0), "link_age_s": _num(snap.link_age_s, 2),
+              "rate_hz": _num(snap.rate_hz, 1), "err_m": _num(snap.err_m, 4), "role": snap.role,
+              "lost": snap.lost},
+        "slots": None if snap.slots_ned_m is None else [_num(r) for r in snap.slots_ned_m],
+        "ref_version": snap.ref_version,
+        "obstacles": [list(o) for o in snap.obstacles],
+        "events": [list(e) for e in snap.events],
+        "hist_point": list(snap.hist[snap.hist_len - 1]) if snap.hist_len else None,
+        "extra": snap.extra,
+    }
+    if full or snap.extra.get("seeked"):
+        msg["hist"] = [list(p) for p in snap.hist[:snap.hist_len]]
+    msg["ref_path"] = None if snap.ref_path_ne_m is None else [_num(p) for p in snap.ref_path_ne_m]
+    return msg

@@ -1,0 +1,326 @@
+// QuadSwarm web view: draws the snapshots the ground station sends on /ws.  No library, no network beyond
+// this page's own server.  Frames: NED, metres; the top view has north up and east right.
+"use strict";
+
+const COLORS = ["#2563eb", "#dc2626", "#059669", "#d97706", "#7c3aed", "#db2777", "#0891b2", "#65a30d"];
+const TRAIL_MAX = 600;
+const $ = (id) => document.getElementById(id);
+
+const state = {
+  ws: null, hello: null, last: null, trails: new Map(), hist: [], events: new Map(), lastEventId: 0,
+  times: [], lastT: null,
+};
+// what tests (and curious users in the devtools) read
+window.quadswarm = {
+  snapshots: 0, last: null, lostAt: {}, replies: [], connected: false,
+  send: (obj) => { if (state.ws && state.ws.readyState === 1) { state.ws.send(JSON.stringify(obj)); return true; } return false; },
+};
+
+function color(sysid) { return COLORS[(sysid - 1 + COLORS.length * 64) % COLORS.length]; }
+function fmt(x, nd) { return x === null || x === undefined ? "-" : x.toFixed(nd); }
+
+// ---- connection ---------------------------------------------------------------------------------------
+function connect() {
+  const ws = new WebSocket(`ws://${location.host}/ws`);
+  state.ws = ws;
+  ws.onopen = () => { window.quadswarm.connected = true; setConn(true); };
+  ws.onclose = () => {
+    window.quadswarm.connected = false; setConn(false);
+    setTimeout(connect, 1000);
+  };
+  ws.onerror = () => {};  // onclose follows and reconnects
+  ws.onmessage = (ev) => {
+    const msg = JSON.parse(ev.data);
+    if (msg.type === "hello") onHello(msg);
+    else if (msg.type === "snapshot") onSnapshot(msg);
+    else if (msg.type === "reply") onReply(msg);
+  };
+}
+
+function setConn(ok) {
+  const c = $("conn");
+  c.textContent = ok ? "connected" : "offline";
+  c.className = "tag " + (ok ? "ok" : "bad");
+}
+
+function onHello(msg) {
+  state.hello = msg;
+  $("commands").hidden = !msg.commands;
+}
+
+function onReply(msg) {
+  window.quadswarm.replies.push(msg);
+  $("reply").textContent = msg.text;
+  $("reply").style.color = msg.ok ? "#047857" : "#b91c1c";
+}
+
+// ---- a snapshot ---------------------------------------------------------------------------------------
+function onSnapshot(s) {
+  const q = window.quadswarm;
+  q.snapshots += 1;
+  q.last = s;
+  const now = performance.now();
+  state.times.push(now);
+  while (state.times.length && now - state.times[0] > 2000) state.times.shift();
+  const ex = s.extra || {};
+  const jumped = ex.seeked || (state.lastT !== null && s.t_s < state.lastT - 0.5);
+  if (jumped) { state.trails.clear(); state.hist = []; }
+  state.lastT = s.t_s;
+  if (s.hist) state.hist = s.hist.slice();
+  else if (s.hist_point) {
+    const h = state.hist;
+    if (!h.length || s.hist_point[0] > h[h.length - 1][0]) h.push(s.hist_point);
+    if (h.length > 8000) state.hist = h.filter((_, i) => i % 2 === 0);
+  }
+  const v = s.v;
+  for (let i = 0; i < v.sysid.length; i++) {
+    const id = v.sysid[i];
+    if (v.n[i] === null) continue;
+    let tr = state.trails.get(id);
+    if (!tr) { tr = []; state.trails.set(id, tr); }
+    const p = tr[tr.length - 1];
+    if (!p || Math.hypot(p[0] - v.n[i], p[1] - v.e[i]) > 0.01) tr.push([v.n[i], v.e[i]]);
+    if (tr.length > TRAIL_MAX) tr.shift();
+    if (v.lost[i] && !(id in q.lostAt)) q.lostAt[id] = s.fleet_t_s;
+    if (!v.lost[i] && id in q.lostAt && jumped) delete q.lostAt[id];
+  }
+  for (const e of s.events) {
+    if (!state.events.has(e[0])) state.events.set(e[0], e);
+  }
+  if (jumped && ex.seeked) { state.events.clear(); for (const e of s.events) state.events.set(e[0], e); }
+  header(s);
+  table(s);
+  drawTop(s);
+  drawAlt(s);
+  drawErr();
+  eventLog();
+  replayControls(ex);
+}
+
+function header(s) {
+  $("kind").textContent = s.kind;
+  $("scenario").textContent = s.scenario || "-";
+  $("phase").textContent = s.phase;
+  $("time").textContent = s.t_s.toFixed(1);
+  $("leader").textContent = s.leader === null ? "-" : String(s.leader);
+  const t = state.times;
+  $("ups").textContent = t.length > 1 ? ((t.length - 1) / ((t[t.length - 1] - t[0]) / 1000)).toFixed(1) : "0";
+}
+
+function table(s) {
+  const v = s.v, body = document.querySelector("#vehicles tbody");
+  const rows = body.rows;
+  while (rows.length > v.sysid.length) body.deleteRow(-1);
+  while (rows.length < v.sysid.length) {
+    const tr = body.insertRow();
+    for (let k = 0; k < 10; k++) tr.insertCell();
+  }
+  for (let i = 0; i < v.sysid.length; i++) {
+    const tr = rows[i], c = tr.cells;
+    tr.dataset.sysid = v.sysid[i];
+    tr.dataset.lost = v.lost[i] ? "1" : "0";
+    tr.className = v.lost[i] ? "lost" : "";
+    const vals = [String(v.sysid[i]), v.role[i] || "-", v.autopilot[i], v.mode[i], v.armed[i] ? "yes" : "no",
+      fmt(v.battery_pct[i], 0), fmt(v.link_age_s[i], 2), fmt(v.rate_hz[i], 0),
+      v.err_m[i] === null ? "-" : (v.err_m[i] * 100).toFixed(1), v.lost[i] ? "LOST" : "ok"];
+    for (let k = 0; k < 10; k++) if (c[k].textContent !== vals[k]) c[k].textContent = vals[k];
+    c[0].style.color = color(v.sysid[i]);
+  }
+}
+
+// ---- the top view -------------------------------------------------------------------------------------
+function niceStep(span) {
+  const raw = span / 8, p = Math.pow(10, Math.floor(Math.log10(raw)));
+  for (const m of [1, 2, 5, 10]) if (raw <= m * p) return m * p;
+  return 10 * p;
+}
+
+function drawTop(s) {
+  const cv = $("top"), g = cv.getContext("2d"), W = cv.width, H = cv.height, pad = 34;
+  g.clearRect(0, 0, W, H);
+  // bounds over vehicles, trails, slots, the reference path and obstacles (north, east)
+  let n0 = Infinity, n1 = -Infinity, e0 = Infinity, e1 = -Infinity;
+  const add = (n, e, r = 0) => { if (n === null || e === null) return; n0 = Math.min(n0, n - r); n1 = Math.max(n1, n + r); e0 = Math.min(e0, e - r); e1 = Math.max(e1, e + r); };
+  for (const tr of state.trails.values()) for (const p of tr) add(p[0], p[1]);
+  if (s.ref_path) for (const p of s.ref_path) add(p[0], p[1]);
+  if (s.slots) for (const p of s.slots) add(p[0], p[1]);
+  for (const o of s.obstacles) add(o[0], o[1], o[2]);
+  for (let i = 0; i < s.v.sysid.length; i++) add(s.v.n[i], s.v.e[i]);
+  if (!isFinite(n0)) { n0 = -5; n1 = 5; e0 = -5; e1 = 5; }
+  const span = Math.max(n1 - n0, e1 - e0, 4) * 1.15;
+  const cn = (n0 + n1) / 2, ce = (e0 + e1) / 2;
+  const scale = Math.min((W - 2 * pad) / span, (H - 2 * pad) / span);
+  const X = (e) => W / 2 + (e - ce) * scale, Y = (n) => H / 2 - (n - cn) * scale;
+  // grid, metres
+  const step = niceStep(span);
+  g.strokeStyle = "#eef0f3"; g.fillStyle = "#9ca3af"; g.lineWidth = 1; g.font = "11px system-ui";
+  const eMin = ce - (W / 2) / scale, eMax = ce + (W / 2) / scale, nMin = cn - (H / 2) / scale, nMax = cn + (H / 2) / scale;
+  for (let e = Math.ceil(eMin / step) * step; e <= eMax; e += step) {
+    g.beginPath(); g.moveTo(X(e), 0); g.lineTo(X(e), H); g.stroke(); g.fillText(`${+e.toFixed(2)}`, X(e) + 2, H - 4);
+  }
+  for (let n = Math.ceil(nMin / step) * step; n <= nMax; n += step) {
+    g.beginPath(); g.moveTo(0, Y(n)); g.lineTo(W, Y(n)); g.stroke(); g.fillText(`${+n.toFixed(2)}`, 2, Y(n) - 2);
+  }
+  g.fillStyle = "#374151"; g.font = "12px system-ui";
+  g.fillText("N (m) \u2191", 4, 14); g.fillText("E (m) \u2192", W - 62, H - 18);
+  g.fillText(`grid ${step} m`, W - 80, 14);
+  // obstacles
+  for (const o of s.obstacles) {
+    g.fillStyle = "rgba(220,38,38,.25)"; g.strokeStyle = "#dc2626";
+    g.beginPath(); g.arc(X(o[1]), Y(o[0]), Math.max(2, o[2] * scale), 0, 2 * Math.PI); g.fill(); g.stroke();
+  }
+  // the leader's reference path
+  if (s.ref_path && s.ref_path.length > 1) {
+    g.strokeStyle = "#9333ea"; g.setLineDash([6, 4]); g.lineWidth = 1.5; g.beginPath();
+    s.ref_path.forEach((p, i) => (i ? g.lineTo(X(p[1]), Y(p[0])) : g.moveTo(X(p[1]), Y(p[0]))));
+    g.stroke(); g.setLineDash([]);
+  }
+  // trails
+  const big = s.v.sysid.length > 40;
+  for (const [id, tr] of state.trails) {
+    if (tr.length < 2) continue;
+    g.strokeStyle = color(id); g.globalAlpha = 0.35; g.lineWidth = 1.2; g.beginPath();
+    tr.forEach((p, i) => (i ? g.lineTo(X(p[1]), Y(p[0])) : g.moveTo(X(p[1]), Y(p[0]))));
+    g.stroke(); g.globalAlpha = 1;
+  }
+  // formation slots
+  if (s.slots) {
+    g.strokeStyle = "#059669"; g.lineWidth = 1.5;
+    for (const p of s.slots) { g.beginPath(); g.arc(X(p[1]), Y(p[0]), big ? 3 : 7, 0, 2 * Math.PI); g.stroke(); }
+  }
+  // vehicles: a triangle along the heading (yaw clockwise from north)
+  const v = s.v;
+  for (let i = 0; i < v.sysid.length; i++) {
+    if (v.n[i] === null) continue;
+    const x = X(v.e[i]), y = Y(v.n[i]), r = big ? 5 : 10;
+    const yaw = (v.yaw_deg[i] === null ? 0 : v.yaw_deg[i]) * Math.PI / 180;
+    const fx = Math.sin(yaw), fy = -Math.cos(yaw);  // heading on screen (north up)
+    g.fillStyle = v.lost[i] ? "#9ca3af" : color(v.sysid[i]);
+    g.beginPath();
+    g.moveTo(x + fx * r * 1.4, y + fy * r * 1.4);
+    g.lineTo(x - fx * r * 0.8 - fy * r * 0.8, y - fy * r * 0.8 + fx * r * 0.8);
+    g.lineTo(x - fx * r * 0.8 + fy * r * 0.8, y - fy * r * 0.8 - fx * r * 0.8);
+    g.closePath(); g.fill();
+    if (v.role[i] === "leader") { g.strokeStyle = "#111827"; g.lineWidth = 2; g.stroke(); }
+    if (!big || v.lost[i]) {
+      g.fillStyle = v.lost[i] ? "#b91c1c" : "#111827"; g.font = "bold 12px system-ui";
+      g.fillText(String(v.sysid[i]) + (v.lost[i] ? " LOST" : ""), x + r + 2, y - r);
+    }
+    if (v.lost[i]) {
+      g.strokeStyle = "#b91c1c"; g.lineWidth = 2; g.beginPath();
+      g.moveTo(x - r, y - r); g.lineTo(x + r, y + r); g.moveTo(x + r, y - r); g.lineTo(x - r, y + r); g.stroke();
+    }
+  }
+}
+
+// ---- the altitude strip: every vehicle's height above the NED origin (-D) --------------------------------
+function drawAlt(s) {
+  const cv = $("alt"), g = cv.getContext("2d"), W = cv.width, H = cv.height, l = 44, b = 18, t = 8;
+  g.clearRect(0, 0, W, H);
+  const v = s.v;
+  let top = 1;
+  for (let i = 0; i < v.d.length; i++) if (v.d[i] !== null) top = Math.max(top, -v.d[i]);
+  top = Math.ceil(top * 1.2);
+  const Y = (a) => H - b - (a / top) * (H - b - t);
+  g.strokeStyle = "#e5e7eb"; g.fillStyle = "#6b7280"; g.font = "11px system-ui"; g.lineWidth = 1;
+  const st = niceStep(top * 2);
+  for (let a = 0; a <= top + 1e-9; a += st) {
+    g.beginPath(); g.moveTo(l, Y(a)); g.lineTo(W, Y(a)); g.stroke(); g.fillText(`${+a.toFixed(2)} m`, 2, Y(a) + 4);
+  }
+  const n = v.sysid.length, w = (W - l - 10) / Math.max(n, 1);
+  for (let i = 0; i < n; i++) {
+    if (v.d[i] === null) continue;
+    const x = l + 5 + (i + 0.5) * w, a = -v.d[i];
+    g.strokeStyle = v.lost[i] ? "#9ca3af" : color(v.sysid[i]); g.lineWidth = Math.min(10, Math.max(2, w * 0.5));
+    g.beginPath(); g.moveTo(x, Y(0)); g.lineTo(x, Y(Math.max(a, 0))); g.stroke();
+    if (n <= 40) { g.fillStyle = "#374151"; g.fillText(String(v.sysid[i]), x - 4, H - 4); }
+  }
+}
+
+// ---- the error plot ------------------------------------------------------------------------------------
+function drawErr() {
+  const cv = $("err"), g = cv.getContext("2d"), W = cv.width, H = cv.height, l = 42, b = 18, t = 8;
+  g.clearRect(0, 0, W, H);
+  const h = state.hist;
+  g.fillStyle = "#6b7280"; g.font = "11px system-ui";
+  if (h.length < 2) { g.fillText("no formation flight yet", l, H / 2); return; }
+  const t0 = h[0][0], t1 = h[h.length - 1][0];
+  let top = 1;
+  for (const p of h) { if (p[1] !== null) top = Math.max(top, p[1] * 100); if (p[2] !== null) top = Math.max(top, p[2] * 100); }
+  top = Math.min(top * 1.1, 1000);
+  const X = (x) => l + (x - t0) / Math.max(t1 - t0, 1e-6) * (W - l - 6), Y = (cm) => H - b - Math.min(cm, top) / top * (H - b - t);
+  g.strokeStyle = "#e5e7eb";
+  const st = niceStep(top * 2);
+  for (let c = 0; c <= top; c += st) { g.beginPath(); g.moveTo(l, Y(c)); g.lineTo(W, Y(c)); g.stroke(); g.fillText(`${+c.toFixed(2)}`, 2, Y(c) + 4); }
+  g.fillText(`${t0.toFixed(0)} s`, l, H - 4); g.fillText(`${t1.toFixed(0)} s`, W - 40, H - 4);
+  for (const [k, col] of [[1, "#ea580c"], [2, "#2563eb"]]) {
+    g.strokeStyle = col; g.lineWidth = 1.3; g.beginPath();
+    let on = false;
+    for (const p of h) {
+      if (p[k] === null) { on = false; continue; }
+      if (on) g.lineTo(X(p[0]), Y(p[k] * 100)); else { g.moveTo(X(p[0]), Y(p[k] * 100)); on = true; }
+    }
+    g.stroke();
+  }
+}
+
+function eventLog() {
+  const ol = $("events");
+  const ids = [...state.events.keys()].sort((a, b) => b - a).slice(0, 150);
+  const key = ids.join(",");
+  if (ol.dataset.key === key) return;
+  ol.dataset.key = key;
+  ol.textContent = "";
+  for (const id of ids) {
+    const e = state.events.get(id), li = document.createElement("li");
+    li.className = e[2];
+    li.dataset.kind = e[2];
+    const t = document.createElement("span");
+    t.className = "t"; t.textContent = `${e[1].toFixed(1)} s`;
+    li.append(t, document.createTextNode(e[3]));
+    ol.append(li);
+  }
+  while (state.events.size > 400) state.events.delete(Math.min(...state.events.keys()));
+}
+
+// ---- replay --------------------------------------------------------------------------------------------
+let sliding = false;
+function replayControls(ex) {
+  if (ex.end_s === undefined) { $("replay").hidden = true; return; }
+  $("replay").hidden = false;
+  const sl = $("slider");
+  sl.max = ex.end_s.toFixed(2);
+  if (!sliding) sl.value = ex.t_s.toFixed(2);
+  $("rt").textContent = ex.t_s.toFixed(1);
+  $("rend").textContent = ex.end_s.toFixed(1);
+  $("play").textContent = ex.playing ? "Pause" : "Play";
+  const sp = $("speed");
+  if (document.activeElement !== sp && Number(sp.value) !== ex.speed) sp.value = String(ex.speed);
+}
+
+function init() {
+  const m = location.hash.match(/token=([^&]+)/);
+  if (m) $("token").value = decodeURIComponent(m[1]);
+  for (const b of document.querySelectorAll("#cmdrow button")) {
+    b.addEventListener("click", () => {
+      const tok = $("token").value;
+      window.quadswarm.send({ type: "command", command: b.dataset.cmd, token: tok || undefined });
+    });
+  }
+  $("token").addEventListener("input", () => {
+    $("cmdnote").textContent = $("token").value ? "commands enabled with this token" : "read-only without the token";
+  });
+  if ($("token").value) $("cmdnote").textContent = "commands enabled with this token";
+  $("play").addEventListener("click", () => {
+    const ex = (window.quadswarm.last || {}).extra || {};
+    window.quadswarm.send({ type: "control", action: ex.playing ? "pause" : "play" });
+  });
+  $("speed").addEventListener("change", () => window.quadswarm.send({ type: "control", action: "speed", value: Number($("speed").value) }));
+  const sl = $("slider");
+  sl.addEventListener("input", () => { sliding = true; });
+  sl.addEventListener("change", () => { sliding = false; window.quadswarm.send({ type: "control", action: "seek", t_s: Number(sl.value) }); });
+  $("commands").hidden = true;
+  connect();
+}
+
+init();

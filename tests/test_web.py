@@ -1,0 +1,382 @@
+"""The web view in a real headless Chromium (tests/web_browser.py).
+
+In-memory: the real firmware and the real GCS (tests/harness.py) fly paper-s1 with the web view attached as in
+swarm-gcs run; the test steps them in simulated time and waits for the page to show each step's snapshot, so
+every figure read off the page is checked against the snapshot the GCS published at that instant.
+Over UDP: `swarm-gcs run --web` flying swarm-sitl, commanded from the page with the token it printed; `swarm-gcs
+watch` sending nothing but the stream requests it was told to make.  Each test saves a screenshot in its tmp dir.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs.mission import Phase
+from gcs.web.server import LatestSlot, WebServer, json_safe, parse_web_address
+from gcs.web.snapshot import encode
+from gcs.web.view import WebView
+from link.transport import free_udp_port
+from scenarios.mission import build_plan
+from scenarios.spec import load
+from tests import harness
+from tests.web_browser import Page, chromium
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with chromium() as ctx:
+        yield ctx
+
+
+class Live:
+    """paper-s1 in the harness with a WebView, stepped in lockstep with the page."""
+
+    def __init__(self, tlog_path=None) -> None:
+        self.h = harness.build(load("paper-s1"), personalities=["ardupilot", "px4", "ardupilot"], tlog_path=tlog_path)
+        self.view = WebView(self.h.station, mission=lambda: self.h.mission).start(out=lambda s: None)
+
+    def step(self, seconds: float) -> None:
+        h = self.h
+        for _ in range(int(round(seconds * h.swarm.config.control_hz))):
+            h.swarm.step()
+            h.clock.t = h.swarm.t_s
+            h.mission.step(h.station.poll())
+            self.view.tick()
+
+    def until(self, cond, max_s: float) -> None:
+        t_end = self.h.swarm.t_s + max_s
+        while not cond() and self.h.swarm.t_s < t_end:
+            self.step(0.1)
+        assert cond(), f"not reached within {max_s} s of simulated time"
+
+    def published(self):
+        return self.view.server.slot.get()[1]
+
+    def close(self) -> None:
+        self.view.close()
+        self.h.close()
+
+
+@pytest.fixture(scope="module")
+def live(browser):
+    lv = Live()
+    lv.until(lambda: lv.h.mission.phase == Phase.FLY and lv.h.mission.mission_time() > 8.0, 60.0)
+    page = Page(browser, lv.view.server.url)
+    yield lv, page
+    page.close()
+    lv.close()
+
+
+def _no_errors(page: Page) -> None:
+    assert page.errors == [], page.errors
+
+
+@pytest.mark.timeout(60)
+def test_page_loads_without_console_errors_and_shows_every_vehicle(live, tmp_path):
+    lv, page = live
+    lv.step(0.2)
+    page.wait_fleet_time(lv.published().fleet_t_s)
+    rows = page.rows()
+    assert [r["sysid"] for r in rows] == [1, 2, 3]
+    cells = {r["sysid"]: r["cells"] for r in rows}
+    assert cells[1][1] == "leader" and cells[2][1] == "follower" and cells[3][1] == "follower"
+    assert cells[2][2] == "PX4" and cells[1][2] == "ArduPilot"
+    assert cells[1][3] == "GUIDED_NOGPS" and cells[2][3] == "OFFBOARD" and all(c[4] == "yes" for c in cells.values())
+    assert all(c[9] == "ok" for c in cells.values())
+    assert page.js("document.getElementById('phase').textContent") in ("spread", "form-up", "path")
+    assert page.js("document.getElementById('conn').textContent") == "connected"
+    assert "NED, metres" in page.js("document.body.innerText")
+    snap = page.js("window.quadswarm.last")
+    assert snap["slots"] is not None and len(snap["slots"]) == 2 and len(snap["ref_path"]) > 10
+    page.screenshot(tmp_path / "live.png")
+    _no_errors(page)
+
+
+@pytest.mark.timeout(60)
+def test_positions_change_as_the_swarm_moves(live, tmp_path):
+    lv, page = live
+    lv.until(lambda: lv.h.mission.phase_label() == "path", 30.0)
+    lv.step(0.1)
+    page.wait_fleet_time(lv.published().fleet_t_s)
+    before = page.js("window.quadswarm.last.v")
+    lv.step(3.0)
+    snap = lv.published()
+    page.wait_fleet_time(snap.fleet_t_s)
+    after = page.js("window.quadswarm.last.v")
+    # the page shows exactly what the GCS published (mm), and the swarm moved along its path
+    assert after["n"] == [round(x, 3) for x in snap.pos_ned_m[:, 0]]
+    assert after["e"] == [round(x, 3) for x in snap.pos_ned_m[:, 1]]
+    moved = [math.hypot(after["n"][i] - before["n"][i], after["e"][i] - before["e"][i]) for i in range(3)]
+    assert min(moved) > 0.3, moved
+    fleet = lv.h.station.fleet
+    assert np.allclose(snap.pos_ned_m, fleet.pos_ned_m[:3], atol=0.2)  # at most one build period old
+    # the page keeps up: a new snapshot at least 10 times per (simulated = harness wall) second
+    assert page.js("window.quadswarm.snapshots") >= 10 * 3.0
+    page.screenshot(tmp_path / "moving.png")
+    _no_errors(page)
+
+
+@pytest.mark.timeout(60)
+def test_token_gate_refuses_commands_without_the_token(live, tmp_path):
+    lv, page = live
+    n0 = len(page.js("window.quadswarm.replies"))
+    page.js("window.quadswarm.send({type: 'command', command: 'land'})")
+    page.js("window.quadswarm.send({type: 'command', command: 'rtl', token: 'guess'})")
+    page.page.click("button[data-cmd=hold]")  # the page's own button, token field empty
+    page.wait("n => window.quadswarm.replies.length >= n + 3", n0)
+    replies = page.js("window.quadswarm.replies")[n0:]
+    assert [r["ok"] for r in replies] == [False, False, False]
+    assert all(r["text"].startswith("refused") for r in replies)
+    lv.step(0.5)
+    m = lv.h.mission
+    assert not m.landing_requested and m.phase == Phase.FLY and not m.aborted
+    assert lv.view.server.counters["refused"] >= 3 and not lv.view.server.commands
+    page.wait_fleet_time(lv.published().fleet_t_s)
+    assert "refused" in page.js("document.getElementById('events').innerText")
+    page.screenshot(tmp_path / "refused.png")
+    _no_errors(page)
+
+
+@pytest.mark.timeout(60)
+def test_killed_vehicle_is_marked_lost_within_2_s(live, tmp_path):
+    lv, page = live
+    victim = lv.h.swarm.vehicles[2]  # sysid 3, a follower
+    assert victim.sysid == 3
+    victim.ep.transport.send = lambda data, addr: False  # killed: silent ...
+    victim.ep.transport.close()  # ... and deaf
+    t_kill = lv.h.station.fleet.t_s
+    while "3" not in page.js("Object.keys(window.quadswarm.lostAt)"):
+        assert lv.h.station.fleet.t_s - t_kill < 4.0, "the page never marked vehicle 3 lost"
+        lv.step(0.1)
+        page.wait_fleet_time(lv.published().fleet_t_s)
+    t_marked = page.js("window.quadswarm.lostAt[3]")
+    assert t_marked - t_kill <= 2.0, (t_kill, t_marked)
+    row = {r["sysid"]: r for r in page.rows()}[3]
+    assert row["lost"] and row["cells"][9] == "LOST"
+    assert "vehicle 3 LOST" in page.js("document.getElementById('events').innerText")
+    assert not {r["sysid"]: r for r in page.rows()}[2]["lost"]
+    page.screenshot(tmp_path / "lost.png")
+    _no_errors(page)
+
+
+@pytest.mark.timeout(90)
+def test_replay_reaches_the_end_of_a_recorded_tlog(browser, tmp_path):
+    from gcs.web.replay import Player, load as load_replay, make_server
+
+    tlog = tmp_path / "flight.tlog"
+    lv = Live(tlog_path=tlog)
+    try:
+        lv.until(lambda: lv.h.mission.phase == Phase.FLY and lv.h.mission.mission_time() > 6.0, 60.0)
+        final = lv.h.station.fleet.pos_ned_m[:3].copy()
+    finally:
+        lv.close()
+    rec = load_replay(tlog)
+    assert rec.end_s > 8.0 and rec.bad == 0 and rec.gcs_frames > 100
+    assert rec.frames[-1].sysid == [1, 2, 3]
+    assert np.allclose(rec.frames[-1].pos_ned_m, final, atol=0.05)
+    server = make_server("127.0.0.1", 0).start()
+    stop = threading.Event()
+    player = Player(rec, server, speed=1.0)
+
+    def loop():
+        while not stop.is_set():
+            player.tick()
+            stop.wait(0.02)
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    page = Page(browser, server.url)
+    try:
+        page.wait("() => window.quadswarm.last && window.quadswarm.last.extra.end_s > 0")
+        assert page.js("document.getElementById('replay').hidden") is False
+        assert page.js("document.getElementById('commands').hidden") is True  # a replay commands nothing
+        page.page.select_option("#speed", "64")
+        page.page.click("#play")
+        page.wait("() => window.quadswarm.last.extra.t_s >= window.quadswarm.last.extra.end_s"
+                  " && !window.quadswarm.last.extra.playing", timeout_s=30.0)
+        v = page.js("window.quadswarm.last.v")
+        assert v["sysid"] == [1, 2, 3]
+        assert np.allclose(np.column_stack((v["n"], v["e"], v["d"])), final, atol=0.05)
+        assert float(page.js("document.getElementById('rt').textContent")) == pytest.approx(rec.end_s, abs=0.06)
+        page.screenshot(tmp_path / "replay_end.png")
+        # the slider seeks back
+        page.js("window.quadswarm.send({type: 'control', action: 'seek', t_s: 1.0})")
+        page.wait("() => Math.abs(window.quadswarm.last.extra.t_s - 1.0) < 1e-6")
+        _no_errors(page)
+    finally:
+        page.close()
+        stop.set()
+        th.join(5)
+        server.close()
+
+
+# ---- the server alone --------------------------------------------------------------------------------------
+def test_latest_slot_and_json_safety():
+    s = LatestSlot()
+    assert s.get() == (0, None)
+    s.put("a")
+    s.put("b")
+    assert s.get() == (2, "b")
+    assert json_safe({"x": [1.0, math.nan, math.inf], "y": (2, -math.inf)}) == {"x": [1.0, None, None],
+                                                                                  "y": [2, None]}
+    assert parse_web_address("8080") == ("127.0.0.1", 8080)
+    assert parse_web_address("0.0.0.0:0") == ("0.0.0.0", 0)
+
+
+@pytest.mark.timeout(30)
+def test_server_serves_only_its_own_files_and_drops_for_slow_clients():
+    srv = WebServer("127.0.0.1", 0, encode=lambda snap, full: {"type": "snapshot", "n": snap}, rate_hz=50).start()
+    try:
+        assert srv.host == "127.0.0.1"
+        page = urllib.request.urlopen(srv.url, timeout=5).read().decode()
+        assert "<canvas" in page and "http" not in page.replace("http-equiv", "")  # nothing fetched from elsewhere
+        for f in ("app.js", "style.css"):
+            body = urllib.request.urlopen(srv.url + f, timeout=5).read().decode()
+            assert "http://" not in body and "https://" not in body and "@import" not in body
+        with pytest.raises(urllib.error.HTTPError) as e:
+            urllib.request.urlopen(srv.url + "etc/passwd", timeout=5)
+        assert e.value.code == 404
+        e.value.close()
+        # a client that reads nothing while 2000 snapshots are put: it is fed the latest, the rest are dropped
+        from websockets.sync.client import connect
+
+        with connect(srv.url.replace("http", "ws") + "ws", open_timeout=5) as ws:
+            assert json.loads(ws.recv(timeout=5))["type"] == "hello"
+            srv.slot.put(0)
+            assert json.loads(ws.recv(timeout=5))["n"] == 0
+            for i in range(1, 2000):
+                srv.slot.put(i)
+            seen = []
+            while not seen or seen[-1] != 1999:
+                seen.append(json.loads(ws.recv(timeout=5))["n"])
+            assert len(seen) < 50 and srv.counters["dropped"] > 1900
+            ws.send("not json")
+            assert json.loads(ws.recv(timeout=5))["ok"] is False
+            ws.send(json.dumps({"type": "command", "command": "land", "token": "x"}))
+            reply = json.loads(ws.recv(timeout=5))
+            assert reply["ok"] is False and "read-only" in reply["text"]
+    finally:
+        srv.close()
+    assert not srv._thread.is_alive()
+
+
+# ---- over UDP, as a user runs it --------------------------------------------------------------------------
+def _read_line(proc, pattern: str, timeout_s: float, stream="stderr") -> re.Match:
+    out = getattr(proc, stream)
+    lines = []
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        line = out.readline()
+        if not line:
+            break
+        lines.append(line)
+        m = re.search(pattern, line)
+        if m:
+            return m
+    raise AssertionError(f"no line matching {pattern!r} in {lines!r}")
+
+
+def _drain(stream, sink: list) -> threading.Thread:
+    th = threading.Thread(target=lambda: sink.extend(iter(stream.readline, "")), daemon=True)
+    th.start()
+    return th
+
+
+@pytest.mark.network
+@pytest.mark.timeout(120)
+def test_run_web_over_udp_land_from_the_page_with_the_token(browser, tmp_path):
+    spec = load("paper-s1")
+    pads = tmp_path / "pads.json"
+    pads.write_text(json.dumps(build_plan(spec).spawn_ned_m.tolist()))
+    gcs_port = free_udp_port()
+    base = free_udp_port()
+    sitl = subprocess.Popen([str(BIN / "swarm-sitl"), "-n", "3", "--gcs", f"127.0.0.1:{gcs_port}", "--base-port",
+                             str(base), "--bind", "127.0.0.1", "--layout", str(pads), "--speedup", "3", "--quiet",
+                             "--duration", "120"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    gcs = subprocess.Popen([str(BIN / "swarm-gcs"), "run", "paper-s1", "--out", str(tmp_path / "out"), "--connect",
+                            f"udpin:127.0.0.1:{gcs_port}", "--web", "127.0.0.1:0", "--no-plots", "--quiet"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    page = None
+    try:
+        m = _read_line(gcs, r"web view (http://127\.0\.0\.1:\d+/) \(read-only\); with commands: (\S+#token=(\S+))",
+                       20.0)
+        url, url_token, token = m.group(1), m.group(2), m.group(3)
+        err: list = []
+        _drain(gcs.stderr, err)
+        page = Page(browser, url)
+        page.wait("() => window.quadswarm.last && window.quadswarm.last.phase === 'spread'", timeout_s=60.0)
+        assert [r["sysid"] for r in page.rows()] == [1, 2, 3]
+        assert page.js("document.getElementById('commands').hidden") is False
+        page.page.fill("#token", token)
+        page.page.click("button[data-cmd=land]")
+        page.wait("() => window.quadswarm.replies.length > 0")
+        reply = page.js("window.quadswarm.replies[0]")
+        assert reply["ok"] is True and reply["command"] == "land", reply
+        page.wait("() => window.quadswarm.last.phase === 'land (requested)'", timeout_s=10.0)
+        page.screenshot(tmp_path / "landing.png")
+        _no_errors(page)
+        assert gcs.wait(timeout=60) == 1  # landed and disarmed on request: an interrupted mission
+        metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+        assert any("landing requested" in str(e) for e in metrics["events"]), metrics["events"]
+        assert metrics["outcome"] != "COMPLETE" and not metrics["lost"]
+        assert url_token.startswith(url)
+    finally:
+        if page is not None:
+            page.close()
+        for p in (gcs, sitl):
+            if p.poll() is None:
+                p.kill()
+            p.wait(10)
+
+
+@pytest.mark.network
+@pytest.mark.timeout(60)
+def test_watch_is_listen_only(browser, tmp_path):
+    port = free_udp_port()
+    base = free_udp_port()
+    sitl = subprocess.Popen([str(BIN / "swarm-sitl"), "-n", "2", "--personality", "px4", "--gcs",
+                             f"127.0.0.1:{port}", "--base-port", str(base), "--bind", "127.0.0.1", "--quiet",
+                             "--duration", "60"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    watch = subprocess.Popen([str(BIN / "swarm-gcs"), "watch", "--connect", f"udpin:127.0.0.1:{port}", "--web",
+                              "127.0.0.1:0", "--request-streams", "10", "--duration", "30"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    page = None
+    try:
+        url = _read_line(watch, r"web view (http://127\.0\.0\.1:\d+/) \(read-only\)$", 20.0).group(1)
+        page = Page(browser, url)
+        page.wait("() => window.quadswarm.last && window.quadswarm.last.v.sysid.length === 2"
+                  " && window.quadswarm.last.v.n.every(x => x !== null)", timeout_s=20.0)
+        assert page.js("document.getElementById('commands').hidden") is True
+        assert page.js("window.quadswarm.last.kind") == "watch"
+        rows = page.rows()
+        assert [r["cells"][2] for r in rows] == ["PX4", "PX4"] and all(r["cells"][4] == "no" for r in rows)
+        page.js("window.quadswarm.send({type: 'command', command: 'land', token: 'x'})")
+        page.wait("() => window.quadswarm.replies.length > 0")
+        assert "read-only" in page.js("window.quadswarm.replies[0].text")
+        page.screenshot(tmp_path / "watch.png")
+        _no_errors(page)
+        watch.send_signal(2)  # Ctrl-C: leaves
+        out, _ = watch.communicate(timeout=20)
+        m = re.search(r"(\d+) vehicles heard, (\d+) frames received, (\d+) sent", out)
+        assert m and int(m.group(1)) == 2 and int(m.group(2)) > 50
+        assert int(m.group(3)) == 2 * 3  # the stream requests it was told to make, nothing else
+    finally:
+        if page is not None:
+            page.close()
+        for p in (watch, sitl):
+            if p.poll() is None:
+                p.kill()
+            p.wait(10)
