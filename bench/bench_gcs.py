@@ -54,7 +54,9 @@ def raw_decode_rate(seconds: float = 1.0) -> float:
     return n / (time.process_time() - t0)
 
 
-def fleet_load(n: int, rate_hz: float, ticks: int) -> dict:
+def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=time.process_time) -> dict:
+    """attach(station, mission) -> (tick, detach), when given, is attached once flying; tick() runs in the timed
+    part of every loop turn (bench_web: the web view's hook), detach() at the end.  cpu_clock: what is timed."""
     from gcs.link import GcsLink
     from gcs.mission import Mission, MissionConfig, Phase
     from gcs.station import Station
@@ -84,6 +86,7 @@ def fleet_load(n: int, rate_hz: float, ticks: int) -> dict:
 
     link.send = send
     dt = 1.0 / rate_hz
+    detach = None
     try:
         # set up, arm and take off (not timed); bounded
         for _ in range(int(60.0 / dt)):
@@ -94,6 +97,7 @@ def fleet_load(n: int, rate_hz: float, ticks: int) -> dict:
                 break
         if m.phase != Phase.FLY:
             return {"n": n, "rate_hz": rate_hz, "error": m.error or f"not flying ({m.phase.value})"}
+        tick, detach = attach(st, m) if attach is not None else (None, None)
         cpu = 0.0
         lat: list[float] = []
         updates = 0
@@ -102,10 +106,12 @@ def fleet_load(n: int, rate_hz: float, ticks: int) -> dict:
             clock[0] = swarm.t_s
             sent_at.clear()
             t_burst = time.perf_counter()
-            c0 = time.process_time()
+            c0 = cpu_clock()
             fresh = st.poll()
             m.step(fresh)
-            cpu += time.process_time() - c0
+            if tick is not None:
+                tick()
+            cpu += cpu_clock() - c0
             updates += len(fresh)
             lat.extend(t - t_burst for t in sent_at.values())
         lat_a = np.array(lat) if lat else np.array([np.nan])
@@ -118,6 +124,8 @@ def fleet_load(n: int, rate_hz: float, ticks: int) -> dict:
                 "latency_p99_ms": 1e3 * float(np.percentile(lat_a, 99)),
                 "phase": m.phase_label()}
     finally:
+        if detach is not None:
+            detach()
         st.close()
         for tr in vehicles:
             tr.close()

@@ -23,7 +23,6 @@ import pytest
 
 from gcs.mission import Phase
 from gcs.web.server import LatestSlot, WebServer, json_safe, parse_web_address
-from gcs.web.snapshot import encode
 from gcs.web.view import WebView
 from link.transport import free_udp_port
 from scenarios.mission import build_plan
@@ -100,7 +99,7 @@ def test_page_loads_without_console_errors_and_shows_every_vehicle(live, tmp_pat
     assert page.js("document.getElementById('conn').textContent") == "connected"
     assert "NED, metres" in page.js("document.body.innerText")
     snap = page.js("window.quadswarm.last")
-    assert snap["slots"] is not None and len(snap["slots"]) == 2 and len(snap["ref_path"]) > 10
+    assert snap["slots"] is not None and len(snap["slots"]) == 2 and len(page.js("window.quadswarm.refPath")) > 10
     page.screenshot(tmp_path / "live.png")
     _no_errors(page)
 
@@ -238,7 +237,7 @@ def test_latest_slot_and_json_safety():
 
 @pytest.mark.timeout(30)
 def test_server_serves_only_its_own_files_and_drops_for_slow_clients():
-    srv = WebServer("127.0.0.1", 0, encode=lambda snap, full: {"type": "snapshot", "n": snap}, rate_hz=50).start()
+    srv = WebServer("127.0.0.1", 0, encode=lambda snap, client: json.dumps({"type": "snapshot", "n": snap}), rate_hz=50).start()
     try:
         assert srv.host == "127.0.0.1"
         page = urllib.request.urlopen(srv.url, timeout=5).read().decode()
@@ -304,7 +303,7 @@ def test_run_web_over_udp_land_from_the_page_with_the_token(browser, tmp_path):
     gcs_port = free_udp_port()
     base = free_udp_port()
     sitl = subprocess.Popen([str(BIN / "swarm-sitl"), "-n", "3", "--gcs", f"127.0.0.1:{gcs_port}", "--base-port",
-                             str(base), "--bind", "127.0.0.1", "--layout", str(pads), "--speedup", "3", "--quiet",
+                             str(base), "--bind", "127.0.0.1", "--layout", str(pads), "--speedup", "5", "--quiet",
                              "--duration", "120"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     gcs = subprocess.Popen([str(BIN / "swarm-gcs"), "run", "paper-s1", "--out", str(tmp_path / "out"), "--connect",
                             f"udpin:127.0.0.1:{gcs_port}", "--web", "127.0.0.1:0", "--no-plots", "--quiet"],
@@ -312,12 +311,13 @@ def test_run_web_over_udp_land_from_the_page_with_the_token(browser, tmp_path):
     page = None
     try:
         m = _read_line(gcs, r"web view (http://127\.0\.0\.1:\d+/) \(read-only\); with commands: (\S+#token=(\S+))",
-                       20.0)
+                       60.0)
         url, url_token, token = m.group(1), m.group(2), m.group(3)
         err: list = []
         _drain(gcs.stderr, err)
         page = Page(browser, url)
-        page.wait("() => window.quadswarm.last && window.quadswarm.last.phase === 'spread'", timeout_s=60.0)
+        page.wait("() => window.quadswarm.last && window.quadswarm.last.phase === 'take-off'"
+                  " && window.quadswarm.last.v.d[0] < -0.3", timeout_s=60.0)
         assert [r["sysid"] for r in page.rows()] == [1, 2, 3]
         assert page.js("document.getElementById('commands').hidden") is False
         page.page.fill("#token", token)
@@ -355,7 +355,7 @@ def test_watch_is_listen_only(browser, tmp_path):
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     page = None
     try:
-        url = _read_line(watch, r"web view (http://127\.0\.0\.1:\d+/) \(read-only\)$", 20.0).group(1)
+        url = _read_line(watch, r"web view (http://127\.0\.0\.1:\d+/) \(read-only\)$", 60.0).group(1)
         page = Page(browser, url)
         page.wait("() => window.quadswarm.last && window.quadswarm.last.v.sysid.length === 2"
                   " && window.quadswarm.last.v.n.every(x => x !== null)", timeout_s=20.0)

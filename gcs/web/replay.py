@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from gcs.fleet import Fleet
 from gcs.web import WebError
 from gcs.web.server import WebServer
-from gcs.web.snapshot import Snapshot, SnapshotBuilder, encode
+from gcs.web.snapshot import Encoder, Snapshot, SnapshotBuilder
 
 KEYFRAME_S = 0.1
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
@@ -159,7 +159,7 @@ class Player:
         self.playing = playing
         self._controls: deque = deque(maxlen=64)
         self._last_wall = wall()
-        self._seeked = False
+        self.seek = 0  # generation: a client that sees it change starts afresh (trails, history, events)
         self._last_published: tuple | None = None
         server.on_control = self._controls.append  # server thread -> this loop
 
@@ -167,7 +167,8 @@ class Player:
         action = msg.get("action")
         if action == "play":
             if self.t_s >= self.rec.end_s:
-                self.t_s, self._seeked = 0.0, True
+                self.t_s = 0.0
+                self.seek += 1
             self.playing = True
         elif action == "pause":
             self.playing = False
@@ -180,7 +181,7 @@ class Player:
             v = float(msg["t_s"])
             if math.isfinite(v):
                 self.t_s = min(max(v, 0.0), self.rec.end_s)
-                self._seeked = True
+                self.seek += 1
 
     def tick(self) -> None:
         while self._controls:
@@ -195,15 +196,14 @@ class Player:
                 self.playing = False
         self._last_wall = wall
         i = max(0, bisect.bisect_right(self.rec.t_s, self.t_s + 1e-9) - 1)
-        key = (i, self.playing, self.speed, self._seeked, round(self.t_s, 2))
+        key = (i, self.playing, self.speed, self.seek, round(self.t_s, 2))
         if key == self._last_published:
             return
         self._last_published = key
         extra = {"t_s": self.t_s, "end_s": self.rec.end_s, "playing": self.playing, "speed": self.speed,
-                 "seeked": self._seeked}
-        self._seeked = False
+                 "seek": self.seek}
         self.server.slot.put(dataclasses.replace(self.rec.frames[i], extra=extra))
 
 
 def make_server(host: str, port: int, rate_hz: float = 20.0) -> WebServer:
-    return WebServer(host, port, encode=encode, token=None, rate_hz=rate_hz)
+    return WebServer(host, port, encode=Encoder(), token=None, rate_hz=rate_hz)

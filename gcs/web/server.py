@@ -83,13 +83,13 @@ def json_safe(x):
 class WebServer:
     """Serves the page and feeds every client the latest snapshot from `slot`.
 
-    encode(snapshot, full) -> dict turns a snapshot into the JSON message (full: with what a new client needs
-    once, such as the reference path and the error history).  on_command(name) -> str is called on the GCS
-    thread's side through `commands` (see WebView); None makes the view read-only.  on_control(msg) handles a
-    replay's play/pause/speed/seek (no token: it moves nothing but the view).
+    encode(snapshot, client) -> str turns a snapshot into the JSON text for one client; `client` is that
+    client's own dict, for the encoder to remember what it already sent (see snapshot.Encoder).  Commands
+    with the right token are queued in `commands` for the GCS thread (token None: read-only, every command
+    refused).  on_control(msg) takes a replay's play/pause/speed/seek (no token: it moves only the view).
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 0, *, encode: Callable[[object, bool], dict],
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, *, encode: Callable[[object, dict], str],
                  token: str | None = None, rate_hz: float = 20.0,
                  on_control: Callable[[dict], None] | None = None) -> None:
         self.host, self.port = host, port
@@ -105,7 +105,6 @@ class WebServer:
         self._stop: asyncio.Event | None = None
         self._ready = threading.Event()
         self._error: BaseException | None = None
-        self._cache: tuple[int, bool, str] | None = None
         self._static = {path: (STATIC_DIR / name).read_bytes() for path, name in STATIC_FILES.items()}
         self._tasks: set[asyncio.Task] = set()
 
@@ -179,14 +178,6 @@ class WebServer:
         return Response(200, "OK", headers, body)
 
     # ---- WebSocket ---------------------------------------------------------------------------------
-    def _message(self, seq: int, snap: object, full: bool) -> str:
-        c = self._cache
-        if c is not None and c[0] == seq and c[1] == full:
-            return c[2]
-        text = json.dumps(json_safe(self._encode(snap, full)), separators=(",", ":"), allow_nan=False)
-        self._cache = (seq, full, text)
-        return text
-
     async def _client(self, ws: ServerConnection) -> None:
         self.counters["clients"] += 1
         feed = asyncio.create_task(self._feed(ws))
@@ -205,6 +196,7 @@ class WebServer:
 
     async def _feed(self, ws: ServerConnection) -> None:
         last = 0
+        client: dict = {}  # what this client already has (the encoder's)
         period = 1.0 / self.rate_hz
         try:
             while True:
@@ -212,7 +204,7 @@ class WebServer:
                 if seq != last and snap is not None:
                     if last and seq > last + 1:
                         self.counters["dropped"] += seq - last - 1
-                    text = self._message(seq, snap, full=(last == 0))
+                    text = self._encode(snap, client)
                     last = seq
                     await ws.send(text)  # a slow client waits here alone; the slot keeps only the latest
                     self.counters["sent"] += 1

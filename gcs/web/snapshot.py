@@ -11,6 +11,7 @@ Frames and units: positions are the fleet's common NED frame, metres; yaw is deg
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from collections import deque
 from collections.abc import Callable
@@ -20,6 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.fleet import autopilot_name
 from gcs.profiles import profile_for
+from gcs.web.server import json_safe
 
 ERROR_HISTORY_MAX = 4000
 EVENTS_SENT = 60
@@ -55,7 +57,7 @@ class Snapshot:
     events: tuple  # (id, t_s, kind, text) the latest EVENTS_SENT
     hist: list  # (t_s, formation error max m, leader error m), append-only
     hist_len: int
-    extra: dict = dataclasses.field(default_factory=dict)  # replay: t, end, playing, speed
+    extra: dict = dataclasses.field(default_factory=dict)  # replay: t_s, end_s, playing, speed, seek
 
 
 def yaw_deg_of(q_wxyz: np.ndarray) -> np.ndarray:
@@ -261,31 +263,73 @@ class SnapshotBuilder:
         self._ref = (key, self._ref[1] + 1, path)
 
 
-def _num(a, nd: int = 3) -> list:
-    return [round(x, nd) if math.isfinite(x) else None for x in np.asarray(a, dtype=float).ravel().tolist()]
+def _numbers(a, nd: int) -> str:
+    """A JSON array of floats rounded to nd decimals, non-finite as null (numpy does the rounding and listing)."""
+    text = json.dumps(np.round(np.asarray(a, dtype=float), nd).tolist())
+    return text.replace("-Infinity", "null").replace("Infinity", "null").replace("NaN", "null")
 
 
-def encode(snap: Snapshot, full: bool) -> dict:
-    """The JSON message of a snapshot (server thread).  `full` adds what a client needs once: the reference
-    path (also sent whenever it changes, by version) and the formation-error history."""
-    n = len(snap.sysid)
-    pos = snap.pos_ned_m.reshape(n, 3) if n else np.zeros((0, 3))
-    msg = {
-        "type": "snapshot", "kind": snap.kind, "t_s": snap.t_s, "fleet_t_s": snap.fleet_t_s, "phase": snap.phase,
-        "scenario": snap.scenario, "leader": snap.leader,
-        "v": {"sysid": snap.sysid, "n": _num(pos[:, 0]), "e": _num(pos[:, 1]), "d": _num(pos[:, 2]),
-              "yaw_deg": _num(snap.yaw_deg, 1), "autopilot": snap.autopilot, "mode": snap.mode,
-              "armed": snap.armed, "battery_pct": _num(snap.battery_pct, 0), "link_age_s": _num(snap.link_age_s, 2),
-              "rate_hz": _num(snap.rate_hz, 1), "err_m": _num(snap.err_m, 4), "role": snap.role,
-              "lost": snap.lost},
-        "slots": None if snap.slots_ned_m is None else [_num(r) for r in snap.slots_ned_m],
-        "ref_version": snap.ref_version,
-        "obstacles": [list(o) for o in snap.obstacles],
-        "events": [list(e) for e in snap.events],
-        "hist_point": list(snap.hist[snap.hist_len - 1]) if snap.hist_len else None,
-        "extra": snap.extra,
-    }
-    if full or snap.extra.get("seeked"):
-        msg["hist"] = [list(p) for p in snap.hist[:snap.hist_len]]
-    msg["ref_path"] = None if snap.ref_path_ne_m is None else [_num(p) for p in snap.ref_path_ne_m]
-    return msg
+class Encoder:
+    """Snapshot -> JSON text for one client (server thread only).
+
+    What every client gets is encoded once per snapshot; per client, `client` (its own dict) remembers what it
+    already has, so the reference path, the error history and the event log go only when new to it: the path
+    when its version changed, the history once (and after a replay's seek), the events newer than its last.
+    """
+
+    def __init__(self) -> None:
+        self._base: tuple[object, str] = (None, "")
+        self._ref: tuple[int, str] = (-1, "null")
+        self._events: dict[int, str] = {}
+
+    def __call__(self, snap: Snapshot, client: dict) -> str:
+        if self._base[0] is not snap:
+            self._base = (snap, self._encode_base(snap))
+        parts = [self._base[1]]
+        seek = snap.extra.get("seek", 0)
+        if client.get("seek", 0) != seek:
+            client.clear()
+            client["seek"] = seek
+        last = client.get("event", 0)
+        new = [e for e in snap.events if e[0] > last]
+        if new:
+            client["event"] = new[-1][0]
+        parts.append(',"events":[' + ",".join(self._event(e) for e in new) + "]")
+        if client.get("ref") != snap.ref_version:
+            client["ref"] = snap.ref_version
+            if self._ref[0] != snap.ref_version:
+                p = snap.ref_path_ne_m
+                self._ref = (snap.ref_version, "null" if p is None else _numbers(p, 3))
+            parts.append(',"ref_path":' + self._ref[1])
+        if not client.get("hist"):
+            client["hist"] = True
+            parts.append(',"hist":' + _numbers(np.array(snap.hist[:snap.hist_len], dtype=float).reshape(-1, 3), 4))
+        parts.append("}")
+        return "".join(parts)
+
+    def _event(self, e: tuple) -> str:
+        text = self._events.get(e[0])
+        if text is None:
+            if len(self._events) > 2000:
+                self._events.clear()
+            text = self._events[e[0]] = json.dumps([e[0], json_safe(e[1]), e[2], e[3]])
+        return text
+
+    @staticmethod
+    def _encode_base(snap: Snapshot) -> str:
+        n = len(snap.sysid)
+        pos = snap.pos_ned_m.reshape(n, 3)
+        head = json.dumps(json_safe({
+            "type": "snapshot", "kind": snap.kind, "t_s": snap.t_s, "fleet_t_s": snap.fleet_t_s,
+            "phase": snap.phase, "scenario": snap.scenario, "leader": snap.leader,
+            "obstacles": [list(o) for o in snap.obstacles],
+            "hist_point": list(snap.hist[snap.hist_len - 1]) if snap.hist_len else None, "extra": snap.extra}),
+            separators=(",", ":"))[:-1]
+        dumps = json.dumps
+        v = (f'"sysid":{dumps(snap.sysid)},"n":{_numbers(pos[:, 0], 3)},"e":{_numbers(pos[:, 1], 3)},'
+             f'"d":{_numbers(pos[:, 2], 3)},"yaw_deg":{_numbers(snap.yaw_deg, 1)},"autopilot":{dumps(snap.autopilot)},'
+             f'"mode":{dumps(snap.mode)},"armed":{dumps(snap.armed)},"battery_pct":{_numbers(snap.battery_pct, 0)},'
+             f'"link_age_s":{_numbers(snap.link_age_s, 2)},"rate_hz":{_numbers(snap.rate_hz, 1)},'
+             f'"err_m":{_numbers(snap.err_m, 4)},"role":{dumps(snap.role)},"lost":{dumps(snap.lost)}')
+        slots = "null" if snap.slots_ned_m is None else _numbers(snap.slots_ned_m, 3)
+        return f'{head},"v":{{{v}}},"slots":{slots},"ref_version":{snap.ref_version}'

@@ -20,7 +20,7 @@ from collections.abc import Callable
 from gcs.profiles import profile_for
 from gcs.tasks import ProcedureFailed, StepTimeout
 from gcs.web.server import WebServer
-from gcs.web.snapshot import SnapshotBuilder, encode
+from gcs.web.snapshot import Encoder, SnapshotBuilder
 
 DEFAULT_RATE_HZ = 20.0
 
@@ -28,12 +28,13 @@ DEFAULT_RATE_HZ = 20.0
 class WebView:
     def __init__(self, station, *, host: str = "127.0.0.1", port: int = 0,
                  mission: Callable[[], object] | None = None, kind: str = "live", commands: bool = True,
-                 rate_hz: float = DEFAULT_RATE_HZ, token: str | None = None) -> None:
+                 rate_hz: float = DEFAULT_RATE_HZ, token: str | None = None, wall_clock=None) -> None:
         self.st = station
+        self._wall = wall_clock or station.wall  # what paces the snapshots (the station's wall clock)
         self._mission = mission or (lambda: None)
         self.builder = SnapshotBuilder(station, self._mission, kind=kind)
         self.token = (token or secrets.token_urlsafe(12)) if commands else None
-        self.server = WebServer(host, port, encode=encode, token=self.token, rate_hz=rate_hz)
+        self.server = WebServer(host, port, encode=Encoder(), token=self.token, rate_hz=rate_hz)
         self.period_s = 1.0 / rate_hz
         self._last_wall = -1e18
         self._refused_seen = 0
@@ -63,7 +64,7 @@ class WebView:
         if refused != self._refused_seen:
             self.builder.event("refusal", f"web: {refused - self._refused_seen} command(s) refused (no token)")
             self._refused_seen = refused
-        wall = self.st.wall()
+        wall = self._wall()
         if wall - self._last_wall >= self.period_s:
             self._last_wall = wall
             srv.slot.put(self.builder.build())

@@ -8,7 +8,7 @@ const $ = (id) => document.getElementById(id);
 
 const state = {
   ws: null, hello: null, last: null, trails: new Map(), hist: [], events: new Map(), lastEventId: 0,
-  times: [], lastT: null,
+  times: [], seek: 0, ref: null,
 };
 // what tests (and curious users in the devtools) read
 window.quadswarm = {
@@ -63,9 +63,11 @@ function onSnapshot(s) {
   state.times.push(now);
   while (state.times.length && now - state.times[0] > 2000) state.times.shift();
   const ex = s.extra || {};
-  const jumped = ex.seeked || (state.lastT !== null && s.t_s < state.lastT - 0.5);
-  if (jumped) { state.trails.clear(); state.hist = []; }
-  state.lastT = s.t_s;
+  const seek = ex.seek || 0;
+  const jumped = seek !== state.seek;  // a replay's seek: everything starts afresh (the server resends it all)
+  if (jumped) { state.seek = seek; state.trails.clear(); state.hist = []; state.events.clear(); q.lostAt = {}; }
+  if ("ref_path" in s) state.ref = s.ref_path;  // sent when it changes
+  q.refPath = state.ref;
   if (s.hist) state.hist = s.hist.slice();
   else if (s.hist_point) {
     const h = state.hist;
@@ -82,12 +84,8 @@ function onSnapshot(s) {
     if (!p || Math.hypot(p[0] - v.n[i], p[1] - v.e[i]) > 0.01) tr.push([v.n[i], v.e[i]]);
     if (tr.length > TRAIL_MAX) tr.shift();
     if (v.lost[i] && !(id in q.lostAt)) q.lostAt[id] = s.fleet_t_s;
-    if (!v.lost[i] && id in q.lostAt && jumped) delete q.lostAt[id];
   }
-  for (const e of s.events) {
-    if (!state.events.has(e[0])) state.events.set(e[0], e);
-  }
-  if (jumped && ex.seeked) { state.events.clear(); for (const e of s.events) state.events.set(e[0], e); }
+  for (const e of s.events) state.events.set(e[0], e);
   header(s);
   table(s);
   drawTop(s);
@@ -142,7 +140,7 @@ function drawTop(s) {
   let n0 = Infinity, n1 = -Infinity, e0 = Infinity, e1 = -Infinity;
   const add = (n, e, r = 0) => { if (n === null || e === null) return; n0 = Math.min(n0, n - r); n1 = Math.max(n1, n + r); e0 = Math.min(e0, e - r); e1 = Math.max(e1, e + r); };
   for (const tr of state.trails.values()) for (const p of tr) add(p[0], p[1]);
-  if (s.ref_path) for (const p of s.ref_path) add(p[0], p[1]);
+  if (state.ref) for (const p of state.ref) add(p[0], p[1]);
   if (s.slots) for (const p of s.slots) add(p[0], p[1]);
   for (const o of s.obstacles) add(o[0], o[1], o[2]);
   for (let i = 0; i < s.v.sysid.length; i++) add(s.v.n[i], s.v.e[i]);
@@ -170,9 +168,9 @@ function drawTop(s) {
     g.beginPath(); g.arc(X(o[1]), Y(o[0]), Math.max(2, o[2] * scale), 0, 2 * Math.PI); g.fill(); g.stroke();
   }
   // the leader's reference path
-  if (s.ref_path && s.ref_path.length > 1) {
+  if (state.ref && state.ref.length > 1) {
     g.strokeStyle = "#9333ea"; g.setLineDash([6, 4]); g.lineWidth = 1.5; g.beginPath();
-    s.ref_path.forEach((p, i) => (i ? g.lineTo(X(p[1]), Y(p[0])) : g.moveTo(X(p[1]), Y(p[0]))));
+    state.ref.forEach((p, i) => (i ? g.lineTo(X(p[1]), Y(p[0])) : g.moveTo(X(p[1]), Y(p[0]))));
     g.stroke(); g.setLineDash([]);
   }
   // trails
