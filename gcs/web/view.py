@@ -23,6 +23,7 @@ from gcs.web.server import WebServer
 from gcs.web.snapshot import Encoder, SnapshotBuilder
 
 DEFAULT_RATE_HZ = 20.0
+MAX_ERRORS = 20
 
 
 class WebView:
@@ -40,6 +41,8 @@ class WebView:
         self._refused_seen = 0
         self._seq = 0
         self.snapshots = 0
+        self.errors = 0
+        self.last_error = ""
 
     def start(self, out=None) -> "WebView":
         self.server.start()
@@ -57,6 +60,20 @@ class WebView:
 
     # ---- the hook ----------------------------------------------------------------------------------
     def tick(self, *_args) -> None:
+        """Never raises into the GCS loop: a failure of the view (a bug of ours) is counted, and after
+        MAX_ERRORS the view stops building snapshots (the page then shows the last one); flying goes on."""
+        if self.errors >= MAX_ERRORS:
+            return
+        try:
+            self._tick()
+        except Exception as exc:
+            self.errors += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            if self.errors == MAX_ERRORS:
+                print(f"swarm-gcs: web view stopped after {MAX_ERRORS} errors ({self.last_error})",
+                      file=sys.stderr, flush=True)
+
+    def _tick(self) -> None:
         srv = self.server
         while srv.commands:
             self._execute(srv.commands.popleft())
@@ -77,12 +94,12 @@ class WebView:
     # ---- commands (GCS thread) ---------------------------------------------------------------------
     def _execute(self, name: str) -> None:
         m = self._mission()
-        flying = m is not None and not m.finished and m.phase.value == "fly"
-        if name == "land" and flying:
+        running = m is not None and not m.finished
+        if name == "land" and running:
             m.request_land()
-            self.builder.event("command", "web: land: the formation lands")
+            self.builder.event("command", "web: land: the mission lands (as Ctrl-C)")
             return
-        if m is not None and not m.finished and name in ("hold", "rtl"):
+        if running and name in ("hold", "rtl"):
             m.hand_over(f"web: {name}: the vehicles are handed to their own {name.upper()} mode")
         self.builder.event("command", f"web: {name}: every live vehicle")
         for v in self.st.fleet.live():
