@@ -619,6 +619,9 @@ class Mission:
         if v.armed and prof.in_mode(v, prof.control_mode):
             self.st.send_command_long(v, mavlink.MAV_CMD_DO_SET_MODE, prof.mode_params(prof.land_mode))
             self._event(f"vehicle {v.sysid}: {prof.land_mode} mode sent")
+        if self.leader is None and self.phase == Phase.FLY:
+            self._event("no vehicle left in the formation: the flight ends")
+            self._start_disarm()
 
     def _reform(self) -> None:
         """The remaining followers move to the new formation's slots around the (new) leader."""

@@ -467,3 +467,77 @@ def test_a_second_sitl_with_the_same_sysid_is_reported_within_1_s_and_that_vehic
     assert "interference: vehicle 3" in report.summary_table(metrics)
     state["dup"].close()
     h.close()
+
+
+@pytest.mark.timeout(20)
+def test_console_status_shows_a_second_source_and_the_drop_counters():
+    from gcs.console import Console
+
+    net, clock, st = station_rig()
+    v = Vehicle1(net, clock, st)
+    v.run(0.5)
+    lines: list[str] = []
+    con = Console(st, out=lines.append)
+    dup = Sender(net, ("dup", 3), 1)
+    dup.heartbeat(armed=False)
+    dup.lpn(v.t_ms, x=5.0)
+    con.step()
+    con.handle("status")
+    text = "\n".join(lines)
+    assert "dropped (untrusted): foreign_source 2" in text
+    assert "second source link 0 dup:3" in text
+
+
+@pytest.mark.network
+@pytest.mark.timeout(120)
+def test_a_second_swarm_sitl_on_the_gcs_port_over_udp(tmp_path, capsys, monkeypatch):
+    """The issue's case: a second swarm-sitl process whose vehicle has sysid 3 sends to the same GCS port while
+    paper-s1-d1 is flown at 5x over UDP: the run prints the warning and the duplicate, takes vehicle 3 out, ends
+    INTERFERENCE with exit 1, and every vehicle it flew ends disarmed by its own heartbeat."""
+    import json
+    import subprocess
+    import sys
+    import threading
+
+    from gcs.cli import main
+    from link.transport import free_udp_port, free_udp_port_block
+    from tests.test_gcs_e2e import ROOT, start_sitl, stop
+
+    port = free_udp_port()
+    sitl = start_sitl(tmp_path, "paper-s1-d1", port, 5.0, "ardupilot")
+    second: list = []
+    go = threading.Event()
+
+    def start_second(m):
+        if m.phase == Phase.FLY and m.mission_time() > 6.0 and not go.is_set():
+            go.set()
+            second.append(subprocess.Popen(
+                [sys.executable, "-m", "agents.cli", "-n", "1", "--sysid-base", "3", "--gcs", f"127.0.0.1:{port}",
+                 "--bind", "127.0.0.1", "--base-port", str(free_udp_port_block(1)), "--speedup", "5", "--quiet",
+                 "--duration", "120"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+
+    import gcs.cli as cli
+
+    orig_fly = cli.fly
+    def fly(station, mission, on_step=None, **kw):
+        def both(m):
+            start_second(m)
+            if on_step is not None:
+                on_step(m)
+        return orig_fly(station, mission, on_step=both, **kw)
+
+    monkeypatch.setattr(cli, "fly", fly)
+    try:
+        code = main(["run", "paper-s1-d1", "--out", str(tmp_path / "run"), "--connect", f"udpin:127.0.0.1:{port}",
+                     "--no-plots"])
+    finally:
+        stop(sitl)
+        for p in second:
+            stop(p)
+    out = capsys.readouterr().out
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert code == 1 and m["outcome"] == "INTERFERENCE", out[-3000:]
+    assert "warning: frames for it from a second source" in out and "DUPLICATE SYSID" in out
+    assert [i["sysid"] for i in m["interference"]] == [3] and "two sources" in m["interference"][0]["what"]
+    assert "INTERFERENCE" in out and "interference: vehicle 3" in out
+    assert m["end_state"] == {"1": "disarmed", "2": "disarmed", "3": "disarmed"}
