@@ -74,6 +74,9 @@ class BootResponder:
                 self.heartbeats_sent += 1
 
     def _destinations(self, i: int) -> list[Address]:
+        connected = getattr(self._transports[i], "connected_peers", None)
+        if connected is not None:  # a byte stream (TCP, serial): whoever is connected now
+            return connected()
         out = [] if self._gcs is None else [self._gcs]
         return out + [a for a in self.peers[i] if a != self._gcs]
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from agents import personality as P
 from agents.boot import BootResponder
+from link.stream import SerialTransport, TcpServerTransport, parse_serial_device
 from link.transport import RealtimeGc, TransportError, UdpTransport, parse_host_port
 from model.airframe import Airframe, AirframeError
 
@@ -104,10 +105,16 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--personality", default="ardupilot",
                    help="ardupilot | px4, or a comma list cycled over the vehicles (mixed swarm)")
     p.add_argument("--sysid-base", type=int, default=1, help="vehicle i gets sysid BASE + i (default 1)")
-    p.add_argument("--gcs", default="127.0.0.1:14550",
-                   help="HOST:PORT every vehicle sends to (default 127.0.0.1:14550; 'none' for no fixed GCS)")
+    p.add_argument("--gcs", default=None,
+                   help="HOST:PORT every vehicle sends to over UDP (default 127.0.0.1:14550; 'none' for no fixed GCS)")
     p.add_argument("--bind", default="0.0.0.0", help="address the vehicles' sockets bind (default 0.0.0.0)")
     p.add_argument("--base-port", type=int, default=18570, help="vehicle i listens on BASE + i (default 18570)")
+    p.add_argument("--tcp", action="store_true",
+                   help="TCP instead of UDP: vehicle i listens on TCP TCP_BASE + 10 i (as ArduPilot's SITL) and "
+                        "talks to every client that connects")
+    p.add_argument("--tcp-base-port", type=int, default=5760, help="TCP port of vehicle 0 (default 5760)")
+    p.add_argument("--serial", default=None, metavar="DEVICE[:BAUD]",
+                   help="one vehicle on a serial device or pty (default 57600 baud) instead of UDP")
     p.add_argument("--layout", default="line",
                    help="colocated | line | grid | FILE (JSON list of [north, east, down] per vehicle)")
     p.add_argument("--spacing", type=_positive(float), default=2.0, help="metres between vehicles (default 2)")
@@ -199,6 +206,25 @@ def announce_boot(transports, personalities, sysids, gcs) -> BootResponder:
                          [p.custom_mode(p.boot_mode) for p in personalities], sysids, gcs).start()
 
 
+def open_transports(args, n: int) -> list:
+    """Vehicle i's transport: UDP on BASE + i, TCP (a server) on TCP_BASE + 10 i, or the one serial device."""
+    if args.serial is not None:
+        device, baud = parse_serial_device(args.serial)
+        return [SerialTransport(device, baud)]
+    out = []
+    try:
+        for i in range(n):
+            if args.tcp:
+                out.append(TcpServerTransport((args.bind, args.tcp_base_port + 10 * i if args.tcp_base_port else 0)))
+            else:
+                out.append(UdpTransport((args.bind, args.base_port + i if args.base_port else 0)))
+    except BaseException:
+        for t in out:
+            t.close()
+        raise
+    return out
+
+
 def build_swarm(args):
     names = [s.strip().lower() for s in args.personality.split(",") if s.strip()]
     bad = [s for s in names if s not in P.PERSONALITIES]
@@ -212,8 +238,26 @@ def build_swarm(args):
         raise ValueError(f"sysids {args.sysid_base}..{args.sysid_base + n - 1} must lie in 1..250")
     if not 0 <= args.base_port or args.base_port + n - 1 > 65535 or (args.base_port == 0 and n > 1):
         raise ValueError("ports out of range (use --base-port 0 only with one vehicle)")
+    if args.tcp and args.serial is not None:
+        raise ValueError("--tcp and --serial are exclusive")
+    if (args.tcp or args.serial is not None) and (args.zenoh or args.zenoh_listen or args.zenoh_config):
+        raise ValueError("--tcp and --serial exclude the Zenoh options")
+    if args.serial is not None and n != 1:
+        raise ValueError("--serial carries one vehicle (use -n 1)")
+    if args.serial is not None:
+        try:
+            parse_serial_device(args.serial)
+        except TransportError as exc:
+            raise ValueError(f"--serial: {exc}") from None
+    if args.tcp and (not 0 <= args.tcp_base_port or args.tcp_base_port + 10 * (n - 1) > 65535
+                     or (args.tcp_base_port == 0 and n > 1)):
+        raise ValueError("TCP ports out of range (use --tcp-base-port 0 only with one vehicle)")
+    if (args.tcp or args.serial is not None) and args.gcs is not None:
+        raise ValueError("--gcs is for UDP: over TCP or a serial port the vehicles talk to whoever is connected")
+    gcs_arg = "127.0.0.1:14550" if args.gcs is None else args.gcs
     try:
-        gcs = None if args.gcs.lower() == "none" else parse_host_port(args.gcs)
+        gcs = (None if gcs_arg.lower() == "none" or args.tcp or args.serial is not None
+               else parse_host_port(gcs_arg))
     except TransportError as exc:
         raise ValueError(f"--gcs: {exc} (or 'none')") from None
     if gcs is not None:
@@ -251,9 +295,10 @@ def build_swarm(args):
     if zlink is not None:
         gcs = zlink.gcs_address
     try:
-        for i in range(n):
-            transports.append(zlink.transport(args.sysid_base + i) if zlink is not None else
-                              UdpTransport((args.bind, args.base_port + i if args.base_port else 0)))
+        if zlink is not None:
+            transports += [zlink.transport(args.sysid_base + i) for i in range(n)]
+        else:
+            transports += open_transports(args, n)
         boot = announce_boot(transports, personalities, [args.sysid_base + i for i in range(n)], gcs)
         try:
             if args.boot_delay:
@@ -279,10 +324,12 @@ def build_swarm(args):
 def vehicle_table(swarm) -> str:
     lines = [f"{'sysid':>5}  {'personality':<11}  {'listens on':<21}  {'sends to':<21}  {'spawn NED (m)':<18}"]
     for v in swarm.vehicles:
-        host, port = v.ep.transport.local_address
+        t = v.ep.transport
+        host, port = t.local_address
         gcs = v.ep.gcs_address
         h = swarm.home_ned_m[v.i]
-        lines.append(f"{v.sysid:>5}  {v.p.name:<11}  {host + ':' + str(port):<21}  "
+        where = ("tcp " if isinstance(t, TcpServerTransport) else "") + host + ":" + str(port)
+        lines.append(f"{v.sysid:>5}  {v.p.name:<11}  {where:<21}  "
                      f"{(gcs[0] + ':' + str(gcs[1])) if gcs else '(clients only)':<21}  "
                      f"{h[0]:6.1f} {h[1]:6.1f} {h[2]:5.1f}")
     return "\n".join(lines)
@@ -350,6 +397,8 @@ def _run_sharded(args, argv) -> int:
         cmd = [sys.executable, "-m", "agents.cli", *base, "--processes", "1", "--count", str(size),
                "--sysid-base", str(args.sysid_base + off), "--base-port", str(args.base_port + off),
                "--index-offset", str(args.index_offset + off)]
+        if args.tcp:
+            cmd += ["--tcp-base-port", str(args.tcp_base_port + 10 * off)]
         children.append(subprocess.Popen(cmd))
         off += size
     stop = {"flag": False}

@@ -6,7 +6,8 @@ datagrams.
 
 Receiving: each peer address gets its own tolerant parser (``robust_parsing``), so that garbage from one
 peer never corrupts another's stream; a datagram is a unit (MAVLink over UDP never splits a frame across
-datagrams), so the bytes of a truncated frame left at its end are dropped and counted.  Sending: every
+datagrams), so the bytes of a truncated frame left at its end are dropped and counted; on a byte stream
+(a transport with ``stream`` set: TCP, a serial port, Zenoh) a frame may span chunks, and the parser keeps it.  Sending: every
 message a vehicle emits in one control tick is packed into as few datagrams as possible (at most
 `MAX_DATAGRAM_BYTES` each, as ArduPilot's UDP driver does) and sent to the configured ground station address
 and to every address that sent a valid frame within `peer_timeout_s` of simulated time.
@@ -85,6 +86,9 @@ class MavlinkEndpoint:
         """Address -> simulated time of its last valid frame."""
         self._dests: list[Address] | None = None
         self._dests_until = 0.0
+        self._connected = getattr(transport, "connected_peers", None)
+        """A stream transport's open connections: telemetry goes to each from its first byte, as ArduPilot's
+        TCP and serial ports send to whoever is attached."""
 
     @property
     def sysid(self) -> int:
@@ -159,7 +163,13 @@ class MavlinkEndpoint:
 
     def destinations(self, t_s: float) -> list[Address]:
         """The GCS address and every peer heard within peer_timeout_s (the list is rebuilt when a peer appears
-        and otherwise once per simulated second, dropping the silent ones)."""
+        and otherwise once per simulated second, dropping the silent ones); on a stream transport, every open
+        connection."""
+        if self._connected is not None:  # a byte stream: every open connection, heard from or not
+            return self._connected()
+        return self._destinations(t_s)
+
+    def _destinations(self, t_s: float) -> list[Address]:
         if self._dests is not None and t_s < self._dests_until:
             return self._dests
         stale = [a for a, seen in self.peers.items() if t_s - seen > self.peer_timeout_s]

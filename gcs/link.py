@@ -12,6 +12,19 @@ Connection strings (as MAVProxy's and mavutil's):
     zenoh:[GROUP@]ENDPOINT[,ENDPOINT...]   the vehicles of one Zenoh group (default group swarm) through a
                        router or a listening peer (link.zenoh_transport): the key is the vehicle's binding,
                        and a vehicle whose liveliness token goes is reported lost at once
+    tcp:HOST:PORT      connect to a vehicle listening on TCP (ArduPilot SITL: 5760 + 10 i); reconnects with
+                       back-off when it drops
+    tcpin:HOST:PORT    listen on TCP; every client that sends a valid frame is a peer
+    serial:DEVICE[:BAUD], DEVICE[,BAUD] or DEVICE[:BAUD] with DEVICE under /dev/ (default 57600 baud): a
+                       telemetry radio or a USB link to a flight controller
+
+Any but zenoh: may end with ``?budget=BYTES_PER_S``: the bytes per second the link carries (default the line
+rate baud / 10 for serial, none otherwise; 0 removes it).  The GCS measures what it sends per second on each
+link; over the budget it warns once (`on_warning`), counts (`LinkCounters.over_budget_frames`,
+`Channel.meter.over_budget_windows`) and drops the excess rather than let it queue (latency on a radio).
+
+TCP and serial links are byte streams (`link.stream`): their frames are re-synchronised across reads, and a
+false start (garbage that looked like a frame's first byte) is rescanned, so the real frames inside it are kept.
 
 Routing follows the MAVLink routing guide: a message for sysid S goes on the channel (and to the address) where
 S was first heard, or where the fleet has bound the vehicle S (`bind`: a frame from elsewhere never moves a
@@ -38,7 +51,9 @@ from pathlib import Path
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.trust import SeqWindow
-from link.transport import Address, DatagramTransport, MemoryNetwork, TransportError, UdpTransport
+from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport, line_rate_bytes_s,
+                         parse_serial_device)
+from link.transport import Address, DatagramTransport, MemoryNetwork, TransportError, UdpTransport, parse_host_port
 
 GCS_SYSID_DEFAULT = 255
 GCS_COMPID_DEFAULT = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190, as MAVProxy
@@ -49,20 +64,40 @@ class LinkError(Exception):
     """A connection string is malformed or a connection cannot be opened (one-line message for users)."""
 
 
+STREAM_KINDS = ("tcp", "tcpin", "serial")
+
+
 @dataclasses.dataclass(frozen=True)
 class ConnectionSpec:
-    kind: str  # "udpin" | "udpout" | "mem" | "zenoh"
-    host: str  # zenoh: "[GROUP@]ENDPOINT[,ENDPOINT...]"
-    port: int
+    kind: str  # "udpin" | "udpout" | "tcp" | "tcpin" | "serial" | "mem" | "zenoh"
+    host: str  # serial: the device; zenoh: "[GROUP@]ENDPOINT[,ENDPOINT...]"
+    port: int  # serial: the baud rate
+    budget_bytes_s: float | None = None
+    """Bytes per second the link carries (None: no budget)."""
 
     def __str__(self) -> str:
         return f"{self.kind}:{self.host}" if self.kind == "zenoh" else f"{self.kind}:{self.host}:{self.port}"
 
 
+def _parse_budget(text: str, rest: str) -> tuple[str, float | None, bool]:
+    """Split '...?budget=N' -> (rest, budget, given)."""
+    rest, sep, query = rest.partition("?")
+    if not sep:
+        return rest, None, False
+    key, eq, value = query.partition("=")
+    try:
+        budget = float(value)
+    except ValueError:
+        budget = -1.0
+    if key != "budget" or not eq or not budget >= 0 or budget == float("inf"):
+        raise LinkError(f"bad connection {text!r}: expected ?budget=BYTES_PER_S (a number >= 0) at the end")
+    return rest, (budget or None), True
+
+
 def parse_connection(text: str) -> ConnectionSpec:
-    """'udpin:HOST:PORT' | 'udpout:HOST:PORT' (| 'mem:HOST:PORT' for an in-memory network) -> spec."""
+    """A connection string (see the module's docstring) -> spec, or a one-line LinkError."""
     kind, sep, rest = text.partition(":")
-    if kind == "zenoh" and sep:
+    if kind == "zenoh" and sep:  # before the budget: a Zenoh endpoint may hold a '?'
         from link.zenoh_transport import parse_target
 
         try:
@@ -70,29 +105,36 @@ def parse_connection(text: str) -> ConnectionSpec:
         except TransportError as exc:
             raise LinkError(f"bad connection {text!r}: {exc}") from None
         return ConnectionSpec("zenoh", rest, 0)
-    if not sep or kind not in ("udpin", "udpout", "udp", "mem"):
-        raise LinkError(f"bad connection {text!r}: expected udpin:HOST:PORT, udpout:HOST:PORT or zenoh:ENDPOINT")
+    head, budget, given = _parse_budget(text, text)
+    kind, sep, rest = head.partition(":")
+    if head.startswith("/dev/"):
+        kind, sep, rest = "serial", ":", head
     if kind == "udp":  # mavutil's synonym of udpin
         kind = "udpin"
+    if not sep or kind not in ("udpin", "udpout", "mem", "serial", *STREAM_KINDS):
+        raise LinkError(f"bad connection {text!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+                        "tcpin:HOST:PORT, serial:DEVICE[:BAUD] or zenoh:ENDPOINT")
     try:
-        from link.transport import parse_host_port
-
+        if kind == "serial":
+            device, baud = parse_serial_device(rest)
+            return ConnectionSpec("serial", device, baud, budget if given else line_rate_bytes_s(baud))
         host, port = parse_host_port(rest)
     except TransportError as exc:
         raise LinkError(f"bad connection {text!r}: {exc}") from None
-    if kind == "udpout" and port == 0:
-        raise LinkError(f"bad connection {text!r}: udpout needs the vehicle's port")
-    return ConnectionSpec(kind, host, port)
+    if kind in ("udpout", "tcp") and port == 0:
+        raise LinkError(f"bad connection {text!r}: {kind} needs the vehicle's port")
+    return ConnectionSpec(kind, host, port, budget)
 
 
 class Channel:
     """One transport and the peers it talks to: fixed (udpout) and learned from valid frames (udpin)."""
 
-    def __init__(self, index: int, spec: ConnectionSpec, transport: DatagramTransport) -> None:
+    def __init__(self, index: int, spec: ConnectionSpec, transport: DatagramTransport,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.index = index
         self.spec = spec
         self.transport = transport
-        self.fixed_peers: list[Address] = [] if spec.kind == "udpin" else [(spec.host, spec.port)]
+        self.fixed_peers: list[Address] = [] if spec.kind in ("udpin", "tcpin") else [(spec.host, spec.port)]
         self.keyed = spec.kind == "zenoh"
         """One key per vehicle (Zenoh): the address is (group prefix, sysid), fixed_peers the group's broadcast."""
         if self.keyed:
@@ -101,6 +143,7 @@ class Channel:
         """Whole frames in every datagram (UDP, in-memory); other transports are byte streams (a frame may span
         reads), whose parser keeps a partial frame for the next read."""
         self.learned_peers: dict[Address, None] = {}
+        self.meter = BandwidthMeter(spec.budget_bytes_s, clock)
 
     def peers(self) -> list[Address]:
         if self.keyed:  # one put reaches every vehicle of the group
@@ -120,11 +163,17 @@ def open_channel(index: int, spec: ConnectionSpec, network: MemoryNetwork | None
             if network is None:
                 raise LinkError(f"{spec}: an in-memory connection needs a MemoryNetwork")
             transport = network.endpoint((spec.host, spec.port))
+        elif network is not None and spec.kind != "udpin":
+            raise LinkError(f"{spec}: {spec.kind} is not available on an in-memory network")
         elif spec.kind == "udpin":
             transport = UdpTransport((spec.host, spec.port))
+        elif spec.kind == "tcpin":
+            transport = TcpServerTransport((spec.host, spec.port))
+        elif spec.kind == "tcp":
+            transport = TcpClientTransport((spec.host, spec.port))
+        elif spec.kind == "serial":
+            transport = SerialTransport(spec.host, spec.port)
         else:
-            if network is not None:
-                raise LinkError(f"{spec}: udpout is not available on an in-memory network")
             _resolve(spec)
             transport = UdpTransport(("0.0.0.0", 0))
     except TransportError as exc:
@@ -147,6 +196,82 @@ def _resolve(spec: ConnectionSpec) -> None:
         socket.getaddrinfo(spec.host, spec.port, socket.AF_INET, socket.SOCK_DGRAM)
     except OSError:
         raise LinkError(f"cannot resolve host {spec.host!r} in {spec}") from None
+
+
+class BandwidthMeter:
+    """What a channel sends per second (offered bytes, over windows of `window_s`), against its budget.
+
+    `offer(n)` is False for bytes over the budget (a token bucket at the budget, bursts of `burst_s`): the
+    caller drops them.  `rate_bytes_s` is the last full window's offered rate, `peak_bytes_s` the highest,
+    `over_budget_windows` the windows whose offered rate exceeded the budget; `take_warning()` returns one
+    line, once, the first time that happens."""
+
+    def __init__(self, budget_bytes_s: float | None, clock: Callable[[], float] = time.monotonic, *,
+                 window_s: float = 1.0, burst_s: float = 0.25) -> None:
+        self.budget_bytes_s = budget_bytes_s
+        self._clock = clock
+        self.window_s = window_s
+        self._pacer = Pacer(budget_bytes_s, budget_bytes_s * burst_s, clock) if budget_bytes_s else None
+        self._t0: float | None = None
+        self._bytes = 0
+        self._frames = 0
+        self.rate_bytes_s = 0.0
+        self.rate_frames_s = 0.0
+        self.peak_bytes_s = 0.0
+        self.over_budget_windows = 0
+        self.dropped_frames = 0
+        self._warning: str | None = None
+        self._warned = False
+
+    def offer(self, n: int) -> bool:
+        now = self._clock()
+        if self._t0 is None:
+            self._t0 = now
+        elif now - self._t0 >= self.window_s:
+            self._close_window(now)
+        self._bytes += n
+        self._frames += 1
+        if self._pacer is not None and not self._pacer.take(n):
+            self.dropped_frames += 1
+            return False
+        return True
+
+    def _close_window(self, now: float) -> None:
+        dt = now - self._t0
+        self.rate_bytes_s = self._bytes / dt
+        self.rate_frames_s = self._frames / dt
+        self.peak_bytes_s = max(self.peak_bytes_s, self.rate_bytes_s)
+        self._t0, self._bytes, self._frames = now, 0, 0
+        b = self.budget_bytes_s
+        if b and self.rate_bytes_s > b:
+            self.over_budget_windows += 1
+            if not self._warned:
+                self._warned = True
+                self._warning = (f"sends {self.rate_bytes_s / 1e3:.1f} kB/s ({self.rate_frames_s:.0f} frames/s) "
+                                 f"but its budget is {b / 1e3:.1f} kB/s: it cannot carry this setpoint rate for "
+                                 "its vehicles (lower --rate, or fly fewer vehicles on it); the excess is dropped "
+                                 "and counted")
+
+    def take_warning(self) -> str | None:
+        w, self._warning = self._warning, None
+        return w
+
+
+def _parse_stream(parser: mavlink.MAVLink, data: bytes) -> list[mavlink.MAVLink_message]:
+    """Feed one chunk of a byte stream to `parser` and return what it completes.  A candidate frame that fails
+    (bad CRC, bad flags, an id this dialect does not know) was a false start (garbage holding a magic byte, or the tail of a cut frame): its
+    bytes after the first are fed back, since a real frame may begin inside it (pymavlink skips them all)."""
+    out = []
+    m = parser.parse_char(data)
+    while m is not None:
+        if isinstance(m, mavlink.MAVLink_unknown):  # no CRC_EXTRA to check it by: on a stream, garbage
+            m = mavlink.MAVLink_bad_data(m.get_msgbuf(), "unknown message id")
+        out.append(m)
+        if m.get_msgId() == mavlink.MAVLINK_MSG_ID_BAD_DATA and m.reason != "Bad prefix" and len(m.data) > 1:
+            parser.buf = bytearray(m.data[1:]) + parser.buf[parser.buf_index:]
+            parser.buf_index = 0
+        m = parser.parse_char(b"")
+    return out
 
 
 class TlogWriter:
@@ -221,6 +346,12 @@ class TlogWriter:
             self._fd = None
 
 
+def _warn_stderr(text: str) -> None:
+    import sys
+
+    print(f"swarm-gcs: warning: {text}", file=sys.stderr, flush=True)
+
+
 class _Sink:
     """The 'file' of the encoding MAVLink object: keeps the last packed frame."""
 
@@ -244,6 +375,7 @@ class LinkCounters:
     """Frames on a vehicle's Zenoh key whose sysid is another's: dropped (the key is the binding)."""
     duplicates: int = 0
     """frames dropped because their stream had already delivered their sequence number"""
+    over_budget_frames: int = 0
 
 
 class GcsLink:
@@ -262,6 +394,7 @@ class GcsLink:
         sysid: int = GCS_SYSID_DEFAULT,
         compid: int = GCS_COMPID_DEFAULT,
         tlog: TlogWriter | None = None,
+        on_warning: Callable[[str], None] | None = None,
     ) -> None:
         if not 1 <= sysid <= 255:
             raise LinkError(f"GCS sysid must be 1..255, got {sysid}")
@@ -275,6 +408,7 @@ class GcsLink:
         self._seqs: dict[tuple[int, Address, int, int], SeqWindow] = {}
         self.routes: dict[int, tuple[Channel, Address]] = {}
         self.counters = LinkCounters()
+        self.on_warning = on_warning if on_warning is not None else _warn_stderr
 
     @classmethod
     def open(cls, connections: list[str], *, network: MemoryNetwork | None = None,
@@ -321,9 +455,10 @@ class GcsLink:
             for data, addr in ch.transport.receive(max_datagrams):
                 parser = self._parser(ch, addr)
                 try:
-                    msgs = parser.parse_buffer(data)
+                    msgs = parser.parse_buffer(data) if ch.datagram else _parse_stream(parser, data)
                 except Exception:  # pymavlink raises MAVError and, on some garbage, struct/index errors
                     self.counters.bad_frames += 1
+                    parser.buf, parser.buf_index = bytearray(), 0
                     continue
                 if ch.datagram and parser.buf_len():  # a truncated frame: never joined to the next datagram
                     self.counters.bad_frames += 1
@@ -408,10 +543,21 @@ class GcsLink:
         self.counters.frames_sent += 1
         ok = True
         for ch, addr in dests:
+            if not ch.meter.offer(len(buf)):
+                self.counters.over_budget_frames += 1
+                self._check_budget(ch)
+                ok = False
+                continue
+            self._check_budget(ch)
             if not ch.transport.send(buf, addr):
                 self.counters.send_errors += 1
                 ok = False
         return ok
+
+    def _check_budget(self, ch: Channel) -> None:
+        w = ch.meter.take_warning()
+        if w is not None:
+            self.on_warning(f"link {ch.spec} {w}")
 
     def close(self) -> None:
         for ch in self.channels:

@@ -31,7 +31,7 @@ def test_usage_errors(capsys, tmp_path):
     one_line_error(capsys, main(["fly"]), "invalid choice")
     one_line_error(capsys, main(["run", "paper-s1"]), "--out")
     one_line_error(capsys, main(["run", "paper-s1", "--out", str(tmp_path), "--rate", "500"]), "--rate")
-    one_line_error(capsys, main(["run", "paper-s1", "--out", str(tmp_path), "--connect", "tcp:1.2.3.4:5"]),
+    one_line_error(capsys, main(["run", "paper-s1", "--out", str(tmp_path), "--connect", "tcp:1.2.3.4:0"]),
                    "bad connection")
 
 

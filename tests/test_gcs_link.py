@@ -49,7 +49,7 @@ def test_connection_strings():
     assert str(parse_connection("udpin:0.0.0.0:14550")) == "udpin:0.0.0.0:14550"
     assert parse_connection("udpout:127.0.0.1:18570").port == 18570
     assert parse_connection("udp:127.0.0.1:14551").kind == "udpin"
-    for bad in ("tcp:1.2.3.4:5760", "udpin:14550", "udpout:host:notaport", "udpin:h:70000", "", "udpout:h:0"):
+    for bad in ("tcp:1.2.3.4:0", "tcpx:1.2.3.4:5760", "udpin:14550", "udpout:host:notaport", "udpin:h:70000", "", "udpout:h:0"):
         with pytest.raises(LinkError):
             parse_connection(bad)
 
