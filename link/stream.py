@@ -286,7 +286,9 @@ class TcpClientTransport(_SocketStream):
         self._next_attempt = -float("inf")
         self._pending: socket.socket | None = None  # a connect in progress
         self.connects = 0
+        self.attempts = 0
         self.failed_attempts = 0
+        self._attempt_t = 0.0
         self._service()
 
     def connected_peers(self) -> list[Address]:
@@ -319,22 +321,25 @@ class TcpClientTransport(_SocketStream):
             self._sel.unregister(s.fileno())
             s.close()
             self._pending = None
-            self._fail(now)
+            self._fail()
             return
         if now < self._next_attempt:
             return
         s = _tcp_socket()
+        self.attempts += 1
+        self._attempt_t = now
         rc = s.connect_ex(self._target)
         if rc not in (0, errno.EINPROGRESS, errno.EALREADY, errno.EWOULDBLOCK):
             s.close()
-            self._fail(now)
+            self._fail()
             return
         self._pending = s
         self._sel.register(s.fileno(), selectors.EVENT_WRITE, None)
 
-    def _fail(self, now: float) -> None:
+    def _fail(self) -> None:
+        """The attempt failed: the next one `_delay_s` after this one began, the delay doubled."""
         self.failed_attempts += 1
-        self._next_attempt = now + self._delay_s
+        self._next_attempt = self._attempt_t + self._delay_s
         self._delay_s = min(self._delay_s * 2.0, self.max_backoff_s)
 
     @property
@@ -429,7 +434,7 @@ class SerialTransport(_StreamBase):
             cflag &= ~(termios.CSIZE | termios.PARENB | termios.CSTOPB | getattr(termios, "CRTSCTS", 0))
             cflag |= termios.CS8 | termios.CREAD | termios.CLOCAL
             attrs[:6] = [iflag, oflag, cflag, lflag, speed, speed]
-            attrs[6][termios.VMIN] = 0
+            attrs[6][termios.VMIN] = 1  # with O_NONBLOCK: EAGAIN when empty (VMIN 0 reads b"", taken for EOF)
             attrs[6][termios.VTIME] = 0
             termios.tcsetattr(fd, termios.TCSANOW, attrs)
         except (termios.error, OSError) as exc:
