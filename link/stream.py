@@ -36,6 +36,13 @@ MAX_PENDING_BYTES = 64 << 10
 """Bytes a connection may hold that the kernel has not taken yet (TCP); past this, units are dropped."""
 
 
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on `host` now (the kernel's choice; another process may take it before you listen)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
 class Pacer:
     """A token bucket: `rate_bytes_s` sustained, bursts up to `burst_bytes`; `take(n)` False = over the rate."""
 
@@ -269,7 +276,7 @@ class TcpClientTransport(_SocketStream):
     to `max_backoff_s` while attempts fail, and reset once a connection is up.  The one connection is
     addressed by `remote` whether or not it is up (a send while it is down is counted and dropped)."""
 
-    def __init__(self, remote: Address, *, backoff_s: float = 0.05, max_backoff_s: float = 2.0,
+    def __init__(self, remote: Address, *, backoff_s: float = 0.05, max_backoff_s: float = 1.0,
                  clock: Clock = time.monotonic, max_pending_bytes: int = MAX_PENDING_BYTES) -> None:
         super().__init__(max_pending_bytes)
         try:
