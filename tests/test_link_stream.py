@@ -29,7 +29,7 @@ class FakeClock:
 class ChunkStream:
     """A stream transport fed by the test: each `receive()` returns the next queued chunk."""
 
-    is_stream = True
+    stream = True
     local_address = ("/dev/fake", 57600)
 
     def __init__(self) -> None:
