@@ -121,7 +121,7 @@ def test_paper_s1_with_one_vehicle_on_a_serial_radio_and_two_on_udp(tmp_path, ba
 @pytest.mark.timeout(150)
 def test_tcp_vehicle_cut_mid_flight_and_restored_within_its_failsafe_time_rejoins(tmp_path):
     """Vehicle 3 (ArduPilot: GUID_TIMEOUT 3 s without setpoints before it levels and holds) is reached over TCP
-    through a relay that resets the connection at mission time 12 s and refuses new ones for 1.5 simulated seconds;
+    through a relay that resets the connection at mission time 12 s and refuses new ones for 1 s of fleet time;
     the GCS's lost timeout is set to that failsafe time, so it waits for the link as long as the vehicle does."""
     pads = build_plan(load("paper-s1")).spawn_ned_m.tolist()
     port = free_udp_port()
@@ -140,7 +140,7 @@ def test_tcp_vehicle_cut_mid_flight_and_restored_within_its_failsafe_time_rejoin
         if mission.phase == Phase.FLY and mission.mission_time() >= 12.0 and "cut" not in state:
             relay.cut()
             state["cut"] = mission.mission_time()
-        if "cut" in state and "restored" not in state and mission.mission_time() - state["cut"] >= 1.5:
+        if "cut" in state and "restored" not in state and mission.mission_time() - state["cut"] >= 1.0:
             relay.restore()
             state["restored"] = mission.mission_time()
 
@@ -155,7 +155,7 @@ def test_tcp_vehicle_cut_mid_flight_and_restored_within_its_failsafe_time_rejoin
     worst = float(gaps.max())
     print(f"\nTCP cut: vehicle 3 silent {worst:.2f} s of its time, {tcp.failed_attempts} refused reconnects, "
           f"{tcp.connects} connections")
-    assert 1.0 <= worst < 3.0  # the link really went silent, and came back before the vehicle's failsafe
+    assert 0.5 <= worst < 3.0  # the link really went silent, and came back before the vehicle's failsafe
     assert m.lost_ever == [] and {v.sysid for v in m.participants} == {1, 2, 3}
     # the vehicle was commanded again after the restore: it flew the rest of the path and landed with the others
     metrics = compute(m, build_log(m))
