@@ -36,8 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--connect", action="append", metavar="CONN",
-                        help=f"udpin:HOST:PORT, udpout:HOST:PORT or zenoh:[GROUP@]ENDPOINT[,ENDPOINT] "
-                             f"(repeatable; default {DEFAULT_CONNECTION})")
+                        help=f"udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, "
+                             f"serial:DEVICE[:BAUD] (or /dev/DEVICE[,BAUD]), each optionally ?budget=BYTES_PER_S, "
+                             f"or zenoh:[GROUP@]ENDPOINT[,ENDPOINT] (repeatable; default {DEFAULT_CONNECTION})")
         sp.add_argument("--zenoh-config", default=None, metavar="FILE",
                         help="a Zenoh JSON5 config for the zenoh: connections (TLS, access control)")
         sp.add_argument("--zenoh-open-timeout", type=float, default=5.0, metavar="S",
