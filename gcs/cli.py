@@ -181,7 +181,7 @@ def run_command(args) -> int:
         if not tlog.deferred:
             metrics, written = report.write_outputs(mission, out, plots=not args.no_plots, extra={
                 "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
-                "tlog_frames": tlog.frames})
+                "tlog_frames": tlog.frames, "links": link.link_report()})
     finally:
         if web is not None:
             web.close()

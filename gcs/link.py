@@ -554,6 +554,17 @@ class GcsLink:
                 ok = False
         return ok
 
+    def link_report(self) -> list[dict]:
+        """Per channel: its connection, budget and what it sent (metrics.json's `links`)."""
+        out = []
+        for ch in self.channels:
+            m, t = ch.meter, ch.transport
+            out.append({"connection": str(ch.spec), "budget_bytes_s": m.budget_bytes_s,
+                        "peak_tx_bytes_s": round(m.peak_bytes_s, 1), "over_budget_windows": m.over_budget_windows,
+                        "over_budget_frames": m.dropped_frames, "send_errors": getattr(t, "send_errors", 0),
+                        "disconnects": getattr(t, "disconnects", 0)})
+        return out
+
     def _check_budget(self, ch: Channel) -> None:
         w = ch.meter.take_warning()
         if w is not None:

@@ -299,4 +299,8 @@ def test_gcs_link_warns_once_when_a_link_cannot_carry_its_setpoints():
     assert len(warnings) == 1 and warnings[0].startswith("link serial:/dev/fake:57600 sends ")
     assert link.counters.over_budget_frames > 300
     assert sum(map(len, t.sent)) <= 5 * 5760 + 0.25 * 5760 + 51
+    (rep,) = link.link_report()
+    assert rep["connection"] == "serial:/dev/fake:57600" and rep["budget_bytes_s"] == 5760.0
+    assert rep["over_budget_frames"] == link.counters.over_budget_frames and rep["over_budget_windows"] >= 3
+    assert rep["peak_tx_bytes_s"] == pytest.approx(200 * 51, rel=0.02)
     assert Pacer(100.0, 10.0, clock).take(10) and not Pacer(100.0, 10.0, clock).take(11)

@@ -11,10 +11,8 @@ from __future__ import annotations
 import json
 import os
 import select
-import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +27,7 @@ from link.stream import free_tcp_port
 from link.transport import free_udp_port, free_udp_port_block
 from scenarios.mission import build_plan
 from scenarios.spec import load
+from tests.mavproxy_support import MavproxyShell, needs_mavproxy
 from tests.relays import Radio, TcpRelay
 from tests.test_gcs_e2e import ROOT, check_thresholds, stop
 
@@ -165,11 +164,8 @@ def test_tcp_vehicle_cut_mid_flight_and_restored_within_its_failsafe_time_rejoin
         "no collision": metrics["min_pair_distance_m"] > 0.5})
 
 
-MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
-
-
 @pytest.mark.timeout(60)
-@pytest.mark.skipif(not MAVPROXY.exists() and shutil.which("mavproxy.py") is None, reason="MAVProxy not installed")
+@needs_mavproxy
 def test_mavproxy_connects_to_swarm_sitl_tcp(tmp_path):
     """MAVProxy's --master=tcp:127.0.0.1:PORT on swarm-sitl --tcp (two vehicles: the second on PORT + 10, as
     ArduPilot's SITL instances); it detects the copter and arms it in GUIDED."""
@@ -177,50 +173,23 @@ def test_mavproxy_connects_to_swarm_sitl_tcp(tmp_path):
     sitl_p = subprocess.Popen([sys.executable, "-m", "agents.cli", "-n", "2", "--tcp", "--tcp-base-port", str(port),
                                "--bind", "127.0.0.1", "--speedup", "1"], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    exe = str(MAVPROXY) if MAVPROXY.exists() else shutil.which("mavproxy.py")
     table = b""
     while b"tcp 127.0.0.1:%d" % (port + 10) not in table:  # the vehicle table: both listen
         assert sitl_p.poll() is None, table.decode()
         r, _, _ = select.select([sitl_p.stdout], [], [], 10.0)
         assert r, table.decode()
         table += os.read(sitl_p.stdout.fileno(), 65536)
-    mp = subprocess.Popen([sys.executable, exe, f"--master=tcp:127.0.0.1:{port}",
-                           "--default-modules=cmdlong,param,mode,arm,misc,ftp", f"--state-basedir={tmp_path}"],
-                          cwd=tmp_path, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                          env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    text = ""
-
-    def wait_output(needle: str, wall_s: float = 20.0) -> None:
-        nonlocal text
-        end = time.monotonic() + wall_s
-        while needle not in text:
-            assert time.monotonic() < end, f"MAVProxy never printed {needle!r}:\n{text[-3000:]}"
-            assert mp.poll() is None, f"MAVProxy exited:\n{text[-3000:]}"
-            r, _, _ = select.select([mp.stdout], [], [], 0.2)
-            if r:
-                text += os.read(mp.stdout.fileno(), 65536).decode("utf-8", "replace")
-
-    def send(cmd: str) -> None:
-        mp.stdin.write((cmd + "\n").encode())
-        mp.stdin.flush()
-
+    mp = MavproxyShell(f"tcp:127.0.0.1:{port}", tmp_path)
     try:
-        wait_output("Detected vehicle 1:1")
-        wait_output("STABILIZE>")
-        send("mode GUIDED")
-        wait_output("GUIDED>")
-        send("arm throttle")
-        wait_output("ARMED")
+        mp.wait("Detected vehicle 1:1")
+        mp.wait("STABILIZE>")
+        mp.send("mode GUIDED")
+        mp.wait("GUIDED>")
+        mp.send("arm throttle")
+        mp.wait("ARMED")
     finally:
-        if mp.poll() is None:
-            mp.kill()  # MAVProxy ignores SIGTERM for seconds; it is only our test client
-            mp.wait()
-        sitl_p.terminate()
-        try:
-            rc = sitl_p.wait(10)
-        except subprocess.TimeoutExpired:
-            sitl_p.kill()
-            rc = sitl_p.wait()
+        mp.close()
+        stop(sitl_p)
         sitl_p.stdout.close()
-    assert rc == 0
-    assert "Detected vehicle 2:1" not in text  # one TCP port, one vehicle
+    assert sitl_p.returncode == 0
+    assert "Detected vehicle 2:1" not in mp.text  # one TCP port, one vehicle
