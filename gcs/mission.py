@@ -356,6 +356,14 @@ class Mission:
             self._on_lost(v)
         if self.phase == Phase.FLY:
             self._check_interference()
+        elif self.phase in (Phase.WAIT, Phase.SETUP, Phase.ENGAGE):
+            # a duplicate sysid before take-off is a set-up error (two simulators with the same sysids): stop
+            who = self.participants or [v for v in st.fleet.live()
+                                        if self.cfg.sysids is None or v.sysid in self.cfg.sysids]
+            dup = next((v for v in who if v.duplicate is not None), None)
+            if dup is not None:
+                self._fail(f"{dup.duplicate} before take-off (a duplicate sysid: give every vehicle its own)")
+                return
         if self.phase == Phase.WAIT:
             self._step_wait()
         elif self.phase == Phase.SETUP:

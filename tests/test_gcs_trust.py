@@ -541,3 +541,21 @@ def test_a_second_swarm_sitl_on_the_gcs_port_over_udp(tmp_path, capsys, monkeypa
     assert [i["sysid"] for i in m["interference"]] == [3] and "two sources" in m["interference"][0]["what"]
     assert "INTERFERENCE" in out and "interference: vehicle 3" in out
     assert m["end_state"] == {"1": "disarmed", "2": "disarmed", "3": "disarmed"}
+
+
+@pytest.mark.timeout(30)
+def test_a_duplicate_sysid_before_take_off_stops_the_mission_with_one_line():
+    spec = load("paper-s1-d1")
+    net, st, swarm, clock, m = fake_rig(spec)
+    twin = Sender(net, ("twin", 2), 2)
+    state = {"next": 0.5}
+
+    def hook(m, swarm):
+        if swarm.t_s >= state["next"]:  # a second simulator's vehicle 2, heartbeating at 1 Hz
+            state["next"] += 1.0
+            twin.heartbeat()
+
+    fly(st, swarm, clock, m, 30.0, hook)
+    assert m.finished and not m.succeeded
+    assert m.error.startswith("two sources for sysid 2") and "before take-off" in m.error and "\n" not in m.error
+    assert not swarm.armed.any()
