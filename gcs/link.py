@@ -32,9 +32,9 @@ route); broadcasts go to every known peer and every udpout address.
 
 Sequence numbers: each stream (channel, source address, sysid, compid) has its window (`gcs.trust.SeqWindow`);
 a frame whose number was delivered in it with the same checksum (a duplicating link, a replayed recent frame) is
-counted (`duplicates`) and dropped by `is_duplicate`; `delivered` records a frame the fleet accepted.  On a datagram channel a frame
-never spans datagrams: what is left of a datagram after its frames (a truncated frame) is a bad frame, and the
-peer's parser starts the next datagram afresh.
+counted (`duplicates`) and dropped by `is_duplicate`; `delivered` records a frame the fleet accepted.  On a
+datagram channel a frame never spans datagrams: what is left of a datagram after its frames (a truncated frame)
+is a bad frame, and the peer's parser starts the next datagram afresh.
 
 A .tlog is the sequence of raw frames each preceded by a 64-bit big-endian count of microseconds since the Unix
 epoch (the wall clock: the tlog convention, read by mavlogdump.py); every frame sent and received is logged.
