@@ -43,6 +43,28 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
+def free_tcp_port_block(n: int, step: int = 10, host: str = "127.0.0.1", attempts: int = 50) -> int:
+    """A base port such that base + step i (i < n) are all free on `host` now (ArduPilot SITL's 5760 + 10 i
+    layout; best effort, bounded tries)."""
+    for _ in range(attempts):
+        base = free_tcp_port(host)
+        if base + step * (n - 1) > 65535:
+            continue
+        socks: list[socket.socket] = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(s)
+                s.bind((host, base + step * i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise TransportError(f"no {n} free TCP ports {step} apart on {host}")
+
+
 class Pacer:
     """A token bucket: `rate_bytes_s` sustained, bursts up to `burst_bytes`; `take(n)` False = over the rate."""
 
@@ -94,6 +116,7 @@ class _StreamBase:
         self.tx_bytes = 0
         self.rx_bytes = 0
         self.disconnects = 0
+        """Connections that failed (EOF, reset, hang-up); not those closed by `close()`."""
 
     # -- hooks --
     def _read(self, c: _Conn) -> bytes:
@@ -122,10 +145,10 @@ class _StreamBase:
         self._conns[c.addr] = c
         self._sel.register(c.fd, selectors.EVENT_READ, c)
 
-    def _drop(self, c: _Conn) -> None:
+    def _drop(self, c: _Conn, lost: bool = True) -> None:
         if self._conns.get(c.addr) is c:
             del self._conns[c.addr]
-            self.disconnects += 1
+            self.disconnects += lost
         try:
             self._sel.unregister(c.fd)
         except (KeyError, ValueError):
@@ -204,7 +227,7 @@ class _StreamBase:
 
     def close(self) -> None:
         for c in list(self._conns.values()):
-            self._drop(c)
+            self._drop(c, lost=False)
         self._sel.close()
 
     def __enter__(self):

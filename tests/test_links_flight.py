@@ -23,7 +23,7 @@ from gcs.link import GcsLink, TlogWriter
 from gcs.mission import Mission, MissionConfig, Phase
 from gcs.report import build_log, compute
 from gcs.station import Station
-from link.stream import free_tcp_port
+from link.stream import free_tcp_port, free_tcp_port_block
 from link.transport import free_udp_port, free_udp_port_block
 from scenarios.mission import build_plan
 from scenarios.spec import load
@@ -119,15 +119,14 @@ def test_paper_s1_with_one_vehicle_on_a_serial_radio_and_two_on_udp(tmp_path, ba
 
 @pytest.mark.timeout(150)
 def test_tcp_vehicle_cut_mid_flight_and_restored_within_its_failsafe_time_rejoins(tmp_path):
-    """Vehicle 3 (ArduPilot: GUID_TIMEOUT 3 s without setpoints before it levels and holds) is reached over TCP
+    """Three vehicles of one `swarm-sitl --tcp` (TCP ports BASE + 10 i, as ArduPilot's SITL), the GCS connected
+    to each with tcp:; vehicle 3 (ArduPilot: GUID_TIMEOUT 3 s without setpoints before it levels and holds)
     through a relay that resets the connection at mission time 12 s and refuses new ones for 1 s of fleet time;
     the GCS's lost timeout is set to that failsafe time, so it waits for the link as long as the vehicle does."""
     pads = build_plan(load("paper-s1")).spawn_ned_m.tolist()
-    port = free_udp_port()
-    tcp_port = free_tcp_port()
-    procs = [udp_sitl(tmp_path, pads[:2], port),
-             sitl(tmp_path, "tcp", pads[2:], 3, "--tcp", "--tcp-base-port", str(tcp_port), "--bind", "127.0.0.1")]
-    relay = TcpRelay(("127.0.0.1", tcp_port))
+    base = free_tcp_port_block(3)
+    procs = [sitl(tmp_path, "tcp", pads, 1, "--tcp", "--tcp-base-port", str(base), "--bind", "127.0.0.1")]
+    relay = TcpRelay(("127.0.0.1", base + 20))
     state: dict = {}
     seen: list[float] = []  # vehicle 3's own time of each LOCAL_POSITION_NED
 
@@ -144,21 +143,24 @@ def test_tcp_vehicle_cut_mid_flight_and_restored_within_its_failsafe_time_rejoin
             state["restored"] = mission.mission_time()
 
     try:
-        m, link, _ = fly_mixed(tmp_path, [f"udpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{relay.port}"], procs,
-                               on_step=on_step, lost_timeout_s=3.0)
+        m, link, _ = fly_mixed(tmp_path, [f"tcp:127.0.0.1:{base}", f"tcp:127.0.0.1:{base + 10}",
+                                          f"tcp:127.0.0.1:{relay.port}"], procs, on_step=on_step, lost_timeout_s=3.0)
     finally:
         relay.close()
-    tcp = link.channels[1].transport
+    assert {v.sysid: link.routes[v.sysid][0].index for v in m.participants} == {1: 0, 2: 1, 3: 2}
+    tcp = link.channels[2].transport
     assert "restored" in state and tcp.disconnects >= 1 and tcp.connects >= 2 and relay.connections >= 2
     gaps = np.diff(np.array(seen))
     worst = float(gaps.max())
     print(f"\nTCP cut: vehicle 3 silent {worst:.2f} s of its time, {tcp.failed_attempts} refused reconnects, "
-          f"{tcp.connects} connections")
+          f"{tcp.connects} connections (those during the cut reset by the relay at once)")
     assert 0.5 <= worst < 3.0  # the link really went silent, and came back before the vehicle's failsafe
     assert m.lost_ever == [] and {v.sysid for v in m.participants} == {1, 2, 3}
+    assert [ch.transport.disconnects for ch in link.channels[:2]] == [0, 0]
     # the vehicle was commanded again after the restore: it flew the rest of the path and landed with the others
     metrics = compute(m, build_log(m))
     check_thresholds(metrics, tmp_path / "flight.tlog", {
+        "leader RMS": metrics["leader_tracking_rms_m"] < 2 * 0.01,
         "spacing": metrics["min_pair_distance_after_settle_m"] > 10.0 - 0.3,
         "formation max": metrics["formation_max_m"] < 0.5,
         "no collision": metrics["min_pair_distance_m"] > 0.5})
@@ -169,7 +171,7 @@ def test_tcp_vehicle_cut_mid_flight_and_restored_within_its_failsafe_time_rejoin
 def test_mavproxy_connects_to_swarm_sitl_tcp(tmp_path):
     """MAVProxy's --master=tcp:127.0.0.1:PORT on swarm-sitl --tcp (two vehicles: the second on PORT + 10, as
     ArduPilot's SITL instances); it detects the copter and arms it in GUIDED."""
-    port = free_tcp_port()
+    port = free_tcp_port_block(2)
     sitl_p = subprocess.Popen([sys.executable, "-m", "agents.cli", "-n", "2", "--tcp", "--tcp-base-port", str(port),
                                "--bind", "127.0.0.1", "--speedup", "1"], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
