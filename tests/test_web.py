@@ -380,3 +380,22 @@ def test_watch_is_listen_only(browser, tmp_path):
             if p.poll() is None:
                 p.kill()
             p.wait(10)
+
+
+@pytest.mark.network
+@pytest.mark.timeout(60)
+def test_console_serves_the_page_with_its_token():
+    port = free_udp_port()
+    con = subprocess.Popen([str(BIN / "swarm-gcs"), "console", "--connect", f"udpin:127.0.0.1:{port}", "--web",
+                            "127.0.0.1:0"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    try:
+        m = _read_line(con, r"web view (http://127\.0\.0\.1:\d+/) \(read-only\); with commands: \S+#token=\S+", 60.0)
+        page = urllib.request.urlopen(m.group(1), timeout=10).read().decode()
+        assert "QuadSwarm" in page and "/app.js" in page
+        out, err = con.communicate("quit\n", timeout=30)
+        assert con.returncode == 0 and "Traceback" not in err
+    finally:
+        if con.poll() is None:
+            con.kill()
+        con.wait(10)
