@@ -90,13 +90,14 @@ class Pacer:
 class _Conn:
     """One open connection: its socket or descriptor and the bytes the kernel has not taken yet."""
 
-    __slots__ = ("fd", "sock", "addr", "out")
+    __slots__ = ("fd", "sock", "addr", "out", "writing")
 
     def __init__(self, fd: int, sock: socket.socket | None, addr: Address) -> None:
         self.fd = fd
         self.sock = sock
         self.addr = addr
         self.out = bytearray()
+        self.writing = False  # registered for EVENT_WRITE (while `out` holds bytes)
 
 
 class _StreamBase:
@@ -162,6 +163,9 @@ class _StreamBase:
                 pass
 
     def _want_write(self, c: _Conn, on: bool) -> None:
+        if c.writing == on:
+            return
+        c.writing = on
         try:
             self._sel.modify(c.fd, selectors.EVENT_READ | (selectors.EVENT_WRITE if on else 0), c)
         except (KeyError, ValueError):
