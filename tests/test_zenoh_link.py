@@ -188,3 +188,33 @@ def test_unreachable_endpoint_is_one_line_after_the_open_timeout():
             if p.poll() is None:
                 p.kill()
                 p.wait()
+
+
+@pytest.mark.timeout(60)
+def test_ctrl_c_closes_the_sessions_and_exits_zero(tmp_path):
+    """SIGINT to swarm-sitl on Zenoh (a session with callbacks keeps a process alive unless closed) and to
+    swarm-router: both exit 0, promptly, with no traceback."""
+    import signal
+
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen([sys.executable, "-m", "link.zenoh_router", "--listen", ep], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sitl = None
+    try:
+        assert router.stdout.readline().startswith("swarm-router: listening on " + ep)
+        sitl = subprocess.Popen([sys.executable, "-m", "agents.cli", "-n", "2", "--zenoh", ep, "--group", "c",
+                                 "--status-interval", "0.2"], cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        for line in sitl.stdout:  # the vehicle table, then status lines: the swarm runs on its session
+            if line.startswith("t="):
+                break
+        for proc in (sitl, router):
+            proc.send_signal(signal.SIGINT)
+            _out, err = proc.communicate(timeout=15)
+            assert proc.returncode == 0 and "Traceback" not in err, err
+    finally:
+        for proc in (sitl, router):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
