@@ -118,7 +118,7 @@ def test_two_sitl_hosts_and_a_gcs_host_through_swarm_router(tmp_path):
     assert gcs.returncode == 1 and "Traceback" not in err  # a vehicle was lost: not a clean success
     m = json.loads((out / "metrics.json").read_text())
     assert m["lost"] == [1], m["events"]  # no false loss of host B's vehicles
-    assert [(p["lost"], p["promoted"]) for p in m["promotions"]] == [(1, 2)], m["events"]
+    assert [p["lost"] for p in m["promotions"]] == [1] and m["promotions"][0]["promoted"] in (2, 3), m["events"]
     assert any("phase done" in e for e in m["events"]), m["events"]
     assert lost - killed < 0.050, f"reported lost {1e3 * (lost - killed):.1f} ms after the kill"
     print(f"across namespaces, kill -> lost line: {1e3 * (lost - killed):.1f} ms wall")

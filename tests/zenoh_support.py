@@ -37,13 +37,11 @@ def stop(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
 
 
 @contextlib.contextmanager
-def router(tmp_path: Path, endpoint: str | None = None, config: Path | None = None):
+def router(endpoint: str | None = None):
     """A `swarm-router` process listening on `endpoint` (default a free tcp/127.0.0.1 port); yields the
     endpoint once the router says it listens."""
     endpoint = endpoint or f"tcp/127.0.0.1:{free_tcp_port()}"
     cmd = [sys.executable, "-m", "link.zenoh_router", "--listen", endpoint]
-    if config is not None:
-        cmd += ["--zenoh-config", str(config)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         line = proc.stdout.readline()  # bounded by the test's timeout
@@ -78,7 +76,8 @@ def make_tls(tmp_path: Path) -> tuple[Path, Path, Path]:
 
 
 def tls_configs(tmp_path: Path) -> tuple[Path, Path]:
-    """(router config, client config) JSON5 files for a TLS router and the sessions that trust its CA."""
+    """(listener config, connector config) JSON5 files: the listening session's certificate and key, and the
+    connecting sessions' trust in the CA that signed it."""
     ca, cert, key = make_tls(tmp_path)
     server = tmp_path / "router.json5"
     server.write_text('{ transport: { link: { tls: { listen_certificate: "%s", listen_private_key: "%s" } } } }\n'
