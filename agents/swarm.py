@@ -61,6 +61,9 @@ class VehicleSpec:
     sysid: int
     personality: Personality
     transport: DatagramTransport
+    gcs_address: Address | None = None
+    """Where this vehicle sends unasked (None: the swarm's `SwarmConfig.gcs_address`); a swarm whose vehicles
+    use different transports (some on Zenoh, some on UDP) gives each its own."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,7 +123,7 @@ class SwarmSitl:
                      for name, field in LQR_PARAMS]
         self.vehicles: list[Vehicle] = []
         for i, s in enumerate(specs):
-            ep = MavlinkEndpoint(s.transport, s.sysid, gcs_address=config.gcs_address,
+            ep = MavlinkEndpoint(s.transport, s.sysid, gcs_address=s.gcs_address or config.gcs_address,
                                  peer_timeout_s=config.peer_timeout_s)
             overrides = {"MOT_THST_HOVER": hover, "MPC_THR_HOVER": hover,
                          "QS_HOME_LAT": config.home_lat_lon_alt[0], "QS_HOME_LON": config.home_lat_lon_alt[1],

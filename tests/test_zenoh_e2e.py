@@ -23,7 +23,7 @@ from gcs.station import Station
 from link.transport import free_udp_port
 from scenarios.mission import build_plan
 from scenarios.spec import load
-from tests.test_gcs_e2e import check_thresholds, free_port_block, paper_s1_checks
+from tests.test_gcs_e2e import check_thresholds, paper_s1_checks
 from tests.zenoh_support import ROOT, free_tcp_port, router, stop, tls_configs, wait_until
 
 pytestmark = pytest.mark.network
@@ -75,21 +75,54 @@ def test_paper_s1_over_zenoh_tls_meets_the_udp_figures(tmp_path, capsys):
 
 
 @pytest.mark.timeout(120)
-def test_zenoh_and_udp_vehicles_in_one_ground_station(tmp_path, capsys):
-    """The leader and follower 2 over Zenoh (peer to peer: the SITL listens), follower 3 over UDP.  Two SITL
-    processes are two simulated clocks: follower 3's formation figures are those of two swarm-sitl shards
-    (docs/gcs.md: no common instant between independent worlds), not the one-process ones."""
+def test_zenoh_and_udp_vehicles_in_one_ground_station(tmp_path):
+    """One SITL (one world, one clock: the figures do not depend on how the bytes travel) whose leader is on
+    Zenoh, peer to peer (its session listens), and whose followers are on UDP; one swarm-gcs process with a
+    zenoh: and a udpin: connection flies paper-s1 to the UDP figures.  The SITL runs in a thread of this
+    process (agents.cli.run, the pacing loop swarm-sitl runs)."""
+    import threading
+
+    from agents import personality as P
+    from agents.cli import run as run_sitl
+    from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
+    from link.transport import UdpTransport
+    from link.zenoh_transport import ZenohOptions, ZenohVehicleLink
+
+    spec = load("paper-s1")
     zport, uport = free_tcp_port(), free_udp_port()
-    a = sitl(tmp_path, "a", "paper-s1", 0, 2, ["--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--group", "mix"])
-    b = sitl(tmp_path, "b", "paper-s1", 2, 1, ["--gcs", f"127.0.0.1:{uport}", "--bind", "127.0.0.1",
-                                                "--base-port", str(free_port_block(1))])
-    m, out = fly_run(tmp_path, capsys, "paper-s1", [f"zenoh:mix@tcp/127.0.0.1:{zport}", f"udpin:127.0.0.1:{uport}"],
-                     [a, b])
+    out = tmp_path / "run"
+    stop_sitl = threading.Event()
+    zlink = ZenohVehicleLink(ZenohOptions(listen=(f"tcp/127.0.0.1:{zport}",), lease_s=1.0), "mix")
+    swarm = thread = gcs = None
+    try:
+        pers = [P.PERSONALITIES[n] for n in ("ardupilot", "px4", "ardupilot")]
+        specs = [VehicleSpec(1, pers[0], zlink.transport(1), gcs_address=zlink.gcs_address),
+                 VehicleSpec(2, pers[1], UdpTransport(("127.0.0.1", 0))),
+                 VehicleSpec(3, pers[2], UdpTransport(("127.0.0.1", 0)))]
+        swarm = SwarmSitl(specs, config=SwarmConfig(gcs_address=("127.0.0.1", uport)),
+                          pos0_ned_m=build_plan(spec).spawn_ned_m)
+        thread = threading.Thread(target=run_sitl, args=(swarm,), daemon=True,
+                                  kwargs={"speedup": 5.0, "should_stop": stop_sitl.is_set})
+        thread.start()
+        gcs = subprocess.Popen([sys.executable, "-m", "gcs.cli", "run", "paper-s1", "--out", str(out), "--quiet",
+                                "--no-plots", "--wait-timeout", "30", "--connect", f"zenoh:mix@tcp/127.0.0.1:{zport}",
+                                "--connect", f"udpin:127.0.0.1:{uport}"], cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+        _out, err = gcs.communicate(timeout=100)
+    finally:
+        if gcs is not None:
+            stop(gcs)
+        stop_sitl.set()
+        if thread is not None:
+            thread.join(timeout=10)
+        if swarm is not None:
+            swarm.close()
+        zlink.close()
+    m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
+    assert gcs.returncode == 0, err + json.dumps(m)
     assert m["outcome"] == "COMPLETE" and m["vehicles"] == [1, 2, 3] and m["min_pair_distance_m"] > 0.5
-    checks = paper_s1_checks(m)
-    checks["formation RMS"] = m["formation_rms_m"] < 0.03  # two clocks: the sharded figures (2.4 cm, 8.8 cm)
-    checks["formation max"] = m["formation_max_m"] < 0.10
-    check_thresholds(m, out / "flight.tlog", checks)
+    assert m["min_pair_distance_after_settle_m"] > 10.0 - 0.15
+    check_thresholds(m, out / "flight.tlog", paper_s1_checks(m))
 
 
 @pytest.mark.timeout(120)
