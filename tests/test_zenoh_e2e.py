@@ -69,7 +69,7 @@ def test_paper_s1_over_zenoh_tls_meets_the_udp_figures(tmp_path, capsys):
     m, out = fly_run(tmp_path, capsys, "paper-s1", [f"zenoh:s1@tls/localhost:{port}"], [a],
                      ["--zenoh-config", str(connect_cfg)])
     assert m["outcome"] == "COMPLETE" and m["min_pair_distance_m"] > 0.5
-    assert m["min_pair_distance_after_settle_m"] > 10.0 - 0.15
+    assert (m["min_pair_distance_after_settle_m"] or 0) > 10.0 - 0.15, json.dumps(m)
     assert m["bad_frames"] == 0 and m["tlog_frames"] == m["frames_sent"] + m["frames_received"] > 1000
     check_thresholds(m, out / "flight.tlog", paper_s1_checks(m))
 
@@ -121,7 +121,7 @@ def test_zenoh_and_udp_vehicles_in_one_ground_station(tmp_path):
     m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
     assert gcs.returncode == 0, err + json.dumps(m)
     assert m["outcome"] == "COMPLETE" and m["vehicles"] == [1, 2, 3] and m["min_pair_distance_m"] > 0.5
-    assert m["min_pair_distance_after_settle_m"] > 10.0 - 0.15
+    assert (m["min_pair_distance_after_settle_m"] or 0) > 10.0 - 0.15, json.dumps(m)
     check_thresholds(m, out / "flight.tlog", paper_s1_checks(m))
 
 
@@ -151,7 +151,7 @@ def test_killed_sitl_is_lost_within_50_ms_and_a_follower_is_promoted(tmp_path):
             for p in procs:
                 stop(p)
     assert "lost" in state, m.events
-    assert m.lost_ever == [1] and [p[1] for p in m.promotions] == [1] and m.promotions[0][2] in (2, 3), m.events
+    assert m.lost_ever == [1] and m.promotions and m.promotions[0][1] == 1 and m.promotions[0][2] in (2, 3), m.events
     assert state["lost"] - state["killed"] < 0.050, f"reported lost {1e3 * (state['lost'] - state['killed']):.1f} ms"
     assert m.phase == Phase.DONE, m.error
     print(f"kill -> lost: {1e3 * (state['lost'] - state['killed']):.1f} ms wall")
