@@ -243,9 +243,9 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
             while n_events < len(mission.events):
                 t_ev, text = mission.events[n_events]
                 n_events += 1
-                if not quiet and ("lost" in text or "promoted" in text or "dropped" in text
-                                  or "FAILED" in text or "warning" in text or "not on the" in text
-                                  or "failsafe" in text):
+                if "failsafe set" in text or not quiet and (
+                        "lost" in text or "promoted" in text or "dropped" in text or "FAILED" in text
+                        or "warning" in text or "not on the" in text):  # a changed failsafe: even when quiet
                     print(("\r" if tty else "") + f"swarm-gcs: t={t_ev:.1f}s {text}".ljust(150 if tty else 0),
                           flush=True)
             now = time.monotonic()

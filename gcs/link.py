@@ -276,18 +276,18 @@ def _parse_stream(parser: mavlink.MAVLink, data: bytes) -> list[mavlink.MAVLink_
 
 class TlogWriter:
     """Writes every frame with its 64-bit big-endian wall-clock microsecond timestamp, so that a SIGKILL loses at
-    most the last `flush_interval_s` of wall time and never leaves half a record.
+    most the last `flush_interval_s` (25 ms) of wall time and never leaves half a record.
 
     Each record (timestamp + frame) is appended whole to an in-memory buffer; the buffer goes to the file in one
-    `os.write` of whole records when a write finds the last flush `flush_interval_s` (50 ms) old, and on
+    `os.write` of whole records when a write finds the last flush `flush_interval_s` old, and on
     `poll()` (the station's loop calls it every turn, so a quiet link is flushed too), `flush()` and `close()`.
-    What the kernel has is what survives a SIGKILL: every record up to at most 50 ms (plus one loop turn)
+    What the kernel has is what survives a SIGKILL: every record up to at most 25 ms (plus one loop turn)
     before the kill.  The file is created only at the first flush; `deferred=True` keeps records in memory until
     `commit()` (swarm-gcs commits once the mission has its vehicles, so a start that fails never truncates an
     earlier flight's tlog)."""
 
     def __init__(self, path: str | Path, wall_clock: Callable[[], float] = time.time, *,
-                 monotonic: Callable[[], float] = time.monotonic, flush_interval_s: float = 0.05,
+                 monotonic: Callable[[], float] = time.monotonic, flush_interval_s: float = 0.025,
                  deferred: bool = False) -> None:
         self.path = Path(path)
         self._fd: int | None = None

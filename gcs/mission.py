@@ -741,9 +741,17 @@ class Mission:
         fol = [v for v in fresh_v if v is not lead and v in followers]
         if fol:
             self._command_followers(fol)
-        for v in fresh_v:  # participants out of the formation (none, normally) idle
-            if v is not lead and v not in followers:
-                self._idle(v, fleet.pos_t_s[v.slot])
+        for v in fresh_v:  # participants out of the formation (one lost and found again): idle on the ground,
+            if v is not lead and v not in followers:  # landed by their LAND mode in the air (never idle thrust)
+                if not self.airborne(v):
+                    self._idle(v, fleet.pos_t_s[v.slot])
+                    continue
+                if not self.st.tasks.running(v.sysid):
+                    self._event(f"vehicle {v.sysid} is back, out of the formation: landing it")
+                    self.st.tasks.start(v.sysid, self._land_by_firmware(v), fleet.t_s, self.st.wall())
+                prof = self.profiles[v.sysid]
+                if not prof.in_mode(v, prof.land_mode):
+                    self._hold(v, fleet.pos_t_s[v.slot])
 
     def _command_followers(self, fol: list[Vehicle]) -> None:
         fleet = self.st.fleet

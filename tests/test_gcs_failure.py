@@ -31,7 +31,7 @@ class Observer:
         self.pos.append(st.pos_ned_m.copy())
         self.vel.append(st.vel_ned_m_s.copy())
 
-    def check_landed_softly(self) -> None:
+    def check_landed_softly(self, pairs: bool = True) -> None:
         pos, vel = np.array(self.pos), np.array(self.vel)
         assert len(pos) > 100
         ground = pos[0, :, 2] * 0.0  # every pad is at z = 0 (NED, down positive)
@@ -41,6 +41,8 @@ class Observer:
         descent = np.where(near, vel[:, :, 2], 0.0)
         assert descent.max() < 1.0, f"touchdown at {descent.max():.2f} m/s"
         assert np.all(height[-1] < 0.05), height[-1]
+        if not pairs:
+            return
         # no pair closer than 0.5 m
         d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
         iu = np.triu_indices(pos.shape[1], 1)
@@ -190,9 +192,9 @@ def tlog_records(data: bytes) -> list[tuple[float, object]]:
 
 
 @pytest.mark.timeout(10)
-def test_tlog_holds_whole_records_up_to_50_ms_before_any_instant_and_a_deferred_one_touches_nothing(tmp_path):
+def test_tlog_holds_whole_records_up_to_25_ms_before_any_instant_and_a_deferred_one_touches_nothing(tmp_path):
     """With an injected clock: at every instant the file holds only whole records (timestamp + frame) and every
-    record older than the flush interval (50 ms); poll() flushes a quiet link; a deferred writer never touches
+    record older than the flush interval (25 ms); poll() flushes a quiet link; a deferred writer never touches
     an existing file until commit()."""
     from gcs.link import TlogWriter
 
@@ -204,8 +206,9 @@ def test_tlog_holds_whole_records_up_to_50_ms_before_any_instant_and_a_deferred_
         mono["t"] = k * 0.003
         w.write(enc.local_position_ned_encode(k, k * 0.01, 0, 0, 0, 0, 0).pack(enc))
         recs = tlog_records(path.read_bytes()) if path.exists() else []
-        if mono["t"] >= 0.05:
-            assert recs and recs[-1][0] >= 1.7e9 + mono["t"] - 0.05 - 1e-6, (k, len(recs))
+        if mono["t"] >= w.flush_interval_s:
+            assert recs and recs[-1][0] >= 1.7e9 + mono["t"] - w.flush_interval_s - 1e-6, (k, len(recs))
+    assert w.flush_interval_s <= 0.05
     mono["t"] += 0.06
     w.poll()  # no new frame: the quiet link is flushed too
     recs = tlog_records(path.read_bytes())
@@ -247,3 +250,38 @@ def test_a_failed_start_never_touches_an_earlier_flights_files(tmp_path, capsys)
                              "--wait-timeout", "1"]) == 1
     assert "no vehicle heard" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == earlier
+
+
+@pytest.mark.timeout(120)
+def test_a_follower_lost_and_found_again_in_the_air_is_landed_never_given_idle_thrust():
+    """Follower 2's telemetry is lost for 2 s mid-path (declared lost after 1.5 s, dropped from the formation),
+    then comes back: out of the formation, in the air, it is landed by its LAND mode (it fell at idle thrust)."""
+    h = harness.build(load("paper-s1-d1"))
+    net, deliver = h.network, h.network._deliver
+    window = {}
+
+    def lossy(data, src, dst):
+        if src == ("veh", 18571) and window and window["from"] <= h.swarm.t_s < window["from"] + 2.0:
+            return True
+        return deliver(data, src, dst)
+
+    net._deliver = lossy
+    obs = Observer(h)
+
+    def hook(m):
+        if m.phase == Phase.FLY and m.mission_time() >= FAIL_AT_S and not window:
+            window["from"] = h.swarm.t_s
+        if window:
+            obs()
+
+    try:
+        run_with(h, 90.0, hook)
+        m = h.mission
+        assert m.lost_ever == [2] and 2 in m.dropped, m.events
+        # pairs are not checked: vehicle 2 lands where it drifted while silent, and the formation's own landing
+        # does not avoid it (measured 0.32 m from the leader on the ground; collision avoidance is issue 12's)
+        obs.check_landed_softly(pairs=False)
+        assert any("vehicle 2 is back, out of the formation: landing it" in text for _, text in m.events)
+        assert m.finished and not any(v.armed for v in h.swarm.vehicles)
+    finally:
+        h.close()
