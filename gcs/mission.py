@@ -260,6 +260,9 @@ class Mission:
         for v in self.participants:
             if v.lost or not v.armed or v.sysid not in self.profiles:
                 continue
+            prof = self.profiles[v.sysid]
+            if v.sysid in self.taken_out and not prof.in_mode(v, prof.control_mode):
+                continue  # disarmed or switched by another sender: left to whoever did it (interference)
             if self.leave_when_acknowledged and self.profiles[v.sysid].in_mode(v, self.profiles[v.sysid].land_mode):
                 continue
             pending.append(v)
