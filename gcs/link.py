@@ -554,6 +554,23 @@ class GcsLink:
                 ok = False
         return ok
 
+    def setpoint_budget_warnings(self, sysids: list[int], rate_hz: float) -> list[str]:
+        """Before flying: one line per link whose budget cannot carry SET_ATTITUDE_TARGET at `rate_hz` for the
+        vehicles of `sysids` routed through it (the setpoints alone; telemetry and commands come on top)."""
+        probe = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+        frame = len(probe.set_attitude_target_encode(1, 1, 1, 7, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                                     0.5).pack(probe))
+        out = []
+        for ch in self.channels:
+            budget = ch.meter.budget_bytes_s
+            n = sum(1 for s in sysids if (r := self.routes.get(s)) is not None and r[0] is ch)
+            need = n * rate_hz * frame
+            if budget and need > budget:
+                out.append(f"link {ch.spec}: {n} vehicle{'s' if n > 1 else ''} at {rate_hz:g} Hz need "
+                           f"{need / 1e3:.1f} kB/s of setpoints alone, over its budget of {budget / 1e3:.1f} kB/s "
+                           "(lower --rate, or fly fewer vehicles on it): the excess will be dropped")
+        return out
+
     def link_report(self) -> list[dict]:
         """Per channel: its connection, budget and what it sent (metrics.json's `links`)."""
         out = []

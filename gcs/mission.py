@@ -406,6 +406,8 @@ class Mission:
                 self.profiles[v.sysid] = profile_for(v, max_t, self.cfg.airframe.mass_kg)
                 self.st.tasks.start(v.sysid, self._setup(v), self.st.fleet.t_s, self.st.wall())
             self._event("vehicles " + ", ".join(f"{v.sysid} ({self.profiles[v.sysid].name})" for v in chosen))
+            for text in self.st.link.setpoint_budget_warnings([v.sysid for v in chosen], self.cfg.control_hz):
+                self._event(f"warning: {text}")
             self._enter(Phase.SETUP)
             return
         if self._phase_timed_out(self.cfg.wait_timeout_s, wall_only=True):

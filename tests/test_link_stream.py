@@ -304,3 +304,19 @@ def test_gcs_link_warns_once_when_a_link_cannot_carry_its_setpoints():
     assert rep["over_budget_frames"] == link.counters.over_budget_frames and rep["over_budget_windows"] >= 3
     assert rep["peak_tx_bytes_s"] == pytest.approx(200 * 51, rel=0.02)
     assert Pacer(100.0, 10.0, clock).take(10) and not Pacer(100.0, 10.0, clock).take(11)
+
+
+@pytest.mark.timeout(10)
+def test_setpoint_budget_is_checked_before_flying():
+    t = ChunkStream()
+    link = GcsLink([Channel(0, parse_connection("serial:/dev/fake:57600"), t)])
+    enc = {s: mavlink.MAVLink(None, srcSystem=s, srcComponent=1) for s in (1, 2, 3)}
+    t.chunks = [mavlink.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3).pack(enc[s]) for s in (1, 2, 3)]
+    link.receive()
+    assert link.setpoint_budget_warnings([1], 50.0) == []  # 2.55 kB/s on 5.76
+    assert link.setpoint_budget_warnings([1, 2], 50.0) == []  # 5.1 kB/s
+    (w,) = link.setpoint_budget_warnings([1, 2, 3], 50.0)  # 7.65 kB/s
+    assert w.startswith("link serial:/dev/fake:57600: 3 vehicles at 50 Hz need 7.") and "5.8 kB/s" in w
+    (w,) = link.setpoint_budget_warnings([1], 200.0)
+    assert "1 vehicle at 200 Hz" in w
+    assert t.sent == []  # a prediction: nothing sent
