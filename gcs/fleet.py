@@ -222,6 +222,8 @@ class Fleet:
         grow("q_wxyz", (4,), math.nan)
         grow("omega_frd_rad_s", (3,), math.nan)
         grow("att_t_s", (), -math.inf)
+        grow("target_q_wxyz", (4,), math.nan)  # ATTITUDE_TARGET: the attitude the vehicle is asked to fly
+        grow("target_t_s", (), -math.inf)
         grow("pwm_us", (8,), math.nan)
         grow("pwm_t_s", (), -math.inf)
         self.capacity = cap
@@ -425,8 +427,14 @@ class Fleet:
                 self.pwm_us[s] = (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw,
                                   m.servo5_raw, m.servo6_raw, m.servo7_raw, m.servo8_raw)
                 self.pwm_t_s[s] = t
-        elif mid in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
-                     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET):
+        elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET:
+            t = self._stamp(v, m.time_boot_ms * 1e-3, mid)
+            if t is None:
+                return None
+            if t >= self.target_t_s[s]:
+                self.target_q_wxyz[s] = m.q
+                self.target_t_s[s] = t
+        elif mid in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME):
             if self._stamp(v, m.time_boot_ms * 1e-3, mid) is None:
                 return None
         elif mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:

@@ -167,6 +167,7 @@ class Mission:
         self.watch: dict[int, AttitudeWatch] = {}
         self._hb_departures: dict[int, tuple[int, int]] = {}  # sysid -> (heartbeats seen, consecutive departures)
         self._att_checked: dict[int, float] = {}
+        self._tgt_checked: dict[int, float] = {}
         self._n_warnings = len(station.fleet.warnings)
         if self.cfg.record:
             station.on_message.append(self._record)
@@ -614,12 +615,20 @@ class Mission:
                     why = ("disarmed by another sender" if not v.armed
                            else f"mode {prof.mode_name(v)} set by another sender")
             self._hb_departures[v.sysid] = (v.heartbeats, n)
-            t_att = float(fleet.att_t_s[v.slot])
-            if why is None and t_att > self._att_checked.get(v.sysid, -math.inf):
-                self._att_checked[v.sysid] = t_att
-                err = self.watch[v.sysid].observe(t_att, fleet.q_wxyz[v.slot]) if v.sysid in self.watch else None
+            w = self.watch.get(v.sysid)
+            t_tgt = float(fleet.target_t_s[v.slot])
+            if why is None and w is not None and t_tgt > self._tgt_checked.get(v.sysid, -math.inf):
+                self._tgt_checked[v.sysid] = t_tgt
+                err = w.observe_target(t_tgt, fleet.target_q_wxyz[v.slot])
                 if err is not None:
-                    why = f"attitude {math.degrees(err):.0f} deg off the commanded for {self.watch[v.sysid].persist_s:g} s"
+                    why = f"attitude target {math.degrees(err):.0f} deg off the commanded (another sender's setpoints)"
+            t_att = float(fleet.att_t_s[v.slot])
+            if (why is None and w is not None and not w.has_target
+                    and t_att > self._att_checked.get(v.sysid, -math.inf)):
+                self._att_checked[v.sysid] = t_att
+                err = w.observe(t_att, fleet.q_wxyz[v.slot])
+                if err is not None:
+                    why = f"attitude {math.degrees(err):.0f} deg off the commanded for {w.persist_s:g} s"
             if why is not None:
                 self._take_out(v, why)
 

@@ -4,8 +4,10 @@
   component has its own counter) and their frames' checksums, which catch a frame that arrives twice (a
   duplicating link, a replay of a recent frame).  `seq` is 8 bits and wraps at 256; the window remembers the last `SEQ_WINDOW` numbers behind
   the newest one.
-* `AttitudeWatch`: whether a vehicle flies the attitude the GCS commands, within a tolerance and for a
-  persistence, so that another sender's SET_ATTITUDE_TARGET is noticed and tracking lag and noise are not.
+* `AttitudeWatch`: whether a vehicle flies the attitude the GCS commands, so that another sender's
+  SET_ATTITUDE_TARGET is noticed and tracking lag and noise are not.  Where the vehicle reports its attitude
+  target (ATTITUDE_TARGET), that echo is compared with the commands: it is ours or someone else's, whatever the
+  disturbances; otherwise the reported attitude is, with a tolerance and a persistence.
 """
 from __future__ import annotations
 
@@ -70,6 +72,11 @@ ATTITUDE_LAG_S = 0.4
 """The attitude loop's tracking lag allowed (vehicle time): the commands of this window are all candidates."""
 ATTITUDE_PERSIST_S = 0.5
 """A departure must last this long (every attitude sample departing, vehicle time) to be interference."""
+TARGET_TOL_RAD = math.radians(2.0)
+"""An attitude target echo further than this from every recent command is not ours (float32, tilt limits)."""
+TARGET_COUNT = 3
+TARGET_WINDOW_S = 1.0
+"""Foreign target echoes: this many within this window (vehicle time) are interference (one is not enough)."""
 
 
 def angle_between(q1_wxyz, q2_wxyz) -> float:
@@ -87,6 +94,9 @@ class AttitudeWatch:
         self._cmds: deque[tuple[float, np.ndarray]] = deque()
         self._since: float | None = None
         self.worst_rad = 0.0  # the largest departure seen in a sample (for the record)
+        self.worst_target_rad = 0.0
+        self.has_target = False  # the vehicle echoes its attitude target: the attitude itself is not judged
+        self._foreign_targets: deque[float] = deque()
 
     def commanded(self, t_s: float, q_wxyz) -> None:
         self._cmds.append((t_s, np.asarray(q_wxyz, dtype=float)))
@@ -97,13 +107,34 @@ class AttitudeWatch:
         self._cmds.clear()
         self._since = None
 
-    def observe(self, t_s: float, q_wxyz) -> float | None:
-        """A reported attitude at t_s (same clock as the commands); the departure (rad) once it has persisted
-        for persist_s, else None."""
+    def _departure(self, t_s: float, q_wxyz) -> float | None:
         cands = [q for t, q in self._cmds if t_s - self.lag_s <= t <= t_s]
         if not cands or not np.all(np.isfinite(q_wxyz)):
             return None  # nothing commanded for this instant (not flying under our setpoints yet)
-        err = min(angle_between(q_wxyz, q) for q in cands)
+        return min(angle_between(q_wxyz, q) for q in cands)
+
+    def observe_target(self, t_s: float, q_wxyz) -> float | None:
+        """The vehicle's attitude target at t_s; the departure (rad) once TARGET_COUNT echoes within
+        TARGET_WINDOW_S were none of our recent commands, else None."""
+        self.has_target = True
+        err = self._departure(t_s, q_wxyz)
+        if err is None:
+            return None
+        self.worst_target_rad = max(self.worst_target_rad, err)
+        f = self._foreign_targets
+        while f and f[0] < t_s - TARGET_WINDOW_S:
+            f.popleft()
+        if err <= TARGET_TOL_RAD:
+            return None
+        f.append(t_s)
+        return err if len(f) >= TARGET_COUNT else None
+
+    def observe(self, t_s: float, q_wxyz) -> float | None:
+        """A reported attitude at t_s (same clock as the commands); the departure (rad) once it has persisted
+        for persist_s, else None."""
+        err = self._departure(t_s, q_wxyz)
+        if err is None:
+            return None
         self.worst_rad = max(self.worst_rad, err)
         if err <= self.tol_rad:
             self._since = None
