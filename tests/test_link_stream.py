@@ -320,3 +320,27 @@ def test_setpoint_budget_is_checked_before_flying():
     (w,) = link.setpoint_budget_warnings([1], 200.0)
     assert "1 vehicle at 200 Hz" in w
     assert t.sent == []  # a prediction: nothing sent
+
+
+@pytest.mark.timeout(20)
+def test_gcs_tcpin_learns_a_vehicle_that_connects_and_answers_it():
+    link = GcsLink.open(["tcpin:127.0.0.1:0"])
+    port = link.channels[0].transport.local_address[1]
+    veh = TcpClientTransport(("127.0.0.1", port), backoff_s=0.01)
+    enc = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    try:
+        wait_until(lambda: veh.receive() == [] and veh.connected, veh)
+        hb = mavlink.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3).pack(enc)
+        got = []
+        # the frame in two writes: the GCS's parser joins them
+        assert veh.send(hb[:5], veh.remote) and veh.send(hb[5:], veh.remote)
+        wait_until(lambda: got.extend(link.receive()) or got, *[ch.transport for ch in link.channels])
+        assert [m.get_type() for m, _c, _a in got] == ["HEARTBEAT"] and 7 in link.routes
+        assert link.send(link.mav.heartbeat_encode(6, 8, 0, 0, 4), 7)
+        back = []
+        wait_until(lambda: back.extend(veh.receive()) or back, veh)
+        p = mavlink.MAVLink(None)
+        assert [m.get_type() for m in p.parse_buffer(b"".join(d for d, _a in back))] == ["HEARTBEAT"]
+    finally:
+        veh.close()
+        link.close()
