@@ -288,6 +288,15 @@ def _read_line(proc, pattern: str, timeout_s: float, stream="stderr") -> re.Matc
     raise AssertionError(f"no line matching {pattern!r} in {lines!r}")
 
 
+def _stop(page, *procs) -> None:
+    if page is not None:
+        page.close()
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+        p.wait(10)
+
+
 def _drain(stream, sink: list) -> threading.Thread:
     th = threading.Thread(target=lambda: sink.extend(iter(stream.readline, "")), daemon=True)
     th.start()
@@ -334,12 +343,7 @@ def test_run_web_over_udp_land_from_the_page_with_the_token(browser, tmp_path):
         assert metrics["outcome"] != "COMPLETE" and not metrics["lost"]
         assert url_token.startswith(url)
     finally:
-        if page is not None:
-            page.close()
-        for p in (gcs, sitl):
-            if p.poll() is None:
-                p.kill()
-            p.wait(10)
+        _stop(page, *(gcs, sitl))
 
 
 @pytest.mark.network
@@ -374,12 +378,7 @@ def test_watch_is_listen_only(browser, tmp_path):
         assert m and int(m.group(1)) == 2 and int(m.group(2)) > 50
         assert int(m.group(3)) == 2 * 3  # the stream requests it was told to make, nothing else
     finally:
-        if page is not None:
-            page.close()
-        for p in (watch, sitl):
-            if p.poll() is None:
-                p.kill()
-            p.wait(10)
+        _stop(page, *(watch, sitl))
 
 
 @pytest.mark.network
@@ -396,6 +395,4 @@ def test_console_serves_the_page_with_its_token():
         out, err = con.communicate("quit\n", timeout=30)
         assert con.returncode == 0 and "Traceback" not in err
     finally:
-        if con.poll() is None:
-            con.kill()
-        con.wait(10)
+        _stop(None, con)

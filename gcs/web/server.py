@@ -27,6 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from gcs.web import WebError
+from link.transport import TransportError, parse_host_port
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
@@ -42,17 +43,11 @@ COMMANDS = ("land", "hold", "rtl")
 
 def parse_web_address(text: str) -> tuple[str, int]:
     """'[HOST:]PORT' -> (host, port); the host defaults to 127.0.0.1 (never every interface unless asked)."""
-    host, sep, port_s = text.rpartition(":")
-    if not sep:
-        host = "127.0.0.1"
-    host = host.strip("[]") or "127.0.0.1"
     try:
-        port = int(port_s)
-    except ValueError:
-        raise WebError(f"bad --web address {text!r}: expected [HOST:]PORT") from None
-    if not 0 <= port <= 65535:
-        raise WebError(f"bad --web address {text!r}: port must be within 0..65535")
-    return host, port
+        full = text if ":" in text else f":{text}"
+        return parse_host_port(f"127.0.0.1{full}" if full.startswith(":") else full)
+    except TransportError as exc:
+        raise WebError(f"bad --web address {text!r}: {exc} (expected [HOST:]PORT)") from None
 
 
 class LatestSlot:

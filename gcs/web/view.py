@@ -37,7 +37,7 @@ class WebView:
         self.token = (token or secrets.token_urlsafe(12)) if commands else None
         self.server = WebServer(host, port, encode=Encoder(), token=self.token, rate_hz=rate_hz)
         self.period_s = 1.0 / rate_hz
-        self._last_wall = -1e18
+        self._next_wall = -1e18
         self._refused_seen = 0
         self._seq = 0
         self.snapshots = 0
@@ -82,8 +82,10 @@ class WebView:
             self.builder.event("refusal", f"web: {refused - self._refused_seen} command(s) refused (no token)")
             self._refused_seen = refused
         wall = self._wall()
-        if wall - self._last_wall >= self.period_s:
-            self._last_wall = wall
+        if wall >= self._next_wall:
+            # in phase (20 Hz on average whatever the loop's turn rate), never bursting after a stall
+            due = self._next_wall + self.period_s
+            self._next_wall = due if due > wall else wall + self.period_s
             srv.slot.put(self.builder.build())
             self.snapshots += 1
 
