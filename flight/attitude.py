@@ -1,6 +1,7 @@
 """The onboard attitude loop: quaternion LQR (eq. 15) -> torques -> allocation (eq. 11 inverse) -> PWM.
 
-This runs in every vehicle's firmware at the control rate (200 Hz by default).
+This runs in every vehicle's firmware at the control rate (200 Hz by default): `AttitudeLqr.update` in a compiled
+kernel (flight.attitude_kernel) over the whole fleet; the numpy methods below are the same law, and its test oracle.
 """
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import dataclasses
 
 import numpy as np
 
+from flight.attitude_kernel import attitude_pwm
 from flight.lqr import attitude_model, lqr_gain
 from model import quaternion as quat
 from model.airframe import Airframe
@@ -100,7 +102,8 @@ class AttitudeLqr:
         self.allocator = ControlAllocator(self.airframe)
         self._kq = self.gain[:, 0:3].T.copy()
         self._kw = self.gain[:, 3:6].T.copy()
-        self._j = self.airframe.inertia_diag
+        self._j = np.ascontiguousarray(self.airframe.inertia_diag, dtype=np.float64)
+        self._col_rp = np.ascontiguousarray(self.allocator.col_rp)
 
     def error_state(self, q_wxyz: np.ndarray, omega_frd_rad_s: np.ndarray, sp: AttitudeThrustSetpoint) -> np.ndarray:
         """x_A of shape (N, 6)."""
@@ -125,5 +128,16 @@ class AttitudeLqr:
         return self.allocator.allocate(sp.thrust_n, self.torque(q_wxyz, omega_frd_rad_s, sp))
 
     def update(self, q_wxyz: np.ndarray, omega_frd_rad_s: np.ndarray, sp: AttitudeThrustSetpoint) -> np.ndarray:
-        """State and setpoint -> ESC pulses (N, 4), us, paper motor order (FL, FR, RR, RL)."""
-        return self.airframe.thrust_to_pwm_us(self.rotor_thrusts(q_wxyz, omega_frd_rad_s, sp))
+        """State and setpoint -> ESC pulses (N, 4), us, paper motor order (FL, FR, RR, RL).
+
+        The compiled kernel (flight.attitude_kernel) of `torque`, `allocate` and the ESC's inverse map."""
+        q = np.ascontiguousarray(q_wxyz, dtype=np.float64)
+        n = q.shape[0]
+        ff = sp.omega_ff_frd_rad_s
+        pwm = np.empty((n, 4))
+        attitude_pwm(np.ascontiguousarray(sp.q_wxyz, dtype=np.float64), q,
+                     np.ascontiguousarray(omega_frd_rad_s, dtype=np.float64),
+                     np.zeros((n, 3)) if ff is None else np.ascontiguousarray(ff, dtype=np.float64),
+                     np.ascontiguousarray(np.broadcast_to(np.asarray(sp.thrust_n, dtype=np.float64), (n,))),
+                     self._kq, self._kw, self._j, self._col_rp, self.allocator.col_yaw, self.allocator.t_max, pwm)
+        return pwm

@@ -1,7 +1,8 @@
 """The fleet: N quadrotors advanced together, one control period per `step(pwm_us)`.
 
 Pipeline of one control period (ArduPilot SITL's order): ESC map (PWM -> rotor speed command), then
-`physics_hz / control_hz` RK4 substeps, each with disturbances sampled and held, then ground contact.
+`physics_hz / control_hz` RK4 substeps, each with disturbances sampled and held, then ground contact; the
+ESC map, the substeps and the contact run compiled over the whole fleet (sim.kernels), the disturbances in numpy.
 """
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ import numpy as np
 from model import quaternion as quat
 from model.airframe import Airframe
 from sim.disturbances import Disturbance, DisturbanceSample
-from sim.dynamics import STATE_SIZE, Dynamics, Inputs
+from sim.dynamics import STATE_SIZE, Dynamics
+from sim.kernels import fleet_substeps, physics_params
 
 
 @dataclasses.dataclass
@@ -82,6 +84,8 @@ class Fleet:
         self._pwm_us = np.full((self.n, 4), 1000.0)
         self._applied_angle = np.zeros((self.n, 3))
         self.on_ground = self._contact_mask() if ground else np.zeros(self.n, dtype=bool)
+        self._kernel_params = physics_params(self.airframe)
+        self._no_wrench = np.zeros((3, self.n))
 
     # ---- views ----------------------------------------------------------------------------------------
     @property
@@ -111,27 +115,22 @@ class Fleet:
             raise ValueError(f"pwm_us must have shape ({self.n}, 4), got {pwm.shape}")
         pwm = np.where(np.isfinite(pwm), pwm, 1000.0)
         self._pwm_us = np.clip(pwm, 1000.0, 2000.0)
-        w_cmd = self.airframe.pwm_to_rotor_speed_cmd(self._pwm_us).T
         dt = self.dt_physics_s
-        t0 = self.t_s
-        for k in range(self.substeps):
-            t = t0 + k * dt
-            dist = self._disturbance(t)
-            if dist is not None:
+        acc = np.empty((3, self.n))
+        args = (self.ground, self.on_ground, self.touchdown_speed_m_s, acc, *self._kernel_params)
+        if not self.disturbances:
+            fleet_substeps(self.x, self._pwm_us, self._no_wrench, self._no_wrench, dt, self.substeps, *args)
+        else:
+            t0 = self.t_s
+            for k in range(self.substeps):  # disturbances sampled at every physics step, held over it
+                dist = self._disturbance(t0 + k * dt)
                 self._apply_angle_offset(dist.angle_frd_rad)
-                u = Inputs(w_cmd, dist.force_ned_n.T, dist.torque_frd_nm.T)
-            else:
-                u = Inputs(w_cmd)
-            v_before = self.x[3:6].copy()
-            self.x[...] = self.dynamics.rk4_step(self.x, u, dt)  # in place: `state` views stay valid
-            if self.ground:
-                self._ground_contact()
-        self.acc_ned_m_s2 = ((self.x[3:6] - v_before) / dt).T
+                fleet_substeps(self.x, self._pwm_us, np.ascontiguousarray(dist.force_ned_n.T),
+                               np.ascontiguousarray(dist.torque_frd_nm.T), dt, 1, *args)
+        self.acc_ned_m_s2 = acc.T
         self.steps += 1
 
-    def _disturbance(self, t: float) -> DisturbanceSample | None:
-        if not self.disturbances:
-            return None
+    def _disturbance(self, t: float) -> DisturbanceSample:
         total = DisturbanceSample.zeros(self.n)
         for d in self.disturbances:
             total.add(d.sample(t, self.x[0:3].T, self.x[3:6].T))
@@ -147,25 +146,10 @@ class Fleet:
         self.x[6:10] = quat.normalize(quat.multiply(self.x[6:10].T, dq)).T
 
     def _contact_mask(self) -> np.ndarray:
+        """Ground contact (sim.kernels): a vehicle at or below z = 0 rests on the ground: it stops, and its
+        attitude is levelled (yaw kept).  It lifts off as soon as its thrust exceeds its weight, since the next
+        step then carries it above z = 0."""
         return self.x[2] >= 0.0
-
-    def _ground_contact(self) -> None:
-        """A vehicle at or below z = 0 rests on the ground: it stops, and its attitude is levelled (yaw kept).
-
-        It lifts off as soon as its thrust exceeds its weight, since the next step then carries it above z = 0.
-        """
-        hit = self.x[2] >= 0.0
-        if hit.any():
-            x = self.x
-            newly = hit & ~self.on_ground
-            if newly.any():
-                self.touchdown_speed_m_s[newly] = np.linalg.norm(x[3:6, newly], axis=0)
-            x[2, hit] = 0.0
-            x[3:6, hit] = 0.0
-            x[10:13, hit] = 0.0
-            yaw = quat.yaw_of(x[6:10, hit].T)
-            x[6:10, hit] = quat.from_euler(np.zeros_like(yaw), np.zeros_like(yaw), yaw).T
-        self.on_ground = hit
 
     # ---- per-vehicle helpers -------------------------------------------------------------------------
     def place(self, i: int, pos_ned_m, yaw_rad: float = 0.0) -> None:
