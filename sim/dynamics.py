@@ -1,4 +1,7 @@
-"""Rigid-body and rotor dynamics of N quadrotors (paper eqs. 7-10), and one RK4 step.
+"""Rigid-body and rotor dynamics of N quadrotors (paper eqs. 7-10), and one RK4 step, in numpy.
+
+The fleet steps with the compiled kernel of the same equations (sim.kernels); this array formulation is its
+test oracle (tests/test_kernels.py) and the reference for reading the model.
 
 The state of the fleet is one array ``X`` of shape (17, N), one row per state component so that each row
 is contiguous (the fleet exposes (N, ...) views of it):
