@@ -34,6 +34,9 @@ from link.transport import Address, TransportError
 KEY_ROOT = "quadswarm"
 DEFAULT_GROUP = "swarm"
 MAX_QUEUED_SAMPLES = 1 << 16
+MAX_SAMPLE_BYTES = 1 << 16
+"""A sample longer than this (a MAVLink 2 frame is at most 280 bytes; a tick's telemetry a few kB) is dropped and
+counted, so a flood of large samples cannot grow the queues past MAX_QUEUED_SAMPLES x MAX_SAMPLE_BYTES."""
 _GROUP_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
@@ -143,8 +146,10 @@ def open_session(opts: ZenohOptions):
         raise TransportError(f"zenoh: cannot open a session ({where}): {_one_line(exc)}") from None
 
 
-def _payload(sample) -> bytes:
-    return sample.payload.to_bytes()
+def _payload(sample) -> bytes | None:
+    """The sample's bytes, or None when it is too long to be MAVLink of one vehicle."""
+    p = sample.payload
+    return p.to_bytes() if len(p) <= MAX_SAMPLE_BYTES else None
 
 
 class _Wakeup:
@@ -247,10 +252,11 @@ class ZenohVehicleTransport:
         self._closed = False
 
     def _on_sample(self, sample) -> None:  # a Zenoh thread: append only
-        if len(self._q) >= MAX_QUEUED_SAMPLES:
+        data = _payload(sample)
+        if data is None or len(self._q) >= MAX_QUEUED_SAMPLES:
             self.dropped += 1
             return
-        self._q.append(_payload(sample))
+        self._q.append(data)
 
     def send(self, data: bytes, addr: Address) -> bool:
         if self._closed:
@@ -340,10 +346,11 @@ class ZenohGroupTransport:
         if sysid in self._gone:
             self.after_loss += 1
             return
-        if len(self._q) >= MAX_QUEUED_SAMPLES:
+        data = _payload(sample)
+        if data is None or len(self._q) >= MAX_QUEUED_SAMPLES:
             self.dropped += 1
             return
-        self._q.append((_payload(sample), (self.prefix, sysid)))
+        self._q.append((data, (self.prefix, sysid)))
         self._wake.poke()
 
     def _on_token(self, sample) -> None:  # a Zenoh thread

@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.link import GcsLink, LinkError, parse_connection
 from link.transport import TransportError
-from link.zenoh_transport import (ZenohGroupTransport, ZenohOptions, ZenohVehicleLink, build_config, down_key,
+from link.zenoh_transport import (MAX_SAMPLE_BYTES, ZenohGroupTransport, ZenohOptions, ZenohVehicleLink, build_config, down_key,
                                   open_session, parse_target, up_key)
 from tests.zenoh_support import ROOT, free_tcp_port, wait_until as _wait
 
@@ -108,6 +108,12 @@ def test_routing_by_key_stream_parsing_and_the_key_as_binding(pair):
     assert sorted((m.get_srcSystem(), m.custom_mode) for m, _c, _a in got) == [(1, 0), (1, 1), (1, 2), (1, 3), (2, 0)]
     assert gcs.counters.wrong_key == 1 and gcs.counters.bad_frames == 0
     assert gcs.routes[1] == (ch, ("quadswarm/g", 1)) and 9 not in gcs.routes
+    # garbage keys and oversized samples are counted and dropped before they reach a queue
+    s = vlink._shared.session
+    s.put("quadswarm/g/x/up", b"\xfd")
+    s.put("quadswarm/g/3/up", bytes(MAX_SAMPLE_BYTES + 1))
+    _wait(lambda: tr.bad_keys == 1 and tr.dropped == 1, "the two drops")
+    assert gcs.receive() == []
     # down: one vehicle by its key, broadcasts (target 0) to every vehicle of the group in one put
     e1, e2 = MavlinkEndpoint(v1, 1, gcs_address=vlink.gcs_address), MavlinkEndpoint(v2, 2)
     assert gcs.send(gcs.mav.command_long_encode(2, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0), 2)
