@@ -12,6 +12,8 @@ Definitions (times in seconds from the mission start):
   min_pair_distance_after_settle_m: the same from formation_settle_s to the landing start.
 - pwm_min_us / pwm_max_us over armed samples; pwm_hover_us: the mean of all motors of all vehicles during
   the hold after the path; pwm_saturated_fraction: armed samples at 1000 or 2000 us (within 0.5 us).
+- t_complete_s: the first time after the plan's last motion (path or reshape) ends from which the leader's
+  tracking error and every formation error stay below 0.1 m until the landing (null if never).
 - energy_ratio: per vehicle, the integral of sum_i T_i^2 over the flight (t = 0 to the end of the landing)
   divided by 4 T_hover^2 times its duration; the worst vehicle.
 """
@@ -166,8 +168,10 @@ class MetricsStream:
 
     def __init__(self, *, capacity: int, n_vehicles: int, slots_frd_m: np.ndarray, hover_rotor_thrust_n: float,
                  t_takeoff_end_s: float, t_land_start_s: float, t_land_end_s: float,
-                 t_hover_window_s: tuple[float, float], burst_onset_s: float | None, leader_index: int = 0) -> None:
+                 t_hover_window_s: tuple[float, float], burst_onset_s: float | None, leader_index: int = 0,
+                 t_motion_end_s: float | None = None) -> None:
         self.n = n_vehicles
+        self.t_motion_end_s = t_motion_end_s
         self.slots_frd_m = np.asarray(slots_frd_m, dtype=float)
         self.leader_index = leader_index
         self.followers = [i for i in range(n_vehicles) if i != leader_index]
@@ -273,6 +277,11 @@ class MetricsStream:
                 out["formation_rms_m"] = out["formation_max_m"] = None
         else:
             out["formation_settle_s"] = out["formation_rms_m"] = out["formation_max_m"] = None
+        if self.t_motion_end_s is not None:
+            out["t_complete_s"] = settle_time(t, np.column_stack((lerr, ferr)), SETTLE_THRESHOLD_M,
+                                              self.t_motion_end_s, self.t_land_start_s)
+        else:
+            out["t_complete_s"] = None
         if self.burst_onset_s is not None:
             both = np.column_stack((lerr, ferr))
             rec = settle_time(t, both, RECOVERY_THRESHOLD_M, self.burst_onset_s, self.t_land_start_s)
@@ -307,12 +316,14 @@ def compute_metrics(*, t: np.ndarray, pos_ned_m: np.ndarray, leader_ref_ned_m: n
                     slots_frd_m: np.ndarray, pwm_us: np.ndarray, armed: np.ndarray, rotor_thrust_n: np.ndarray,
                     hover_rotor_thrust_n: float, t_takeoff_end_s: float, t_land_start_s: float,
                     t_land_end_s: float, t_hover_window_s: tuple[float, float], burst_onset_s: float | None,
-                    leader_index: int = 0, outcome: RunOutcome | None = None) -> dict:
+                    leader_index: int = 0, outcome: RunOutcome | None = None,
+                    t_motion_end_s: float | None = None) -> dict:
     """Every figure of metrics.json (module docstring) from whole arrays sampled at times t (K,)."""
     stream = MetricsStream(capacity=t.shape[0], n_vehicles=pos_ned_m.shape[1], slots_frd_m=slots_frd_m,
                            hover_rotor_thrust_n=hover_rotor_thrust_n, t_takeoff_end_s=t_takeoff_end_s,
                            t_land_start_s=t_land_start_s, t_land_end_s=t_land_end_s,
-                           t_hover_window_s=t_hover_window_s, burst_onset_s=burst_onset_s, leader_index=leader_index)
+                           t_hover_window_s=t_hover_window_s, burst_onset_s=burst_onset_s, leader_index=leader_index,
+                           t_motion_end_s=t_motion_end_s)
     for k in range(0, t.shape[0], CHUNK_SAMPLES):
         s = slice(k, k + CHUNK_SAMPLES)
         stream.add(t=t[s], pos_ned_m=pos_ned_m[s], leader_ref_ned_m=leader_ref_ned_m[s],
@@ -322,6 +333,16 @@ def compute_metrics(*, t: np.ndarray, pos_ned_m: np.ndarray, leader_ref_ned_m: n
 
 CHUNK_SAMPLES = 256
 """Samples per `MetricsStream.add` call from a whole array (bounds the temporaries)."""
+
+
+def safety_figures(*, enabled: bool, r_safe_m: float, updates: int, changed: int, max_change_m_s2: float,
+                   min_obstacle_distance_m: float | None) -> dict:
+    """The safety filter's activity: the fraction of vehicle-updates it changed, its largest change of a
+    commanded acceleration (m/s^2), and the smallest centre-to-surface distance to a static obstacle."""
+    return {"safety_filter": bool(enabled), "r_safe_m": float(r_safe_m),
+            "safety_active_fraction": changed / updates if updates else 0.0,
+            "safety_max_change_m_s2": float(max_change_m_s2),
+            "min_obstacle_distance_m": min_obstacle_distance_m}
 
 
 def judge_outcome(finite: bool, leader_err, formation_err, pair_dist, spacing_m: float = 0.0) -> RunOutcome:

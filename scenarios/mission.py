@@ -25,6 +25,16 @@ from flight.shapes import FormationSlots, formation_slots
 from scenarios.spec import ScenarioSpec
 
 
+@dataclasses.dataclass(frozen=True)
+class SlotMove:
+    """Slots moving in a straight line from `start` to `goal` (M, 3) on one minimum-jerk timing (a reshape)."""
+
+    t0_s: float
+    duration_s: float
+    start_frd_m: np.ndarray
+    goal_frd_m: np.ndarray
+
+
 @dataclasses.dataclass
 class MissionPlan:
     spec: ScenarioSpec
@@ -44,13 +54,38 @@ class MissionPlan:
     t_land_start_s: float
     t_land_end_s: float
     t_end_s: float
+    reshapes: tuple[SlotMove, ...] = ()
+    """In-flight formation changes after the spread, in time order (spec.reshape)."""
 
     @property
     def n_followers(self) -> int:
         return self.slot_final_frd_m.shape[0]
 
+    @property
+    def slot_end_frd_m(self) -> np.ndarray:
+        """The slots the mission ends in (the last reshape's, else the spread's)."""
+        return self.reshapes[-1].goal_frd_m if self.reshapes else self.slot_final_frd_m
+
+    @property
+    def t_motion_end_s(self) -> float:
+        """When the plan's last planned motion (the path, or a later reshape) ends."""
+        return max([self.t_path_end_s] + [r.t0_s + r.duration_s for r in self.reshapes])
+
+    def reshape_reference(self, t_s: float) -> SlotReference | None:
+        """The slots at time t once a reshape has started (the latest one started), else None."""
+        started = [r for r in self.reshapes if t_s >= r.t0_s]
+        if not started:
+            return None
+        r = started[-1]
+        s, ds, dds, _ = min_jerk_profile(t_s - r.t0_s, r.duration_s)
+        delta = r.goal_frd_m - r.start_frd_m
+        return SlotReference(r.start_frd_m + float(s) * delta, float(ds) * delta, float(dds) * delta)
+
     def slot_reference(self, t_s: float) -> SlotReference:
         """The followers' slots at time t, with rates, for the formation law."""
+        moving = self.reshape_reference(t_s)
+        if moving is not None:
+            return moving
         span = self.t_spread_end_s - self.t_spread_start_s
         if span <= 0.0:
             s, ds, dds = (1.0 if t_s >= self.t_spread_start_s else 0.0), 0.0, 0.0
@@ -102,6 +137,8 @@ def spawn_offsets(spec: ScenarioSpec, slots_frd: np.ndarray) -> np.ndarray:
 def build_plan(spec: ScenarioSpec, *, ground_ned_m=(0.0, 0.0, 0.0), yaw_rad: float = 0.0) -> MissionPlan:
     slots = formation_slots(spec.shape, spec.n_followers, spec.spacing_m)
     slot_final = np.column_stack((slots.offset_fr_m, slots.dz_m)) if slots.n else np.zeros((0, 3))
+    if spec.slots_frd_m is not None:
+        slot_final = np.array(spec.slots_frd_m, float).reshape(-1, 3)
     spawn_off = spawn_offsets(spec, slot_final)
     ground = np.asarray(ground_ned_m, dtype=float)
     climb_s = timed_for_limits(spec.altitude_m - (-ground[2]), spec.climb_v_max_m_s, spec.climb_a_max_m_s2)
@@ -125,6 +162,8 @@ def build_plan(spec: ScenarioSpec, *, ground_ned_m=(0.0, 0.0, 0.0), yaw_rad: flo
     path = [(t0, t1) for name, t0, t1 in phases if name == "path"]
     t_path_start, t_path_end = (path[0][0], path[-1][1]) if path else (t_takeoff_end + hold_before,) * 2
     t_land_start, t_land_end = next((t0, t1) for name, t0, t1 in phases if name == "land")
+    legs = [(t0, t1) for name, t0, t1 in traj.segment_times() if name == "path"]
+    reshapes = _reshapes(spec, slot_final, legs, t_path_start)
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     spawn = np.vstack((ground, ground + spawn_off @ rot.T))
@@ -133,4 +172,27 @@ def build_plan(spec: ScenarioSpec, *, ground_ned_m=(0.0, 0.0, 0.0), yaw_rad: flo
                        spawn_offset_frd_m=spawn_off, spawn_ned_m=spawn, t_takeoff_end_s=t_takeoff_end,
                        t_spread_start_s=t_spread_start, t_spread_end_s=t_spread_end,
                        t_path_start_s=t_path_start, t_path_end_s=t_path_end, t_land_start_s=t_land_start,
-                       t_land_end_s=t_land_end, t_end_s=t_land_end + spec.ground_hold_s)
+                       t_land_end_s=t_land_end, t_end_s=t_land_end + spec.ground_hold_s, reshapes=reshapes)
+
+
+def _reshapes(spec: ScenarioSpec, slot_final: np.ndarray, legs: list[tuple[float, float]],
+              t_path_start_s: float) -> tuple[SlotMove, ...]:
+    """The spec's in-flight formation changes, each from where the previous one ends."""
+    out: list[SlotMove] = []
+    start = slot_final
+    for rs in spec.reshape:
+        if rs.slots_frd_m is not None:
+            goal = np.array(rs.slots_frd_m, float).reshape(-1, 3)
+        else:
+            sl = formation_slots(rs.shape, spec.n_followers, rs.spacing_m or spec.spacing_m)
+            goal = np.column_stack((sl.offset_fr_m, sl.dz_m)) if sl.n else np.zeros((0, 3))
+        if rs.leg is not None and rs.leg < len(legs):
+            t0, t1 = legs[rs.leg]
+            duration = t1 - t0
+        else:
+            t0 = t_path_start_s + rs.t_after_path_start_s
+            dist = float(np.max(np.linalg.norm(goal - start, axis=1), initial=0.0))
+            duration = timed_for_limits(dist, spec.spread_v_max_m_s, spec.spread_a_max_m_s2) if dist > 0 else 0.0
+        out.append(SlotMove(t0, max(duration, 1e-3), start, goal))
+        start = goal
+    return tuple(out)

@@ -21,9 +21,10 @@ import numpy as np
 from flight.attitude import AttitudeLqr, AttitudeThrustSetpoint
 from flight.formation import FormationSmc, LeaderState, heading_to_ned
 from flight.position import PositionLqr, acceleration_to_attitude_thrust
+from flight.safety import nearest_on_obstacles
 from model import quaternion as quat
 from model.airframe import Airframe
-from scenarios.metrics import MetricsStream, RunOutcome
+from scenarios.metrics import MetricsStream, RunOutcome, safety_figures
 from scenarios.mission import MissionPlan, build_plan
 from scenarios.spec import ScenarioSpec
 from sim.disturbances import BandLimitedWhiteNoise, DrydenGusts, WindDrag
@@ -56,13 +57,14 @@ class RunLog:
     armed: np.ndarray  # (K, N) bool
     leader_ref_ned_m: np.ndarray  # (K, 3)
     follower_target_ned_m: np.ndarray  # (K, M, 3) the moving slot the law tracks
+    safety_changed: np.ndarray  # (K, N) bool: the safety filter changed this vehicle's command since the last row
 
     @classmethod
     def empty(cls, k: int, n: int, leader_ref_ned_m: np.ndarray) -> "RunLog":
         return cls(t_s=np.zeros(k), pos_ned_m=np.zeros((k, n, 3)), vel_ned_m_s=np.zeros((k, n, 3)),
                    q_wxyz=np.zeros((k, n, 4)), pwm_us=np.zeros((k, n, 4)), rotor_thrust_n=np.zeros((k, n, 4)),
                    armed=np.zeros((k, n), bool), leader_ref_ned_m=leader_ref_ned_m,
-                   follower_target_ned_m=np.zeros((k, n - 1, 3)))
+                   follower_target_ned_m=np.zeros((k, n - 1, 3)), safety_changed=np.zeros((k, n), bool))
 
 
 @dataclasses.dataclass
@@ -115,6 +117,11 @@ class OfflineSwarm:
         self.ref = self.plan.leader_trajectory.sample_many(ts)
         self.slot_s, self.slot_ds, self.slot_dds = self.plan.slot_profile_many(ts)
         self.follower_target = np.zeros((n - 1, 3))
+        self.safety = spec.safety_filter(self.airframe)
+        self.safety_changed = np.zeros(n, dtype=bool)
+        """Vehicles whose command the filter changed since `safety_changed` was last cleared (by the log)."""
+        self.safety_updates = self.safety_changes = 0
+        self.safety_max_change_m_s2 = 0.0
         self._yaw = np.zeros(n)
         self._acc = np.zeros((n, 3))
 
@@ -133,11 +140,21 @@ class OfflineSwarm:
         if self.fleet.n > 1:
             leader = LeaderState(st.pos_ned_m[0], st.vel_ned_m_s[0], acc_l[0], yaw_l, ref["yaw_rate_rad_s"][k],
                                  ref["yaw_acc_rad_s2"][k])
-            slots = self.plan.slot_reference_at(self.slot_s[k], self.slot_ds[k], self.slot_dds[k])
+            slots = self.plan.reshape_reference(k * self.fleet.dt_s) if self.plan.reshapes else None
+            if slots is None:
+                slots = self.plan.slot_reference_at(self.slot_s[k], self.slot_ds[k], self.slot_dds[k])
             out = self.formation.update(leader, st.pos_ned_m[1:], st.vel_ned_m_s[1:], slots)
             acc[1:] = out.acc_ned_m_s2
             # p_L + R r_d = p_F + R e, since e = r_d - R^T (p_F - p_L)
             self.follower_target = st.pos_ned_m[1:] + heading_to_ned(yaw_l, out.error_frd_m)
+        if self.safety is not None:
+            filt = self.safety.filter(st.pos_ned_m, st.vel_ned_m_s, acc)
+            acc = filt.acc_ned_m_s2
+            self.safety_updates += acc.shape[0]
+            if filt.changed.any():
+                self.safety_changed |= filt.changed
+                self.safety_changes += int(filt.changed.sum())
+                self.safety_max_change_m_s2 = max(self.safety_max_change_m_s2, float(filt.change_m_s2.max()))
         return acceleration_to_attitude_thrust(acc, yaw, self.airframe, self.position.limits)
 
     def step(self) -> None:
@@ -168,6 +185,8 @@ def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
     log = RunLog.empty((k_steps + every - 1) // every, n, swarm.ref["pos_ned_m"][1:k_steps + 1:every].copy())
     stream = metrics_stream(spec, plan, swarm.airframe, capacity=k_steps)
     chunk = _Chunk(min(CHUNK_STEPS, max(k_steps, 1)), n)
+    cylinders, boxes = spec.static_obstacles()
+    min_obstacle_m = math.inf
     outcome = None
     aborted_by = None
     last_report = -1.0
@@ -186,7 +205,11 @@ def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
                 log.rotor_thrust_n[rows] = fleet.rotor_thrust_n
                 log.armed[rows] = swarm.armed
                 log.follower_target_ned_m[rows] = swarm.follower_target
+                log.safety_changed[rows] = swarm.safety_changed
+                swarm.safety_changed[:] = False
                 rows += 1
+            if cylinders or boxes:
+                min_obstacle_m = min(min_obstacle_m, float(nearest_on_obstacles(x[0:3].T, cylinders, boxes)[1].min()))
             done = k + 1
             if chunk.full():
                 chunk.flush(stream, swarm.ref["pos_ned_m"])
@@ -204,6 +227,10 @@ def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
     if rows < log.t_s.shape[0]:
         log = _truncate(log, rows)
     metrics = stream.result(outcome)
+    metrics.update(safety_figures(enabled=swarm.safety is not None, r_safe_m=spec.r_safe_for(swarm.airframe),
+                                  updates=swarm.safety_updates, changed=swarm.safety_changes,
+                                  max_change_m_s2=swarm.safety_max_change_m_s2,
+                                  min_obstacle_distance_m=min_obstacle_m if cylinders or boxes else None))
     metrics["sim_duration_s"] = done * fleet.dt_s
     if aborted_by is not None:
         metrics["aborted_by"] = aborted_by
@@ -257,10 +284,10 @@ def metrics_stream(spec: ScenarioSpec, plan: MissionPlan, airframe: Airframe, ca
     """The metrics of a scenario's run, fed period by period."""
     burst = min((nz.t_start_s for nz in spec.noise), default=None) if spec.burst else None
     hover_window = (plan.t_path_end_s + 0.5, plan.t_land_start_s)
-    return MetricsStream(capacity=capacity, n_vehicles=spec.n_vehicles, slots_frd_m=plan.slot_final_frd_m,
+    return MetricsStream(capacity=capacity, n_vehicles=spec.n_vehicles, slots_frd_m=plan.slot_end_frd_m,
                          hover_rotor_thrust_n=airframe.hover_rotor_thrust_n, t_takeoff_end_s=plan.t_takeoff_end_s,
                          t_land_start_s=plan.t_land_start_s, t_land_end_s=plan.t_land_end_s,
-                         t_hover_window_s=hover_window, burst_onset_s=burst)
+                         t_hover_window_s=hover_window, burst_onset_s=burst, t_motion_end_s=plan.t_motion_end_s)
 
 
 def write_outputs(result: RunResult, out_dir: Path, *, plots: bool = True) -> list[Path]:
@@ -283,5 +310,5 @@ def write_outputs(result: RunResult, out_dir: Path, *, plots: bool = True) -> li
         written += plotting.paper_figures(
             out_dir, t_s=log.t_s, pos_ned_m=log.pos_ned_m, q_wxyz=log.q_wxyz, pwm_us=log.pwm_us,
             leader_ref_ned_m=log.leader_ref_ned_m, follower_target_ned_m=log.follower_target_ned_m,
-            title=result.spec.name)
+            title=result.spec.name, safety_changed=log.safety_changed, obstacles=sum(result.spec.static_obstacles(), ()))
     return written

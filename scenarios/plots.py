@@ -45,8 +45,12 @@ def _per_vehicle_figure(plt, n: int, draw, title: str, path: Path) -> Path:
 def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wxyz: np.ndarray, pwm_us: np.ndarray,
                   leader_ref_ned_m: np.ndarray | None = None, follower_target_ned_m: np.ndarray | None = None,
                   title: str = "", names: list[str] | None = None, motor_labels=("m1 FL", "m2 FR", "m3 RR", "m4 RL"),
-                  pwm_t_s: np.ndarray | None = None) -> list[Path]:
+                  pwm_t_s: np.ndarray | None = None, safety_changed: np.ndarray | None = None,
+                  obstacles=()) -> list[Path]:
     """Write trajectory_xyz.png, quaternions.png, pwm.png and top_view.png; return their paths.
+
+    The top view marks where the safety filter changed a command (safety_changed (K, N) bool, on t_s) and
+    draws the static obstacles (flight.safety Cylinder and Box).
 
     pos_ned_m (K, N, 3), q_wxyz (K, N, 4), pwm_us (K', N, 4) sampled at pwm_t_s (default t_s).  A large fleet
     shows its first MAX_PANELS vehicles in the per-vehicle figures and its first MAX_TRACES in the time
@@ -55,6 +59,8 @@ def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wx
     plt = _plt()
     out_dir.mkdir(parents=True, exist_ok=True)
     every = max(1, -(-t_s.shape[0] // MAX_POINTS))  # what is only drawn is decimated
+    if safety_changed is not None and safety_changed.shape[0]:
+        safety_changed = np.logical_or.reduceat(safety_changed, np.arange(0, safety_changed.shape[0], every), axis=0)
     t_s, pos_ned_m, q_wxyz = t_s[::every], pos_ned_m[::every], q_wxyz[::every]
     leader_ref_ned_m = None if leader_ref_ned_m is None else leader_ref_ned_m[::every]
     follower_target_ned_m = None if follower_target_ned_m is None else follower_target_ned_m[::every]
@@ -116,6 +122,10 @@ def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wx
         ax.plot(p[0, i, 1], p[0, i, 0], "o", ms=4, color=ax.lines[-1].get_color())
     if ref is not None:
         ax.plot(ref[:, 1], ref[:, 0], "k--", lw=0.9, label="leader reference")
+    if safety_changed is not None and safety_changed.any():
+        k_i, v_i = np.nonzero(safety_changed[:p.shape[0]])
+        ax.plot(p[k_i, v_i, 1], p[k_i, v_i, 0], ".", color="red", ms=2, alpha=0.5, label="safety filter acted")
+    _draw_obstacles(plt, ax, obstacles)
     ax.set_xlabel("y (m, left)")
     ax.set_ylabel("x (m, north)")
     ax.invert_xaxis()
@@ -129,3 +139,16 @@ def paper_figures(out_dir: Path, *, t_s: np.ndarray, pos_ned_m: np.ndarray, q_wx
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
     return written
+
+
+def _draw_obstacles(plt, ax, obstacles) -> None:
+    """Cylinders as circles, boxes as rectangles, in the top view's axes (y left = -east, x north)."""
+    for i, ob in enumerate(obstacles):
+        label = "obstacle" if i == 0 else None
+        if hasattr(ob, "radius_m"):
+            ax.add_patch(plt.Circle((-ob.center_ne_m[1], ob.center_ne_m[0]), ob.radius_m, color="gray", alpha=0.5,
+                                    label=label))
+        else:
+            lo, hi = ob.min_ned_m, ob.max_ned_m
+            ax.add_patch(plt.Rectangle((-hi[1], lo[0]), hi[1] - lo[1], hi[0] - lo[0], color="gray", alpha=0.5,
+                                       label=label))

@@ -12,7 +12,9 @@ from pathlib import Path
 from typing import Any
 
 from flight.planner import PAPER_RECTANGLE_NED_M
+from flight.safety import Box, Cylinder, SafetyConfig, SafetyFilter, default_r_safe_m
 from flight.shapes import SHAPES
+from model.airframe import Airframe
 
 SPAWN_LAYOUTS = ("co-located", "line", "grid")
 NOISE_CHANNELS = ("angle", "torque", "force")
@@ -64,6 +66,55 @@ class WindSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class ObstacleSpec:
+    """A static obstacle: a vertical cylinder standing on the ground (`center_ne_m`, `radius_m`, `height_m`)
+    or an axis-aligned box (`min_ned_m`, `max_ned_m`)."""
+
+    kind: str = "cylinder"
+    center_ne_m: tuple[float, float] | None = None
+    radius_m: float | None = None
+    height_m: float = 100.0
+    min_ned_m: tuple[float, float, float] | None = None
+    max_ned_m: tuple[float, float, float] | None = None
+
+    def build(self):
+        """The flight.safety obstacle (Cylinder or Box); ScenarioError when a field is missing or wrong."""
+        def nums(name, v, k):
+            if (v is None or isinstance(v, (str, bytes)) or len(v) != k
+                    or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v)):
+                raise ScenarioError(f"{self.kind} obstacle: {name} must be {k} finite numbers, got {v!r}")
+            return tuple(float(c) for c in v)
+
+        if self.kind == "cylinder":
+            c = nums("center_ne_m", self.center_ne_m, 2)
+            for name in ("radius_m", "height_m"):
+                v = getattr(self, name)
+                if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+                    raise ScenarioError(f"cylinder obstacle: {name} must be a positive number, got {v!r}")
+            return Cylinder(c, float(self.radius_m), float(self.height_m))
+        if self.kind == "box":
+            lo, hi = nums("min_ned_m", self.min_ned_m, 3), nums("max_ned_m", self.max_ned_m, 3)
+            if not all(a < b for a, b in zip(lo, hi)):
+                raise ScenarioError(f"box obstacle: min_ned_m {lo} must be below max_ned_m {hi} on every axis")
+            return Box(lo, hi)
+        raise ScenarioError(f"obstacle kind must be cylinder or box, got {self.kind!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReshapeSpec:
+    """The followers' slots move, in flight, to a new formation: a `shape` (with `spacing_m`, default the
+    scenario's) or explicit `slots_frd_m`, follower j to slot j (no reassignment: the plan is what it says),
+    in a straight line on one minimum-jerk timing.  Timing: `leg` (0-based) moves with that leg of the
+    leader's path (same start and duration), else from `t_after_path_start_s` with the spread's limits."""
+
+    shape: str | None = None
+    spacing_m: float | None = None
+    slots_frd_m: tuple[tuple[float, float, float], ...] | None = None
+    leg: int | None = None
+    t_after_path_start_s: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
 class ScenarioSpec:
     name: str = "paper-s1"
     description: str = ""
@@ -94,6 +145,16 @@ class ScenarioSpec:
     wind: WindSpec | None = None
     burst: bool = False
     """True when the noise is a short burst whose recovery time is measured."""
+    slots_frd_m: tuple[tuple[float, float, float], ...] | None = None
+    """Explicit formation slots (forward, right, down from the leader, m) instead of `shape`; the co-located
+    pads are these scaled by spawn_radius_m / spacing_m."""
+    reshape: tuple[ReshapeSpec, ...] = ()
+    """In-flight formation changes, in order (docs/scenarios.md)."""
+    obstacles: tuple[ObstacleSpec, ...] = ()
+    safety: bool = True
+    """The collision-avoidance filter (flight.safety, docs/safety.md) on every commanded acceleration."""
+    r_safe_m: float | None = None
+    """Smallest allowed separation; None: 0.5 m plus the airframe's size (flight.safety.default_r_safe_m)."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -104,6 +165,20 @@ class ScenarioSpec:
 
     def replace(self, **changes) -> "ScenarioSpec":
         return dataclasses.replace(self, **changes)
+
+    def static_obstacles(self) -> tuple[tuple[Cylinder, ...], tuple[Box, ...]]:
+        built = [o.build() for o in self.obstacles]
+        return tuple(o for o in built if isinstance(o, Cylinder)), tuple(o for o in built if isinstance(o, Box))
+
+    def r_safe_for(self, airframe: Airframe | None = None) -> float:
+        return self.r_safe_m if self.r_safe_m is not None else default_r_safe_m(airframe)
+
+    def safety_filter(self, airframe: Airframe | None = None) -> SafetyFilter | None:
+        """The scenario's collision-avoidance filter (its r_safe and static obstacles); None when it is off."""
+        if not self.safety:
+            return None
+        cylinders, boxes = self.static_obstacles()
+        return SafetyFilter(SafetyConfig(r_safe_m=self.r_safe_for(airframe)), cylinders=cylinders, boxes=boxes)
 
 
 def validate(s: ScenarioSpec) -> None:
@@ -137,11 +212,42 @@ def validate(s: ScenarioSpec) -> None:
             raise ScenarioError(f"scenario {s.name!r}: every waypoint must be three finite numbers, got {w!r}")
         if w[2] >= 0:
             raise ScenarioError(f"scenario {s.name!r}: waypoint {w!r} is not above the ground (NED z must be < 0)")
+    if s.r_safe_m is not None:
+        positive("r_safe_m", s.r_safe_m)
+    if not isinstance(s.safety, bool):
+        raise ScenarioError(f"scenario {s.name!r}: safety must be true or false, got {s.safety!r}")
+    if s.slots_frd_m is not None:
+        _check_slots(s, "slots_frd_m", s.slots_frd_m)
+    for rs in s.reshape:
+        if (rs.shape is None) == (rs.slots_frd_m is None):
+            raise ScenarioError(f"scenario {s.name!r}: a reshape needs exactly one of shape and slots_frd_m")
+        if rs.shape is not None and rs.shape not in SHAPES:
+            raise ScenarioError(f"scenario {s.name!r}: unknown reshape shape {rs.shape!r}; valid shapes: {', '.join(SHAPES)}")
+        if rs.slots_frd_m is not None:
+            _check_slots(s, "reshape slots_frd_m", rs.slots_frd_m)
+        if rs.spacing_m is not None:
+            positive("reshape spacing_m", rs.spacing_m)
+        if rs.leg is not None and not (isinstance(rs.leg, int) and not isinstance(rs.leg, bool)
+                                       and 0 <= rs.leg < len(s.path_ned_m)):
+            raise ScenarioError(f"scenario {s.name!r}: reshape leg must be a path leg index from 0 to "
+                                f"{len(s.path_ned_m) - 1}, got {rs.leg!r}")
+        if not (isinstance(rs.t_after_path_start_s, (int, float)) and math.isfinite(rs.t_after_path_start_s)):
+            raise ScenarioError(f"scenario {s.name!r}: reshape t_after_path_start_s must be a number")
+    for ob in s.obstacles:
+        ob.build()
     for nz in s.noise:
         if nz.channel not in NOISE_CHANNELS:
             raise ScenarioError(f"scenario {s.name!r}: noise channel must be one of {NOISE_CHANNELS}")
         nz.power_si()
         positive("noise sample_time_s", nz.sample_time_s)
+
+
+def _check_slots(s: ScenarioSpec, name: str, slots) -> None:
+    if len(slots) != s.n_followers or not all(
+            len(w) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in w)
+            for w in slots):
+        raise ScenarioError(f"scenario {s.name!r}: {name} must be {s.n_followers} slots of three finite numbers "
+                            f"[forward, right, down]")
 
 
 PAPER_S2_NOISE = NoiseSpec()
@@ -150,7 +256,7 @@ BUILTIN: dict[str, ScenarioSpec] = {}
 
 def _builtin() -> dict[str, ScenarioSpec]:
     s1 = ScenarioSpec(name="paper-s1", description="3 UAVs, triangle, d = 10 m, co-located start, 1 m rectangle")
-    return {
+    paper = {
         "paper-s1": s1,
         "paper-s1-d1": s1.replace(name="paper-s1-d1", spacing_m=1.0,
                                   description="paper-s1 with d = 1 m"),
@@ -163,6 +269,18 @@ def _builtin() -> dict[str, ScenarioSpec]:
             description="paper-s1 with a 1 s burst of pitch noise at t = 16 s (P = 40 deg^2 s, Ts = 0.1 s: "
                         "20 deg RMS)"),
     }
+    return paper | _builtin_files(paper)
+
+
+BUILTIN_DIR = Path(__file__).parent / "builtin"
+
+
+def _builtin_files(bases: dict[str, ScenarioSpec]) -> dict[str, ScenarioSpec]:
+    """The built-in scenarios kept as TOML (scenarios/builtin/*.toml), by file name; `base` may name a paper one."""
+    out = {}
+    for p in sorted(BUILTIN_DIR.glob("*.toml")):
+        out[p.stem] = from_mapping(tomllib.loads(p.read_text(encoding="utf-8")), origin=p.stem, bases=bases)
+    return out
 
 
 def builtin_names() -> list[str]:
@@ -175,10 +293,15 @@ def _tuple3(v) -> tuple:
     return tuple(float(c) for c in v)
 
 
-def from_mapping(data: dict[str, Any], *, origin: str) -> ScenarioSpec:
+def from_mapping(data: dict[str, Any], *, origin: str, bases: dict[str, ScenarioSpec] | None = None) -> ScenarioSpec:
     data = dict(data)
     base_name = data.pop("base", None)
-    base = get_builtin(base_name) if base_name else ScenarioSpec(name=str(data.get("name", origin)))
+    if base_name and bases is not None:
+        if base_name not in bases:
+            raise ScenarioError(f"{origin}: unknown base {base_name!r}; valid: {', '.join(bases)}")
+        base = bases[base_name]
+    else:
+        base = get_builtin(base_name) if base_name else ScenarioSpec(name=str(data.get("name", origin)))
     fields = {f.name for f in dataclasses.fields(ScenarioSpec)}
     unknown = sorted(set(data) - fields)
     if unknown:
@@ -199,6 +322,22 @@ def from_mapping(data: dict[str, Any], *, origin: str) -> ScenarioSpec:
                                      for it in items)
             except TypeError as exc:
                 raise ScenarioError(f"{origin}: bad [noise] table: {exc}") from None
+        elif key in ("slots_frd_m",):
+            try:
+                changes[key] = tuple(_tuple3(w) for w in value)
+            except (TypeError, ValueError):
+                raise ScenarioError(f"{origin}: {key}: every slot must be three numbers [forward, right, down]") from None
+        elif key in ("reshape", "obstacles"):
+            cls = ReshapeSpec if key == "reshape" else ObstacleSpec
+            items = value if isinstance(value, list) else [value]
+            if not all(isinstance(it, dict) for it in items):
+                raise ScenarioError(f"{origin}: {key} must be an array of tables ([[{key}]])")
+            try:
+                changes[key] = tuple(cls(**{k: (tuple(tuple(x) if isinstance(x, list) else x for x in v)
+                                                 if isinstance(v, list) else v) for k, v in it.items()})
+                                     for it in items)
+            except TypeError as exc:
+                raise ScenarioError(f"{origin}: bad [[{key}]] table: {exc}") from None
         elif key == "wind":
             try:
                 w = dict(value)

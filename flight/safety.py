@@ -1,0 +1,359 @@
+"""A collision-avoidance safety filter on commanded accelerations: control barrier functions (CBF), one small
+QP per vehicle, solved exactly by dual coordinate ascent (Hildreth's method), vectorised over the fleet.
+
+It sits between the formation law (or the position LQR) and the setpoint inversion: every vehicle's nominal
+commanded acceleration u0 (NED, m/s^2) becomes the closest u (least squares) that satisfies one linear
+constraint per neighbour.  Pure: no I/O, no clocks; times (ages) are passed in.  docs/safety.md argues the
+choice and states the assumptions.
+
+The barrier (Wang, Ames and Egerstedt, "Safety barrier certificates for collisions-free multirobot systems",
+IEEE T-RO 2017), for vehicle i and a neighbour j with dp = p_i - p_j, d = |dp|, n = dp / d, dv = v_i - v_j:
+
+    h = sqrt(2 alpha (d - D_s)) + n . dv
+
+h >= 0 says the two can still stop before closing to D_s when they brake with a combined deceleration alpha
+(alpha = the sum of their braking shares, or only one's for an obstacle).  Enforcing dh/dt >= -gamma h
+keeps h >= 0 for all time (the set {h >= 0} is forward invariant, and inside it d >= D_s).  It is linear in
+the relative acceleration:
+
+    -n . (a_i - a_j) <= b,   b = gamma h + (|dv|^2 - (n . dv)^2) / d + alpha (n . dv) / sqrt(2 alpha (d - D_s))
+
+Two controlled vehicles split b by their braking shares (each takes alpha_i / alpha of it, so if both keep
+their half the pair is safe: Wang et al.'s decentralised form); an obstacle (a static cylinder or box, or a
+vehicle the ground station does not control) gets no share: the controlled vehicle takes all of b.
+
+Deadlock: for symmetric conflicts (a head-on pair, four vehicles swapping through one point) the QP's answer
+is a pure brake along n and the vehicles stop facing each other.  Where a vehicle's nominal command violates
+a constraint, a small sideways term (`right_hand_acc_m_s2`, to the vehicle's right of its approach) is added
+to the nominal before the projection: everyone turns right, as in traffic, and the projection still keeps
+every constraint (the bias changes only what the QP starts from, never its constraints).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from model.airframe import Airframe
+
+ALL_PAIRS_MAX_N = 16
+"""Up to this many bodies the neighbour pairs come from one vectorised all-pairs distance; above, a k-d tree."""
+
+
+def default_r_safe_m(airframe: Airframe | None = None) -> float:
+    """0.5 m centre to centre plus the airframe's size (tip to tip of its arms: 2 l)."""
+    a = airframe or Airframe()
+    return 0.5 + 2.0 * a.arm_length_m
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyConfig:
+    r_safe_m: float = dataclasses.field(default_factory=default_r_safe_m)
+    """Smallest allowed centre-to-centre distance between two vehicles, and centre-to-surface to an obstacle."""
+    margin_m: float = 0.03
+    """The barrier keeps D_s = r_safe + margin: room for the delay between command and acceleration."""
+    brake_acc_m_s2: float = 2.0
+    """Each vehicle's braking share alpha_i (m/s^2), well inside what the tilt limit allows (g tan 35 deg)."""
+    gamma_s: float = 1.5
+    """Class-K gain of dh/dt >= -gamma h (1/s)."""
+    neighbour_radius_m: float = 3.0
+    """Neighbours (and obstacles) farther than this are ignored: safe while closing speeds stay below
+    sqrt(2 alpha (radius - D_s)) (about 4 m/s for two vehicles with the defaults)."""
+    right_hand_acc_m_s2: float = 1.0
+    """The sideways deadlock-breaking term added to a nominal command that violates a constraint."""
+    lost_growth_m_s: float = 0.5
+    """An uncontrolled vehicle's uncertainty radius grows this fast from its last report..."""
+    lost_growth_max_m: float = 2.0
+    """...up to this radius."""
+    lost_carry_s: float = 1.0
+    """Its last velocity is carried forward this long, then it is taken as stopped (its failsafe brakes)."""
+    iterations: int = 40
+    """Sweeps of the dual coordinate ascent at most (it stops once every constraint holds to 1e-9)."""
+
+    def __post_init__(self) -> None:
+        for name in ("r_safe_m", "brake_acc_m_s2", "gamma_s", "neighbour_radius_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"safety {name} must be a positive number, got {v!r}")
+        for name in ("margin_m", "right_hand_acc_m_s2", "lost_growth_m_s", "lost_growth_max_m", "lost_carry_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"safety {name} must be >= 0, got {v!r}")
+
+    @property
+    def d_s_m(self) -> float:
+        return self.r_safe_m + self.margin_m
+
+
+@dataclasses.dataclass(frozen=True)
+class Cylinder:
+    """A vertical cylinder standing on the ground: axis at (north, east), from z = 0 up to `height_m`."""
+
+    center_ne_m: tuple[float, float]
+    radius_m: float
+    height_m: float = 100.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    """An axis-aligned box, corners in NED (m)."""
+
+    min_ned_m: tuple[float, float, float]
+    max_ned_m: tuple[float, float, float]
+
+
+@dataclasses.dataclass
+class UncontrolledVehicles:
+    """Vehicles the ground station does not command (lost, silent, on their own failsafe, not in the mission):
+    their last known state and its age (s) at the time of the commands being filtered."""
+
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    age_s: np.ndarray
+
+    @classmethod
+    def none(cls) -> "UncontrolledVehicles":
+        return cls(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+
+
+@dataclasses.dataclass
+class SafetyOutput:
+    acc_ned_m_s2: np.ndarray
+    """Filtered commanded accelerations (K, 3), NED; rows the filter left alone are the nominal's, bit for bit."""
+    changed: np.ndarray
+    """(K,) bool: the filter changed this vehicle's command."""
+    change_m_s2: np.ndarray
+    """(K,) |u - u0|."""
+    constraints: int
+    """Constraints (neighbour pairs and obstacles in range) seen in this update."""
+
+
+def nearest_on_obstacles(pos_ned_m: np.ndarray, cylinders: tuple[Cylinder, ...], boxes: tuple[Box, ...]):
+    """Nearest surface points: (K, C + B, 3) points and (K, C + B) distances (0 inside)."""
+    p = np.asarray(pos_ned_m, float)
+    out_q, out_d = [], []
+    if cylinders:
+        c = np.array([cy.center_ne_m for cy in cylinders], float)  # (C, 2)
+        r = np.array([cy.radius_m for cy in cylinders], float)
+        top = -np.array([cy.height_m for cy in cylinders], float)
+        w = p[:, None, :2] - c[None]  # (K, C, 2)
+        rho = np.hypot(w[..., 0], w[..., 1])
+        scale = np.where(rho > r[None], r[None] / np.maximum(rho, 1e-12), 1.0)
+        qh = c[None] + w * scale[..., None]
+        qz = np.clip(p[:, None, 2], top[None], 0.0)
+        q = np.concatenate((qh, qz[..., None]), axis=-1)
+        inside = (rho <= r[None]) & (p[:, None, 2] >= top[None]) & (p[:, None, 2] <= 0.0)
+        # inside: the nearest surface point is on the side wall, radially out
+        side = c[None] + w * (r[None] / np.maximum(rho, 1e-12))[..., None]
+        q = np.where(inside[..., None], np.concatenate((side, p[:, None, 2:3].repeat(len(r), 1)), -1), q)
+        out_q.append(q)
+        out_d.append(np.where(inside, 0.0, np.linalg.norm(p[:, None] - q, axis=-1)))
+    if boxes:
+        lo = np.array([b.min_ned_m for b in boxes], float)
+        hi = np.array([b.max_ned_m for b in boxes], float)
+        q = np.clip(p[:, None], lo[None], hi[None])
+        out_q.append(q)
+        out_d.append(np.linalg.norm(p[:, None] - q, axis=-1))
+    if not out_q:
+        return np.zeros((p.shape[0], 0, 3)), np.zeros((p.shape[0], 0))
+    return np.concatenate(out_q, axis=1), np.concatenate(out_d, axis=1)
+
+
+class SafetyFilter:
+    """The CBF filter (module docstring); `filter()` is one update of a set of vehicles."""
+
+    def __init__(self, config: SafetyConfig | None = None, *, cylinders: tuple[Cylinder, ...] = (),
+                 boxes: tuple[Box, ...] = ()) -> None:
+        self.config = config or SafetyConfig()
+        self.cylinders = tuple(cylinders)
+        self.boxes = tuple(boxes)
+
+    def predict(self, others: UncontrolledVehicles):
+        """Uncontrolled vehicles carried forward: positions, velocities and uncertainty radii now."""
+        c = self.config
+        age = np.maximum(np.asarray(others.age_s, float), 0.0)
+        carry = np.minimum(age, c.lost_carry_s)[:, None]
+        pos = others.pos_ned_m + others.vel_ned_m_s * carry
+        vel = np.where((age < c.lost_carry_s)[:, None], others.vel_ned_m_s, 0.0)
+        radius = np.minimum(c.lost_growth_m_s * age, c.lost_growth_max_m)
+        growing = np.where(c.lost_growth_m_s * age < c.lost_growth_max_m, c.lost_growth_m_s, 0.0)
+        return pos, vel, radius, growing
+
+    def filter(self, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, acc_ned_m_s2: np.ndarray,
+               rows: np.ndarray | None = None, others: UncontrolledVehicles | None = None) -> SafetyOutput:
+        """Filter the nominal commands `acc_ned_m_s2` (K, 3) of vehicles `rows` (K,) of the controlled fleet
+        (pos, vel (N, 3): every vehicle the ground station commands, at the commands' time); `rows` None: all N.
+        Neighbours are the other controlled vehicles (half of each pair's constraint), `others` and the
+        static obstacles (the whole constraint)."""
+        c = self.config
+        pos = np.asarray(pos_ned_m, float)
+        vel = np.asarray(vel_ned_m_s, float)
+        u0 = np.asarray(acc_ned_m_s2, float)
+        n_all = pos.shape[0]
+        rows = np.arange(n_all) if rows is None else np.asarray(rows, int)
+        k = rows.size
+        # ---- constraint rows: (owner row, normal n (away from the neighbour), dv, d, D_s, alpha, share, growth)
+        own, nrm_parts, dv_parts, ds_parts, al_parts, sh_parts, pt_parts = [], [], [], [], [], [], []
+        a = c.brake_acc_m_s2
+        fin = np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
+        ii, jj = self._pairs(pos, rows, fin)
+        if ii.size:
+            own.append(ii)
+            dp = pos[rows[ii]] - pos[jj]
+            nrm_parts.append(dp)
+            dv_parts.append(vel[rows[ii]] - vel[jj])
+            ds_parts.append(np.full(ii.size, c.d_s_m))
+            al_parts.append(np.full(ii.size, 2.0 * a))
+            sh_parts.append(np.full(ii.size, 0.5))
+            pt_parts.append(np.ones(ii.size, bool))
+        if others is not None and len(others.pos_ned_m):
+            opos, ovel, orad, ogrow = self.predict(others)
+            ok = np.isfinite(opos).all(axis=1) & np.isfinite(ovel).all(axis=1)
+            dp = pos[rows][:, None] - opos[None]  # (K, U, 3)
+            dist = np.linalg.norm(dp, axis=-1)
+            ri, oj = np.nonzero((dist < c.neighbour_radius_m + orad[None]) & ok[None])
+            if ri.size:
+                own.append(ri)
+                nn = dp[ri, oj] / np.maximum(dist[ri, oj], 1e-12)[:, None]
+                nrm_parts.append(dp[ri, oj])
+                # the uncertainty radius grows towards us: the obstacle's surface closes at `growing`
+                dv_parts.append(vel[rows[ri]] - ovel[oj] + ogrow[oj][:, None] * nn)
+                ds_parts.append(c.d_s_m + orad[oj])
+                al_parts.append(np.full(ri.size, a))
+                sh_parts.append(np.ones(ri.size))
+                pt_parts.append(np.ones(ri.size, bool))
+        if self.cylinders or self.boxes:
+            q, dist = nearest_on_obstacles(pos[rows], self.cylinders, self.boxes)
+            ri, oj = np.nonzero(dist < c.neighbour_radius_m)
+            if ri.size:
+                own.append(ri)
+                dp = pos[rows[ri]] - q[ri, oj]
+                nrm_parts.append(dp)
+                dv_parts.append(vel[rows[ri]])
+                ds_parts.append(np.full(ri.size, c.d_s_m))
+                al_parts.append(np.full(ri.size, a))
+                sh_parts.append(np.ones(ri.size))
+                pt_parts.append(np.zeros(ri.size, bool))
+        if not own:
+            return SafetyOutput(u0, np.zeros(k, bool), np.zeros(k), 0)
+        owner = np.concatenate(own)
+        dp = np.concatenate(nrm_parts)
+        dv = np.concatenate(dv_parts)
+        d = np.maximum(np.linalg.norm(dp, axis=1), 1e-9)
+        n = dp / d[:, None]
+        d_s = np.concatenate(ds_parts)
+        alpha = np.concatenate(al_parts)
+        share = np.concatenate(sh_parts)
+        b = share * barrier_bound(d, n, dv, d_s, alpha, c.gamma_s, np.concatenate(pt_parts))
+        g = -n  # constraint g . u_i <= b
+        n_constraints = int(owner.size)
+        viol = np.einsum("ij,ij->i", g, u0[owner]) - b
+        bad_rows = viol > 0.0
+        if not bad_rows.any():
+            return SafetyOutput(u0, np.zeros(k, bool), np.zeros(k), n_constraints)
+        # only vehicles with a violated constraint are solved (every one of their constraints, violated or not)
+        act = np.unique(owner[bad_rows])
+        keep = np.isin(owner, act)
+        owner, g, b, n = owner[keep], g[keep], b[keep], n[keep]
+        start = u0[act].copy()
+        if c.right_hand_acc_m_s2 > 0.0:
+            # the vehicle's right of its approach (-n): (n_e, -n_n); summed over its violated constraints
+            side = np.column_stack((n[:, 1], -n[:, 0], np.zeros(len(n))))
+            hn = np.hypot(side[:, 0], side[:, 1])
+            side = side / np.maximum(hn, 1e-9)[:, None] * (viol[keep] > 0.0)[:, None]
+            loc = np.searchsorted(act, owner)
+            push = np.zeros((act.size, 3))
+            np.add.at(push, loc, side)
+            pn = np.linalg.norm(push, axis=1)
+            start += push * (c.right_hand_acc_m_s2 / np.maximum(pn, 1e-9))[:, None] * (pn > 1e-9)[:, None]
+        # the filter never adds downward acceleration (u_z <= u0_z, NED): a vehicle low over the ground could
+        # be pushed into it; climbing or turning out of a conflict is always allowed
+        owner = np.concatenate((owner, act))
+        g = np.concatenate((g, np.tile([0.0, 0.0, 1.0], (act.size, 1))))
+        b = np.concatenate((b, u0[act, 2]))
+        u = solve_halfspace_qp(start, owner, act, g, b, c.iterations)
+        out = u0.copy()
+        out[act] = u
+        change = np.zeros(k)
+        change[act] = np.linalg.norm(u - u0[act], axis=1)
+        changed = np.zeros(k, bool)
+        changed[act] = True
+        return SafetyOutput(out, changed, change, n_constraints)
+
+    def _pairs(self, pos: np.ndarray, rows: np.ndarray, fin: np.ndarray):
+        """(row index into `rows`, neighbour index into pos) for every neighbour within range."""
+        r = self.config.neighbour_radius_m
+        n = pos.shape[0]
+        if n < 2:
+            return np.zeros(0, int), np.zeros(0, int)
+        if n <= ALL_PAIRS_MAX_N:
+            dp = pos[rows][:, None] - pos[None]
+            dist = np.linalg.norm(dp, axis=-1)
+            close = (dist < r) & (rows[:, None] != np.arange(n)[None]) & fin[rows][:, None] & fin[None]
+            ii, jj = np.nonzero(close)
+            return ii, jj
+        p = np.where(fin[:, None], pos, 1e12 + np.arange(n)[:, None] * 1e6)  # non-finite: far away from all
+        tree = cKDTree(p)
+        if rows.size == n and np.array_equal(rows, np.arange(n)):
+            pairs = tree.query_pairs(r, output_type="ndarray")
+            if pairs.size == 0:
+                return np.zeros(0, int), np.zeros(0, int)
+            return np.concatenate((pairs[:, 0], pairs[:, 1])), np.concatenate((pairs[:, 1], pairs[:, 0]))
+        sub = cKDTree(p[rows])
+        m = sub.sparse_distance_matrix(tree, r, output_type="ndarray")
+        ii, jj = m["i"].astype(int), m["j"].astype(int)
+        keep = rows[ii] != jj
+        return ii[keep], jj[keep]
+
+
+def barrier_bound(d: np.ndarray, n: np.ndarray, dv: np.ndarray, d_s: np.ndarray, alpha: np.ndarray,
+                  gamma_s: float, point: np.ndarray) -> np.ndarray:
+    """b of -n . (a_i - a_j) <= b (module docstring), vectorised over pairs; the gap d - D_s is floored at 1 mm
+    (inside D_s the bound asks for a strong push apart when closing, nothing when separating).
+
+    `point`: the neighbour is a point (a vehicle), whose distance curves by (|dv|^2 - (n . dv)^2) / d.  For a
+    convex obstacle (cylinder, box) the distance's curvature term is >= 0 but smaller (0 on a face, over the
+    axis distance on a cylinder's side): it is dropped, which is conservative."""
+    gap = np.maximum(d - d_s, 1e-3)
+    root = np.sqrt(2.0 * alpha * gap)
+    nv = np.einsum("ij,ij->i", n, dv)
+    h = root + nv
+    tangential = np.where(point, (np.einsum("ij,ij->i", dv, dv) - nv * nv) / d, 0.0)
+    return gamma_s * h + tangential + alpha * nv / root
+
+
+def solve_halfspace_qp(u0: np.ndarray, owner: np.ndarray, act: np.ndarray, g: np.ndarray, b: np.ndarray,
+                       iterations: int) -> np.ndarray:
+    """min |u - u0|^2 s.t. g_r . u_owner(r) <= b_r, for every vehicle in `act` at once (rows g unit length).
+
+    Hildreth's dual coordinate ascent: lambda_r <- max(0, lambda_r + g_r . u - b_r), u = u0 - sum lambda_r g_r;
+    it converges to the QP's exact solution (the Euclidean projection onto the polyhedron) when it is not
+    empty.  Vectorised: the constraints are packed per vehicle (A, R, 3) and swept column by column.
+    """
+    loc = np.searchsorted(act, owner)
+    order = np.argsort(loc, kind="stable")
+    loc_s = loc[order]
+    first = np.searchsorted(loc_s, np.arange(act.size))
+    rank = np.arange(loc_s.size) - first[loc_s]
+    r_max = int(rank.max()) + 1
+    gp = np.zeros((act.size, r_max, 3))
+    bp = np.full((act.size, r_max), np.inf)
+    gp[loc_s, rank] = g[order]
+    bp[loc_s, rank] = b[order]
+    valid = np.isfinite(bp)
+    bp = np.where(valid, bp, 0.0)
+    lam = np.zeros((act.size, r_max))
+    u = u0.copy()
+    for _ in range(max(1, iterations)):
+        for r in range(r_max):
+            gr = gp[:, r]
+            step = np.einsum("ij,ij->i", gr, u) - bp[:, r]
+            new = np.where(valid[:, r], np.maximum(0.0, lam[:, r] + step), 0.0)
+            u -= (new - lam[:, r])[:, None] * gr
+            lam[:, r] = new
+        worst = np.einsum("akj,aj->ak", gp, u) - bp
+        if not np.any(worst[valid] > 1e-9):
+            break
+    return u
