@@ -61,7 +61,7 @@ class SafetyConfig:
     neighbour_radius_m: float = 3.0
     """Neighbours (and obstacles) farther than this are ignored: safe while closing speeds stay below
     sqrt(2 alpha (radius - D_s)) (about 4 m/s for two vehicles with the defaults)."""
-    right_hand_acc_m_s2: float = 1.0
+    right_hand_acc_m_s2: float = 2.0
     """The sideways deadlock-breaking term added to a nominal command that violates a constraint."""
     lost_growth_m_s: float = 0.5
     """An uncontrolled vehicle's uncertainty radius grows this fast from its last report..."""
@@ -70,7 +70,7 @@ class SafetyConfig:
     lost_carry_s: float = 1.0
     """Its last velocity is carried forward this long, then it is taken as stopped (its failsafe brakes)."""
     iterations: int = 40
-    """Sweeps of the dual coordinate ascent at most (it stops once every constraint holds to 1e-9)."""
+    """Sweeps of the dual coordinate ascent at most (it stops once no multiplier moves by 1e-9)."""
 
     def __post_init__(self) -> None:
         for name in ("r_safe_m", "brake_acc_m_s2", "gamma_s", "neighbour_radius_m"):
@@ -219,7 +219,7 @@ class SafetyFilter:
                 nn = dp[ri, oj] / np.maximum(dist[ri, oj], 1e-12)[:, None]
                 nrm_parts.append(dp[ri, oj])
                 # the uncertainty radius grows towards us: the obstacle's surface closes at `growing`
-                dv_parts.append(vel[rows[ri]] - ovel[oj] + ogrow[oj][:, None] * nn)
+                dv_parts.append(vel[rows[ri]] - ovel[oj] - ogrow[oj][:, None] * nn)
                 ds_parts.append(c.d_s_m + orad[oj])
                 al_parts.append(np.full(ri.size, a))
                 sh_parts.append(np.ones(ri.size))
@@ -310,18 +310,22 @@ class SafetyFilter:
 
 def barrier_bound(d: np.ndarray, n: np.ndarray, dv: np.ndarray, d_s: np.ndarray, alpha: np.ndarray,
                   gamma_s: float, point: np.ndarray) -> np.ndarray:
-    """b of -n . (a_i - a_j) <= b (module docstring), vectorised over pairs; the gap d - D_s is floored at 1 mm
-    (inside D_s the bound asks for a strong push apart when closing, nothing when separating).
+    """b of -n . (a_i - a_j) <= b (module docstring), vectorised over pairs.
+
+    Within 1 mm of D_s, or inside it (a start too close, a growing uncertainty), the square root's barrier is
+    replaced by the linear h = n . dv + gamma (d - D_s) (equal to it at the boundary, up to the 1 mm), whose
+    condition dh/dt >= -gamma h drives the gap back to zero like a critically damped spring.
 
     `point`: the neighbour is a point (a vehicle), whose distance curves by (|dv|^2 - (n . dv)^2) / d.  For a
     convex obstacle (cylinder, box) the distance's curvature term is >= 0 but smaller (0 on a face, over the
     axis distance on a cylinder's side): it is dropped, which is conservative."""
-    gap = np.maximum(d - d_s, 1e-3)
-    root = np.sqrt(2.0 * alpha * gap)
+    gap = d - d_s
+    root = np.sqrt(2.0 * alpha * np.maximum(gap, 1e-3))
     nv = np.einsum("ij,ij->i", n, dv)
-    h = root + nv
     tangential = np.where(point, (np.einsum("ij,ij->i", dv, dv) - nv * nv) / d, 0.0)
-    return gamma_s * h + tangential + alpha * nv / root
+    outside = gamma_s * (root + nv) + alpha * nv / root
+    inside = 2.0 * gamma_s * nv + gamma_s * gamma_s * gap
+    return np.where(gap > 1e-3, outside, inside) + tangential
 
 
 def solve_halfspace_qp(u0: np.ndarray, owner: np.ndarray, act: np.ndarray, g: np.ndarray, b: np.ndarray,
@@ -347,13 +351,15 @@ def solve_halfspace_qp(u0: np.ndarray, owner: np.ndarray, act: np.ndarray, g: np
     lam = np.zeros((act.size, r_max))
     u = u0.copy()
     for _ in range(max(1, iterations)):
+        moved = 0.0
         for r in range(r_max):
             gr = gp[:, r]
             step = np.einsum("ij,ij->i", gr, u) - bp[:, r]
             new = np.where(valid[:, r], np.maximum(0.0, lam[:, r] + step), 0.0)
-            u -= (new - lam[:, r])[:, None] * gr
+            dl = new - lam[:, r]
+            u -= dl[:, None] * gr
             lam[:, r] = new
-        worst = np.einsum("akj,aj->ak", gp, u) - bp
-        if not np.any(worst[valid] > 1e-9):
+            moved = max(moved, float(np.abs(dl).max()))
+        if moved < 1e-9:  # the multipliers settled: u is the projection (feasible and optimal)
             break
     return u

@@ -18,7 +18,7 @@ from gcs.station import Station
 from gcs.web import WebError
 from gcs.web import commands as web_commands
 from link.transport import RealtimeGc
-from scenarios.spec import ScenarioError
+from scenarios.spec import ScenarioError, add_safety_arguments
 
 
 class UsageError(Exception):
@@ -63,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-plots", action="store_true", help="skip the plots")
     r.add_argument("--quiet", action="store_true", help="no progress line")
     web_commands.add_web_option(r)
+    add_safety_arguments(r)
 
     c = sub.add_parser("console", help="interactive console (vehicles, arm, mode, formation, param, ...)")
     common(c)
@@ -138,9 +139,9 @@ class _Interrupts:
 
 def run_command(args) -> int:
     from gcs import report
-    from scenarios.spec import load
+    from scenarios.spec import load, with_safety_arguments
 
-    spec = load(args.scenario)
+    spec = with_safety_arguments(load(args.scenario), args)
     if not 1.0 <= args.rate <= 200.0:
         raise UsageError(f"--rate must be within 1..200 Hz, got {args.rate:g}")
     sysids = None

@@ -9,6 +9,11 @@ The leader's state seen by a follower is the leader's latest telemetry carried t
 time by the leader's velocity and its reference acceleration (`leader_at`), never further than the
 staleness bound (checked by the caller).
 
+Safety (flight.safety, docs/safety.md): with a filter, every commanded acceleration (the leader's LQR and the
+followers' formation law alike) passes the collision-avoidance filter before the inversion, against a
+`SafetyScene`: the vehicles the station commands (their latest states, carried to the commands' time) and
+those it does not (lost, silent, not in the mission: obstacles with a growing uncertainty).
+
 Slot transitions (shape or spacing changed in flight, a follower promoted to leader): the followers are
 reassigned to the new slots by the assignment that minimises the sum of squared displacements
 (scipy.optimize.linear_sum_assignment, as in Turpin, Michael and Kumar's CAPT, 2014), and every slot moves
@@ -27,28 +32,72 @@ from flight.attitude import AttitudeThrustSetpoint
 from flight.formation import FormationGains, FormationOutput, FormationSmc, LeaderState, SlotReference
 from flight.planner import min_jerk_profile, timed_for_limits
 from flight.position import PositionLqr, ThrustLimits, acceleration_to_attitude_thrust
+from flight.safety import SafetyFilter, UncontrolledVehicles
 from model.airframe import Airframe
+
+
+@dataclasses.dataclass
+class SafetyScene:
+    """What the safety filter sees for one batch of commands: every commanded vehicle's state (N, 3), and the
+    vehicles not commanded; `rows` (K,) are the batch's vehicles among the N."""
+
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    rows: np.ndarray
+    others: UncontrolledVehicles
+
+
+@dataclasses.dataclass
+class SafetyStats:
+    """The filter's activity over a mission: vehicle-updates filtered, changed, and the largest change."""
+
+    updates: int = 0
+    changed: int = 0
+    max_change_m_s2: float = 0.0
+    changed_at: list = dataclasses.field(default_factory=list)
+    """(t_s, sysid) of every changed command, for the top view."""
 
 
 class FleetController:
     def __init__(self, airframe: Airframe | None = None, *, position: PositionLqr | None = None,
-                 formation_gains: FormationGains | None = None, limits: ThrustLimits | None = None) -> None:
+                 formation_gains: FormationGains | None = None, limits: ThrustLimits | None = None,
+                 safety: SafetyFilter | None = None) -> None:
         self.airframe = airframe or Airframe()
         self.limits = limits or ThrustLimits()
         self.position = position or PositionLqr(self.airframe, limits=self.limits)
         self.formation = FormationSmc(formation_gains)
+        self.safety = safety
+        self.stats = SafetyStats()
+        self.last_changed = np.zeros(0, dtype=bool)
+        """Which vehicles of the last track/follow call the filter changed."""
+
+    def _safe(self, acc_ned_m_s2: np.ndarray, scene: SafetyScene | None) -> np.ndarray:
+        if self.safety is None or scene is None:
+            self.last_changed = np.zeros(len(acc_ned_m_s2), dtype=bool)
+            return acc_ned_m_s2
+        out = self.safety.filter(scene.pos_ned_m, scene.vel_ned_m_s, acc_ned_m_s2, scene.rows, scene.others)
+        self.stats.updates += len(acc_ned_m_s2)
+        self.stats.changed += int(out.changed.sum())
+        if out.changed.any():
+            self.stats.max_change_m_s2 = max(self.stats.max_change_m_s2, float(out.change_m_s2.max()))
+        self.last_changed = out.changed
+        return out.acc_ned_m_s2
 
     def track(self, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, ref_pos_ned_m: np.ndarray,
-              ref_vel_ned_m_s: np.ndarray, ref_acc_ned_m_s2: np.ndarray, yaw_rad: np.ndarray) -> AttitudeThrustSetpoint:
-        """Vehicles (K, 3) on their own references (K, 3): the position LQR with feed-forward."""
-        return self.position.update(pos_ned_m, vel_ned_m_s, ref_pos_ned_m, ref_vel_ned_m_s, ref_acc_ned_m_s2,
-                                    yaw_rad)
+              ref_vel_ned_m_s: np.ndarray, ref_acc_ned_m_s2: np.ndarray, yaw_rad: np.ndarray,
+              scene: SafetyScene | None = None) -> AttitudeThrustSetpoint:
+        """Vehicles (K, 3) on their own references (K, 3): the position LQR with feed-forward (then the safety
+        filter against `scene`, when there is one)."""
+        acc = self.position.acceleration(pos_ned_m, vel_ned_m_s, ref_pos_ned_m, ref_vel_ned_m_s, ref_acc_ned_m_s2)
+        return acceleration_to_attitude_thrust(self._safe(acc, scene), yaw_rad, self.airframe, self.limits)
 
     def follow(self, leader: LeaderState, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray,
-               slots: SlotReference) -> tuple[AttitudeThrustSetpoint, FormationOutput]:
-        """Followers (M, 3) on their slots: the sliding-mode law, then the exact inversion."""
+               slots: SlotReference, scene: SafetyScene | None = None) -> tuple[AttitudeThrustSetpoint, FormationOutput]:
+        """Followers (M, 3) on their slots: the sliding-mode law, the safety filter (with a `scene`), then the
+        exact inversion."""
         out = self.formation.update(leader, pos_ned_m, vel_ned_m_s, slots)
-        sp = acceleration_to_attitude_thrust(out.acc_ned_m_s2, leader.yaw_rad, self.airframe, self.limits)
+        sp = acceleration_to_attitude_thrust(self._safe(out.acc_ned_m_s2, scene), leader.yaw_rad, self.airframe,
+                                             self.limits)
         return sp, out
 
 

@@ -37,8 +37,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from flight.formation import LeaderState, SlotReference
 from flight.planner import Trajectory, landing, timed_for_limits
+from flight.safety import UncontrolledVehicles
 from flight.shapes import formation_slots
-from gcs.controller import FleetController, SlotTransition, assign_slots, leader_at
+from gcs.controller import FleetController, SafetyScene, SlotTransition, assign_slots, leader_at
 from gcs.fleet import Vehicle
 from gcs.profiles import Profile, profile_for
 from gcs.station import Station
@@ -128,7 +129,7 @@ class Mission:
         self.st = station
         self.spec = spec
         self.cfg = config or MissionConfig()
-        self.ctrl = FleetController(self.cfg.airframe)
+        self.ctrl = FleetController(self.cfg.airframe, safety=spec.safety_filter(self.cfg.airframe))
         self.phase = Phase.WAIT
         self.error: str | None = None
         self.events: list[tuple[float, str]] = []
@@ -720,8 +721,9 @@ class Mission:
         hold = self.hold_ned_m.setdefault(v.sysid, fleet.pos_ned_m[s].copy())
         yaw = quat.yaw_of(fleet.q_wxyz[s]) if np.all(np.isfinite(fleet.q_wxyz[s])) else 0.0
         sp = self.ctrl.track(fleet.pos_ned_m[s:s + 1], fleet.vel_ned_m_s[s:s + 1], hold[None], np.zeros((1, 3)),
-                             np.zeros((1, 3)), np.array([yaw]))
+                             np.zeros((1, 3)), np.array([yaw]), scene=self._safety_scene(t_fleet_s, [s]))
         self._send(v, t_fleet_s, sp.q_wxyz[0], sp.thrust_n[0])
+        self._note_safety(t_fleet_s, [v])
 
     def _command(self, fresh: list[int]) -> None:
         fleet = self.st.fleet
@@ -746,8 +748,9 @@ class Mission:
             tm = fleet.pos_t_s[s] - self.t0_s
             p, vv, a, yaw, _, _ = self._leader_sample(tm)
             sp = self.ctrl.track(fleet.pos_ned_m[s:s + 1], fleet.vel_ned_m_s[s:s + 1], p[None], vv[None], a[None],
-                                 np.array([yaw]))
+                                 np.array([yaw]), scene=self._safety_scene(fleet.pos_t_s[s], [s]))
             self._send(lead, fleet.pos_t_s[s], sp.q_wxyz[0], sp.thrust_n[0])
+            self._note_safety(fleet.pos_t_s[s], [lead])
             self.lead_err_m = float(np.linalg.norm(fleet.pos_ned_m[s] - p))
             if self.cfg.record:
                 self.rec.leader_ref.append((tm, p[0], p[1], p[2], yaw, lead.sysid))
@@ -803,12 +806,38 @@ class Mission:
                                  None if ref.rate_frd_m_s is None else np.broadcast_to(ref.rate_frd_m_s, ref.offset_frd_m.shape)[rows],
                                  None if ref.acc_frd_m_s2 is None else np.broadcast_to(ref.acc_frd_m_s2, ref.offset_frd_m.shape)[rows])
             fs = slots[g]
-            sp, out = self.ctrl.follow(leader, fleet.pos_ned_m[fs], fleet.vel_ned_m_s[fs], sref)
+            sp, out = self.ctrl.follow(leader, fleet.pos_ned_m[fs], fleet.vel_ned_m_s[fs], sref,
+                                       scene=self._safety_scene(t, fs))
+            self._note_safety(t, [fol[j] for j in g])
             err = np.linalg.norm(out.error_frd_m, axis=1)
             for n_, j in enumerate(g):
                 v = fol[j]
                 self._send(v, t, sp.q_wxyz[n_], sp.thrust_n[n_])
                 self.form_err_m[v.sysid] = float(err[n_])
+
+    # ---- safety (flight.safety through controller.FleetController) -----------------------------------
+    def _safety_scene(self, t_s: float, slots) -> SafetyScene | None:
+        """The filter's view for commands at fleet time t_s to the vehicles in `slots`: the vehicles flying in
+        the formation (carried to t_s), and every other vehicle heard (lost, silent, not in the mission) as an
+        obstacle with its last state and that state's age."""
+        if self.ctrl.safety is None:
+            return None
+        fleet = self.st.fleet
+        flying = [v.slot for v in ([self.leader] if self.leader is not None else []) + self.followers if not v.lost]
+        flying += [s for s in slots if s not in flying]
+        idx = np.array(flying, dtype=int)
+        dt = (t_s - fleet.pos_t_s[idx])[:, None]
+        pos = fleet.pos_ned_m[idx] + fleet.vel_ned_m_s[idx] * np.where(np.isfinite(dt), dt, 0.0)
+        other = np.array(sorted(v.slot for v in fleet.vehicles.values() if v.slot not in set(flying)), dtype=int)
+        others = UncontrolledVehicles(fleet.pos_ned_m[other], fleet.vel_ned_m_s[other], t_s - fleet.pos_t_s[other])
+        rows = np.array([flying.index(s) for s in slots], dtype=int)
+        return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others)
+
+    def _note_safety(self, t_s: float, vehicles: list[Vehicle]) -> None:
+        if self.cfg.record and self.ctrl.last_changed.any():
+            for v, changed in zip(vehicles, self.ctrl.last_changed):
+                if changed:
+                    self.ctrl.stats.changed_at.append((t_s, v.sysid))
 
     # ---- recording -------------------------------------------------------------------------------
     def _record(self, m) -> None:

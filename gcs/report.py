@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from gcs.mission import Mission
-from scenarios.metrics import RunOutcome, compute_metrics, formation_targets
+from flight.safety import nearest_on_obstacles
+from scenarios.metrics import RunOutcome, compute_metrics, formation_targets, safety_figures
 
 
 @dataclasses.dataclass
@@ -92,12 +93,31 @@ def compute(m: Mission, log: GcsLog) -> dict:
     if not np.all(np.isfinite(pos)):
         pos = np.nan_to_num(pos, nan=0.0)
     out = compute_metrics(t=log.t_s, pos_ned_m=pos, leader_ref_ned_m=log.leader_ref_ned_m,
-                          leader_yaw_rad=log.leader_yaw_rad, slots_frd_m=plan.slot_final_frd_m,
+                          leader_yaw_rad=log.leader_yaw_rad, slots_frd_m=plan.slot_end_frd_m,
                           pwm_us=log.pwm_us, armed=log.armed, rotor_thrust_n=rotor,
                           hover_rotor_thrust_n=af.hover_rotor_thrust_n, t_takeoff_end_s=plan.t_takeoff_end_s,
                           t_land_start_s=plan.t_land_start_s, t_land_end_s=plan.t_land_end_s,
-                          t_hover_window_s=hover_window, burst_onset_s=burst, outcome=outcome)
+                          t_hover_window_s=hover_window, burst_onset_s=burst, outcome=outcome,
+                          t_motion_end_s=plan.t_motion_end_s)
+    cylinders, boxes = spec.static_obstacles()
+    obstacle_m = (float(nearest_on_obstacles(pos.reshape(-1, 3), cylinders, boxes)[1].min())
+                  if cylinders or boxes else None)
+    st = m.ctrl.stats
+    out.update(safety_figures(enabled=m.ctrl.safety is not None, r_safe_m=spec.r_safe_for(af), updates=st.updates,
+                              changed=st.changed, max_change_m_s2=st.max_change_m_s2,
+                              min_obstacle_distance_m=obstacle_m))
     return out
+
+
+def safety_marks(m: Mission, log: GcsLog) -> np.ndarray:
+    """(K, N) bool on the log's grid: where the safety filter changed a vehicle's command."""
+    marks = np.zeros((log.t_s.size, len(log.sysids)), dtype=bool)
+    col = {sid: i for i, sid in enumerate(log.sysids)}
+    for t, sid in m.ctrl.stats.changed_at:
+        if sid in col:
+            k = int(np.clip(np.searchsorted(log.t_s, t - m.t0_s), 0, log.t_s.size - 1))
+            marks[k, col[sid]] = True
+    return marks
 
 
 def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict | None = None) -> tuple[dict, list[Path]]:
@@ -143,13 +163,14 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
         if plots:
             from scenarios import plots as plotting
 
-            tgt = formation_targets(log.leader_ref_ned_m, log.leader_yaw_rad, m.plan.slot_final_frd_m) \
+            tgt = formation_targets(log.leader_ref_ned_m, log.leader_yaw_rad, m.plan.slot_end_frd_m) \
                 if m.plan.n_followers else None
             written += plotting.paper_figures(
                 out_dir, t_s=log.t_s, pos_ned_m=log.pos_ned_m, q_wxyz=np.nan_to_num(log.q_wxyz, nan=0.0),
                 pwm_us=np.nan_to_num(log.pwm_us, nan=1000.0), leader_ref_ned_m=log.leader_ref_ned_m,
                 follower_target_ned_m=tgt, title=f"{m.spec.name} (swarm-gcs, from telemetry)",
-                names=[f"UAV {s}" + (" (leader)" if k == 0 else "") for k, s in enumerate(log.sysids)])
+                names=[f"UAV {s}" + (" (leader)" if k == 0 else "") for k, s in enumerate(log.sysids)],
+                safety_changed=safety_marks(m, log), obstacles=sum(m.spec.static_obstacles(), ()))
     return metrics, written
 
 

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from model.airframe import AirframeError
-from scenarios.spec import ScenarioError, builtin_names, get_builtin, load
+from scenarios.spec import ScenarioError, add_safety_arguments, builtin_names, get_builtin, load, with_safety_arguments
 
 SUMMARY_KEYS = ("leader_tracking_rms_m", "leader_tracking_max_m", "formation_settle_s", "formation_rms_m",
                 "formation_max_m", "recovery_s", "min_pair_distance_m", "min_pair_distance_after_settle_m",
@@ -39,15 +39,16 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, type=Path, help="output directory")
     r.add_argument("--no-plots", action="store_true", help="skip the figures")
     r.add_argument("--quiet", action="store_true", help="no progress line")
+    add_safety_arguments(r)
     sub.add_parser("list", help="list the built-in scenarios")
     return p
 
 
-def run(scenario: str, out: Path, *, plots: bool = True, quiet: bool = False) -> dict:
-    """The same as `swarm-sim run`, from Python: returns the metrics."""
+def run(scenario: str, out: Path, *, plots: bool = True, quiet: bool = False, args=None) -> dict:
+    """The same as `swarm-sim run`, from Python: returns the metrics (`args`: --no-safety, --r-safe)."""
     from scenarios.offline import run_scenario, write_outputs
 
-    spec = load(scenario)
+    spec = with_safety_arguments(load(scenario), args)
 
     tty = sys.stderr.isatty()
 
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:16s} {get_builtin(name).description}")
         return 0
     try:
-        metrics = run(args.scenario, args.out, plots=not args.no_plots, quiet=args.quiet)
+        metrics = run(args.scenario, args.out, plots=not args.no_plots, quiet=args.quiet, args=args)
     except (ScenarioError, AirframeError) as exc:
         print(f"swarm-sim: error: {exc}", file=sys.stderr)
         return 2

@@ -357,6 +357,24 @@ def from_mapping(data: dict[str, Any], *, origin: str, bases: dict[str, Scenario
         raise ScenarioError(f"{origin}: {exc}") from None
 
 
+def add_safety_arguments(parser) -> None:
+    """--no-safety and --r-safe, the same on swarm-sim run and swarm-gcs run."""
+    parser.add_argument("--no-safety", action="store_true",
+                        help="switch the collision-avoidance filter off (docs/safety.md)")
+    parser.add_argument("--r-safe", type=float, default=None, metavar="M",
+                        help="smallest allowed separation, m (default: the scenario's, else 0.5 m plus the airframe)")
+
+
+def with_safety_arguments(spec: ScenarioSpec, args) -> ScenarioSpec:
+    """The spec with the CLI's --no-safety / --r-safe applied (ScenarioError on a bad value)."""
+    changes: dict[str, Any] = {}
+    if getattr(args, "no_safety", False):
+        changes["safety"] = False
+    if getattr(args, "r_safe", None) is not None:
+        changes["r_safe_m"] = args.r_safe
+    return spec.replace(**changes) if changes else spec
+
+
 def get_builtin(name: str) -> ScenarioSpec:
     b = _builtin()
     if name not in b:

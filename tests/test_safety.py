@@ -1,0 +1,289 @@
+"""The collision-avoidance safety filter (flight.safety): the QP's analytic answer, properties on a double
+integrator, obstacles, the k-d tree against all pairs; the built-in conflict scenarios offline with the filter
+on and off; one of them through the real firmware and ground station (tests/harness.py)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import flight.safety as safety
+from flight.safety import (Box, Cylinder, SafetyConfig, SafetyFilter, UncontrolledVehicles, default_r_safe_m,
+                           nearest_on_obstacles)
+from model.airframe import Airframe
+from scenarios import cli
+from scenarios.offline import run_scenario
+from scenarios.spec import ScenarioError, load
+
+R_SAFE = default_r_safe_m()
+
+
+def test_default_r_safe_is_half_a_metre_plus_the_airframe():
+    assert R_SAFE == pytest.approx(0.5 + 2 * Airframe().arm_length_m)
+    assert SafetyConfig().r_safe_m == pytest.approx(R_SAFE)
+
+
+def test_nothing_near_leaves_every_command_bit_for_bit():
+    pos = np.array([[0.0, 0.0, -1.0], [5.0, 0.0, -1.0], [0.0, 5.0, -1.0]])
+    vel = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    u0 = np.array([[0.3, -0.2, 0.1], [1.0, 2.0, -0.5], [0.0, 0.0, 0.0]])
+    out = SafetyFilter().filter(pos, vel, u0)
+    assert out.acc_ned_m_s2 is u0 and not out.changed.any() and out.constraints == 0
+
+
+def test_one_active_constraint_is_the_analytic_projection():
+    """Two vehicles closing head-on: one constraint each, so the QP's answer is the projection of u0 onto its
+    half-space, u = u0 - max(0, g.u0 - b) g, with b from the barrier's closed form."""
+    cfg = SafetyConfig(right_hand_acc_m_s2=0.0)
+    pos = np.array([[0.0, 0.0, -1.0], [1.2, 0.1, -1.0]])
+    vel = np.array([[0.8, 0.0, 0.0], [-0.8, 0.0, 0.0]])
+    u0 = np.array([[1.0, 0.5, 0.0], [-1.0, 0.0, 0.0]])
+    out = SafetyFilter(cfg).filter(pos, vel, u0)
+    dp = pos[0] - pos[1]
+    d = np.linalg.norm(dp)
+    n = dp / d
+    dv = vel[0] - vel[1]
+    alpha = 2 * cfg.brake_acc_m_s2
+    root = np.sqrt(2 * alpha * (d - cfg.d_s_m))
+    nv = n @ dv
+    b = 0.5 * (cfg.gamma_s * (root + nv) + (dv @ dv - nv * nv) / d + alpha * nv / root)
+    g = -n
+    expect = u0[0] - max(0.0, g @ u0[0] - b) * g
+    assert g @ u0[0] > b  # the nominal command breaks the barrier
+    np.testing.assert_allclose(out.acc_ned_m_s2[0], expect, atol=1e-9)
+    assert out.changed.all() and out.change_m_s2[0] == pytest.approx(np.linalg.norm(expect - u0[0]))
+
+
+def _double_integrator(filt: SafetyFilter, pos, goal, steps=1500, dt=0.01, others=None):
+    """Vehicles p'' = u on a saturated PD towards their goals, through the filter; min pair distance, final error."""
+    pos = np.array(pos, float)
+    vel = np.zeros_like(pos)
+    d_min = np.inf
+    iu = np.triu_indices(len(pos), 1)
+    for _ in range(steps):
+        u0 = np.clip(2.0 * (goal - pos) - 2.5 * vel, -4.0, 4.0)
+        u = filt.filter(pos, vel, u0, others=others).acc_ned_m_s2
+        vel = vel + u * dt
+        pos = pos + vel * dt
+        d_min = min(d_min, np.linalg.norm(pos[:, None] - pos[None], axis=-1)[iu].min())
+    return d_min, float(np.abs(pos - goal).max()), pos
+
+
+@pytest.mark.timeout(30)
+def test_random_crossings_keep_r_safe_and_still_arrive():
+    """Property over seeded random conflicts: six vehicles swap to random goals through one 3 m square; the filter
+    keeps every pair r_safe apart at every step, and everyone still reaches its goal."""
+    rng = np.random.default_rng(12)
+    for _ in range(3):
+        start = np.column_stack((rng.permutation(6) * 1.0, np.zeros(6), -np.ones(6)))
+        goal = np.column_stack((rng.permutation(6) * 1.0, np.full(6, 3.0), -np.ones(6)))
+        goal = goal[::-1].copy()
+        start[:, 1] = rng.uniform(-0.1, 0.1, 6)  # break the symmetry a little: still head-on conflicts
+        d_min, err, _ = _double_integrator(SafetyFilter(), start, goal, steps=2500)
+        assert d_min >= R_SAFE
+        assert err < 0.05
+
+
+def test_without_the_filter_the_same_crossing_collides():
+    start = np.array([[0.0, 0.0, -1.0], [2.0, 0.0, -1.0]])
+    goal = start[::-1].copy()
+
+    class Off(SafetyFilter):
+        def filter(self, pos, vel, u0, rows=None, others=None):
+            return safety.SafetyOutput(u0, np.zeros(len(u0), bool), np.zeros(len(u0)), 0)
+
+    assert _double_integrator(Off(), start, goal)[0] < 0.1
+    assert _double_integrator(SafetyFilter(), start, goal)[0] >= R_SAFE
+
+
+def test_nearest_points_on_cylinders_and_boxes():
+    cyl = Cylinder((1.0, 2.0), 0.5, height_m=3.0)
+    box = Box((4.0, -1.0, -2.0), (5.0, 1.0, 0.0))
+    p = np.array([[1.0, 4.0, -1.0], [1.0, 2.0, -5.0], [3.0, 0.0, -1.0], [6.0, 2.0, -3.0]])
+    _, d = nearest_on_obstacles(p, (cyl,), (box,))
+    assert d[0, 0] == pytest.approx(1.5)  # beside the cylinder
+    assert d[1, 0] == pytest.approx(2.0)  # above its top at 3 m
+    assert d[2, 1] == pytest.approx(1.0)  # beside the box
+    assert d[3, 1] == pytest.approx(np.sqrt(1.0 + 1.0 + 1.0))  # off a corner
+
+
+def test_a_vehicle_stops_short_of_a_pillar_and_goes_round_it():
+    filt = SafetyFilter(cylinders=(Cylinder((2.5, 0.0), 0.2),))
+    pos = np.array([[0.0, 0.0, -1.0]])
+    goal = np.array([[5.0, 0.0, -1.0]])
+    vel = np.zeros((1, 3))
+    closest = np.inf
+    for _ in range(2000):
+        u0 = np.clip(2.0 * (goal - pos) - 2.5 * vel, -4.0, 4.0)
+        u = filt.filter(pos, vel, u0).acc_ned_m_s2
+        vel = vel + u * 0.01
+        pos = pos + vel * 0.01
+        closest = min(closest, float(nearest_on_obstacles(pos, filt.cylinders, ())[1].min()))
+    assert closest >= R_SAFE
+    assert np.abs(pos - goal).max() < 0.05  # the right-hand rule took it round
+
+
+def test_an_uncontrolled_vehicle_is_kept_clear_of_with_its_growing_uncertainty():
+    """A lost vehicle last seen hovering at (2, 0): a vehicle flying through its spot keeps r_safe plus the
+    uncertainty radius (growing from the report) from it."""
+    cfg = SafetyConfig()
+    filt = SafetyFilter(cfg)
+    pos = np.array([[0.0, 0.0, -1.0]])
+    vel = np.zeros((1, 3))
+    goal = np.array([[4.0, 0.0, -1.0]])
+    lost = np.array([2.0, 0.0, -1.0])
+    worst = np.inf
+    for k in range(2000):
+        age = 0.5 + 0.01 * k
+        others = UncontrolledVehicles(lost[None], np.zeros((1, 3)), np.array([age]))
+        u0 = np.clip(2.0 * (goal - pos) - 2.5 * vel, -4.0, 4.0)
+        u = filt.filter(pos, vel, u0, others=others).acc_ned_m_s2
+        vel = vel + u * 0.01
+        pos = pos + vel * 0.01
+        radius = min(cfg.lost_growth_m_s * age, cfg.lost_growth_max_m)
+        worst = min(worst, float(np.linalg.norm(pos[0] - lost)) - radius)
+    assert worst >= R_SAFE
+
+
+def test_the_kd_tree_finds_the_same_neighbours_as_all_pairs(monkeypatch):
+    rng = np.random.default_rng(3)
+    n = 60
+    grid = np.stack(np.meshgrid(np.arange(10), np.arange(6)), -1).reshape(-1, 2) * 1.1
+    pos = np.column_stack((grid + rng.uniform(-0.1, 0.1, (n, 2)), -np.ones(n)))  # feasible: none too close
+    vel = rng.normal(0.0, 0.3, (n, 3))
+    u0 = rng.normal(0.0, 1.0, (n, 3))
+    tree = SafetyFilter().filter(pos, vel, u0)
+    monkeypatch.setattr(safety, "ALL_PAIRS_MAX_N", 10**6)
+    brute = SafetyFilter().filter(pos, vel, u0)
+    assert tree.changed.any() and tree.constraints == brute.constraints
+    np.testing.assert_array_equal(tree.changed, brute.changed)
+    np.testing.assert_allclose(tree.acc_ned_m_s2, brute.acc_ned_m_s2, atol=1e-9)
+    # a subset of rows (the ground station's batches) sees the same constraints as the whole fleet
+    rows = np.arange(0, n, 3)
+    sub = SafetyFilter().filter(pos, vel, u0[rows], rows=rows)
+    np.testing.assert_allclose(sub.acc_ned_m_s2, brute.acc_ned_m_s2[rows], atol=1e-9)
+
+
+# ---- the built-in conflict scenarios, offline --------------------------------------------------------------
+@pytest.fixture(scope="module")
+def conflict_runs():
+    cache: dict = {}
+
+    def get(name: str, on: bool):
+        if (name, on) not in cache:
+            spec = load(name).replace(safety=on)
+            cache[(name, on)] = run_scenario(spec)
+        return cache[(name, on)]
+
+    return get
+
+
+CONFLICTS = ("swap-4", "cross-10", "reshape-10", "colocated-20", "pillars")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("name", CONFLICTS)
+def test_conflict_scenario_with_and_without_the_filter(conflict_runs, name):
+    on = conflict_runs(name, True).metrics
+    off = conflict_runs(name, False).metrics
+    r_safe = on["r_safe_m"]
+    assert r_safe == pytest.approx(R_SAFE)
+    # filter on: separation at every sample, the mission complete, the formation steady, on time
+    assert on["outcome"] == "COMPLETE" and on["safety_filter"] is True
+    assert on["min_pair_distance_m"] >= r_safe
+    assert on["min_obstacle_distance_m"] is None or on["min_obstacle_distance_m"] >= r_safe
+    assert on["formation_rms_m"] < 0.01
+    assert on["t_complete_s"] is not None and off["t_complete_s"] is not None
+    assert on["t_complete_s"] <= 1.3 * off["t_complete_s"]  # off: the same plan, nothing in its way
+    assert 0.0 < on["safety_active_fraction"] < 0.5 and on["safety_max_change_m_s2"] > 0.0
+    # filter off: the same plan breaches r_safe
+    assert off["safety_filter"] is False and off["safety_active_fraction"] == 0.0
+    obstacle = off["min_obstacle_distance_m"]
+    breach = off["min_pair_distance_m"] < r_safe or (obstacle is not None and obstacle < r_safe)
+    assert breach
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(60)
+def test_paper_scenario_is_untouched_by_the_filter():
+    """Nothing comes near in the paper's scenarios: the filter never acts (and the run is the one
+    tests/test_scenarios.py checks, filter on by default)."""
+    m = run_scenario(load("paper-s1-d1")).metrics
+    assert m["safety_filter"] is True and m["safety_active_fraction"] == 0.0 and m["safety_max_change_m_s2"] == 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(60)
+def test_cli_no_safety_flag_and_metrics(tmp_path, capsys):
+    rc = cli.main(["run", "swap-4", "--out", str(tmp_path), "--quiet", "--no-safety", "--no-plots"])
+    assert rc == 1  # COLLISION
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["outcome"] == "COLLISION" and m["safety_filter"] is False
+    for key in ("safety_active_fraction", "safety_max_change_m_s2", "min_obstacle_distance_m", "r_safe_m",
+                "t_complete_s", "min_pair_distance_m"):
+        assert key in m
+    rc = cli.main(["run", "swap-4", "--out", str(tmp_path), "--quiet", "--r-safe", "-1"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("swarm-sim: error:") and "r_safe_m" in err and "\n" not in err
+
+
+@pytest.mark.parametrize("text, hint", [
+    ('[[obstacles]]\nkind = "cone"\n', "cylinder or box"),
+    ('[[obstacles]]\nkind = "cylinder"\ncenter_ne_m = [1, 2]\nradius_m = -1\n', "radius_m"),
+    ('[[obstacles]]\nkind = "box"\nmin_ned_m = [0, 0, -1]\nmax_ned_m = [1, 1, -2]\n', "below"),
+    ('[[reshape]]\nshape = "blob"\n', "reshape shape"),
+    ('[[reshape]]\nleg = 7\nshape = "line"\n', "leg"),
+    ('slots_frd_m = [[1, 2, 0]]\n', "slots_frd_m"),
+    ('safety = "yes"\n', "safety"),
+])
+def test_bad_safety_keys_are_one_line_errors(tmp_path, text, hint):
+    p = tmp_path / "bad.toml"
+    p.write_text('base = "paper-s1"\n' + text)
+    with pytest.raises(ScenarioError) as exc:
+        load(p)
+    assert hint in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_obstacles_and_reshapes_from_toml(tmp_path):
+    p = tmp_path / "ok.toml"
+    p.write_text('base = "paper-s1"\n[[obstacles]]\nkind = "cylinder"\ncenter_ne_m = [1, 2]\nradius_m = 0.3\n'
+                 '[[obstacles]]\nkind = "box"\nmin_ned_m = [3, 3, -2]\nmax_ned_m = [4, 4, 0]\n'
+                 '[[reshape]]\nshape = "line"\nt_after_path_start_s = 2\n')
+    spec = load(p)
+    cyl, box = spec.static_obstacles()
+    assert cyl == (Cylinder((1.0, 2.0), 0.3),) and box == (Box((3.0, 3.0, -2.0), (4.0, 4.0, 0.0)),)
+    from scenarios.mission import build_plan
+
+    plan = build_plan(spec)
+    (move,) = plan.reshapes
+    assert move.t0_s == pytest.approx(plan.t_path_start_s + 2.0)
+    np.testing.assert_allclose(plan.slot_end_frd_m, move.goal_frd_m)
+    np.testing.assert_allclose(plan.slot_reference(move.t0_s + move.duration_s + 1.0).offset_frd_m, move.goal_frd_m)
+    np.testing.assert_allclose(plan.slot_reference_many(np.array([move.t0_s - 1.0]))[0][0], plan.slot_final_frd_m)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_swap_4_through_the_real_firmware_and_ground_station(conflict_runs, tmp_path):
+    """swap-4 flown by the real SITL firmware and the real GCS (its filter hook in gcs.mission / controller) on
+    the in-memory MAVLink link: separation at every recorded sample, COMPLETE, steady formation, on time."""
+    from gcs import report
+    from scenarios.metrics import pair_distances
+    from tests import harness
+
+    spec = load("swap-4")
+    h = harness.build(spec)
+    try:
+        pos = h.run(60.0, record_every=1)
+        assert h.mission.finished and h.mission.succeeded, (h.mission.error, h.mission.events[-3:])
+        m, _ = report.write_outputs(h.mission, tmp_path, plots=True)
+    finally:
+        h.close()
+    assert pair_distances(pos).min() >= R_SAFE  # the SITL's own state, every control period
+    assert m["outcome"] == "COMPLETE" and m["min_pair_distance_m"] >= R_SAFE
+    assert m["formation_rms_m"] < 0.01
+    assert m["t_complete_s"] <= 1.3 * conflict_runs("swap-4", False).metrics["t_complete_s"]
+    assert m["safety_filter"] is True and 0.0 < m["safety_active_fraction"] < 0.5
+    assert (tmp_path / "top_view.png").stat().st_size > 1000
