@@ -261,7 +261,7 @@ def test_obstacles_and_reshapes_from_toml(tmp_path):
     assert move.t0_s == pytest.approx(plan.t_path_start_s + 2.0)
     np.testing.assert_allclose(plan.slot_end_frd_m, move.goal_frd_m)
     np.testing.assert_allclose(plan.slot_reference(move.t0_s + move.duration_s + 1.0).offset_frd_m, move.goal_frd_m)
-    np.testing.assert_allclose(plan.slot_reference_many(np.array([move.t0_s - 1.0]))[0][0], plan.slot_final_frd_m)
+    np.testing.assert_allclose(plan.slot_reference(move.t0_s - 1.0).offset_frd_m, plan.slot_final_frd_m)
 
 
 @pytest.mark.slow
