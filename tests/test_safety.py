@@ -287,3 +287,51 @@ def test_swap_4_through_the_real_firmware_and_ground_station(conflict_runs, tmp_
     assert m["t_complete_s"] <= 1.3 * conflict_runs("swap-4", False).metrics["t_complete_s"]
     assert m["safety_filter"] is True and 0.0 < m["safety_active_fraction"] < 0.5
     assert (tmp_path / "top_view.png").stat().st_size > 1000
+
+
+def _fly_leader_loss(spec, t_loss_s: float, stop_below_m: float | None = None):
+    """The harness with a PX4 leader (offboard loss: HOLD where it is, then LAND) that falls silent and deaf at
+    mission time t_loss_s; returns the mission and the smallest distance from any other vehicle to it."""
+    from tests import harness
+
+    h = harness.build(spec, personalities=["px4", "ardupilot", "ardupilot"])
+    lead = h.swarm.vehicles[0].ep.transport
+    lost = False
+    d_min = np.inf
+    try:
+        for _ in range(int(60.0 * spec.control_hz)):
+            h.swarm.step()
+            h.clock.t = h.swarm.t_s
+            h.mission.step(h.station.poll())
+            if not lost and h.mission.phase.value == "fly" and h.mission.mission_time() > t_loss_s:
+                lost = True
+                lead.send = lambda data, addr: False  # silent
+                lead.receive = lambda max_datagrams=1024: []  # and deaf
+            if lost:
+                p = h.swarm.fleet.state.pos_ned_m
+                d_min = min(d_min, float(np.linalg.norm(p[1:] - p[0], axis=1).min()))
+                if stop_below_m is not None and d_min < stop_below_m:
+                    break
+            if h.mission.finished:
+                break
+        return h.mission, d_min
+    finally:
+        h.close()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_leader_loss_hover_the_reformed_swarm_keeps_clear_of_the_silent_leader():
+    """leader-loss-hover: a line of three, 1.5 m apart; the leader falls silent while hovering, the ground
+    station promotes the first follower, and the re-formed swarm's path (3 m west, and the other follower's
+    move to its new slot) runs through where the old leader hovers on its own failsafe.  The ground station's
+    filter sees it as an obstacle of growing uncertainty: the real vehicles keep r_safe from it; without the
+    filter they fly into it."""
+    spec = load("paper-s1-d1").replace(name="leader-loss-hover", shape="line", spacing_m=1.5,
+                                       path_ned_m=((0.0, -3.0, -1.0),), hold_after_spread_s=4.0)
+    m, d_on = _fly_leader_loss(spec, 5.0)
+    assert m.phase.value == "done" and m.promotions and m.promotions[0][1:] == (1, 2)
+    assert d_on >= R_SAFE
+    assert m.ctrl.stats.changed > 0
+    _, d_off = _fly_leader_loss(spec.replace(safety=False), 5.0, stop_below_m=R_SAFE)
+    assert d_off < R_SAFE
