@@ -277,11 +277,9 @@ class MetricsStream:
                 out["formation_rms_m"] = out["formation_max_m"] = None
         else:
             out["formation_settle_s"] = out["formation_rms_m"] = out["formation_max_m"] = None
-        if self.t_motion_end_s is not None:
+        if self.t_motion_end_s is not None:  # (given by both runners; the key is absent without it)
             out["t_complete_s"] = settle_time(t, np.column_stack((lerr, ferr)), SETTLE_THRESHOLD_M,
                                               self.t_motion_end_s, self.t_land_start_s)
-        else:
-            out["t_complete_s"] = None
         if self.burst_onset_s is not None:
             both = np.column_stack((lerr, ferr))
             rec = settle_time(t, both, RECOVERY_THRESHOLD_M, self.burst_onset_s, self.t_land_start_s)
