@@ -241,6 +241,8 @@ def encode(msgid: int, snap: TelemetrySnapshot, i: int, vehicle) -> mavlink.MAVL
                                                           MAV_LANDED_STATE[vehicle.landed_state])
     if msgid == P.MSG_HOME_POSITION:
         return vehicle.home_position_message()
+    if msgid == P.MSG_MISSION_CURRENT:
+        return vehicle.mission_current_message()
     if msgid == P.MSG_HEARTBEAT:
         return vehicle.heartbeat_message()
     if msgid == P.MSG_AUTOPILOT_VERSION:

@@ -26,8 +26,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agents import personality as P
 from agents.mavlink_endpoint import MavlinkEndpoint
+from agents.mission import NAV_COMMANDS, RELATIVE_FRAMES, MissionItem, MissionStore
 from agents.personality import ParamSpec, Personality
-from agents.telemetry import StreamScheduler, TelemetrySnapshot
+from agents.telemetry import EARTH_RADIUS_M, StreamScheduler, TelemetrySnapshot
 from model.quaternion import from_euler, from_rotation_vector, multiply, normalize, to_euler, yaw_of
 
 # ---- control demand kinds (one per vehicle row) -----------------------------------------------------------
@@ -55,8 +56,11 @@ POS_MASK_YAW_RATE = 1 << 11
 
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
-"""What the firmware really does (no missions, no MAVFTP, no terrain, no signing)."""
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT)
+"""What the firmware really does (missions, no fence or rally points, no MAVFTP, no terrain, no signing)."""
+WAYPOINT_RADIUS_M = 1.0
+"""A waypoint counts as reached within this distance when its param2 (acceptance radius) is 0."""
 
 
 class ControlDemand:
@@ -152,6 +156,7 @@ class Vehicle:
         self.sp_t_s = -math.inf
         self.att_sp_active = False
         self.taking_off = False
+        self._cmd_frame = mavlink.MAV_FRAME_GLOBAL
         self.once: list[int] = []
         """Message ids asked for once (REQUEST_MESSAGE and friends), sent with this tick's telemetry."""
         self._att_pending = None
@@ -171,6 +176,13 @@ class Vehicle:
         self.battery_warned = 0  # 0 none, 1 low (< 10 %), 2 critical (<= 2 %)
         self.events: list[str] = []
         """STATUSTEXTs sent (for the status log)."""
+        self.mission = MissionStore(home_at_zero=personality.name == "ardupilot")
+        self.mis_seq: int | None = None
+        """The mission item being flown (None: start the current item afresh)."""
+        self.mis_phase = "go"  # "climb" (from the ground), "go", "hold", "land"
+        self.mis_goal = (0.0, 0.0, 0.0)
+        self.mis_until_s = math.inf
+        self.mission_done = False
         self.set_mode(self.mode, announce=False)
 
     # ---- parameters --------------------------------------------------------------------------------
@@ -242,9 +254,9 @@ class Vehicle:
     def heartbeat_message(self):
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
         if self.p.behaviour[self.mode] in ("GUIDED", "ATTITUDE_ONLY", "OFFBOARD", "TAKEOFF", "LAND", "RTL",
-                                           "POSHOLD"):
+                                           "POSHOLD", "MISSION"):
             base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-        if self.p.behaviour[self.mode] in ("TAKEOFF", "LAND", "RTL") or self.mode == "HOLD":
+        if self.p.behaviour[self.mode] in ("TAKEOFF", "LAND", "RTL", "MISSION") or self.mode == "HOLD":
             base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
         if self.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -376,10 +388,6 @@ class Vehicle:
         self.rc_override = (msg.chan1_raw, msg.chan2_raw, msg.chan3_raw, msg.chan4_raw)
         self.rc_override_t_s = self.t_s
 
-    def _on_mission_request_list(self, msg) -> None:
-        self.send(mavlink.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
-                                                        getattr(msg, "mission_type", 0), 0))
-
     def _on_set_mode(self, msg) -> None:
         if self.p.name == "px4":
             main, sub = (msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF
@@ -392,11 +400,15 @@ class Vehicle:
     # commands
     def _on_command_long(self, msg) -> None:
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        self._cmd_frame = mavlink.MAV_FRAME_GLOBAL  # a COMMAND_LONG's position is AMSL
         self._command(msg, msg.command, params)
 
     def _on_command_int(self, msg) -> None:
-        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z)
-        self._command(msg, msg.command, params)
+        # INT32_MAX in x or y means "unset" (PX4's COMMAND_INT handling): NaN, i.e. here
+        x = math.nan if msg.x == 0x7FFFFFFF else msg.x * 1e-7
+        y = math.nan if msg.y == 0x7FFFFFFF else msg.y * 1e-7
+        self._cmd_frame = msg.frame
+        self._command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z))
 
     def _command(self, msg, command: int, params) -> None:
         handler = _COMMANDS.get(command)
@@ -468,6 +480,49 @@ class Vehicle:
 
     def _cmd_rtl(self, params) -> int:
         return mavlink.MAV_RESULT_ACCEPTED if self.request_mode("RTL") else mavlink.MAV_RESULT_FAILED
+
+    def _cmd_reposition(self, params) -> int:
+        """MAV_CMD_DO_REPOSITION (MAVSDK's goto_location): param2 bit 0 switches mode; param4 yaw (rad; NaN keeps
+        it); lat, lon (NaN: here), alt (NaN: the present one) in the command's frame.  ArduCopter flies there in
+        GUIDED (ignoring yaw); PX4's commander switches to HOLD (AUTO.LOITER) and its navigator flies there."""
+        change_mode = math.isfinite(params[1]) and int(params[1]) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+        target = self._ned_of((params[4], params[5], params[6], self._cmd_frame))
+        if self.p.name == "ardupilot":
+            if self._cmd_frame not in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT,
+                                       mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                                       mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+                return mavlink.MAV_RESULT_DENIED
+            if self.p.behaviour[self.mode] != "GUIDED" and not change_mode:
+                return mavlink.MAV_RESULT_DENIED
+            if not (math.isfinite(params[4]) and math.isfinite(params[5])):
+                return mavlink.MAV_RESULT_DENIED
+            if self.mode != "GUIDED" and not self.request_mode("GUIDED"):
+                return mavlink.MAV_RESULT_FAILED
+        else:
+            if not change_mode:
+                return mavlink.MAV_RESULT_UNSUPPORTED
+            if not self.request_mode(self.p.hold_mode):
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            if math.isfinite(params[3]):
+                self.d.yaw_rad[self.i] = (params[3] + math.pi) % (2 * math.pi) - math.pi
+        i, d = self.i, self.d
+        if self.sp_kind != "pos":
+            d.reset_ref[i] = True
+        self.sp_kind = "pos" if self.p.name == "ardupilot" else None
+        d.kind[i] = K_POS
+        d.vel_mode[i] = False
+        d.goal_pos_ned_m[i] = target if self.flying else self.plant.pos_ned_m[i]  # on the ground: no take-off
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_set_mission_current(self, params) -> int:
+        if not self.mission.set_current(int(params[0])):
+            return mavlink.MAV_RESULT_DENIED
+        self._mission_restart()
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_mission_start(self, params) -> int:
+        mode = "AUTO" if self.p.name == "ardupilot" else "MISSION"
+        return mavlink.MAV_RESULT_ACCEPTED if self.request_mode(mode) else mavlink.MAV_RESULT_FAILED
 
     def _cmd_set_message_interval(self, params) -> int:
         msgid = int(params[0])
@@ -654,6 +709,8 @@ class Vehicle:
         b = self.p.behaviour[name]
         if b in ("LAND", "RTL"):
             return False
+        if b == "MISSION":  # ArduCopter: not in AUTO (AUTO_OPTIONS 0); PX4: with a mission to fly
+            return self.p.name == "px4" and self._mission_can_start() is None
         if b == "OFFBOARD":
             return self.offboard_signal_ok()
         return True
@@ -678,6 +735,12 @@ class Vehicle:
             return False
         if b in ("LAND", "RTL", "TAKEOFF") and not self.armed and self.p.name == "ardupilot":
             return False
+        if b == "MISSION":
+            why = self._mission_can_start()
+            if why is not None:
+                who = "Auto" if self.p.name == "ardupilot" else "Mission"
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"{who}: {why}")
+                return False
         self.set_mode(name)
         return True
 
@@ -708,6 +771,10 @@ class Vehicle:
             elif self._att_pending is not None:
                 self._engage_attitude()
         self.taking_off = b == "TAKEOFF"
+        if b == "MISSION":
+            self.mis_seq = None  # resume at the current item (ArduPilot MIS_RESTART 0, PX4 alike)
+            if self.armed and not self.flying:
+                self.airborne_intent = True
         if announce:
             self.statustext(mavlink.MAV_SEVERITY_INFO, f"Mode {name}")
 
@@ -757,7 +824,8 @@ class Vehicle:
         self.armed = True
         self.armed_at_s = self.t_s
         self.ground_since_s = self.t_s
-        self.airborne_intent = self.p.behaviour[self.mode] == "TAKEOFF"
+        self.airborne_intent = self.p.behaviour[self.mode] in ("TAKEOFF", "MISSION")
+        self.mis_seq = None
         self.system_status = mavlink.MAV_STATE_ACTIVE
         self.d.reset_ref[self.i] = True
         self.statustext(mavlink.MAV_SEVERITY_INFO, "Arming motors")
@@ -775,6 +843,8 @@ class Vehicle:
         """Firmware logic for one control tick: ground/air state, failsafes, auto-disarm, the demand row."""
         self.t_s = t_s
         i, d = self.i, self.d
+        for reply in self.mission.tick(t_s):  # an upload waiting for an item asks again
+            self.send(reply)
         on_ground = bool(self.plant.on_ground[i])
         if not self.armed:
             d.kind[i] = K_OFF
@@ -802,7 +872,8 @@ class Vehicle:
                 self.taking_off = False
         if not self.flying:
             self.landed_state = "on_ground"
-        elif b == "LAND" or (b == "RTL" and self.rtl_phase >= 3):
+        elif (b == "LAND" or (b == "RTL" and self.rtl_phase >= 3)
+              or (b == "MISSION" and self.mis_phase == "land")):
             self.landed_state = "landing"
         elif self.taking_off:
             self.landed_state = "takeoff"
@@ -821,8 +892,10 @@ class Vehicle:
 
     def _on_landed(self) -> None:
         b = self.p.behaviour[self.mode]
+        if b == "MISSION" and self.mis_phase == "land":
+            self._mission_next()
         if self.p.name == "ardupilot":
-            if b in ("LAND", "RTL"):
+            if b in ("LAND", "RTL") or (b == "MISSION" and self.mis_phase == "land"):
                 self.disarm("landed")
             else:
                 self.armed_at_s = self.t_s  # DISARM_DELAY counts from touchdown
@@ -978,33 +1051,204 @@ class Vehicle:
                 self.statustext(mavlink.MAV_SEVERITY_INFO, "Takeoff complete")
                 self.set_mode("HOLD", announce=False)
         elif b == "LAND":
-            d.kind[i] = K_POS
-            height = self.plant.home_ned_m[i][2] - self.plant.pos_ned_m[i][2]
-            if self.p.name == "ardupilot":
-                v = self.params["LAND_SPEED"] / 100.0 if height < 10.0 else self.params["WPNAV_SPEED_DN"] / 100.0
-            else:
-                v = self.params["MPC_LAND_SPEED"]
-            if not d.vel_mode[i]:
-                d.goal_pos_ned_m[i] = d.ref_pos_ned_m[i]
-            d.vel_mode[i] = True
-            d.goal_vel_ned_m_s[i] = (0.0, 0.0, v)
-            d.speed_dn_m_s[i] = max(v, 0.1)
+            self._descend()
         elif b == "RTL":
-            d.kind[i] = K_POS
-            home = self.plant.home_ned_m[i]
-            here = self.plant.pos_ned_m[i]
-            rtl_alt = (self.params["RTL_ALT"] / 100.0 if self.p.name == "ardupilot"
-                       else self.params["RTL_RETURN_ALT"])
-            z_ret = min(here[2], home[2] - rtl_alt) if self.rtl_phase == 0 else d.goal_pos_ned_m[i][2]
-            if self.rtl_phase == 0:
-                d.goal_pos_ned_m[i] = (here[0], here[1], z_ret)
-                self.rtl_phase = 1
-            elif self.rtl_phase == 1 and abs(here[2] - d.goal_pos_ned_m[i][2]) < 0.3:
-                d.goal_pos_ned_m[i] = (home[0], home[1], d.goal_pos_ned_m[i][2])
-                self.rtl_phase = 2
-            elif self.rtl_phase == 2 and math.hypot(here[0] - home[0], here[1] - home[1]) < 0.5:
-                self.rtl_phase = 3
+            if self._return_home():
                 self.set_mode(self.p.land_mode, announce=True)
+        elif b == "MISSION":
+            self._fly_mission(t_s)
+
+    def _descend(self) -> None:
+        """Land where the vehicle is: descend at the landing speed (the land detector ends it)."""
+        i, d = self.i, self.d
+        d.kind[i] = K_POS
+        height = self.plant.home_ned_m[i][2] - self.plant.pos_ned_m[i][2]
+        if self.p.name == "ardupilot":
+            v = self.params["LAND_SPEED"] / 100.0 if height < 10.0 else self.params["WPNAV_SPEED_DN"] / 100.0
+        else:
+            v = self.params["MPC_LAND_SPEED"]
+        if not d.vel_mode[i]:
+            d.goal_pos_ned_m[i] = d.ref_pos_ned_m[i]
+        d.vel_mode[i] = True
+        d.goal_vel_ned_m_s[i] = (0.0, 0.0, v)
+        d.speed_dn_m_s[i] = max(v, 0.1)
+
+    def _return_home(self) -> bool:
+        """RTL's climb to the return altitude and flight home, one tick; True once above home (then land)."""
+        i, d = self.i, self.d
+        d.kind[i] = K_POS
+        home = self.plant.home_ned_m[i]
+        here = self.plant.pos_ned_m[i]
+        rtl_alt = (self.params["RTL_ALT"] / 100.0 if self.p.name == "ardupilot"
+                   else self.params["RTL_RETURN_ALT"])
+        z_ret = min(here[2], home[2] - rtl_alt) if self.rtl_phase == 0 else d.goal_pos_ned_m[i][2]
+        if self.rtl_phase == 0:
+            d.goal_pos_ned_m[i] = (here[0], here[1], z_ret)
+            self.rtl_phase = 1
+        elif self.rtl_phase == 1 and abs(here[2] - d.goal_pos_ned_m[i][2]) < 0.3:
+            d.goal_pos_ned_m[i] = (home[0], home[1], d.goal_pos_ned_m[i][2])
+            self.rtl_phase = 2
+        elif self.rtl_phase == 2 and math.hypot(here[0] - home[0], here[1] - home[1]) < 0.5:
+            self.rtl_phase = 3
+        return self.rtl_phase == 3
+
+    # ---- missions (AUTO / MISSION) --------------------------------------------------------------------
+    def _ned_of(self, item) -> tuple[float, float, float]:
+        """A mission item's or DO_REPOSITION's target, world NED (latitude/longitude 0, 0 or NaN: here)."""
+        i = self.i
+        here = self.plant.pos_ned_m[i]
+        lat0, lon0, alt0 = self.home_lat_lon_alt
+        lat, lon, z, frame = item
+        if lat is None or not (math.isfinite(lat) and math.isfinite(lon)) or (lat == 0 and lon == 0):
+            north, east = float(here[0]), float(here[1])
+        else:
+            north = math.radians(lat - lat0) * EARTH_RADIUS_M
+            east = math.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+        if not math.isfinite(z):
+            down = float(here[2])
+        elif frame in RELATIVE_FRAMES:
+            down = float(self.plant.home_ned_m[i][2]) - z
+        else:
+            down = alt0 - z
+        return north, east, down
+
+    def _item_target(self, it: MissionItem) -> tuple[float, float, float]:
+        return self._ned_of((it.lat_deg if it.has_position else None, it.lon_deg, it.z, it.frame))
+
+    def _home_item(self) -> MissionItem:
+        h = self.home_position_message()
+        return MissionItem(0, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, 1, 0.0, 0.0, 0.0, 0.0,
+                           h.latitude, h.longitude, h.altitude / 1000.0)
+
+    def _on_mission(self, msg) -> None:
+        changed = self.mission.changed
+        for reply in self.mission.handle(msg, self.t_s, self._home_item):
+            self.send(reply)
+        if self.mission.changed != changed or msg.get_type() == "MISSION_SET_CURRENT":
+            self._mission_restart()
+
+    def _mission_restart(self) -> None:
+        """A new mission, a clear or a new current item: the item is (re)started, MISSION_CURRENT announced."""
+        self.mis_seq = None
+        self.mission_done = False
+        self.send(self.mission_current_message())
+
+    def mission_current_message(self):
+        m = self.mission
+        in_mission = self.p.behaviour[self.mode] == "MISSION"
+        if not m.flyable():
+            state = mavlink.MISSION_STATE_NO_MISSION
+        elif self.mission_done:
+            state = mavlink.MISSION_STATE_COMPLETE
+        elif in_mission:
+            state = mavlink.MISSION_STATE_ACTIVE
+        else:
+            state = mavlink.MISSION_STATE_NOT_STARTED if m.current == m.first_seq else mavlink.MISSION_STATE_PAUSED
+        return mavlink.MAVLink_mission_current_message(min(m.current, 65535), min(m.total, 65535), state,
+                                                       1 if in_mission else 2)
+
+    def _mission_can_start(self) -> str | None:
+        """Why AUTO / MISSION cannot be entered now (None: it can)."""
+        items = self.mission.flyable()
+        if not any(it.command in NAV_COMMANDS for it in items):
+            return "no mission"
+        if self.p.name == "ardupilot" and self.armed and not self.flying:
+            nxt = next((it for it in items[self.mission.current - self.mission.first_seq:]
+                        if it.command in NAV_COMMANDS), None)
+            if nxt is None or nxt.command != mavlink.MAV_CMD_NAV_TAKEOFF:
+                return "Missing Takeoff Cmd"  # ArduCopter's ModeAuto::init
+        return None
+
+    def _mission_next(self) -> None:
+        it = self.mission.item(self.mission.current)
+        if it is not None and it.command in NAV_COMMANDS:
+            self.send(mavlink.MAVLink_mission_item_reached_message(it.seq))
+        self.mission.current += 1
+        self.mis_seq = None
+        if self.mission.item(self.mission.current) is None:
+            self.mission.current = self.mission.first_seq + len(self.mission.flyable())
+            self.mission_done = True
+            self.statustext(mavlink.MAV_SEVERITY_INFO, "Mission complete")
+            here = self.plant.pos_ned_m[self.i]
+            self.d.goal_pos_ned_m[self.i] = here  # hold at the last item
+            self.d.vel_mode[self.i] = False
+        self.send(self.mission_current_message())
+
+    def _fly_mission(self, t_s: float) -> None:
+        """AUTO (ArduPilot) / MISSION (PX4): fly the current item, then the next, then hold."""
+        i, d = self.i, self.d
+        d.kind[i] = K_POS
+        if self.mission_done:
+            return
+        it = self.mission.item(self.mission.current)
+        if it is None:
+            self.mission_done = True
+            return
+        here = self.plant.pos_ned_m[i]
+        if self.mis_seq != it.seq:  # start the item
+            self.mis_seq, self.mis_phase, self.mis_until_s = it.seq, "go", math.inf
+            d.vel_mode[i] = False
+            if it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+                if math.isfinite(it.param2) and it.param2 > 0:
+                    d.speed_xy_m_s[i] = it.param2
+                self._mission_next()
+                return
+            if it.command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+                self.rtl_phase = 0
+                if self.p.name == "px4":  # PX4's navigator hands over to AUTO.RTL
+                    self.set_mode("RTL")
+                    return
+            north, east, down = self._item_target(it)
+            if it.command == mavlink.MAV_CMD_NAV_TAKEOFF:
+                north, east = float(here[0]), float(here[1])
+                self.taking_off = True
+            elif it.command == mavlink.MAV_CMD_NAV_LAND:
+                down = float(here[2])  # fly over the landing point at the present height, then descend
+            if not self.flying and it.command in (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_TAKEOFF):
+                # on the ground: climb first (PX4 takes off to the item's or MIS_TAKEOFF_ALT, whichever higher)
+                floor = self.params.get("MIS_TAKEOFF_ALT", 0.0)
+                self.mis_phase = "climb"
+                self.mis_goal = (north, east, min(down, float(self.plant.home_ned_m[i][2]) - floor))
+                d.goal_pos_ned_m[i] = (float(here[0]), float(here[1]), self.mis_goal[2])
+                self.airborne_intent = self.armed
+                self.taking_off = True
+                return
+            self.mis_goal = (north, east, down)
+            d.goal_pos_ned_m[i] = self.mis_goal
+        gx, gy, gz = self.mis_goal
+        if self.mis_phase == "climb":
+            if self.flying and abs(here[2] - d.goal_pos_ned_m[i][2]) < 0.15:
+                self.taking_off = False
+                if it.command == mavlink.MAV_CMD_NAV_TAKEOFF:
+                    self._mission_next()
+                else:
+                    self.mis_phase = "go"
+                    d.goal_pos_ned_m[i] = self.mis_goal
+            return
+        if it.command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:  # ArduPilot: RTL inside AUTO, then land
+            if self.mis_phase == "go" and self._return_home():
+                self.mis_phase = "land"
+            if self.mis_phase == "land":
+                self._descend()
+            return
+        if it.command == mavlink.MAV_CMD_NAV_LAND:
+            if self.mis_phase == "go" and math.hypot(here[0] - gx, here[1] - gy) < 0.3:
+                self.mis_phase = "land"
+            if self.mis_phase == "land":
+                self._descend()
+            return
+        dist = math.dist(tuple(here), (gx, gy, gz))
+        if it.command == mavlink.MAV_CMD_NAV_TAKEOFF:
+            if abs(here[2] - gz) < 0.15 or here[2] < gz:
+                self.taking_off = False
+                self._mission_next()
+            return
+        radius = it.param2 if math.isfinite(it.param2) and it.param2 > 0 else WAYPOINT_RADIUS_M
+        if self.mis_phase == "go" and dist < radius:
+            hold = it.param1 if math.isfinite(it.param1) and it.param1 > 0 else 0.0
+            self.mis_phase, self.mis_until_s = "hold", t_s + hold
+        if self.mis_phase == "hold" and t_s >= self.mis_until_s:
+            self._mission_next()
 
 
 def _limit_tilt(q, max_tilt_rad: float):
@@ -1032,7 +1276,9 @@ _HANDLERS = {
     "REQUEST_DATA_STREAM": Vehicle._on_request_data_stream,
     "TIMESYNC": Vehicle._on_timesync,
     "FILE_TRANSFER_PROTOCOL": Vehicle._on_file_transfer_protocol,
-    "MISSION_REQUEST_LIST": Vehicle._on_mission_request_list,
+    **{name: Vehicle._on_mission for name in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
+                                              "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST",
+                                              "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT", "MISSION_ACK")},
     "RC_CHANNELS_OVERRIDE": Vehicle._on_rc_channels_override,
     "SET_MODE": Vehicle._on_set_mode,
     "COMMAND_LONG": Vehicle._on_command_long,
@@ -1046,6 +1292,7 @@ _NEEDS_FINITE = {
     mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: (0, 1),
     mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: (0,),
     mavlink.MAV_CMD_REQUEST_MESSAGE: (0,),
+    mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: (0,),
 }
 """Command -> the parameters (0-based) it reads as numbers, where NaN is DENIED.  Every other parameter may be
 NaN ("unused / keep current"): arming checks its param1 itself (0 or 1), NAV_TAKEOFF's NaN altitude is
@@ -1063,4 +1310,7 @@ _COMMANDS = {
     mavlink.MAV_CMD_REQUEST_MESSAGE: Vehicle._cmd_request_message,
     mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: Vehicle._cmd_autopilot_capabilities,
     mavlink.MAV_CMD_GET_HOME_POSITION: Vehicle._cmd_get_home,
+    mavlink.MAV_CMD_DO_REPOSITION: Vehicle._cmd_reposition,
+    mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: Vehicle._cmd_set_mission_current,
+    mavlink.MAV_CMD_MISSION_START: Vehicle._cmd_mission_start,
 }

@@ -170,7 +170,9 @@ class Profile:
                 raise ProcedureFailed(f"vehicle {v.sysid} refused {name}={self.gcs_loss_land} (echoed {got})")
         try:
             yield from st.param_read(v, self.gcs_loss_timeout_param, timeout_s=2.0)
-            self.gcs_loss_timeout_s = float(v.params[self.gcs_loss_timeout_param].value)
+            e = v.params[self.gcs_loss_timeout_param]  # PX4's COM_DL_LOSS_T is an INT32 (byte-wise)
+            self.gcs_loss_timeout_s = float(self.int_param(v, self.gcs_loss_timeout_param)
+                                            if e.param_type in INT_PARAM_TYPES else e.value)
         except StepTimeout:
             pass
 

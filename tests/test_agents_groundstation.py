@@ -252,3 +252,241 @@ def test_a_raising_handler_is_counted_logged_once_and_announced(monkeypatch):
     texts = [m.text for m in h.msgs if m.get_type() == "STATUSTEXT"]
     assert texts.count("Internal error: PARAM_REQUEST_LIST RuntimeError") == 1
     assert math.isfinite(h.z())
+
+
+LAT0, LON0, ALT0 = 47.397742, 8.545594, 488.0
+M_PER_DEG_LAT = math.radians(1.0) * 6378137.0
+
+
+def _latlon(north_m: float, east_m: float) -> tuple[int, int]:
+    lat = LAT0 + north_m / M_PER_DEG_LAT
+    lon = LON0 + east_m / (M_PER_DEG_LAT * math.cos(math.radians(LAT0)))
+    return int(round(lat * 1e7)), int(round(lon * 1e7))
+
+
+def _item(h, seq, cmd, north=0.0, east=0.0, alt=0.0, frame=mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, p1=0.0,
+          here=False, sysid=1):
+    x, y = (0, 0) if here else _latlon(north, east)
+    return h.enc.mission_item_int_encode(sysid, 1, seq, frame, cmd, 0, 1, p1, 0, 0, NAN, x, y, alt)
+
+
+def _upload(h: Harness, items, sysid=1, drop_first_request=False) -> int:
+    """The ground station's side of an upload, driven by the vehicle's MISSION_REQUEST_INTs -> the ACK code."""
+    h.msgs.clear()
+    h.send(h.enc.mission_count_encode(sysid, 1, len(items), 0), sysid)
+    dropped = not drop_first_request
+    for _ in range(400):
+        h.step(0.01)
+        msgs, h.msgs[:] = list(h.msgs), []
+        for m in msgs:
+            if m.get_type() == "MISSION_ACK":
+                return m.type
+            if m.get_type() == "MISSION_REQUEST_INT":
+                if not dropped:
+                    dropped = True  # lost on the way: the vehicle asks again
+                    continue
+                h.send(items[m.seq], sysid)
+    raise AssertionError("no MISSION_ACK")
+
+
+def _download(h: Harness, sysid=1) -> list:
+    h.msgs.clear()
+    h.send(h.enc.mission_request_list_encode(sysid, 1, 0), sysid)
+    h.step(0.02)
+    count = [m for m in h.msgs if m.get_type() == "MISSION_COUNT"][-1].count
+    got = []
+    for seq in range(count):
+        h.msgs.clear()
+        h.send(h.enc.mission_request_int_encode(sysid, 1, seq, 0), sysid)
+        h.step(0.01)
+        got.append([m for m in h.msgs if m.get_type() == "MISSION_ITEM_INT"][-1])
+    h.send(h.enc.mission_ack_encode(sysid, 1, 0, 0), sysid)
+    return got
+
+
+@pytest.mark.timeout(30)
+def test_mission_upload_download_clear_set_current_and_ack_codes_per_personality():
+    h = Harness(n=2, personalities=(P.ARDUPILOT, P.PX4))
+    wp = mavlink.MAV_CMD_NAV_WAYPOINT
+    for sysid in (1, 2):
+        items = [_item(h, 0, mavlink.MAV_CMD_NAV_TAKEOFF, alt=3.0, here=True, sysid=sysid),
+                 _item(h, 1, wp, 5.0, 0.0, 3.0, sysid=sysid), _item(h, 2, wp, 5.0, 5.0, 3.0, sysid=sysid),
+                 _item(h, 3, mavlink.MAV_CMD_NAV_LAND, here=True, sysid=sysid)]
+        assert _upload(h, items, sysid, drop_first_request=True) == mavlink.MAV_MISSION_ACCEPTED
+        got = _download(h, sysid)
+        k = 1 if sysid == 1 else 0
+        assert [(m.seq, m.command, m.x, m.y, m.z) for m in got[k:]] == [
+            (it.seq, it.command, it.x, it.y, it.z) for it in items[k:]]
+        if sysid == 1:  # ArduPilot: item 0 is home (the uploaded one is its placeholder), the mission starts at 1
+            home = got[0]
+            assert (home.x, home.y, home.z, home.frame) == (_latlon(0, 0) + (ALT0, mavlink.MAV_FRAME_GLOBAL))
+            assert [m.current for m in got] == [0, 1, 0, 0]
+        else:
+            assert [m.current for m in got] == [1, 0, 0, 0]
+        h.msgs.clear()
+        h.send(h.enc.mission_set_current_encode(sysid, 1, 2), sysid)
+        h.step(0.02)
+        cur = [m for m in h.msgs if m.get_type() == "MISSION_CURRENT" and m.get_srcSystem() == sysid][-1]
+        assert cur.seq == 2 and cur.total == (3 if sysid == 1 else 4)
+        assert cur.mission_state == mavlink.MISSION_STATE_PAUSED
+        h.msgs.clear()
+        h.send(h.enc.mission_clear_all_encode(sysid, 1, 0), sysid)
+        h.step(0.02)
+        assert [m.type for m in h.msgs if m.get_type() == "MISSION_ACK"] == [mavlink.MAV_MISSION_ACCEPTED]
+        assert len(_download(h, sysid)) == (1 if sysid == 1 else 0)
+    # refusals: an unknown command, a local frame, a NaN altitude, too many items, a fence, a stray item
+    assert _upload(h, [_item(h, 0, wp, 1, 1, 2, sysid=2), _item(h, 1, 31000, sysid=2)], 2) \
+        == mavlink.MAV_MISSION_UNSUPPORTED
+    assert _upload(h, [_item(h, 0, wp, 1, 1, 2, frame=mavlink.MAV_FRAME_LOCAL_NED, sysid=2)], 2) \
+        == mavlink.MAV_MISSION_UNSUPPORTED_FRAME
+    assert _upload(h, [_item(h, 0, wp, 1, 1, NAN, sysid=2)], 2) == mavlink.MAV_MISSION_INVALID_PARAM7
+    for msg, code in ((h.enc.mission_count_encode(2, 1, 60000, 0), mavlink.MAV_MISSION_NO_SPACE),
+                      (h.enc.mission_count_encode(2, 1, 3, mavlink.MAV_MISSION_TYPE_FENCE),
+                       mavlink.MAV_MISSION_UNSUPPORTED),
+                      (_item(h, 0, wp, 1, 1, 2, sysid=2), mavlink.MAV_MISSION_ERROR)):
+        h.msgs.clear()
+        h.send(msg, 2)
+        h.step(0.02)
+        assert [m.type for m in h.msgs if m.get_type() == "MISSION_ACK"] == [code]
+    h.msgs.clear()
+    h.send(h.enc.mission_request_int_encode(2, 1, 5, 0), 2)
+    h.step(0.02)
+    assert [m.type for m in h.msgs if m.get_type() == "MISSION_ACK"] == [mavlink.MAV_MISSION_INVALID_SEQUENCE]
+    assert h.swarm.handler_errors == 0
+
+
+def _fly(h: Harness, seconds: float, sysid=1, track=None):
+    reached, states = [], []
+    for _ in range(int(seconds / 0.05)):
+        h.step(0.05, every=None if track is None else lambda: track.append(
+            tuple(h.swarm.fleet.state.pos_ned_m[sysid - 1])))
+        for m in h.msgs:
+            if m.get_srcSystem() != sysid:
+                continue
+            if m.get_type() == "MISSION_ITEM_REACHED":
+                reached.append((m.seq, h.swarm.t_s, tuple(h.swarm.fleet.state.pos_ned_m[sysid - 1])))
+            elif m.get_type() == "MISSION_CURRENT":
+                states.append(m.mission_state)
+        h.msgs.clear()
+        if not h.vehicle(sysid).armed:
+            break
+    return reached, states
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("pers", [P.ARDUPILOT, P.PX4], ids=["ardupilot", "px4"])
+def test_a_three_waypoint_mission_is_flown_in_auto_or_mission_mode_then_landed_and_disarmed(pers):
+    h = Harness(personalities=(pers,))
+    wp = mavlink.MAV_CMD_NAV_WAYPOINT
+    pts = [(6.0, 0.0, 3.0), (6.0, 6.0, 4.0), (0.0, 6.0, 3.0)]
+    items = ([_item(h, 0, mavlink.MAV_CMD_NAV_WAYPOINT, here=True)] if pers is P.ARDUPILOT else [])  # home slot
+    items += [_item(h, len(items), mavlink.MAV_CMD_NAV_TAKEOFF, alt=3.0, here=True)]
+    items += [_item(h, len(items) + k, wp, n, e, a, p1=0.5 if k == 1 else 0.0) for k, (n, e, a) in enumerate(pts)]
+    items += [_item(h, len(items), mavlink.MAV_CMD_NAV_LAND, 0.0, 6.0, 0.0)]
+    assert _upload(h, items) == mavlink.MAV_MISSION_ACCEPTED
+    first = 1 if pers is P.ARDUPILOT else 0
+    auto = ("AUTO", (1, 3)) if pers is P.ARDUPILOT else ("MISSION", (29, P.PX4_MAIN_AUTO, P.PX4_SUB_AUTO_MISSION))
+    if pers is P.ARDUPILOT:  # ArduCopter cannot arm in AUTO: arm in GUIDED, then AUTO starts with the take-off
+        assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4) == ACCEPTED
+        assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+        assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, *auto[1]) == ACCEPTED
+    else:  # PX4 arms in MISSION
+        assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, *auto[1]) == ACCEPTED
+        assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+    assert h.vehicle().mode == auto[0]
+    track: list = []
+    reached, states = _fly(h, 45.0, track=track)
+    assert [r[0] for r in reached] == list(range(first, first + 5))  # take-off, 3 waypoints, land
+    for n, e, a in pts:  # each passed within the acceptance radius
+        assert min(math.dist(p, (n, e, -a)) for p in track) < 1.0, (n, e, a)
+    t_hold = reached[2][1] - reached[1][1]
+    assert t_hold > 0.5  # the hold time of the second waypoint (param1)
+    land = reached[4][2]
+    assert math.hypot(land[0] - 0.0, land[1] - 6.0) < 0.3 and abs(land[2]) < 0.1
+    assert not h.vehicle().armed  # landed and disarmed (ArduPilot at once, PX4 after COM_DISARM_LAND)
+    assert states[-1] == mavlink.MISSION_STATE_COMPLETE
+    assert mavlink.MISSION_STATE_ACTIVE in states
+
+
+@pytest.mark.timeout(30)
+def test_ardupilot_auto_refuses_without_a_takeoff_on_the_ground_and_arming_in_auto():
+    h = Harness()
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 3) == mavlink.MAV_RESULT_FAILED  # no mission
+    items = [_item(h, 0, mavlink.MAV_CMD_NAV_WAYPOINT, here=True), _item(h, 1, mavlink.MAV_CMD_NAV_WAYPOINT, 3, 0, 3)]
+    assert _upload(h, items) == mavlink.MAV_MISSION_ACCEPTED
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 3) == ACCEPTED  # disarmed: AUTO may be entered
+    assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_FAILED  # not in AUTO
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+    h.msgs.clear()
+    assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 3) == mavlink.MAV_RESULT_FAILED
+    assert any("Missing Takeoff Cmd" in m.text for m in h.msgs if m.get_type() == "STATUSTEXT")
+
+
+@pytest.mark.timeout(60)
+def test_mission_return_to_launch_item_per_personality():
+    """ArduCopter runs a mission's RTL inside AUTO (and lands, disarms); PX4 hands over to AUTO.RTL."""
+    h = Harness(n=2, personalities=(P.ARDUPILOT, P.PX4), param_overrides={"RTL_ALT": 300, "RTL_RETURN_ALT": 3.0})
+    for sysid, pers in ((1, P.ARDUPILOT), (2, P.PX4)):
+        items = [_item(h, 0, mavlink.MAV_CMD_NAV_WAYPOINT, here=True)] if pers is P.ARDUPILOT else []
+        items += [_item(h, len(items), mavlink.MAV_CMD_NAV_TAKEOFF, alt=2.0, here=True, sysid=sysid),
+                  _item(h, len(items) + 1, mavlink.MAV_CMD_NAV_WAYPOINT, 4.0, 3.0, 2.0, sysid=sysid),
+                  _item(h, len(items) + 2, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, sysid=sysid)]
+        assert _upload(h, items, sysid) == mavlink.MAV_MISSION_ACCEPTED
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert h.command(1, mavlink.MAV_CMD_MISSION_START) == ACCEPTED
+    assert h.command(2, mavlink.MAV_CMD_DO_SET_MODE, 29, P.PX4_MAIN_AUTO, P.PX4_SUB_AUTO_MISSION) == ACCEPTED
+    h.command(2, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    modes = set()
+    for _ in range(40 * 20):
+        h.step(0.05)
+        modes.add(h.vehicle(2).mode)
+        if not h.vehicle(1).armed and not h.vehicle(2).armed:
+            break
+    assert not h.vehicle(1).armed and not h.vehicle(2).armed
+    assert h.vehicle(1).mode == "AUTO" and "RTL" in modes
+    homes = h.swarm.home_ned_m
+    for i in (0, 1):
+        pos = h.swarm.fleet.state.pos_ned_m[i]
+        assert math.hypot(*(pos[:2] - homes[i][:2])) < 0.6 and abs(pos[2] - homes[i][2]) < 0.1
+
+
+# ---- 5. DO_REPOSITION (MAVSDK's goto_location) ----------------------------------------------------------
+@pytest.mark.timeout(60)
+def test_do_reposition_flies_there_in_guided_on_ardupilot_and_in_hold_on_px4():
+    h = Harness(n=2, personalities=(P.ARDUPILOT, P.PX4))
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0)
+    h.command(2, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    h.command(2, mavlink.MAV_CMD_NAV_TAKEOFF, *[NAN] * 7)
+    h.step(4.0)
+    homes = h.swarm.home_ned_m
+    acks = {}
+    for sysid in (1, 2):
+        north, east = homes[sysid - 1][0] + 5.0, homes[sysid - 1][1] - 4.0
+        x, y = _latlon(north, east)
+        alt_amsl = ALT0 + 4.0  # MAVSDK: MAV_FRAME_GLOBAL_INT, AMSL; param2 CHANGE_MODE; param4 yaw (rad)
+        h.msgs.clear()
+        h.send(h.enc.command_int_encode(sysid, 1, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_DO_REPOSITION, 0, 0,
+                                        NAN if sysid == 2 else 0.0, 1.0, NAN, math.radians(90.0), x, y, alt_amsl),
+               sysid)
+        h.step(0.01)
+        acks[sysid] = [m.result for m in h.msgs if m.get_type() == "COMMAND_ACK"]
+    assert acks == {1: [ACCEPTED], 2: [ACCEPTED]}
+    assert (h.vehicle(1).mode, h.vehicle(2).mode) == ("GUIDED", "HOLD")
+    h.step(8.0)
+    for i in (0, 1):
+        pos = h.swarm.fleet.state.pos_ned_m[i]
+        assert math.dist(pos, (homes[i][0] + 5.0, homes[i][1] - 4.0, -4.0)) < 0.2
+    yaw_px4 = float(h.swarm.demand.yaw_rad[1])
+    assert yaw_px4 == pytest.approx(math.radians(90.0), abs=1e-6)  # PX4 turns to param4; ArduCopter ignores it
+    # ArduCopter outside GUIDED without the change-mode flag: DENIED; PX4 without it: UNSUPPORTED
+    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 5)
+    for sysid, want in ((1, mavlink.MAV_RESULT_DENIED), (2, mavlink.MAV_RESULT_UNSUPPORTED)):
+        h.msgs.clear()
+        h.send(h.enc.command_int_encode(sysid, 1, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_DO_REPOSITION, 0, 0,
+                                        0, 0, 0, NAN, x, y, alt_amsl), sysid)
+        h.step(0.01)
+        assert [m.result for m in h.msgs if m.get_type() == "COMMAND_ACK"] == [want]
