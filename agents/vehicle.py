@@ -1053,8 +1053,8 @@ class Vehicle:
         elif b == "LAND":
             self._descend()
         elif b == "RTL":
-            if self._return_home():
-                self.set_mode(self.p.land_mode, announce=True)
+            if self._return_home():  # over home: both firmwares land inside RTL (the mode stays RTL)
+                self._descend()
         elif b == "MISSION":
             self._fly_mission(t_s)
 
@@ -1169,8 +1169,10 @@ class Vehicle:
             self.mission.current = self.mission.first_seq + len(self.mission.flyable())
             self.mission_done = True
             self.statustext(mavlink.MAV_SEVERITY_INFO, "Mission complete")
-            here = self.plant.pos_ned_m[self.i]
-            self.d.goal_pos_ned_m[self.i] = here  # hold at the last item
+            last_nav = next((x for x in reversed(self.mission.flyable()) if x.command in NAV_COMMANDS), None)
+            last_wp = last_nav is not None and last_nav.command == mavlink.MAV_CMD_NAV_WAYPOINT
+            # hold at the last waypoint (reached within its radius: the vehicle comes back to it)
+            self.d.goal_pos_ned_m[self.i] = self.mis_goal if last_wp else self.plant.pos_ned_m[self.i]
             self.d.vel_mode[self.i] = False
         self.send(self.mission_current_message())
 

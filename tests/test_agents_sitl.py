@@ -112,7 +112,8 @@ def test_stream_rates_within_10_percent_in_simulated_time(sitl):
     caps = versions[0].capabilities
     assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-    assert not caps & mavlink.MAV_PROTOCOL_CAPABILITY_FTP and not caps & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT  # missions are flown (no MAVFTP)
+    assert not caps & mavlink.MAV_PROTOCOL_CAPABILITY_FTP
     # stop a stream with -1
     assert sitl.command(AP1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, -1) == 0
     sitl.collect(AP1, 0.2)
