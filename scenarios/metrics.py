@@ -268,10 +268,10 @@ class MetricsStream:
             settle = settle_time(t, ferr, SETTLE_THRESHOLD_M, 0.0, self.t_land_start_s)
             out["formation_settle_s"] = settle
             if settle is not None:
-                w = _window(t, settle + 2.0, self.t_land_start_s)
-                worst = np.max(ferr[w], axis=1) if w.any() else np.zeros(0)
-                rms = (max(float(np.sqrt(np.mean(ferr[w][:, j] ** 2))) for j in range(len(self.followers)))
-                       if w.any() else None)
+                fw = ferr[_window(t, settle + 2.0, self.t_land_start_s)]  # one copy, not one per follower
+                worst = np.max(fw, axis=1) if fw.size else np.zeros(0)
+                rms = (max(float(np.sqrt(np.mean(fw[:, j] ** 2))) for j in range(len(self.followers)))
+                       if fw.shape[0] else None)
                 out["formation_rms_m"], out["formation_max_m"] = rms, (float(worst.max()) if worst.size else None)
             else:
                 out["formation_rms_m"] = out["formation_max_m"] = None
