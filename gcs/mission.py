@@ -169,6 +169,7 @@ class Mission:
         self._hb_departures: dict[int, tuple[int, int]] = {}  # sysid -> (heartbeats seen, consecutive departures)
         self._att_checked: dict[int, float] = {}
         self._tgt_checked: dict[int, float] = {}
+        self._next_check_s = -math.inf
         self._n_warnings = len(station.fleet.warnings)
         if self.cfg.record:
             station.on_message.append(self._record)
@@ -601,6 +602,9 @@ class Mission:
         if self.plan is None or tm > self.t_end_s - self.spec.ground_hold_s:
             return  # on the ground again: disarming (or the firmware's own auto-disarm) is expected
         fleet = self.st.fleet
+        if fleet.t_s < self._next_check_s:
+            return  # once per control period (the samples come at the control rate at most)
+        self._next_check_s = fleet.t_s + 1.0 / self.cfg.control_hz
         for v in self.participants:
             if v.lost or v.sysid in self.taken_out:
                 continue

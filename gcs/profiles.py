@@ -100,7 +100,7 @@ class Profile:
             (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, min(control_hz, telemetry_hz), True),
             (mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, telemetry_hz, False),
             # the vehicle's own attitude target: tells another sender's setpoints from ours (gcs.trust)
-            (mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, telemetry_hz, False),
+            (mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, min(10.0, telemetry_hz), False),
             (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2.0, False),
             (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0, False),
         ]

@@ -74,24 +74,29 @@ ATTITUDE_PERSIST_S = 0.5
 """A departure must last this long (every attitude sample departing, vehicle time) to be interference."""
 TARGET_TOL_RAD = math.radians(2.0)
 """An attitude target echo further than this from every recent command is not ours (float32, tilt limits)."""
+TARGET_LAG_S = 1.0
+"""The commands of this window (vehicle time) are all candidates for a target echo: a vehicle keeps its last
+target while the GCS is late (a stalled host), and another sender's targets are none of them anyway."""
 TARGET_COUNT = 3
 TARGET_WINDOW_S = 1.0
 """Foreign target echoes: this many within this window (vehicle time) are interference (one is not enough)."""
 
 
-def angle_between(q1_wxyz, q2_wxyz) -> float:
-    """The rotation angle (rad) between two unit quaternions (sign-agnostic)."""
-    d = abs(float(np.dot(q1_wxyz, q2_wxyz)))
-    return 2.0 * math.acos(min(1.0, d))
+COMMANDS_KEPT = 256
+"""Commands remembered per vehicle (a ring: 2.5 s at 100 Hz, more than TARGET_LAG_S at any control rate <= 200 Hz
+with one command per sample)."""
 
 
 class AttitudeWatch:
-    """Commands sent to one vehicle (time, attitude) against its reported attitude samples."""
+    """Commands sent to one vehicle (time, attitude: a ring of the last COMMANDS_KEPT) against its reported
+    attitude and attitude target samples."""
 
     def __init__(self, tol_rad: float = ATTITUDE_TOL_RAD, lag_s: float = ATTITUDE_LAG_S,
                  persist_s: float = ATTITUDE_PERSIST_S) -> None:
         self.tol_rad, self.lag_s, self.persist_s = tol_rad, lag_s, persist_s
-        self._cmds: deque[tuple[float, np.ndarray]] = deque()
+        self._t = np.full(COMMANDS_KEPT, -math.inf)
+        self._q = np.zeros((COMMANDS_KEPT, 4))
+        self._k = 0
         self._since: float | None = None
         self.worst_rad = 0.0  # the largest departure seen in a sample (for the record)
         self.worst_target_rad = 0.0
@@ -99,25 +104,24 @@ class AttitudeWatch:
         self._foreign_targets: deque[float] = deque()
 
     def commanded(self, t_s: float, q_wxyz) -> None:
-        self._cmds.append((t_s, np.asarray(q_wxyz, dtype=float)))
-        while len(self._cmds) > 2 and self._cmds[1][0] < t_s - 2.0 * self.lag_s:
-            self._cmds.popleft()
+        k = self._k % COMMANDS_KEPT
+        self._t[k] = t_s
+        self._q[k] = q_wxyz
+        self._k += 1
 
-    def reset(self) -> None:
-        self._cmds.clear()
-        self._since = None
-
-    def _departure(self, t_s: float, q_wxyz) -> float | None:
-        cands = [q for t, q in self._cmds if t_s - self.lag_s <= t <= t_s]
-        if not cands or not np.all(np.isfinite(q_wxyz)):
+    def _departure(self, t_s: float, q_wxyz, lag_s: float) -> float | None:
+        """The angle (rad) from q to the nearest of the commands of [t_s - lag_s, t_s + 0.05]; None if none."""
+        sel = (self._t >= t_s - lag_s) & (self._t <= t_s + 0.05)
+        if not sel.any() or not np.all(np.isfinite(q_wxyz)):
             return None  # nothing commanded for this instant (not flying under our setpoints yet)
-        return min(angle_between(q_wxyz, q) for q in cands)
+        d = float(np.max(np.abs(self._q[sel] @ np.asarray(q_wxyz, dtype=float))))
+        return 2.0 * math.acos(min(1.0, d))
 
     def observe_target(self, t_s: float, q_wxyz) -> float | None:
         """The vehicle's attitude target at t_s; the departure (rad) once TARGET_COUNT echoes within
         TARGET_WINDOW_S were none of our recent commands, else None."""
         self.has_target = True
-        err = self._departure(t_s, q_wxyz)
+        err = self._departure(t_s, q_wxyz, TARGET_LAG_S)
         if err is None:
             return None
         self.worst_target_rad = max(self.worst_target_rad, err)
@@ -132,7 +136,7 @@ class AttitudeWatch:
     def observe(self, t_s: float, q_wxyz) -> float | None:
         """A reported attitude at t_s (same clock as the commands); the departure (rad) once it has persisted
         for persist_s, else None."""
-        err = self._departure(t_s, q_wxyz)
+        err = self._departure(t_s, q_wxyz, self.lag_s)
         if err is None:
             return None
         self.worst_rad = max(self.worst_rad, err)
