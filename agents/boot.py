@@ -25,6 +25,7 @@ from link.transport import Address, DatagramTransport
 HEARTBEAT_PERIOD_S = 1.0
 POLL_S = 0.02
 MAX_HELD = 1000
+MAX_PEERS = 64
 
 
 class BootResponder:
@@ -91,7 +92,8 @@ class BootResponder:
                 for msg in msgs:
                     if msg.get_type() == "BAD_DATA":
                         continue
-                    self.peers[i].setdefault(addr, None)
+                    if addr in self.peers[i] or len(self.peers[i]) < MAX_PEERS:
+                        self.peers[i].setdefault(addr, None)
                     if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT") \
                             and msg.target_system in (0, self._sysids[i]) \
                             and msg.target_component in (0, mavlink.MAV_COMP_ID_AUTOPILOT1):

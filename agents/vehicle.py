@@ -486,7 +486,11 @@ class Vehicle:
         it); lat, lon (NaN: here), alt (NaN: the present one) in the command's frame.  ArduCopter flies there in
         GUIDED (ignoring yaw); PX4's commander switches to HOLD (AUTO.LOITER) and its navigator flies there."""
         change_mode = math.isfinite(params[1]) and int(params[1]) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
-        target = self._ned_of((params[4], params[5], params[6], self._cmd_frame))
+        lat, lon = params[4], params[5]
+        if (math.isfinite(lat) and not -90.0 <= lat <= 90.0) or (math.isfinite(lon) and not -180.0 <= lon <= 180.0):
+            self.refuse()
+            return mavlink.MAV_RESULT_DENIED  # ArduPilot's check_latlng; PX4's navigator refuses it too
+        target = self._ned_of((lat, lon, params[6], self._cmd_frame))
         if self.p.name == "ardupilot":
             if self._cmd_frame not in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT,
                                        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,

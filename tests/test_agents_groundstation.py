@@ -482,6 +482,12 @@ def test_do_reposition_flies_there_in_guided_on_ardupilot_and_in_hold_on_px4():
         assert math.dist(pos, (homes[i][0] + 5.0, homes[i][1] - 4.0, -4.0)) < 0.2
     yaw_px4 = float(h.swarm.demand.yaw_rad[1])
     assert yaw_px4 == pytest.approx(math.radians(90.0), abs=1e-6)  # PX4 turns to param4; ArduCopter ignores it
+    # a latitude out of range: DENIED
+    h.msgs.clear()
+    h.send(h.enc.command_int_encode(2, 1, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_DO_REPOSITION, 0, 0,
+                                    NAN, 1.0, NAN, NAN, 910_000_000, y, alt_amsl), 2)
+    h.step(0.01)
+    assert [m.result for m in h.msgs if m.get_type() == "COMMAND_ACK"] == [mavlink.MAV_RESULT_DENIED]
     # ArduCopter outside GUIDED without the change-mode flag: DENIED; PX4 without it: UNSUPPORTED
     h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 5)
     for sysid, want in ((1, mavlink.MAV_RESULT_DENIED), (2, mavlink.MAV_RESULT_UNSUPPORTED)):

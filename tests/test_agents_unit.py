@@ -269,13 +269,13 @@ def test_px4_offboard_loss_holds_after_com_of_loss_t_then_lands():
 
 
 _FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32), st.sampled_from([0.0, 0.5, 1.0, -1.0]))
-_COMMANDS = [400, 176, 22, 21, 20, 511, 510, 512, 520, 410, 246, 0, 65535]
+_COMMANDS = [400, 176, 22, 21, 20, 511, 510, 512, 520, 410, 246, 192, 224, 300, 0, 65535]
 _PARAMS = [b"GUID_TIMEOUT", b"GUID_OPTIONS", b"QS_LQR_R", b"QS_LQR_Q_RATE", b"SR0_POSITION", b"DISARM_DELAY",
            b"WPNAV_SPEED", b"BATT_CAPACITY", b"NOPE"]
 
 
 def _random_message(draw, enc):
-    kind = draw(st.integers(0, 5))
+    kind = draw(st.integers(0, 7))
     f = lambda: draw(_FLOATS)
     tgt = draw(st.sampled_from([0, 1, 2]))
     if kind == 0:
@@ -291,6 +291,25 @@ def _random_message(draw, enc):
     if kind == 4:
         return enc.request_data_stream_encode(tgt, 1, draw(st.integers(0, 12)), draw(st.integers(0, 65535)),
                                               draw(st.integers(0, 1)))
+    if kind == 6:  # the mission protocol, out of order and with any values
+        which = draw(st.integers(0, 4))
+        seq = draw(st.integers(0, 65535))
+        if which == 0:
+            return enc.mission_count_encode(tgt, 1, draw(st.integers(0, 65535)), draw(st.integers(0, 255)))
+        if which == 1:
+            return enc.mission_item_int_encode(tgt, 1, draw(st.integers(0, 3)), draw(st.integers(0, 20)),
+                                               draw(st.sampled_from([16, 20, 21, 22, 178, 31000])), 0, 1, f(), f(),
+                                               f(), f(), draw(st.integers(-2**31, 2**31 - 1)),
+                                               draw(st.integers(-2**31, 2**31 - 1)), f())
+        if which == 2:
+            return enc.mission_request_int_encode(tgt, 1, seq, 0)
+        if which == 3:
+            return enc.mission_set_current_encode(tgt, 1, seq)
+        return enc.mission_clear_all_encode(tgt, 1, 0)
+    if kind == 7:
+        return enc.command_int_encode(tgt, 1, draw(st.integers(0, 20)), draw(st.sampled_from(_COMMANDS)), 0, 0,
+                                      *[f() for _ in range(4)], draw(st.integers(-2**31, 2**31 - 1)),
+                                      draw(st.integers(-2**31, 2**31 - 1)), f())
     return enc.set_mode_encode(tgt, draw(st.integers(0, 255)), draw(st.integers(0, 2**32 - 1)))
 
 
