@@ -21,17 +21,9 @@ from link.transport import MemoryNetwork
 from scenarios.metrics import pair_distances
 from scenarios.mission import build_plan
 from scenarios.spec import load
+from tests.harness import SimClock
 
 GCS = ("gcs", 14550)
-LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.t = 100.0
-
-    def __call__(self) -> float:
-        return self.t
 
 
 class Sender:
@@ -70,7 +62,8 @@ class Sender:
 
 def station_rig():
     net = MemoryNetwork()
-    clock = Clock()
+    clock = SimClock()
+    clock.t = 100.0
     st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=clock)
     return net, clock, st
 
@@ -237,14 +230,6 @@ def test_a_reboot_is_relearnt_but_interleaved_forged_stamps_never_are():
 
 
 # ---- flights -----------------------------------------------------------------------------------------
-class SimClock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
 def fake_rig(spec, personalities=None):
     net = MemoryNetwork()
     clock = SimClock()
