@@ -142,11 +142,15 @@ class Profile:
         yield from self.set_mode(st, v, self.control_mode)
 
     # ---- parameters ------------------------------------------------------------------------------
-    def int_param(self, v: Vehicle, name: str) -> int:
+    def param_value(self, v: Vehicle, name: str) -> float:
+        """A parameter's echoed value, decoded by its type (PX4's integers travel byte-wise)."""
         e = v.params[name]
         if self.int_params_bytewise and e.param_type in INT_PARAM_TYPES:
-            return struct.unpack("<i", struct.pack("<f", e.value))[0]
-        return int(round(e.value))
+            return float(struct.unpack("<i", struct.pack("<f", e.value))[0])
+        return float(e.value)
+
+    def int_param(self, v: Vehicle, name: str) -> int:
+        return int(round(self.param_value(v, name)))
 
     def int_wire(self, value: int, param_type: int) -> float:
         if self.int_params_bytewise and param_type in INT_PARAM_TYPES:
@@ -170,9 +174,7 @@ class Profile:
                 raise ProcedureFailed(f"vehicle {v.sysid} refused {name}={self.gcs_loss_land} (echoed {got})")
         try:
             yield from st.param_read(v, self.gcs_loss_timeout_param, timeout_s=2.0)
-            e = v.params[self.gcs_loss_timeout_param]  # PX4's COM_DL_LOSS_T is an INT32 (byte-wise)
-            self.gcs_loss_timeout_s = float(self.int_param(v, self.gcs_loss_timeout_param)
-                                            if e.param_type in INT_PARAM_TYPES else e.value)
+            self.gcs_loss_timeout_s = self.param_value(v, self.gcs_loss_timeout_param)
         except StepTimeout:
             pass
 

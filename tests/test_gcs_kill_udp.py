@@ -26,9 +26,12 @@ from tests.test_gcs_failure import tlog_records
 
 pytestmark = pytest.mark.network
 
-SCENARIO = "paper-s1"  # 10 m formation; its path runs from 11.5 to 26.5 s of mission time
+# paper-s1: a 10 m formation, its path from 11.5 to 26.5 s of mission time.  (In paper-s1-d1's 1 m formation a
+# mixed swarm collides after the kill: PX4 holds position 1 s after its last setpoint while ArduPilot keeps its
+# last attitude for GUID_TIMEOUT, 3 s, and drifts on level; measured 0.003 m.)
+SCENARIO = "paper-s1"
 KILL_AFTER_ARMED_S = 19.0  # vehicle time after every vehicle is armed: mid-path
-SPEEDUP = 5.0
+SPEEDUP = 3.0  # at 5x a loaded machine's 0.2 s stall of the GCS is PX4's 1 s offboard loss (its own failsafe)
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 LAND_VALUE = {"FS_GCS_ENABLE": 5, "NAV_DLL_ACT": 3}
 
