@@ -83,7 +83,7 @@ def plot_cost(rows: list[dict], path: Path) -> None:
     ax.loglog([x["n"] for x in r], [x["us_per_vehicle_step"] for x in r], "o-", label="offline loop, compiled kernels")
     ax.loglog([x["n"] for x in r], [x["numpy_us_per_vehicle_step"] for x in r], "s--", label="offline loop, numpy")
     ax.set_xlabel("vehicles N")
-    ax.set_ylabel("wall us per vehicle-step (control period)")
+    ax.set_ylabel("CPU us per vehicle-step (control period)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     ax.set_title("offline closed loop: cost per vehicle-step")
