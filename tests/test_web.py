@@ -396,3 +396,29 @@ def test_console_serves_the_page_with_its_token():
         assert con.returncode == 0 and "Traceback" not in err
     finally:
         _stop(None, con)
+
+
+def test_tlog_reader_skips_and_counts_what_is_not_a_frame(tmp_path):
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from gcs.web.replay import ReplayError, load as load_replay, read_tlog
+
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    frames = [enc.heartbeat_encode(2, 3, 0, 0, 4).pack(enc) for _ in range(3)]
+    stamp = (1_800_000_000_000_000).to_bytes(8, "big")
+    good = b"".join(stamp + f for f in frames)
+    path = tmp_path / "x.tlog"
+    path.write_bytes(good[:len(good) // 3 + 13] + b"\x00garbage" + good + good[:20])  # torn, junk, whole, truncated
+    records, bad = read_tlog(path)
+    assert [bytes(m.get_msgbuf()) for _, m in records] == frames[:1] + frames and bad > 0  # only the torn one lost
+    assert all(t == pytest.approx(1_800_000_000.0) for t, _ in records)
+    rec = load_replay(path)
+    assert rec.frames[-1].sysid == [1] and rec.frames[-1].autopilot == ["ArduPilot"]
+    (tmp_path / "empty.tlog").write_bytes(b"not a tlog at all")
+    with pytest.raises(ReplayError, match="no MAVLink frame"):
+        load_replay(tmp_path / "empty.tlog")
+    from gcs.cli import main
+
+    assert main(["replay", str(tmp_path / "empty.tlog"), "--web", "0"]) == 2
+    assert main(["replay", str(tmp_path / "missing.tlog"), "--web", "0"]) == 2
+    assert main(["watch", "--web", "nope"]) == 2

@@ -1,6 +1,6 @@
 """Replay of a recorded flight (a .tlog: every frame with its 64-bit big-endian microsecond stamp) in the web view.
 
-The tlog's frames are decoded by pymavlink and fed, at their recorded instants, through the ground station's own
+The tlog's frames are decoded by pymavlink (checksums checked) and fed, at their recorded instants, through the ground station's own
 `gcs.fleet.Fleet` (discovery, clocks, the common NED frame, loss) and the same snapshot builder as a live view,
 so a replay shows what the GCS saw.  Snapshots are taken every `KEYFRAME_S` of recorded time in one pass at
 start; playing, pausing, the speed and the time slider then only pick which one the page gets.  The frames the
@@ -36,31 +36,40 @@ class ReplayError(WebError):
     """The tlog cannot be replayed (missing, empty, not a tlog); one line for users."""
 
 
-def read_tlog(path: Path) -> tuple[list[tuple[float, bytes]], int]:
-    """(unix seconds, frame) records of a tlog, and how many bytes could not be parsed (skipped)."""
+def read_tlog(path: Path) -> tuple[list[tuple[float, object]], int]:
+    """(unix seconds, decoded message) of every record of a tlog whose frame pymavlink decodes (checksum
+    included), and how many bytes were skipped: anything else (a torn record, junk) is stepped over byte by
+    byte until the next record that decodes."""
     try:
         data = Path(path).read_bytes()
     except OSError as exc:
         raise ReplayError(f"cannot read {path}: {exc.strerror or exc}") from None
-    out: list[tuple[float, bytes]] = []
+    parser = mavlink.MAVLink(None)
+    out: list[tuple[float, object]] = []
     i, n, bad = 0, len(data), 0
-    while i + 9 <= n:
+    while i + 10 <= n:
         magic = data[i + 8]
-        if magic == 0xFD and i + 10 <= n:  # MAVLink 2: 10 header + payload + 2 crc (+ 13 signature)
+        if magic == 0xFD:  # MAVLink 2: 10 header + payload + 2 crc (+ 13 signature)
             size = 12 + data[i + 9] + (13 if i + 10 < n and data[i + 10] & 0x01 else 0)
         elif magic == 0xFE:  # MAVLink 1: 6 header + payload + 2 crc
             size = 8 + data[i + 9]
         else:
+            size = 0
+        m = None
+        if size and i + 8 + size <= n:
+            try:
+                m = parser.decode(bytearray(data[i + 8:i + 8 + size]))
+            except Exception:  # pymavlink raises MAVError, and struct or index errors on some garbage
+                m = None
+            if isinstance(m, mavlink.MAVLink_unknown):
+                m = None  # an id this dialect lacks has no checksum to check: treated as junk
+        if m is None:
             bad += 1
             i += 1  # resynchronise byte by byte
             continue
-        if i + 8 + size > n:
-            bad += n - i
-            break
-        out.append((_STAMP.unpack_from(data, i)[0] * 1e-6, data[i + 8:i + 8 + size]))
+        out.append((_STAMP.unpack_from(data, i)[0] * 1e-6, m))
         i += 8 + size
-    bad += n - i if i < n and i + 9 > n else 0
-    return out, bad
+    return out, bad + max(0, n - i)
 
 
 class _ReplayStation:
@@ -92,28 +101,17 @@ def load(path: Path, keyframe_s: float = KEYFRAME_S) -> Recording:
     st = _ReplayStation(lambda: now[0])
     builder = SnapshotBuilder(st, kind="replay")
     ref = _reference_path(Path(path).with_name("log.npz"))
-    parser = mavlink.MAVLink(None)
-    parser.robust_parsing = True
     times: list[float] = []
     frames: list[Snapshot] = []
     decoded = gcs = 0
     next_t = 0.0
-    for t_unix, frame in records:
+    for t_unix, m in records:
         now[0] = max(now[0], t_unix)
-        try:
-            msgs = parser.parse_buffer(frame) or []
-        except mavlink.MAVError:
-            bad += 1
-            continue
-        for m in msgs:
-            if m.get_type() == "BAD_DATA":
-                bad += 1
-                continue
-            decoded += 1
-            if st.fleet.handle(m) is None and m.get_srcSystem() == st.fleet.gcs_sysid:
-                gcs += 1
-            for cb in st.on_message:
-                cb(m)
+        decoded += 1
+        if st.fleet.handle(m) is None and m.get_srcSystem() == st.fleet.gcs_sysid:
+            gcs += 1
+        for cb in st.on_message:
+            cb(m)
         st.fleet.check_lost()
         while now[0] - t_first >= next_t:
             times.append(next_t)
