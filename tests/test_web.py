@@ -367,6 +367,9 @@ def test_watch_is_listen_only(browser, tmp_path):
         assert page.js("window.quadswarm.last.kind") == "watch"
         rows = page.rows()
         assert [r["cells"][2] for r in rows] == ["PX4", "PX4"] and all(r["cells"][4] == "no" for r in rows)
+        # placed in the common frame by their homes: swarm-sitl's line layout, 2 m apart
+        page.wait("() => Math.hypot(window.quadswarm.last.v.n[0] - window.quadswarm.last.v.n[1],"
+                  " window.quadswarm.last.v.e[0] - window.quadswarm.last.v.e[1]) > 1.5", timeout_s=10.0)
         page.js("window.quadswarm.send({type: 'command', command: 'land', token: 'x'})")
         page.wait("() => window.quadswarm.replies.length > 0")
         assert "read-only" in page.js("window.quadswarm.replies[0].text")
@@ -376,7 +379,7 @@ def test_watch_is_listen_only(browser, tmp_path):
         out, _ = watch.communicate(timeout=20)
         m = re.search(r"(\d+) vehicles heard, (\d+) frames received, (\d+) sent", out)
         assert m and int(m.group(1)) == 2 and int(m.group(2)) > 50
-        assert int(m.group(3)) == 2 * 3  # the stream requests it was told to make, nothing else
+        assert int(m.group(3)) == 2 * 4  # the stream (and home) requests it was told to make, nothing else
     finally:
         _stop(page, *(watch, sitl))
 

@@ -29,8 +29,8 @@ def add_subcommands(sub, common) -> None:
     common(w)
     add_web_option(w, required=True)
     w.add_argument("--request-streams", type=float, default=0.0, metavar="HZ",
-                   help="ask each vehicle once for LOCAL_POSITION_NED and ATTITUDE_QUATERNION at HZ and SYS_STATUS "
-                        "at 2 Hz (default 0: send nothing at all)")
+                   help="ask each vehicle once for LOCAL_POSITION_NED and ATTITUDE_QUATERNION at HZ, SYS_STATUS "
+                        "at 2 Hz and its HOME_POSITION (default 0: send nothing at all)")
     w.add_argument("--heartbeat", action="store_true",
                    help="send a 1 Hz GCS HEARTBEAT (off by default: it would hide the real GCS's loss from the "
                         "vehicles' GCS failsafe)")
@@ -98,6 +98,8 @@ def request_streams(st, v, hz: float) -> None:
     st.send_message_interval(v, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, hz)
     st.send_message_interval(v, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, hz)
     st.send_message_interval(v, mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2.0)
+    # and once its home, which places it in the fleet's common NED frame (else it shows in its own local frame)
+    st.send_command_long(v, mavlink.MAV_CMD_REQUEST_MESSAGE, (float(mavlink.MAVLINK_MSG_ID_HOME_POSITION),))
 
 
 def replay_command(args, stop=None, on_ready=None) -> int:
