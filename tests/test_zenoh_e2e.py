@@ -75,51 +75,17 @@ def test_paper_s1_over_zenoh_tls_meets_the_udp_figures(tmp_path, capsys):
 
 
 @pytest.mark.timeout(120)
-def test_zenoh_and_udp_vehicles_in_one_ground_station(tmp_path):
-    """One SITL (one world, one clock: the figures do not depend on how the bytes travel) whose leader is on
-    Zenoh, peer to peer (its session listens), and whose followers are on UDP; one swarm-gcs process with a
-    zenoh: and a udpin: connection flies paper-s1 to the UDP figures.  The SITL runs in a thread of this
-    process (agents.cli.run, the pacing loop swarm-sitl runs)."""
-    import threading
-
-    from agents import personality as P
-    from agents.cli import run as run_sitl
-    from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
-    from link.transport import UdpTransport
-    from link.zenoh_transport import ZenohOptions, ZenohVehicleLink
-
-    spec = load("paper-s1")
+def test_zenoh_and_udp_vehicles_in_one_ground_station(tmp_path, capsys):
+    """One SITL process (one world, one clock: the figures do not depend on how the bytes travel) whose leader
+    is on Zenoh, peer to peer (its session listens), and whose followers are on UDP (tests/zenoh_mixed_sitl.py);
+    one ground station with a zenoh: and a udpin: connection flies paper-s1 to the UDP figures."""
     zport, uport = free_tcp_port(), free_udp_port()
-    out = tmp_path / "run"
-    stop_sitl = threading.Event()
-    zlink = ZenohVehicleLink(ZenohOptions(listen=(f"tcp/127.0.0.1:{zport}",), lease_s=1.0), "mix")
-    swarm = thread = gcs = None
-    try:
-        pers = [P.PERSONALITIES[n] for n in ("ardupilot", "px4", "ardupilot")]
-        specs = [VehicleSpec(1, pers[0], zlink.transport(1), gcs_address=zlink.gcs_address),
-                 VehicleSpec(2, pers[1], UdpTransport(("127.0.0.1", 0))),
-                 VehicleSpec(3, pers[2], UdpTransport(("127.0.0.1", 0)))]
-        swarm = SwarmSitl(specs, config=SwarmConfig(gcs_address=("127.0.0.1", uport)),
-                          pos0_ned_m=build_plan(spec).spawn_ned_m)
-        thread = threading.Thread(target=run_sitl, args=(swarm,), daemon=True,
-                                  kwargs={"speedup": 5.0, "should_stop": stop_sitl.is_set})
-        thread.start()
-        gcs = subprocess.Popen([sys.executable, "-m", "gcs.cli", "run", "paper-s1", "--out", str(out), "--quiet",
-                                "--no-plots", "--wait-timeout", "30", "--connect", f"zenoh:mix@tcp/127.0.0.1:{zport}",
-                                "--connect", f"udpin:127.0.0.1:{uport}"], cwd=ROOT, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
-        _out, err = gcs.communicate(timeout=100)
-    finally:
-        if gcs is not None:
-            stop(gcs)
-        stop_sitl.set()
-        if thread is not None:
-            thread.join(timeout=10)
-        if swarm is not None:
-            swarm.close()
-        zlink.close()
-    m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
-    assert gcs.returncode == 0, err + json.dumps(m)
+    pads = tmp_path / "pads.json"
+    pads.write_text(json.dumps(build_plan(load("paper-s1")).spawn_ned_m.tolist()))
+    a = subprocess.Popen([sys.executable, "-m", "tests.zenoh_mixed_sitl", f"tcp/127.0.0.1:{zport}", "mix", str(uport),
+                          str(pads), "5"], cwd=ROOT, stdout=open(tmp_path / "a.log", "w"), stderr=subprocess.STDOUT)
+    m, out = fly_run(tmp_path, capsys, "paper-s1", [f"zenoh:mix@tcp/127.0.0.1:{zport}", f"udpin:127.0.0.1:{uport}"],
+                     [a])
     assert m["outcome"] == "COMPLETE" and m["vehicles"] == [1, 2, 3] and m["min_pair_distance_m"] > 0.5
     assert (m["min_pair_distance_after_settle_m"] or 0) > 10.0 - 0.15, json.dumps(m)
     check_thresholds(m, out / "flight.tlog", paper_s1_checks(m))
