@@ -16,9 +16,10 @@ port is the vehicle's sysid (0: the whole group), so the ground station's routin
 
 Safe defaults (`build_config`): multicast scouting off, no listener unless asked (and then the ones given),
 explicit connect endpoints, a bounded open timeout (one-line `TransportError`, never a hang), a 1 s lease
-announced by vehicle sessions (a hung process is declared gone within it).  Zenoh callbacks run on Zenoh's
-threads: they only append to a bounded deque (and poke a pipe so a selector wakes), never block, never call
-Zenoh.  Never fork after `open_session`; close every session in `finally` (a session with callbacks keeps a
+announced by vehicle sessions (a hung process is declared gone within it).  A vehicle's subscriber is a Zenoh
+ring buffer drained by the simulation loop (no Python callback to queue for the GIL); the ground station's
+callbacks (it sleeps in a selector between bursts) only append to a bounded deque and poke a pipe so the
+selector wakes, never block, never call Zenoh.  Never fork after `open_session`; close every session in `finally` (a session with callbacks keeps a
 process alive).
 """
 from __future__ import annotations
@@ -228,9 +229,19 @@ class ZenohVehicleLink:
         self._shared.release()
 
 
+RING_SAMPLES = 4096
+"""Samples a vehicle's down subscriber holds between two receive() calls (one control tick); past that Zenoh's
+ring drops the oldest (it does not say how many)."""
+
+
 class ZenohVehicleTransport:
     """A vehicle's end: sends on `<sysid>/up` (whatever the address), receives `<sysid>/down` and the group's
-    broadcasts, holds the vehicle's liveliness token.  `stream`: a sample may end inside a frame."""
+    broadcasts, holds the vehicle's liveliness token.  `stream`: a sample may end inside a frame.
+
+    Reception goes through Zenoh's own ring buffer, drained by `receive()` on the simulation's thread: no Python
+    callback, so a SITL loop that computes flat out never makes Zenoh's threads queue for the GIL (with a
+    callback per sample, each waits up to the interpreter's switch interval, and a busy process's setpoints
+    fall behind)."""
 
     stream = True
 
@@ -239,24 +250,18 @@ class ZenohVehicleTransport:
         self._shared = shared
         self._gcs = gcs_address
         self.local_address: Address = (f"{group_prefix(group)}/{sysid}", 0)
-        self._q: deque[bytes] = deque()
         self.send_errors = 0
         self.sent = 0
         self.received = 0
         self.dropped = 0
+        import zenoh
+
         self._pub = s.declare_publisher(up_key(group, sysid))
         # a put on the group's quadswarm/<group>/*/down intersects this key: broadcasts arrive here too
-        self._subs = [s.declare_subscriber(down_key(group, sysid), self._on_sample)]
+        self._sub = s.declare_subscriber(down_key(group, sysid), zenoh.handlers.RingChannel(RING_SAMPLES))
         self._token = s.liveliness().declare_token(vehicle_token(group, sysid))
         shared.users += 1
         self._closed = False
-
-    def _on_sample(self, sample) -> None:  # a Zenoh thread: append only
-        data = _payload(sample)
-        if data is None or len(self._q) >= MAX_QUEUED_SAMPLES:
-            self.dropped += 1
-            return
-        self._q.append(data)
 
     def send(self, data: bytes, addr: Address) -> bool:
         if self._closed:
@@ -271,9 +276,16 @@ class ZenohVehicleTransport:
         return True
 
     def receive(self, max_datagrams: int = 1024) -> list[tuple[bytes, Address]]:
-        q, out, gcs = self._q, [], self._gcs
-        while q and len(out) < max_datagrams:
-            out.append((q.popleft(), gcs))
+        out, gcs = [], self._gcs
+        if self._closed:
+            return out
+        try_recv = self._sub.try_recv
+        while len(out) < max_datagrams and (sample := try_recv()) is not None:
+            data = _payload(sample)
+            if data is None:
+                self.dropped += 1
+                continue
+            out.append((data, gcs))
         self.received += len(out)
         return out
 
@@ -284,7 +296,7 @@ class ZenohVehicleTransport:
         if self._closed:
             return
         self._closed = True
-        for e in (self._token, *self._subs, self._pub):
+        for e in (self._token, self._sub, self._pub):
             try:
                 e.undeclare()
             except Exception:  # noqa: BLE001 - the session is already closed
