@@ -9,7 +9,6 @@ import dataclasses
 
 import numpy as np
 
-from flight.attitude_kernel import attitude_pwm
 from flight.lqr import attitude_model, lqr_gain
 from model import quaternion as quat
 from model.airframe import Airframe
@@ -102,6 +101,9 @@ class AttitudeLqr:
         self.allocator = ControlAllocator(self.airframe)
         self._kq = self.gain[:, 0:3].T.copy()
         self._kw = self.gain[:, 3:6].T.copy()
+        from flight.attitude_kernel import attitude_pwm  # numba: only where an attitude loop runs, not in the GCS
+
+        self._kernel = attitude_pwm
         self._j = np.ascontiguousarray(self.airframe.inertia_diag, dtype=np.float64)
         self._col_rp = np.ascontiguousarray(self.allocator.col_rp)
 
@@ -135,7 +137,7 @@ class AttitudeLqr:
         n = q.shape[0]
         ff = sp.omega_ff_frd_rad_s
         pwm = np.empty((n, 4))
-        attitude_pwm(np.ascontiguousarray(sp.q_wxyz, dtype=np.float64), q,
+        self._kernel(np.ascontiguousarray(sp.q_wxyz, dtype=np.float64), q,
                      np.ascontiguousarray(omega_frd_rad_s, dtype=np.float64),
                      np.zeros((n, 3)) if ff is None else np.ascontiguousarray(ff, dtype=np.float64),
                      np.ascontiguousarray(np.broadcast_to(np.asarray(sp.thrust_n, dtype=np.float64), (n,))),

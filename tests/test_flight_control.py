@@ -88,6 +88,15 @@ def test_start_up_does_not_import_python_control():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=50)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "False"
+    # nor does the ground station load numba (only the vehicles' and the offline runner's kernels need it)
+    code = ("import sys\n"
+            "import gcs.cli\n"
+            "from gcs.controller import FleetController\n"
+            "FleetController()\n"
+            "print(sorted(m for m in ('control', 'numba') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=50)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]"
 
 
 @pytest.mark.timeout(20)
