@@ -70,33 +70,31 @@ def test_cached_gains_are_control_lqr_s_and_cover_the_default_designs():
     assert AttitudeLqr(AF).gain.tolist() == lqr_gain(*defaults[0]).tolist()
 
 
-@pytest.mark.timeout(60)
-def test_start_up_does_not_import_python_control():
-    """The vehicles', the ground station's and the offline runner's start-up designs come from the cache."""
+def _heavy_modules_after(setup: str) -> list[str]:
+    """Which of python-control and numba a fresh interpreter has loaded after running `setup`."""
+    import ast
     import subprocess
     import sys
 
-    code = ("import sys\n"
-            "import agents.cli, gcs.cli, scenarios.cli\n"
-            "from gcs.controller import FleetController\n"
-            "FleetController()\n"
-            "from scenarios.offline import OfflineSwarm\n"
-            "from scenarios.spec import load\n"
-            "sw = agents.cli.build_swarm(agents.cli.make_parser().parse_args(['-n', '2', '--gcs', 'none']))\n"
-            "OfflineSwarm(load('paper-s1'))\n"
-            "print('control' in sys.modules)\n")
+    code = f"import sys\n{setup}\nprint(sorted(m for m in ('control', 'numba') if m in sys.modules))\n"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=50)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.strip().splitlines()[-1] == "False"
-    # nor does the ground station load numba (only the vehicles' and the offline runner's kernels need it)
-    code = ("import sys\n"
-            "import gcs.cli\n"
-            "from gcs.controller import FleetController\n"
-            "FleetController()\n"
-            "print(sorted(m for m in ('control', 'numba') if m in sys.modules))\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=50)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.strip().splitlines()[-1] == "[]"
+    return ast.literal_eval(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.timeout(60)
+def test_start_up_does_not_import_python_control():
+    """The vehicles', the ground station's and the offline runner's start-up designs come from the cache; the
+    ground station loads no numba either (only the vehicles' and the offline runner's kernels need it)."""
+    everything = ("import agents.cli, gcs.cli, scenarios.cli\n"
+                  "from gcs.controller import FleetController\n"
+                  "FleetController()\n"
+                  "from scenarios.offline import OfflineSwarm\n"
+                  "from scenarios.spec import load\n"
+                  "agents.cli.build_swarm(agents.cli.make_parser().parse_args(['-n', '2', '--gcs', 'none']))\n"
+                  "OfflineSwarm(load('paper-s1'))")
+    assert "control" not in _heavy_modules_after(everything)
+    assert _heavy_modules_after("import gcs.cli\nfrom gcs.controller import FleetController\nFleetController()") == []
 
 
 @pytest.mark.timeout(20)
