@@ -68,15 +68,25 @@ def drop_first_lands(h: harness.Harness, vehicle_port: int, count: int) -> dict:
     return state
 
 
-def run_with(h: harness.Harness, t_max_s: float, hook) -> None:
-    """Step vehicles and GCS in turn; hook(mission) after each GCS step."""
+def fly_injected(h: harness.Harness, inject, t_max_s: float = 90.0) -> Observer:
+    """Step vehicles and GCS in turn until the mission ends; inject(mission) once at mission time FAIL_AT_S
+    of the flight; the true states are observed from then on."""
+    obs = Observer(h)
+    done = False
     for _ in range(int(t_max_s * h.swarm.config.control_hz)):
         h.swarm.step()
         h.clock.t = h.swarm.t_s
-        h.mission.step(h.station.poll())
-        hook(h.mission)
-        if h.mission.finished:
+        m = h.mission
+        m.step(h.station.poll())
+        if not done and m.phase == Phase.FLY and m.mission_time() >= FAIL_AT_S:
+            inject(m)
+            done = True
+        if done:
+            obs()
+        if m.finished:
             break
+    assert done, "the flight never reached the injection"
+    return obs
 
 
 @pytest.mark.timeout(120)
@@ -86,20 +96,10 @@ def test_a_failure_mid_path_lands_every_vehicle_and_waits_for_every_disarm():
     mission ends FAILED only when every vehicle's own HEARTBEAT says disarmed."""
     h = harness.build(load("paper-s1-d1"), personalities=["ardupilot", "px4", "ardupilot"])
     lost = drop_first_lands(h, 18571, 2)
-    obs = Observer(h)
-    failed = {}
-
-    def hook(m):
-        if m.phase == Phase.FLY and m.mission_time() >= FAIL_AT_S and not failed:
-            m._fail("injected failure")
-            failed["t"] = h.swarm.t_s
-        if failed:
-            obs()
-
     try:
-        run_with(h, 90.0, hook)
+        obs = fly_injected(h, lambda m: m._fail("injected failure"))
         m = h.mission
-        assert failed and m.phase == Phase.FAILED and m.error == "injected failure", (m.phase, m.error)
+        assert m.phase == Phase.FAILED and m.error == "injected failure", (m.phase, m.error)
         assert lost["dropped"] == 2
         assert not any(v.armed for v in h.swarm.vehicles), [v.armed for v in h.swarm.vehicles]
         assert m.end_state == {1: "disarmed", 2: "disarmed", 3: "disarmed"}
@@ -115,20 +115,14 @@ def test_the_flight_ending_in_the_air_never_sends_idle_thrust():
     disarm, three vehicles fell from 1 m at 4.1 m/s): each airborne vehicle lands by its LAND mode instead, and
     the mission does not report a clean completion."""
     h = harness.build(load("paper-s1-d1"), personalities=["px4", "ardupilot", "ardupilot"])
-    obs = Observer(h)
-    ended = {}
 
-    def hook(m):
-        if m.phase == Phase.FLY and m.mission_time() >= FAIL_AT_S and not ended:
-            m.t_end_s = m.mission_time()  # as if mission time had jumped to the end
-            ended["t"] = h.swarm.t_s
-        if ended:
-            obs()
+    def end_now(m):  # as if mission time had jumped to the end
+        m.t_end_s = m.mission_time()
 
     try:
-        run_with(h, 90.0, hook)
+        obs = fly_injected(h, end_now)
         m = h.mission
-        assert ended and m.finished
+        assert m.finished
         obs.check_landed_softly()
         assert not any(v.armed for v in h.swarm.vehicles)
         assert not m.succeeded and any("still in the air" in text for _, text in m.events), m.events[-3:]
@@ -266,16 +260,8 @@ def test_a_follower_lost_and_found_again_in_the_air_is_landed_never_given_idle_t
         return deliver(data, src, dst)
 
     net._deliver = lossy
-    obs = Observer(h)
-
-    def hook(m):
-        if m.phase == Phase.FLY and m.mission_time() >= FAIL_AT_S and not window:
-            window["from"] = h.swarm.t_s
-        if window:
-            obs()
-
     try:
-        run_with(h, 90.0, hook)
+        obs = fly_injected(h, lambda m: window.update({"from": h.swarm.t_s}))
         m = h.mission
         assert m.lost_ever == [2] and 2 in m.dropped, m.events
         # pairs are not checked: vehicle 2 lands where it drifted while silent, and the formation's own landing
