@@ -1,8 +1,8 @@
 """The web view of a running ground station: a snapshot builder, the server, and the page's commands.
 
-`WebView.tick()` is the one hook in the GCS's event loop (swarm-gcs run, console, watch): at most `rate_hz`
-times a second (wall clock) it builds a snapshot and puts it in the server's latest-value slot, and it runs the
-commands the page sent (they were queued by the server thread; here they run on the GCS thread, the only one
+`WebView.tick()` is the one hook in the GCS's event loop (swarm-gcs run, console, watch): `rate_hz` times a
+second of wall time (20; 12 above 100 vehicles, where each snapshot costs more) it builds a snapshot and puts
+it in the server's latest-value slot, and it runs the commands the page sent (they were queued by the server thread; here they run on the GCS thread, the only one
 that touches the station).  It never blocks: no lock, no socket, no wait.
 
 Commands (only with the token printed at start; `watch` and `replay` have none):
@@ -23,6 +23,8 @@ from gcs.web.server import WebServer
 from gcs.web.snapshot import Encoder, SnapshotBuilder
 
 DEFAULT_RATE_HZ = 20.0
+LARGE_FLEET = 100
+LARGE_FLEET_RATE_HZ = 12.0  # above LARGE_FLEET vehicles: a snapshot costs ~1 ms to build and ~4 ms to send
 MAX_ERRORS = 20
 
 
@@ -84,8 +86,10 @@ class WebView:
         wall = self._wall()
         if wall >= self._next_wall:
             # in phase (20 Hz on average whatever the loop's turn rate), never bursting after a stall
-            due = self._next_wall + self.period_s
-            self._next_wall = due if due > wall else wall + self.period_s
+            period = self.period_s if len(self.st.fleet.by_slot) <= LARGE_FLEET else max(
+                self.period_s, 1.0 / LARGE_FLEET_RATE_HZ)
+            due = self._next_wall + period
+            self._next_wall = due if due > wall else wall + period
             srv.slot.put(self.builder.build())
             self.snapshots += 1
 
