@@ -4,6 +4,7 @@
 
 const COLORS = ["#2563eb", "#dc2626", "#059669", "#d97706", "#7c3aed", "#db2777", "#0891b2", "#65a30d"];
 const TRAIL_MAX = 600;
+const TRAIL_MAX_LARGE = 60;
 const $ = (id) => document.getElementById(id);
 
 const state = {
@@ -82,7 +83,7 @@ function onSnapshot(s) {
     if (!tr) { tr = []; state.trails.set(id, tr); }
     const p = tr[tr.length - 1];
     if (!p || Math.hypot(p[0] - v.n[i], p[1] - v.e[i]) > 0.01) tr.push([v.n[i], v.e[i]]);
-    if (tr.length > TRAIL_MAX) tr.shift();
+    if (tr.length > (v.sysid.length > 40 ? TRAIL_MAX_LARGE : TRAIL_MAX)) tr.shift();  // a large fleet: short trails (drawing cost)
     if (v.lost[i] && !(id in q.lostAt)) q.lostAt[id] = s.fleet_t_s;
   }
   for (const e of s.events) state.events.set(e[0], e);
