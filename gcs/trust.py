@@ -75,8 +75,11 @@ ATTITUDE_PERSIST_S = 0.5
 TARGET_TOL_RAD = math.radians(2.0)
 """An attitude target echo further than this from every recent command is not ours (float32, tilt limits)."""
 TARGET_LAG_S = 1.0
-"""The commands of this window (vehicle time) are all candidates for a target echo: a vehicle keeps its last
-target while the GCS is late (a stalled host), and another sender's targets are none of them anyway."""
+"""The commands of this window (vehicle time) are all candidates for a target echo (another sender's targets
+are none of them anyway)..."""
+TARGET_LAST = 5
+"""...and the last this many commands before the echo, however old: a vehicle keeps its last target while the
+GCS is late (a stalled host), and that target is ours."""
 TARGET_COUNT = 3
 TARGET_WINDOW_S = 1.0
 """Foreign target echoes: this many within this window (vehicle time) are interference (one is not enough)."""
@@ -109,9 +112,16 @@ class AttitudeWatch:
         self._q[k] = q_wxyz
         self._k += 1
 
-    def _departure(self, t_s: float, q_wxyz, lag_s: float) -> float | None:
-        """The angle (rad) from q to the nearest of the commands of [t_s - lag_s, t_s + 0.05]; None if none."""
-        sel = (self._t >= t_s - lag_s) & (self._t <= t_s + 0.05)
+    def _departure(self, t_s: float, q_wxyz, lag_s: float, last: int = 0) -> float | None:
+        """The angle (rad) from q to the nearest of the commands of [t_s - lag_s, t_s + 0.05] and of the `last`
+        commands for instants up to t_s + 0.05, however old (the one still in force when the GCS was late);
+        None if there is none."""
+        upto = self._t <= t_s + 0.05
+        sel = upto & (self._t >= t_s - lag_s)
+        if last and upto.any():
+            older = np.flatnonzero(upto & ~sel)
+            if older.size:
+                sel[older[np.argsort(self._t[older])[-last:]]] = True
         if not sel.any() or not np.all(np.isfinite(q_wxyz)):
             return None  # nothing commanded for this instant (not flying under our setpoints yet)
         d = float(np.max(np.abs(self._q[sel] @ np.asarray(q_wxyz, dtype=float))))
@@ -121,7 +131,7 @@ class AttitudeWatch:
         """The vehicle's attitude target at t_s; the departure (rad) once TARGET_COUNT echoes within
         TARGET_WINDOW_S were none of our recent commands, else None."""
         self.has_target = True
-        err = self._departure(t_s, q_wxyz, TARGET_LAG_S)
+        err = self._departure(t_s, q_wxyz, TARGET_LAG_S, last=TARGET_LAST)
         if err is None:
             return None
         self.worst_target_rad = max(self.worst_target_rad, err)
