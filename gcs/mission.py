@@ -622,18 +622,17 @@ class Mission:
             self._hb_departures[v.sysid] = (v.heartbeats, n)
             w = self.watch.get(v.sysid)
             t_tgt = float(fleet.target_t_s[v.slot])
-            if why is None and w is not None and t_tgt > self._tgt_checked.get(v.sysid, -math.inf):
+            if w is not None and t_tgt > self._tgt_checked.get(v.sysid, -math.inf):
                 self._tgt_checked[v.sysid] = t_tgt
-                err = w.observe_target(t_tgt, fleet.target_q_wxyz[v.slot])
-                if err is not None:
-                    why = f"attitude target {math.degrees(err):.0f} deg off the commanded (another sender's setpoints)"
+                w.observe_target(t_tgt, fleet.target_q_wxyz[v.slot])
             t_att = float(fleet.att_t_s[v.slot])
-            if (why is None and w is not None and not w.has_target
-                    and t_att > self._att_checked.get(v.sysid, -math.inf)):
+            if why is None and w is not None and t_att > self._att_checked.get(v.sysid, -math.inf):
                 self._att_checked[v.sysid] = t_att
                 err = w.observe(t_att, fleet.q_wxyz[v.slot])
-                if err is not None:
-                    why = f"attitude {math.degrees(err):.0f} deg off the commanded for {w.persist_s:g} s"
+                # with a target echo, only when the vehicle's target is not ours either (not a disturbance)
+                if err is not None and (not w.has_target or w.targets_foreign(t_att)):
+                    why = (f"attitude {math.degrees(err):.0f} deg off the commanded for {w.persist_s:g} s"
+                           + (", its attitude target not the GCS's" if w.has_target else ""))
             if why is not None:
                 self._take_out(v, why)
 

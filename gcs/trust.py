@@ -5,9 +5,10 @@
   duplicating link, a replay of a recent frame).  `seq` is 8 bits and wraps at 256; the window remembers the last `SEQ_WINDOW` numbers behind
   the newest one.
 * `AttitudeWatch`: whether a vehicle flies the attitude the GCS commands, so that another sender's
-  SET_ATTITUDE_TARGET is noticed and tracking lag and noise are not.  Where the vehicle reports its attitude
-  target (ATTITUDE_TARGET), that echo is compared with the commands: it is ours or someone else's, whatever the
-  disturbances; otherwise the reported attitude is, with a tolerance and a persistence.
+  SET_ATTITUDE_TARGET is noticed and tracking lag and noise are not: the reported attitude against the commands,
+  with a tolerance and a persistence (`observe`), and, where the vehicle reports its attitude target
+  (ATTITUDE_TARGET), whether that target is one of ours (`targets_foreign`): a disturbance moves the attitude,
+  not the target; a stalled host delays our commands, not the vehicle's attitude.
 """
 from __future__ import annotations
 
@@ -127,21 +128,22 @@ class AttitudeWatch:
         d = float(np.max(np.abs(self._q[sel] @ np.asarray(q_wxyz, dtype=float))))
         return 2.0 * math.acos(min(1.0, d))
 
-    def observe_target(self, t_s: float, q_wxyz) -> float | None:
-        """The vehicle's attitude target at t_s; the departure (rad) once TARGET_COUNT echoes within
-        TARGET_WINDOW_S were none of our recent commands, else None."""
+    def observe_target(self, t_s: float, q_wxyz) -> None:
+        """The vehicle's attitude target at t_s: recorded as foreign when it is none of our recent commands."""
         self.has_target = True
         err = self._departure(t_s, q_wxyz, TARGET_LAG_S, last=TARGET_LAST)
         if err is None:
-            return None
+            return
         self.worst_target_rad = max(self.worst_target_rad, err)
+        if err > TARGET_TOL_RAD:
+            self._foreign_targets.append(t_s)
+
+    def targets_foreign(self, t_s: float) -> bool:
+        """TARGET_COUNT foreign target echoes within the TARGET_WINDOW_S before t_s."""
         f = self._foreign_targets
         while f and f[0] < t_s - TARGET_WINDOW_S:
             f.popleft()
-        if err <= TARGET_TOL_RAD:
-            return None
-        f.append(t_s)
-        return err if len(f) >= TARGET_COUNT else None
+        return len(f) >= TARGET_COUNT
 
     def observe(self, t_s: float, q_wxyz) -> float | None:
         """A reported attitude at t_s (same clock as the commands); the departure (rad) once it has persisted
