@@ -141,9 +141,9 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
     metrics["dropped"] = m.st.dropped()
     metrics["trust_warnings"] = list(m.st.fleet.warnings)
     kept = [w for sid, w in m.watch.items() if sid not in m.taken_out]
-    att = [w.worst_rad for w in kept if not w.has_target]
+    att = [w.worst_rad for w in kept]
     tgt = [w.worst_target_rad for w in kept if w.has_target]
-    metrics["attitude_departure_max_deg"] = math.degrees(max(att)) if att else None  # vehicles without echo
+    metrics["attitude_departure_max_deg"] = math.degrees(max(att)) if att else None
     metrics["attitude_target_departure_max_deg"] = math.degrees(max(tgt)) if tgt else None
     if m.rec.latency_s:
         lag = np.asarray(m.rec.latency_s)
