@@ -642,9 +642,9 @@ class Mission:
         self._event(f"warning: vehicle {v.sysid} interference: {why}: taken out of the formation")
         self._leave_formation(v, "taken out")
         prof = self.profiles[v.sysid]
-        if v.armed and prof.in_mode(v, prof.control_mode):
-            self.st.send_command_long(v, mavlink.MAV_CMD_DO_SET_MODE, prof.mode_params(prof.land_mode))
-            self._event(f"vehicle {v.sysid}: {prof.land_mode} mode sent")
+        if v.armed and prof.in_mode(v, prof.control_mode):  # LAND, re-sent until its HEARTBEAT shows it
+            self.st.tasks.start(v.sysid, self._land_by_firmware(v, until_disarmed=False), self.st.fleet.t_s,
+                                self.st.wall())
         if self.leader is None and self.phase == Phase.FLY:
             self._event("no vehicle left in the formation: the flight ends")
             self._start_disarm()
