@@ -127,7 +127,8 @@ class _LinkGcs:
                 self.frames += 1
 
     def fileno(self):
-        return self.link.filenos()[0]
+        fds = self.link.filenos()
+        return fds[0] if fds else None  # a Zenoh channel has none: the loop polls
 
     def close(self) -> None:
         self.link.close()
@@ -188,7 +189,8 @@ def _tick(gcs, vehicles, tick: int, sel, timeout_s: float = 1.0) -> tuple[list[f
 def measure(kind: str, n: int, seconds: float, rate_hz: float = 50.0) -> dict:
     with _setup(kind, n) as (gcs, vehicles):
         sel = selectors.DefaultSelector()
-        sel.register(gcs.fileno(), selectors.EVENT_READ)
+        if gcs.fileno() is not None:
+            sel.register(gcs.fileno(), selectors.EVENT_READ)
         for k in range(5):  # warm up: routes learned, publishers declared
             _tick(gcs, vehicles, k, sel)
         gcs.frames = 0

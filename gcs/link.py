@@ -431,6 +431,12 @@ class GcsLink:
             raise
         return cls(channels, **kw)
 
+    def poll_interval_s(self) -> float | None:
+        """The longest sleep between two receives when a channel has no descriptor to wake a selector (Zenoh's
+        ring buffers), else None."""
+        waits = [w for ch in self.channels if (w := getattr(ch.transport, "poll_interval_s", None))]
+        return min(waits) if waits else None
+
     def filenos(self) -> list[int]:
         return [fd for ch in self.channels if (fd := ch.transport.fileno()) is not None]
 

@@ -89,9 +89,15 @@ class Station:
         return out
 
     def wait(self, timeout_s: float) -> None:
-        """Sleep until a datagram arrives on any channel or timeout_s (wall) passes."""
+        """Sleep until a datagram arrives on any channel or timeout_s (wall) passes (at most the link's poll
+        interval when a channel has no descriptor: a Zenoh channel)."""
+        cap = self.link.poll_interval_s()
+        if cap is not None:
+            timeout_s = min(timeout_s, cap)
         fds = self.link.filenos()
         if not fds:
+            if cap is not None:
+                time.sleep(max(0.0, timeout_s))
             return
         if self._selector is None:
             self._selector = selectors.DefaultSelector()

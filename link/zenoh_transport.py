@@ -16,17 +16,15 @@ port is the vehicle's sysid (0: the whole group), so the ground station's routin
 
 Safe defaults (`build_config`): multicast scouting off, no listener unless asked (and then the ones given),
 explicit connect endpoints, a bounded open timeout (one-line `TransportError`, never a hang), a 1 s lease
-announced by vehicle sessions (a hung process is declared gone within it).  A vehicle's subscriber is a Zenoh
-ring buffer drained by the simulation loop (no Python callback to queue for the GIL); the ground station's
-callbacks (it sleeps in a selector between bursts) only append to a bounded deque and poke a pipe so the
-selector wakes, never block, never call Zenoh.  Never fork after `open_session`; close every session in `finally` (a session with callbacks keeps a
+announced by vehicle sessions (a hung process is declared gone within it).  Every subscriber is a Zenoh ring
+buffer drained on the caller's thread: no Python callback runs on Zenoh's threads (a callback per sample waits
+for the GIL of a busy process, up to the interpreter's switch interval each time).  Never fork after `open_session`; close every session in `finally` (a session with callbacks keeps a
 process alive).
 """
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import re
 from collections import deque
 
@@ -34,10 +32,9 @@ from link.transport import Address, TransportError
 
 KEY_ROOT = "quadswarm"
 DEFAULT_GROUP = "swarm"
-MAX_QUEUED_SAMPLES = 1 << 16
 MAX_SAMPLE_BYTES = 1 << 16
 """A sample longer than this (a MAVLink 2 frame is at most 280 bytes; a tick's telemetry a few kB) is dropped and
-counted, so a flood of large samples cannot grow the queues past MAX_QUEUED_SAMPLES x MAX_SAMPLE_BYTES."""
+counted.  Queues are Zenoh ring buffers of bounded length (a full one drops its oldest sample)."""
 _GROUP_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
@@ -151,42 +148,6 @@ def _payload(sample) -> bytes | None:
     """The sample's bytes, or None when it is too long to be MAVLink of one vehicle."""
     p = sample.payload
     return p.to_bytes() if len(p) <= MAX_SAMPLE_BYTES else None
-
-
-class _Wakeup:
-    """A pipe a selector can wait on; `poke` (from a Zenoh thread) writes one byte only when none is pending."""
-
-    def __init__(self) -> None:
-        self._r, self._w = os.pipe()
-        os.set_blocking(self._r, False)
-        os.set_blocking(self._w, False)
-        self._pending = False
-
-    def poke(self) -> None:
-        if not self._pending:
-            self._pending = True
-            try:
-                os.write(self._w, b"\0")
-            except OSError:  # full (a byte is pending anyway) or closed during shutdown
-                pass
-
-    def clear(self) -> None:
-        self._pending = False
-        try:
-            while os.read(self._r, 4096):
-                pass
-        except OSError:
-            pass
-
-    def fileno(self) -> int:
-        return self._r
-
-    def close(self) -> None:
-        for fd in (self._r, self._w):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
 
 
 class _Shared:
@@ -310,11 +271,19 @@ class ZenohGroupTransport:
     `receive()` yields (bytes, (prefix, sysid)); `send(data, (prefix, sysid))` puts on that vehicle's down key
     (sysid 0: the group's broadcast key).  `take_lost()` returns the addresses whose liveliness token went
     away since the last call; frames of a vehicle after its token went are dropped (`after_loss`) until the
-    token comes back, so the loss is not undone by a frame still in flight.  `fileno()` wakes a selector."""
+    token comes back, so the loss is not undone by a frame still in flight.
+
+    Both subscribers are Zenoh ring buffers drained on the caller's thread (no Python callback: a busy ground
+    station loop would make each callback wait for the GIL, and at 5x a loss took 200 ms to surface).  There
+    is no descriptor to select on: `fileno()` is None and `poll_interval_s` tells the event loop how long it
+    may sleep between two looks."""
 
     stream = True
+    poll_interval_s = 0.001
 
     def __init__(self, opts: ZenohOptions, group: str, gcs_sysid: int = 255) -> None:
+        import zenoh
+
         self.group = check_group(group)
         self.prefix = group_prefix(group)
         self.local_address: Address = (self.prefix, 0)
@@ -324,24 +293,18 @@ class ZenohGroupTransport:
         self.dropped = 0
         self.bad_keys = 0
         self.after_loss = 0
-        self._q: deque[tuple[bytes, Address]] = deque()
         self._lost: deque[Address] = deque()
         self._gone: set[int] = set()
-        self.alive: set[int] = set()
-        self._wake = _Wakeup()
+        self._alive: set[int] = set()
         self._pubs: dict[int, object] = {}
-        self._entities: list = []
-        try:
-            self._session = open_session(opts)
-        except BaseException:
-            self._wake.close()
-            raise
+        self._kinds = zenoh.SampleKind
+        self._session = open_session(opts)
         try:
             s = self._session
-            self._entities.append(s.declare_subscriber(f"{self.prefix}/*/up", self._on_sample))
-            self._entities.append(s.liveliness().declare_subscriber(f"{self.prefix}/*", self._on_token,
-                                                                    history=True))
-            self._entities.append(s.liveliness().declare_token(gcs_token(group, gcs_sysid)))
+            self._data = s.declare_subscriber(f"{self.prefix}/*/up", zenoh.handlers.RingChannel(1 << 14))
+            self._tokens = s.liveliness().declare_subscriber(f"{self.prefix}/*", zenoh.handlers.RingChannel(4096),
+                                                             history=True)
+            self._token = s.liveliness().declare_token(gcs_token(group, gcs_sysid))
         except BaseException:
             self.close()
             raise
@@ -350,38 +313,31 @@ class ZenohGroupTransport:
         chunk = key[len(self.prefix) + 1:].split("/", 1)[0]
         return int(chunk) if chunk.isdigit() and 1 <= int(chunk) <= 250 else 0
 
-    def _on_sample(self, sample) -> None:  # a Zenoh thread: append only
-        sysid = self._sysid(str(sample.key_expr))
-        if not sysid:
-            self.bad_keys += 1
+    def _drain_tokens(self) -> None:
+        if self._session is None:
             return
-        if sysid in self._gone:
-            self.after_loss += 1
-            return
-        data = _payload(sample)
-        if data is None or len(self._q) >= MAX_QUEUED_SAMPLES:
-            self.dropped += 1
-            return
-        self._q.append((data, (self.prefix, sysid)))
-        self._wake.poke()
+        delete = self._kinds.DELETE
+        while (sample := self._tokens.try_recv()) is not None:
+            sysid = self._sysid(str(sample.key_expr))
+            if not sysid:
+                continue  # another ground station's token, or a foreign key
+            if sample.kind == delete:
+                self._alive.discard(sysid)
+                self._gone.add(sysid)
+                if len(self._lost) < 1024:
+                    self._lost.append((self.prefix, sysid))
+            else:
+                self._alive.add(sysid)
+                self._gone.discard(sysid)
 
-    def _on_token(self, sample) -> None:  # a Zenoh thread
-        import zenoh
-
-        sysid = self._sysid(str(sample.key_expr))
-        if not sysid:
-            return  # another ground station's token, or a foreign key
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self.alive.discard(sysid)
-            self._gone.add(sysid)
-            if len(self._lost) < 1024:
-                self._lost.append((self.prefix, sysid))
-        else:
-            self.alive.add(sysid)
-            self._gone.discard(sysid)
-        self._wake.poke()
+    @property
+    def alive(self) -> set[int]:
+        """Sysids whose liveliness token is present now."""
+        self._drain_tokens()
+        return set(self._alive)
 
     def take_lost(self) -> list[Address]:
+        self._drain_tokens()
         out = []
         while self._lost:
             out.append(self._lost.popleft())
@@ -404,17 +360,29 @@ class ZenohGroupTransport:
         return True
 
     def receive(self, max_datagrams: int = 4096) -> list[tuple[bytes, Address]]:
-        self._wake.clear()
-        q, out = self._q, []
-        while q and len(out) < max_datagrams:
-            out.append(q.popleft())
-        if q:
-            self._wake.poke()
+        out: list[tuple[bytes, Address]] = []
+        if self._session is None:
+            return out
+        self._drain_tokens()  # a token gone before its last frames were read: those frames are dropped
+        try_recv = self._data.try_recv
+        while len(out) < max_datagrams and (sample := try_recv()) is not None:
+            sysid = self._sysid(str(sample.key_expr))
+            if not sysid:
+                self.bad_keys += 1
+                continue
+            if sysid in self._gone:
+                self.after_loss += 1
+                continue
+            data = _payload(sample)
+            if data is None:
+                self.dropped += 1
+                continue
+            out.append((data, (self.prefix, sysid)))
         self.received += len(out)
         return out
 
     def fileno(self) -> int | None:
-        return self._wake.fileno()
+        return None
 
     def close(self) -> None:
         s, self._session = getattr(self, "_session", None), None
@@ -424,8 +392,6 @@ class ZenohGroupTransport:
             except Exception:  # noqa: BLE001
                 pass
         self._pubs.clear()
-        self._entities.clear()
-        self._wake.close()
 
 
 def parse_endpoints(text: str) -> tuple[str, ...]:

@@ -112,8 +112,7 @@ def test_routing_by_key_stream_parsing_and_the_key_as_binding(pair):
     s = vlink._shared.session
     s.put("quadswarm/g/x/up", b"\xfd")
     s.put("quadswarm/g/3/up", bytes(MAX_SAMPLE_BYTES + 1))
-    _wait(lambda: tr.bad_keys == 1 and tr.dropped == 1, "the two drops")
-    assert gcs.receive() == []
+    _wait(lambda: gcs.receive() == [] and tr.bad_keys == 1 and tr.dropped == 1, "the two drops")
     # down: one vehicle by its key, broadcasts (target 0) to every vehicle of the group in one put
     e1, e2 = MavlinkEndpoint(v1, 1, gcs_address=vlink.gcs_address), MavlinkEndpoint(v2, 2)
     assert gcs.send(gcs.mav.command_long_encode(2, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0), 2)
@@ -153,8 +152,7 @@ def test_liveliness_loss_and_no_revival_by_a_late_frame(pair):
     assert lost == [1] and tr.alive == {2}
     # a frame on vehicle 1's key after its token went (one still in flight) is dropped, not a revival
     vlink._shared.session.put(up_key("g", 1), _frames(1, 1)[0])
-    _wait(lambda: tr.after_loss == 1, "the late frame's drop")
-    assert gcs.receive() == []
+    _wait(lambda: gcs.receive() == [] and tr.after_loss == 1, "the late frame's drop")
     # a vehicle that comes back (a new token) is heard again
     v1b = vlink.transport(1)
     _wait(lambda: 1 in tr.alive, "vehicle 1's new token", tr)
