@@ -171,6 +171,28 @@ def test_killed_vehicle_is_marked_lost_within_2_s(live, tmp_path):
     _no_errors(page)
 
 
+@pytest.mark.timeout(60)
+def test_hold_with_the_token_hands_the_vehicles_to_their_hold_mode(live, tmp_path):
+    lv, page = live  # runs after the kill: vehicles 1 and 2 fly on
+    page.page.fill("#token", lv.view.token)
+    page.page.click("button[data-cmd=hold]")
+    page.wait("() => window.quadswarm.replies.some(r => r.ok && r.command === 'hold')")
+    lv.until(lambda: lv.h.mission.finished, 2.0)
+    m = lv.h.mission
+    assert m.aborted and "hold" in (m.error or "")
+    fleet = lv.h.station.fleet
+    lv.until(lambda: not lv.view.busy(), 10.0)  # each switch confirmed in its HEARTBEAT
+    lv.step(0.2)  # and a snapshot built since
+    page.wait_fleet_time(lv.published().fleet_t_s)
+    modes = {r["sysid"]: r["cells"][3] for r in page.rows()}
+    assert modes[1] == "LOITER" and modes[2] == "HOLD", modes
+    assert fleet.vehicles[1].armed and fleet.vehicles[2].armed  # held in the air, not landed
+    events = page.js("document.getElementById('events').innerText")
+    assert "vehicle 1: hold (LOITER) ok" in events and "vehicle 2: hold (HOLD) ok" in events
+    page.screenshot(tmp_path / "hold.png")
+    _no_errors(page)
+
+
 @pytest.mark.timeout(90)
 def test_replay_reaches_the_end_of_a_recorded_tlog(browser, tmp_path):
     from gcs.web.replay import Player, load as load_replay, make_server
