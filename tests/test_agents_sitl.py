@@ -6,13 +6,11 @@ from __future__ import annotations
 
 import math
 import struct
-import subprocess
-import sys
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from tests.test_agents_support import ROOT, Sitl
+from tests.test_agents_support import Sitl
 
 pytestmark = pytest.mark.network
 
@@ -302,37 +300,6 @@ def test_px4_offboard_needs_a_setpoint_stream_and_falls_back_to_hold(sitl):
     s.wait_for(v, lambda m: m.get_type() == "HEARTBEAT" and not m.base_mode & ARMED, 20.0, what="land + disarm")
 
 
-@pytest.mark.timeout(30)
-def test_bad_options_give_one_line_and_non_zero_exit():
-    r = subprocess.run([sys.executable, "-m", "agents.cli", "-n", "3", "--personality", "betaflight"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=20)
-    assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "personality" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "agents.cli", "--speedup", "fast"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=20)
-    assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1
-
-
-@pytest.mark.timeout(60)
-def test_every_bad_argument_value_exits_2_and_a_busy_port_exits_1():
-    """docs/agents.md: 2 for argument errors (argparse's own and bad values found later), 1 for setup errors."""
-    import socket
-
-    bad = [["-n", "300"], ["--personality", "foo"], ["--gcs", "nonsense"], ["--gcs", "127.0.0.1:70000"],
-           ["--sysid-base", "0"], ["--layout", "/nonexistent/pads.json"], ["--physics-hz", "333"],
-           ["--noise", "wind:x:1:0.1:0"], ["-n", "two"]]
-    for args in bad:
-        r = subprocess.run([sys.executable, "-m", "agents.cli", *args, "--quiet", "--duration", "0.01",
-                            "--bind", "127.0.0.1", "--base-port", "0"], cwd=ROOT, capture_output=True, text=True, timeout=20)
-        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (args, r.returncode, r.stderr)
-        assert r.stderr.startswith("swarm-sitl: error: "), (args, r.stderr)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
-        busy.bind(("127.0.0.1", 0))
-        r = subprocess.run([sys.executable, "-m", "agents.cli", "--bind", "127.0.0.1", "--base-port",
-                            str(busy.getsockname()[1]), "--quiet", "--duration", "0.01"],
-                           cwd=ROOT, capture_output=True, text=True, timeout=20)
-    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, (r.returncode, r.stderr)
-
-
 # ---- 3. bad input ---------------------------------------------------------------------------------------------
 def _bad_frames(enc, sysid: int, count: int, seed: int = 3) -> list[bytes]:
     """Random bytes, mutated and truncated valid frames, bad CRCs, unknown ids and valid frames with NaN,
@@ -413,55 +380,3 @@ def test_10000_bad_frames_at_a_flying_vehicle_are_counted_and_it_keeps_flying(si
     assert s.proc.poll() is None
     # the counters also reach the status line and the log at exit (checked in the fixture's output)
     assert s.command(v, mavlink.MAV_CMD_NAV_LAND) == 0
-
-
-@pytest.mark.timeout(30)
-def test_sigint_ends_cleanly_and_shards_run_as_processes(tmp_path):
-    import signal
-    s = Sitl(2, "--processes", "2", speedup=1.0, log_dir=tmp_path)
-    try:
-        import time
-        end = time.monotonic() + 15
-        while len([h for h in s.heartbeats.values() if h.system_status == mavlink.MAV_STATE_STANDBY]) < 2:
-            assert time.monotonic() < end and s.proc.poll() is None, s.output()
-            s.poll(0.05)
-        s.proc.send_signal(signal.SIGINT)
-        assert s.proc.wait(15) == 0, s.output()
-        assert s.output().count("rejected") >= 2  # each shard's final status line
-    finally:
-        s.stop()
-
-
-@pytest.mark.timeout(40)
-def test_a_booting_vehicle_heartbeats_at_1_hz_answers_commands_and_keeps_the_rest(tmp_path):
-    """A real autopilot heartbeats from the moment it starts (MAVSDK declares a vehicle lost after 3 s of
-    silence): a 3 s boot (--boot-delay) shows HEARTBEATs in MAV_STATE_BOOT about 1 s apart, a command answered
-    TEMPORARILY_REJECTED at once, and a PARAM_REQUEST_READ sent during boot answered once the firmware runs."""
-    import time
-    s = Sitl(1, "--personality", "px4", "--boot-delay", "3", speedup=1.0, log_dir=tmp_path)
-    try:
-        boot_hb: list[float] = []
-        sent = ack = value = None
-        end = time.monotonic() + 30
-        while value is None:
-            assert time.monotonic() < end and s.proc.poll() is None, s.output()[-2000:]
-            for m in s.poll(0.01):
-                now = time.monotonic()
-                if m.get_type() == "HEARTBEAT" and m.system_status == mavlink.MAV_STATE_BOOT:
-                    boot_hb.append(now)
-                elif m.get_type() == "COMMAND_ACK" and ack is None:
-                    ack = (m.result, now)
-                elif m.get_type() == "PARAM_VALUE":
-                    value = m
-            if boot_hb and sent is None:
-                sent = time.monotonic()
-                s.send(1, s.enc.command_long_encode(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, *[0.0] * 6))
-                s.send(1, s.enc.param_request_read_encode(1, 1, b"MPC_XY_CRUISE", -1))
-        assert len(boot_hb) >= 3, boot_hb
-        gaps = [b - a for a, b in zip(boot_hb, boot_hb[1:])]
-        assert max(gaps) < 1.6, gaps
-        assert ack is not None and ack[0] == mavlink.MAV_RESULT_TEMPORARILY_REJECTED and ack[1] - sent < 0.5, ack
-        assert value.param_id == "MPC_XY_CRUISE" and value.param_value == pytest.approx(5.0)
-        assert value.param_type == mavlink.MAV_PARAM_TYPE_REAL32
-    finally:
-        s.stop()

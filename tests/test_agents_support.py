@@ -105,9 +105,17 @@ class Sitl:
         t_end = self.sim_s(sysid) + sim_duration_s
         wall_end = time.monotonic() + wall_guard_s
         got = []
-        while self.sim_s(sysid) < t_end:
+        now = self.sim_s(sysid)
+        while now < t_end:
             assert time.monotonic() < wall_end, f"vehicle {sysid} simulated time stalled at {self.sim_s(sysid)}"
-            for m in self.poll():
+            msgs = self.poll()
+            for k, m in enumerate(msgs):  # one poll may hold seconds of a backlog: stop at t_end exactly
+                tb = getattr(m, "time_boot_ms", None) if m.get_srcSystem() == sysid else None
+                if tb is not None:
+                    now = max(now, tb / 1000.0)
+                    if now >= t_end:
+                        self.backlog = msgs[k:] + self.backlog
+                        break
                 if m.get_srcSystem() == sysid:
                     got.append(m)
                 if on_msg is not None:
