@@ -69,11 +69,16 @@ class SafetyConfig:
     """...up to this radius."""
     lost_carry_s: float = 1.0
     """Its last velocity is carried forward this long, then it is taken as stopped (its failsafe brakes)."""
+    tilt_max_rad: float = math.radians(30.0)
+    """A changed command is kept within this tilt, |a_h| <= (g - a_z) tan(tilt): ArduPilot's default ANGLE_MAX
+    (below the inversion's 35 degrees): a firmware would clip a steeper target, and the ground station's
+    interference watch would take the echo of a clipped target for another sender's."""
+    gravity_m_s2: float = 9.80665
     iterations: int = 40
     """Sweeps of the dual coordinate ascent at most (it stops once no multiplier moves by 1e-9)."""
 
     def __post_init__(self) -> None:
-        for name in ("r_safe_m", "brake_acc_m_s2", "gamma_s", "neighbour_radius_m"):
+        for name in ("r_safe_m", "brake_acc_m_s2", "gamma_s", "neighbour_radius_m", "tilt_max_rad", "gravity_m_s2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"safety {name} must be a positive number, got {v!r}")
@@ -262,18 +267,26 @@ class SafetyFilter:
             # the vehicle's right of its approach (-n): (n_e, -n_n); summed over its violated constraints
             side = np.column_stack((n[:, 1], -n[:, 0], np.zeros(len(n))))
             hn = np.hypot(side[:, 0], side[:, 1])
-            side = side / np.maximum(hn, 1e-9)[:, None] * (viol[keep] > 0.0)[:, None]
+            # weighted by how far the nominal breaks the row (full at 1 m/s^2), so the bias grows continuously
+            # from zero: a step in the command would be a step in the attitude target
+            weight = np.clip(viol[keep] / 1.0, 0.0, 1.0)
+            side = side / np.maximum(hn, 1e-9)[:, None] * weight[:, None]
             loc = np.searchsorted(act, owner)
             push = np.zeros((act.size, 3))
             np.add.at(push, loc, side)
             pn = np.linalg.norm(push, axis=1)
-            start += push * (c.right_hand_acc_m_s2 / np.maximum(pn, 1e-9))[:, None] * (pn > 1e-9)[:, None]
+            start += push * (c.right_hand_acc_m_s2 * np.minimum(pn, 1.0) / np.maximum(pn, 1e-9))[:, None]
         # the filter never adds downward acceleration (u_z <= u0_z, NED): a vehicle low over the ground could
         # be pushed into it; climbing or turning out of a conflict is always allowed
         owner = np.concatenate((owner, act))
         g = np.concatenate((g, np.tile([0.0, 0.0, 1.0], (act.size, 1))))
         b = np.concatenate((b, u0[act, 2]))
         u = solve_halfspace_qp(start, owner, act, g, b, c.iterations)
+        h_max = np.maximum(c.gravity_m_s2 - u[:, 2], 0.0) * math.tan(c.tilt_max_rad)
+        h_norm = np.hypot(u[:, 0], u[:, 1])
+        steep = h_norm > h_max
+        if steep.any():
+            u[steep, :2] *= (h_max[steep] / h_norm[steep])[:, None]
         out = u0.copy()
         out[act] = u
         change = np.zeros(k)

@@ -37,6 +37,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from flight.formation import LeaderState, SlotReference
 from flight.planner import Trajectory, landing, timed_for_limits
+from flight.position import ThrustLimits
 from flight.safety import UncontrolledVehicles
 from flight.shapes import formation_slots
 from gcs.controller import FleetController, SafetyScene, SlotTransition, assign_slots, leader_at
@@ -129,7 +130,10 @@ class Mission:
         self.st = station
         self.spec = spec
         self.cfg = config or MissionConfig()
-        self.ctrl = FleetController(self.cfg.airframe, safety=spec.safety_filter(self.cfg.airframe))
+        # tilt within ArduPilot's default ANGLE_MAX (30 deg; PX4 allows 45): a steeper target is clipped by the
+        # firmware, and the clipped echo would read as another sender's (trust.AttitudeWatch)
+        self.ctrl = FleetController(self.cfg.airframe, safety=spec.safety_filter(self.cfg.airframe),
+                                    limits=ThrustLimits(tilt_max_rad=math.radians(30.0)))
         self.phase = Phase.WAIT
         self.error: str | None = None
         self.events: list[tuple[float, str]] = []
