@@ -1,7 +1,7 @@
 """A crashed GCS lands the swarm, and its tlog survives (issue 7), over real UDP on 127.0.0.1: swarm-sitl and
 swarm-gcs as processes, the GCS SIGKILLed mid-path.  A separate pymavlink listener (a client of every vehicle:
 it gets the same telemetry) watches in the vehicles' own simulated time: the GCS set every vehicle's GCS-loss
-failsafe to land (PARAM_VALUE echo), and after the kill every vehicle, of both personalities and of a mixed
+failsafe to land (read back from each vehicle), and after the kill every vehicle, of both personalities and of a mixed
 swarm, lands (touchdown slower than 1 m/s) and disarms, no pair closer than 0.5 m.  The GCS's tlog, parsed
 record by record, is whole and ends within 100 ms of the kill."""
 from __future__ import annotations
@@ -86,6 +86,23 @@ class Listener:
                     value = struct.unpack("<i", struct.pack("<f", value))[0]  # PX4: byte-wise
                 self.gcs_loss[sid] = (m.param_id, int(value))
 
+    def read_failsafe_params(self, sysids: list[int], wall_s: float = 10.0) -> None:
+        """Ask every vehicle for its GCS-loss failsafe parameters (PARAM_REQUEST_READ of both personalities'
+        names: a vehicle answers the one it has) until each has answered: the vehicle's own value, whatever
+        this listener happened to hear of the GCS's setup."""
+        self.gcs_loss.clear()
+        t_end = time.monotonic() + wall_s
+        t_ask = 0.0
+        while not all(s in self.gcs_loss for s in sysids):
+            assert time.monotonic() < t_end, f"no failsafe parameter from {set(sysids) - set(self.gcs_loss)}"
+            if time.monotonic() - t_ask >= 0.5:
+                t_ask = time.monotonic()
+                for i, s in enumerate(sysids):
+                    for name in LAND_VALUE:
+                        req = self.mav.param_request_read_encode(s, 1, name.encode(), -1).pack(self.mav)
+                        self.sock.sendto(req, ("127.0.0.1", self.ports[i]))
+            self.pump()
+
     def wait(self, cond, wall_s: float, what: str) -> None:
         t_end = time.monotonic() + wall_s
         while not cond():
@@ -119,7 +136,9 @@ def test_sigkill_of_the_gcs_mid_path_lands_and_disarms_the_swarm_and_the_tlog_su
     try:
         ears.wait(lambda: all(ears.armed.get(s) for s in sysids), 60.0, "every vehicle armed")
         t_armed = max(ears.armed_since_ms.values())
-        # the GCS set every vehicle's GCS-loss failsafe to land during setup (the PARAM_VALUE echoes)
+        # the GCS set every vehicle's GCS-loss failsafe to land during setup (each vehicle's own value, read
+        # back: the setup's echoes may come before this listener's first heartbeat reached a vehicle)
+        ears.read_failsafe_params(sysids)
         assert all(s in ears.gcs_loss and ears.gcs_loss[s][1] == LAND_VALUE[ears.gcs_loss[s][0]] for s in sysids), \
             ears.gcs_loss
         ears.wait(lambda: ears.t_ms[1] - t_armed >= KILL_AFTER_ARMED_S * 1000, 60.0, "mid-path")
