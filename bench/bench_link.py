@@ -20,7 +20,6 @@ import argparse
 import contextlib
 import json
 import selectors
-import socket
 import subprocess
 import sys
 import time
@@ -29,21 +28,15 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from link.transport import UdpTransport, free_udp_port
+from link.transport import UdpTransport, free_tcp_port, free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("raw", "udp", "zenoh")
 
 
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextlib.contextmanager
 def _router():
-    ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     proc = subprocess.Popen([sys.executable, "-m", "link.zenoh_router", "--listen", ep], cwd=ROOT,
                             stdout=subprocess.PIPE, text=True)
     try:

@@ -36,35 +36,6 @@ MAX_PENDING_BYTES = 64 << 10
 """Bytes a connection may hold that the kernel has not taken yet (TCP); past this, units are dropped."""
 
 
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port free on `host` now (the kernel's choice; another process may take it before you listen)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
-def free_tcp_port_block(n: int, step: int = 10, host: str = "127.0.0.1", attempts: int = 50) -> int:
-    """A base port such that base + step i (i < n) are all free on `host` now (ArduPilot SITL's 5760 + 10 i
-    layout; best effort, bounded tries)."""
-    for _ in range(attempts):
-        base = free_tcp_port(host)
-        if base + step * (n - 1) > 65535:
-            continue
-        socks: list[socket.socket] = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-                socks.append(s)
-                s.bind((host, base + step * i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise TransportError(f"no {n} free TCP ports {step} apart on {host}")
-
-
 class Pacer:
     """A token bucket: `rate_bytes_s` sustained, bursts up to `burst_bytes`; `take(n)` False = over the rate."""
 

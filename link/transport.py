@@ -47,32 +47,52 @@ def parse_host_port(text: str) -> Address:
     return host, p
 
 
-def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port free on `host` now (the kernel's choice; another process may take it before you bind)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+def _free_port(kind: int, host: str) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind((host, 0))
         return s.getsockname()[1]
 
 
-def free_udp_port_block(n: int, host: str = "127.0.0.1", attempts: int = 50) -> int:
-    """A base port such that base .. base + n - 1 are all free on `host` now (best effort, bounded tries)."""
+def _free_port_block(kind: int, n: int, step: int, host: str, attempts: int) -> int:
+    name = "UDP" if kind == socket.SOCK_DGRAM else "TCP"
     for _ in range(attempts):
-        base = free_udp_port(host)
-        if base + n > 65536:
+        base = _free_port(kind, host)
+        if base + step * (n - 1) > 65535:
             continue
         socks: list[socket.socket] = []
         try:
             for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s = socket.socket(socket.AF_INET, kind)
                 socks.append(s)
-                s.bind((host, base + i))
+                s.bind((host, base + step * i))
             return base
         except OSError:
             continue
         finally:
             for s in socks:
                 s.close()
-    raise TransportError(f"no block of {n} free UDP ports on {host}")
+    raise TransportError(f"no {n} free {name} ports {step} apart on {host}")
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port free on `host` now (the kernel's choice; another process may take it before you bind)."""
+    return _free_port(socket.SOCK_DGRAM, host)
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on `host` now (the kernel's choice; another process may take it before you listen)."""
+    return _free_port(socket.SOCK_STREAM, host)
+
+
+def free_udp_port_block(n: int, host: str = "127.0.0.1", attempts: int = 50) -> int:
+    """A base port such that base .. base + n - 1 are all free on `host` now (best effort, bounded tries)."""
+    return _free_port_block(socket.SOCK_DGRAM, n, 1, host, attempts)
+
+
+def free_tcp_port_block(n: int, step: int = 10, host: str = "127.0.0.1", attempts: int = 50) -> int:
+    """A base port such that base + step i (i < n) are all free on `host` now (ArduPilot SITL's 5760 + 10 i
+    layout; best effort, bounded tries)."""
+    return _free_port_block(socket.SOCK_STREAM, n, step, host, attempts)
 
 
 class RealtimeGc:

@@ -9,7 +9,6 @@ reaches in a known simulated time at the given speedup, with a wide margin; they
 from __future__ import annotations
 
 import math
-import socket
 import subprocess
 import sys
 import time
@@ -22,7 +21,7 @@ from tests.test_agents_support import ROOT
 mavsdk = pytest.importorskip("mavsdk")  # a test dependency (pyproject [test]); CI installs it from PyPI
 
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.plugins.action import Action, ActionError  # noqa: E402
+from mavsdk.plugins.action import Action  # noqa: E402
 from mavsdk.plugins.info import Info  # noqa: E402
 from mavsdk.plugins.mission import Mission, MissionItem, MissionPlan  # noqa: E402
 from mavsdk.plugins.mission_raw import MissionItem as RawItem  # noqa: E402

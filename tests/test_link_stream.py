@@ -13,7 +13,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.link import BandwidthMeter, Channel, GcsLink, LinkError, parse_connection
-from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport, line_rate_bytes_s,
+from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport,
                          parse_serial_device)
 from link.transport import TransportError
 

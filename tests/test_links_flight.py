@@ -23,8 +23,7 @@ from gcs.link import GcsLink, TlogWriter
 from gcs.mission import Mission, MissionConfig, Phase
 from gcs.report import build_log, compute
 from gcs.station import Station
-from link.stream import free_tcp_port, free_tcp_port_block
-from link.transport import free_udp_port, free_udp_port_block
+from link.transport import free_tcp_port_block, free_udp_port, free_udp_port_block
 from scenarios.mission import build_plan
 from scenarios.spec import load
 from tests.mavproxy_support import MavproxyShell, needs_mavproxy

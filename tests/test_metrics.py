@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from scenarios import metrics
-from scenarios.metrics import MetricsStream, PairMinimum, compute_metrics
+from scenarios.metrics import PairMinimum, compute_metrics
 from tests.metrics_oracle import all_pair_distances, batch_metrics
 
 

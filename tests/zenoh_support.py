@@ -8,19 +8,14 @@ import contextlib
 import selectors
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from link.transport import free_tcp_port  # noqa: F401 (the Zenoh tests import it from here)
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 def stop(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
