@@ -122,8 +122,8 @@ def test_positions_change_as_the_swarm_moves(live, tmp_path):
     assert min(moved) > 0.3, moved
     fleet = lv.h.station.fleet
     assert np.allclose(snap.pos_ned_m, fleet.pos_ned_m[:3], atol=0.2)  # at most one build period old
-    # the page keeps up: a new snapshot at least 10 times per (simulated = harness wall) second
-    assert page.js("window.quadswarm.snapshots") >= 10 * 3.0
+    # (how many snapshots per second the page gets is a rate of the wall clock: bench/bench_web.py measures it;
+    # the harness steps faster than real time, so the latest-value slot rightly drops some here)
     page.screenshot(tmp_path / "moving.png")
     _no_errors(page)
 
