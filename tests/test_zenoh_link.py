@@ -45,10 +45,11 @@ def test_config_defaults_are_safe():
 
 def test_config_file_is_the_base(tmp_path):
     f = tmp_path / "z.json5"
-    f.write_text('{ mode: "peer", scouting: { multicast: { enabled: true } }, // a comment: JSON5\n'
+    f.write_text('{ mode: "peer", queries_default_timeout: 12345, // a comment: JSON5\n'
                  '  listen: { endpoints: ["tcp/127.0.0.1:0"] } }')
     c = build_config(ZenohOptions(connect=("tcp/127.0.0.1:7447",), config_file=str(f)))
-    assert cfg_value(c, "mode") == "peer" and cfg_value(c, "scouting/multicast/enabled") is True
+    assert cfg_value(c, "mode") == "peer" and cfg_value(c, "queries_default_timeout") == 12345
+    assert cfg_value(c, "scouting/multicast/enabled") is False  # ours unless the file says otherwise
     assert cfg_value(c, "listen/endpoints") == ["tcp/127.0.0.1:0"]
     (tmp_path / "bad.json5").write_text("{ mode: ")
     with pytest.raises(TransportError, match="bad.json5"):
