@@ -76,21 +76,23 @@ def stop(proc: subprocess.Popen) -> None:
             proc.wait(timeout=5)
 
 
-def fly_over_udp(tmp_path: Path, capsys, scenario: str, speedup: float, personality: str) -> tuple[dict, Path]:
-    """swarm-sitl in its own process, `swarm-gcs run SCENARIO` against it; the run's metrics and output dir.
-    Asserts the ground station exited 0 (with its stderr, the metrics and the SITL's log tail otherwise)."""
+def fly_over_udp(tmp_path: Path, capsys, scenario: str, speedup: float, personality: str,
+                 gcs_args: tuple[str, ...] = (), expect_exit: int = 0) -> tuple[dict, Path]:
+    """swarm-sitl in its own process, `swarm-gcs run SCENARIO [gcs_args]` against it; the run's metrics and
+    output dir.  Asserts the ground station exited `expect_exit` (with its stderr, the metrics and the SITL's
+    log tail otherwise)."""
     gcs_port = free_udp_port()
     sitl = start_sitl(tmp_path, scenario, gcs_port, speedup, personality)
     out = tmp_path / "run"
     try:
         code = main(["run", scenario, "--out", str(out), "--connect", f"udpin:127.0.0.1:{gcs_port}",
-                     "--quiet", "--no-plots", "--wait-timeout", "30"])
+                     "--quiet", "--no-plots", "--wait-timeout", "30", *gcs_args])
     finally:
         stop(sitl)
     text = capsys.readouterr()
     metrics_file = out / "metrics.json"
     m = json.loads(metrics_file.read_text()) if metrics_file.exists() else {}
-    assert code == 0, text.err + json.dumps(m) + (tmp_path / "sitl.log").read_text()[-2000:]
+    assert code == expect_exit, text.err + json.dumps(m) + (tmp_path / "sitl.log").read_text()[-2000:]
     return m, out
 
 

@@ -335,3 +335,27 @@ def test_leader_loss_hover_the_reformed_swarm_keeps_clear_of_the_silent_leader()
     assert m.ctrl.stats.changed > 0
     _, d_off = _fly_leader_loss(spec.replace(safety=False), 5.0, stop_below_m=R_SAFE)
     assert d_off < R_SAFE
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("on", [True, False], ids=["filter-on", "filter-off"])
+def test_swap_4_over_udp_with_and_without_the_filter(conflict_runs, tmp_path, capsys, on):
+    """swap-4 with swarm-sitl in its own process and `swarm-gcs run` over UDP on 127.0.0.1 (tests/test_gcs_e2e.py's
+    fly_over_udp), mixed personalities: with the filter every pair stays r_safe apart in the vehicles' telemetry,
+    the mission completes, the formation is steady and on time; with --no-safety the same plan breaches r_safe
+    (the outcome COLLISION)."""
+    from tests.test_gcs_e2e import fly_over_udp
+
+    if not on:  # the GCS judges the breach a COLLISION and exits 1
+        m, _ = fly_over_udp(tmp_path, capsys, "swap-4", 3.0, "ardupilot,px4", ("--no-safety",), expect_exit=1)
+        assert m["outcome"] == "COLLISION" and m["safety_filter"] is False, m
+        assert m["min_pair_distance_m"] < R_SAFE and m["safety_active_fraction"] == 0.0, m
+        return
+    m, _ = fly_over_udp(tmp_path, capsys, "swap-4", 3.0, "ardupilot,px4")
+    assert m["outcome"] == "COMPLETE" and m["safety_filter"] is True, m
+    assert m["min_pair_distance_m"] >= R_SAFE, m
+    assert m["formation_rms_m"] < 0.01, m
+    assert m["t_complete_s"] <= 1.3 * conflict_runs("swap-4", False).metrics["t_complete_s"], m
+    assert 0.0 < m["safety_active_fraction"] < 0.5, m
