@@ -9,7 +9,6 @@ beside the JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 
 from scenarios.offline import OfflineSwarm
 from scenarios.spec import get_builtin
+from bench import write_json
 
 
 REPEATS = 3
@@ -126,8 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     plot = args.out.with_name("cost_per_vehicle_step.png")
     plot_cost(rows, plot)
     print(f"wrote {plot}")
-    args.out.write_text(json.dumps({"pymavlink_encode_msg_per_s": enc, "rows": rows}, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_json(args.out, {"pymavlink_encode_msg_per_s": enc, "rows": rows})
     return 0
 
 

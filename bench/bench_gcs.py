@@ -36,6 +36,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from link.transport import free_udp_port
+from bench import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -246,9 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"paper-s1 at {r['speedup']:g}x requested over UDP: {'held' if r['held'] else 'NOT held'}  "
               + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()
                           if k not in ("speedup", "held")))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"written {args.out}")
+    write_json(args.out, result)
     return 0
 
 

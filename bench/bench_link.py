@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import selectors
 import subprocess
 import sys
@@ -29,6 +28,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from link.transport import UdpTransport, free_tcp_port, free_udp_port
+from bench import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("raw", "udp", "zenoh")
@@ -227,9 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r['n']:>4} {r['kind']:>6} {r['frames_per_s']:>10,.0f} {r['fps_vs_raw']:>6.2f} "
               f"{r['latency_p50_ms']:>8.2f} {r['latency_p99_ms']:>8.2f} {r['p50_vs_raw']:>10.2f} {r['setpoints_lost']:>5}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"rows": rows, "seconds": args.seconds}, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_json(args.out, {"rows": rows, "seconds": args.seconds})
     return 0
 
 

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench import write_json
 
 
 def circle_toml(n: int) -> str:
@@ -165,8 +166,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['swarm_sim_peak_rss_mb']:>12.0f} {r['outcome']:>9} {r['baseline_wall_s']:>14.1f}/"
               f"{r['baseline_cpu_s']:<8.1f} {r['baseline_peak_rss_mb']:>11.0f} {r['speedup_vs_baseline']:>15.2f}")
     print("targets (issue 13): 1000 vehicles < 3 GB, 100 < 1 GB; >= 3x faster than the plain numpy reproduction")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rows, indent=2) + "\n")
+    write_json(args.out, rows)
     return 0
 
 

@@ -7,7 +7,6 @@ Two fleets at each N: "clear" (a 5 m grid: no neighbour within range, the filter
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import numpy as np
 
 from flight.formation import FormationSmc, LeaderState, SlotReference
 from flight.safety import SafetyFilter
+from bench import write_json
 
 REPEATS = 5
 
@@ -69,9 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r['n']:>5} {r['fleet']:>8} {r['changed_fraction']:>8.2f} {r['constraints']:>12} "
               f"{r['filter_us_per_vehicle']:>14.2f} {r['formation_us_per_vehicle']:>17.2f} {r['ratio']:>7.1f}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"rows": rows}, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_json(args.out, {"rows": rows})
     return 0
 
 

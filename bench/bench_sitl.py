@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench import write_json
 
 TELEMETRY = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW")
 
@@ -215,8 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"pymavlink raw encode ({raw['crc']}): {raw['encode_msgs_per_s']:.0f} msgs/s; "
           f"encode+sendto {raw['encode_sendto_msgs_per_s']:.0f} msgs/s (one core)")
     print(f"drain client received {drained['datagrams']} datagrams, {drained['bytes']} bytes")
-    args.out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out}")
+    write_json(args.out, result)
     return 0
 
 

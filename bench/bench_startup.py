@@ -9,7 +9,6 @@ Targets (issue 13): first HEARTBEAT within 2 s warm, within 20 s fresh.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import socket
 import subprocess
@@ -19,6 +18,7 @@ import time
 from pathlib import Path
 
 from link.transport import free_udp_port_block
+from bench import write_json
 
 
 def time_to_heartbeats(cache_dir: str, timeout_s: float = 120.0) -> dict:
@@ -67,8 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, r, target in (("fresh cache", fresh, 20.0), ("warm cache", warm, 2.0)):
         print(f"{name:<18} {r['first_heartbeat_s'] or float('nan'):>18.2f} "
               f"{r['first_standby_heartbeat_s'] or float('nan'):>16.2f}   < {target:.0f} s")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"fresh": fresh, "warm": warm}, indent=2) + "\n")
+    write_json(args.out, {"fresh": fresh, "warm": warm})
     return 0
 
 

@@ -25,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+from bench import write_json
 from bench.bench_gcs import fleet_load
 from gcs.web.view import WebView
 
@@ -296,9 +297,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['command_lag_p99_ms']:>7.1f} {r.get('page_updates_per_s', float('nan')):>10.1f}")
     result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_avg": os.getloadavg()},
               "rows": rows, "real_time": rt}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"written {args.out}")
+    write_json(args.out, result)
     return 0
 
 

@@ -9,7 +9,6 @@ machine's load average at the start and the end.  Every loss is a false one: not
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import socket
 import subprocess
@@ -18,6 +17,7 @@ import time
 from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from bench import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -88,9 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.n} vehicles over Zenoh for {wall / 60:.1f} min (load {load0[0]:.1f} -> {result['loadavg_end']:.1f}): "
           f"false losses {lost_live} by liveliness, {lost_timeout} by timeout; {frames / wall:,.0f} frames/s; "
           f"{live}/{len(asked)} live at the end")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_json(args.out, result)
     return 0 if lost_live == lost_timeout == 0 and len(asked) == args.n else 1
 
 
