@@ -31,6 +31,7 @@ import numpy as np
 
 from flight.attitude import AttitudeThrustSetpoint
 from model import quaternion as quat
+from model.geometry import heading_rotation, rotate_cs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,8 +97,8 @@ class FormationSmc:
         c, s, yaw_rate, _ = self._heading(leader)
         dp = pos_ned_m - leader.pos_ned_m
         dv = vel_ned_m_s - leader.vel_ned_m_s
-        r = _rot_t_cs(c, s, dp)
-        rv = _rot_t_cs(c, s, dv)
+        r = rotate_cs(c, -s, dp)
+        rv = rotate_cs(c, -s, dv)
         # r' = psi' J r + R^T dv, with J r = (r_y, -r_x, 0)
         rv[:, 0] += yaw_rate * r[:, 1]
         rv[:, 1] -= yaw_rate * r[:, 0]
@@ -105,8 +106,8 @@ class FormationSmc:
 
     @staticmethod
     def _heading(leader: LeaderState):
-        yaw = np.asarray(leader.yaw_rad, float)  # a scalar, or one per follower (M,)
-        return np.cos(yaw), np.sin(yaw), np.asarray(leader.yaw_rate_rad_s, float), np.asarray(leader.yaw_acc_rad_s2, float)
+        c, s = heading_rotation(leader.yaw_rad)  # a scalar, or one per follower (M,)
+        return c, s, np.asarray(leader.yaw_rate_rad_s, float), np.asarray(leader.yaw_acc_rad_s2, float)
 
     def update(self, leader: LeaderState, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray,
                slots: SlotReference) -> FormationOutput:
@@ -130,28 +131,8 @@ class FormationSmc:
         rel = fb if slots.acc_frd_m_s2 is None else fb + slots.acc_frd_m_s2
         rel[:, 0] -= kin_x
         rel[:, 1] -= kin_y
-        acc = np.asarray(leader.acc_ned_m_s2, float) + _rot_cs(c, s_, rel)
+        acc = np.asarray(leader.acc_ned_m_s2, float) + rotate_cs(c, s_, rel)
         return FormationOutput(acc_ned_m_s2=acc, error_frd_m=e, sliding_frd_m_s=s)
-
-
-def _rot_cs(c, s, v: np.ndarray) -> np.ndarray:
-    """Rz(psi) v (heading frame -> NED) given cos and sin (scalars or (M,))."""
-    out = np.empty_like(v)
-    out[:, 0] = c * v[:, 0] - s * v[:, 1]
-    out[:, 1] = s * v[:, 0] + c * v[:, 1]
-    out[:, 2] = v[:, 2]
-    return out
-
-
-def heading_to_ned(yaw_rad, v_frd: np.ndarray) -> np.ndarray:
-    """Vectors (M, 3) in a heading frame (forward, right, down) -> NED, for one heading or one per row."""
-    yaw = np.asarray(yaw_rad, float)
-    return _rot_cs(np.cos(yaw), np.sin(yaw), np.asarray(v_frd, float))
-
-
-def _rot_t_cs(c, s, v: np.ndarray) -> np.ndarray:
-    """Rz(psi)^T v (NED -> heading frame)."""
-    return _rot_cs(c, -s, v)
 
 
 class AttitudeCopyLaw:

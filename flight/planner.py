@@ -24,7 +24,7 @@ from typing import Union
 
 import numpy as np
 
-from model.frames import wrap_pi
+from model.geometry import wrap_pi
 
 PEAK_SPEED_FACTOR = 1.875
 """|v|max T / L of the quintic rest-to-rest profile (30/16)."""

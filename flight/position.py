@@ -18,6 +18,7 @@ from flight.attitude import AttitudeThrustSetpoint
 from flight.lqr import lqr_gain, position_model
 from model import quaternion as quat
 from model.airframe import Airframe
+from model.geometry import ned_to_heading
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,10 +74,10 @@ def acceleration_to_attitude_thrust(acc_ned_m_s2: np.ndarray, yaw_rad: np.ndarra
     thrust = np.sqrt(fh2 + fz * fz)
     thrust_cmd = np.minimum(thrust, limits.thrust_max_fraction * airframe.max_collective_thrust_n)
     # b3 = -f / |f| in the heading frame: (cos phi sin theta, -sin phi, cos phi cos theta)
-    c, s = np.cos(yaw), np.sin(yaw)
+    f_heading = ned_to_heading(yaw, np.stack((fx, fy), axis=-1))
     inv = -1.0 / thrust
-    bx = (c * fx + s * fy) * inv
-    by = (c * fy - s * fx) * inv
+    bx = f_heading[:, 0] * inv
+    by = f_heading[:, 1] * inv
     bz = fz * inv
     roll = -np.arcsin(np.minimum(np.maximum(by, -1.0), 1.0))
     pitch = np.arctan2(bx, bz)

@@ -6,8 +6,8 @@ bearing from the leader's heading, clockwise (towards the right) in radians, in 
 
     forward = d cos(alpha),   right = d sin(alpha)
 
-(the paper measures its alpha counter-clockwise, towards the left; see `model.frames`).  In NED, with the
-leader at yaw psi, ``offset_ned[:2] = yaw_rotation_2d(psi) @ offset_fr`` (`FormationSlots.offsets_ned_m`).
+(the paper measures its alpha counter-clockwise, towards the left; see `model.geometry`).  In NED, with the
+leader at yaw psi, ``offset_ned[:2] = heading_to_ned(psi, offset_fr)`` (`FormationSlots.offsets_ned_m`).
 
 Every shape keeps every pair of slots, the leader at the origin included, at least ``spacing_m`` apart
 (horizontally).  Pure numerics.
@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from model.frames import yaw_rotation_2d
+from model.geometry import heading_to_ned
 
 SHAPES = ("triangle", "line", "v", "diamond", "circle")
 """Names accepted by `formation_slots`."""
@@ -61,9 +61,7 @@ class FormationSlots:
 
     def offsets_ned_m(self, leader_yaw_rad: float) -> np.ndarray:
         """Offsets from the leader in NED, m, shape (n, 3), for a leader at yaw ``leader_yaw_rad``."""
-        r = yaw_rotation_2d(float(leader_yaw_rad))
-        ne = self.offset_fr_m @ r.T
-        return np.column_stack((ne, self.dz_m))
+        return np.column_stack((heading_to_ned(float(leader_yaw_rad), self.offset_fr_m), self.dz_m))
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:

@@ -47,6 +47,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from model import geometry
 from model import quaternion as quat
 
 NON_VEHICLE_TYPES = frozenset(
@@ -91,7 +92,6 @@ class ClockDomain:
             self.rate = r if not self._rated else 0.7 * self.rate + 0.3 * r
             self._rated = True
             self._anchor = (stamp_s, wall_s)
-EARTH_RADIUS_M = 6378137.0
 STAMP_BEHIND_S = 0.25
 """A stamp this far (vehicle seconds) behind the vehicle's latest is far from its recent stamps."""
 STAMP_AHEAD_SLACK_S = 0.1
@@ -508,10 +508,7 @@ class Fleet:
 
     def lla_to_ned(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
         """Flat-earth NED (m) of a geodetic point from the fleet's reference (the first home heard)."""
-        lat0, lon0, alt0 = self.reference_lla
-        return np.array([math.radians(lat_deg - lat0) * EARTH_RADIUS_M,
-                         math.radians(lon_deg - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0)),
-                         alt0 - alt_m])
+        return geometry.lla_to_ned(lat_deg, lon_deg, alt_m, self.reference_lla)
 
     def take_fresh(self) -> list[int]:
         """Slots whose position arrived since the last call (each once, oldest first)."""

@@ -48,6 +48,7 @@ from gcs.tasks import ProcedureFailed, StepTimeout
 from gcs.trust import AttitudeWatch
 from model import quaternion as quat
 from model.airframe import Airframe
+from model.geometry import ned_to_heading
 from scenarios.mission import MissionPlan, build_plan
 from scenarios.spec import ScenarioSpec
 
@@ -476,9 +477,9 @@ class Mission:
         self.followers = []
         if others:
             # where the followers really stand, in the leader's heading frame
-            c, s_ = math.cos(yaw), math.sin(yaw)
             d = np.array([fleet.pos_ned_m[v.slot] - ground for v in others])
-            start = np.column_stack((c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1], np.zeros(len(d))))
+            start = ned_to_heading(yaw, d)
+            start[:, 2] = 0.0
             if not np.all(np.isfinite(start)):
                 self._fail("a follower sends no LOCAL_POSITION_NED")
                 return
@@ -668,12 +669,7 @@ class Mission:
         goal = np.column_stack((slots.offset_fr_m, slots.dz_m))
         lp = fleet.pos_ned_m[self.leader.slot]
         yaw = self._leader_sample(tm)[3]
-        c, s = math.cos(yaw), math.sin(yaw)
-        cur = []
-        for f in self.followers:
-            d = fleet.pos_ned_m[f.slot] - lp
-            cur.append((c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]))
-        cur = np.array(cur)
+        cur = ned_to_heading(yaw, np.array([fleet.pos_ned_m[f.slot] - lp for f in self.followers]))
         perm = assign_slots(cur, goal)
         self.transition = SlotTransition.plan(cur, goal[perm], tm, self.spec.spread_v_max_m_s,
                                               self.spec.spread_a_max_m_s2)

@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from link.transport import Address, DatagramTransport
 from model import quaternion as quat
-from model.frames import GRAVITY_M_S2
+from model.geometry import GRAVITY_M_S2, ned_to_lla
 
 AP_MODES = {0: "STABILIZE", 4: "GUIDED", 5: "LOITER", 9: "LAND", 20: "GUIDED_NOGPS"}
 
@@ -250,12 +250,9 @@ class FakeSwarm:
                 self._send(i, self._encode(i, mid, tb))
 
     def _home(self, i: int):
-        lat0, lon0, alt0 = self.origin_lla
-        h = self.home[i]
-        lat = lat0 + math.degrees(h[0] / 6378137.0)
-        lon = lon0 + math.degrees(h[1] / (6378137.0 * math.cos(math.radians(lat0))))
+        lat, lon, alt = ned_to_lla(self.home[i], self.origin_lla)
         return self.enc[i].home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                                int(round((alt0 - h[2]) * 1000)), 0.0, 0.0, 0.0,
+                                                int(round(alt * 1000)), 0.0, 0.0, 0.0,
                                                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
 
     def _encode(self, i: int, mid: int, tb: int):

@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from model.frames import GRAVITY_M_S2
+from model.geometry import GRAVITY_M_S2
 
 PWM_MIN_US = 1000.0
 PWM_MAX_US = 2000.0

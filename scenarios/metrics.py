@@ -24,6 +24,8 @@ import math
 
 import numpy as np
 
+from model.geometry import heading_to_ned
+
 
 class RunOutcome(str, enum.Enum):
     COMPLETE = "COMPLETE"
@@ -151,10 +153,7 @@ class PairMinimum:
 
 def formation_targets(leader_pos_ned_m: np.ndarray, leader_yaw_rad: np.ndarray, slots_frd_m: np.ndarray) -> np.ndarray:
     """(K, 3), (K,), (M, 3) -> (K, M, 3) where each follower should be."""
-    c, s = np.cos(leader_yaw_rad)[:, None], np.sin(leader_yaw_rad)[:, None]
-    north = c * slots_frd_m[None, :, 0] - s * slots_frd_m[None, :, 1]
-    east = s * slots_frd_m[None, :, 0] + c * slots_frd_m[None, :, 1]
-    return leader_pos_ned_m[:, None, :] + np.stack((north, east, np.broadcast_to(slots_frd_m[None, :, 2], north.shape)), axis=-1)
+    return leader_pos_ned_m[:, None, :] + heading_to_ned(np.asarray(leader_yaw_rad)[:, None], slots_frd_m)
 
 
 class MetricsStream:

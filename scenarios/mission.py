@@ -22,6 +22,7 @@ import numpy as np
 from flight.formation import SlotReference
 from flight.planner import Trajectory, build_mission, min_jerk_profile, timed_for_limits
 from flight.shapes import FormationSlots, formation_slots
+from model.geometry import heading_to_ned
 from scenarios.spec import ScenarioSpec
 
 
@@ -164,9 +165,7 @@ def build_plan(spec: ScenarioSpec, *, ground_ned_m=(0.0, 0.0, 0.0), yaw_rad: flo
     t_land_start, t_land_end = next((t0, t1) for name, t0, t1 in phases if name == "land")
     legs = [(t0, t1) for name, t0, t1 in traj.segment_times() if name == "path"]
     reshapes = _reshapes(spec, slot_final, legs, t_path_start)
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    spawn = np.vstack((ground, ground + spawn_off @ rot.T))
+    spawn = np.vstack((ground, ground + heading_to_ned(yaw_rad, spawn_off)))
     spawn[:, 2] = ground[2]
     return MissionPlan(spec=spec, leader_trajectory=traj, slots=slots, slot_final_frd_m=slot_final,
                        spawn_offset_frd_m=spawn_off, spawn_ned_m=spawn, t_takeoff_end_s=t_takeoff_end,

@@ -19,10 +19,11 @@ from typing import Callable
 import numpy as np
 
 from flight.attitude import AttitudeLqr, AttitudeThrustSetpoint
-from flight.formation import FormationSmc, LeaderState, heading_to_ned
+from flight.formation import FormationSmc, LeaderState
 from flight.position import PositionLqr, acceleration_to_attitude_thrust
 from flight.safety import nearest_on_obstacles
 from model import quaternion as quat
+from model.geometry import heading_to_ned
 from model.airframe import Airframe
 from scenarios.metrics import MetricsStream, RunOutcome, safety_figures
 from scenarios.mission import MissionPlan, build_plan

@@ -1,13 +1,13 @@
 """Paper-style figures (the paper's Figs. 7-11): x, y, z of every UAV against time with the references, the
 quaternions, the four PWM signals of every UAV, and a top view.  Matplotlib with the Agg backend, no
-screen needed.  Positions are plotted in the paper's axes (x north, y left, z up: `model.frames`)."""
+screen needed.  Positions are plotted in the paper's axes (x north, y left, z up: `model.geometry`)."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 
-from model.frames import ned_to_paper_zup
+from model.geometry import ned_to_paper_zup
 
 
 MAX_PANELS = 8

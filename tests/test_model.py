@@ -9,7 +9,7 @@ import pytest
 
 from model import quaternion as quat
 from model.airframe import Airframe, AirframeError
-from model.frames import GRAVITY_M_S2, ned_to_paper_zup, paper_zup_to_ned, wrap_pi, yaw_rotation_2d
+from model.geometry import GRAVITY_M_S2, ned_to_paper_zup, paper_zup_to_ned, wrap_pi, yaw_rotation_2d
 
 AF = Airframe()
 

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flight.shapes import SHAPES, FormationSlots, formation_slots
-from model.frames import yaw_rotation_2d
+from model.geometry import yaw_rotation_2d
 
 S3 = math.sqrt(3.0)
 

@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from gcs.fleet import autopilot_name
 from gcs.profiles import profile_for
 from gcs.web.server import json_safe
+from model.geometry import heading_to_ned
 
 ERROR_HISTORY_MAX = 4000
 EVENTS_SENT = 60
@@ -245,10 +246,7 @@ class SnapshotBuilder:
         rows = [mission._rows.get(f.sysid) for f in mission.followers]
         rows = [r for r in rows if r is not None and r < len(ref.offset_frd_m)]
         off = np.asarray(ref.offset_frd_m)[rows]
-        c, s = math.cos(yaw), math.sin(yaw)
-        lp = self.st.fleet.pos_ned_m[lead.slot]
-        return np.column_stack((lp[0] + c * off[:, 0] - s * off[:, 1], lp[1] + s * off[:, 0] + c * off[:, 1],
-                                lp[2] + off[:, 2]))
+        return self.st.fleet.pos_ned_m[lead.slot] + heading_to_ned(yaw, off)
 
     def _update_ref(self, mission) -> None:
         traj = mission.trajectory
