@@ -26,20 +26,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from gcs.fleet import Vehicle
 from gcs.station import Station
 from gcs.tasks import ProcedureFailed, StepTimeout
+from model.modes import ARDUPILOT_COPTER_MODES, PX4_MAIN_AUTO, PX4_MODES, px4_mode_parts
 
 # attitude target type_mask bits
 IGNORE_BODY_RATES = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
                      | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
                      | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
 
-ARDUPILOT_MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6,
-                   "CIRCLE": 7, "LAND": 9, "BRAKE": 17, "GUIDED_NOGPS": 20}
-PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
-PX4_MODES = {  # name -> (main, sub)
-    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "ACRO": (5, 0), "OFFBOARD": (6, 0), "STABILIZED": (7, 0),
-    "READY": (4, 1), "TAKEOFF": (4, 2), "HOLD": (4, 3), "LOITER": (4, 3), "MISSION": (4, 4), "RTL": (4, 5),
-    "LAND": (4, 6),
-}
 GUID_OPTIONS_THRUST_BIT = 1 << 3
 INT_PARAM_TYPES = frozenset({mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8, mavlink.MAV_PARAM_TYPE_INT16,
                              mavlink.MAV_PARAM_TYPE_UINT16, mavlink.MAV_PARAM_TYPE_INT32,
@@ -223,13 +216,13 @@ class ArduPilotProfile(Profile):
     gcs_loss_timeout_param = "FS_GCS_TIMEOUT"
 
     def modes(self) -> list[str]:
-        return list(ARDUPILOT_MODES)
+        return list(ARDUPILOT_COPTER_MODES)
 
     def mode_params(self, mode: str) -> tuple[float, ...]:
-        return (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(ARDUPILOT_MODES[mode]))
+        return (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(ARDUPILOT_COPTER_MODES[mode]))
 
     def mode_name(self, v: Vehicle) -> str:
-        for name, number in ARDUPILOT_MODES.items():
+        for name, number in ARDUPILOT_COPTER_MODES.items():
             if number == v.custom_mode:
                 return name
         return f"MODE({v.custom_mode})"
@@ -268,10 +261,9 @@ class Px4Profile(Profile):
         return (float(base), float(main), float(sub))
 
     def mode_name(self, v: Vehicle) -> str:
-        main = (v.custom_mode >> 16) & 0xFF
-        sub = (v.custom_mode >> 24) & 0xFF
+        main, sub = px4_mode_parts(v.custom_mode)
         for name, (m, s) in PX4_MODES.items():
-            if m == main and (m != 4 or s == sub):
+            if m == main and (m != PX4_MAIN_AUTO or s == sub):
                 return name
         return f"MODE({main}.{sub})"
 
