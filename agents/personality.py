@@ -9,7 +9,6 @@ COM_DISARM_LAND, NAV_DLL_ACT, MIS_TAKEOFF_ALT, MPC_*).
 from __future__ import annotations
 
 import dataclasses
-import struct
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -167,21 +166,6 @@ class Personality:
 
     def param_specs(self) -> dict[str, ParamSpec]:
         return {p.name: p for p in self.params}
-
-    def encode_param_value(self, spec: ParamSpec, value: float) -> float:
-        """The float sent in PARAM_VALUE.param_value."""
-        if spec.is_int and self.param_bytewise:
-            return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-        return float(value)
-
-    def decode_param_value(self, spec: ParamSpec, wire_value: float, wire_type: int) -> float:
-        """The value a PARAM_SET carries (byte-wise for PX4's integer parameters)."""
-        if spec.is_int and self.param_bytewise and wire_type in (
-            mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32, mavlink.MAV_PARAM_TYPE_INT16,
-            mavlink.MAV_PARAM_TYPE_UINT16, mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8,
-        ):
-            return float(struct.unpack("<i", struct.pack("<f", wire_value))[0])
-        return float(wire_value)
 
 
 def _version(major: int, minor: int, patch: int) -> int:

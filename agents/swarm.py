@@ -25,7 +25,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agents.mavlink_endpoint import MavlinkEndpoint
 from agents.personality import ParamSpec, Personality
-from agents.telemetry import TelemetrySnapshot, encode
+from agents.encode import stream_message
+from agents.telemetry import TelemetrySnapshot
 from agents.vehicle import K_ATT, K_ATT_CLIMB, K_IDLE, K_OFF, K_POS, ControlDemand, PlantView, Vehicle
 from flight.attitude import AttitudeLqr, AttitudeLqrWeights, AttitudeThrustSetpoint
 from flight.position import PositionLqr
@@ -344,7 +345,7 @@ class SwarmSitl:
                 if snap is None:
                     snap = self.snapshot(t)
                 for msgid in due:
-                    msg = encode(msgid, snap, i, v)
+                    msg = stream_message(msgid, snap, i, v)
                     if msg is not None:
                         v.ep.send(msg)
             if v.ep.pending():

@@ -2,8 +2,8 @@
 
 A `Vehicle` is cheap Python state; it never touches physics.  Each control tick it writes its row of the
 swarm's `ControlDemand` (what the vectorised onboard loops should do for it), and the swarm advances every
-vehicle at once.  Messages arrive decoded (pymavlink objects) from `agents.mavlink_endpoint`; replies are
-pymavlink messages built here and packed by the endpoint.
+vehicle at once.  Messages arrive as typed commands and setpoints (`agents.decode`, the MAVLink edge inbound);
+replies and telemetry leave as messages built by `agents.encode` (the edge outbound) and packed by the endpoint.
 
 Behaviours (the personality maps its modes onto them):
 
@@ -24,11 +24,14 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agents import decode as D
+from agents import encode as E
 from agents import personality as P
 from agents.mavlink_endpoint import MavlinkEndpoint
 from agents.mission import NAV_COMMANDS, RELATIVE_FRAMES, MissionItem, MissionStore
 from agents.personality import ParamSpec, Personality
-from agents.telemetry import EARTH_RADIUS_M, StreamScheduler, TelemetrySnapshot
+from agents.streams import StreamScheduler
+from agents.telemetry import EARTH_RADIUS_M
 from model.quaternion import from_euler, from_rotation_vector, multiply, normalize, to_euler, yaw_of
 
 # ---- control demand kinds (one per vehicle row) -----------------------------------------------------------
@@ -43,22 +46,7 @@ DISARM_FORCE_MAGIC = 21196
 LAND_DETECT_S = 1.0
 """Time on the ground (descending or idle) before a landing counts as complete (ArduPilot's land detector)."""
 
-ATT_MASK_RATES = 0b0000_0111
-ATT_MASK_THROTTLE_IGNORE = 1 << 6
-ATT_MASK_ATTITUDE_IGNORE = 1 << 7
 GUID_OPTIONS_THRUST_BIT = 1 << 3
-
-POS_MASK_POS = 0b0000_0000_0111
-POS_MASK_VEL = 0b0000_0011_1000
-POS_MASK_ACC = 0b0001_1100_0000
-POS_MASK_YAW = 1 << 10
-POS_MASK_YAW_RATE = 1 << 11
-
-CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT)
-"""What the firmware really does (missions, no fence or rally points, no MAVFTP, no terrain, no signing)."""
 WAYPOINT_RADIUS_M = 1.0
 """A waypoint counts as reached within this distance when its param2 (acceptance radius) is 0."""
 
@@ -100,10 +88,6 @@ class PlantView:
     battery_pct: np.ndarray
     home_ned_m: np.ndarray
     battery_capacity_mah: np.ndarray
-
-
-def _finite(*xs) -> bool:
-    return all(math.isfinite(x) for x in xs)
 
 
 class Vehicle:
@@ -202,10 +186,8 @@ class Vehicle:
         return self.params[name]
 
     def _param_value_msg(self, name: str) -> mavlink.MAVLink_message:
-        spec = self.specs[name]
-        return mavlink.MAVLink_param_value_message(
-            name.encode(), self.p.encode_param_value(spec, self.params[name]), spec.mav_type,
-            len(self.param_names), self.param_names.index(name))
+        return E.param_value(name, self.params[name], self.specs[name], len(self.param_names),
+                             self.param_names.index(name), self.p.param_bytewise)
 
     def set_param(self, name: str, value: float) -> bool:
         """Apply a PARAM_SET; False (value unchanged) when refused."""
@@ -246,171 +228,112 @@ class Vehicle:
     def statustext(self, severity: int, text: str) -> None:
         self.events.append(f"{self.t_s:9.3f} s  {text}")
         del self.events[:-20]
-        self.send(mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
-
-    def unix_time_us(self, t_s: float) -> int:
-        return int((self.unix_epoch_s + t_s) * 1e6)
+        self.send(E.statustext(severity, text))
 
     def heartbeat_message(self):
-        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-        if self.p.behaviour[self.mode] in ("GUIDED", "ATTITUDE_ONLY", "OFFBOARD", "TAKEOFF", "LAND", "RTL",
-                                           "POSHOLD", "MISSION"):
-            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-        if self.p.behaviour[self.mode] in ("TAKEOFF", "LAND", "RTL", "MISSION") or self.mode == "HOLD":
-            base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
-        if self.armed:
-            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, self.p.autopilot, base,
-                                                 self.p.custom_mode(self.mode), self.system_status, 3)
+        b = self.p.behaviour[self.mode]
+        guided = b in ("GUIDED", "ATTITUDE_ONLY", "OFFBOARD", "TAKEOFF", "LAND", "RTL", "POSHOLD", "MISSION")
+        auto = b in ("TAKEOFF", "LAND", "RTL", "MISSION") or self.mode == "HOLD"
+        return E.heartbeat(self.p.autopilot, self.p.custom_mode(self.mode), guided=guided, auto=auto,
+                           armed=self.armed, system_status=self.system_status)
 
-    def sys_status_message(self, snap: TelemetrySnapshot, i: int):
-        sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-                   | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-                   | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-                   | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-                   | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-                   | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-                   | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
-        # pre-arm checks: present and enabled, healthy while they pass (or armed), as both firmwares report
-        present = sensors | mavlink.MAV_SYS_STATUS_PREARM_CHECK
-        health = sensors | (mavlink.MAV_SYS_STATUS_PREARM_CHECK
-                            if self.armed or self.prearm_failure() is None else 0)
-        c = self.ep.counters
-        drop = int(min(10000, 10000 * c.rejected / max(1, c.rx_messages + c.rejected)))
-        return mavlink.MAVLink_sys_status_message(
-            present, present, health, 0, int(min(65535, max(0, snap.battery_v[i] * 1000))),
-            int(min(32767, max(-1, snap.battery_a[i] * 100))), int(max(0, min(100, snap.battery_remaining_pct[i]))),
-            drop, min(65535, c.rejected), min(65535, c.bad_crc), min(65535, c.bad_truncated + c.bad_prefix),
-            min(65535, c.bad_unknown_id), min(65535, c.refused), 0, 0, 0)
+    @property
+    def link_counters(self):
+        return self.ep.counters
+
+    def prearm_ok(self) -> bool:
+        """SYS_STATUS's pre-arm health: the checks pass (or the vehicle is armed)."""
+        return self.armed or self.prearm_failure() is None
 
     def home_position_message(self):
-        lat0, lon0, alt0 = self.home_lat_lon_alt
-        h = self.plant.home_ned_m[self.i]
-        lat = lat0 + math.degrees(h[0] / 6378137.0)
-        lon = lon0 + math.degrees(h[1] / (6378137.0 * math.cos(math.radians(lat0))))
-        return mavlink.MAVLink_home_position_message(int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                                     int(round((alt0 - h[2]) * 1000)), 0.0, 0.0, 0.0,
-                                                     [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-                                                     int(self.t_s * 1e6))
+        return E.home_position(self.home_lat_lon_alt, self.plant.home_ned_m[self.i], self.t_s)
 
     def autopilot_version_message(self):
-        caps = CAPABILITIES | (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if self.p.param_bytewise
-                               else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
-        return mavlink.MAVLink_autopilot_version_message(
-            caps, self.p.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5153,
-            0x5153_0000_0000_0000 | self.sysid, [0] * 18)
+        return E.autopilot_version(self.p.flight_sw_version, self.sysid, self.p.param_bytewise)
 
     # ---- incoming -------------------------------------------------------------------------------------
-    def _addressed_to_me(self, msg) -> bool:
-        ts = getattr(msg, "target_system", 0)
-        tc = getattr(msg, "target_component", 0)
-        return ts in (0, self.sysid) and tc in (0, self.compid)
-
     def handle(self, msg, addr) -> None:
         """Act on one decoded message (the swarm wraps this so that nothing raised can stop the loop)."""
         mtype = msg.get_type()
         if mtype == "HEARTBEAT":
-            if (msg.type == mavlink.MAV_TYPE_GCS
-                    and msg.get_srcSystem() == int(self.params.get("MAV_GCS_SYSID", 255))):
+            hb = D.decode_heartbeat(msg)
+            if hb.from_gcs and hb.src_sysid == int(self.params.get("MAV_GCS_SYSID", 255)):
                 self.gcs_seen_s = self.t_s
             return
-        handler = _HANDLERS.get(mtype)
-        if handler is None:
-            return  # a valid message we do not act on (COMMAND_ACK, RC_CHANNELS_OVERRIDE, ...)
-        if not self._addressed_to_me(msg):
+        if not D.acted_on(mtype):
+            return  # a valid message we do not act on (COMMAND_ACK, ...)
+        if not D.addressed_to(msg, self.sysid, self.compid):
             self.ep.counters.not_for_us += 1
             return
-        handler(self, msg)
+        typed = D.decode(msg)
+        if typed is D.REFUSED:
+            self.refuse()
+        elif typed is not None:
+            _HANDLERS[type(typed)](self, typed)
 
     def refuse(self) -> None:
         self.ep.counters.refused += 1
 
     # parameters
-    def _on_param_request_list(self, msg) -> None:
+    def _on_param_request_list(self, req: D.ParamRequestList) -> None:
         for name in self.param_names:
             self.send(self._param_value_msg(name))
 
-    def _on_param_request_read(self, msg) -> None:
-        if msg.param_index >= 0:
-            if msg.param_index < len(self.param_names):
-                self.send(self._param_value_msg(self.param_names[msg.param_index]))
+    def _on_param_request_read(self, req: D.ParamRequestRead) -> None:
+        if req.index >= 0:
+            if req.index < len(self.param_names):
+                self.send(self._param_value_msg(self.param_names[req.index]))
             return
-        name = _param_name(msg.param_id)
-        if name in self.specs:
-            self.send(self._param_value_msg(name))
+        if req.name in self.specs:
+            self.send(self._param_value_msg(req.name))
 
-    def _on_param_set(self, msg) -> None:
-        name = _param_name(msg.param_id)
+    def _on_param_set(self, req: D.ParamSet) -> None:
+        name = req.name
         spec = self.specs.get(name)
         if spec is None:
             self.refuse()
             return  # unknown parameter: no reply (as ArduPilot and PX4)
-        value = self.p.decode_param_value(spec, msg.param_value, msg.param_type)
+        value = D.param_value_from_wire(req.wire_value, req.wire_type, is_int=spec.is_int,
+                                        bytewise=self.p.param_bytewise)
         if not self.set_param(name, value):
             self.refuse()
         self.send(self._param_value_msg(name))  # the new value, or the old one when refused
 
     # streams
-    def _on_request_data_stream(self, msg) -> None:
+    def _on_request_data_stream(self, req: D.DataStreamRequest) -> None:
         if self.p.name != "ardupilot":
             return  # PX4 ignores the deprecated REQUEST_DATA_STREAM
-        groups = (P.ARDUPILOT_STREAM_GROUPS if msg.req_stream_id == mavlink.MAV_DATA_STREAM_ALL
-                  else {k: v for k, v in P.ARDUPILOT_STREAM_GROUPS.items() if k == msg.req_stream_id})
-        hz = float(msg.req_message_rate) if msg.start_stop else 0.0
+        groups = (P.ARDUPILOT_STREAM_GROUPS if req.stream_id == mavlink.MAV_DATA_STREAM_ALL
+                  else {k: v for k, v in P.ARDUPILOT_STREAM_GROUPS.items() if k == req.stream_id})
         for pname, msgids in groups.values():
-            self.params[pname] = min(hz, 400.0)
+            self.params[pname] = min(req.rate_hz, 400.0)
             self.streams.set_group_hz(msgids, self.params[pname])
 
-    def _on_timesync(self, msg) -> None:
-        if msg.tc1 == 0:
-            self.send(mavlink.MAVLink_timesync_message(int(self.t_s * 1e9), msg.ts1))
+    def _on_timesync(self, req: D.TimesyncRequest) -> None:
+        self.send(E.timesync(self.t_s, req.ts1))
 
-    def _on_file_transfer_protocol(self, msg) -> None:
-        # MAVFTP is not implemented: NAK every request (error FileNotFound for opens, UnknownCommand otherwise),
-        # so that MAVProxy and QGroundControl fall back to the PARAM_* protocol at once.
-        req = bytes(msg.payload)
-        seq = int.from_bytes(req[0:2], "little")
-        opcode = req[3] if len(req) > 3 else 0
-        err = 10 if opcode in (4, 5, 6, 11) else 7
-        payload = bytearray(251)
-        payload[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
-        payload[2] = req[2] if len(req) > 2 else 0
-        payload[3] = 129  # NAK
-        payload[4] = 1
-        payload[5] = opcode
-        payload[12] = err
-        self.send(mavlink.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(),
-                                                                 list(payload)))
+    def _on_file_transfer_protocol(self, req: D.FileTransferRequest) -> None:
+        self.send(E.ftp_nak(req))  # MAVFTP is not implemented: the clients fall back to PARAM_*
 
-    def _on_rc_channels_override(self, msg) -> None:
+    def _on_rc_channels_override(self, rc: D.RcOverride) -> None:
         if self.p.name != "ardupilot":
             return  # PX4 takes MANUAL_CONTROL, which is not simulated
-        self.rc_override = (msg.chan1_raw, msg.chan2_raw, msg.chan3_raw, msg.chan4_raw)
+        self.rc_override = rc.channels_us
         self.rc_override_t_s = self.t_s
 
-    def _on_set_mode(self, msg) -> None:
+    def _on_set_mode(self, req: D.SetModeMessage) -> None:
         if self.p.name == "px4":
-            main, sub = (msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF
-            name = self.p.decode_do_set_mode(msg.base_mode | 1, main, sub)
+            main, sub = (req.custom_mode >> 16) & 0xFF, (req.custom_mode >> 24) & 0xFF
+            name = self.p.decode_do_set_mode(req.base_mode | 1, main, sub)
         else:
-            name = self.p.decode_do_set_mode(msg.base_mode | 1, msg.custom_mode, 0)
+            name = self.p.decode_do_set_mode(req.base_mode | 1, req.custom_mode, 0)
         if name is None or not self.request_mode(name):
             self.refuse()
 
     # commands
-    def _on_command_long(self, msg) -> None:
-        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
-        self._cmd_frame = mavlink.MAV_FRAME_GLOBAL  # a COMMAND_LONG's position is AMSL
-        self._command(msg, msg.command, params)
-
-    def _on_command_int(self, msg) -> None:
-        # INT32_MAX in x or y means "unset" (PX4's COMMAND_INT handling): NaN, i.e. here
-        x = math.nan if msg.x == 0x7FFFFFFF else msg.x * 1e-7
-        y = math.nan if msg.y == 0x7FFFFFFF else msg.y * 1e-7
-        self._cmd_frame = msg.frame
-        self._command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z))
-
-    def _command(self, msg, command: int, params) -> None:
+    def _command(self, cmd: D.Command) -> None:
+        command, params = cmd.command, cmd.params
+        self._cmd_frame = cmd.frame
         handler = _COMMANDS.get(command)
         if handler is None:
             result = mavlink.MAV_RESULT_UNSUPPORTED
@@ -421,8 +344,7 @@ class Vehicle:
             self.refuse()
         else:
             result = handler(self, params)
-        self.send(mavlink.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(),
-                                                      msg.get_srcComponent()))
+        self.send(E.command_ack(command, result, cmd.src_sysid, cmd.src_compid))
 
     def _cmd_arm_disarm(self, params) -> int:
         if params[0] not in (0.0, 1.0):  # NaN too: ArduPilot answers UNSUPPORTED, PX4's commander DENIED
@@ -539,7 +461,7 @@ class Vehicle:
         msgid = int(params[0])
         if not 0 <= msgid <= 0xFFFF:
             return mavlink.MAV_RESULT_DENIED
-        self.send(mavlink.MAVLink_message_interval_message(msgid, self.streams.interval_us(msgid)))
+        self.send(E.message_interval(msgid, self.streams.interval_us(msgid)))
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_request_message(self, params) -> int:
@@ -560,22 +482,13 @@ class Vehicle:
         return mavlink.MAV_RESULT_ACCEPTED
 
     # setpoints
-    def _on_set_attitude_target(self, msg) -> None:
-        q = (msg.q[0], msg.q[1], msg.q[2], msg.q[3])
-        rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
-        mask = msg.type_mask
-        thrust = msg.thrust
-        if not _finite(*q, thrust) or not _finite(*rates):
-            self.refuse()
-            return
-        rates_ignored = mask & ATT_MASK_RATES
-        att_ignored = bool(mask & ATT_MASK_ATTITUDE_IGNORE)
-        norm = math.sqrt(sum(c * c for c in q))
+    def _on_set_attitude_target(self, sp: D.AttitudeTarget) -> None:
+        thrust = sp.thrust
         if self.p.name == "ardupilot":
             if self.mode not in self.p.attitude_modes:
                 self.refuse()
                 return  # ignored silently outside GUIDED / GUIDED_NOGPS
-            if mask & ATT_MASK_THROTTLE_IGNORE or rates_ignored not in (0, ATT_MASK_RATES):
+            if sp.thrust_ignored or sp.rates_partly_ignored:
                 self.refuse()
                 return
             use_thrust = bool(int(self.params["GUID_OPTIONS"]) & GUID_OPTIONS_THRUST_BIT)
@@ -583,14 +496,10 @@ class Vehicle:
         else:
             lo = 0.0
             use_thrust = True
-        if not (lo <= thrust <= 1.0) or (not att_ignored and abs(norm - 1.0) > 1e-3):
+        if not (lo <= thrust <= 1.0):
             self.refuse()
             return
-        if att_ignored and rates_ignored == ATT_MASK_RATES:
-            self.refuse()
-            return
-        self._store_attitude_sp(q if not att_ignored else None, rates if not rates_ignored else (0.0, 0.0, 0.0),
-                                thrust, use_thrust, rate_only=att_ignored)
+        self._store_attitude_sp(sp.q_wxyz, sp.rates_frd_rad_s, thrust, use_thrust, rate_only=sp.q_wxyz is None)
 
     def _store_attitude_sp(self, q, rates, thrust, use_thrust, rate_only) -> None:
         i, d = self.i, self.d
@@ -638,72 +547,48 @@ class Vehicle:
         if self.armed and not self.flying and lift:
             self.airborne_intent = True
 
-    def _on_set_position_target_local_ned(self, msg) -> None:
-        mask = msg.type_mask
-        use_pos = not mask & POS_MASK_POS
-        use_vel = not mask & POS_MASK_VEL
-        vals = (msg.x, msg.y, msg.z) if use_pos else ()
-        vals += (msg.vx, msg.vy, msg.vz) if use_vel else ()
-        if (not use_pos and not use_vel) or not _finite(*vals) or (not mask & POS_MASK_YAW and
-                                                                  not _finite(msg.yaw)):
-            self.refuse()
-            return
-        if msg.coordinate_frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
-                                        mavlink.MAV_FRAME_BODY_OFFSET_NED, mavlink.MAV_FRAME_BODY_NED):
-            self.refuse()
-            return
+    def _on_set_position_target_local_ned(self, sp: D.PositionTarget) -> None:
         if self.p.name == "px4":
             self._setpoint_arrived()  # PX4 takes setpoints in any mode; they act in OFFBOARD
             self.pos_sp_t_s = self.t_s
             if self.mode not in self.p.position_target_modes:
-                self._pos_pending = msg
+                self._pos_pending = sp
                 return
         elif self.mode not in self.p.position_target_modes:
             self.refuse()
             return
-        self._apply_position_target(msg)
+        self._apply_position_target(sp)
 
-    def _apply_position_target(self, msg) -> None:
-        mask = msg.type_mask
-        use_pos = not mask & POS_MASK_POS
-        frame = msg.coordinate_frame
+    def _apply_position_target(self, sp: D.PositionTarget) -> None:
         i = self.i
         here = self.plant.pos_ned_m[i]
         home = self.plant.home_ned_m[i]
         yaw = self.d.yaw_rad[i]
         c, s = math.cos(yaw), math.sin(yaw)
-        if frame == mavlink.MAV_FRAME_LOCAL_NED:
-            base, rot = home, False
-        elif frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
-            base, rot = here, False
-        elif frame == mavlink.MAV_FRAME_BODY_OFFSET_NED:
-            base, rot = here, True
-        elif frame == mavlink.MAV_FRAME_BODY_NED:  # ArduCopter: an offset from here, rotated by the heading
-            base, rot = here, True
-        else:
-            return
+        base = home if sp.origin is D.TargetOrigin.HOME else here
+        rot = sp.origin is D.TargetOrigin.HERE_HEADING  # ArduCopter's BODY_NED too: an offset, turned by the yaw
         d = self.d
         if self.sp_kind != "pos":
             d.reset_ref[i] = True
         self.sp_kind = "pos"
         d.kind[i] = K_POS
-        if use_pos:
-            x, y, z = msg.x, msg.y, msg.z
+        if sp.pos_m is not None:
+            x, y, z = sp.pos_m
             if rot:
                 x, y = c * x - s * y, s * x + c * y
             d.goal_pos_ned_m[i] = (base[0] + x, base[1] + y, base[2] + z)
             d.vel_mode[i] = False
             d.goal_vel_ned_m_s[i] = 0.0
         else:
-            vx, vy, vz = msg.vx, msg.vy, msg.vz
+            vx, vy, vz = sp.vel_m_s
             if rot:
                 vx, vy = c * vx - s * vy, s * vx + c * vy
             if not d.vel_mode[i]:
                 d.goal_pos_ned_m[i] = here
             d.vel_mode[i] = True
             d.goal_vel_ned_m_s[i] = (vx, vy, vz)
-        if not mask & POS_MASK_YAW:
-            d.yaw_rad[i] = msg.yaw
+        if sp.yaw_rad is not None:
+            d.yaw_rad[i] = sp.yaw_rad
         if self.armed and not self.flying and (d.goal_pos_ned_m[i][2] < -0.05 or (d.vel_mode[i] and
                                                                                     d.goal_vel_ned_m_s[i][2] < 0)):
             self.airborne_intent = True
@@ -1120,11 +1005,12 @@ class Vehicle:
         return self._ned_of((it.lat_deg if it.has_position else None, it.lon_deg, it.z, it.frame))
 
     def _home_item(self) -> MissionItem:
-        h = self.home_position_message()
+        lat_e7, lon_e7, alt_mm = E.home_position_wire(self.home_lat_lon_alt, self.plant.home_ned_m[self.i])
         return MissionItem(0, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, 1, 0.0, 0.0, 0.0, 0.0,
-                           h.latitude, h.longitude, h.altitude / 1000.0)
+                           lat_e7, lon_e7, alt_mm / 1000.0)
 
-    def _on_mission(self, msg) -> None:
+    def _on_mission(self, req: D.MissionProtocol) -> None:
+        msg = req.msg
         changed = self.mission.changed
         for reply in self.mission.handle(msg, self.t_s, self._home_item):
             self.send(reply)
@@ -1148,8 +1034,7 @@ class Vehicle:
             state = mavlink.MISSION_STATE_ACTIVE
         else:
             state = mavlink.MISSION_STATE_NOT_STARTED if m.current == m.first_seq else mavlink.MISSION_STATE_PAUSED
-        return mavlink.MAVLink_mission_current_message(min(m.current, 65535), min(m.total, 65535), state,
-                                                       1 if in_mission else 2)
+        return E.mission_current(m.current, m.total, state, in_mission)
 
     def _mission_can_start(self) -> str | None:
         """Why AUTO / MISSION cannot be entered now (None: it can)."""
@@ -1166,7 +1051,7 @@ class Vehicle:
     def _mission_next(self) -> None:
         it = self.mission.item(self.mission.current)
         if it is not None and it.command in NAV_COMMANDS:
-            self.send(mavlink.MAVLink_mission_item_reached_message(it.seq))
+            self.send(E.mission_item_reached(it.seq))
         self.mission.current += 1
         self.mis_seq = None
         if self.mission.item(self.mission.current) is None:
@@ -1269,29 +1154,21 @@ def _limit_tilt(q, max_tilt_rad: float):
     return tuple(from_euler(float(roll) * k, float(pitch) * k, float(yaw)))
 
 
-def _param_name(raw) -> str:
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "replace")
-    return str(raw).split("\x00", 1)[0].strip()
-
-
 _HANDLERS = {
-    "PARAM_REQUEST_LIST": Vehicle._on_param_request_list,
-    "PARAM_REQUEST_READ": Vehicle._on_param_request_read,
-    "PARAM_SET": Vehicle._on_param_set,
-    "REQUEST_DATA_STREAM": Vehicle._on_request_data_stream,
-    "TIMESYNC": Vehicle._on_timesync,
-    "FILE_TRANSFER_PROTOCOL": Vehicle._on_file_transfer_protocol,
-    **{name: Vehicle._on_mission for name in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
-                                              "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST",
-                                              "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT", "MISSION_ACK")},
-    "RC_CHANNELS_OVERRIDE": Vehicle._on_rc_channels_override,
-    "SET_MODE": Vehicle._on_set_mode,
-    "COMMAND_LONG": Vehicle._on_command_long,
-    "COMMAND_INT": Vehicle._on_command_int,
-    "SET_ATTITUDE_TARGET": Vehicle._on_set_attitude_target,
-    "SET_POSITION_TARGET_LOCAL_NED": Vehicle._on_set_position_target_local_ned,
+    D.ParamRequestList: Vehicle._on_param_request_list,
+    D.ParamRequestRead: Vehicle._on_param_request_read,
+    D.ParamSet: Vehicle._on_param_set,
+    D.DataStreamRequest: Vehicle._on_request_data_stream,
+    D.TimesyncRequest: Vehicle._on_timesync,
+    D.FileTransferRequest: Vehicle._on_file_transfer_protocol,
+    D.MissionProtocol: Vehicle._on_mission,
+    D.RcOverride: Vehicle._on_rc_channels_override,
+    D.SetModeMessage: Vehicle._on_set_mode,
+    D.Command: Vehicle._command,
+    D.AttitudeTarget: Vehicle._on_set_attitude_target,
+    D.PositionTarget: Vehicle._on_set_position_target_local_ned,
 }
+"""Typed inbound message (`agents.decode`) -> what the firmware does with it."""
 
 _NEEDS_FINITE = {
     mavlink.MAV_CMD_DO_SET_MODE: (0, 1),

@@ -238,12 +238,13 @@ def test_a_raising_handler_is_counted_logged_once_and_announced(monkeypatch):
     lines: list[str] = []
     h = Harness()
     h.swarm._log = lines.append
+    from agents import decode as D
     from agents import vehicle as V
 
     def boom(self, msg):
         raise RuntimeError("broken")
 
-    monkeypatch.setitem(V._HANDLERS, "PARAM_REQUEST_LIST", boom)
+    monkeypatch.setitem(V._HANDLERS, D.ParamRequestList, boom)
     for _ in range(3):
         h.send(h.enc.param_request_list_encode(1, 1))
         h.step(0.01)

@@ -12,7 +12,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from agents import personality as P
 from agents.cli import run, spawn_layout
 from agents.swarm import SwarmConfig, SwarmSitl, build_specs
-from agents.telemetry import SERVO_FROM_MOTOR, StreamScheduler
+from agents.streams import StreamScheduler
+from agents.telemetry import SERVO_FROM_MOTOR
 from link.transport import MemoryNetwork
 
 

@@ -1,0 +1,274 @@
+"""The MAVLink edge, inbound: a decoded pymavlink message becomes a typed command or setpoint in SI units.
+
+`decode(msg)` is the only place the firmware reads a wire message's fields: type masks become flags, scaled
+integers become degrees (COMMAND_INT x, y), parameter names lose their NUL padding, PX4's byte-wise integer
+parameters become numbers.  What comes out is plain data (frozen dataclasses below); `agents.vehicle` and its
+rooms act on it and never see a pymavlink object.  A message whose content no firmware could act on (NaN where a
+number is needed, no position and no velocity, a non-unit quaternion, an unknown frame) decodes to `REFUSED`
+(the vehicle counts it in `LinkCounters.refused`); a message type the firmware does not act on decodes to None.
+
+Which checks live here and which in the firmware: everything that depends only on the message is checked here;
+everything that depends on the personality, the mode or a parameter (ArduCopter's strict masks, the thrust
+range under GUID_OPTIONS, the modes a setpoint acts in) is the firmware's (`agents.setpoints`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import struct
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+ATT_MASK_RATES = 0b0000_0111
+ATT_MASK_THROTTLE_IGNORE = 1 << 6
+ATT_MASK_ATTITUDE_IGNORE = 1 << 7
+
+POS_MASK_POS = 0b0000_0000_0111
+POS_MASK_VEL = 0b0000_0011_1000
+POS_MASK_YAW = 1 << 10
+
+INT32_UNSET = 0x7FFFFFFF
+"""COMMAND_INT x or y: "unset" (PX4's COMMAND_INT handling), decoded as NaN (here)."""
+
+REFUSED = object()
+"""`decode`'s answer for a message no firmware acts on as it stands (counted as refused by the vehicle)."""
+
+
+def _finite(*xs) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+# ---- typed inbound messages --------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Heartbeat:
+    """A HEARTBEAT: whether a ground station sent it, and from which system."""
+
+    src_sysid: int
+    from_gcs: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class AttitudeTarget:
+    """SET_ATTITUDE_TARGET: attitude body -> world (None: ignored, the body rates alone are the target), body
+    rates (zero when any rate is ignored) and thrust, normalised 0..1 (or -1..1, or a climb-rate demand: the
+    personality decides)."""
+
+    q_wxyz: tuple[float, float, float, float] | None
+    rates_frd_rad_s: tuple[float, float, float]
+    thrust: float
+    thrust_ignored: bool
+    rates_partly_ignored: bool
+    """Some but not all of the three body rates are marked ignored (ArduCopter refuses it)."""
+
+
+class TargetOrigin(enum.Enum):
+    """Where a SET_POSITION_TARGET_LOCAL_NED is measured from, and whether it turns with the heading."""
+
+    HOME = "home"  # MAV_FRAME_LOCAL_NED: from the EKF origin (the vehicle's home)
+    HERE = "here"  # MAV_FRAME_LOCAL_OFFSET_NED: an offset from the present position
+    HERE_HEADING = "here-heading"  # MAV_FRAME_BODY_OFFSET_NED, MAV_FRAME_BODY_NED: an offset, turned by the yaw
+
+
+_ORIGINS = {mavlink.MAV_FRAME_LOCAL_NED: TargetOrigin.HOME, mavlink.MAV_FRAME_LOCAL_OFFSET_NED: TargetOrigin.HERE,
+            mavlink.MAV_FRAME_BODY_OFFSET_NED: TargetOrigin.HERE_HEADING,
+            mavlink.MAV_FRAME_BODY_NED: TargetOrigin.HERE_HEADING}
+
+
+@dataclasses.dataclass(frozen=True)
+class PositionTarget:
+    """SET_POSITION_TARGET_LOCAL_NED: a position (m) or, when the position is ignored, a velocity (m/s), NED or
+    heading-relative by `origin`; a yaw (rad) or None (keep)."""
+
+    origin: TargetOrigin
+    pos_m: tuple[float, float, float] | None
+    vel_m_s: tuple[float, float, float]
+    yaw_rad: float | None
+
+
+@dataclasses.dataclass(frozen=True)
+class Command:
+    """COMMAND_LONG or COMMAND_INT: the command number, its seven parameters (x, y of COMMAND_INT in degrees,
+    NaN when unset), the frame of its position (COMMAND_LONG: AMSL) and who to acknowledge."""
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    frame: int
+    src_sysid: int
+    src_compid: int
+
+
+@dataclasses.dataclass(frozen=True)
+class SetModeMessage:
+    """The deprecated SET_MODE: base mode and custom mode, as sent."""
+
+    base_mode: int
+    custom_mode: int
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamRequestList:
+    pass
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamRequestRead:
+    index: int
+    name: str
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSet:
+    """PARAM_SET: the name and the float and type as sent (`param_value_from_wire` reads them)."""
+
+    name: str
+    wire_value: float
+    wire_type: int
+
+
+@dataclasses.dataclass(frozen=True)
+class DataStreamRequest:
+    """ArduPilot's REQUEST_DATA_STREAM: a stream group (MAV_DATA_STREAM_*), its rate, Hz (0: stop)."""
+
+    stream_id: int
+    rate_hz: float
+
+
+@dataclasses.dataclass(frozen=True)
+class TimesyncRequest:
+    ts1: int
+
+
+@dataclasses.dataclass(frozen=True)
+class FileTransferRequest:
+    """A MAVFTP request (the firmware answers every one with a NAK)."""
+
+    seq: int
+    session: int
+    opcode: int
+    src_sysid: int
+    src_compid: int
+
+
+@dataclasses.dataclass(frozen=True)
+class RcOverride:
+    """RC_CHANNELS_OVERRIDE channels 1..4, us (0 and 65535: released / ignored)."""
+
+    channels_us: tuple[int, int, int, int]
+
+
+@dataclasses.dataclass(frozen=True)
+class MissionProtocol:
+    """A mission-protocol message, passed whole to `agents.mission.MissionStore` (its own protocol)."""
+
+    msg: object
+
+
+# ---- decoding -------------------------------------------------------------------------------------------
+def param_name(raw) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).split("\x00", 1)[0].strip()
+
+
+_INT_WIRE_TYPES = (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32, mavlink.MAV_PARAM_TYPE_INT16,
+                   mavlink.MAV_PARAM_TYPE_UINT16, mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8)
+
+
+def param_value_from_wire(wire_value: float, wire_type: int, *, is_int: bool, bytewise: bool) -> float:
+    """The value a PARAM_SET carries (byte-wise in the float for PX4's integer parameters)."""
+    if is_int and bytewise and wire_type in _INT_WIRE_TYPES:
+        return float(struct.unpack("<i", struct.pack("<f", wire_value))[0])
+    return float(wire_value)
+
+
+def _attitude_target(msg):
+    q = (msg.q[0], msg.q[1], msg.q[2], msg.q[3])
+    rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+    mask = msg.type_mask
+    thrust = msg.thrust
+    if not _finite(*q, thrust) or not _finite(*rates):
+        return REFUSED
+    rates_ignored = mask & ATT_MASK_RATES
+    att_ignored = bool(mask & ATT_MASK_ATTITUDE_IGNORE)
+    if not att_ignored and abs(math.sqrt(sum(c * c for c in q)) - 1.0) > 1e-3:
+        return REFUSED
+    if att_ignored and rates_ignored == ATT_MASK_RATES:
+        return REFUSED  # nothing left to fly
+    return AttitudeTarget(None if att_ignored else q, rates if not rates_ignored else (0.0, 0.0, 0.0), thrust,
+                          bool(mask & ATT_MASK_THROTTLE_IGNORE), rates_ignored not in (0, ATT_MASK_RATES))
+
+
+def _position_target(msg):
+    mask = msg.type_mask
+    use_pos = not mask & POS_MASK_POS
+    use_vel = not mask & POS_MASK_VEL
+    vals = (msg.x, msg.y, msg.z) if use_pos else ()
+    vals += (msg.vx, msg.vy, msg.vz) if use_vel else ()
+    use_yaw = not mask & POS_MASK_YAW
+    if (not use_pos and not use_vel) or not _finite(*vals) or (use_yaw and not _finite(msg.yaw)):
+        return REFUSED
+    origin = _ORIGINS.get(msg.coordinate_frame)
+    if origin is None:
+        return REFUSED
+    return PositionTarget(origin, (msg.x, msg.y, msg.z) if use_pos else None, (msg.vx, msg.vy, msg.vz),
+                          msg.yaw if use_yaw else None)
+
+
+def _command_long(msg):
+    return Command(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                                 msg.param7), mavlink.MAV_FRAME_GLOBAL, msg.get_srcSystem(), msg.get_srcComponent())
+
+
+def _command_int(msg):
+    x = math.nan if msg.x == INT32_UNSET else msg.x * 1e-7
+    y = math.nan if msg.y == INT32_UNSET else msg.y * 1e-7
+    return Command(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z), msg.frame,
+                   msg.get_srcSystem(), msg.get_srcComponent())
+
+
+def _file_transfer(msg):
+    req = bytes(msg.payload)
+    return FileTransferRequest(int.from_bytes(req[0:2], "little"), req[2] if len(req) > 2 else 0,
+                               req[3] if len(req) > 3 else 0, msg.get_srcSystem(), msg.get_srcComponent())
+
+
+_DECODERS = {
+    "PARAM_REQUEST_LIST": lambda m: ParamRequestList(),
+    "PARAM_REQUEST_READ": lambda m: ParamRequestRead(m.param_index, param_name(m.param_id)),
+    "PARAM_SET": lambda m: ParamSet(param_name(m.param_id), m.param_value, m.param_type),
+    "REQUEST_DATA_STREAM": lambda m: DataStreamRequest(m.req_stream_id,
+                                                       float(m.req_message_rate) if m.start_stop else 0.0),
+    "TIMESYNC": lambda m: TimesyncRequest(m.ts1) if m.tc1 == 0 else None,
+    "FILE_TRANSFER_PROTOCOL": _file_transfer,
+    **{name: MissionProtocol for name in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
+                                          "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST",
+                                          "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT", "MISSION_ACK")},
+    "RC_CHANNELS_OVERRIDE": lambda m: RcOverride((m.chan1_raw, m.chan2_raw, m.chan3_raw, m.chan4_raw)),
+    "SET_MODE": lambda m: SetModeMessage(m.base_mode, m.custom_mode),
+    "COMMAND_LONG": _command_long,
+    "COMMAND_INT": _command_int,
+    "SET_ATTITUDE_TARGET": _attitude_target,
+    "SET_POSITION_TARGET_LOCAL_NED": _position_target,
+}
+"""Message type -> its decoder (every type the firmware acts on, HEARTBEAT apart)."""
+
+
+def acted_on(mtype: str) -> bool:
+    """Whether the firmware acts on messages of this type (the others are valid and ignored)."""
+    return mtype in _DECODERS
+
+
+def decode_heartbeat(msg) -> Heartbeat:
+    return Heartbeat(msg.get_srcSystem(), msg.type == mavlink.MAV_TYPE_GCS)
+
+
+def decode(msg):
+    """A message of a type the firmware acts on -> its typed form, `REFUSED`, or None (nothing to do)."""
+    return _DECODERS[msg.get_type()](msg)
+
+
+def addressed_to(msg, sysid: int, compid: int) -> bool:
+    ts = getattr(msg, "target_system", 0)
+    tc = getattr(msg, "target_component", 0)
+    return ts in (0, sysid) and tc in (0, compid)
