@@ -11,6 +11,13 @@ datagrams), so the bytes of a truncated frame left at its end are dropped and co
 message a vehicle emits in one control tick is packed into as few datagrams as possible (at most
 `MAX_DATAGRAM_BYTES` each, as ArduPilot's UDP driver does) and sent to the configured ground station address
 and to every address that sent a valid frame within `peer_timeout_s` of simulated time.
+
+Signing (`link.signing`, docs/signing.md): each endpoint holds its vehicle's `Signing` (key, timestamp, streams).
+With a key set, every frame sent is signed and every frame received must pass the spec's acceptance rules before
+the firmware sees it: what fails is counted (`LinkCounters.signing_rejected`, by reason in `signing.counters`),
+announced by at most one STATUSTEXT every `SIGNING_TEXT_PERIOD_S` of simulated time, and never makes its sender
+a peer.  SETUP_SIGNING is handled here, as ArduPilot's GCS_MAVLINK does: it sets the key (all zero: signing off)
+and the timestamp, unless the vehicle is armed; with a key set, only a correctly signed one gets this far.
 """
 from __future__ import annotations
 
@@ -18,9 +25,11 @@ import dataclasses
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from link.signing import MSG_ID_SETUP_SIGNING, OFF_KEY, Signing, SigningError, key_id
 from link.transport import Address, DatagramTransport
 
 MAX_DATAGRAM_BYTES = 1400
+SIGNING_TEXT_PERIOD_S = 5.0
 
 
 @dataclasses.dataclass
@@ -39,6 +48,7 @@ class LinkCounters:
     not_for_us: int = 0
     refused: int = 0
     handler_errors: int = 0
+    signing_rejected: int = 0
     tx_messages: int = 0
     tx_datagrams: int = 0
 
@@ -49,7 +59,7 @@ class LinkCounters:
     @property
     def rejected(self) -> int:
         """Everything that was dropped or refused (shown in the status line and in SYS_STATUS.errors_comm)."""
-        return self.bad_frames + self.refused + self.handler_errors
+        return self.bad_frames + self.refused + self.handler_errors + self.signing_rejected
 
 
 class _Encoder:
@@ -74,7 +84,8 @@ class MavlinkEndpoint:
     """The MAVLink side of one vehicle: ``receive(t_s)`` -> decoded messages, ``send(msg)``, ``flush(t_s)``."""
 
     def __init__(self, transport: DatagramTransport, sysid: int, compid: int = mavlink.MAV_COMP_ID_AUTOPILOT1,
-                 *, gcs_address: Address | None = None, peer_timeout_s: float = 30.0) -> None:
+                 *, gcs_address: Address | None = None, peer_timeout_s: float = 30.0,
+                 signing: Signing | None = None) -> None:
         self.transport = transport
         self.counters = LinkCounters()
         self._encoder = _Encoder()
@@ -86,6 +97,15 @@ class MavlinkEndpoint:
         """Address -> simulated time of its last valid frame."""
         self._dests: list[Address] | None = None
         self._dests_until = 0.0
+        self.signing = signing if signing is not None else Signing(OFF_KEY)
+        self.is_armed = lambda: False
+        """Set by the firmware: SETUP_SIGNING is refused while armed (ArduPilot)."""
+        self.signing_changed = False
+        """Set when SETUP_SIGNING changed the key (the SITL persists it); whoever saves clears it."""
+        self._signing_text_t = -SIGNING_TEXT_PERIOD_S
+        self._signing_reported = 0
+        self.signing_texts = 0
+        """STATUSTEXTs sent about refused frames (at most one per SIGNING_TEXT_PERIOD_S)."""
         self._connected = getattr(transport, "connected_peers", None)
         """A stream transport's open connections: telemetry goes to each from its first byte, as ArduPilot's
         TCP and serial ports send to whoever is attached."""
@@ -116,6 +136,7 @@ class MavlinkEndpoint:
         out: list[tuple[mavlink.MAVLink_message, Address]] = []
         c = self.counters
         stream = getattr(self.transport, "stream", False)
+        signing = self.signing
         for data, addr in self.transport.receive(max_datagrams):
             c.rx_datagrams += 1
             c.rx_bytes += len(data)
@@ -147,16 +168,55 @@ class MavlinkEndpoint:
                     c.bad_unknown_id += 1
                     continue
                 c.rx_messages += 1
+                if signing.active and not self.admit(m, t_s):
+                    continue
                 valid = True
+                if mid == MSG_ID_SETUP_SIGNING:
+                    self._setup_signing(m)
+                    continue
                 out.append((m, addr))
             if valid:
                 self.add_peer(addr, t_s)  # a new client: sent to from now on
         return out
 
+    def admit(self, m: mavlink.MAVLink_message, t_s: float) -> bool:
+        """Whether a decoded message passes the signing rules (a refusal is counted and reported)."""
+        if self.signing.check(m.get_msgbuf(), m.get_msgId()).ok:
+            return True
+        self.counters.signing_rejected += 1
+        if t_s - self._signing_text_t >= SIGNING_TEXT_PERIOD_S:
+            self._signing_text_t = t_s
+            c = self.signing.counters
+            top = max(c.rejected_by_reason().items(), key=lambda kv: kv[1])[0]
+            self.send(mavlink.MAVLink_statustext_message(
+                mavlink.MAV_SEVERITY_WARNING,
+                f"Signing: refused {c.rejected - self._signing_reported} ({top})"[:50].encode(), 0, 0))
+            self._signing_reported = c.rejected
+            self.signing_texts += 1
+        return False
+
+    def _setup_signing(self, m) -> None:
+        if m.target_system not in (0, self.sysid):
+            self.counters.not_for_us += 1
+            return
+        if self.is_armed():
+            self.send(mavlink.MAVLink_statustext_message(
+                mavlink.MAV_SEVERITY_WARNING, b"ERROR: Won't setup signing when armed", 0, 0))
+            return
+        try:
+            self.signing.set_key(bytes(m.secret_key), m.initial_timestamp)
+        except SigningError:
+            self.counters.refused += 1
+            return
+        self.signing_changed = True
+        text = f"Signing key {key_id(self.signing.key)} set" if self.signing.active else "Signing off"
+        self.send(mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_INFO, text.encode(), 0, 0))
+
     # ---- sending ------------------------------------------------------------------------------------
     def send(self, msg: mavlink.MAVLink_message) -> None:
-        """Pack one message (sequence numbers advance as pymavlink's ``MAVLink.send`` does); sent at `flush`."""
-        self.mav.send(msg)
+        """Pack one message (sequence numbers advance as pymavlink's ``MAVLink.send`` does; signed when signing is
+        on); sent at `flush`."""
+        self.signing.send(self.mav, msg)
 
     def pending(self) -> int:
         return len(self._encoder.frames)

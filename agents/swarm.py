@@ -30,6 +30,7 @@ from agents.telemetry import TelemetrySnapshot
 from agents.vehicle import K_ATT, K_ATT_CLIMB, K_IDLE, K_OFF, K_POS, ControlDemand, PlantView, Vehicle
 from flight.attitude import AttitudeLqr, AttitudeLqrWeights, AttitudeThrustSetpoint
 from flight.position import PositionLqr
+from link.signing import Signing
 from link.transport import Address, DatagramTransport
 from model.airframe import Airframe
 from sim.fleet import Fleet
@@ -65,6 +66,8 @@ class VehicleSpec:
     gcs_address: Address | None = None
     """Where this vehicle sends unasked (None: the swarm's `SwarmConfig.gcs_address`); a swarm whose vehicles
     use different transports (some on Zenoh, some on UDP) gives each its own."""
+    signing: Signing | None = None
+    """Its MAVLink 2 signing (key and timestamp; None: off until a SETUP_SIGNING sets a key)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,7 +128,7 @@ class SwarmSitl:
         self.vehicles: list[Vehicle] = []
         for i, s in enumerate(specs):
             ep = MavlinkEndpoint(s.transport, s.sysid, gcs_address=s.gcs_address or config.gcs_address,
-                                 peer_timeout_s=config.peer_timeout_s)
+                                 peer_timeout_s=config.peer_timeout_s, signing=s.signing)
             overrides = {"MOT_THST_HOVER": hover, "MPC_THR_HOVER": hover,
                          "QS_HOME_LAT": config.home_lat_lon_alt[0], "QS_HOME_LON": config.home_lat_lon_alt[1],
                          "QS_HOME_ALT": config.home_lat_lon_alt[2]}
@@ -134,6 +137,7 @@ class SwarmSitl:
                         airframe=self.airframe, home_lat_lon_alt=config.home_lat_lon_alt,
                         param_overrides=overrides, weights_changed=self._weights_changed)
             v.add_params(lqr_specs, config.param_overrides)
+            ep.is_armed = lambda v=v: v.armed
             self.batt_capacity_mah[i] = v.params[s.personality.capacity_param]
             self.vehicles.append(v)
             self._vehicle_weights[i] = self._weights_of(v)
@@ -207,7 +211,7 @@ class SwarmSitl:
         for v, addrs, msgs in zip(self.vehicles, peers, held):
             for addr in addrs:
                 v.ep.add_peer(addr, self.t_s)
-            self._boot_backlog[v.i] = list(msgs)
+            self._boot_backlog[v.i] = [m for m in msgs if not v.ep.signing.active or v.ep.admit(m, self.t_s)]
 
     # ---- the tick ------------------------------------------------------------------------------------
     @property

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from gcs.link import DEFAULT_CONNECTION, GcsLink, LinkError, TlogWriter
+from gcs.link import DEFAULT_CONNECTION, GcsLink, LinkError, TlogWriter, open_signing
 from gcs.mission import Mission, MissionConfig, MissionError, Phase
 from gcs.station import Station
 from gcs.web import WebError
@@ -47,10 +47,19 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--lost-timeout", type=float, default=1.5, metavar="S",
                         help="a vehicle silent this long (its own time) is lost (default 1.5)")
 
+    def signing(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--signing-key", default=None, metavar="FILE",
+                        help="sign every frame and accept only correctly signed ones (MAVLink 2 signing): FILE "
+                             "holds 64 hex digits or a passphrase (as MAVProxy's `signing setup`); docs/signing.md")
+        sp.add_argument("--allow-unsigned", action="store_true",
+                        help="with --signing-key: also accept vehicles that do not sign (a mixed swarm; a vehicle "
+                             "once heard signed is never accepted unsigned), shown in the status and the summary")
+
     r = sub.add_parser("run", help="fly a scenario")
     r.add_argument("scenario", help="built-in name (paper-s1, paper-s1-d1, paper-s2, paper-s2-burst) or a .toml")
     r.add_argument("--out", required=True, type=Path, help="output directory (tlog, metrics.json, plots)")
     common(r)
+    signing(r)
     r.add_argument("--rate", type=float, default=50.0, help="control rate, Hz (default 50, up to 200)")
     r.add_argument("--telemetry-rate", type=float, default=25.0, help="SERVO_OUTPUT_RAW rate, Hz")
     r.add_argument("--wait-timeout", type=float, default=30.0, metavar="S", help="wall seconds to find vehicles")
@@ -67,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("console", help="interactive console (vehicles, arm, mode, formation, param, ...)")
     common(c)
+    signing(c)
     c.add_argument("--rate", type=float, default=50.0, help="control rate, Hz")
     web_commands.add_web_option(c)
     web_commands.add_subcommands(sub, common)
@@ -156,8 +166,9 @@ def run_command(args) -> int:
     out: Path = args.out
     # outputs are opened only once the link is up, and the tlog (kept in memory until then) only once the
     # mission has its vehicles: a start that fails never touches an earlier flight's files in `out`
+    signing = open_signing(args.signing_key, allow_unsigned=args.allow_unsigned)
     link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, zenoh_config=args.zenoh_config,
-                        zenoh_open_timeout_s=args.zenoh_open_timeout)
+                        zenoh_open_timeout_s=args.zenoh_open_timeout, signing=signing)
     tlog_path = out / "flight.tlog"
     station = Station(link, lost_timeout_s=args.lost_timeout)
     metrics: dict = {}
@@ -182,23 +193,49 @@ def run_command(args) -> int:
         if not tlog.deferred:
             metrics, written = report.write_outputs(mission, out, plots=not args.no_plots, extra={
                 "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
-                "tlog_frames": tlog.frames, "links": link.link_report()})
+                "tlog_frames": tlog.frames, "links": link.link_report(), "signing": link.signing_report()})
     finally:
         if web is not None:
             web.close()
         station.close()
     if mission.error:
-        print(f"swarm-gcs: error: {mission.error}", file=sys.stderr)
+        print(f"swarm-gcs: error: {mission.error}{signing_hint(link)}", file=sys.stderr)
     if mission.plan is not None:
         print(f"\n{spec.name}: {metrics.get('outcome')}  (vehicles {', '.join(map(str, metrics['vehicles']))}"
               + (f"; lost {', '.join(map(str, mission.lost_ever))}" if mission.lost_ever else "")
             + (f"; taken out by interference {', '.join(map(str, mission.taken_out))}" if mission.taken_out else "")
             + ")")
         print(report.summary_table(metrics))
+        if signing is not None:
+            print(f"  signing: {signing_summary(link)}")
         print(f"  log {tlog_path}  metrics {out / 'metrics.json'}"
               + (f"  plots {out}/*.png" if any(p.suffix == '.png' for p in written) else ""))
     ok = code == 0 and mission.succeeded and metrics.get("outcome") == "COMPLETE"
     return 0 if ok else 1
+
+
+def signing_summary(link: GcsLink) -> str:
+    """One line: on/off, key id, the vehicles accepted signed and unsigned, what was refused by reason."""
+    r = link.signing_report()
+    if not r["active"]:
+        return "off (all-zero key)"
+    c = link.signing.counters
+    out = (f"on (key {r['key_id']}), {r['accepted']} frames accepted signed from vehicles "
+           f"{', '.join(map(str, r['signed_vehicles'])) or 'none'}")
+    if r["allow_unsigned"]:
+        out += f"; UNSIGNED accepted from {', '.join(map(str, r['unsigned_vehicles'])) or 'none'}"
+    return out + f"; refused {r['rejected']} ({c.summary()})"
+
+
+def signing_hint(link: GcsLink) -> str:
+    """Why vehicles may be missing: what signing refused (empty when it refused nothing)."""
+    s = link.signing
+    if s is None or not s.active or not s.counters.rejected:
+        return ""
+    c = s.counters
+    why = ("a wrong key?" if c.bad_signature else "vehicles without signing? (--allow-unsigned accepts them)"
+           if c.unsigned else "replayed or stale frames")
+    return f"; signing refused {c.rejected} frames ({c.summary()}): {why}"
 
 
 def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: float | None = None,
@@ -253,6 +290,9 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
             if not quiet and now - last_print >= (0.25 if tty else 1.0):
                 last_print = now
                 line = mission.status_line()
+                sig = station.link.signing_status()
+                if sig:
+                    line = f"{line}  {sig}"
                 print(("\r" + line[:150].ljust(150)) if tty else line, end="" if tty else "\n", flush=True)
             if max_wall_s is not None and now - t_start > max_wall_s and mission.phase != Phase.LAND:
                 mission._fail(f"did not finish within {max_wall_s:g} wall seconds")

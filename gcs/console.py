@@ -13,6 +13,12 @@ Commands (TARGET is a sysid or `all`, default all):
     formation SHAPE SPACING       change a flying formation (smooth, pairs kept apart), or set the next path's
     path FILE|NAME                fly a scenario (TOML or built-in) with the formation: take-off to landing
     param get NAME [TARGET] / param set NAME VALUE [TARGET]
+    signing                       signing on or off, the key's id, frames accepted and refused by reason
+    signing setup KEY [TARGET]    SETUP_SIGNING: give the vehicles the key (64 hex digits or a passphrase, as
+                                  MAVProxy's `signing setup`), then sign with it; send it only over a trusted
+                                  link (docs/signing.md): a vehicle that signs takes it only signed with its key
+    signing off [TARGET]          SETUP_SIGNING with the all-zero key (signing off), then stop signing
+    signing key KEY               sign with KEY from now on, without telling the vehicles
     quit                          leave (a formation flight is landed first)
 
 Works against real vehicles: everything is MAVLink through the profiles.  `Console.handle(line)` is the
@@ -23,16 +29,18 @@ from __future__ import annotations
 import math
 import selectors
 import sys
+import time
 from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.fleet import Vehicle, autopilot_name
-from gcs.link import DEFAULT_CONNECTION, GcsLink
+from gcs.link import DEFAULT_CONNECTION, GcsLink, open_signing
 from gcs.mission import Mission, MissionConfig, Phase
 from gcs.profiles import ArduPilotProfile, Profile, profile_for
 from gcs.station import Station
 from gcs.tasks import ProcedureFailed, StepTimeout
+from link.signing import OFF_KEY, Signing, SigningError, key_from_text, key_id
 from model.airframe import Airframe
 
 POSITION_ONLY_MASK = 0x0DF8  # SET_POSITION_TARGET_LOCAL_NED: use x, y, z only
@@ -90,7 +98,7 @@ class Console:
             fn = getattr(self, f"cmd_{cmd}", None)
             if fn is None:
                 self.out(f"unknown command {cmd!r}; commands: vehicles, status, arm, disarm, mode, takeoff, land, "
-                         "goto, formation, path, param, quit")
+                         "goto, formation, path, param, signing, quit")
                 return
             fn(args)
         except (ValueError, IndexError) as exc:
@@ -243,6 +251,44 @@ class Console:
                 ptype = v.params[name].param_type if name in v.params else mavlink.MAV_PARAM_TYPE_REAL32
                 self._run(v, f"param set {name}={value:g}", self.st.param_set(v, name, value, ptype))
 
+    def cmd_signing(self, args) -> None:
+        link = self.st.link
+        sub = args[0].lower() if args else ""
+        if not sub:
+            s = link.signing
+            if s is None or not s.active:
+                self.out("signing off")
+            else:
+                self.out(f"signing on (key {key_id(s.key)}, timestamp {s.timestamp}); accepted "
+                         f"{s.counters.accepted}, unsigned allowed {s.counters.unsigned_ok}, refused "
+                         f"{s.counters.rejected} ({s.counters.summary()})")
+            return
+        if sub not in ("setup", "off", "key"):
+            raise ValueError("usage: signing | signing setup KEY [TARGET] | signing off [TARGET] | signing key KEY")
+        if sub in ("setup", "key") and len(args) < 2:
+            raise ValueError(f"usage: signing {sub} KEY" + (" [TARGET]" if sub == "setup" else ""))
+        try:
+            key = OFF_KEY if sub == "off" else key_from_text(args[1])
+        except SigningError as exc:
+            raise ValueError(str(exc)) from None
+        if link.signing is None:
+            link.signing = Signing(OFF_KEY, clock=time.time)
+        if sub != "key":
+            target = args[2] if sub == "setup" and len(args) > 2 else (args[1] if sub == "off" and len(args) > 1
+                                                                        else None)
+            vehicles = self.targets(target)
+            if not vehicles:
+                self.out("no vehicle to send SETUP_SIGNING to")
+                return
+            ts = link.signing.timestamp
+            for v in vehicles:  # signed with the current key (a vehicle that signs takes nothing else)
+                link.send(link.mav.setup_signing_encode(v.sysid, v.compid, key, ts), v.sysid)
+            self.out(f"SETUP_SIGNING sent to {', '.join(str(v.sysid) for v in vehicles)} "
+                     f"({'signing off' if key == OFF_KEY else 'key ' + key_id(key)}); not written to the tlog")
+        link.signing.set_key(key, link.signing.timestamp)
+        self.out("this ground station now signs with key " + key_id(key) if key != OFF_KEY
+                 else "this ground station no longer signs")
+
     def cmd_quit(self, args) -> None:
         if self.mission is not None and self.mission.phase == Phase.FLY:
             self.mission.request_land()
@@ -268,7 +314,8 @@ class Console:
 
 def console_command(args) -> int:
     link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, zenoh_config=args.zenoh_config,
-                        zenoh_open_timeout_s=args.zenoh_open_timeout)
+                        zenoh_open_timeout_s=args.zenoh_open_timeout,
+                        signing=open_signing(args.signing_key, allow_unsigned=args.allow_unsigned))
     st = Station(link, lost_timeout_s=args.lost_timeout)
     con = Console(st, control_hz=args.rate)
     web = None

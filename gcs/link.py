@@ -36,8 +36,14 @@ counted (`duplicates`) and dropped by `is_duplicate`; `delivered` records a fram
 datagram channel a frame never spans datagrams: what is left of a datagram after its frames (a truncated frame)
 is a bad frame, and the peer's parser starts the next datagram afresh.
 
+Signing (`link.signing`, docs/signing.md): with a `Signing` whose key is set, every frame sent is signed and every
+frame received goes through its acceptance rules before anything else sees it (refused frames are counted in
+`Signing.counters` and `LinkCounters.signing_rejected`, never logged, never routed).
+
 A .tlog is the sequence of raw frames each preceded by a 64-bit big-endian count of microseconds since the Unix
-epoch (the wall clock: the tlog convention, read by mavlogdump.py); every frame sent and received is logged.
+epoch (the wall clock: the tlog convention, read by mavlogdump.py); every frame sent and received is logged,
+except SETUP_SIGNING, which carries a secret key: the spec asks that it never be logged, so the writer drops it
+(`TlogWriter.stripped`).
 """
 from __future__ import annotations
 
@@ -51,6 +57,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.trust import SeqWindow
+from link.signing import MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningError, frame_msg_id, key_id, load_key
 from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport, line_rate_bytes_s,
                          parse_serial_device)
 from link.transport import Address, DatagramTransport, MemoryNetwork, TransportError, UdpTransport, parse_host_port
@@ -300,8 +307,13 @@ class TlogWriter:
         self._pack = struct.Struct(">Q").pack
         self._closed = False
         self.frames = 0
+        self.stripped = 0
+        """SETUP_SIGNING frames not written (they hold a key)."""
 
     def write(self, frame: bytes | bytearray, t_unix_s: float | None = None) -> None:
+        if frame_msg_id(frame) == MSG_ID_SETUP_SIGNING:
+            self.stripped += 1
+            return
         t = self._clock() if t_unix_s is None else t_unix_s
         self._buf += self._pack(int(t * 1e6)) + frame  # one whole record
         self.frames += 1
@@ -346,6 +358,21 @@ class TlogWriter:
             self._fd = None
 
 
+def open_signing(key_file: str | None, *, allow_unsigned: bool = False,
+                 clock: Callable[[], float] = time.time) -> Signing | None:
+    """The ground station's signing from --signing-key FILE (None without one); its timestamp follows `clock`
+    (Unix seconds).  A key file that cannot be used is a one-line LinkError."""
+    if key_file is None:
+        if allow_unsigned:
+            raise LinkError("--allow-unsigned needs --signing-key (without a key nothing is checked)")
+        return None
+    try:
+        key = load_key(key_file)
+    except SigningError as exc:
+        raise LinkError(str(exc)) from None
+    return Signing(key, clock=clock, allow_unsigned=allow_unsigned)
+
+
 def _warn_stderr(text: str) -> None:
     import sys
 
@@ -376,6 +403,8 @@ class LinkCounters:
     duplicates: int = 0
     """frames dropped because their stream had already delivered their sequence number"""
     over_budget_frames: int = 0
+    signing_rejected: int = 0
+    """frames refused by the signing rules (by reason in GcsLink.signing.counters)"""
 
 
 class GcsLink:
@@ -395,6 +424,7 @@ class GcsLink:
         compid: int = GCS_COMPID_DEFAULT,
         tlog: TlogWriter | None = None,
         on_warning: Callable[[str], None] | None = None,
+        signing: Signing | None = None,
     ) -> None:
         if not 1 <= sysid <= 255:
             raise LinkError(f"GCS sysid must be 1..255, got {sysid}")
@@ -409,6 +439,8 @@ class GcsLink:
         self.routes: dict[int, tuple[Channel, Address]] = {}
         self.counters = LinkCounters()
         self.on_warning = on_warning if on_warning is not None else _warn_stderr
+        self.signing = signing
+        """MAVLink 2 signing of this ground station (None or an all-zero key: off)."""
 
     @classmethod
     def open(cls, connections: list[str], *, network: MemoryNetwork | None = None,
@@ -457,6 +489,7 @@ class GcsLink:
         if tlog is not None:
             tlog.poll()
         bad_cls = mavlink.MAVLink_bad_data
+        signing = self.signing if self.signing is not None and self.signing.active else None
         for ch in self.channels:
             for data, addr in ch.transport.receive(max_datagrams):
                 parser = self._parser(ch, addr)
@@ -479,6 +512,9 @@ class GcsLink:
                     src = m.get_srcSystem()
                     if ch.keyed and src != addr[1]:
                         self.counters.wrong_key += 1
+                        continue
+                    if signing is not None and not signing.check(m.get_msgbuf(), m.get_msgId()).ok:
+                        self.counters.signing_rejected += 1
                         continue
                     self.counters.frames_received += 1
                     if tlog is not None:
@@ -526,7 +562,10 @@ class GcsLink:
 
     # ---- send ------------------------------------------------------------------------------------
     def pack(self, msg: mavlink.MAVLink_message) -> bytes:
-        self.mav.send(msg)
+        if self.signing is not None:
+            self.signing.send(self.mav, msg)
+        else:
+            self.mav.send(msg)
         return self._sink.buf
 
     def send(self, msg: mavlink.MAVLink_message, target_sysid: int = 0) -> bool:
@@ -566,6 +605,8 @@ class GcsLink:
         probe = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
         frame = len(probe.set_attitude_target_encode(1, 1, 1, 7, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
                                                      0.5).pack(probe))
+        if self.signing is not None and self.signing.active:
+            frame += SIGNATURE_LEN
         out = []
         for ch in self.channels:
             budget = ch.meter.budget_bytes_s
@@ -586,6 +627,31 @@ class GcsLink:
                         "peak_tx_bytes_s": round(m.peak_bytes_s, 1), "over_budget_windows": m.over_budget_windows,
                         "over_budget_frames": m.dropped_frames, "send_errors": getattr(t, "send_errors", 0),
                         "disconnects": getattr(t, "disconnects", 0)})
+        return out
+
+    def signing_report(self) -> dict | None:
+        """metrics.json's `signing`: on/off, the key's public id, what was accepted and refused by reason, the
+        vehicles accepted unsigned (a mixed swarm); None without signing."""
+        s = self.signing
+        if s is None:
+            return None
+        c = s.counters
+        return {"active": s.active, "key_id": key_id(s.key) if s.active else None,
+                "allow_unsigned": s.allow_unsigned, "accepted": c.accepted, "unsigned_ok": c.unsigned_ok,
+                "rejected": c.rejected, "rejected_by_reason": c.rejected_by_reason(),
+                "signed_vehicles": sorted(s.signed_sysids - {self.sysid}),  # not our own frames heard back
+                "unsigned_vehicles": sorted(s.unsigned_sysids - {self.sysid})}
+
+    def signing_status(self) -> str:
+        """A short piece of the status line: 'signed (refused 3)', 'signed+unsigned 2,3', '' without signing."""
+        s = self.signing
+        if s is None or not s.active:
+            return ""
+        out = "signed"
+        if s.unsigned_sysids:
+            out += " + UNSIGNED " + ",".join(map(str, sorted(s.unsigned_sysids)))
+        if s.counters.rejected:
+            out += f" (refused {s.counters.rejected})"
         return out
 
     def _check_budget(self, ch: Channel) -> None:

@@ -17,12 +17,16 @@ from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
 from gcs.link import GcsLink, TlogWriter
 from gcs.mission import Mission, MissionConfig
 from gcs.station import Station
+from link.signing import Signing
 from link.transport import MemoryNetwork
 from scenarios.mission import build_plan
 from scenarios.offline import build_disturbances
 from scenarios.spec import ScenarioSpec
 
 GCS_ADDRESS = ("gcs", 14550)
+SIGNING_EPOCH_UNIX_S = 1.75e9
+"""The Unix time of simulated t = 0 for the signing clocks (both sides: the harness has no wall clock)."""
+_SAME = object()
 
 
 class SimClock:
@@ -44,10 +48,13 @@ class Harness:
     network: MemoryNetwork
     positions: list
 
-    def run(self, t_max_s: float, *, record_every: int = 4) -> np.ndarray:
-        """Step vehicles and ground station in turn until the mission ends or t_max_s of simulated time."""
+    def run(self, t_max_s: float, *, record_every: int = 4, before_step=None) -> np.ndarray:
+        """Step vehicles and ground station in turn until the mission ends or t_max_s of simulated time
+        (`before_step(k)`, if given, runs before each step: a test's injections)."""
         steps = int(t_max_s * self.swarm.config.control_hz)
         for k in range(steps):
+            if before_step is not None:
+                before_step(k)
             self.swarm.step()
             self.clock.t = self.swarm.t_s
             self.mission.step(self.station.poll())
@@ -63,18 +70,38 @@ class Harness:
 
 
 def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_path=None,
-          mission_config: MissionConfig | None = None, param_overrides: dict | None = None) -> Harness:
+          mission_config: MissionConfig | None = None, param_overrides: dict | None = None,
+          signing_key: bytes | None = None, gcs_signing_key=_SAME, allow_unsigned: bool = False,
+          unsigned_vehicles: tuple[int, ...] = ()) -> Harness:
+    """`signing_key`: every vehicle (but the sysids in `unsigned_vehicles`) and the ground station sign with it
+    (`gcs_signing_key` gives the ground station another, or None for none); their signing clocks are
+    SIGNING_EPOCH_UNIX_S + simulated time."""
     net = MemoryNetwork()
     clock = SimClock()
     n = spec.n_vehicles
     names = personalities or ["ardupilot"] * n
+    swarm_box: list = []
+
+    def vehicle_clock() -> float:
+        return SIGNING_EPOCH_UNIX_S + (swarm_box[0].t_s if swarm_box else 0.0)
+
+    def vehicle_signing(sysid: int) -> Signing | None:
+        if signing_key is None or sysid in unsigned_vehicles:
+            return None
+        return Signing(signing_key, clock=vehicle_clock)
+
     specs = [VehicleSpec(sysid=1 + i, personality=PERSONALITIES[names[i % len(names)]],
-                         transport=net.endpoint(("veh", 18570 + i))) for i in range(n)]
+                         transport=net.endpoint(("veh", 18570 + i)), signing=vehicle_signing(1 + i))
+             for i in range(n)]
     swarm = SwarmSitl(specs, config=SwarmConfig(control_hz=spec.control_hz, physics_hz=spec.physics_hz,
                                                 gcs_address=GCS_ADDRESS, param_overrides=param_overrides or {}),
                       pos0_ned_m=build_plan(spec).spawn_ned_m, disturbances=build_disturbances(spec, n))
+    swarm_box.append(swarm)
     tlog = TlogWriter(tlog_path, wall_clock=clock) if tlog_path is not None else None
-    station = Station(GcsLink.open([f"mem:{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"], network=net, tlog=tlog),
-                      wall_clock=clock)
+    gcs_key = signing_key if gcs_signing_key is _SAME else gcs_signing_key
+    gcs_signing = (Signing(gcs_key, clock=lambda: SIGNING_EPOCH_UNIX_S + clock.t, allow_unsigned=allow_unsigned)
+                   if gcs_key is not None else None)
+    station = Station(GcsLink.open([f"mem:{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"], network=net, tlog=tlog,
+                                   signing=gcs_signing), wall_clock=clock)
     mission = Mission(station, spec, mission_config or MissionConfig(control_hz=50.0))
     return Harness(swarm, station, mission, clock, net, [])
