@@ -6,6 +6,7 @@ that reads a clock; the clock and the sleep are injected so a test can drive it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -138,6 +139,14 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--processes", type=_positive(int), default=1, help="shard the swarm over K processes")
     p.add_argument("--status-interval", type=_nonneg_float, default=1.0, help="wall s between status lines")
     p.add_argument("--quiet", action="store_true", help="no table and no status line")
+    g = p.add_argument_group("MAVLink 2 signing (docs/signing.md)")
+    g.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="every vehicle signs and accepts only correctly signed frames: FILE holds 64 hex digits or "
+                        "a passphrase (as MAVProxy's `signing setup`); without it signing is off until a "
+                        "SETUP_SIGNING sets a key")
+    g.add_argument("--signing-state", default=None, metavar="FILE",
+                   help="where each vehicle's signing timestamp (and a key set by SETUP_SIGNING) persists, saved "
+                        "every 30 s and at exit, reloaded + 60 s (default: KEYFILE.state.json next to the key)")
     p.add_argument("--index-offset", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--boot-delay", type=_nonneg_float, default=0.0, help=argparse.SUPPRESS)  # tests: a slow boot
     z = p.add_argument_group("Zenoh (instead of UDP; docs/architecture.md)")
@@ -197,6 +206,59 @@ def spawn_layout(kind: str, n: int, spacing_m: float, offset: int = 0) -> np.nda
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < offset + n or not np.all(np.isfinite(pts)):
         raise ValueError(f"layout file {kind} must list at least {offset + n} [north, east, down] points")
     return pts[offset:offset + n]
+
+
+class SigningPersistence:
+    """Each vehicle's signing state in the state file (link.signing.save_state): its timestamp, and its key when
+    SETUP_SIGNING made it differ from the key file's (all zero: turned off).  Saved every `every_s` of wall time,
+    at once when a SETUP_SIGNING changed a key, and at exit (`save`)."""
+
+    def __init__(self, path, swarm, file_key: bytes, *, clock: Callable[[], float] = time.monotonic,
+                 every_s: float = 30.0) -> None:
+        self.path = path
+        self.swarm = swarm
+        self.file_key = file_key
+        self.clock = clock
+        self.every_s = every_s
+        self._saved = clock()
+        self.saves = 0
+
+    def poll(self) -> None:
+        eps = [v.ep for v in self.swarm.vehicles]
+        if any(ep.signing_changed for ep in eps) or self.clock() - self._saved >= self.every_s:
+            self.save()
+
+    def save(self) -> None:
+        from link.signing import save_state
+
+        entries = {}
+        for v in self.swarm.vehicles:
+            s = v.ep.signing
+            v.ep.signing_changed = False
+            entries[v.sysid] = {"timestamp": s.timestamp, **({"key": s.key} if s.key != self.file_key else {})}
+        save_state(self.path, entries)
+        self._saved = self.clock()
+        self.saves += 1
+
+
+def vehicle_signings(args, sysids: list[int], clock: Callable[[], float] = time.time):
+    """(each vehicle's link.signing.Signing, the state file or None, the key file's key): the key from
+    --signing-key, or the one a SETUP_SIGNING left in the state file; the timestamp reloaded + 60 s."""
+    from link.signing import OFF_KEY, Signing, SigningError, default_state_path, load_key, load_state, \
+        resume_timestamp
+
+    try:
+        file_key = load_key(args.signing_key) if args.signing_key else OFF_KEY
+        path = args.signing_state or (default_state_path(args.signing_key) if args.signing_key else None)
+        state = load_state(path) if path else {}
+    except SigningError as exc:
+        raise ValueError(str(exc)) from None
+    out = []
+    for sysid in sysids:
+        e = state.get(sysid, {})
+        out.append(Signing(e.get("key", file_key), clock=clock,
+                           timestamp=resume_timestamp(e["timestamp"]) if "timestamp" in e else 0))
+    return out, path, file_key
 
 
 def announce_boot(transports, personalities, sysids, gcs) -> BootResponder:
@@ -290,6 +352,7 @@ def build_swarm(args):
                                                       **nz))
         except ValueError as exc:
             raise ValueError(f"--noise: {exc}") from None
+    signings, state_path, file_key = vehicle_signings(args, [args.sysid_base + i for i in range(n)])
     transports = []
     zlink = zenoh_link(args)
     if zlink is not None:
@@ -304,7 +367,8 @@ def build_swarm(args):
             if args.boot_delay:
                 time.sleep(args.boot_delay)
             from agents.swarm import SwarmConfig, SwarmSitl, build_specs
-            specs = build_specs(n, personalities, args.sysid_base, lambda i: transports[i])
+            specs = [dataclasses.replace(s, signing=signings[i]) for i, s in
+                     enumerate(build_specs(n, personalities, args.sysid_base, lambda i: transports[i]))]
             config = SwarmConfig(control_hz=args.control_hz, physics_hz=args.physics_hz,
                                  home_lat_lon_alt=tuple(args.home), gcs_address=gcs,
                                  peer_timeout_s=args.peer_timeout, param_overrides=dict(args.param))
@@ -312,6 +376,8 @@ def build_swarm(args):
         finally:
             boot.stop()
         swarm.take_over_boot(boot.peers, boot.held)
+        swarm.signing_persistence = (SigningPersistence(state_path, swarm, file_key) if state_path is not None
+                                     else None)
         return swarm
     except BaseException:
         for t in transports:
@@ -332,6 +398,13 @@ def vehicle_table(swarm) -> str:
         lines.append(f"{v.sysid:>5}  {v.p.name:<11}  {where:<21}  "
                      f"{(gcs[0] + ':' + str(gcs[1])) if gcs else '(clients only)':<21}  "
                      f"{h[0]:6.1f} {h[1]:6.1f} {h[2]:5.1f}")
+    signed = [v for v in swarm.vehicles if v.ep.signing.active]
+    if signed:
+        from link.signing import key_id
+
+        keys = sorted({key_id(v.ep.signing.key) for v in signed})
+        lines.append(f"signing on for {len(signed)}/{swarm.n} vehicles (key {', '.join(keys)})"
+                     + (f"; state {swarm.signing_persistence.path}" if swarm.signing_persistence else ""))
     return "\n".join(lines)
 
 
@@ -340,21 +413,24 @@ def status_line(swarm, rtf: float) -> str:
     return (f"t={swarm.t_s:9.2f} s  x{rtf:5.2f}  armed {t['armed']}/{swarm.n}  flying {t['flying']}  "
             f"rx {t['rx_messages']}  tx {t['tx_messages']}  rejected {t['rejected']} "
             f"(crc {t['bad_crc']}, trunc {t['bad_truncated']}, id {t['bad_unknown_id']}, "
-            f"refused {t['refused']}, not-for-us {t['not_for_us']})"
+            f"refused {t['refused']}, signing {t['signing_rejected']}, not-for-us {t['not_for_us']})"
             + (f"  handler errors {swarm.handler_errors}: {swarm.last_handler_error}" if swarm.handler_errors else ""))
 
 
 def run(swarm, *, speedup: float, duration_s: float = 0.0, should_stop: Callable[[], bool] = lambda: False,
         clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
-        status: Callable[[str], None] | None = None, status_interval_s: float = 1.0) -> float:
+        status: Callable[[str], None] | None = None, status_interval_s: float = 1.0,
+        after_step: Callable[[], None] | None = None) -> float:
     """Step the swarm, paced at `speedup` simulated seconds per wall second (0 = unpaced), until `should_stop()`
-    or `duration_s` of simulated time (0 = forever).  Returns the achieved real-time factor."""
+    or `duration_s` of simulated time (0 = forever); `after_step()` after each step (the signing state's saver).
+    Returns the achieved real-time factor."""
     with RealtimeGc():
         return _run_paced(swarm, speedup=speedup, duration_s=duration_s, should_stop=should_stop, clock=clock,
-                          sleep=sleep, status=status, status_interval_s=status_interval_s)
+                          sleep=sleep, status=status, status_interval_s=status_interval_s, after_step=after_step)
 
 
-def _run_paced(swarm, *, speedup, duration_s, should_stop, clock, sleep, status, status_interval_s) -> float:
+def _run_paced(swarm, *, speedup, duration_s, should_stop, clock, sleep, status, status_interval_s,
+               after_step=None) -> float:
     dt = swarm.fleet.dt_s
     max_lag_s = max(0.02, 4.0 * dt / speedup) if speedup > 0 else 0.0
     w0, s0 = clock(), swarm.t_s
@@ -376,6 +452,8 @@ def _run_paced(swarm, *, speedup, duration_s, should_stop, clock, sleep, status,
                 # simply pauses with the host, which no client can tell from its timestamps.
                 w0, s0 = now, swarm.t_s
         swarm.step()
+        if after_step is not None:
+            after_step()
         if status is not None:
             now = clock()
             if now - last_status >= status_interval_s:
@@ -455,12 +533,19 @@ def main(argv: list[str] | None = None) -> int:
         if not args.quiet:
             out.write(vehicle_table(swarm) + "\n")
             out.flush()
+        persist = swarm.signing_persistence
         rtf = run(swarm, speedup=args.speedup, duration_s=args.duration, should_stop=lambda: stop["flag"],
-                  status=None if args.quiet else status, status_interval_s=args.status_interval or 1.0)
+                  status=None if args.quiet else status, status_interval_s=args.status_interval or 1.0,
+                  after_step=persist.poll if persist is not None else None)
         if not args.quiet:
             out.write(("\n" if tty else "") + status_line(swarm, rtf) + "\n")
             out.flush()
     finally:
+        try:
+            if swarm.signing_persistence is not None:
+                swarm.signing_persistence.save()
+        except OSError as exc:
+            print(f"swarm-sitl: error: cannot save the signing state: {exc}", file=sys.stderr)
         swarm.close()
         for s, h in old.items():
             signal.signal(s, h)

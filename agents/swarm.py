@@ -148,6 +148,8 @@ class SwarmSitl:
         self.last_handler_error = ""
         """The last exception a message handler raised (a firmware bug: counted, logged, never fatal)."""
         self.ticks = 0
+        self.signing_persistence = None
+        """Set by swarm-sitl when the vehicles' signing state persists (agents.cli.SigningPersistence)."""
         self._boot_backlog: dict[int, list] = {}
         # one poll() per tick tells which sockets have data (instead of one recvfrom per vehicle per tick)
         self._poller = None

@@ -27,14 +27,15 @@ ROOT = Path(__file__).resolve().parents[1]
 free_port_block = free_udp_port_block  # the name other test modules import
 
 
-def start_sitl(tmp_path: Path, scenario: str, gcs_port: int, speedup: float, personality: str):
+def start_sitl(tmp_path: Path, scenario: str, gcs_port: int, speedup: float, personality: str,
+               sitl_args: tuple[str, ...] = ()):
     spec = load(scenario)
     pads = tmp_path / "pads.json"
     pads.write_text(json.dumps(build_plan(spec).spawn_ned_m.tolist()))
     base = free_port_block(spec.n_vehicles)
     cmd = [sys.executable, "-m", "agents.cli", "-n", str(spec.n_vehicles), "--gcs", f"127.0.0.1:{gcs_port}",
            "--bind", "127.0.0.1", "--base-port", str(base), "--layout", str(pads), "--speedup", str(speedup),
-           "--personality", personality, "--quiet", "--duration", "400"]
+           "--personality", personality, "--quiet", "--duration", "400", *sitl_args]
     for nz in spec.noise:  # the scenario's disturbance happens in the SITL's world
         cmd += ["--noise", nz.sitl_arg(), "--seed", str(nz.seed)]
     log = open(tmp_path / "sitl.log", "w")
