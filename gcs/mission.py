@@ -14,7 +14,7 @@ fleet time coming from the vehicles' own clocks, so speedup does not matter):
 
 Loss: a follower silent for the fleet's lost timeout is dropped (the others keep their slots); a lost leader
 is replaced by the first live follower, which keeps flying the leader's trajectory shifted to where it is,
-and the remaining followers move to the new formation's slots (`controller.SlotTransition`, optimal
+and the remaining followers move to the new formation's slots (`flight.fleet_control.SlotTransition`, optimal
 assignment, one minimum-jerk timing).  `request_land()` (Ctrl-C) replaces the rest of the flight by a
 vertical landing from where the leader is, in formation.
 
@@ -40,7 +40,7 @@ from flight.planner import Trajectory, landing, timed_for_limits
 from flight.position import ThrustLimits
 from flight.safety import UncontrolledVehicles
 from flight.shapes import formation_slots
-from gcs.controller import FleetController, SafetyScene, SlotTransition, assign_slots, leader_at
+from flight.fleet_control import FleetController, SafetyScene, SlotTransition, assign_slots, leader_at
 from gcs.fleet import Vehicle
 from gcs.profiles import Profile, profile_for
 from gcs.station import Station
@@ -488,7 +488,7 @@ class Mission:
             far = float(np.max(np.linalg.norm(start - plan.spawn_offset_frd_m[perm], axis=1)))
             if far > 0.3:
                 # not on the plan's pads (another spawn layout): spread from where they are, each to the final
-                # slot of the optimal assignment, on one timing (controller.SlotTransition's argument)
+                # slot of the optimal assignment, on one timing (fleet_control.SlotTransition's argument)
                 perm = assign_slots(start, plan.slot_final_frd_m)
                 final = plan.slot_final_frd_m[perm]
                 dist = float(np.max(np.linalg.norm(final - start, axis=1)))

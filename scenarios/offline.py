@@ -2,9 +2,10 @@
 attitude LQR, the position LQR, the formation law, the planner), closed in one process at the control
 rate, deterministic, with no sockets and no wall clock.
 
-Per control period: the leader's reference -> position LQR -> commanded acceleration; every follower's slot
--> formation law (eq. 23) -> commanded acceleration; the exact inversion -> attitude and thrust setpoints;
-the onboard attitude LQR -> PWM; the fleet steps.  The followers' law gets the leader's measured position,
+Per control period (flight.fleet_control.FleetController.command_fleet, the ground station's control math):
+the leader's reference -> position LQR -> commanded acceleration; every follower's slot -> formation law
+(eq. 23) -> commanded acceleration; the safety filter (when the scenario has one); the exact inversion ->
+attitude and thrust setpoints; the onboard attitude LQR -> PWM; the fleet steps.  The followers' law gets the leader's measured position,
 velocity and heading, and the leader's commanded acceleration (what the centralized ground station knows).
 """
 from __future__ import annotations
@@ -19,12 +20,11 @@ from typing import Callable
 import numpy as np
 
 from flight.attitude import AttitudeLqr, AttitudeThrustSetpoint
-from flight.formation import FormationSmc, LeaderState
-from flight.position import PositionLqr, acceleration_to_attitude_thrust
+from flight.fleet_control import FleetController
 from flight.safety import nearest_on_obstacles
 from model import quaternion as quat
-from model.geometry import heading_to_ned
 from model.airframe import Airframe
+from model.geometry import heading_to_ned
 from scenarios.metrics import MetricsStream, RunOutcome, safety_figures
 from scenarios.mission import MissionPlan, build_plan
 from scenarios.spec import ScenarioSpec
@@ -108,8 +108,7 @@ class OfflineSwarm:
         self.fleet = Fleet(n, self.airframe, physics_hz=spec.physics_hz, control_hz=spec.control_hz,
                            pos0_ned_m=self.plan.spawn_ned_m, disturbances=build_disturbances(spec, n))
         self.attitude = AttitudeLqr(self.airframe)
-        self.position = PositionLqr(self.airframe)
-        self.formation = FormationSmc()
+        self.control = FleetController(self.airframe, safety=spec.safety_filter(self.airframe))
         self.armed = np.ones(n, dtype=bool)
         if horizon_steps is None:
             horizon_steps = int(math.ceil(self.plan.t_end_s * spec.control_hz - 1e-9))
@@ -118,45 +117,29 @@ class OfflineSwarm:
         self.ref = self.plan.leader_trajectory.sample_many(ts)
         self.slot_s, self.slot_ds, self.slot_dds = self.plan.slot_profile_many(ts)
         self.follower_target = np.zeros((n - 1, 3))
-        self.safety = spec.safety_filter(self.airframe)
         self.safety_changed = np.zeros(n, dtype=bool)
         """Vehicles whose command the filter changed since `safety_changed` was last cleared (by the log)."""
-        self.safety_updates = self.safety_changes = 0
-        self.safety_max_change_m_s2 = 0.0
-        self._yaw = np.zeros(n)
-        self._acc = np.zeros((n, 3))
 
     def setpoints(self) -> AttitudeThrustSetpoint:
         k = min(self.fleet.steps, self.horizon_steps)
         st = self.fleet.state
         ref = self.ref
-        acc_l = self.position.acceleration(st.pos_ned_m[:1], st.vel_ned_m_s[:1], ref["pos_ned_m"][k:k + 1],
-                                           ref["vel_ned_m_s"][k:k + 1], ref["acc_ned_m_s2"][k:k + 1])
         q0 = st.q_wxyz[0]
         yaw_l = math.atan2(2.0 * (q0[0] * q0[3] + q0[1] * q0[2]), 1.0 - 2.0 * (q0[2] * q0[2] + q0[3] * q0[3]))
-        acc, yaw = self._acc, self._yaw
-        acc[0] = acc_l[0]
-        yaw[:] = yaw_l
-        yaw[0] = ref["yaw_rad"][k]
+        slots = None
         if self.fleet.n > 1:
-            leader = LeaderState(st.pos_ned_m[0], st.vel_ned_m_s[0], acc_l[0], yaw_l, ref["yaw_rate_rad_s"][k],
-                                 ref["yaw_acc_rad_s2"][k])
             slots = self.plan.reshape_reference(k * self.fleet.dt_s) if self.plan.reshapes else None
             if slots is None:
                 slots = self.plan.slot_reference_at(self.slot_s[k], self.slot_ds[k], self.slot_dds[k])
-            out = self.formation.update(leader, st.pos_ned_m[1:], st.vel_ned_m_s[1:], slots)
-            acc[1:] = out.acc_ned_m_s2
+        sp, out = self.control.command_fleet(st.pos_ned_m, st.vel_ned_m_s, ref["pos_ned_m"][k:k + 1],
+                                             ref["vel_ned_m_s"][k:k + 1], ref["acc_ned_m_s2"][k:k + 1],
+                                             ref["yaw_rad"][k], ref["yaw_rate_rad_s"][k], ref["yaw_acc_rad_s2"][k],
+                                             yaw_l, slots)
+        if out is not None:
             # p_L + R r_d = p_F + R e, since e = r_d - R^T (p_F - p_L)
             self.follower_target = st.pos_ned_m[1:] + heading_to_ned(yaw_l, out.error_frd_m)
-        if self.safety is not None:
-            filt = self.safety.filter(st.pos_ned_m, st.vel_ned_m_s, acc)
-            acc = filt.acc_ned_m_s2
-            self.safety_updates += acc.shape[0]
-            if filt.changed.any():
-                self.safety_changed |= filt.changed
-                self.safety_changes += int(filt.changed.sum())
-                self.safety_max_change_m_s2 = max(self.safety_max_change_m_s2, float(filt.change_m_s2.max()))
-        return acceleration_to_attitude_thrust(acc, yaw, self.airframe, self.position.limits)
+        self.safety_changed |= self.control.last_changed
+        return sp
 
     def step(self) -> None:
         sp = self.setpoints()
@@ -228,9 +211,9 @@ def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
     if rows < log.t_s.shape[0]:
         log = _truncate(log, rows)
     metrics = stream.result(outcome)
-    metrics.update(safety_figures(enabled=swarm.safety is not None, r_safe_m=spec.r_safe_for(swarm.airframe),
-                                  updates=swarm.safety_updates, changed=swarm.safety_changes,
-                                  max_change_m_s2=swarm.safety_max_change_m_s2,
+    stats = swarm.control.stats
+    metrics.update(safety_figures(enabled=swarm.control.safety is not None, r_safe_m=spec.r_safe_for(swarm.airframe),
+                                  updates=stats.updates, changed=stats.changed, max_change_m_s2=stats.max_change_m_s2,
                                   min_obstacle_distance_m=min_obstacle_m if cylinders or boxes else None))
     metrics["sim_duration_s"] = done * fleet.dt_s
     if aborted_by is not None:

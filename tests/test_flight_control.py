@@ -87,14 +87,14 @@ def test_start_up_does_not_import_python_control():
     """The vehicles', the ground station's and the offline runner's start-up designs come from the cache; the
     ground station loads no numba either (only the vehicles' and the offline runner's kernels need it)."""
     everything = ("import agents.cli, gcs.cli, scenarios.cli\n"
-                  "from gcs.controller import FleetController\n"
+                  "from flight.fleet_control import FleetController\n"
                   "FleetController()\n"
                   "from scenarios.offline import OfflineSwarm\n"
                   "from scenarios.spec import load\n"
                   "agents.cli.build_swarm(agents.cli.make_parser().parse_args(['-n', '2', '--gcs', 'none']))\n"
                   "OfflineSwarm(load('paper-s1'))")
     assert "control" not in _heavy_modules_after(everything)
-    assert _heavy_modules_after("import gcs.cli\nfrom gcs.controller import FleetController\nFleetController()") == []
+    assert _heavy_modules_after("import gcs.cli\nfrom flight.fleet_control import FleetController\nFleetController()") == []
 
 
 @pytest.mark.timeout(20)

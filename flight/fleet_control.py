@@ -1,9 +1,14 @@
-"""The ground station's control math, vectorised across vehicles; pure (no I/O, no clocks, no pymavlink).
+"""The fleet's control math, vectorised across vehicles; pure (no I/O, no clocks, no pymavlink).  The ground
+station (gcs/mission.py) and the offline runner (scenarios/offline.py) both fly with it.
 
     leader:    trajectory sample -> flight.position.PositionLqr -> attitude + thrust (N)
     followers: leader state + slots -> flight.formation.FormationSmc (eq. 23) -> commanded acceleration
                -> flight.position.acceleration_to_attitude_thrust -> attitude + thrust (N)
     hold:      PositionLqr towards a fixed point (a follower whose leader is stale or lost)
+
+The ground station commands the leader and each batch of followers when their telemetry arrives (`track`,
+`follow`); the offline runner, which sees the whole fleet at every control period, commands it in one batch
+(`command_fleet`: one safety-filter pass over every vehicle, one inversion).
 
 The leader's state seen by a follower is the leader's latest telemetry carried to the follower's own sample
 time by the leader's velocity and its reference acceleration (`leader_at`), never further than the
@@ -99,6 +104,30 @@ class FleetController:
         sp = acceleration_to_attitude_thrust(self._safe(out.acc_ned_m_s2, scene), leader.yaw_rad, self.airframe,
                                              self.limits)
         return sp, out
+
+    def command_fleet(self, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, ref_pos_ned_m: np.ndarray,
+                      ref_vel_ned_m_s: np.ndarray, ref_acc_ned_m_s2: np.ndarray, ref_yaw_rad: float,
+                      ref_yaw_rate_rad_s: float, ref_yaw_acc_rad_s2: float, leader_yaw_rad: float,
+                      slots: SlotReference | None) -> tuple[AttitudeThrustSetpoint, FormationOutput | None]:
+        """The whole fleet (N, 3) in one batch: vehicle 0 leads on its reference (the ``ref_*`` of one sample,
+        positions (1, 3)), vehicles 1.. follow it on `slots` (the leader seen at its measured heading
+        `leader_yaw_rad`, with its commanded acceleration and its reference's yaw rates); then one safety-filter
+        pass over all N (with a filter) and one inversion, every follower at the leader's heading."""
+        acc_l = self.position.acceleration(pos_ned_m[:1], vel_ned_m_s[:1], ref_pos_ned_m, ref_vel_ned_m_s,
+                                           ref_acc_ned_m_s2)
+        n = pos_ned_m.shape[0]
+        acc = np.zeros((n, 3))
+        yaw = np.full(n, leader_yaw_rad)
+        acc[0] = acc_l[0]
+        yaw[0] = ref_yaw_rad
+        out = None
+        if n > 1:
+            leader = LeaderState(pos_ned_m[0], vel_ned_m_s[0], acc_l[0], leader_yaw_rad, ref_yaw_rate_rad_s,
+                                 ref_yaw_acc_rad_s2)
+            out = self.formation.update(leader, pos_ned_m[1:], vel_ned_m_s[1:], slots)
+            acc[1:] = out.acc_ned_m_s2
+        scene = SafetyScene(pos_ned_m, vel_ned_m_s, np.arange(n), UncontrolledVehicles.none())
+        return acceleration_to_attitude_thrust(self._safe(acc, scene), yaw, self.airframe, self.limits), out
 
 
 def leader_at(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, acc_ned_m_s2: np.ndarray, dt_s: np.ndarray):

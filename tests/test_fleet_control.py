@@ -1,4 +1,4 @@
-"""gcs.controller: slot assignment and polar slot transitions (analytic and property checks)."""
+"""flight.fleet_control: slot assignment and polar slot transitions (analytic and property checks)."""
 from __future__ import annotations
 
 import itertools
@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs.controller import SlotTransition, assign_slots, leader_at
+from flight.fleet_control import SlotTransition, assign_slots, leader_at
 
 
 @pytest.mark.timeout(20)
