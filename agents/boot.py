@@ -10,6 +10,10 @@ other message is kept (at most `MAX_HELD` per vehicle, the rest counted and drop
 heard, to the firmware when it starts (`SwarmSitl.take_over_boot`): a PARAM_REQUEST_LIST sent during boot is
 answered once the firmware runs, as it was when such messages waited in the socket buffer.
 
+With signing on (`signings`), what it sends is signed and what it receives must pass the vehicle's signing rules
+first (the same `link.signing.Signing` the firmware then takes over): a refused frame is neither answered nor
+kept, nor does its sender become a peer.
+
 This is I/O with a wall-clock period; it runs only in the CLI, between binding and the first swarm step.
 """
 from __future__ import annotations
@@ -20,6 +24,7 @@ from typing import Callable, Sequence
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from link.signing import Signing
 from link.transport import Address, DatagramTransport
 
 HEARTBEAT_PERIOD_S = 1.0
@@ -33,8 +38,10 @@ class BootResponder:
 
     def __init__(self, transports: Sequence[DatagramTransport], autopilots: Sequence[int],
                  custom_modes: Sequence[int], sysids: Sequence[int], gcs: Address | None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 signings: Sequence[Signing | None] | None = None) -> None:
         self._clock = clock
+        self._signings = [s if s is not None else Signing() for s in (signings or [None] * len(sysids))]
         self._transports = list(transports)
         self._sysids = list(sysids)
         self._gcs = gcs
@@ -71,7 +78,7 @@ class BootResponder:
     def beat(self) -> None:
         for i, t in enumerate(self._transports):
             for addr in self._destinations(i):
-                t.send(self._heartbeats[i].pack(self._encoders[i]), addr)
+                t.send(self._signings[i].pack(self._encoders[i], self._heartbeats[i]), addr)
                 self.heartbeats_sent += 1
 
     def _destinations(self, i: int) -> list[Address]:
@@ -92,6 +99,10 @@ class BootResponder:
                 for msg in msgs:
                     if msg.get_type() == "BAD_DATA":
                         continue
+                    sig = self._signings[i]
+                    if sig.active and not sig.check(msg.get_msgbuf(), msg.get_msgId()).ok:
+                        self.dropped += 1
+                        continue
                     if addr in self.peers[i] or len(self.peers[i]) < MAX_PEERS:
                         self.peers[i].setdefault(addr, None)
                     if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT") \
@@ -100,7 +111,7 @@ class BootResponder:
                         ack = mavlink.MAVLink_command_ack_message(
                             msg.command, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0, msg.get_srcSystem(),
                             msg.get_srcComponent())
-                        t.send(ack.pack(self._encoders[i]), addr)
+                        t.send(self._signings[i].pack(self._encoders[i], ack), addr)
                         self.rejected_commands += 1
                     elif len(self.held[i]) < MAX_HELD:
                         self.held[i].append((msg, addr))

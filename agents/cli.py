@@ -261,11 +261,12 @@ def vehicle_signings(args, sysids: list[int], clock: Callable[[], float] = time.
     return out, path, file_key
 
 
-def announce_boot(transports, personalities, sysids, gcs) -> BootResponder:
+def announce_boot(transports, personalities, sysids, gcs, signings=None) -> BootResponder:
     """HEARTBEATs (MAV_STATE_BOOT) at 1 Hz and TEMPORARILY_REJECTED for every command while the firmware
     initialises, as a real autopilot does (agents.boot); the caller stops it when the swarm is built."""
     return BootResponder(transports, [p.autopilot for p in personalities],
-                         [p.custom_mode(p.boot_mode) for p in personalities], sysids, gcs).start()
+                         [p.custom_mode(p.boot_mode) for p in personalities], sysids, gcs,
+                         signings=signings).start()
 
 
 def open_transports(args, n: int) -> list:
@@ -362,7 +363,7 @@ def build_swarm(args):
             transports += [zlink.transport(args.sysid_base + i) for i in range(n)]
         else:
             transports += open_transports(args, n)
-        boot = announce_boot(transports, personalities, [args.sysid_base + i for i in range(n)], gcs)
+        boot = announce_boot(transports, personalities, [args.sysid_base + i for i in range(n)], gcs, signings)
         try:
             if args.boot_delay:
                 time.sleep(args.boot_delay)

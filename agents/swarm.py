@@ -213,7 +213,7 @@ class SwarmSitl:
         for v, addrs, msgs in zip(self.vehicles, peers, held):
             for addr in addrs:
                 v.ep.add_peer(addr, self.t_s)
-            self._boot_backlog[v.i] = [m for m in msgs if not v.ep.signing.active or v.ep.admit(m, self.t_s)]
+            self._boot_backlog[v.i] = list(msgs)
 
     # ---- the tick ------------------------------------------------------------------------------------
     @property

@@ -273,17 +273,23 @@ class Signing:
     def send(self, mav, msg) -> None:
         """``mav.send(msg)`` (a pymavlink MAVLink object), signed with this key and timestamp when signing is on:
         pymavlink computes the signature and advances the timestamp by one."""
+        self._signed(mav, mav.send, msg)
+
+    def pack(self, mav, msg) -> bytes:
+        """``msg.pack(mav)`` (no sequence number advanced, as pymavlink's pack), signed when signing is on."""
+        return self._signed(mav, msg.pack, mav)
+
+    def _signed(self, mav, fn, arg):
         s = mav.signing
         if not self.active:
             s.sign_outgoing = False
-            mav.send(msg)
-            return
+            return fn(arg)
         s.secret_key = self._key
         s.link_id = self.link_id
         s.sign_outgoing = True
         s.timestamp = self.timestamp
         try:
-            mav.send(msg)
+            return fn(arg)
         finally:
             self._timestamp = max(self._timestamp, s.timestamp)
 

@@ -188,6 +188,39 @@ def test_signed_mission_completes_under_attack_at_both_ends(tmp_path):
     h.close()
 
 
+def _run_station(h, seconds: float) -> None:
+    """Vehicles and the bare station (no mission) stepped in turn."""
+    for _ in range(int(seconds * h.swarm.config.control_hz)):
+        h.swarm.step()
+        h.clock.t = h.swarm.t_s
+        h.station.poll()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("allow", [True, False], ids=["allow-unsigned", "signed-only"])
+def test_a_mixed_swarm_needs_allow_unsigned_and_shows_it(allow):
+    """Vehicles 1 and 2 sign, vehicle 3 does not: a signing ground station finds vehicle 3 only with
+    allow_unsigned, and then names it in its status and report; vehicle 3 (signing off) takes the signed frames."""
+    h = harness.build(load("paper-s1"), signing_key=KEY, unsigned_vehicles=(3,), allow_unsigned=allow)
+    _run_station(h, 3.0)
+    link = h.station.link
+    live = sorted(v.sysid for v in h.station.fleet.live())
+    report_ = link.signing_report()
+    assert report_["signed_vehicles"] == [1, 2]
+    v3 = h.swarm.vehicles[2].ep
+    assert not v3.signing.active and v3.counters.signing_rejected == 0
+    if allow:
+        assert v3.counters.rx_messages > 0  # the ground station's signed frames, taken by a vehicle without a key
+        assert live == [1, 2, 3] and report_["unsigned_vehicles"] == [3]
+        assert "UNSIGNED 3" in link.signing_status()
+        assert link.signing.counters.rejected == 0
+    else:
+        assert live == [1, 2] and report_["unsigned_vehicles"] == []
+        assert v3.counters.rx_messages == 0  # never heard from, so never sent to
+        assert link.signing.counters.unsigned >= 3 and "refused" in link.signing_status()  # its 1 Hz HEARTBEATs
+    h.close()
+
+
 @pytest.mark.timeout(120)
 def test_setup_signing_from_the_console_and_the_tlog_never_holds_a_key(tmp_path):
     """SETUP_SIGNING from the console turns signing on (each vehicle's key set, the ground station signs with it);
@@ -200,10 +233,7 @@ def test_setup_signing_from_the_console_and_the_tlog_never_holds_a_key(tmp_path)
     con = Console(h.station, out=out.append)
 
     def run_s(seconds: float) -> None:
-        for _ in range(int(seconds * h.swarm.config.control_hz)):
-            h.swarm.step()
-            h.clock.t = h.swarm.t_s
-            h.station.poll()
+        _run_station(h, seconds)
 
     run_s(2.0)
     assert len(h.station.fleet.live()) == 3

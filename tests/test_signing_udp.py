@@ -47,7 +47,7 @@ def test_signed_paper_s1_over_udp_and_a_wrong_key_gets_nothing(tmp_path, capsys)
     assert m["outcome"] == "COMPLETE"
     sig = m["signing"]
     assert sig["active"] and sig["signed_vehicles"] == [1, 2, 3] and sig["accepted"] > 1000
-    assert sig["rejected"] == sum(sig["rejected_by_reason"].values())
+    assert sig["rejected"] == 0  # the boot HEARTBEATs are signed too
     assert "signing: on (key " in text.out
     check_thresholds(m, out / "flight.tlog", paper_s1_checks(m))
     # every frame in the tlog is signed (the 13-byte block after the CRC: incompat flag 0x01)
