@@ -35,6 +35,15 @@ Trust.  No single frame is believed for more than it can prove (every drop is co
   staleness or loss (a dropped frame does not count as hearing the vehicle).  A clock that really jumped (a
   reboot) is re-learnt when only its new stamps arrive, consistently, for `RESYNC_FRAMES` frames and
   `RESYNC_WALL_S` of wall time with none of the old clock in between.
+* Content: telemetry with a NaN or infinite number the GCS would use (position, velocity, attitude, rates, a
+  home's local position, a parameter's value) is dropped (`nonfinite`), as is an attitude quaternion further
+  than `QUAT_NORM_TOL` from unit length (`bad_quaternion`) and a home outside the globe (`out_of_range`): none
+  reaches the arrays the controller reads, none counts as hearing the vehicle.  Frames the fleet has no use for
+  are counted too: the GCS's own sysid (`own_frames`: its broadcasts looped back, or a spoofer), non-vehicle HEARTBEATs
+  (`not_a_vehicle`) and frames of an undiscovered sysid (`unknown_sysid`).
+* Bounded tables: each vehicle's parameters (`MAX_PARAMS`), acknowledgements (`MAX_ACKS`) and second sources
+  (`MAX_OTHER_SOURCES`) are `link.tables.BoundedTable`s; their evictions are in `table_report()`.  Vehicles
+  are at most 255 (one per sysid).
 """
 from __future__ import annotations
 
@@ -47,6 +56,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from link.tables import BoundedTable
 from model import geometry
 from model import quaternion as quat
 
@@ -105,6 +115,13 @@ RESYNC_WALL_S = 0.5
 DUPLICATE_HEARTBEATS = 2
 """Vehicle HEARTBEATs from a second source that make it a duplicate sysid (one frame is only a warning)."""
 MAX_OTHER_SOURCES = 16
+"""Second sources remembered per vehicle (the least recently heard evicted)."""
+MAX_PARAMS = 4096
+"""Parameters remembered per vehicle (ArduCopter has about 1,300)."""
+MAX_ACKS = 256
+"""Commands whose last acknowledgement is remembered per vehicle."""
+QUAT_NORM_TOL = 1e-3
+"""A reported attitude quaternion is unit to this (ArduPilot's is_unit_length for attitude targets)."""
 ECHO_HEARTBEATS = 32
 """A HEARTBEAT from another source that repeats, byte for byte, one of the bound source's last this many is an
 echo or a replay (a looped link, a forwarder), not a second vehicle: dropped, but no duplicate."""
@@ -146,15 +163,16 @@ class Vehicle:
     type_stamps: dict[int, float] = dataclasses.field(default_factory=dict)  # msg id -> latest stamp, s
     clock_candidate: list | None = None  # [first wall, latest stamp, latest wall, frames] of rejected stamps
     source: tuple | None = None  # (channel index, address) it is bound to
-    other_sources: dict = dataclasses.field(default_factory=dict)  # source -> vehicle HEARTBEATs from it
+    other_sources: BoundedTable = dataclasses.field(  # source -> vehicle HEARTBEATs from it
+        default_factory=lambda: BoundedTable(MAX_OTHER_SOURCES))
     duplicate: str | None = None  # a second live source of this sysid, described
     recent_heartbeats: deque = dataclasses.field(default_factory=lambda: deque(maxlen=ECHO_HEARTBEATS))
     lost: bool = False
     landed_state: int = mavlink.MAV_LANDED_STATE_UNDEFINED
     battery_v: float = math.nan
     battery_remaining_pct: float = math.nan
-    acks: dict[int, Ack] = dataclasses.field(default_factory=dict)
-    params: dict[str, ParamEcho] = dataclasses.field(default_factory=dict)
+    acks: BoundedTable = dataclasses.field(default_factory=lambda: BoundedTable(MAX_ACKS))  # command -> Ack
+    params: BoundedTable = dataclasses.field(default_factory=lambda: BoundedTable(MAX_PARAMS))  # name -> echo
     statustext: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20))
     frames: int = 0
     home_lla: tuple[float, float, float] | None = None  # deg, deg, m AMSL (HOME_POSITION)
@@ -197,8 +215,9 @@ class Fleet:
         self._fresh: list[int] = []
         self._reference: ClockDomain | None = None
         self.reference_lla: tuple[float, float, float] | None = None  # common frame origin, deg, deg, m
-        self.ignored = 0
         self.dropped: Counter[str] = Counter()
+        self.own_frames = 0
+        """Frames with the GCS's own sysid (its own broadcasts looped back, or a spoofer): never used."""
         self.events: deque[str] = deque(maxlen=200)
         self._link_lost: list[Vehicle] = []
         self.warnings: list[str] = []  # trust events (second sources, clock re-synchronisations), all kept
@@ -230,6 +249,20 @@ class Fleet:
 
     def __len__(self) -> int:
         return len(self.vehicles)
+
+    @property
+    def ignored(self) -> int:
+        """Frames the fleet has no use for: non-vehicle HEARTBEATs and frames of an undiscovered sysid."""
+        return self.dropped["not_a_vehicle"] + self.dropped["unknown_sysid"]
+
+    def table_report(self) -> dict[str, dict[str, int]]:
+        """The per-vehicle tables summed over the fleet: entries, limit per vehicle, evictions."""
+        out = {}
+        for name, limit in (("params", MAX_PARAMS), ("acks", MAX_ACKS), ("other_sources", MAX_OTHER_SOURCES)):
+            tables = [getattr(v, name) for v in self.by_slot]
+            out[name] = {"size": sum(map(len, tables)), "limit": limit, "evicted": sum(t.evicted for t in tables)}
+        out["vehicles"] = {"size": len(self.vehicles), "limit": 255, "evicted": 0}
+        return out
 
     def live(self) -> list[Vehicle]:
         return [v for v in self.by_slot if not v.lost]
@@ -354,6 +387,7 @@ class Fleet:
         trusted caller); the vehicle it was accepted for, or None (ignored or dropped)."""
         src = m.get_srcSystem()
         if src == self.gcs_sysid:
+            self.own_frames += 1
             return None
         mid = m.get_msgId()
         v = self.vehicles.get(src)
@@ -372,7 +406,7 @@ class Fleet:
             self._forget_clock(v)
         if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             if m.type in NON_VEHICLE_TYPES or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
-                self.ignored += 1
+                self.dropped["not_a_vehicle"] += 1
                 return None
             if m.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1 and v is not None:
                 return v
@@ -390,7 +424,11 @@ class Fleet:
             self._seen(v)
             return v
         if v is None:
-            self.ignored += 1
+            self.dropped["unknown_sysid"] += 1
+            return None
+        bad = _content_fault(m, mid)
+        if bad is not None:
+            self.dropped[bad] += 1
             return None
         s = v.slot
         if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
@@ -477,8 +515,6 @@ class Fleet:
         self.dropped["foreign_source"] += 1
         n = v.other_sources.get(source)
         if n is None:
-            if len(v.other_sources) >= MAX_OTHER_SOURCES:
-                return
             n = 0
             self._warn(f"vehicle {v.sysid}: warning: frames for it from a second source {source_name(source)} "
                        f"(bound to {source_name(v.source)}) are dropped")
@@ -562,6 +598,38 @@ class Fleet:
 
     def attitude_age_s(self, slots) -> np.ndarray:
         return self.t_s - self.att_t_s[slots]
+
+
+_FINITE_FIELDS = {
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("x", "y", "z", "vx", "vy", "vz"),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: ("rollspeed", "pitchspeed", "yawspeed"),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"),
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: ("x", "y", "z"),
+    mavlink.MAVLINK_MSG_ID_PARAM_VALUE: ("param_value",),
+}
+
+
+def _content_fault(m: mavlink.MAVLink_message, mid: int) -> str | None:
+    """Why a decoded frame's content cannot be believed (module docstring, Content), or None."""
+    names = _FINITE_FIELDS.get(mid)
+    if names is not None and not all(math.isfinite(getattr(m, n)) for n in names):
+        return "nonfinite"
+    if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+        return _quaternion_fault((m.q1, m.q2, m.q3, m.q4))
+    if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET:
+        return _quaternion_fault(m.q)
+    if mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION and not (abs(m.latitude) <= 900_000_000
+                                                            and abs(m.longitude) <= 1_800_000_000):
+        return "out_of_range"
+    return None
+
+
+def _quaternion_fault(q) -> str | None:
+    if not all(math.isfinite(c) for c in q):
+        return "nonfinite"
+    if abs(math.sqrt(sum(c * c for c in q)) - 1.0) > QUAT_NORM_TOL:
+        return "bad_quaternion"
+    return None
 
 
 def source_name(source: tuple | None) -> str:

@@ -32,9 +32,20 @@ route); broadcasts go to every known peer and every udpout address.
 
 Sequence numbers: each stream (channel, source address, sysid, compid) has its window (`gcs.trust.SeqWindow`);
 a frame whose number was delivered in it with the same checksum (a duplicating link, a replayed recent frame) is
-counted (`duplicates`) and dropped by `is_duplicate`; `delivered` records a frame the fleet accepted.  On a
-datagram channel a frame never spans datagrams: what is left of a datagram after its frames (a truncated frame)
-is a bad frame, and the peer's parser starts the next datagram afresh.
+counted (`duplicates`) and dropped by `is_duplicate`; `delivered` records a frame the fleet accepted.
+
+Hostile input (docs/gcs.md, "Hostile input").  On a datagram channel (UDP, in-memory) a datagram is one sender's
+unit of whole frames: it is decoded on its own (a frame never spans datagrams), and a datagram with any fault is
+dropped whole and counted once, by its first fault, in `LinkCounters.dropped` (`DATAGRAM_FAULTS`): empty,
+oversize (over `MAX_DATAGRAM_BYTES`, never parsed), garbage (bytes where a frame must begin, before or
+between frames), truncated (it ends inside a frame), crc, bad_length, bad_flags, signature, unknown_id (a
+message id this dialect does not know: no CRC_EXTRA to check it by), parse_error.  So every datagram is
+counted once: `rx_datagrams` = `clean_datagrams` + the sum of `dropped`.  On a byte stream, where line noise
+between frames is normal, each bad candidate frame is counted under the same names and the good frames around
+it are kept.  Every table keyed by where a frame came from is bounded (`link.tables.BoundedTable`: parsers,
+learned peers, sequence windows; least recently used evicted and counted, `table_report`), so a flood of
+source addresses costs a bounded amount of memory; a learned peer evicted still hears its vehicle's messages
+through the routes, and broadcasts go to every routed address too.
 
 Signing (`link.signing`, docs/signing.md): with a `Signing` whose key is set, every frame sent is signed and every
 frame received goes through its acceptance rules before anything else sees it (refused frames are counted in
@@ -51,6 +62,7 @@ import dataclasses
 import os
 import struct
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -60,11 +72,24 @@ from gcs.trust import SeqWindow
 from link.signing import MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningError, frame_msg_id, key_id, load_key
 from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport, line_rate_bytes_s,
                          parse_serial_device)
+from link.tables import BoundedTable
 from link.transport import Address, DatagramTransport, MemoryNetwork, TransportError, UdpTransport, parse_host_port
 
 GCS_SYSID_DEFAULT = 255
 GCS_COMPID_DEFAULT = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190, as MAVProxy
 DEFAULT_CONNECTION = "udpin:0.0.0.0:14550"
+MAX_DATAGRAM_BYTES = 16384
+"""A longer datagram is dropped unparsed (a MAVLink frame is at most 280 bytes; swarm-sitl and ArduPilot send
+up to about 1,400 per datagram)."""
+MAX_LEARNED_PEERS = 1024
+"""Source addresses a udpin/tcpin channel remembers as peers (broadcasts also reach every routed vehicle)."""
+MAX_PARSERS = 1024
+"""Byte-stream parsers kept (one per connection or Zenoh key); datagram channels need none per address."""
+MAX_SEQ_WINDOWS = 4096
+"""Sequence windows kept (one per channel, address, sysid and compid)."""
+DATAGRAM_FAULTS = ("empty", "oversize", "garbage", "truncated", "crc", "bad_length", "bad_flags", "signature",
+                   "unknown_id", "parse_error")
+_MAGIC = (mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2)
 
 
 class LinkError(Exception):
@@ -149,7 +174,7 @@ class Channel:
         self.datagram = spec.kind in ("udpin", "udpout", "mem")
         """Whole frames in every datagram (UDP, in-memory); other transports are byte streams (a frame may span
         reads), whose parser keeps a partial frame for the next read."""
-        self.learned_peers: dict[Address, None] = {}
+        self.learned_peers: BoundedTable[Address, None] = BoundedTable(MAX_LEARNED_PEERS)
         self.meter = BandwidthMeter(spec.budget_bytes_s, clock)
 
     def peers(self) -> list[Address]:
@@ -281,6 +306,65 @@ def _parse_stream(parser: mavlink.MAVLink, data: bytes) -> list[mavlink.MAVLink_
     return out
 
 
+def _fault_of(m: mavlink.MAVLink_message) -> str | None:
+    """The DATAGRAM_FAULTS name of a decoded candidate frame that is no frame, None for a frame."""
+    if isinstance(m, mavlink.MAVLink_unknown):
+        return "unknown_id"
+    if m.get_msgId() != mavlink.MAVLINK_MSG_ID_BAD_DATA:
+        return None
+    reason = getattr(m, "reason", "")
+    if reason == "Bad prefix":
+        return "garbage"
+    if "CRC" in reason:
+        return "crc"
+    if "incompat_flags" in reason:
+        return "bad_flags"
+    if "ignature" in reason:
+        return "signature"
+    if "length" in reason or "unpack" in reason:
+        return "bad_length"
+    if "unknown MAVLink message ID" in reason:
+        return "unknown_id"
+    return "parse_error"
+
+
+def _reset(parser: mavlink.MAVLink) -> None:
+    parser.buf, parser.buf_index = bytearray(), 0
+    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
+
+
+def decode_datagram(parser: mavlink.MAVLink, data: bytes) -> tuple[list[mavlink.MAVLink_message], str | None]:
+    """The frames of one datagram, or ([], fault) at its first fault (DATAGRAM_FAULTS): a datagram is one
+    sender's unit of whole frames, so one bad frame in it makes the whole datagram suspect.  Parsing stops at
+    the first fault (a flood of long garbage costs no more than its first byte)."""
+    if not data:
+        return [], "empty"
+    if len(data) > MAX_DATAGRAM_BYTES:
+        return [], "oversize"
+    _reset(parser)
+    parser.buf = bytearray(data)
+    out: list[mavlink.MAVLink_message] = []
+    fault = None
+    try:
+        while parser.buf_len():
+            if parser.buf[parser.buf_index] not in _MAGIC:
+                fault = "garbage"
+                break
+            m = parser.parse_char(b"")
+            if m is None:
+                fault = "truncated"
+                break
+            fault = _fault_of(m)
+            if fault is not None:
+                break
+            out.append(m)
+    except Exception:  # noqa: BLE001 - pymavlink raises MAVError and, on some garbage, struct/index errors
+        fault = "parse_error"
+    _reset(parser)
+    return ([], fault) if fault is not None else (out, None)
+
+
 class TlogWriter:
     """Writes every frame with its 64-bit big-endian wall-clock microsecond timestamp, so that a SIGKILL loses at
     most the last `flush_interval_s` (25 ms) of wall time and never leaves half a record.
@@ -395,7 +479,12 @@ class _Sink:
 class LinkCounters:
     frames_received: int = 0
     frames_sent: int = 0
-    bad_frames: int = 0
+    rx_datagrams: int = 0
+    """Datagrams (on a stream: chunks) received, each once: on a datagram channel a clean one or one in
+    `dropped`."""
+    clean_datagrams: int = 0
+    dropped: Counter = dataclasses.field(default_factory=Counter)
+    """By DATAGRAM_FAULTS name: datagrams dropped whole (datagram channels), bad candidate frames (streams)."""
     send_errors: int = 0
     unroutable: int = 0
     wrong_key: int = 0
@@ -405,6 +494,11 @@ class LinkCounters:
     over_budget_frames: int = 0
     signing_rejected: int = 0
     """frames refused by the signing rules (by reason in GcsLink.signing.counters)"""
+
+    @property
+    def bad_frames(self) -> int:
+        """Everything the decoders dropped (the sum of `dropped`)."""
+        return sum(self.dropped.values())
 
 
 class GcsLink:
@@ -434,8 +528,9 @@ class GcsLink:
         self.mav = mavlink.MAVLink(self._sink, srcSystem=sysid, srcComponent=compid)
         self.sysid = sysid
         self.compid = compid
-        self._parsers: dict[tuple[int, Address], mavlink.MAVLink] = {}
-        self._seqs: dict[tuple[int, Address, int, int], SeqWindow] = {}
+        self._parsers: BoundedTable[tuple[int, Address], mavlink.MAVLink] = BoundedTable(MAX_PARSERS)
+        self._datagram_parser = self._new_parser()  # a datagram is parsed on its own: one parser for them all
+        self._seqs: BoundedTable[tuple[int, Address, int, int], SeqWindow] = BoundedTable(MAX_SEQ_WINDOWS)
         self.routes: dict[int, tuple[Channel, Address]] = {}
         self.counters = LinkCounters()
         self.on_warning = on_warning if on_warning is not None else _warn_stderr
@@ -473,14 +568,51 @@ class GcsLink:
         return [fd for ch in self.channels if (fd := ch.transport.fileno()) is not None]
 
     # ---- receive ---------------------------------------------------------------------------------
+    @staticmethod
+    def _new_parser() -> mavlink.MAVLink:
+        p = mavlink.MAVLink(None)
+        p.robust_parsing = True
+        return p
+
     def _parser(self, ch: Channel, addr: Address) -> mavlink.MAVLink:
         key = (ch.index, addr)
         p = self._parsers.get(key)
         if p is None:
-            p = mavlink.MAVLink(None)
-            p.robust_parsing = True
-            self._parsers[key] = p
+            p = self._parsers[key] = self._new_parser()
         return p
+
+    def table_report(self) -> dict[str, dict[str, int]]:
+        """Every per-source table: its size, limit and evictions (all bounded, `link.tables`)."""
+        tables = {"parsers": self._parsers, "seq_windows": self._seqs}
+        tables.update({f"peers_{ch.index}": ch.learned_peers for ch in self.channels})
+        return {k: {"size": len(t), "limit": t.limit, "evicted": t.evicted} for k, t in tables.items()}
+
+    def _decode(self, ch: Channel, data: bytes, addr: Address) -> list[mavlink.MAVLink_message]:
+        """The frames of one datagram or stream chunk; every fault counted in `counters.dropped`."""
+        c = self.counters
+        c.rx_datagrams += 1
+        if ch.datagram:
+            msgs, fault = decode_datagram(self._datagram_parser, data)
+            if fault is not None:
+                c.dropped[fault] += 1
+            else:
+                c.clean_datagrams += 1
+            return msgs
+        parser = self._parser(ch, addr)
+        try:
+            msgs = _parse_stream(parser, data)
+        except Exception:  # noqa: BLE001 - pymavlink raises MAVError and, on some garbage, struct/index errors
+            c.dropped["parse_error"] += 1
+            _reset(parser)
+            return []
+        out = []
+        for m in msgs:
+            fault = _fault_of(m)
+            if fault is not None:
+                c.dropped[fault] += 1
+            else:
+                out.append(m)
+        return out
 
     def receive(self, max_datagrams: int = 4096) -> list[tuple[mavlink.MAVLink_message, Channel, Address]]:
         out: list[tuple[mavlink.MAVLink_message, Channel, Address]] = []
@@ -488,27 +620,10 @@ class GcsLink:
         now = tlog._clock() if tlog is not None else 0.0  # the tlog's own clock (the harness's simulated one)
         if tlog is not None:
             tlog.poll()
-        bad_cls = mavlink.MAVLink_bad_data
         signing = self.signing if self.signing is not None and self.signing.active else None
         for ch in self.channels:
             for data, addr in ch.transport.receive(max_datagrams):
-                parser = self._parser(ch, addr)
-                try:
-                    msgs = parser.parse_buffer(data) if ch.datagram else _parse_stream(parser, data)
-                except Exception:  # pymavlink raises MAVError and, on some garbage, struct/index errors
-                    self.counters.bad_frames += 1
-                    parser.buf, parser.buf_index = bytearray(), 0
-                    continue
-                if ch.datagram and parser.buf_len():  # a truncated frame: never joined to the next datagram
-                    self.counters.bad_frames += 1
-                    parser.buf, parser.buf_index = bytearray(), 0
-                    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
-                if not msgs:
-                    continue
-                for m in msgs:
-                    if isinstance(m, bad_cls):
-                        self.counters.bad_frames += 1
-                        continue
+                for m in self._decode(ch, data, addr):
                     src = m.get_srcSystem()
                     if ch.keyed and src != addr[1]:
                         self.counters.wrong_key += 1
@@ -519,8 +634,12 @@ class GcsLink:
                     self.counters.frames_received += 1
                     if tlog is not None:
                         tlog.write(m.get_msgbuf(), now)
-                    if not ch.keyed and addr not in ch.learned_peers and addr not in ch.fixed_peers:
-                        ch.learned_peers[addr] = None
+                    if not ch.keyed:
+                        peers = ch.learned_peers
+                        if addr in peers:
+                            peers.touch(addr)
+                        elif addr not in ch.fixed_peers:
+                            peers[addr] = None
                     if src != self.sysid and src not in self.routes:
                         self.routes[src] = (ch, addr)
                     out.append((m, ch, addr))
@@ -578,7 +697,11 @@ class GcsLink:
             buf = self.pack(msg)
             return self._transmit(buf, [route])
         buf = self.pack(msg)
-        return self._transmit(buf, [(ch, a) for ch in self.channels for a in ch.peers()])
+        dests = [(ch, a) for ch in self.channels for a in ch.peers()]
+        if not all(ch.keyed for ch in self.channels):  # every routed vehicle, also one whose peer was evicted
+            seen = set(dests)
+            dests += [r for r in dict.fromkeys(self.routes.values()) if not r[0].keyed and r not in seen]
+        return self._transmit(buf, dests)
 
     def _transmit(self, buf: bytes, dests: list[tuple[Channel, Address]]) -> bool:
         if not dests:  # nobody to send to (no peer heard yet): not traffic, not logged

@@ -51,6 +51,8 @@ class Station:
         self._selector: selectors.BaseSelector | None = None
         self.on_message: list[Callable[[mavlink.MAVLink_message], None]] = []
         self.newly_lost: list[Vehicle] = []
+        self.accepted = 0
+        """Frames the fleet accepted: with `dropped()`, every frame the link decoded (`accounting`)."""
 
     # ---- the loop --------------------------------------------------------------------------------
     def wall(self) -> float:
@@ -65,6 +67,7 @@ class Station:
             v = fleet.handle(m, (ch.index, addr))
             if v is None:
                 continue  # ignored, or dropped by the fleet's trust checks: nobody else sees it
+            self.accepted += 1
             link.delivered(m, ch, addr)
             route = self.link.routes.get(v.sysid)
             if route is None or (route[0].index, route[1]) != v.source:
@@ -83,10 +86,28 @@ class Station:
         return fleet.take_fresh()
 
     def dropped(self) -> dict[str, int]:
-        """Frames dropped by reason: duplicates (link), and the fleet's trust checks."""
-        out = {"duplicate": self.link.counters.duplicates}
+        """Drops by reason: duplicates and the decoders' faults (link: datagrams dropped whole, bad frames of a
+        stream; `gcs.link.DATAGRAM_FAULTS`), and the fleet's trust and content checks (frames)."""
+        c = self.link.counters
+        out = {"duplicate": c.duplicates}
+        if c.wrong_key:
+            out["wrong_key"] = c.wrong_key
+        if c.signing_rejected:
+            out["signing"] = c.signing_rejected
+        out.update(c.dropped)
         out.update(self.fleet.dropped)
         return out
+
+    def accounting(self) -> dict[str, int]:
+        """Where every datagram and every frame went: `datagrams` = `clean_datagrams` + the link's faults (on
+        datagram channels), `frames` (decoded from clean datagrams and streams) = `accepted` + `wrong_key` +
+        `signing` refusals + `duplicate` + the fleet's own-sysid frames and drops."""
+        c = self.link.counters
+        link_drops = c.wrong_key + c.signing_rejected + c.duplicates
+        return {"datagrams": c.rx_datagrams, "clean_datagrams": c.clean_datagrams,
+                "datagram_faults": sum(c.dropped.values()),
+                "frames": c.frames_received + c.wrong_key + c.signing_rejected, "accepted": self.accepted,
+                "frame_drops": link_drops + self.fleet.own_frames + sum(self.fleet.dropped.values())}
 
     def wait(self, timeout_s: float) -> None:
         """Sleep until a datagram arrives on any channel or timeout_s (wall) passes (at most the link's poll
