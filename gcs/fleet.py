@@ -165,6 +165,7 @@ class Vehicle:
     source: tuple | None = None  # (channel index, address) it is bound to
     other_sources: BoundedTable = dataclasses.field(  # source -> vehicle HEARTBEATs from it
         default_factory=lambda: BoundedTable(MAX_OTHER_SOURCES))
+    second_sources: int = 0  # second sources heard (each reported while at most MAX_OTHER_SOURCES)
     duplicate: str | None = None  # a second live source of this sysid, described
     recent_heartbeats: deque = dataclasses.field(default_factory=lambda: deque(maxlen=ECHO_HEARTBEATS))
     lost: bool = False
@@ -516,8 +517,13 @@ class Fleet:
         n = v.other_sources.get(source)
         if n is None:
             n = 0
-            self._warn(f"vehicle {v.sysid}: warning: frames for it from a second source {source_name(source)} "
-                       f"(bound to {source_name(v.source)}) are dropped")
+            v.second_sources += 1
+            if v.second_sources <= MAX_OTHER_SOURCES:
+                self._warn(f"vehicle {v.sysid}: warning: frames for it from a second source {source_name(source)} "
+                           f"(bound to {source_name(v.source)}) are dropped")
+            elif v.second_sources == MAX_OTHER_SOURCES + 1:
+                self._warn(f"vehicle {v.sysid}: warning: more than {MAX_OTHER_SOURCES} second sources (a flood?): "
+                           "their frames are dropped and counted, no longer reported one by one")
         n += vehicle_hb
         v.other_sources[source] = n
         if n >= DUPLICATE_HEARTBEATS and v.duplicate is None and not v.lost:

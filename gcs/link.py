@@ -666,8 +666,10 @@ class GcsLink:
         return w
 
     def is_duplicate(self, m: mavlink.MAVLink_message, ch: Channel, addr: Address) -> bool:
-        """Its stream delivered its sequence number already (counted)."""
-        if self._window(m, ch, addr).seen(m.get_seq(), m.get_crc()):
+        """Its stream delivered its sequence number already (counted).  Only `delivered` makes a stream's
+        window, so frames the fleet drops take no room in the table."""
+        w = self._seqs.get((ch.index, addr, m.get_srcSystem(), m.get_srcComponent()))
+        if w is not None and w.seen(m.get_seq(), m.get_crc()):
             self.counters.duplicates += 1
             return True
         return False

@@ -1,0 +1,369 @@
+"""Issue 11, section 2, at the ground station: 100,000 hostile datagrams during a flight (the real firmware and
+the real GCS in the deterministic harness), the decoders under hypothesis, and a flood of 100,000 source
+addresses.  Every datagram and every frame is accounted for (`Station.accounting`), no hostile value reaches
+the controller's arrays, no phantom vehicle is commanded, the command period stays within 2x of nominal in
+simulated time, and the per-source tables stay bounded (exact sizes, and RSS)."""
+from __future__ import annotations
+
+import os
+import random
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st_
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from gcs import report
+from gcs.fleet import MAX_ACKS, MAX_OTHER_SOURCES, MAX_PARAMS, NON_VEHICLE_TYPES
+from gcs.link import DATAGRAM_FAULTS, MAX_LEARNED_PEERS, GcsLink, decode_datagram
+from gcs.station import Station
+from link.transport import MemoryNetwork
+from scenarios.spec import load
+from tests import harness
+from tests.fuzz_frames import KINDS, FrameSource, HostileStream, _floaty, decodes_as
+from tests.harness import SimClock
+
+GCS = harness.GCS_ADDRESS
+ATTACKER = ("attacker", 6666)
+N_HOSTILE = 100_000
+
+
+def _q(rng: random.Random) -> list[float]:
+    """A quaternion: NaN/inf, zero, huge, slightly or far from unit, or (rarely) unit."""
+    k = rng.randrange(5)
+    if k == 0:
+        return [_floaty(rng, 1.0) for _ in range(4)]
+    if k == 1:
+        return [0.0, 0.0, 0.0, 0.0]
+    if k == 2:
+        return [rng.choice((1e20, -3e38, 7.0)), 0.0, 0.0, 0.0]
+    if k == 3:
+        return [1.0 + rng.choice((2e-3, -5e-3, 0.5)), 0.0, 0.0, 0.0]
+    return [1.0, 0.0, 0.0, 0.0]
+
+
+def _ms(rng: random.Random) -> int:
+    return rng.choice((0, 1, 2**32 - 1, rng.randrange(2**32)))
+
+
+VEHICLE_MESSAGES = [  # what vehicles send a GCS, with random and hostile fields
+    lambda r, e: e.heartbeat_encode(r.randrange(40), r.randrange(20), r.randrange(256), r.randrange(2**32),
+                                    r.randrange(10)),
+    lambda r, e: e.local_position_ned_encode(_ms(r), *[_floaty(r, r.uniform(-5, 5)) for _ in range(6)]),
+    lambda r, e: e.attitude_quaternion_encode(_ms(r), *_q(r), *[_floaty(r, 0.0) for _ in range(3)]),
+    lambda r, e: e.attitude_encode(_ms(r), *[_floaty(r, 0.1) for _ in range(6)]),
+    lambda r, e: e.attitude_target_encode(_ms(r), r.randrange(256), _q(r), *[_floaty(r, 0.0) for _ in range(3)],
+                                          _floaty(r, 0.5)),
+    lambda r, e: e.home_position_encode(r.randrange(-2**31, 2**31), r.randrange(-2**31, 2**31),
+                                        r.randrange(-2**31, 2**31), *[_floaty(r, 0.0) for _ in range(3)], _q(r),
+                                        *[_floaty(r, 0.0) for _ in range(3)]),
+    lambda r, e: e.command_ack_encode(r.randrange(65536), r.randrange(256)),
+    lambda r, e: e.param_value_encode(r.randbytes(16), _floaty(r, 1.0), r.randrange(256), r.randrange(65536),
+                                      r.randrange(65536)),
+    lambda r, e: e.sys_status_encode(*[r.randrange(2**32)] * 3, r.randrange(65536), r.randrange(65536),
+                                     r.randrange(-32768, 32768), r.randrange(-128, 128), *[r.randrange(65536)] * 6),
+    lambda r, e: e.statustext_encode(r.randrange(256), r.randbytes(50)),
+    lambda r, e: e.servo_output_raw_encode(r.randrange(2**32), r.randrange(256), *[r.randrange(65536)] * 8),
+    lambda r, e: e.global_position_int_encode(_ms(r), *[r.randrange(-2**31, 2**31)] * 4,
+                                              *[r.randrange(-32768, 32768)] * 3, r.randrange(65536)),
+    lambda r, e: e.extended_sys_state_encode(r.randrange(256), r.randrange(256)),
+    lambda r, e: e.system_time_encode(r.randrange(2**64), _ms(r)),
+]
+
+# valid frames whose content the fleet must refuse: each has a NaN, an inf or a quaternion off unit length
+REFUSED_CONTENT = [
+    lambda r, e: e.local_position_ned_encode(_ms(r), *_one_bad(r, 6)),
+    lambda r, e: e.attitude_quaternion_encode(_ms(r), *_bad_q(r), 0.0, 0.0, 0.0),
+    lambda r, e: e.attitude_quaternion_encode(_ms(r), 1.0, 0.0, 0.0, 0.0, *_one_bad(r, 3)),
+    lambda r, e: e.attitude_encode(_ms(r), *_one_bad(r, 6)),
+    lambda r, e: e.attitude_target_encode(_ms(r), 7, _bad_q(r), 0.0, 0.0, 0.0, 0.5),
+    lambda r, e: e.home_position_encode(0, 0, 0, *_one_bad(r, 3), [1, 0, 0, 0], 0, 0, 0),
+    lambda r, e: e.param_value_encode(b"ANGLE_MAX", r.choice((float("nan"), float("inf"))), 9, 1, 0),
+]
+
+
+def _one_bad(rng: random.Random, n: int) -> list[float]:
+    vals = [rng.uniform(-5, 5) for _ in range(n)]
+    vals[rng.randrange(n)] = rng.choice((float("nan"), float("inf"), -float("inf")))
+    return vals
+
+
+def _bad_q(rng: random.Random) -> list[float]:
+    q = _q(rng)
+    while all(np.isfinite(q)) and abs(np.linalg.norm(q) - 1.0) <= 1e-3:
+        q = _q(rng)
+    return q
+
+
+def _is_vehicle_heartbeat_of(sysids) -> callable:
+    def reject(data: bytes) -> bool:
+        return any(m.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT and m.get_srcSystem() in sysids
+                   and m.type not in NON_VEHICLE_TYPES and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+                   and m.get_srcComponent() == 1 for m in decodes_as(data))
+    return reject
+
+
+class Attack:
+    """Hostile datagrams at the GCS: from an attacker's own address (any sysid: the genuine ones, phantoms,
+    the GCS's own, 0) and, with content the fleet must refuse or mutated past decoding, forged from the
+    vehicles' own addresses (as anyone on a UDP link can)."""
+
+    def __init__(self, net: MemoryNetwork, genuine: dict[int, tuple], seed: int) -> None:
+        self.net = net
+        self.genuine = genuine
+        self.vocab = FrameSource(VEHICLE_MESSAGES)
+        self.refused = FrameSource(REFUSED_CONTENT)
+        self.rng = random.Random(seed + 1)
+        sysids = list(genuine) + [0, 255] + list(range(100, 110))
+        self.stream = HostileStream(
+            seed, valid=lambda r: self.vocab.frame(r, r.choice(sysids), r.choice((1, 1, 0, 190, r.randrange(256))),
+                                                   v1=r.random() < 0.3),
+            hostile=lambda r: self.vocab.frame(r, r.choice(sysids), r.choice((1, 1, 190, r.randrange(256)))),
+            reject=_is_vehicle_heartbeat_of(set(genuine)))
+        self.attacker = net.endpoint(ATTACKER)
+        self.by_kind = dict.fromkeys(KINDS + ("forged_refused", "forged_mutated"), 0)
+        self.sent = 0
+        self.forged: set[bytes] = set()  # frames forged from a vehicle's address (none may be accepted)
+
+    def send(self, n: int) -> None:
+        rng = self.rng
+        for _ in range(n):
+            if rng.random() < 0.1:  # forged from a genuine vehicle's address
+                sysid = rng.choice(list(self.genuine))
+                src = self.genuine[sysid]
+                if rng.random() < 0.6:
+                    data, kind = self.refused.frame(rng, sysid, 1), "forged_refused"
+                    self.forged.add(data)
+                else:  # only what holds no valid frame: nothing believable from there
+                    data, kind = self.stream.next_undecodable()[1], "forged_mutated"
+            else:
+                kind, data = self.stream.next()
+                src = ATTACKER
+            self.net._deliver(data, src, GCS)
+            self.by_kind[kind] += 1
+            self.sent += 1
+        self.attacker.receive(1 << 20)  # what vehicles and the GCS sent back to the attacker: discarded
+
+
+@pytest.mark.timeout(240)
+def test_100000_hostile_datagrams_at_the_gcs_in_flight_are_all_counted_and_change_nothing(tmp_path):
+    spec = load("paper-s1-d1")
+    h = harness.build(spec)
+    st, m = h.station, h.mission
+    genuine = {1 + i: ("veh", 18570 + i) for i in range(spec.n_vehicles)}
+    attack = Attack(h.network, genuine, seed=11)
+
+    delivered = {"n": 0}  # every datagram delivered to the GCS (genuine, its own broadcasts, hostile)
+    deliver = h.network._deliver
+
+    def counting_deliver(data, src, dst):
+        delivered["n"] += dst == GCS
+        return deliver(data, src, dst)
+    h.network._deliver = counting_deliver
+
+    wrongly_accepted = []
+    phantom_frames = {"n": 0}
+    handle = st.fleet.handle
+
+    def watched_handle(msg, source=None):
+        v = handle(msg, source)
+        if v is not None and (bytes(msg.get_msgbuf()) in attack.forged
+                              or (source[1] == ATTACKER and v.sysid in genuine)):
+            wrongly_accepted.append(msg)
+        phantom_frames["n"] += v is not None and v.sysid not in genuine
+        return v
+    st.fleet.handle = watched_handle
+
+    sent_to: list[tuple[float, int, int, int]] = []  # (sim time, route target, frame's target_system, msg id)
+    send = st.link.send
+
+    def watched_send(msg, target_sysid=0):
+        sent_to.append((h.swarm.t_s, target_sysid, getattr(msg, "target_system", 0), msg.get_msgId()))
+        return send(msg, target_sysid)
+    st.link.send = watched_send
+
+    before, own0 = st.accounting(), st.fleet.own_frames
+    per_step = None
+    bad_state, fly = [], []
+    owed = 0.0
+    for k in range(int(60.0 * h.swarm.config.control_hz)):
+        h.swarm.step()
+        h.clock.t = h.swarm.t_s
+        if m.phase.name == "FLY":
+            fly.append(h.swarm.t_s)
+            if per_step is None:  # spread over the path, done before its end
+                per_step = 1.1 * N_HOSTILE / (m.t_end_s * h.swarm.config.control_hz)
+            if attack.sent < N_HOSTILE:
+                owed += per_step
+                n = min(int(owed), N_HOSTILE - attack.sent)
+                owed -= n
+                attack.send(n)
+        m.step(st.poll())
+        slots = [v.slot for v in m.participants]
+        if slots:
+            f = st.fleet
+            heard = np.isfinite(f.pos_t_s[slots])
+            q = f.q_wxyz[slots][np.isfinite(f.att_t_s[slots])]
+            if not (np.all(np.isfinite(f.pos_ned_m[slots][heard])) and np.all(np.isfinite(f.vel_ned_m_s[slots][heard]))
+                    and np.all(np.abs(np.linalg.norm(q, axis=1) - 1.0) < 1e-3)):
+                bad_state.append(h.swarm.t_s)
+        if m.finished:
+            break
+    st.poll()  # the last datagrams
+    assert attack.sent == N_HOSTILE and all(n > 300 for n in attack.by_kind.values()), attack.by_kind
+    assert m.finished and m.succeeded, (m.error, m.events[-5:])
+    metrics, _ = report.write_outputs(m, tmp_path, plots=False)
+    h.close()
+
+    # no crash, the flight as a clean one (paper-s1-d1's thresholds of tests/test_harness_inmemory.py)
+    assert metrics["outcome"] == "COMPLETE" and not metrics["lost"]
+    assert metrics["leader_tracking_rms_m"] < 0.02 and metrics["formation_rms_m"] < 0.02
+    assert metrics["formation_max_m"] < 0.10
+    # nothing hostile reached the controller's arrays; nothing forged from a vehicle's address, and nothing for a
+    # genuine sysid from the attacker's, was believed
+    assert not bad_state and not wrongly_accepted
+    # every datagram and every frame accounted for, exactly
+    a = {k: v - before[k] for k, v in st.accounting().items()}
+    assert a["datagrams"] == delivered["n"]
+    assert a["datagrams"] == a["clean_datagrams"] + a["datagram_faults"]
+    assert a["frames"] == a["accepted"] + a["frame_drops"]
+    # genuine traffic has no fault and no drop but the GCS's own looped-back broadcasts (the golden flights drop
+    # nothing), so the faults are hostile datagrams, and each hostile frame decoded is dropped by a reason or
+    # accepted for a phantom
+    hostile_frames = a["frame_drops"] - (st.fleet.own_frames - own0) + phantom_frames["n"]
+    hostile_clean = N_HOSTILE - a["datagram_faults"]
+    assert 0 < hostile_clean <= hostile_frames <= 2 * hostile_clean
+    d = st.dropped()
+    assert set(d) - {"duplicate", "wrong_key"} <= set(DATAGRAM_FAULTS) | {
+        "foreign_source", "stamp_far", "stamp_backwards", "stamp_ahead", "nonfinite", "bad_quaternion",
+        "out_of_range", "not_a_vehicle", "unknown_sysid"}
+    for reason in ("empty", "oversize", "garbage", "truncated", "crc", "unknown_id", "foreign_source", "nonfinite",
+                   "bad_quaternion", "not_a_vehicle", "unknown_sysid"):
+        assert d.get(reason, 0) > 100, (reason, d)
+    # no phantom vehicle flown: phantoms were discovered, but every targeted frame went to a genuine vehicle
+    phantoms = [v.sysid for v in st.fleet.by_slot if v.sysid not in genuine]
+    assert phantoms and phantom_frames["n"] > 0
+    assert {t for _, t, _, _ in sent_to if t} <= set(genuine)
+    assert {ts for _, _, ts, _ in sent_to} <= set(genuine) | {0}
+    # no stall: each vehicle's SET_ATTITUDE_TARGET period in simulated time within 2x the nominal 20 ms
+    for sysid in genuine:
+        t = np.array([ts for ts, tgt, _, mid in sent_to if tgt == sysid
+                      and mid == mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET])
+        gaps = np.diff(t[(t > fly[0] + 1.0) & (t < fly[-1] - 1.0)])
+        assert gaps.size > 500 and gaps.max() <= 2 * 0.02 + 1e-9, (sysid, gaps.max())
+
+
+# ---- the decoders under hypothesis (derandomized: the same examples every run) ---------------------------------
+def _station():
+    net = MemoryNetwork()
+    clock = SimClock()
+    clock.t = 100.0
+    return net, clock, Station(GcsLink.open([f"mem:{GCS[0]}:{GCS[1]}"], network=net), wall_clock=clock)
+
+
+_VALID = FrameSource(VEHICLE_MESSAGES)
+
+
+@st_.composite
+def _datagrams(draw):
+    """Arbitrary bytes, or valid frames (any sysid, either version) cut, flipped, joined and padded."""
+    if draw(st_.booleans()):
+        return draw(st_.binary(max_size=400))
+    rng = random.Random(draw(st_.integers(0, 2**32 - 1)))
+    frames = [_VALID.frame(rng, draw(st_.integers(0, 255)), draw(st_.integers(0, 255)), v1=draw(st_.booleans()))
+              for _ in range(draw(st_.integers(1, 3)))]
+    data = bytearray(draw(st_.binary(max_size=8)).join(frames))
+    for _ in range(draw(st_.integers(0, 3))):
+        data[draw(st_.integers(0, len(data) - 1))] ^= 1 << draw(st_.integers(0, 7))
+    cut = draw(st_.integers(0, 3))
+    return bytes(data[:len(data) - cut] if cut < len(data) else data)
+
+
+@pytest.mark.timeout(120)
+@settings(max_examples=400, derandomize=True, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st_.lists(_datagrams(), min_size=1, max_size=8))
+def test_any_datagrams_decode_without_raising_and_every_one_is_accounted_for(datagrams):
+    net, clock, st = _station()
+    src = net.endpoint(("any", 1))
+    for data in datagrams:
+        src.send(data, GCS)
+    st.poll()
+    a = st.accounting()
+    assert a["datagrams"] == len(datagrams) == a["clean_datagrams"] + a["datagram_faults"]
+    assert a["frames"] == a["accepted"] + a["frame_drops"]
+    for data in datagrams:  # the decoder alone: clean frames or one fault, never both, never a raise
+        msgs, fault = decode_datagram(st.link._datagram_parser, data)
+        assert (fault is None) or (not msgs and fault in DATAGRAM_FAULTS)
+        if fault is None:
+            assert b"".join(bytes(m.get_msgbuf()) for m in msgs) == data  # clean: nothing left over, nothing skipped
+    f = st.fleet
+    for v in f.by_slot:  # nothing non-finite in the arrays the controller reads
+        s = v.slot
+        assert not np.isfinite(f.pos_t_s[s]) or np.all(np.isfinite(f.pos_ned_m[s]))
+        assert not np.isfinite(f.att_t_s[s]) or abs(np.linalg.norm(f.q_wxyz[s]) - 1.0) < 1e-3
+    st.close()
+
+
+# ---- floods: memory stays bounded -----------------------------------------------------------------------------
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.timeout(120)
+def test_a_flood_of_100000_source_addresses_and_every_sysid_keeps_the_gcs_tables_bounded():
+    """100,000 distinct source addresses, each sending a vehicle HEARTBEAT of one of 250 sysids (so every sysid
+    gets 400 second sources); then one vehicle floods 20,000 parameter names and 65,536 command
+    acknowledgements.  Every table stops at its limit (evictions counted exactly), and so do the trust warnings;
+    RSS grows by less than 20 MB (measured here: 7 MB; with the tables' limits lifted, the address flood alone
+    grew it by 35 MB)."""
+    net, clock, st = _station()
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    n = 100_000
+    rss0 = _rss_bytes()
+    hb = [None] * 256
+    for sysid in range(1, 251):
+        enc.srcSystem = sysid
+        hb[sysid] = bytes(enc.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                               0, 0, mavlink.MAV_STATE_ACTIVE).pack(enc))
+    for i in range(n):
+        net._deliver(hb[1 + i % 250], ("flood", i), GCS)
+        if i % 1000 == 999:
+            clock.t += 0.01
+            st.poll()
+    st.poll()
+    f, link = st.fleet, st.link
+    assert len(f.vehicles) == 250  # one per sysid: the first source of each is its binding
+    peers = link.channels[0].learned_peers
+    assert len(peers) == MAX_LEARNED_PEERS and peers.evicted == n - MAX_LEARNED_PEERS
+    # one window per (address, sysid, compid) of an accepted frame: the 250 bound sources only, the others'
+    # frames dropped as foreign before any window is made
+    assert len(link._seqs) == 250 and len(link._parsers) == 0
+    assert all(len(v.other_sources) == MAX_OTHER_SOURCES for v in f.by_slot)
+    assert sum(v.other_sources.evicted for v in f.by_slot) == n - 250 - 250 * MAX_OTHER_SOURCES
+    assert f.dropped["foreign_source"] == n - 250
+    # one bound vehicle floods parameter names and acknowledgements of every command id
+    v1 = f.vehicles[1]
+    src = v1.source[1]
+    enc.srcSystem = 1
+    n_params = 20_000
+    for i in range(65536):
+        enc.seq = i % 256
+        frames = enc.command_ack_encode(i, 0).pack(enc)
+        if i < n_params:
+            frames += enc.param_value_encode(f"P{i:014d}".encode(), 1.0, 9, 65535, i).pack(enc)
+        net._deliver(frames, src, GCS)
+        if i % 1000 == 999:
+            st.poll()
+    st.poll()
+    t = f.table_report()
+    assert len(v1.params) == MAX_PARAMS and v1.params.evicted == n_params - MAX_PARAMS
+    assert len(v1.acks) == MAX_ACKS and v1.acks.evicted == 65536 - MAX_ACKS
+    assert t["params"]["evicted"] == n_params - MAX_PARAMS and t["vehicles"]["size"] == 250
+    # vehicle 1's address, long evicted as the least recently heard, came back: one eviction more
+    assert link.table_report()["peers_0"] == {"size": MAX_LEARNED_PEERS, "limit": MAX_LEARNED_PEERS,
+                                              "evicted": n - MAX_LEARNED_PEERS + 1}
+    grown = _rss_bytes() - rss0
+    st.close()
+    assert len(f.warnings) == 250 * (MAX_OTHER_SOURCES + 1)  # each vehicle: 16 second sources, then one line
+    assert grown < 20e6, f"RSS grew by {grown / 1e6:.0f} MB"
