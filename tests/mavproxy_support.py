@@ -21,10 +21,10 @@ needs_mavproxy = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not insta
 class MavproxyShell:
     """`mavproxy.py --master=MASTER` in `state_dir`; `wait(needle)` reads its output until it shows `needle`."""
 
-    def __init__(self, master: str, state_dir: Path) -> None:
+    def __init__(self, master: str, state_dir: Path, modules: str = "cmdlong,param,mode,arm,misc,ftp") -> None:
         self.text = ""
         self.proc = subprocess.Popen([sys.executable, MAVPROXY, f"--master={master}",
-                                      "--default-modules=cmdlong,param,mode,arm,misc,ftp",
+                                      f"--default-modules={modules}",
                                       f"--state-basedir={state_dir}"],
                                      cwd=state_dir, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
