@@ -1,5 +1,6 @@
 """link.signing: key files, timestamps and the acceptance rules of MAVLink 2 signing, as properties (hypothesis,
-derandomized) and exact cases: the spec's rules, not pymavlink's receive path."""
+derandomized) and exact cases: the spec's rules, not pymavlink's receive path.  Then the vehicle's side without a
+ground station: SETUP_SIGNING at the MAVLink endpoint, and swarm-sitl's persisted timestamps."""
 from __future__ import annotations
 
 import hashlib
@@ -284,3 +285,74 @@ def test_a_flood_of_forged_streams_does_not_grow_the_table():
         rx.check(Sender(KEY, T0, sysid=sysid).frame())
     assert len(rx.streams) == 8 and rx.counters.too_many_streams == 11
     assert rx.check(genuine.frame()) is Verdict.ACCEPTED
+
+
+def test_sitl_persists_timestamps_every_30_s_on_a_key_change_and_reloads_them_plus_60_s(tmp_path):
+    """agents.cli's SigningPersistence with an injected wall clock, and vehicle_signings at the next start."""
+    import argparse
+    from types import SimpleNamespace
+
+    from agents.cli import SigningPersistence, vehicle_signings
+
+    key_file = tmp_path / "swarm.key"
+    key_file.write_text("passphrase\n")
+    args = argparse.Namespace(signing_key=str(key_file), signing_state=None)
+    signings, path, file_key = vehicle_signings(args, [1, 2], clock=lambda: 1.75e9)
+    assert path == default_state_path(key_file) and file_key == key_from_text("passphrase")
+    assert [s.timestamp for s in signings] == [timestamp_at(1.75e9)] * 2  # nothing saved yet: the clock
+    eps = [SimpleNamespace(signing=s, signing_changed=False) for s in signings]
+    swarm = SimpleNamespace(vehicles=[SimpleNamespace(sysid=i + 1, ep=ep) for i, ep in enumerate(eps)])
+    wall = {"t": 0.0}
+    p = SigningPersistence(path, swarm, file_key, clock=lambda: wall["t"])
+    for t in (1.0, 15.0, 29.9):
+        wall["t"] = t
+        p.poll()
+    assert p.saves == 0 and not path.exists()
+    wall["t"] = 30.0
+    p.poll()
+    assert p.saves == 1 and load_state(path) == {1: {"timestamp": timestamp_at(1.75e9)},
+                                                 2: {"timestamp": timestamp_at(1.75e9)}}
+    eps[1].signing.set_key(OTHER, timestamp_at(1.75e9) + 500)  # as a SETUP_SIGNING does
+    eps[1].signing_changed = True
+    wall["t"] = 31.0
+    p.poll()  # at once, not 30 s later
+    assert p.saves == 2 and load_state(path)[2] == {"timestamp": timestamp_at(1.75e9) + 500, "key": OTHER}
+    assert not eps[1].signing_changed
+    again, _, _ = vehicle_signings(args, [1, 2], clock=lambda: 1.0)  # a clock before 2015: the saved value rules
+    assert [s.timestamp for s in again] == [timestamp_at(1.75e9) + RESUME_MARGIN,
+                                            timestamp_at(1.75e9) + 500 + RESUME_MARGIN]
+    assert again[0].key == file_key and again[1].key == OTHER  # the key SETUP_SIGNING set wins over the file's
+
+
+def test_setup_signing_refused_while_armed_and_the_off_key():
+    from agents.mavlink_endpoint import MavlinkEndpoint
+    from link.transport import MemoryNetwork
+
+    net = MemoryNetwork()
+    ep = MavlinkEndpoint(net.endpoint(("veh", 1)), 1, gcs_address=("gcs", 2))
+    gcs = net.endpoint(("gcs", 2))
+    mav = mavlink.MAVLink(_Sink(), 255, 190)
+    armed = {"v": True}
+    ep.is_armed = lambda: armed["v"]
+    mav.send(mav.setup_signing_encode(1, 1, KEY, 123))
+    gcs.send(mav.file.buf, ("veh", 1))
+    ep.receive(0.0)
+    assert not ep.signing.active  # armed: refused
+    armed["v"] = False
+    mav.send(mav.setup_signing_encode(2, 1, KEY, 123))  # another vehicle's
+    gcs.send(mav.file.buf, ("veh", 1))
+    ep.receive(0.0)
+    assert not ep.signing.active and ep.counters.not_for_us == 1
+    mav.send(mav.setup_signing_encode(1, 1, KEY, 10**12))
+    gcs.send(mav.file.buf, ("veh", 1))
+    ep.receive(0.0)
+    assert ep.signing.active and ep.signing.timestamp >= 10**12
+    Signing(KEY, timestamp=10**12 + 5).send(mav, mav.setup_signing_encode(1, 1, OFF_KEY, 0))
+    gcs.send(mav.file.buf, ("veh", 1))
+    assert ep.receive(0.0) == []  # SETUP_SIGNING never reaches the firmware's handlers
+    assert not ep.signing.active
+    ep.flush(0.0)
+    texts = [m.text for d, _ in gcs.receive() for m in mavlink.MAVLink(None).parse_buffer(d) or ()
+             if m.get_type() == "STATUSTEXT"]
+    assert texts[0].startswith("ERROR: Won't setup signing when armed") and texts[-1] == "Signing off"
+    assert Signing(KEY).check(b"") is Verdict.UNSIGNED

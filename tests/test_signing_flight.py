@@ -1,6 +1,5 @@
 """MAVLink 2 signing in flight: the real firmware and the real ground station on the deterministic harness (both
-sides attacked in one paper-s1 mission), SETUP_SIGNING from the console, the tlog without keys, and the
-vehicles' persisted timestamps."""
+sides attacked in one paper-s1 mission), a mixed swarm, SETUP_SIGNING from the console, the tlog without keys."""
 from __future__ import annotations
 
 import hashlib
@@ -13,7 +12,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from gcs import report
 from gcs.console import Console
 from gcs.link import TlogWriter
-from link.signing import OFF_KEY, Signing, Verdict, key_from_text
+from link.signing import Signing, key_from_text
 from scenarios.spec import load
 from tests import harness
 
@@ -294,37 +293,3 @@ def test_tlog_writer_strips_setup_signing(tmp_path):
     w.close()
     assert (w.frames, w.stripped) == (2, 2)
     assert KEY not in (tmp_path / "t.tlog").read_bytes()
-
-
-def test_setup_signing_refused_while_armed_and_the_off_key():
-    from agents.mavlink_endpoint import MavlinkEndpoint
-    from link.transport import MemoryNetwork
-
-    net = MemoryNetwork()
-    ep = MavlinkEndpoint(net.endpoint(("veh", 1)), 1, gcs_address=("gcs", 2))
-    gcs = net.endpoint(("gcs", 2))
-    mav = mavlink.MAVLink(_Sink(), 255, 190)
-    armed = {"v": True}
-    ep.is_armed = lambda: armed["v"]
-    mav.send(mav.setup_signing_encode(1, 1, KEY, 123))
-    gcs.send(mav.file.buf, ("veh", 1))
-    ep.receive(0.0)
-    assert not ep.signing.active  # armed: refused
-    armed["v"] = False
-    mav.send(mav.setup_signing_encode(2, 1, KEY, 123))  # another vehicle's
-    gcs.send(mav.file.buf, ("veh", 1))
-    ep.receive(0.0)
-    assert not ep.signing.active and ep.counters.not_for_us == 1
-    mav.send(mav.setup_signing_encode(1, 1, KEY, 10**12))
-    gcs.send(mav.file.buf, ("veh", 1))
-    ep.receive(0.0)
-    assert ep.signing.active and ep.signing.timestamp >= 10**12
-    Signing(KEY, timestamp=10**12 + 5).send(mav, mav.setup_signing_encode(1, 1, OFF_KEY, 0))
-    gcs.send(mav.file.buf, ("veh", 1))
-    assert ep.receive(0.0) == []  # SETUP_SIGNING never reaches the firmware's handlers
-    assert not ep.signing.active
-    ep.flush(0.0)
-    texts = [m.text for d, _ in gcs.receive() for m in mavlink.MAVLink(None).parse_buffer(d) or ()
-             if m.get_type() == "STATUSTEXT"]
-    assert texts[0].startswith("ERROR: Won't setup signing when armed") and texts[-1] == "Signing off"
-    assert Signing(KEY).check(b"") is Verdict.UNSIGNED
