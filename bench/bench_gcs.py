@@ -55,9 +55,12 @@ def raw_decode_rate(seconds: float = 1.0) -> float:
     return n / (time.process_time() - t0)
 
 
-def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=time.process_time) -> dict:
+def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=time.process_time,
+               handover=None) -> dict:
     """attach(station, mission) -> (tick, detach), when given, is attached once flying; tick() runs in the timed
-    part of every loop turn (bench_web: the web view's hook), detach() at the end.  cpu_clock: what is timed."""
+    part of every loop turn (bench_web: the web view's hook), detach() at the end.  cpu_clock: what is timed.
+    handover(station, mission, swarm, clock), when given, takes over once flying instead of the timed loop (its
+    result is returned; clock: [the station's wall time], which it drives); everything is closed after it."""
     from gcs.link import GcsLink
     from gcs.mission import Mission, MissionConfig, Phase
     from gcs.station import Station
@@ -98,6 +101,8 @@ def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=tim
                 break
         if m.phase != Phase.FLY:
             return {"n": n, "rate_hz": rate_hz, "error": m.error or f"not flying ({m.phase.value})"}
+        if handover is not None:
+            return handover(st, m, swarm, clock)
         tick, detach = attach(st, m) if attach is not None else (None, None)
         cpu = 0.0
         lat: list[float] = []

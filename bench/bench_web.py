@@ -6,7 +6,7 @@ For each N the fleet load of bench_gcs (N fake vehicles over UDP on 127.0.0.1, t
 in turn, as fast as the machine goes) runs twice in the same process: without the web view, and with it and
 one page open (a headless Chromium on the page, or with --client ws a WebSocket client in another process).
 Timed is the GCS thread only (time.thread_time around poll + mission step + the view's hook, which builds the
-snapshots); the server thread's CPU (JSON encoding, sending) is read from its own thread clock.  The snapshots
+snapshots); the server thread's CPU (encoding, sending) is read from its own thread clock.  The snapshots
 are paced by the wall clock at the view's 20 Hz.  Reported:
 
 * GCS-thread CPU per vehicle-update with and without the page, and their ratio (the control loop's own cost);
@@ -32,16 +32,17 @@ from gcs.web.view import WebView
 ROOT = Path(__file__).resolve().parents[1]
 WS_CLIENT = r"""
 import json, sys, time
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 n = 0
 with connect(sys.argv[1], open_timeout=10) as ws:
-    t_end = None
     while True:
         try:
-            msg = json.loads(ws.recv(timeout=float(sys.argv[2])))
-        except TimeoutError:
+            msg = ws.recv(timeout=float(sys.argv[2]))
+        except (TimeoutError, ConnectionClosed):
             break
-        if msg.get("type") == "snapshot":
+        if isinstance(msg, bytes):  # a snapshot (text: hello, replies)
+            ws.send('{"type": "ack"}')
             n += 1
             if n == 1:
                 t0 = time.monotonic()
@@ -54,6 +55,7 @@ class _Client:
 
     def __init__(self, kind: str, url: str) -> None:
         self.kind = kind
+        self.busy_ms = float("nan")  # the page's own main-thread time (handling and drawing), Chromium only
         if kind == "chromium":
             sys.path.insert(0, str(ROOT))
             from tests.web_browser import Page, chromium
@@ -62,7 +64,8 @@ class _Client:
             ctx = self._cm.__enter__()
             self.page = Page(ctx, url)
             self.page.wait("() => window.quadswarm.snapshots > 0", timeout_s=30.0)
-            self.n0, self.t0 = self.page.js("window.quadswarm.snapshots"), time.monotonic()
+            self.n0, self.busy0 = self.page.js("[window.quadswarm.snapshots, window.quadswarm.busyMs]")
+            self.t0 = time.monotonic()
         else:
             self.proc = subprocess.Popen([sys.executable, "-c", WS_CLIENT, url.replace("http", "ws") + "ws", "2.0"],
                                          stdout=subprocess.PIPE, text=True)
@@ -70,7 +73,9 @@ class _Client:
     def before_close(self) -> None:
         """Chromium: read the page's own count of updates and close it (while the view still serves)."""
         if self.kind == "chromium":
-            n = self.page.js("window.quadswarm.snapshots") - self.n0
+            n, busy = self.page.js("[window.quadswarm.snapshots, window.quadswarm.busyMs]")
+            n -= self.n0
+            self.busy_ms = busy - self.busy0
             dt = time.monotonic() - self.t0
             errors = self.page.errors
             self.page.close()
@@ -95,14 +100,11 @@ def with_web(n: int, rate_hz: float, ticks: int, client: str) -> dict:
         state["view"] = view
         view.tick()  # a first snapshot for the page to load
         state["client"] = _Client(client, view.server.url)
-        thread = view.server._thread
-        cid = time.pthread_getcpuclockid(thread.ident)
-        state["srv_cpu0"] = time.clock_gettime(cid)
-        state["cid"] = cid
+        state["srv_cpu0"] = _thread_cpu_s(view)
         state["t0"] = time.monotonic()
 
         def detach():
-            state["srv_cpu"] = time.clock_gettime(state["cid"]) - state["srv_cpu0"]
+            state["srv_cpu"] = _thread_cpu_s(view) - state["srv_cpu0"]
             state["wall_s"] = time.monotonic() - state["t0"]
             c = state["client"]
             c.before_close()
@@ -134,18 +136,15 @@ def with_web(n: int, rate_hz: float, ticks: int, client: str) -> dict:
     return r
 
 
-def fake_swarm_process(n: int, gcs_port: int, rate_hz: float, seconds: float) -> None:
-    """(a child process) N fake vehicles paced at wall time, sending to the GCS on 127.0.0.1:gcs_port."""
-    from gcs.testing import FakeSwarm
-    from link.transport import UdpTransport
-    from scenarios.mission import build_plan
+def _thread_cpu_s(view) -> float:
+    """CPU seconds of the view's server thread so far."""
+    return time.clock_gettime(time.pthread_getcpuclockid(view.server._thread.ident))
 
-    spec = _fleet_spec(n)
-    swarm = FakeSwarm([UdpTransport(("127.0.0.1", 0)) for _ in range(n)], ("127.0.0.1", gcs_port),
-                      spawn_ned_m=build_plan(spec).spawn_ned_m)
-    dt = 1.0 / rate_hz
+
+def _paced(swarm, dt: float, seconds: float, out_fd: int) -> None:
+    """(the forked child) step the fake vehicles at wall time for `seconds`, then report on out_fd."""
     t0 = time.monotonic()
-    k = 0
+    k = behind = 0
     while time.monotonic() - t0 < seconds:
         swarm.step(dt)
         k += 1
@@ -153,55 +152,55 @@ def fake_swarm_process(n: int, gcs_port: int, rate_hz: float, seconds: float) ->
         if delay > 0:
             time.sleep(delay)  # pacing at wall time (a benchmark's vehicles, not a test)
         elif delay < -0.1:
+            behind += 1
             k = int((time.monotonic() - t0) / dt)  # behind: never burst to catch up
-    print(json.dumps({"steps": k, "seconds": time.monotonic() - t0, "sim_s": swarm.t_s}), flush=True)
-
-
-def _fleet_spec(n: int):
-    from scenarios.spec import load
-
-    return load("paper-s1").replace(n_vehicles=n, shape="triangle" if n <= 3 else "circle", spacing_m=2.0,
-                                    control_hz=200.0, physics_hz=400.0)
+    os.write(out_fd, json.dumps({"steps": k, "seconds": time.monotonic() - t0, "behind": behind}).encode())
 
 
 def real_time(n: int, rate_hz: float, seconds: float, page: str | None) -> dict:
-    """The GCS loop as swarm-gcs run turns it (event-driven, real wall clock) against N fake vehicles in their own
-    process paced at wall time, with or without a page: vehicle-updates handled per second, GCS-thread CPU per
-    vehicle-update, the command lag in the vehicles' time, and the page's updates per second."""
+    """The GCS loop as swarm-gcs run turns it (event-driven, real wall clock) against N fake vehicles paced at
+    wall time in their own process, with or without a page: vehicle-updates handled per second, GCS-thread CPU
+    per vehicle-update, the command lag, and the page's updates per second.
+
+    The set-up (discovery, parameters, arming, take-off) runs in lockstep in this process, as in fleet_load (at
+    N = 250 over real time it overflows the GCS's socket and times out on a loaded machine); once the swarm
+    flies, the process forks: the child steps the fake vehicles at wall time, the parent is the GCS."""
+    r = fleet_load(n, rate_hz, 0, cpu_clock=time.thread_time,
+                   handover=lambda st, m, swarm, clock: _real_time(st, m, swarm, clock, seconds, page))
+    r.setdefault("n", n)
+    return r
+
+
+def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None) -> dict:
     import numpy as np
 
-    from gcs.link import GcsLink
-    from gcs.mission import Mission, MissionConfig, Phase
-    from gcs.station import Station
-
-    link = GcsLink.open(["udpin:127.0.0.1:0"])
-    port = link.channels[0].transport.local_address[1]
-    st = Station(link, lost_timeout_s=5.0, wall_timeout_s=60.0)
-    m = Mission(st, _fleet_spec(n), MissionConfig(control_hz=rate_hz, telemetry_hz=25.0, wait_timeout_s=60.0,
-                                                  setup_timeout_s=60.0))
-    child = subprocess.Popen([sys.executable, "-m", "bench.bench_web", "--fake-swarm", str(n), str(port),
-                              str(rate_hz), str(seconds + 90.0)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    rate_hz = m.cfg.control_hz
+    offset = clock[0] - time.monotonic()  # the station's wall clock runs on from the set-up's simulated time
+    r_fd, w_fd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the vehicles
+        os.close(r_fd)
+        try:
+            _paced(swarm, 1.0 / rate_hz, seconds + 60.0, w_fd)
+        finally:
+            os._exit(0)
+    os.close(w_fd)
+    for t in swarm.transports:
+        t.close()  # the child's now
     view = client = None
     try:
-        t_end = time.monotonic() + 90.0
-        while not (m.phase == Phase.FLY and m.mission_time() > 0.5) and not m.finished and time.monotonic() < t_end:
-            fresh = st.poll()
-            m.step(fresh)
-            if not fresh:
-                st.wait(0.02)
-        if m.phase != Phase.FLY:
-            c = link.counters
-            return {"n": n, "error": m.error or f"not flying ({m.phase.value})", "fleet_events": list(st.fleet.events)[-5:],
-                    "frames_received": c.frames_received, "bad_frames": c.bad_frames}
         if page is not None:
             view = WebView(st, mission=lambda: m).start(out=lambda s: None)
             view.tick()
             client = _Client(page, view.server.url)
+            srv0 = _thread_cpu_s(view)
         lag0 = len(m.rec.latency_s)
         cpu = 0.0
-        updates = 0
+        updates = turns = 0
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds and not m.finished:
+            turns += 1
+            clock[0] = time.monotonic() + offset
             c0 = time.thread_time()
             fresh = st.poll()
             m.step(fresh)
@@ -211,26 +210,32 @@ def real_time(n: int, rate_hz: float, seconds: float, page: str | None) -> dict:
             updates += len(fresh)
             if not fresh:
                 st.wait(0.02)
-        wall = time.monotonic() - t0
+        wall_s = time.monotonic() - t0
+        if m.finished:
+            return {"n": len(st.fleet), "page": page, "error": m.error or "the mission ended"}
         lag = np.array(m.rec.latency_s[lag0:] or [np.nan])
-        out = {"n": n, "page": page, "seconds": wall, "vehicle_updates_per_s": updates / wall,
-               "cpu_us_per_vehicle_update": 1e6 * cpu / max(updates, 1), "gcs_thread_cpu_share": cpu / wall,
+        out = {"n": len(st.fleet), "page": page, "seconds": wall_s, "vehicle_updates_per_s": updates / wall_s,
+               "cpu_us_per_vehicle_update": 1e6 * cpu / max(updates, 1), "gcs_thread_cpu_share": cpu / wall_s,
                "command_lag_p50_ms": 1e3 * float(np.percentile(lag, 50)),
-               "command_lag_p99_ms": 1e3 * float(np.percentile(lag, 99)), "phase": m.phase_label()}
+               "command_lag_p99_ms": 1e3 * float(np.percentile(lag, 99)), "phase": m.phase_label(),
+               "loop_turns_per_s": turns / wall_s}
         if client is not None:
+            out["server_cpu_us_per_vehicle_update"] = 1e6 * (_thread_cpu_s(view) - srv0) / max(updates, 1)
             client.before_close()
+            out["snapshots_built"] = view.snapshots
             out["snapshots_dropped"] = view.server.counters["dropped"]
             view.close()
             view = None
             client.after_close()
             out["page_updates_per_s"], out["page_updates"] = client.result
+            out["page_ms_per_update"] = client.busy_ms / max(client.result[1], 1)
         return out
     finally:
         if view is not None:
             view.close()
-        child.kill()
-        child.wait(10)
-        st.close()
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+        os.close(r_fd)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -244,12 +249,7 @@ def main(argv: list[str] | None = None) -> int:
                    else "ws")
     p.add_argument("--realtime-n", type=int, default=250, help="N of the real-time part (0: skip it)")
     p.add_argument("--realtime-s", type=float, default=10.0, help="wall seconds of each real-time run")
-    p.add_argument("--fake-swarm", nargs=4, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    if args.fake_swarm:
-        n, port, hz, secs = args.fake_swarm
-        fake_swarm_process(int(n), int(port), float(hz), float(secs))
-        return 0
     sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
     rows = []
     for n in sizes:
@@ -285,16 +285,22 @@ def main(argv: list[str] | None = None) -> int:
             rt.append(r)
             print(json.dumps(r), flush=True)
         print(f"\nreal time, N = {args.realtime_n} fake vehicles in another process at {args.rate:g} Hz, "
-              f"{args.realtime_s:g} s each:")
-        print(f"{'page':>9} {'veh-upd/s':>10} {'us/upd':>7} {'GCS CPU':>8} {'lag p50 ms':>10} {'p99 ms':>7} "
-              f"{'page upd/s':>10}")
+              f"{args.realtime_s:g} s each (ratio: GCS-thread CPU per vehicle-update / the mean without a page):")
+        print(f"{'page':>9} {'veh-upd/s':>10} {'us/upd':>7} {'ratio':>6} {'GCS CPU':>8} {'server us/upd':>13} "
+              f"{'lag p50 ms':>10} {'p99 ms':>7} {'turns/s':>7} {'page upd/s':>10} {'page ms/upd':>11}")
+        base = [r["cpu_us_per_vehicle_update"] for r in rt if r.get("page") is None and "error" not in r]
+        base_us = sum(base) / len(base) if base else float("nan")
+        nan = float("nan")
         for r in rt:
             if "error" in r:
                 print(f"  error: {r['error']}")
                 continue
+            r["gcs_thread_ratio"] = r["cpu_us_per_vehicle_update"] / base_us
             print(f"{r['page'] or 'none':>9} {r['vehicle_updates_per_s']:>10.0f} {r['cpu_us_per_vehicle_update']:>7.1f} "
-                  f"{100 * r['gcs_thread_cpu_share']:>7.0f}% {r['command_lag_p50_ms']:>10.1f} "
-                  f"{r['command_lag_p99_ms']:>7.1f} {r.get('page_updates_per_s', float('nan')):>10.1f}")
+                  f"{r['gcs_thread_ratio']:>6.2f} {100 * r['gcs_thread_cpu_share']:>7.0f}% "
+                  f"{r.get('server_cpu_us_per_vehicle_update', nan):>13.1f} {r['command_lag_p50_ms']:>10.1f} "
+                  f"{r['command_lag_p99_ms']:>7.1f} {r['loop_turns_per_s']:>7.1f} {r.get('page_updates_per_s', nan):>10.1f} "
+                  f"{r.get('page_ms_per_update', nan):>11.1f}")
     result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_avg": os.getloadavg()},
               "rows": rows, "real_time": rt}
     write_json(args.out, result)

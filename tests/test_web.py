@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from gcs.mission import Phase
-from gcs.web.server import LatestSlot, WebServer, json_safe, parse_web_address
+from gcs.web.server import ACK_TIMEOUT_S, WINDOW, LatestSlot, WebServer, json_safe, parse_web_address
 from gcs.web.view import WebView
 from link.transport import free_udp_port
 from scenarios.mission import build_plan
@@ -116,8 +116,8 @@ def test_positions_change_as_the_swarm_moves(live, tmp_path):
     page.wait_fleet_time(snap.fleet_t_s)
     after = page.js("window.quadswarm.last.v")
     # the page shows exactly what the GCS published (mm), and the swarm moved along its path
-    assert after["n"] == [round(x, 3) for x in snap.pos_ned_m[:, 0]]
-    assert after["e"] == [round(x, 3) for x in snap.pos_ned_m[:, 1]]
+    assert after["n"] == (np.round(snap.pos_ned_m[:, 0] * 1000) / 1000).tolist()  # int32 mm on the wire
+    assert after["e"] == (np.round(snap.pos_ned_m[:, 1] * 1000) / 1000).tolist()
     moved = [math.hypot(after["n"][i] - before["n"][i], after["e"][i] - before["e"][i]) for i in range(3)]
     assert min(moved) > 0.3, moved
     fleet = lv.h.station.fleet
@@ -283,7 +283,19 @@ def test_server_serves_only_its_own_files_and_drops_for_slow_clients():
             seen = []
             while not seen or seen[-1] != 1999:
                 seen.append(json.loads(ws.recv(timeout=5))["n"])
+                ws.send(json.dumps({"type": "ack"}))
             assert len(seen) < 50 and srv.counters["dropped"] > 1900
+            # flow control: with WINDOW snapshots unacknowledged, no more is sent, and none is wanted
+            ws.send(json.dumps({"type": "ack"}))  # the first one's
+            for i in range(WINDOW):
+                srv.slot.put(2000 + i)
+                assert json.loads(ws.recv(timeout=5))["n"] == 2000 + i
+            srv.slot.put(3000)
+            with pytest.raises(TimeoutError):
+                ws.recv(timeout=ACK_TIMEOUT_S / 4)
+            assert not srv.wants_snapshot()
+            ws.send(json.dumps({"type": "ack"}))
+            assert json.loads(ws.recv(timeout=5))["n"] == 3000
             ws.send("not json")
             assert json.loads(ws.recv(timeout=5))["ok"] is False
             ws.send(json.dumps({"type": "command", "command": "land", "token": "x"}))

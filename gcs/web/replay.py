@@ -200,7 +200,7 @@ class Player:
         self._last_published = key
         extra = {"t_s": self.t_s, "end_s": self.rec.end_s, "playing": self.playing, "speed": self.speed,
                  "seek": self.seek}
-        self.server.slot.put(dataclasses.replace(self.rec.frames[i], extra=extra))
+        self.server.publish(dataclasses.replace(self.rec.frames[i], extra=extra))
 
 
 def make_server(host: str, port: int, rate_hz: float = 20.0) -> WebServer:

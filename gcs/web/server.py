@@ -4,9 +4,13 @@ It runs an asyncio loop in its own thread beside the ground station's event loop
 
 * The GCS loop hands over snapshots through a `LatestSlot` (one reference assignment, atomic under the GIL):
   it never waits on the server, and the server only ever sees the latest snapshot.
-* Each client has one feeding task that sends the latest snapshot when it is newer than the last one sent;
-  while a slow client's send is pending, newer snapshots replace each other in the slot, so a slow client gets
-  fewer updates (the ones in between are dropped, and counted) and never delays anybody else.
+* Each client has one feeding task that sends the latest snapshot when it is newer than the last one sent and
+  the client has acknowledged all but at most `WINDOW - 1` of those sent (the page acknowledges each one once it
+  has drawn it: `{"type": "ack"}`; one unanswered for `ACK_TIMEOUT_S` is given up on).  Meanwhile newer
+  snapshots replace each other in the slot, so a slow client (a busy browser) gets fewer updates (the ones in
+  between are dropped, and counted), never a queue of stale ones, and never delays anybody else.
+* `wants_snapshot()` tells the GCS whether any client has taken the latest snapshot: with no page open, or the
+  latest still waiting for every page's window, none is built.  `publish()` puts one and wakes the feeders.
 * Commands from a page go the other way through a `collections.deque` (thread-safe append/popleft) that the GCS
   loop drains on its own turn (`WebView.tick`).  Only a message carrying the token printed at start may command;
   any other is refused with a one-line reply, and counted.
@@ -39,6 +43,8 @@ CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; c
                  ".css": "text/css; charset=utf-8"}
 MAX_CLIENT_MESSAGE = 4096  # bytes: a command or a replay control is a few dozen
 COMMANDS = ("land", "hold", "rtl")
+WINDOW = 2  # snapshots sent to a client and not yet acknowledged, at most
+ACK_TIMEOUT_S = 2.0  # an acknowledgement this late is taken as lost
 
 
 def parse_web_address(text: str) -> tuple[str, int]:
@@ -78,7 +84,7 @@ def json_safe(x):
 class WebServer:
     """Serves the page and feeds every client the latest snapshot from `slot`.
 
-    encode(snapshot, client) -> str turns a snapshot into the JSON text for one client; `client` is that
+    encode(snapshot, client) -> bytes | str turns a snapshot into the message for one client; `client` is that
     client's own dict, for the encoder to remember what it already sent (see snapshot.Encoder).  Commands
     with the right token are queued in `commands` for the GCS thread (token None: read-only, every command
     refused).  on_control(msg) takes a replay's play/pause/speed/seek (no token: it moves only the view).
@@ -102,6 +108,13 @@ class WebServer:
         self._error: BaseException | None = None
         self._static = {path: (STATIC_DIR / name).read_bytes() for path, name in STATIC_FILES.items()}
         self._tasks: set[asyncio.Task] = set()
+        self._hungry: set[int] = set()  # ids of the clients that have the latest snapshot (server thread writes)
+        self._wakes: set[asyncio.Event] = set()
+
+    def wants_snapshot(self) -> bool:
+        """(GCS thread) A client has taken the slot's latest snapshot (len() of a set: atomic): a newer one is
+        worth building; while every client still has one to take, none is."""
+        return len(self._hungry) > 0
 
     @property
     def url(self) -> str:
@@ -175,39 +188,76 @@ class WebServer:
     # ---- WebSocket ---------------------------------------------------------------------------------
     async def _client(self, ws: ServerConnection) -> None:
         self.counters["clients"] += 1
-        feed = asyncio.create_task(self._feed(ws))
+        flow = {"unacked": 0, "sent_at": 0.0, "wake": asyncio.Event()}  # shared with its feeding task
+        feed = asyncio.create_task(self._feed(ws, flow))
         self._tasks.add(feed)
         try:
             await ws.send(json.dumps({"type": "hello", "commands": self.token is not None,
                                       "command_names": list(COMMANDS) if self.token is not None else []}))
             async for raw in ws:
-                await self._on_message(ws, raw)
+                await self._on_message(ws, raw, flow)
         except ConnectionClosed:
             pass
         finally:
             feed.cancel()
             self._tasks.discard(feed)
+            self._hungry.discard(id(flow))
             self.counters["clients"] -= 1
 
-    async def _feed(self, ws: ServerConnection) -> None:
+    async def _feed(self, ws: ServerConnection, flow: dict) -> None:
         last = 0
         client: dict = {}  # what this client already has (the encoder's)
         period = 1.0 / self.rate_hz
+        loop = asyncio.get_running_loop()
+        me = id(flow)
+        wake = flow["wake"]
+        self._wakes.add(wake)
         try:
             while True:
+                wake.clear()
                 seq, snap = self.slot.get()
-                if seq != last and snap is not None:
+                if flow["unacked"] >= WINDOW and loop.time() - flow["sent_at"] > ACK_TIMEOUT_S:
+                    flow["unacked"] = 0  # an acknowledgement lost (or a client that never sends them)
+                if flow["unacked"] < WINDOW and seq != last and snap is not None:
                     if last and seq > last + 1:
                         self.counters["dropped"] += seq - last - 1
-                    text = self._encode(snap, client)
+                    data = self._encode(snap, client)
                     last = seq
-                    await ws.send(text)  # a slow client waits here alone; the slot keeps only the latest
+                    self._hungry.add(me)  # it has the latest: the GCS may build the next
+                    flow["unacked"] += 1
+                    flow["sent_at"] = loop.time()
+                    await ws.send(data)  # a slow client waits here alone; the slot keeps only the latest
                     self.counters["sent"] += 1
-                await asyncio.sleep(period / 2)
+                    continue
+                if seq == last:
+                    self._hungry.add(me)
+                else:
+                    self._hungry.discard(me)  # a newer one waits for this client's window: none more to build
+                try:  # until a snapshot is published or acknowledged (or, at the latest, a period)
+                    await asyncio.wait_for(wake.wait(), period)
+                except TimeoutError:
+                    pass
         except (ConnectionClosed, asyncio.CancelledError):
             pass
+        finally:
+            self._hungry.discard(me)
+            self._wakes.discard(wake)
 
-    async def _on_message(self, ws: ServerConnection, raw) -> None:
+    def publish(self, value: object) -> None:
+        """(any thread) Put a snapshot into the slot and wake the clients' feeding tasks."""
+        self.slot.put(value)
+        loop = self._loop
+        if loop is not None:
+            try:
+                loop.call_soon_threadsafe(self._wake_all)
+            except RuntimeError:  # the loop has ended
+                pass
+
+    def _wake_all(self) -> None:
+        for w in self._wakes:
+            w.set()
+
+    async def _on_message(self, ws: ServerConnection, raw, flow: dict) -> None:
         try:
             msg = json.loads(raw)
             if not isinstance(msg, dict):
@@ -217,7 +267,10 @@ class WebServer:
             self.counters["bad_messages"] += 1
             await ws.send(json.dumps({"type": "reply", "ok": False, "text": "bad message (JSON object expected)"}))
             return
-        if kind == "command":
+        if kind == "ack":
+            flow["unacked"] = max(0, flow["unacked"] - 1)
+            flow["wake"].set()
+        elif kind == "command":
             await ws.send(json.dumps(self._command(msg)))
         elif kind == "control" and self.on_control is not None:
             try:

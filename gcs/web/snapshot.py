@@ -2,8 +2,20 @@
 
 `SnapshotBuilder.build()` copies what the page shows out of the station (fleet arrays, vehicle fields) and the
 mission (phase, roles, errors, slots, reference path) into a `Snapshot` that nothing else references, so the
-server thread can encode it to JSON while the GCS goes on flying.  The copy is columnar and vectorised (about
-a few microseconds per vehicle); the JSON encoding (`encode`) runs on the server thread.
+server thread can encode it while the GCS goes on flying.  The copy is columnar (about 2 microseconds per
+vehicle); the encoding (`Encoder`, one binary WebSocket message: a small JSON head and typed-array columns)
+runs on the server thread.
+
+The wire format (little-endian), one message per snapshot:
+
+    uint32 L | L bytes of UTF-8 JSON (the head) | zero padding to a multiple of 4 |
+    int32[3N] north, east, down of the N vehicles, mm (column after column; MISSING_MM where unknown) |
+    float32[5N] yaw deg, battery %, link age s, message rate /s, error m (NaN where unknown) |
+    int32[3M] the M formation slots (north, east, down mm, row after row)
+
+The head carries N and M, the mission's scalars, the events new to that client, and what changes seldom only
+when it changed for that client: the vehicles' discrete columns (sysid, autopilot, mode, armed, role, lost) as
+`v`, the reference path, the error history.
 
 Frames and units: positions are the fleet's common NED frame, metres; yaw is degrees from north, clockwise
 (NED heading); times are seconds of mission time once a mission flies (fleet time before, and in `watch`).
@@ -13,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import struct
 from collections import deque
 from collections.abc import Callable
 
@@ -29,6 +42,11 @@ EVENTS_SENT = 60
 REF_PATH_POINTS = 240
 RATE_WINDOW_S = 1.0
 SEVERITY_NAMES = ("EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO", "DEBUG")
+STATUSTEXT_KEPT = 200  # between two builds (no page open: nothing is built)
+MISSING_MM = -2 ** 31  # an int32 position the page shows as unknown
+MAX_MM = 2 ** 31 - 1
+FLOAT_COLUMNS = ("yaw_deg", "battery_pct", "link_age_s", "rate_hz", "err_m")
+_U32 = struct.Struct("<I")
 
 
 @dataclasses.dataclass
@@ -104,7 +122,8 @@ class SnapshotBuilder:
         self._hist: list = []
         self._ref: tuple[object, int, np.ndarray | None] = (None, 0, None)
         self._mode_names: dict[tuple[int, int], str] = {}
-        self._statustext: list = []
+        self._statustext: deque = deque(maxlen=STATUSTEXT_KEPT)
+        self._autopilots: dict[int, str] = {}
         self._obstacles: tuple[object, list] = (None, [])
         station.on_message.append(self._on_message)
 
@@ -156,6 +175,16 @@ class SnapshotBuilder:
         self._mission_seen = (key, len(evs))
 
     # ---- the snapshot ------------------------------------------------------------------------------
+    def sample(self) -> None:
+        """What must not wait for a page (the view calls it at its rate whether a snapshot is built or not): the
+        event log, and a point of the error history."""
+        mission = self._mission()
+        self._collect_events(mission)
+        if mission is not None and mission.phase.value == "fly" and mission.plan is not None:
+            fe = [mission.form_err_m.get(f.sysid, math.nan) for f in mission.followers]
+            fe = [e for e in fe if math.isfinite(e)]
+            self._push_hist((self._now(), max(fe) if fe else math.nan, mission.lead_err_m))
+
     def build(self, extra: dict | None = None) -> Snapshot:
         st = self.st
         fleet = st.fleet
@@ -212,20 +241,23 @@ class SnapshotBuilder:
                     roles[i] = "participant"
             if fly and mission.plan is not None:
                 slots = self._slots(mission, t_show)
-                fe = [mission.form_err_m.get(f.sysid, math.nan) for f in mission.followers]
-                fe = [e for e in fe if math.isfinite(e)]
-                self._push_hist((t_show, max(fe) if fe else math.nan, mission.lead_err_m))
             self._update_ref(mission)
             if self._obstacles[0] is not mission.spec:
                 self._obstacles = (mission.spec, _obstacles(mission.spec))
         return Snapshot(
             kind=self.kind, t_s=t_show, fleet_t_s=fleet.t_s, phase=phase, scenario=scenario, leader=leader,
             sysid=[v.sysid for v in vs], pos_ned_m=pos, yaw_deg=yaw,
-            autopilot=[autopilot_name(v.autopilot) for v in vs], mode=modes, armed=[v.armed for v in vs],
+            autopilot=[self._autopilot(v.autopilot) for v in vs], mode=modes, armed=[v.armed for v in vs],
             battery_pct=[v.battery_remaining_pct for v in vs], link_age_s=fleet.t_s - last_seen, rate_hz=rates,
             err_m=errs, role=roles, lost=[v.lost for v in vs], slots_ned_m=slots, ref_version=self._ref[1],
             ref_path_ne_m=self._ref[2], obstacles=self._obstacles[1], events=tuple(self.events)[-EVENTS_SENT:],
             hist=self._hist, hist_len=len(self._hist), extra=dict(extra or {}))
+
+    def _autopilot(self, code: int) -> str:
+        name = self._autopilots.get(code)
+        if name is None:
+            name = self._autopilots[code] = autopilot_name(code)
+        return name
 
     def _push_hist(self, point: tuple) -> None:
         if self._hist and point[0] <= self._hist[-1][0]:
@@ -267,27 +299,39 @@ def _numbers(a, nd: int) -> str:
     return text.replace("-Infinity", "null").replace("Infinity", "null").replace("NaN", "null")
 
 
+def _mm(a) -> np.ndarray:
+    """Metres -> int32 millimetres (exact to the mm on the page), MISSING_MM where not finite or out of range."""
+    a = np.asarray(a, dtype=float) * 1000.0
+    ok = np.isfinite(a) & (np.abs(a) < MAX_MM)
+    return np.where(ok, np.round(np.where(ok, a, 0.0)), MISSING_MM).astype("<i4")
+
+
 class Encoder:
-    """Snapshot -> JSON text for one client (server thread only).
+    """Snapshot -> one binary message for one client (server thread only; the format: the module's docstring).
 
     What every client gets is encoded once per snapshot; per client, `client` (its own dict) remembers what it
-    already has, so the reference path, the error history and the event log go only when new to it: the path
-    when its version changed, the history once (and after a replay's seek), the events newer than its last.
+    already has, so the discrete columns, the reference path, the error history and the event log go only when
+    new to it: the columns when they changed, the path when its version changed, the history once (and after a
+    replay's seek), the events newer than its last.
     """
 
     def __init__(self) -> None:
-        self._base: tuple[object, str] = (None, "")
+        self._base: tuple[object, str, str, bytes] = (None, "", "", b"")
         self._ref: tuple[int, str] = (-1, "null")
         self._events: dict[int, str] = {}
 
-    def __call__(self, snap: Snapshot, client: dict) -> str:
+    def __call__(self, snap: Snapshot, client: dict) -> bytes:
         if self._base[0] is not snap:
-            self._base = (snap, self._encode_base(snap))
-        parts = [self._base[1]]
+            self._base = (snap, *self._encode_base(snap))
+        _, head, cols, body = self._base
+        parts = [head]
         seek = snap.extra.get("seek", 0)
         if client.get("seek", 0) != seek:
             client.clear()
             client["seek"] = seek
+        if client.get("cols") != cols:
+            client["cols"] = cols
+            parts.append(',"v":' + cols)
         last = client.get("event", 0)
         new = [e for e in snap.events if e[0] > last]
         if new:
@@ -303,7 +347,9 @@ class Encoder:
             client["hist"] = True
             parts.append(',"hist":' + _numbers(np.array(snap.hist[:snap.hist_len], dtype=float).reshape(-1, 3), 4))
         parts.append("}")
-        return "".join(parts)
+        text = "".join(parts).encode()
+        pad = -(4 + len(text)) % 4
+        return b"".join((_U32.pack(len(text)), text, b" " * pad, body))
 
     def _event(self, e: tuple) -> str:
         text = self._events.get(e[0])
@@ -314,20 +360,20 @@ class Encoder:
         return text
 
     @staticmethod
-    def _encode_base(snap: Snapshot) -> str:
+    def _encode_base(snap: Snapshot) -> tuple[str, str, bytes]:
         n = len(snap.sysid)
-        pos = snap.pos_ned_m.reshape(n, 3)
+        slots = np.zeros((0, 3)) if snap.slots_ned_m is None else np.asarray(snap.slots_ned_m, dtype=float)
         head = json.dumps(json_safe({
             "type": "snapshot", "kind": snap.kind, "t_s": snap.t_s, "fleet_t_s": snap.fleet_t_s,
-            "phase": snap.phase, "scenario": snap.scenario, "leader": snap.leader,
+            "phase": snap.phase, "scenario": snap.scenario, "leader": snap.leader, "n": n,
+            "m": None if snap.slots_ned_m is None else len(slots),
             "obstacles": [list(o) for o in snap.obstacles],
-            "hist_point": list(snap.hist[snap.hist_len - 1]) if snap.hist_len else None, "extra": snap.extra}),
-            separators=(",", ":"))[:-1]
-        dumps = json.dumps
-        v = (f'"sysid":{dumps(snap.sysid)},"n":{_numbers(pos[:, 0], 3)},"e":{_numbers(pos[:, 1], 3)},'
-             f'"d":{_numbers(pos[:, 2], 3)},"yaw_deg":{_numbers(snap.yaw_deg, 1)},"autopilot":{dumps(snap.autopilot)},'
-             f'"mode":{dumps(snap.mode)},"armed":{dumps(snap.armed)},"battery_pct":{_numbers(snap.battery_pct, 0)},'
-             f'"link_age_s":{_numbers(snap.link_age_s, 2)},"rate_hz":{_numbers(snap.rate_hz, 1)},'
-             f'"err_m":{_numbers(snap.err_m, 4)},"role":{dumps(snap.role)},"lost":{dumps(snap.lost)}')
-        slots = "null" if snap.slots_ned_m is None else _numbers(snap.slots_ned_m, 3)
-        return f'{head},"v":{{{v}}},"slots":{slots},"ref_version":{snap.ref_version}'
+            "hist_point": list(snap.hist[snap.hist_len - 1]) if snap.hist_len else None, "extra": snap.extra,
+            "ref_version": snap.ref_version}), separators=(",", ":"))[:-1]
+        cols = json.dumps({"sysid": snap.sysid, "autopilot": snap.autopilot, "mode": snap.mode,
+                           "armed": snap.armed, "role": snap.role, "lost": snap.lost}, separators=(",", ":"))
+        pos = np.asarray(snap.pos_ned_m, dtype=float).reshape(n, 3)
+        floats = np.array([np.asarray(getattr(snap, c), dtype=float).reshape(n) for c in FLOAT_COLUMNS],
+                          dtype="<f4")
+        body = b"".join((_mm(pos.T).tobytes(), floats.tobytes(), _mm(slots.reshape(-1, 3)).tobytes()))
+        return head, cols, body

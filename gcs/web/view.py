@@ -1,8 +1,9 @@
 """The web view of a running ground station: a snapshot builder, the server, and the page's commands.
 
 `WebView.tick()` is the one hook in the GCS's event loop (swarm-gcs run, console, watch): `rate_hz` times a
-second of wall time (20; 12 above 100 vehicles, where each snapshot costs more) it builds a snapshot and puts
-it in the server's latest-value slot, and it runs the commands the page sent (they were queued by the server thread; here they run on the GCS thread, the only one
+second of wall time (20; 12 above 100 vehicles, where each snapshot costs more) it samples the event log and
+the error history and, when a page waits for one (none open, or all still busy drawing the last: none built),
+builds a snapshot and puts it in the server's latest-value slot, and it runs the commands the page sent (they were queued by the server thread; here they run on the GCS thread, the only one
 that touches the station).  It never blocks: no lock, no socket, no wait.
 
 Commands (only with the token printed at start; `watch` and `replay` have none):
@@ -90,8 +91,10 @@ class WebView:
                 self.period_s, 1.0 / LARGE_FLEET_RATE_HZ)
             due = self._next_wall + period
             self._next_wall = due if due > wall else wall + period
-            srv.slot.put(self.builder.build())
-            self.snapshots += 1
+            self.builder.sample()
+            if srv.wants_snapshot() or srv.slot.get()[1] is None:  # (the first: for a page still loading)
+                srv.publish(self.builder.build())
+                self.snapshots += 1
 
     def busy(self) -> bool:
         """A command's procedure still runs (swarm-gcs run keeps polling for it after the mission ends)."""

@@ -9,11 +9,12 @@ const $ = (id) => document.getElementById(id);
 
 const state = {
   ws: null, hello: null, last: null, trails: new Map(), hist: [], events: new Map(), lastEventId: 0,
-  times: [], seek: 0, ref: null,
+  times: [], seek: 0, ref: null, cols: null, tableAt: -1e9, cells: [], pending: 0, frameAsked: false,
+  frameTimer: 0,
 };
 // what tests (and curious users in the devtools) read
 window.quadswarm = {
-  snapshots: 0, last: null, lostAt: {}, replies: [], connected: false,
+  snapshots: 0, frames: 0, busyMs: 0, last: null, lostAt: {}, replies: [], connected: false,
   send: (obj) => { if (state.ws && state.ws.readyState === 1) { state.ws.send(JSON.stringify(obj)); return true; } return false; },
 };
 
@@ -23,17 +24,19 @@ function fmt(x, nd) { return x === null || x === undefined ? "-" : x.toFixed(nd)
 // ---- connection ---------------------------------------------------------------------------------------
 function connect() {
   const ws = new WebSocket(`ws://${location.host}/ws`);
+  ws.binaryType = "arraybuffer";
   state.ws = ws;
   ws.onopen = () => { window.quadswarm.connected = true; setConn(true); };
   ws.onclose = () => {
     window.quadswarm.connected = false; setConn(false);
+    state.cols = null;  // a new connection is sent everything afresh
     setTimeout(connect, 1000);
   };
   ws.onerror = () => {};  // onclose follows and reconnects
   ws.onmessage = (ev) => {
+    if (typeof ev.data !== "string") { onSnapshot(decode(ev.data)); return; }
     const msg = JSON.parse(ev.data);
     if (msg.type === "hello") onHello(msg);
-    else if (msg.type === "snapshot") onSnapshot(msg);
     else if (msg.type === "reply") onReply(msg);
   };
 }
@@ -55,9 +58,36 @@ function onReply(msg) {
   $("reply").style.color = msg.ok ? "#047857" : "#b91c1c";
 }
 
-// ---- a snapshot ---------------------------------------------------------------------------------------
+// ---- a snapshot: one binary message (gcs/web/snapshot.py says the format) --------------------------------
+const MISSING_MM = -2147483648;
+const FLOAT_COLUMNS = ["yaw_deg", "battery_pct", "link_age_s", "rate_hz", "err_m"];
+const decoder = new TextDecoder();
+
+function decode(buf) {
+  const L = new DataView(buf).getUint32(0, true);
+  const s = JSON.parse(decoder.decode(new Uint8Array(buf, 4, L)));
+  if (s.v) state.cols = s.v;  // the discrete columns come only when they changed
+  const n = s.n, off = 4 + L + ((4 - (4 + L) % 4) % 4);
+  const mm = new Int32Array(buf, off, 3 * n), fl = new Float32Array(buf, off + 12 * n, 5 * n);
+  const v = Object.assign({}, state.cols);
+  const col = (k) => Array.from(mm.subarray(k * n, (k + 1) * n), (x) => (x === MISSING_MM ? null : x / 1000));
+  v.n = col(0); v.e = col(1); v.d = col(2);
+  FLOAT_COLUMNS.forEach((name, k) => {
+    v[name] = Array.from(fl.subarray(k * n, (k + 1) * n), (x) => (Number.isNaN(x) ? null : x));
+  });
+  s.v = v;
+  if (s.m === null) s.slots = null;
+  else {
+    const sl = new Int32Array(buf, off + 32 * n, 3 * s.m);
+    s.slots = [];
+    for (let i = 0; i < s.m; i++) s.slots.push([sl[3 * i] / 1000, sl[3 * i + 1] / 1000, sl[3 * i + 2] / 1000]);
+  }
+  return s;
+}
+
 function onSnapshot(s) {
   const q = window.quadswarm;
+  const c0 = performance.now();
   q.snapshots += 1;
   q.last = s;
   const now = performance.now();
@@ -75,25 +105,45 @@ function onSnapshot(s) {
     if (!h.length || s.hist_point[0] > h[h.length - 1][0]) h.push(s.hist_point);
     if (h.length > 8000) state.hist = h.filter((_, i) => i % 2 === 0);
   }
-  const v = s.v;
+  const v = s.v, trailMax = v.sysid.length > 40 ? TRAIL_MAX_LARGE : TRAIL_MAX;  // a large fleet: short trails
   for (let i = 0; i < v.sysid.length; i++) {
     const id = v.sysid[i];
     if (v.n[i] === null) continue;
     let tr = state.trails.get(id);
     if (!tr) { tr = []; state.trails.set(id, tr); }
     const p = tr[tr.length - 1];
-    if (!p || Math.hypot(p[0] - v.n[i], p[1] - v.e[i]) > 0.01) tr.push([v.n[i], v.e[i]]);
-    if (tr.length > (v.sysid.length > 40 ? TRAIL_MAX_LARGE : TRAIL_MAX)) tr.shift();  // a large fleet: short trails (drawing cost)
+    if (!p || Math.abs(p[0] - v.n[i]) + Math.abs(p[1] - v.e[i]) > 0.01) tr.push([v.n[i], v.e[i]]);
+    if (tr.length > trailMax) tr.shift();
     if (v.lost[i] && !(id in q.lostAt)) q.lostAt[id] = s.fleet_t_s;
   }
   for (const e of s.events) state.events.set(e[0], e);
   header(s);
-  table(s);
+  // the table: every snapshot for a small fleet, 4 times a second for a large one (250 rows of text)
+  if (v.sysid.length <= 40 || now - state.tableAt >= 250) { table(s); state.tableAt = now; }
+  eventLog();
+  replayControls(ex);
+  q.busyMs += performance.now() - c0;
+  // the drawing waits for the next animation frame (several snapshots in one frame: drawn once); the server
+  // is told the page is ready for another once it is drawn
+  state.pending += 1;
+  if (!state.frameAsked) {
+    state.frameAsked = true;
+    requestAnimationFrame(frame);
+    state.frameTimer = setTimeout(frame, 250);  // no animation frames (a hidden page): draw all the same
+  }
+}
+
+function frame() {
+  if (!state.frameAsked) return;
+  state.frameAsked = false;
+  clearTimeout(state.frameTimer);
+  const c0 = performance.now(), s = window.quadswarm.last;
   drawTop(s);
   drawAlt(s);
   drawErr();
-  eventLog();
-  replayControls(ex);
+  window.quadswarm.busyMs += performance.now() - c0;
+  window.quadswarm.frames += 1;
+  for (; state.pending > 0; state.pending--) window.quadswarm.send({ type: "ack" });
 }
 
 function header(s) {
@@ -108,22 +158,26 @@ function header(s) {
 
 function table(s) {
   const v = s.v, body = document.querySelector("#vehicles tbody");
-  const rows = body.rows;
-  while (rows.length > v.sysid.length) body.deleteRow(-1);
+  const rows = body.rows, cells = state.cells;
+  while (rows.length > v.sysid.length) { body.deleteRow(-1); cells.pop(); }
   while (rows.length < v.sysid.length) {
     const tr = body.insertRow();
     for (let k = 0; k < 10; k++) tr.insertCell();
+    cells.push(new Array(11).fill(null));
   }
   for (let i = 0; i < v.sysid.length; i++) {
-    const tr = rows[i], c = tr.cells;
-    tr.dataset.sysid = v.sysid[i];
-    tr.dataset.lost = v.lost[i] ? "1" : "0";
-    tr.className = v.lost[i] ? "lost" : "";
+    const tr = rows[i], c = tr.cells, was = cells[i];
     const vals = [String(v.sysid[i]), v.role[i] || "-", v.autopilot[i], v.mode[i], v.armed[i] ? "yes" : "no",
       fmt(v.battery_pct[i], 0), fmt(v.link_age_s[i], 2), fmt(v.rate_hz[i], 0),
       v.err_m[i] === null ? "-" : (v.err_m[i] * 100).toFixed(1), v.lost[i] ? "LOST" : "ok"];
-    for (let k = 0; k < 10; k++) if (c[k].textContent !== vals[k]) c[k].textContent = vals[k];
-    c[0].style.color = color(v.sysid[i]);
+    for (let k = 0; k < 10; k++) if (was[k] !== vals[k]) { c[k].textContent = vals[k]; was[k] = vals[k]; }
+    if (was[10] !== vals[0] + vals[9]) {  // the row's identity and state: written only when they change
+      was[10] = vals[0] + vals[9];
+      tr.dataset.sysid = v.sysid[i];
+      tr.dataset.lost = v.lost[i] ? "1" : "0";
+      tr.className = v.lost[i] ? "lost" : "";
+      c[0].style.color = color(v.sysid[i]);
+    }
   }
 }
 
@@ -174,35 +228,57 @@ function drawTop(s) {
     state.ref.forEach((p, i) => (i ? g.lineTo(X(p[1]), Y(p[0])) : g.moveTo(X(p[1]), Y(p[0]))));
     g.stroke(); g.setLineDash([]);
   }
-  // trails
-  const big = s.v.sysid.length > 40;
-  for (const [id, tr] of state.trails) {
-    if (tr.length < 2) continue;
-    g.strokeStyle = color(id); g.globalAlpha = 0.35; g.lineWidth = 1.2; g.beginPath();
-    tr.forEach((p, i) => (i ? g.lineTo(X(p[1]), Y(p[0])) : g.moveTo(X(p[1]), Y(p[0]))));
-    g.stroke(); g.globalAlpha = 1;
+  // trails: one path per colour (a large fleet: 8 strokes, not 250)
+  const big = s.v.sysid.length > 40, byColor = new Map();
+  const group = (c) => { let l = byColor.get(c); if (!l) { l = []; byColor.set(c, l); } return l; };
+  for (const [id, tr] of state.trails) if (tr.length > 1) group(color(id)).push(tr);
+  g.globalAlpha = 0.35; g.lineWidth = 1.2;
+  for (const [c, trs] of byColor) {
+    g.strokeStyle = c; g.beginPath();
+    for (const tr of trs) {
+      g.moveTo(X(tr[0][1]), Y(tr[0][0]));
+      for (let k = 1; k < tr.length; k++) g.lineTo(X(tr[k][1]), Y(tr[k][0]));
+    }
+    g.stroke();
   }
-  // formation slots
-  if (s.slots) {
-    g.strokeStyle = "#059669"; g.lineWidth = 1.5;
-    for (const p of s.slots) { g.beginPath(); g.arc(X(p[1]), Y(p[0]), big ? 3 : 7, 0, 2 * Math.PI); g.stroke(); }
+  g.globalAlpha = 1;
+  // formation slots, one path
+  if (s.slots && s.slots.length) {
+    const r = big ? 3 : 7;
+    g.strokeStyle = "#059669"; g.lineWidth = 1.5; g.beginPath();
+    for (const p of s.slots) { g.moveTo(X(p[1]) + r, Y(p[0])); g.arc(X(p[1]), Y(p[0]), r, 0, 2 * Math.PI); }
+    g.stroke();
   }
-  // vehicles: a triangle along the heading (yaw clockwise from north)
-  const v = s.v;
+  // vehicles: a triangle along the heading (yaw clockwise from north), one path per colour
+  const v = s.v, r = big ? 5 : 10, tris = new Map(), marks = [];
   for (let i = 0; i < v.sysid.length; i++) {
     if (v.n[i] === null) continue;
-    const x = X(v.e[i]), y = Y(v.n[i]), r = big ? 5 : 10;
+    const c = v.lost[i] ? "#9ca3af" : color(v.sysid[i]);
+    let l = tris.get(c);
+    if (!l) { l = []; tris.set(c, l); }
+    l.push(i);
+    if (v.role[i] === "leader" || v.lost[i] || !big) marks.push(i);
+  }
+  const tri = (i) => {
+    const x = X(v.e[i]), y = Y(v.n[i]);
     const yaw = (v.yaw_deg[i] === null ? 0 : v.yaw_deg[i]) * Math.PI / 180;
     const fx = Math.sin(yaw), fy = -Math.cos(yaw);  // heading on screen (north up)
-    g.fillStyle = v.lost[i] ? "#9ca3af" : color(v.sysid[i]);
-    g.beginPath();
     g.moveTo(x + fx * r * 1.4, y + fy * r * 1.4);
     g.lineTo(x - fx * r * 0.8 - fy * r * 0.8, y - fy * r * 0.8 + fx * r * 0.8);
     g.lineTo(x - fx * r * 0.8 + fy * r * 0.8, y - fy * r * 0.8 - fx * r * 0.8);
-    g.closePath(); g.fill();
-    if (v.role[i] === "leader") { g.strokeStyle = "#111827"; g.lineWidth = 2; g.stroke(); }
+    g.closePath();
+  };
+  for (const [c, idx] of tris) {
+    g.fillStyle = c; g.beginPath();
+    for (const i of idx) tri(i);
+    g.fill();
+  }
+  g.font = "bold 12px system-ui";
+  for (const i of marks) {  // the leader outlined; labels (a small fleet, or the lost); the lost crossed
+    const x = X(v.e[i]), y = Y(v.n[i]);
+    if (v.role[i] === "leader") { g.strokeStyle = "#111827"; g.lineWidth = 2; g.beginPath(); tri(i); g.stroke(); }
     if (!big || v.lost[i]) {
-      g.fillStyle = v.lost[i] ? "#b91c1c" : "#111827"; g.font = "bold 12px system-ui";
+      g.fillStyle = v.lost[i] ? "#b91c1c" : "#111827";
       g.fillText(String(v.sysid[i]) + (v.lost[i] ? " LOST" : ""), x + r + 2, y - r);
     }
     if (v.lost[i]) {
@@ -227,12 +303,19 @@ function drawAlt(s) {
     g.beginPath(); g.moveTo(l, Y(a)); g.lineTo(W, Y(a)); g.stroke(); g.fillText(`${+a.toFixed(2)} m`, 2, Y(a) + 4);
   }
   const n = v.sysid.length, w = (W - l - 10) / Math.max(n, 1);
+  const bars = new Map();  // one path per colour
+  g.lineWidth = Math.min(10, Math.max(2, w * 0.5)); g.fillStyle = "#374151";
   for (let i = 0; i < n; i++) {
     if (v.d[i] === null) continue;
-    const x = l + 5 + (i + 0.5) * w, a = -v.d[i];
-    g.strokeStyle = v.lost[i] ? "#9ca3af" : color(v.sysid[i]); g.lineWidth = Math.min(10, Math.max(2, w * 0.5));
-    g.beginPath(); g.moveTo(x, Y(0)); g.lineTo(x, Y(Math.max(a, 0))); g.stroke();
-    if (n <= 40) { g.fillStyle = "#374151"; g.fillText(String(v.sysid[i]), x - 4, H - 4); }
+    const c = v.lost[i] ? "#9ca3af" : color(v.sysid[i]);
+    if (!bars.has(c)) bars.set(c, []);
+    bars.get(c).push(i);
+    if (n <= 40) g.fillText(String(v.sysid[i]), l + 5 + (i + 0.5) * w - 4, H - 4);
+  }
+  for (const [c, idx] of bars) {
+    g.strokeStyle = c; g.beginPath();
+    for (const i of idx) { const x = l + 5 + (i + 0.5) * w; g.moveTo(x, Y(0)); g.lineTo(x, Y(Math.max(-v.d[i], 0))); }
+    g.stroke();
   }
 }
 
