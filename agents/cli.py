@@ -244,11 +244,14 @@ class SigningPersistence:
 def vehicle_signings(args, sysids: list[int], clock: Callable[[], float] = time.time):
     """(each vehicle's link.signing.Signing, the state file or None, the key file's key): the key from
     --signing-key, or the one a SETUP_SIGNING left in the state file; the timestamp reloaded + 60 s."""
-    from link.signing import OFF_KEY, Signing, SigningError, default_state_path, load_key, load_state, \
-        resume_timestamp
+    from link.signing import OFF_KEY, Signing, SigningError, default_state_path, key_file_warning, load_key, \
+        load_state, resume_timestamp
 
     try:
         file_key = load_key(args.signing_key) if args.signing_key else OFF_KEY
+        warning = key_file_warning(args.signing_key) if args.signing_key else None
+        if warning:
+            print(f"swarm-sitl: warning: {warning}", file=sys.stderr)
         path = args.signing_state or (default_state_path(args.signing_key) if args.signing_key else None)
         state = load_state(path) if path else {}
     except SigningError as exc:

@@ -69,7 +69,8 @@ from pathlib import Path
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.trust import SeqWindow
-from link.signing import MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningError, frame_msg_id, key_id, load_key
+from link.signing import (MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningError, frame_msg_id, key_file_warning,
+                          key_id, load_key)
 from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport, line_rate_bytes_s,
                          parse_serial_device)
 from link.tables import BoundedTable
@@ -454,6 +455,9 @@ def open_signing(key_file: str | None, *, allow_unsigned: bool = False,
         key = load_key(key_file)
     except SigningError as exc:
         raise LinkError(str(exc)) from None
+    warning = key_file_warning(key_file)
+    if warning:
+        _warn_stderr(warning)
     return Signing(key, clock=clock, allow_unsigned=allow_unsigned)
 
 

@@ -107,6 +107,17 @@ def load_key(path: str | os.PathLike) -> bytes:
     return key_from_text(text)
 
 
+def key_file_warning(path: str | os.PathLike) -> str | None:
+    """One line if a key file can be read by others than its owner (as ssh warns), else None."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    if mode & 0o077:
+        return f"signing key file {path} can be read by others (mode {mode & 0o777:o}): chmod 600 it"
+    return None
+
+
 def key_id(key: bytes) -> str:
     """A short public name of a key (first 8 hex digits of SHA-256 of it): shown, never the key itself."""
     return hashlib.sha256(key).hexdigest()[:8]

@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from link.signing import (EPOCH_2015_UNIX_S, NEW_STREAM_WINDOW, OFF_KEY, RESUME_MARGIN, Signing, SigningError,
-                          Verdict, default_state_path, key_from_text, load_key, load_state, resume_timestamp,
-                          save_state, timestamp_at)
+                          Verdict, default_state_path, key_file_warning, key_from_text, load_key, load_state,
+                          resume_timestamp, save_state, timestamp_at)
 
 KEY = key_from_text("correct horse battery staple")
 OTHER = key_from_text("another passphrase")
@@ -78,8 +78,10 @@ def test_key_files(tmp_path):
     (tmp_path / "bin").write_bytes(b"\xff\xfe\x00")
     with pytest.raises(SigningError, match="not text"):
         load_key(tmp_path / "bin")
-    for e in ("is empty", "cannot read"):
-        assert "\n" not in e
+    (tmp_path / "hex").chmod(0o644)
+    assert "chmod 600" in key_file_warning(tmp_path / "hex")
+    (tmp_path / "hex").chmod(0o600)
+    assert key_file_warning(tmp_path / "hex") is None
 
 
 def test_state_file_round_trip_and_merge(tmp_path):

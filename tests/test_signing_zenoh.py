@@ -10,17 +10,18 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agents.mavlink_endpoint import MavlinkEndpoint
 from link.signing import Signing, key_from_text
-from tests.test_zenoh_link import pair  # noqa: F401 - the fixture
+from tests.test_zenoh_link import pair
 from tests.zenoh_support import wait_until
 
 pytestmark = pytest.mark.network
+__all__ = ["pair"]  # the fixture, shared with tests/test_zenoh_link.py
 
 KEY = key_from_text("zenoh swarm")
 WRONG = key_from_text("zenoh intruder")
 
 
 @pytest.mark.timeout(30)
-def test_signed_both_ways_over_zenoh_and_forgeries_refused(pair):  # noqa: F811
+def test_signed_both_ways_over_zenoh_and_forgeries_refused(pair):
     vlink, gcs = pair
     gcs.signing = Signing(KEY, clock=time.time)
     v1 = vlink.transport(1)
