@@ -24,7 +24,8 @@ def test_signed_paper_s1_over_udp_and_a_wrong_key_gets_nothing(tmp_path, capsys)
     wrong.write_text(os.urandom(32).hex() + "\n")
     gcs_port = free_udp_port()
     t_start = time.time()
-    sitl = start_sitl(tmp_path, "paper-s1", gcs_port, 5.0, "ardupilot", ("--signing-key", str(key)))
+    # 3x, not the e2e tests' 5x: this test is about signing; a slower pace leaves a loaded host more headroom
+    sitl = start_sitl(tmp_path, "paper-s1", gcs_port, 3.0, "ardupilot", ("--signing-key", str(key)))
     connect = ["--connect", f"udpin:127.0.0.1:{gcs_port}", "--quiet", "--no-plots"]
     try:
         code = main(["run", "paper-s1", "--out", str(tmp_path / "wrong"), *connect, "--wait-timeout", "4",
