@@ -17,6 +17,7 @@ from gcs.mission import Mission, MissionConfig, MissionError, Phase
 from gcs.station import Station
 from gcs.web import WebError
 from gcs.web import commands as web_commands
+from gcs.web.sidecar import ViewRecorder
 from link.transport import RealtimeGc
 from scenarios.spec import ScenarioError, add_safety_arguments
 
@@ -180,9 +181,12 @@ def run_command(args) -> int:
         if args.web is not None:
             web = web_commands.start_view(station, args.web, mission=lambda: mission)
 
+        view_record = ViewRecorder(station, lambda: mission)  # the replay's phase, slots, errors
+
         def commit_outputs(m: Mission) -> None:
             if tlog.deferred and m.participants:
                 tlog.commit()
+            view_record.tick()
             if web is not None:
                 web.tick()
 
@@ -194,6 +198,7 @@ def run_command(args) -> int:
             metrics, written = report.write_outputs(mission, out, plots=not args.no_plots, extra={
                 "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
                 "tlog_frames": tlog.frames, "links": link.link_report(), "signing": link.signing_report()})
+            view_record.save_beside(tlog_path)
     finally:
         if web is not None:
             web.close()

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from gcs.mission import Phase
+from gcs.web.sidecar import ViewRecorder, sidecar_path
 from gcs.web.server import ACK_TIMEOUT_S, WINDOW, LatestSlot, WebServer, json_safe, parse_web_address
 from gcs.web.view import WebView
 from link.transport import free_udp_port
@@ -46,6 +47,8 @@ class Live:
     def __init__(self, tlog_path=None) -> None:
         self.h = harness.build(load("paper-s1"), personalities=["ardupilot", "px4", "ardupilot"], tlog_path=tlog_path)
         self.view = WebView(self.h.station, mission=lambda: self.h.mission).start(out=lambda s: None)
+        # as swarm-gcs run: the replay's sidecar beside the tlog
+        self.record = ViewRecorder(self.h.station, lambda: self.h.mission) if tlog_path is not None else None
 
     def step(self, seconds: float) -> None:
         h = self.h
@@ -53,6 +56,8 @@ class Live:
             h.swarm.step()
             h.clock.t = h.swarm.t_s
             h.mission.step(h.station.poll())
+            if self.record is not None:
+                self.record.tick()
             self.view.tick()
 
     def until(self, cond, max_s: float) -> None:
@@ -193,6 +198,36 @@ def test_hold_with_the_token_hands_the_vehicles_to_their_hold_mode(live, tmp_pat
     _no_errors(page)
 
 
+@pytest.mark.timeout(60)
+def test_rtl_with_the_token_sends_the_vehicles_home(live, tmp_path):
+    lv, page = live  # runs after hold: vehicles 1 and 2 hold in the air, the mission handed over
+    fleet = lv.h.station.fleet
+    pos0 = fleet.pos_ned_m[:2].copy()
+    held = [fleet.vehicles[s].custom_mode for s in (1, 2)]
+    n0 = len(page.js("window.quadswarm.replies"))
+    page.js("window.quadswarm.send({type: 'command', command: 'rtl'})")  # no token: refused, nothing moves
+    page.wait("n => window.quadswarm.replies.length > n", n0)
+    assert page.js("window.quadswarm.replies")[n0]["text"].startswith("refused")
+    lv.step(0.5)
+    assert not lv.view.busy() and [fleet.vehicles[s].custom_mode for s in (1, 2)] == held
+    page.wait_fleet_time(lv.published().fleet_t_s)
+    assert {r["sysid"]: r["cells"][3] for r in page.rows()}[1] == "LOITER"
+    page.page.fill("#token", lv.view.token)
+    page.page.click("button[data-cmd=rtl]")
+    page.wait("() => window.quadswarm.replies.some(r => r.ok && r.command === 'rtl')")
+    lv.until(lambda: not lv.view.busy(), 10.0)  # each switch confirmed in its HEARTBEAT
+    lv.step(4.0)  # and the vehicles' own RTL flies them: up to the return altitude, then home
+    page.wait_fleet_time(lv.published().fleet_t_s)
+    modes = {r["sysid"]: r["cells"][3] for r in page.rows()}
+    assert modes[1] == "RTL" and modes[2] == "RTL", modes
+    events = page.js("document.getElementById('events').innerText")
+    assert "vehicle 1: rtl (RTL) ok" in events and "vehicle 2: rtl (RTL) ok" in events
+    pos = fleet.pos_ned_m[:2]
+    assert np.all(pos[:, 2] < pos0[:, 2] - 1.0), (pos0, pos)  # climbing to the return altitude
+    page.screenshot(tmp_path / "rtl.png")
+    _no_errors(page)
+
+
 @pytest.mark.timeout(90)
 def test_replay_reaches_the_end_of_a_recorded_tlog(browser, tmp_path):
     from gcs.web.replay import Player, load as load_replay, make_server
@@ -200,14 +235,28 @@ def test_replay_reaches_the_end_of_a_recorded_tlog(browser, tmp_path):
     tlog = tmp_path / "flight.tlog"
     lv = Live(tlog_path=tlog)
     try:
-        lv.until(lambda: lv.h.mission.phase == Phase.FLY and lv.h.mission.mission_time() > 6.0, 60.0)
+        lv.until(lambda: lv.h.mission.phase == Phase.FLY and lv.h.mission.mission_time() > 4.0, 60.0)
+        seen = lv.view.builder.build()  # what the live page showed at this instant
+        lv.until(lambda: lv.h.mission.mission_time() > 6.0, 10.0)
         final = lv.h.station.fleet.pos_ned_m[:3].copy()
+        final_fleet_t = lv.h.station.fleet.t_s
+        assert lv.record.save_beside(tlog) == sidecar_path(tlog)
     finally:
         lv.close()
     rec = load_replay(tlog)
-    assert rec.end_s > 8.0 and rec.bad == 0 and rec.gcs_frames > 100
+    assert rec.end_s > 8.0 and rec.bad == 0 and rec.gcs_frames > 100 and rec.mission
     assert rec.frames[-1].sysid == [1, 2, 3]
     assert np.allclose(rec.frames[-1].pos_ned_m, final, atol=0.05)
+    assert rec.frames[-1].fleet_t_s == pytest.approx(final_fleet_t, abs=0.05)  # the live fleet's time, again
+    # the mission as the live page showed it (the sidecar, recorded every 0.1 s of fleet time)
+    k = max(i for i, f in enumerate(rec.frames) if f.fleet_t_s <= seen.fleet_t_s)
+    again = rec.frames[k]
+    assert seen.fleet_t_s - again.fleet_t_s < 0.2
+    assert again.phase == seen.phase and again.leader == seen.leader == 1 and again.role == seen.role
+    assert again.t_s == pytest.approx(seen.t_s, abs=0.2)
+    assert again.slots_ned_m.shape == (2, 3) and np.allclose(again.slots_ned_m, seen.slots_ned_m, atol=0.25)
+    assert np.allclose(again.err_m, seen.err_m, atol=0.05, equal_nan=True)
+    assert again.hist_len > 10 and any(e[2] == "phase" for e in again.events)
     server = make_server("127.0.0.1", 0).start()
     stop = threading.Event()
     player = Player(rec, server, speed=1.0)
@@ -228,6 +277,12 @@ def test_replay_reaches_the_end_of_a_recorded_tlog(browser, tmp_path):
         page.page.click("#play")
         page.wait("() => window.quadswarm.last.extra.t_s >= window.quadswarm.last.extra.end_s"
                   " && !window.quadswarm.last.extra.playing", timeout_s=30.0)
+        page.wait("() => window.quadswarm.frames > 0 && !window.quadswarm.drawPending")  # the last one drawn
+        last = page.js("window.quadswarm.last")
+        assert last["phase"] == rec.frames[-1].phase and last["phase"] in ("spread", "form-up", "path")
+        assert page.js("document.getElementById('phase').textContent") == last["phase"]
+        assert len(last["slots"]) == 2 and page.js("window.quadswarm.histLen") > 10  # slots, the error plot
+        assert "phase" in page.js("document.getElementById('events').innerText")
         v = page.js("window.quadswarm.last.v")
         assert v["sysid"] == [1, 2, 3]
         assert np.allclose(np.column_stack((v["n"], v["e"], v["d"])), final, atol=0.05)
@@ -375,6 +430,10 @@ def test_run_web_over_udp_land_from_the_page_with_the_token(browser, tmp_path):
         metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
         assert any("landing requested" in str(e) for e in metrics["events"]), metrics["events"]
         assert metrics["outcome"] != "COMPLETE" and not metrics["lost"]
+        from gcs.web.replay import load as load_replay
+
+        rec = load_replay(tmp_path / "out" / "flight.tlog")  # with the sidecar swarm-gcs run wrote beside it
+        assert rec.mission and {f.phase for f in rec.frames} >= {"take-off", "land (requested)"}
         assert url_token.startswith(url)
     finally:
         _stop(page, *(gcs, sitl))

@@ -7,7 +7,8 @@ start; playing, pausing, the speed and the time slider then only pick which one 
 GCS sent (its own sysid) are ignored, except that they are counted.
 
 When the tlog lies beside the `log.npz` that swarm-gcs run writes, the leader's recorded reference path is drawn
-too.
+too; beside its `flight.view.npz` (gcs/web/sidecar.py), the mission as the live page showed it: the phase and
+mission time, the roles, the formation slots, the errors (table and plot) and the mission's events.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from gcs.fleet import Fleet
 from gcs.web import WebError
 from gcs.web.server import WebServer
+from gcs.web.sidecar import load_sidecar, sidecar_path
 from gcs.web.snapshot import Encoder, Snapshot, SnapshotBuilder
 
 KEYFRAME_S = 0.1
@@ -90,6 +92,7 @@ class Recording:
     decoded: int
     bad: int
     gcs_frames: int
+    mission: bool = False  # the sidecar was there: phase, slots, errors and the mission's events are shown
 
 
 def load(path: Path, keyframe_s: float = KEYFRAME_S) -> Recording:
@@ -101,6 +104,29 @@ def load(path: Path, keyframe_s: float = KEYFRAME_S) -> Recording:
     st = _ReplayStation(lambda: now[0])
     builder = SnapshotBuilder(st, kind="replay")
     ref = _reference_path(Path(path).with_name("log.npz"))
+    side = load_sidecar(sidecar_path(path))
+    pending = list(side.events) if side is not None else []
+    last_k = [-1]
+
+    def keyframe() -> Snapshot:
+        k = side.index(st.fleet.t_s) if side is not None else None
+        if k is not None:
+            for j in range(last_k[0] + 1, k + 1):  # the records since the last keyframe: error history
+                point = side.hist_point(j)
+                if point is not None:
+                    builder._push_hist(point)
+            last_k[0] = max(last_k[0], k)
+        while pending and pending[0][0] <= st.fleet.t_s:
+            _, t_mission, kind, text = pending.pop(0)
+            builder.event(kind, text, t_mission)
+        snap = builder.build()
+        if ref is not None:
+            snap.ref_path_ne_m, snap.ref_version = ref, 1
+        snap.phase = "replay"
+        if k is not None:
+            side.overlay(snap, k)
+        return snap
+
     times: list[float] = []
     frames: list[Snapshot] = []
     decoded = gcs = 0
@@ -115,13 +141,13 @@ def load(path: Path, keyframe_s: float = KEYFRAME_S) -> Recording:
         st.fleet.check_lost()
         while now[0] - t_first >= next_t:
             times.append(next_t)
-            frames.append(_with_ref(builder.build(), ref))
+            frames.append(keyframe())
             next_t += keyframe_s
     end = now[0] - t_first
     if not times or times[-1] < end:
         times.append(end)
-        frames.append(_with_ref(builder.build(), ref))
-    return Recording(times, frames, end, decoded, bad, gcs)
+        frames.append(keyframe())
+    return Recording(times, frames, end, decoded, bad, gcs, mission=side is not None)
 
 
 def _reference_path(npz: Path) -> np.ndarray | None:
@@ -135,13 +161,6 @@ def _reference_path(npz: Path) -> np.ndarray | None:
     step = max(1, len(ref) // 400)
     ref = ref[::step, :2]
     return ref[np.all(np.isfinite(ref), axis=1)]
-
-
-def _with_ref(snap: Snapshot, ref: np.ndarray | None) -> Snapshot:
-    if ref is not None:
-        snap.ref_path_ne_m, snap.ref_version = ref, 1
-    snap.phase = "replay"
-    return snap
 
 
 class Player:

@@ -15,7 +15,7 @@ The wire format (little-endian), one message per snapshot:
 
 The head carries N and M, the mission's scalars, the events new to that client, and what changes seldom only
 when it changed for that client: the vehicles' discrete columns (sysid, autopilot, mode, armed, role, lost) as
-`v`, the reference path, the error history.
+`v`, the reference path, the error history (whole the first time, then the points it lacks).
 
 Frames and units: positions are the fleet's common NED frame, metres; yaw is degrees from north, clockwise
 (NED heading); times are seconds of mission time once a mission flies (fleet time before, and in `watch`).
@@ -312,7 +312,7 @@ class Encoder:
     What every client gets is encoded once per snapshot; per client, `client` (its own dict) remembers what it
     already has, so the discrete columns, the reference path, the error history and the event log go only when
     new to it: the columns when they changed, the path when its version changed, the history once (and after a
-    replay's seek), the events newer than its last.
+    replay's seek or a thinning), then the points newer than its last, the events newer than its last.
     """
 
     def __init__(self) -> None:
@@ -343,9 +343,13 @@ class Encoder:
                 p = snap.ref_path_ne_m
                 self._ref = (snap.ref_version, "null" if p is None else _numbers(p, 3))
             parts.append(',"ref_path":' + self._ref[1])
-        if not client.get("hist"):
-            client["hist"] = True
+        have = client.get("hist_len", -1)
+        if client.get("hist_id") != id(snap.hist) or have > snap.hist_len:  # new to it, or thinned since
             parts.append(',"hist":' + _numbers(np.array(snap.hist[:snap.hist_len], dtype=float).reshape(-1, 3), 4))
+        elif snap.hist_len > have:  # every point since its last (it may have skipped snapshots)
+            parts.append(',"hist_add":' + _numbers(np.array(snap.hist[have:snap.hist_len], dtype=float)
+                                                   .reshape(-1, 3), 4))
+        client["hist_id"], client["hist_len"] = id(snap.hist), snap.hist_len
         parts.append("}")
         text = "".join(parts).encode()
         pad = -(4 + len(text)) % 4
@@ -368,7 +372,7 @@ class Encoder:
             "phase": snap.phase, "scenario": snap.scenario, "leader": snap.leader, "n": n,
             "m": None if snap.slots_ned_m is None else len(slots),
             "obstacles": [list(o) for o in snap.obstacles],
-            "hist_point": list(snap.hist[snap.hist_len - 1]) if snap.hist_len else None, "extra": snap.extra,
+            "extra": snap.extra,
             "ref_version": snap.ref_version}), separators=(",", ":"))[:-1]
         cols = json.dumps({"sysid": snap.sysid, "autopilot": snap.autopilot, "mode": snap.mode,
                            "armed": snap.armed, "role": snap.role, "lost": snap.lost}, separators=(",", ":"))

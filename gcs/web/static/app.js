@@ -99,12 +99,8 @@ function onSnapshot(s) {
   if (jumped) { state.seek = seek; state.trails.clear(); state.hist = []; state.events.clear(); q.lostAt = {}; }
   if ("ref_path" in s) state.ref = s.ref_path;  // sent when it changes
   q.refPath = state.ref;
-  if (s.hist) state.hist = s.hist.slice();
-  else if (s.hist_point) {
-    const h = state.hist;
-    if (!h.length || s.hist_point[0] > h[h.length - 1][0]) h.push(s.hist_point);
-    if (h.length > 8000) state.hist = h.filter((_, i) => i % 2 === 0);
-  }
+  if (s.hist) state.hist = s.hist.slice();  // the whole error history (the first time), then what is new
+  else if (s.hist_add) for (const p of s.hist_add) state.hist.push(p);
   const v = s.v, trailMax = v.sysid.length > 40 ? TRAIL_MAX_LARGE : TRAIL_MAX;  // a large fleet: short trails
   for (let i = 0; i < v.sysid.length; i++) {
     const id = v.sysid[i];
@@ -126,6 +122,7 @@ function onSnapshot(s) {
   // the drawing waits for the next animation frame (several snapshots in one frame: drawn once); the server
   // is told the page is ready for another once it is drawn
   state.pending += 1;
+  q.drawPending = true;
   if (!state.frameAsked) {
     state.frameAsked = true;
     requestAnimationFrame(frame);
@@ -143,6 +140,8 @@ function frame() {
   drawErr();
   window.quadswarm.busyMs += performance.now() - c0;
   window.quadswarm.frames += 1;
+  window.quadswarm.histLen = state.hist.length;
+  window.quadswarm.drawPending = false;
   for (; state.pending > 0; state.pending--) window.quadswarm.send({ type: "ack" });
 }
 
