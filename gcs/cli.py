@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from gcs.link import DEFAULT_CONNECTION, GcsLink, LinkError, TlogWriter, open_signing
+from gcs.events import NOTABLE, EventKind
 from gcs.mission import Mission, MissionConfig, MissionError, Phase
 from gcs.station import Station
 from gcs.web import WebError
@@ -268,7 +269,7 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
                     mission.error = (mission.error or "") + f"; gave up landing: {type(exc).__name__}: {exc}"
                     break
                 if mission.phase != Phase.LAND:
-                    mission._fail(f"internal error ({type(exc).__name__}: {exc}); landing every vehicle")
+                    mission.fail(f"internal error ({type(exc).__name__}: {exc}); landing every vehicle")
                 fresh = []
             if intr.count > handled:
                 handled = intr.count
@@ -284,12 +285,10 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
                     mission.error = (mission.error or "interrupted") + "; left at once (third Ctrl-C)"
                     break
             while n_events < len(mission.events):
-                t_ev, text = mission.events[n_events]
+                ev = mission.events[n_events]
                 n_events += 1
-                if "failsafe set" in text or not quiet and (
-                        "lost" in text or "promoted" in text or "dropped" in text or "FAILED" in text
-                        or "warning" in text or "not on the" in text):  # a changed failsafe: even when quiet
-                    print(("\r" if tty else "") + f"swarm-gcs: t={t_ev:.1f}s {text}".ljust(150 if tty else 0),
+                if ev.kind is EventKind.FAILSAFE or not quiet and ev.kind in NOTABLE:  # a changed failsafe: even when quiet
+                    print(("\r" if tty else "") + f"swarm-gcs: t={ev.t_s:.1f}s {ev.text}".ljust(150 if tty else 0),
                           flush=True)
             now = time.monotonic()
             if not quiet and now - last_print >= (0.25 if tty else 1.0):
@@ -300,7 +299,7 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
                     line = f"{line}  {sig}"
                 print(("\r" + line[:150].ljust(150)) if tty else line, end="" if tty else "\n", flush=True)
             if max_wall_s is not None and now - t_start > max_wall_s and mission.phase != Phase.LAND:
-                mission._fail(f"did not finish within {max_wall_s:g} wall seconds")
+                mission.fail(f"did not finish within {max_wall_s:g} wall seconds")
             if not fresh:
                 station.wait(0.02)
     if tty and not quiet:

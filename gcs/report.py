@@ -150,7 +150,7 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
         metrics["gcs_command_lag_p50_s"] = float(np.percentile(lag, 50))
         metrics["gcs_command_lag_p99_s"] = float(np.percentile(lag, 99))
     metrics["gcs_commands_sent"] = m.commands_sent
-    metrics["events"] = [f"{t:.2f} {text}" for t, text in m.events]
+    metrics["events"] = [e.line() for e in m.events]
     if extra:
         metrics.update(extra)
     p = out_dir / "metrics.json"

@@ -97,13 +97,13 @@ def test_a_failure_mid_path_lands_every_vehicle_and_waits_for_every_disarm():
     h = harness.build(load("paper-s1-d1"), personalities=["ardupilot", "px4", "ardupilot"])
     lost = drop_first_lands(h, 18571, 2)
     try:
-        obs = fly_injected(h, lambda m: m._fail("injected failure"))
+        obs = fly_injected(h, lambda m: m.fail("injected failure"))
         m = h.mission
         assert m.phase == Phase.FAILED and m.error == "injected failure", (m.phase, m.error)
         assert lost["dropped"] == 2
         assert not any(v.armed for v in h.swarm.vehicles), [v.armed for v in h.swarm.vehicles]
         assert m.end_state == {1: "disarmed", 2: "disarmed", 3: "disarmed"}
-        assert any("vehicle 2: LAND mode" in text for _, text in m.events)
+        assert any("vehicle 2: LAND mode" in text for text in (e.text for e in m.events))
         obs.check_landed_softly()
     finally:
         h.close()
@@ -125,7 +125,7 @@ def test_the_flight_ending_in_the_air_never_sends_idle_thrust():
         assert m.finished
         obs.check_landed_softly()
         assert not any(v.armed for v in h.swarm.vehicles)
-        assert not m.succeeded and any("still in the air" in text for _, text in m.events), m.events[-3:]
+        assert not m.succeeded and any("still in the air" in text for text in (e.text for e in m.events)), m.events[-3:]
     finally:
         h.close()
 
@@ -137,14 +137,14 @@ def test_an_internal_error_in_flight_lands_every_vehicle_before_the_gcs_returns(
     h = harness.build(load("paper-s1-d1"))
     obs = Observer(h)
     m = h.mission
-    real = m._command_followers
+    real = m.commander._command_followers
 
     def broken(fol):
         if m.mission_time() >= FAIL_AT_S:
             raise ZeroDivisionError("injected bug")
         real(fol)
 
-    monkeypatch.setattr(m, "_command_followers", broken)
+    monkeypatch.setattr(m.commander, "_command_followers", broken)
     steps = {"n": 0}
 
     class NoReturn(BaseException):  # not an Exception: fly() must not take it for a bug of its own
@@ -267,7 +267,7 @@ def test_a_follower_lost_and_found_again_in_the_air_is_landed_never_given_idle_t
         # pairs are not checked: vehicle 2 lands where it drifted while silent, and the formation's own landing
         # does not avoid it (measured 0.32 m from the leader on the ground; collision avoidance is issue 12's)
         obs.check_landed_softly(pairs=False)
-        assert any("vehicle 2 is back, out of the formation: landing it" in text for _, text in m.events)
+        assert any("vehicle 2 is back, out of the formation: landing it" in text for text in (e.text for e in m.events))
         assert m.finished and not any(v.armed for v in h.swarm.vehicles)
     finally:
         h.close()
@@ -293,7 +293,7 @@ def test_setup_sets_each_vehicles_gcs_loss_failsafe_to_land_unless_kept(keep):
             break
     assert m.phase == Phase.ENGAGE, (m.phase, m.error)
     got = [(p["FS_GCS_ENABLE"], p["NAV_DLL_ACT"]) for p in swarm.params]
-    lines = [text for _, text in m.events if "GCS-loss failsafe" in text]
+    lines = [text for text in (e.text for e in m.events) if "GCS-loss failsafe" in text]
     if keep:
         assert got == [(0.0, 0.0)] * 3 and not lines
     else:

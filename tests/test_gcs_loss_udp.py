@@ -78,7 +78,7 @@ def test_follower_silent_is_reported_within_3_s_and_the_others_keep_formation(tm
     # leader and follower of one process share sample times: compare sample by sample
     idx = np.searchsorted(lead[:, 0], fol[w, 0])
     d = fol[w, 1:3] - lead[np.clip(idx, 0, len(lead) - 1), 1:3]
-    slot = m.plan.slot_final_frd_m[m._rows[2], :2]
+    slot = m.plan.slot_final_frd_m[m.formation.rows[2], :2]
     err = float(np.max(np.linalg.norm(d - slot, axis=1)))
     check_thresholds({"formation_max_after_loss_m": err}, tmp_path / "flight.tlog", {"formation max": err < 0.05})
 

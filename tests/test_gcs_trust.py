@@ -441,7 +441,7 @@ def test_a_second_sitl_with_the_same_sysid_is_reported_within_1_s_and_that_vehic
 
     _step_harness(h, 90.0, hook)
     m = h.mission
-    warn = [t for t, text in m.events if "second source" in text and "dup:1" in text]
+    warn = [e.t_s for e in m.events if "second source" in e.text and "dup:1" in e.text]
     assert warn and warn[0] - state["t0"] < 1.0
     assert [(sid, "two sources" in what) for _t, sid, what in m.interference] == [(3, True)]
     assert m.phase == Phase.DONE and not m.succeeded

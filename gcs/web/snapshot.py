@@ -32,6 +32,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from gcs.events import EventKind
 from gcs.fleet import autopilot_name
 from gcs.profiles import profile_for
 from gcs.web.server import json_safe
@@ -41,6 +42,8 @@ ERROR_HISTORY_MAX = 4000
 EVENTS_SENT = 60
 REF_PATH_POINTS = 240
 RATE_WINDOW_S = 1.0
+_WEB_KIND = {EventKind.PROMOTED: "promotion", EventKind.FAILED: "refusal", EventKind.PHASE: "phase"}
+"""The page's kind (its colour) of a mission event; every other kind is "mission"."""
 SEVERITY_NAMES = ("EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO", "DEBUG")
 STATUSTEXT_KEPT = 200  # between two builds (no page open: nothing is built)
 MISSING_MM = -2 ** 31  # an int32 position the page shows as unknown
@@ -165,13 +168,10 @@ class SnapshotBuilder:
             self._mission_seen = (key, 0)
         done = self._mission_seen[1]
         evs = mission.events
-        for t, text in evs[done:]:
-            if text.startswith("vehicle ") and text.endswith(" lost"):
+        for e in evs[done:]:
+            if e.kind is EventKind.LOST:
                 continue  # the builder's own loss event says it
-            low = text.lower()
-            kind = ("promotion" if "promoted" in low else "refusal" if ("refused" in low or "failed" in low)
-                    else "phase" if low.startswith("phase ") else "mission")
-            self.event(kind, text, t)
+            self.event(_WEB_KIND.get(e.kind, "mission"), e.text, e.t_s)
         self._mission_seen = (key, len(evs))
 
     # ---- the snapshot ------------------------------------------------------------------------------
@@ -271,11 +271,11 @@ class SnapshotBuilder:
         if lead is None or not mission.followers:
             return None
         try:
-            ref = mission._slot_ref(tm)
-            yaw = mission._leader_sample(tm)[3]
+            ref = mission.formation.slot_ref(tm)
+            yaw = mission.formation.leader_sample(tm)[3]
         except (AttributeError, TypeError, ValueError):
             return None
-        rows = [mission._rows.get(f.sysid) for f in mission.followers]
+        rows = [mission.formation.rows.get(f.sysid) for f in mission.followers]
         rows = [r for r in rows if r is not None and r < len(ref.offset_frd_m)]
         off = np.asarray(ref.offset_frd_m)[rows]
         return self.st.fleet.pos_ned_m[lead.slot] + heading_to_ned(yaw, off)

@@ -1,0 +1,229 @@
+"""The commander: every fresh, recent enough sample of a participant becomes one SET_ATTITUDE_TARGET, computed at
+that sample's own time by flight.fleet_control.FleetController.
+
+* Staleness gate: telemetry older than `stale_s` in its own clock, or more than `cross_domain_stale_s` behind
+  the fleet time, never commands.
+* In flight: the leader on its reference (`Formation.leader_sample`, position LQR); the followers by the
+  sliding-mode law, grouped by sample time (one vectorised call per simulator process), against the leader's
+  latest sample carried to their time (`leader_at`), which must be as recent as theirs (`stale_s` in one clock,
+  `cross_domain_stale_s` across clocks), else they hold where they are; the others (a vehicle lost and heard
+  again) idle on the ground, or hold in the air until their LAND mode shows (`on_back` starts that landing).
+* Outside the flight: level idle on the ground, a hold in the air until the LAND mode shows.
+* Safety (flight.safety): each batch against a `SafetyScene` of the formation carried to its time, every
+  other vehicle heard an obstacle.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from flight.fleet_control import FleetController, SafetyScene, leader_at
+from flight.formation import LeaderState, SlotReference
+from flight.position import ThrustLimits
+from flight.safety import UncontrolledVehicles
+from gcs.fleet import Vehicle
+from gcs.profiles import Profile
+from gcs.recording import Recording
+from gcs.roles import Formation
+from gcs.station import Station
+from gcs.trust import AttitudeWatch
+from model import quaternion as quat
+from model.airframe import Airframe
+from scenarios.spec import ScenarioSpec
+
+IDLE_THRUST_FRACTION = 0.05
+GCS_TILT_MAX_RAD = math.radians(30.0)
+"""The inversion's tilt limit: within ArduPilot's default ANGLE_MAX (30 deg; PX4 allows 45): a steeper target is
+clipped by the firmware, and the clipped echo would read as another sender's (trust.AttitudeWatch)."""
+
+
+class Commander:
+    def __init__(self, station: Station, spec: ScenarioSpec, airframe: Airframe, formation: Formation,
+                 profiles: dict[int, Profile], *, stale_s: float, cross_domain_stale_s: float,
+                 airborne_height_m: float, recording: Recording | None) -> None:
+        self.st = station
+        self.formation = formation
+        self.profiles = profiles  # the mission's: sysid -> profile, read here
+        self.stale_s = stale_s
+        self.cross_domain_stale_s = cross_domain_stale_s
+        self.airborne_height_m = airborne_height_m
+        self.rec = recording
+        self.ctrl = FleetController(airframe, safety=spec.safety_filter(airframe),
+                                    limits=ThrustLimits(tilt_max_rad=GCS_TILT_MAX_RAD))
+        self.watch: dict[int, AttitudeWatch] = {}  # sysid -> what it was commanded and how it followed
+        self.hold_ned_m: dict[int, np.ndarray] = {}
+        self.commands_sent = 0
+        self.form_err_m: dict[int, float] = {}
+        self.lead_err_m = math.nan
+        self._flying = False
+
+    def airborne(self, v: Vehicle) -> bool:
+        """Armed and above its home (or, with no position, not reported on the ground): never idle thrust."""
+        if not v.armed:
+            return False
+        h = -float(self.st.fleet.local_ned_m[v.slot, 2])
+        if math.isfinite(h):
+            return h > self.airborne_height_m
+        return v.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
+
+    def _in_land_mode(self, v: Vehicle) -> bool:
+        prof = self.profiles[v.sysid]
+        return prof.in_mode(v, prof.land_mode)
+
+    def command(self, fresh: list[int], participants: list[Vehicle], taken_out, *, flying: bool,
+                on_back: Callable[[Vehicle], None]) -> None:
+        """Command the participants among the fresh slots (not taken out, recent enough); `flying`: the
+        formation flight (else idle or hold); `on_back(v)` for an airborne participant out of the formation."""
+        fleet = self.st.fleet
+        by_slot = fleet.by_slot
+        part = {v.sysid for v in participants}
+        fresh_v = [v for v in (by_slot[s] for s in fresh) if v.sysid in part and not v.lost
+                   and v.sysid not in taken_out and fleet.own_age_s(v) <= self.stale_s
+                   and fleet.t_s - fleet.pos_t_s[v.slot] <= self.cross_domain_stale_s]
+        if not fresh_v:
+            return
+        self._flying = flying
+        if not flying:
+            for v in fresh_v:
+                if not self.airborne(v):
+                    self._idle(v, fleet.pos_t_s[v.slot])
+                elif not self._in_land_mode(v):
+                    self._hold(v, fleet.pos_t_s[v.slot])  # until its LAND mode shows: hold where it is
+            return
+        fm = self.formation
+        lead = fm.leader
+        if lead is not None and lead in fresh_v:
+            self._command_leader(lead)
+        followers = set(fm.followers)
+        fol = [v for v in fresh_v if v is not lead and v in followers]
+        if fol:
+            self._command_followers(fol)
+        for v in fresh_v:  # participants out of the formation (one lost and found again): idle on the ground,
+            if v is not lead and v not in followers:  # landed by their LAND mode in the air (never idle thrust)
+                if not self.airborne(v):
+                    self._idle(v, fleet.pos_t_s[v.slot])
+                    continue
+                on_back(v)
+                if not self._in_land_mode(v):
+                    self._hold(v, fleet.pos_t_s[v.slot])
+
+    # ---- the commands ----------------------------------------------------------------------------
+    def _send(self, v: Vehicle, t_fleet_s: float, q_wxyz, thrust_n: float) -> None:
+        prof = self.profiles[v.sysid]
+        tb = int(round((t_fleet_s + (v.clock_offset_s or 0.0)) * 1000.0))
+        msg = prof.attitude_target(self.st, v, tb, q_wxyz, float(prof.thrust_normalised(thrust_n)))
+        self.st.link.send(msg, v.sysid)
+        self.commands_sent += 1
+        w = self.watch.get(v.sysid)
+        if w is None:
+            w = self.watch[v.sysid] = AttitudeWatch()
+        w.commanded(t_fleet_s, msg.q)
+        if self.rec is not None and self._flying:
+            # how far the fleet's clock had run past the sample when its command left: the GCS's lag in
+            # the vehicles' time (grows when the SITL runs faster than the GCS can follow)
+            self.rec.latency_s.append(self.st.fleet.t_s - t_fleet_s)
+
+    def _idle(self, v: Vehicle, t_fleet_s: float) -> None:
+        """Level at the current heading; zero thrust, or a spin-up idle (IDLE_THRUST_FRACTION) when armed,
+        as ArduPilot's MOT_SPIN_ARM: the motors turn, the vehicle stays on the ground."""
+        q = self.st.fleet.q_wxyz[v.slot]
+        yaw = float(quat.yaw_of(q)) if np.all(np.isfinite(q)) else 0.0
+        thrust = IDLE_THRUST_FRACTION * self.profiles[v.sysid].max_thrust_n if v.armed else 0.0
+        self._send(v, t_fleet_s, quat.from_euler(0.0, 0.0, yaw), thrust)
+
+    def _hold(self, v: Vehicle, t_fleet_s: float) -> None:
+        """Hold where the vehicle was when it began holding (position LQR, level, its heading)."""
+        fleet = self.st.fleet
+        s = v.slot
+        hold = self.hold_ned_m.setdefault(v.sysid, fleet.pos_ned_m[s].copy())
+        yaw = quat.yaw_of(fleet.q_wxyz[s]) if np.all(np.isfinite(fleet.q_wxyz[s])) else 0.0
+        sp = self.ctrl.track(fleet.pos_ned_m[s:s + 1], fleet.vel_ned_m_s[s:s + 1], hold[None], np.zeros((1, 3)),
+                             np.zeros((1, 3)), np.array([yaw]), scene=self._safety_scene(t_fleet_s, [s]))
+        self._send(v, t_fleet_s, sp.q_wxyz[0], sp.thrust_n[0])
+        self._note_safety(t_fleet_s, [v])
+
+    def _command_leader(self, lead: Vehicle) -> None:
+        fleet = self.st.fleet
+        s = lead.slot
+        tm = fleet.pos_t_s[s] - self.formation.t0_s
+        p, vv, a, yaw, _, _ = self.formation.leader_sample(tm)
+        sp = self.ctrl.track(fleet.pos_ned_m[s:s + 1], fleet.vel_ned_m_s[s:s + 1], p[None], vv[None], a[None],
+                             np.array([yaw]), scene=self._safety_scene(fleet.pos_t_s[s], [s]))
+        self._send(lead, fleet.pos_t_s[s], sp.q_wxyz[0], sp.thrust_n[0])
+        self._note_safety(fleet.pos_t_s[s], [lead])
+        self.lead_err_m = float(np.linalg.norm(fleet.pos_ned_m[s] - p))
+        if self.rec is not None:
+            self.rec.leader_ref.append((tm, p[0], p[1], p[2], yaw, lead.sysid))
+
+    def _command_followers(self, fol: list[Vehicle]) -> None:
+        fleet = self.st.fleet
+        fm = self.formation
+        lead = fm.leader
+        slots = np.array([v.slot for v in fol])
+        t_f = fleet.pos_t_s[slots]
+        ok = np.zeros(len(fol), dtype=bool)
+        if lead is not None and not lead.lost:
+            bound = np.array([self.stale_s if v.domain is lead.domain else self.cross_domain_stale_s for v in fol])
+            ok = np.abs(t_f - fleet.pos_t_s[lead.slot]) <= bound
+        # followers whose leader is stale hold where they are
+        for j in np.flatnonzero(~ok):
+            self._hold(fol[j], t_f[j])
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            return
+        for v in (fol[j] for j in idx):
+            self.hold_ned_m.pop(v.sysid, None)
+        rows_map = fm.rows
+        ls = lead.slot
+        # group by sample time (followers of one SITL share it): one vectorised call per group
+        for t in np.unique(t_f[idx]):
+            g = idx[t_f[idx] == t]
+            tm = t - fm.t0_s
+            lp, lv, la, yaw, yaw_rate, yaw_acc = fm.leader_sample(tm)
+            dt = np.full(g.size, t - fleet.pos_t_s[ls])
+            pos_l, vel_l = leader_at(fleet.pos_ned_m[ls], fleet.vel_ned_m_s[ls], la, dt)
+            k = g.size
+            leader = LeaderState(pos_l, vel_l, np.broadcast_to(la, (k, 3)), np.full(k, yaw), np.full(k, yaw_rate),
+                                 np.full(k, yaw_acc))
+            ref = fm.slot_ref(tm)
+            rows = np.array([rows_map[fol[j].sysid] for j in g])
+            sref = SlotReference(ref.offset_frd_m[rows],
+                                 None if ref.rate_frd_m_s is None else np.broadcast_to(ref.rate_frd_m_s, ref.offset_frd_m.shape)[rows],
+                                 None if ref.acc_frd_m_s2 is None else np.broadcast_to(ref.acc_frd_m_s2, ref.offset_frd_m.shape)[rows])
+            fs = slots[g]
+            sp, out = self.ctrl.follow(leader, fleet.pos_ned_m[fs], fleet.vel_ned_m_s[fs], sref,
+                                       scene=self._safety_scene(t, fs))
+            self._note_safety(t, [fol[j] for j in g])
+            err = np.linalg.norm(out.error_frd_m, axis=1)
+            for n_, j in enumerate(g):
+                v = fol[j]
+                self._send(v, t, sp.q_wxyz[n_], sp.thrust_n[n_])
+                self.form_err_m[v.sysid] = float(err[n_])
+
+    # ---- safety (flight.safety through FleetController) ------------------------------------------
+    def _safety_scene(self, t_s: float, slots) -> SafetyScene | None:
+        """The filter's view for commands at fleet time t_s to the vehicles in `slots`: the vehicles flying in
+        the formation (carried to t_s), and every other vehicle heard (lost, silent, not in the mission) as an
+        obstacle with its last state and that state's age."""
+        if self.ctrl.safety is None:
+            return None
+        fleet = self.st.fleet
+        fm = self.formation
+        flying = [v.slot for v in ([fm.leader] if fm.leader is not None else []) + fm.followers if not v.lost]
+        flying += [s for s in slots if s not in flying]
+        idx = np.array(flying, dtype=int)
+        dt = (t_s - fleet.pos_t_s[idx])[:, None]
+        pos = fleet.pos_ned_m[idx] + fleet.vel_ned_m_s[idx] * np.where(np.isfinite(dt), dt, 0.0)
+        other = np.array(sorted(v.slot for v in fleet.vehicles.values() if v.slot not in set(flying)), dtype=int)
+        others = UncontrolledVehicles(fleet.pos_ned_m[other], fleet.vel_ned_m_s[other], t_s - fleet.pos_t_s[other])
+        rows = np.array([flying.index(s) for s in slots], dtype=int)
+        return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others)
+
+    def _note_safety(self, t_s: float, vehicles: list[Vehicle]) -> None:
+        if self.rec is not None and self.ctrl.last_changed.any():
+            for v, changed in zip(vehicles, self.ctrl.last_changed):
+                if changed:
+                    self.ctrl.stats.changed_at.append((t_s, v.sysid))

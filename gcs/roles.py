@@ -1,0 +1,119 @@
+"""Who leads, who follows which slot, and where each should be: the formation's roles and references over a
+mission, and the promotion of a follower when the leader goes.
+
+Mission time is fleet time - `t0_s`.  The leader flies `trajectory` (the plan's, shifted by `shift_ned_m` for a
+promoted leader, replaced by a vertical landing on request); follower `followers[j]` flies row `rows[sysid]` of
+the slot reference: the plan's, or a `SlotTransition` once the slots changed in flight.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flight.fleet_control import SlotTransition, assign_slots
+from flight.formation import SlotReference
+from flight.planner import Trajectory, landing
+from flight.shapes import formation_slots
+from gcs.fleet import Fleet, Vehicle
+from model.geometry import ned_to_heading
+from scenarios.mission import MissionPlan
+from scenarios.spec import ScenarioSpec
+
+
+class Formation:
+    def __init__(self) -> None:
+        self.leader: Vehicle | None = None
+        self.followers: list[Vehicle] = []  # row j of the slot references
+        self.rows: dict[int, int] = {}  # follower sysid -> its row of the slot reference
+        self.initial_order: list[int] = []  # leader, then followers in slot order, at take-off
+        self.dropped: list[int] = []
+        self.promotions: list[tuple[float, int, int]] = []  # (mission time, old leader, new leader)
+        self.plan: MissionPlan | None = None
+        self.t0_s = math.nan
+        self.trajectory: Trajectory | None = None
+        self.shift_ned_m = np.zeros(3)
+        self.transition: SlotTransition | None = None
+        self._sample_cache = None
+
+    def start(self, plan: MissionPlan, leader: Vehicle, followers: list[Vehicle], t0_s: float) -> None:
+        self.plan = plan
+        self.trajectory = plan.leader_trajectory
+        self.leader = leader
+        self.followers = list(followers)
+        self.rows = {f.sysid: j for j, f in enumerate(self.followers)}
+        self.initial_order = [leader.sysid] + [f.sysid for f in self.followers]
+        self.t0_s = t0_s
+
+    def leader_sample(self, tm: float):
+        """The leader's reference at mission time tm: (pos, vel, acc, yaw, yaw rate, yaw acceleration) (the last
+        one is kept: leader and followers of one simulator ask for the same instant)."""
+        key = (tm, id(self.trajectory), self.shift_ned_m.tobytes())
+        if self._sample_cache is not None and self._sample_cache[0] == key:
+            return self._sample_cache[1]
+        s = self.trajectory.sample(tm)
+        out = (s.pos_ned_m + self.shift_ned_m, s.vel_ned_m_s, s.acc_ned_m_s2, s.yaw_rad, s.yaw_rate_rad_s,
+               s.yaw_acc_rad_s2)
+        self._sample_cache = (key, out)
+        return out
+
+    def slot_ref(self, tm: float) -> SlotReference:
+        """Every follower row's slot (offset, rate, acceleration in the leader's heading frame) at mission time tm."""
+        if self.transition is not None:
+            return self.transition.reference(tm)
+        return self.plan.slot_reference(tm)
+
+    def reform(self, fleet: Fleet, tm: float, shape: str, spacing_m: float, spec: ScenarioSpec) -> bool:
+        """Move the followers to `shape`/`spacing_m` from where they stand, by the optimal assignment on one
+        minimum-jerk timing; False when there is nobody to move."""
+        m = len(self.followers)
+        if self.leader is None or m == 0:
+            return False
+        slots = formation_slots(shape, m, spacing_m)
+        goal = np.column_stack((slots.offset_fr_m, slots.dz_m))
+        lp = fleet.pos_ned_m[self.leader.slot]
+        yaw = self.leader_sample(tm)[3]
+        cur = ned_to_heading(yaw, np.array([fleet.pos_ned_m[f.slot] - lp for f in self.followers]))
+        perm = assign_slots(cur, goal)
+        self.transition = SlotTransition.plan(cur, goal[perm], tm, spec.spread_v_max_m_s, spec.spread_a_max_m_s2)
+        self.rows = {f.sysid: j for j, f in enumerate(self.followers)}
+        return True
+
+    def drop(self, v: Vehicle) -> bool:
+        """A follower leaves (the others keep their slots); False if `v` is not a follower."""
+        if v not in self.followers:
+            return False
+        self.followers.remove(v)
+        self.dropped.append(v.sysid)
+        return True
+
+    def promote(self, fleet: Fleet, tm: float) -> Vehicle | None:
+        """The leader is gone: the first live follower leads, flying the leader's trajectory shifted to where it
+        is (a height shift under 0.3 m is ignored); None (and no leader) when no follower is left."""
+        old = self.leader
+        live = [f for f in self.followers if not f.lost]
+        if not live:
+            self.leader = None
+            return None
+        new = live[0]
+        ref = self.leader_sample(tm)
+        self.shift_ned_m = fleet.pos_ned_m[new.slot] - (ref[0] - self.shift_ned_m)
+        self.shift_ned_m[2] = 0.0 if abs(self.shift_ned_m[2]) < 0.3 else self.shift_ned_m[2]
+        self.followers.remove(new)
+        self.leader = new
+        fleet.set_reference(new)
+        self.promotions.append((tm, old.sysid, new.sysid))
+        return new
+
+    def land_from(self, here_ned_m: np.ndarray, tm: float, spec: ScenarioSpec, ground_z_ned_m: float) -> float:
+        """Replace the rest of the flight by a vertical landing from `here_ned_m`, the followers stopping where
+        their slots are now; returns the landing's end (mission time)."""
+        seg = landing(here_ned_m, spec.climb_v_max_m_s, spec.climb_a_max_m_s2, ground_z_ned_m=ground_z_ned_m,
+                      yaw_rad=self.leader_sample(tm)[3])
+        self.trajectory = Trajectory((seg,), tm)
+        self.shift_ned_m = np.zeros(3)
+        # the followers stop where their slots are now (a spread or a reshaping stops too)
+        if self.followers:
+            now = self.slot_ref(tm).offset_frd_m.copy()
+            self.transition = SlotTransition(now, now, tm, 1e-3)
+        return self.trajectory.t_end_s
