@@ -228,14 +228,16 @@ class SigningPersistence:
         if any(ep.signing_changed for ep in eps) or self.clock() - self._saved >= self.every_s:
             self.save()
 
-    def save(self) -> None:
+    def save(self, clean: bool = False) -> None:
+        """`clean`: at exit, after the last frame was signed (the next start resumes from it + 1, not + 60 s)."""
         from link.signing import save_state
 
         entries = {}
         for v in self.swarm.vehicles:
             s = v.ep.signing
             v.ep.signing_changed = False
-            entries[v.sysid] = {"timestamp": s.timestamp, **({"key": s.key} if s.key != self.file_key else {})}
+            entries[v.sysid] = {"timestamp": s.timestamp, "clean": clean,
+                                **({"key": s.key} if s.key != self.file_key else {})}
         save_state(self.path, entries)
         self._saved = self.clock()
         self.saves += 1
@@ -243,7 +245,8 @@ class SigningPersistence:
 
 def vehicle_signings(args, sysids: list[int], clock: Callable[[], float] = time.time):
     """(each vehicle's link.signing.Signing, the state file or None, the key file's key): the key from
-    --signing-key, or the one a SETUP_SIGNING left in the state file; the timestamp reloaded + 60 s."""
+    --signing-key, or the one a SETUP_SIGNING left in the state file; the timestamp reloaded + 60 s (+ 1 after a
+    clean exit), or the wall clock if it is later."""
     from link.signing import OFF_KEY, Signing, SigningError, default_state_path, key_file_warning, load_key, \
         load_state, resume_timestamp
 
@@ -260,7 +263,7 @@ def vehicle_signings(args, sysids: list[int], clock: Callable[[], float] = time.
     for sysid in sysids:
         e = state.get(sysid, {})
         out.append(Signing(e.get("key", file_key), clock=clock,
-                           timestamp=resume_timestamp(e["timestamp"]) if "timestamp" in e else 0))
+                           timestamp=resume_timestamp(e["timestamp"], e["clean"]) if "timestamp" in e else 0))
     return out, path, file_key
 
 
@@ -547,7 +550,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         try:
             if swarm.signing_persistence is not None:
-                swarm.signing_persistence.save()
+                swarm.signing_persistence.save(clean=True)
         except OSError as exc:
             print(f"swarm-sitl: error: cannot save the signing state: {exc}", file=sys.stderr)
         swarm.close()

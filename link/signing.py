@@ -77,9 +77,11 @@ def timestamp_at(t_unix_s: float) -> int:
     return min(max(ts, 0), TIMESTAMP_MAX)
 
 
-def resume_timestamp(saved: int) -> int:
-    """The timestamp to start from after a restart: the saved one + one minute (ArduPilot)."""
-    return min(int(saved) + RESUME_MARGIN, TIMESTAMP_MAX)
+def resume_timestamp(saved: int, clean: bool = False) -> int:
+    """The timestamp to start from after a restart: the saved one + one minute (ArduPilot: frames may have been
+    signed after the last periodic save), or + 1 if it was saved at a clean exit (nothing was signed after it, and
+    restarts in a row then do not push the timestamp minutes ahead of the clock)."""
+    return min(int(saved) + (1 if clean else RESUME_MARGIN), TIMESTAMP_MAX)
 
 
 def key_from_text(text: str) -> bytes:
@@ -313,7 +315,8 @@ def default_state_path(key_path: str | os.PathLike) -> Path:
 
 
 def load_state(path: str | os.PathLike) -> dict[int, dict]:
-    """sysid -> {"timestamp": int, "key": bytes (only if SETUP_SIGNING set one)}; {} if the file is missing.
+    """sysid -> {"timestamp": int, "clean": bool (saved at exit), "key": bytes (only if SETUP_SIGNING set one)};
+    {} if the file is missing.
     A file that exists but cannot be used is a one-line SigningError."""
     p = Path(path)
     try:
@@ -326,7 +329,8 @@ def load_state(path: str | os.PathLike) -> dict[int, dict]:
         doc = json.loads(raw)
         out: dict[int, dict] = {}
         for sysid, entry in doc["vehicles"].items():
-            e = {"timestamp": min(max(int(entry["timestamp"]), 0), TIMESTAMP_MAX)}
+            e = {"timestamp": min(max(int(entry["timestamp"]), 0), TIMESTAMP_MAX),
+                 "clean": entry.get("clean") is True}
             if entry.get("key") is not None:
                 e["key"] = bytes.fromhex(entry["key"])
                 if len(e["key"]) != KEY_LEN:
@@ -350,8 +354,8 @@ def save_state(path: str | os.PathLike, entries: dict[int, dict]) -> None:
         except SigningError:
             current = {}
         current.update(entries)
-        doc = {"vehicles": {str(s): {"timestamp": e["timestamp"], **({"key": e["key"].hex()} if e.get("key")
-                                                                    is not None else {})}
+        doc = {"vehicles": {str(s): {"timestamp": e["timestamp"], "clean": bool(e.get("clean")),
+                                     **({"key": e["key"].hex()} if e.get("key") is not None else {})}
                             for s, e in sorted(current.items())}}
         tmp = p.with_name(p.name + f".tmp{os.getpid()}")
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)

@@ -59,6 +59,7 @@ def test_timestamp_units_and_epoch():
     assert timestamp_at(0.0) == 0  # before 2015: saturated, never negative
     assert timestamp_at(1e12) == (1 << 48) - 1
     assert resume_timestamp(123) == 123 + RESUME_MARGIN == 123 + 6_000_000
+    assert resume_timestamp(123, clean=True) == 124  # saved at exit: nothing was signed after it
 
 
 def test_key_files(tmp_path):
@@ -89,8 +90,10 @@ def test_state_file_round_trip_and_merge(tmp_path):
     assert path.name == "key.txt.state.json"
     assert load_state(path) == {}
     save_state(path, {1: {"timestamp": 100}, 2: {"timestamp": 200, "key": KEY}})
-    save_state(path, {3: {"timestamp": 300}})  # another shard of the swarm: merged, not overwritten
-    assert load_state(path) == {1: {"timestamp": 100}, 2: {"timestamp": 200, "key": KEY}, 3: {"timestamp": 300}}
+    save_state(path, {3: {"timestamp": 300, "clean": True}})  # another shard of the swarm: merged, not overwritten
+    assert load_state(path) == {1: {"timestamp": 100, "clean": False}, 2: {"timestamp": 200, "clean": False,
+                                                                           "key": KEY},
+                                3: {"timestamp": 300, "clean": True}}
     assert os.stat(path).st_mode & 0o077 == 0
     path.write_text("{not json")
     with pytest.raises(SigningError, match="malformed"):
@@ -312,18 +315,22 @@ def test_sitl_persists_timestamps_every_30_s_on_a_key_change_and_reloads_them_pl
     assert p.saves == 0 and not path.exists()
     wall["t"] = 30.0
     p.poll()
-    assert p.saves == 1 and load_state(path) == {1: {"timestamp": timestamp_at(1.75e9)},
-                                                 2: {"timestamp": timestamp_at(1.75e9)}}
+    assert p.saves == 1 and load_state(path) == {1: {"timestamp": timestamp_at(1.75e9), "clean": False},
+                                                 2: {"timestamp": timestamp_at(1.75e9), "clean": False}}
     eps[1].signing.set_key(OTHER, timestamp_at(1.75e9) + 500)  # as a SETUP_SIGNING does
     eps[1].signing_changed = True
     wall["t"] = 31.0
     p.poll()  # at once, not 30 s later
-    assert p.saves == 2 and load_state(path)[2] == {"timestamp": timestamp_at(1.75e9) + 500, "key": OTHER}
+    assert p.saves == 2 and load_state(path)[2] == {"timestamp": timestamp_at(1.75e9) + 500, "clean": False,
+                                                    "key": OTHER}
     assert not eps[1].signing_changed
     again, _, _ = vehicle_signings(args, [1, 2], clock=lambda: 1.0)  # a clock before 2015: the saved value rules
     assert [s.timestamp for s in again] == [timestamp_at(1.75e9) + RESUME_MARGIN,
                                             timestamp_at(1.75e9) + 500 + RESUME_MARGIN]
     assert again[0].key == file_key and again[1].key == OTHER  # the key SETUP_SIGNING set wins over the file's
+    p.save(clean=True)  # at exit: the next start resumes + 1, so restarts in a row do not run minutes ahead
+    third, _, _ = vehicle_signings(args, [1, 2], clock=lambda: 1.0)
+    assert [s.timestamp for s in third] == [timestamp_at(1.75e9) + 1, timestamp_at(1.75e9) + 501]
 
 
 def test_setup_signing_refused_while_armed_and_the_off_key():

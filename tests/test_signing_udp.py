@@ -67,5 +67,6 @@ def test_signed_paper_s1_over_udp_and_a_wrong_key_gets_nothing(tmp_path, capsys)
     for e in state.values():
         assert timestamp_at(t_start) <= e["timestamp"] <= timestamp_at(time.time()) + 10**6
         assert "key" not in e  # the key file's key is not copied into the state
+        assert e["clean"]  # saved at exit (SIGTERM): the next start resumes + 1
     assert os.stat(tmp_path / "swarm.key.state.json").st_mode & 0o077 == 0
     assert key_from_text("a passphrase for the swarm") not in (tmp_path / "swarm.key.state.json").read_bytes()
