@@ -129,6 +129,8 @@ class Console:
         dropped = {k: n for k, n in self.st.dropped().items() if n}
         if dropped:
             self.out("dropped (untrusted): " + ", ".join(f"{k} {n}" for k, n in sorted(dropped.items())))
+        if self.st.link.signing_status():
+            self.out("signing: " + self.st.link.signing_status())
         for text in self.st.fleet.warnings[-5:]:
             self.out("  " + text)
         if self.mission is not None:

@@ -249,6 +249,8 @@ def test_setup_signing_from_the_console_and_the_tlog_never_holds_a_key(tmp_path)
     assert h.station.link.signing.counters.accepted > 0 and h.station.link.signing.counters.rejected == 0
     con.handle("signing")
     assert "signing on" in out[-1]
+    con.handle("status")
+    assert "signing: signed" in out
 
     # an attacker's SETUP_SIGNING (unsigned, or signed with its own key) cannot take the vehicles over
     evil = h.network.endpoint(("evil", 1))
