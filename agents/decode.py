@@ -4,8 +4,9 @@
 integers become degrees (COMMAND_INT x, y), parameter names lose their NUL padding, PX4's byte-wise integer
 parameters become numbers.  What comes out is plain data (frozen dataclasses below); `agents.vehicle` and its
 rooms act on it and never see a pymavlink object.  A message whose content no firmware could act on (NaN where a
-number is needed, no position and no velocity, a non-unit quaternion, an unknown frame) decodes to `REFUSED`
-(the vehicle counts it in `LinkCounters.refused`); a message type the firmware does not act on decodes to None.
+number is needed, no position and no velocity, a non-unit quaternion, absurd body rates, an unknown frame) decodes
+to a `Refused` with its reason (the vehicle counts it in `LinkCounters.refused` and `refused_by`); a message type
+the firmware does not act on decodes to None.
 
 Which checks live here and which in the firmware: everything that depends only on the message is checked here;
 everything that depends on the personality, the mode or a parameter (ArduCopter's strict masks, the thrust
@@ -31,8 +32,27 @@ POS_MASK_YAW = 1 << 10
 INT32_UNSET = 0x7FFFFFFF
 """COMMAND_INT x or y: "unset" (PX4's COMMAND_INT handling), decoded as NaN (here)."""
 
-REFUSED = object()
-"""`decode`'s answer for a message no firmware acts on as it stands (counted as refused by the vehicle)."""
+MAX_BODY_RATE_RAD_S = math.radians(1800.0)
+"""Body rates beyond this are refused: PX4's largest MC_*RATE_MAX (1800 deg/s).  Neither firmware's MAVLink
+receiver bounds them (ArduCopter passes them to its attitude controller as a feed-forward, limited there by
+ATC_RATE_*_MAX when set; PX4 checks only that they are finite): this SITL refuses what no configuration of
+either could fly."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Refused:
+    """`decode`'s answer for a message no firmware acts on as it stands, with why (the vehicle counts it in
+    `LinkCounters.refused` and `refused_by[reason]`)."""
+
+    reason: str
+
+
+REFUSED = Refused("refused")
+NONFINITE = Refused("nonfinite")
+BAD_QUATERNION = Refused("bad_quaternion")
+ABSURD_RATE = Refused("absurd_rate")
+BAD_MASK = Refused("bad_mask")
+BAD_FRAME = Refused("bad_frame")
 
 
 def _finite(*xs) -> bool:
@@ -188,13 +208,15 @@ def _attitude_target(msg):
     mask = msg.type_mask
     thrust = msg.thrust
     if not _finite(*q, thrust) or not _finite(*rates):
-        return REFUSED
+        return NONFINITE
     rates_ignored = mask & ATT_MASK_RATES
     att_ignored = bool(mask & ATT_MASK_ATTITUDE_IGNORE)
     if not att_ignored and abs(math.sqrt(sum(c * c for c in q)) - 1.0) > 1e-3:
-        return REFUSED
+        return BAD_QUATERNION
     if att_ignored and rates_ignored == ATT_MASK_RATES:
-        return REFUSED  # nothing left to fly
+        return BAD_MASK  # nothing left to fly
+    if rates_ignored != ATT_MASK_RATES and max(map(abs, rates)) > MAX_BODY_RATE_RAD_S:
+        return ABSURD_RATE
     return AttitudeTarget(None if att_ignored else q, rates if not rates_ignored else (0.0, 0.0, 0.0), thrust,
                           bool(mask & ATT_MASK_THROTTLE_IGNORE), rates_ignored not in (0, ATT_MASK_RATES))
 
@@ -206,11 +228,13 @@ def _position_target(msg):
     vals = (msg.x, msg.y, msg.z) if use_pos else ()
     vals += (msg.vx, msg.vy, msg.vz) if use_vel else ()
     use_yaw = not mask & POS_MASK_YAW
-    if (not use_pos and not use_vel) or not _finite(*vals) or (use_yaw and not _finite(msg.yaw)):
-        return REFUSED
+    if not use_pos and not use_vel:
+        return BAD_MASK
+    if not _finite(*vals) or (use_yaw and not _finite(msg.yaw)):
+        return NONFINITE
     origin = _ORIGINS.get(msg.coordinate_frame)
     if origin is None:
-        return REFUSED
+        return BAD_FRAME
     return PositionTarget(origin, (msg.x, msg.y, msg.z) if use_pos else None, (msg.vx, msg.vy, msg.vz),
                           msg.yaw if use_yaw else None)
 

@@ -22,20 +22,33 @@ and the timestamp, unless the vehicle is armed; with a key set, only a correctly
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agents.decode import acted_on
 from link.signing import MSG_ID_SETUP_SIGNING, OFF_KEY, Signing, SigningError, key_id
+from link.tables import BoundedTable
 from link.transport import Address, DatagramTransport
 
 MAX_DATAGRAM_BYTES = 1400
+MAX_RX_DATAGRAM_BYTES = 16384
+"""A longer datagram is dropped unparsed (`bad_oversize`): parsing 64 KB of garbage byte by byte would stall the
+control loop, and no MAVLink sender packs that much into one datagram."""
+MAX_PEERS = 32
+"""Addresses the vehicle sends to besides its ground station (the least recently heard evicted first)."""
+MAX_PARSERS = 128
+"""Per-address parsers kept (the least recently used evicted first)."""
 SIGNING_TEXT_PERIOD_S = 5.0
 
 
 @dataclasses.dataclass
 class LinkCounters:
-    """What arrived and what was done with it.  ``bad_*`` are dropped frames; ``refused`` are valid frames whose
-    content a handler refused (NaN, non-unit quaternion, thrust out of range, ...)."""
+    """What arrived and what was done with it.  ``bad_*`` are dropped frames (a datagram may hold several: each
+    candidate frame is counted once), ``bad_empty`` and ``bad_oversize`` dropped datagrams; every valid frame
+    (``rx_messages``) is acted on, or counted once: ``ignored`` (a type the firmware does not act on),
+    ``not_for_us``, ``refused`` (by reason in ``refused_by``: nonfinite, bad_quaternion, absurd_rate, bad_mask,
+    bad_frame, refused), ``handler_errors`` or ``signing_rejected``."""
 
     rx_datagrams: int = 0
     rx_bytes: int = 0
@@ -45,6 +58,9 @@ class LinkCounters:
     bad_truncated: int = 0
     bad_unknown_id: int = 0
     bad_other: int = 0
+    bad_empty: int = 0
+    bad_oversize: int = 0
+    ignored: int = 0
     not_for_us: int = 0
     refused: int = 0
     handler_errors: int = 0
@@ -54,7 +70,15 @@ class LinkCounters:
 
     @property
     def bad_frames(self) -> int:
-        return self.bad_crc + self.bad_prefix + self.bad_truncated + self.bad_unknown_id + self.bad_other
+        return (self.bad_crc + self.bad_prefix + self.bad_truncated + self.bad_unknown_id + self.bad_other
+                + self.bad_empty + self.bad_oversize)
+
+    def __post_init__(self) -> None:
+        self.refused_by: Counter[str] = Counter()  # not a field: the swarm's totals sum the fields
+
+    def refuse(self, reason: str) -> None:
+        self.refused += 1
+        self.refused_by[reason] += 1
 
     @property
     def rejected(self) -> int:
@@ -92,9 +116,10 @@ class MavlinkEndpoint:
         self.mav = mavlink.MAVLink(self._encoder, srcSystem=sysid, srcComponent=compid)
         self.gcs_address = gcs_address
         self.peer_timeout_s = float(peer_timeout_s)
-        self._parsers: dict[Address, mavlink.MAVLink] = {}
-        self.peers: dict[Address, float] = {}
-        """Address -> simulated time of its last valid frame."""
+        self._parsers: BoundedTable[Address, mavlink.MAVLink] = BoundedTable(MAX_PARSERS)
+        self.peers: BoundedTable[Address, float] = BoundedTable(MAX_PEERS)
+        """Address -> simulated time of its last valid frame (at most MAX_PEERS: a flood of source addresses
+        evicts the least recently heard, counted in `peers.evicted`)."""
         self._dests: list[Address] | None = None
         self._dests_until = 0.0
         self.signing = signing if signing is not None else Signing(OFF_KEY)
@@ -124,8 +149,6 @@ class MavlinkEndpoint:
     def _parser(self, addr: Address) -> mavlink.MAVLink:
         p = self._parsers.get(addr)
         if p is None:
-            if len(self._parsers) > 64:  # a flood from many source ports: forget the quiet ones
-                self._parsers = {a: q for a, q in self._parsers.items() if a in self.peers}
             p = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
             p.robust_parsing = True
             self._parsers[addr] = p
@@ -140,6 +163,12 @@ class MavlinkEndpoint:
         for data, addr in self.transport.receive(max_datagrams):
             c.rx_datagrams += 1
             c.rx_bytes += len(data)
+            if not data:
+                c.bad_empty += 1
+                continue
+            if len(data) > MAX_RX_DATAGRAM_BYTES and not stream:
+                c.bad_oversize += 1
+                continue
             parser = self._parser(addr)
             try:
                 msgs = parser.parse_buffer(data) or ()
@@ -174,6 +203,8 @@ class MavlinkEndpoint:
                 if mid == MSG_ID_SETUP_SIGNING:
                     self._setup_signing(m)
                     continue
+                if mid != mavlink.MAVLINK_MSG_ID_HEARTBEAT and not acted_on(m.get_type()):
+                    c.ignored += 1  # valid, of a type the firmware does not act on (handed on all the same)
                 out.append((m, addr))
             if valid:
                 self.add_peer(addr, t_s)  # a new client: sent to from now on

@@ -266,13 +266,13 @@ class Vehicle:
             self.ep.counters.not_for_us += 1
             return
         typed = D.decode(msg)
-        if typed is D.REFUSED:
-            self.refuse()
+        if isinstance(typed, D.Refused):
+            self.refuse(typed.reason)
         elif typed is not None:
             _HANDLERS[type(typed)](self, typed)
 
-    def refuse(self) -> None:
-        self.ep.counters.refused += 1
+    def refuse(self, reason: str = "refused") -> None:
+        self.ep.counters.refuse(reason)
 
     # parameters
     def _on_param_request_list(self, req: D.ParamRequestList) -> None:

@@ -12,6 +12,7 @@ Each datagram comes with its kind (`KINDS`), so a test can say which kinds it se
 from __future__ import annotations
 
 import math
+import os
 import random
 import struct
 from collections.abc import Callable
@@ -140,3 +141,9 @@ def decodes_as(data: bytes) -> list[mavlink.MAVLink_message]:
     except Exception:  # noqa: BLE001 - pymavlink raises on some garbage
         return []
     return [m for m in msgs if m.get_msgId() >= 0 and not isinstance(m, mavlink.MAVLink_unknown)]
+
+
+def rss_bytes() -> int:
+    """This process's resident set size (/proc/self/statm)."""
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")

@@ -5,7 +5,6 @@ the controller's arrays, no phantom vehicle is commanded, the command period sta
 simulated time, and the per-source tables stay bounded (exact sizes, and RSS)."""
 from __future__ import annotations
 
-import os
 import random
 
 import numpy as np
@@ -20,7 +19,7 @@ from gcs.station import Station
 from link.transport import MemoryNetwork
 from scenarios.spec import load
 from tests import harness
-from tests.fuzz_frames import KINDS, FrameSource, HostileStream, _floaty, decodes_as
+from tests.fuzz_frames import KINDS, FrameSource, HostileStream, _floaty, decodes_as, rss_bytes
 from tests.harness import SimClock
 
 GCS = harness.GCS_ADDRESS
@@ -305,11 +304,6 @@ def test_any_datagrams_decode_without_raising_and_every_one_is_accounted_for(dat
 
 
 # ---- floods: memory stays bounded -----------------------------------------------------------------------------
-def _rss_bytes() -> int:
-    with open("/proc/self/statm") as fh:
-        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
 @pytest.mark.timeout(120)
 def test_a_flood_of_100000_source_addresses_and_every_sysid_keeps_the_gcs_tables_bounded():
     """100,000 distinct source addresses, each sending a vehicle HEARTBEAT of one of 250 sysids (so every sysid
@@ -320,7 +314,7 @@ def test_a_flood_of_100000_source_addresses_and_every_sysid_keeps_the_gcs_tables
     net, clock, st = _station()
     enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     n = 100_000
-    rss0 = _rss_bytes()
+    rss0 = rss_bytes()
     hb = [None] * 256
     for sysid in range(1, 251):
         enc.srcSystem = sysid
@@ -363,7 +357,7 @@ def test_a_flood_of_100000_source_addresses_and_every_sysid_keeps_the_gcs_tables
     # vehicle 1's address, long evicted as the least recently heard, came back: one eviction more
     assert link.table_report()["peers_0"] == {"size": MAX_LEARNED_PEERS, "limit": MAX_LEARNED_PEERS,
                                               "evicted": n - MAX_LEARNED_PEERS + 1}
-    grown = _rss_bytes() - rss0
+    grown = rss_bytes() - rss0
     st.close()
     assert len(f.warnings) == 250 * (MAX_OTHER_SOURCES + 1)  # each vehicle: 16 second sources, then one line
     assert grown < 20e6, f"RSS grew by {grown / 1e6:.0f} MB"
