@@ -12,14 +12,15 @@ import sys
 import time
 from pathlib import Path
 
-from gcs.link import DEFAULT_CONNECTION, GcsLink, LinkError, TlogWriter, open_signing
 from gcs.events import NOTABLE, EventKind
+from gcs.link import DEFAULT_CONNECTION, GcsLink, LinkError, TlogWriter, open_signing
 from gcs.mission import Mission, MissionConfig, MissionError, Phase
 from gcs.station import Station
 from gcs.web import WebError
 from gcs.web import commands as web_commands
 from gcs.web.sidecar import ViewRecorder
 from link.transport import RealtimeGc
+from scenarios.metrics import RunOutcome
 from scenarios.spec import ScenarioError, add_safety_arguments
 
 
@@ -216,7 +217,7 @@ def run_command(args) -> int:
             print(f"  signing: {signing_summary(link)}")
         print(f"  log {tlog_path}  metrics {out / 'metrics.json'}"
               + (f"  plots {out}/*.png" if any(p.suffix == '.png' for p in written) else ""))
-    ok = code == 0 and mission.succeeded and metrics.get("outcome") == "COMPLETE"
+    ok = code == 0 and mission.succeeded and metrics.get("outcome") == RunOutcome.COMPLETE
     return 0 if ok else 1
 
 

@@ -9,7 +9,6 @@ energy ratio come from SERVO_OUTPUT_RAW through the airframe's ESC map (the stea
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import numpy as np
 from gcs.mission import Mission
 from flight.safety import nearest_on_obstacles
 from scenarios.metrics import RunOutcome, compute_metrics, formation_targets, safety_figures
+from scenarios.outputs import summary_rows, write_log_npz, write_metrics_json
 
 
 @dataclasses.dataclass
@@ -125,8 +125,7 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
     written: list[Path] = []
     log = build_log(m)
     if log is None or log.t_s.size < 2:
-        metrics = {"outcome": RunOutcome.ABORTED.value if m.error is None else RunOutcome.LINK_LOST.value
-                   if m.lost_ever else RunOutcome.ABORTED.value}
+        metrics = {"outcome": RunOutcome.LINK_LOST if m.error is not None and m.lost_ever else RunOutcome.ABORTED}
     else:
         metrics = compute(m, log)
     metrics = dict(metrics)
@@ -153,13 +152,9 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
     metrics["events"] = [e.line() for e in m.events]
     if extra:
         metrics.update(extra)
-    p = out_dir / "metrics.json"
-    p.write_text(json.dumps(_clean(metrics), indent=2) + "\n")
-    written.append(p)
+    written.append(write_metrics_json(out_dir, metrics))
     if log is not None and log.t_s.size >= 2:
-        npz = out_dir / "log.npz"
-        np.savez_compressed(npz, **{f.name: np.asarray(getattr(log, f.name)) for f in dataclasses.fields(GcsLog)})
-        written.append(npz)
+        written.append(write_log_npz(out_dir, log, compressed=True))
         if plots:
             from scenarios import plots as plotting
 
@@ -174,50 +169,9 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
     return metrics, written
 
 
-def _clean(v):
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    if isinstance(v, np.generic):
-        return _clean(v.item())
-    return v
-
-
-SUMMARY_KEYS = [
-    ("leader_tracking_rms_m", "leader tracking RMS", "cm", 100.0),
-    ("leader_tracking_max_m", "leader tracking max", "cm", 100.0),
-    ("formation_settle_s", "formation settles", "s", 1.0),
-    ("formation_rms_m", "formation RMS", "cm", 100.0),
-    ("formation_max_m", "formation max", "cm", 100.0),
-    ("recovery_s", "recovery", "s", 1.0),
-    ("min_pair_distance_m", "min pair distance", "m", 1.0),
-    ("min_pair_distance_after_settle_m", "min pair distance after settling", "m", 1.0),
-    ("pwm_min_us", "PWM min", "us", 1.0),
-    ("pwm_max_us", "PWM max", "us", 1.0),
-    ("pwm_hover_us", "PWM hover", "us", 1.0),
-    ("pwm_saturated_fraction", "PWM saturated", "%", 100.0),
-    ("energy_ratio", "energy ratio", "", 1.0),
-    ("gcs_command_lag_p99_s", "GCS lag behind the vehicles, p99", "ms", 1000.0),
-    ("outcome", "outcome", "", 1.0),
-]
-
-
 def summary_table(metrics: dict) -> str:
-    rows = []
-    for key, label, unit, scale in SUMMARY_KEYS:
-        if key not in metrics:
-            continue
-        v = metrics[key]
-        if v is None:
-            text = "-"
-        elif isinstance(v, str):
-            text = v
-        else:
-            text = f"{v * scale:.3f}" if abs(v * scale) < 100 else f"{v * scale:.1f}"
-        rows.append(f"  {label:<34} {text:>12} {unit}")
+    """The run's figures (scenarios.outputs.summary_rows), then what the link dropped and the interference."""
+    rows = summary_rows(metrics)
     dropped = {k: n for k, n in (metrics.get("dropped") or {}).items() if n}
     if "dropped" in metrics:
         rows.append(f"  {'frames dropped (untrusted)':<34} {sum(dropped.values()):>12}"

@@ -11,25 +11,9 @@ import sys
 from pathlib import Path
 
 from model.airframe import AirframeError
+from scenarios.metrics import RunOutcome
+from scenarios.outputs import summary_rows
 from scenarios.spec import ScenarioError, add_safety_arguments, builtin_names, get_builtin, load, with_safety_arguments
-
-SUMMARY_KEYS = ("leader_tracking_rms_m", "leader_tracking_max_m", "formation_settle_s", "formation_rms_m",
-                "formation_max_m", "recovery_s", "min_pair_distance_m", "min_pair_distance_after_settle_m",
-                "pwm_min_us", "pwm_max_us", "pwm_hover_us", "pwm_saturated_fraction", "energy_ratio", "outcome")
-
-
-def format_summary(metrics: dict, keys=SUMMARY_KEYS) -> str:
-    width = max(len(k) for k in keys)
-    lines = []
-    for k in keys:
-        v = metrics.get(k)
-        if isinstance(v, float):
-            text = f"{v:.4f}" if abs(v) < 100 else f"{v:.1f}"
-        else:
-            text = "-" if v is None else str(v)
-        lines.append(f"  {k:<{width}}  {text}")
-    return "\n".join(lines)
-
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="swarm-sim", description="Fly a QuadSwarm scenario offline.")
@@ -88,16 +72,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # outside the flight loop (the loop itself keeps what it flew: outcome ABORTED)
         print("\nswarm-sim: interrupted", file=sys.stderr)
         return 130
-    if metrics["outcome"] == "ABORTED":
+    if metrics["outcome"] == RunOutcome.ABORTED:
         why = "out of memory" if metrics.get("aborted_by") == "out of memory" else "interrupted"
         print(f"\nswarm-sim: {why} at t = {metrics['sim_duration_s']:.2f} s: the run so far is in {args.out}",
               file=sys.stderr)
     print(f"scenario {args.scenario}: {metrics['outcome']}")
-    print(format_summary(metrics))
+    print("\n".join(summary_rows(metrics)))
     print(f"metrics: {args.out / 'metrics.json'}")
-    if metrics["outcome"] == "ABORTED":
+    if metrics["outcome"] == RunOutcome.ABORTED:
         return 130
-    return 0 if metrics["outcome"] == "COMPLETE" else 1
+    return 0 if metrics["outcome"] == RunOutcome.COMPLETE else 1
 
 
 if __name__ == "__main__":

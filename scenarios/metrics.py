@@ -27,7 +27,9 @@ import numpy as np
 from model.geometry import heading_to_ned
 
 
-class RunOutcome(str, enum.Enum):
+class RunOutcome(enum.StrEnum):
+    """How a run ended.  It travels as itself (metrics["outcome"] too); its string is its JSON form."""
+
     COMPLETE = "COMPLETE"
     COLLISION = "COLLISION"
     CRASH = "CRASH"
@@ -305,7 +307,7 @@ class MetricsStream:
         if outcome is None:
             spacing = float(np.max(np.linalg.norm(self.slots_frd_m, axis=1), initial=0.0))
             outcome = judge_outcome(self.finite, lerr, ferr, pd, spacing)
-        out["outcome"] = outcome.value
+        out["outcome"] = outcome
         return {key: (None if isinstance(v, float) and not math.isfinite(v) else v) for key, v in out.items()}
 
 

@@ -11,7 +11,6 @@ velocity and heading, and the leader's commanded acceleration (what the centrali
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ from model.airframe import Airframe
 from model.geometry import heading_to_ned
 from scenarios.metrics import MetricsStream, RunOutcome, safety_figures
 from scenarios.mission import MissionPlan, build_plan
+from scenarios.outputs import write_log_npz, write_metrics_json
 from scenarios.spec import ScenarioSpec
 from sim.disturbances import BandLimitedWhiteNoise, DrydenGusts, WindDrag
 from sim.fleet import Fleet
@@ -218,7 +218,7 @@ def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
     metrics["sim_duration_s"] = done * fleet.dt_s
     if aborted_by is not None:
         metrics["aborted_by"] = aborted_by
-    return RunResult(spec, plan, log, metrics, RunOutcome(metrics["outcome"]), time.perf_counter() - wall0)
+    return RunResult(spec, plan, log, metrics, metrics["outcome"], time.perf_counter() - wall0)
 
 
 class _Chunk:
@@ -281,13 +281,9 @@ def write_outputs(result: RunResult, out_dir: Path, *, plots: bool = True) -> li
     m["scenario"] = result.spec.name
     m["hover_pwm_predicted_us"] = Airframe().hover_pwm_us
     m["wall_s"] = result.wall_s
-    p = out_dir / "metrics.json"
-    p.write_text(json.dumps(m, indent=2) + "\n")
-    written.append(p)
+    written.append(write_metrics_json(out_dir, m))
     log = result.log
-    npz = out_dir / "log.npz"
-    np.savez(npz, **{f.name: getattr(log, f.name) for f in dataclasses.fields(RunLog)})  # floats hardly compress
-    written.append(npz)
+    written.append(write_log_npz(out_dir, log, compressed=False))
     if plots:
         from scenarios import plots as plotting
 

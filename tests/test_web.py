@@ -23,10 +23,11 @@ import pytest
 
 from gcs.mission import Phase
 from gcs.web.sidecar import ViewRecorder, sidecar_path
-from gcs.web.server import ACK_TIMEOUT_S, WINDOW, LatestSlot, WebServer, json_safe, parse_web_address
+from gcs.web.server import ACK_TIMEOUT_S, WINDOW, LatestSlot, WebServer, parse_web_address
 from gcs.web.view import WebView
 from link.transport import free_udp_port
 from scenarios.mission import build_plan
+from scenarios.outputs import json_clean
 from scenarios.spec import load
 from tests import harness
 from tests.web_browser import Page, chromium
@@ -306,7 +307,7 @@ def test_latest_slot_and_json_safety():
     s.put("a")
     s.put("b")
     assert s.get() == (2, "b")
-    assert json_safe({"x": [1.0, math.nan, math.inf], "y": (2, -math.inf)}) == {"x": [1.0, None, None],
+    assert json_clean({"x": [1.0, math.nan, math.inf], "y": (2, -math.inf)}) == {"x": [1.0, None, None],
                                                                                   "y": [2, None]}
     assert parse_web_address("8080") == ("127.0.0.1", 8080)
     assert parse_web_address("0.0.0.0:0") == ("0.0.0.0", 0)

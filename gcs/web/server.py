@@ -24,7 +24,6 @@ import asyncio
 import hmac
 import http
 import json
-import math
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -68,17 +67,6 @@ class LatestSlot:
 
     def get(self) -> tuple[int, object]:
         return self._item
-
-
-def json_safe(x):
-    """Non-finite floats become null (JSON has no NaN), recursively."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [json_safe(v) for v in x]
-    return x
 
 
 class WebServer:

@@ -35,8 +35,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from gcs.events import EventKind
 from gcs.fleet import autopilot_name
 from gcs.profiles import profile_for
-from gcs.web.server import json_safe
 from model.geometry import heading_to_ned
+from scenarios.outputs import json_clean
 
 ERROR_HISTORY_MAX = 4000
 EVENTS_SENT = 60
@@ -360,14 +360,14 @@ class Encoder:
         if text is None:
             if len(self._events) > 2000:
                 self._events.clear()
-            text = self._events[e[0]] = json.dumps([e[0], json_safe(e[1]), e[2], e[3]])
+            text = self._events[e[0]] = json.dumps([e[0], json_clean(e[1]), e[2], e[3]])
         return text
 
     @staticmethod
     def _encode_base(snap: Snapshot) -> tuple[str, str, bytes]:
         n = len(snap.sysid)
         slots = np.zeros((0, 3)) if snap.slots_ned_m is None else np.asarray(snap.slots_ned_m, dtype=float)
-        head = json.dumps(json_safe({
+        head = json.dumps(json_clean({
             "type": "snapshot", "kind": snap.kind, "t_s": snap.t_s, "fleet_t_s": snap.fleet_t_s,
             "phase": snap.phase, "scenario": snap.scenario, "leader": snap.leader, "n": n,
             "m": None if snap.slots_ned_m is None else len(slots),
