@@ -317,6 +317,7 @@ class Encoder:
 
     def __init__(self) -> None:
         self._base: tuple[object, str, str, bytes] = (None, "", "", b"")
+        self._cols: tuple[tuple | None, str] = (None, "")
         self._ref: tuple[int, str] = (-1, "null")
         self._events: dict[int, str] = {}
 
@@ -363,8 +364,7 @@ class Encoder:
             text = self._events[e[0]] = json.dumps([e[0], json_clean(e[1]), e[2], e[3]])
         return text
 
-    @staticmethod
-    def _encode_base(snap: Snapshot) -> tuple[str, str, bytes]:
+    def _encode_base(self, snap: Snapshot) -> tuple[str, str, bytes]:
         n = len(snap.sysid)
         slots = np.zeros((0, 3)) if snap.slots_ned_m is None else np.asarray(snap.slots_ned_m, dtype=float)
         head = json.dumps(json_clean({
@@ -374,8 +374,11 @@ class Encoder:
             "obstacles": [list(o) for o in snap.obstacles],
             "extra": snap.extra,
             "ref_version": snap.ref_version}), separators=(",", ":"))[:-1]
-        cols = json.dumps({"sysid": snap.sysid, "autopilot": snap.autopilot, "mode": snap.mode,
-                           "armed": snap.armed, "role": snap.role, "lost": snap.lost}, separators=(",", ":"))
+        key = (snap.sysid, snap.autopilot, snap.mode, snap.armed, snap.role, snap.lost)
+        if key != self._cols[0]:  # seldom: comparing the lists costs a tenth of encoding them
+            self._cols = (key, json.dumps(dict(zip(("sysid", "autopilot", "mode", "armed", "role", "lost"), key)),
+                                          separators=(",", ":")))
+        cols = self._cols[1]
         pos = np.asarray(snap.pos_ned_m, dtype=float).reshape(n, 3)
         floats = np.array([np.asarray(getattr(snap, c), dtype=float).reshape(n) for c in FLOAT_COLUMNS],
                           dtype="<f4")

@@ -10,7 +10,7 @@ const $ = (id) => document.getElementById(id);
 const state = {
   ws: null, hello: null, last: null, trails: new Map(), hist: [], events: new Map(), lastEventId: 0,
   times: [], seek: 0, ref: null, cols: null, tableAt: -1e9, cells: [], pending: 0, frameAsked: false,
-  frameTimer: 0,
+  frameTimer: 0, fleetT: Infinity,
 };
 // what tests (and curious users in the devtools) read
 window.quadswarm = {
@@ -97,6 +97,9 @@ function onSnapshot(s) {
   const seek = ex.seek || 0;
   const jumped = seek !== state.seek;  // a replay's seek: everything starts afresh (the server resends it all)
   if (jumped) { state.seek = seek; state.trails.clear(); state.hist = []; state.events.clear(); q.lostAt = {}; }
+  // live: a gap of over 2 s of fleet time (the first snapshot was an old one, a reconnection) breaks the trails
+  if (s.kind !== "replay" && s.fleet_t_s - state.fleetT > 2) state.trails.clear();
+  state.fleetT = s.fleet_t_s;
   if ("ref_path" in s) state.ref = s.ref_path;  // sent when it changes
   q.refPath = state.ref;
   if (s.hist) state.hist = s.hist.slice();  // the whole error history (the first time), then what is new
@@ -243,7 +246,7 @@ function drawTop(s) {
   g.globalAlpha = 1;
   // formation slots, one path
   if (s.slots && s.slots.length) {
-    const r = big ? 3 : 7;
+    const r = big ? 7 : 15;  // a ring around the vehicle when it is in its slot
     g.strokeStyle = "#059669"; g.lineWidth = 1.5; g.beginPath();
     for (const p of s.slots) { g.moveTo(X(p[1]) + r, Y(p[0])); g.arc(X(p[1]), Y(p[0]), r, 0, 2 * Math.PI); }
     g.stroke();
