@@ -4,7 +4,7 @@ the highest speedup of paper-s1, each against pymavlink's raw decode throughput 
     python -m bench.bench_gcs --out bench/results/gcs.json [--quick] [--speedups 10,20,40]
 
 1. Fleet load (N = 3, 50, 200, and more up to 250 for the real-time search), at 50 and 200 Hz: N fake
-   vehicles (gcs.testing.FakeSwarm, each on its own UDP socket on 127.0.0.1) flying the scenario's formation
+   vehicles (tests.fake_swarm.FakeSwarm, each on its own UDP socket on 127.0.0.1) flying the scenario's formation
    (the leader on its trajectory, N-1 followers on a circle), the GCS's real code path: UDP receive, pymavlink
    decode of LOCAL_POSITION_NED + ATTITUDE_QUATERNION (+ SERVO_OUTPUT_RAW at 25 Hz, HEARTBEAT, ...), fleet
    update, vectorised LQR + SMC, SET_ATTITUDE_TARGET encode and send, recording.  Vehicles and GCS are stepped in
@@ -64,7 +64,7 @@ def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=tim
     from gcs.link import GcsLink
     from gcs.mission import Mission, MissionConfig, Phase
     from gcs.station import Station
-    from gcs.testing import FakeSwarm
+    from tests.fake_swarm import FakeSwarm
     from link.transport import UdpTransport
     from scenarios.mission import build_plan
     from scenarios.spec import load

@@ -22,21 +22,12 @@ from link.transport import MemoryNetwork
 from scenarios.mission import build_plan
 from scenarios.offline import build_disturbances
 from scenarios.spec import ScenarioSpec
+from tests.clock import SimClock
 
 GCS_ADDRESS = ("gcs", 14550)
 SIGNING_EPOCH_UNIX_S = 1.75e9
 """The Unix time of simulated t = 0 for the signing clocks (both sides: the harness has no wall clock)."""
 _SAME = object()
-
-
-class SimClock:
-    """The ground station's clock, driven by the simulated time of the swarm."""
-
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
 
 
 @dataclasses.dataclass

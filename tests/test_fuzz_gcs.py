@@ -20,7 +20,7 @@ from link.transport import MemoryNetwork
 from scenarios.spec import load
 from tests import harness
 from tests.fuzz_frames import KINDS, FrameSource, HostileStream, _floaty, decodes_as, rss_bytes
-from tests.harness import SimClock
+from tests.clock import SimClock
 
 GCS = harness.GCS_ADDRESS
 ATTACKER = ("attacker", 6666)

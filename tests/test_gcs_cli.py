@@ -76,7 +76,7 @@ def test_fewer_vehicles_than_the_scenario_needs(capsys, tmp_path):
     """Two fake vehicles reached by udpout (they answer who talks to them); paper-s1 needs three."""
     import threading
 
-    from gcs.testing import FakeSwarm
+    from tests.fake_swarm import FakeSwarm
     from link.transport import UdpTransport
 
     vehicles = [UdpTransport(("127.0.0.1", 0)) for _ in range(2)]

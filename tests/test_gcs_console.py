@@ -7,18 +7,11 @@ from gcs.console import Console
 from gcs.link import GcsLink
 from gcs.mission import Phase
 from gcs.station import Station
-from gcs.testing import FakeSwarm
 from link.transport import MemoryNetwork
 from scenarios.mission import build_plan
 from scenarios.spec import load
-
-
-class SimClock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
+from tests.clock import SimClock
+from tests.fake_swarm import FakeSwarm
 
 
 @pytest.mark.timeout(60)

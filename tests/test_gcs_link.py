@@ -1,4 +1,4 @@
-"""GCS link, tlog, fleet discovery, loss, profiles and heartbeat, against gcs.testing's fake pymavlink vehicles
+"""GCS link, tlog, fleet discovery, loss, profiles and heartbeat, against tests/fake_swarm.py's fake pymavlink vehicles
 over link.transport.MemoryNetwork (stepped in simulated time) and over real UDP on 127.0.0.1."""
 from __future__ import annotations
 
@@ -9,18 +9,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from gcs.link import GcsLink, LinkError, TlogWriter, parse_connection
 from gcs.profiles import ArduPilotProfile, Px4Profile, profile_for
 from gcs.station import Station
-from gcs.testing import FakeSwarm
 from link.transport import MemoryNetwork, UdpTransport
+from tests.clock import SimClock
+from tests.fake_swarm import FakeSwarm
 
 GCS_ADDR = ("gcs", 14550)
-
-
-class SimClock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
 
 
 def memory_rig(n=3, personalities=None, tlog=None, **swarm_kw):
@@ -101,7 +94,7 @@ def test_profiles_setup_engage_arm_ardupilot_and_px4(tmp_path):
     assert pp.mode_name(px) == "OFFBOARD" and swarm.armed.all() and ap.armed and px.armed
     assert swarm.rates[0][mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(50.0)
     # telemetry flows at the requested rate, stamped in vehicle time
-    t0, n0 = st.fleet.t_s, swarm.setpoints.copy()
+    t0 = st.fleet.t_s
     assert run_until(st, swarm, clock, lambda: st.fleet.t_s - t0 >= 1.0, 2.0)
     assert st.fleet.position_age_s([0, 1]).max() <= 0.021
     # the tlog holds every frame sent and received, readable by pymavlink
@@ -123,7 +116,7 @@ def test_refused_param_and_px4_offboard_without_stream_fail_with_one_line():
     st.tasks.start(2, Px4Profile(5.1, 0.26).set_mode(st, px, "OFFBOARD"), 0.0, clock())
     assert run_until(st, swarm, clock, lambda: not st.tasks.running(), 10.0)
     assert "refused GUID_OPTIONS=8" in st.tasks.failed[1]
-    assert "refused mode OFFBOARD: DENIED" in st.tasks.failed[2]
+    assert "refused mode OFFBOARD: TEMPORARILY_REJECTED" in st.tasks.failed[2]
     assert all("\n" not in m for m in st.tasks.failed.values())
 
 

@@ -1,4 +1,4 @@
-"""The GCS mission end to end against gcs.testing's fake vehicles on an in-memory network, stepped in turn in
+"""The GCS mission end to end against tests/fake_swarm.py's fake vehicles on an in-memory network, stepped in turn in
 simulated time (deterministic: no sockets, no wall clock): phases, metrics from telemetry, mixed ArduPilot/PX4,
 follower loss, leader promotion, Ctrl-C landing, shape change."""
 from __future__ import annotations
@@ -12,19 +12,12 @@ from gcs import report
 from gcs.link import GcsLink, TlogWriter
 from gcs.mission import Mission, MissionConfig, Phase
 from gcs.station import Station
-from gcs.testing import FakeSwarm
 from link.transport import MemoryNetwork
 from scenarios.metrics import pair_distances
 from scenarios.mission import build_plan
 from scenarios.spec import load
-
-
-class SimClock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
+from tests.clock import SimClock
+from tests.fake_swarm import FakeSwarm
 
 
 def rig(spec, personalities=None, spawn=None, tlog=None, cfg=None):

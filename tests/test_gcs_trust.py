@@ -1,7 +1,7 @@
 """Issue 7, input trust: no single frame moves the fleet.  The ground station's link and fleet fed frames by hand
 on an in-memory network with a driven clock (sources are forged with the network's delivery, as anyone on a UDP
 link can): sequence windows, binding to the discovery source, the clock checks; then flights against
-gcs.testing's fake vehicles under attack (forged, stale, replayed, truncated and mutated frames at high rate)
+tests/fake_swarm.py's fake vehicles under attack (forged, stale, replayed, truncated and mutated frames at high rate)
 and with a foreign sender disarming a follower and switching the leader to LAND."""
 from __future__ import annotations
 
@@ -15,13 +15,13 @@ from gcs import report
 from gcs.link import GcsLink
 from gcs.mission import Mission, MissionConfig, Phase
 from gcs.station import Station
-from gcs.testing import FakeSwarm
 from gcs.trust import SEQ_WINDOW, SeqWindow
 from link.transport import MemoryNetwork
 from scenarios.metrics import pair_distances
 from scenarios.mission import build_plan
 from scenarios.spec import load
-from tests.harness import SimClock
+from tests.clock import SimClock
+from tests.fake_swarm import FakeSwarm
 
 GCS = ("gcs", 14550)
 

@@ -16,14 +16,7 @@ from gcs.link import BandwidthMeter, Channel, GcsLink, LinkError, parse_connecti
 from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport,
                          parse_serial_device)
 from link.transport import TransportError
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
+from tests.clock import SimClock
 
 
 class ChunkStream:
@@ -185,7 +178,7 @@ def test_tcp_client_backs_off_exponentially_while_refused():
     probe = TcpServerTransport(("127.0.0.1", 0))
     port = probe.local_address[1]
     probe.close()  # nobody listens there now
-    clock = FakeClock()  # binary fractions of a second: exact sums
+    clock = SimClock()  # binary fractions of a second: exact sums
     cli = TcpClientTransport(("127.0.0.1", port), backoff_s=1 / 8, max_backoff_s=1 / 2, clock=clock)
     try:
         attempts = [0.0] * cli.attempts  # the first, from the constructor
@@ -216,7 +209,7 @@ def pty_pair():
 @pytest.mark.timeout(10)
 def test_serial_on_a_pty_round_trip_pacing_and_reopen():
     master, slave, name = pty_pair()
-    clock = FakeClock()
+    clock = SimClock()
     ser = SerialTransport(name, 57600, clock=clock, reopen_s=0.5)
     try:
         addr = ser.local_address
@@ -262,7 +255,7 @@ def test_serial_on_a_pty_round_trip_pacing_and_reopen():
 
 @pytest.mark.timeout(10)
 def test_bandwidth_meter_warns_once_counts_and_drops_over_budget():
-    clock = FakeClock()
+    clock = SimClock()
     m = BandwidthMeter(5760.0, clock)
     frame = 51  # a SET_ATTITUDE_TARGET (MAVLink 2, zeros trimmed)
     # 50 Hz for one vehicle: 2.55 kB/s fits 57600 baud
@@ -284,7 +277,7 @@ def test_bandwidth_meter_warns_once_counts_and_drops_over_budget():
 
 @pytest.mark.timeout(10)
 def test_gcs_link_warns_once_when_a_link_cannot_carry_its_setpoints():
-    clock = FakeClock()
+    clock = SimClock()
     t = ChunkStream()
     warnings = []
     ch = Channel(0, parse_connection("serial:/dev/fake:57600"), t, clock=clock)

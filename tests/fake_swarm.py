@@ -1,4 +1,7 @@
-"""A small fake MAVLink swarm for the GCS's own tests and benchmark (not the SITL: that is swarm-sitl).
+"""A small fake MAVLink swarm for the GCS's tests that need what the real firmware does not offer (a refusal
+list for PARAM_SET, per-vehicle stream defaults, a point mass cheap enough for attack floods and bench_gcs's
+hundreds of vehicles).  The GCS's closed-loop tests that can, fly the real firmware (tests/harness.py).
+Where the two meet, the fake answers as swarm-sitl does (an early OFFBOARD: TEMPORARILY_REJECTED).
 
 Each fake vehicle is a MAVLink system on its own transport (pymavlink encodes and decodes), with an ArduPilot
 or PX4 personality reduced to what a ground station sees: HEARTBEAT with the personality's mode numbers,
@@ -20,6 +23,7 @@ from model import quaternion as quat
 from model.geometry import GRAVITY_M_S2, ned_to_lla
 
 AP_MODES = {0: "STABILIZE", 4: "GUIDED", 5: "LOITER", 9: "LAND", 20: "GUIDED_NOGPS"}
+PX4_COM_OF_LOSS_T_S = 1.0
 
 
 class _Sink:
@@ -78,7 +82,6 @@ class FakeSwarm:
         self.silent = np.zeros(n, dtype=bool)
         self.deaf = np.zeros(n, dtype=bool)
         self.last_setpoint_t = np.full(n, -math.inf)
-        self.setpoint_since_t = np.full(n, math.inf)
         self.setpoints = np.zeros(n, dtype=np.int64)
         self.rx_frames = np.zeros(n, dtype=np.int64)
         self.rates: list[dict[int, float]] = []
@@ -156,8 +159,6 @@ class FakeSwarm:
                 return
             if self.personalities[i] == "ardupilot" and not self.in_control_mode(i):
                 return
-            if self.t_s - self.last_setpoint_t[i] > 0.5:
-                self.setpoint_since_t[i] = self.t_s
             self.last_setpoint_t[i] = self.t_s
             self.setpoints[i] += 1
             if self.in_control_mode(i):
@@ -187,9 +188,10 @@ class FakeSwarm:
         elif c == mavlink.MAV_CMD_DO_SET_MODE:
             if self.personalities[i] == "px4":
                 main, sub = int(m.param2), int(m.param3)
-                if main == 6 and not (self.t_s - self.last_setpoint_t[i] < 0.5
-                                      and self.t_s - self.setpoint_since_t[i] > 1.0):
-                    self._ack(i, c, mavlink.MAV_RESULT_DENIED)
+                if main == 6 and not self.t_s - self.last_setpoint_t[i] <= PX4_COM_OF_LOSS_T_S:
+                    # as swarm-sitl's PX4 (and PX4's commander): a setpoint newer than COM_OF_LOSS_T, else
+                    # TEMPORARILY_REJECTED (the GCS streams on and asks again)
+                    self._ack(i, c, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
                     return
                 self.mode[i] = (main << 16) | (sub << 24)
             else:
