@@ -237,7 +237,7 @@ class MavlinkEndpoint:
         try:
             self.signing.set_key(bytes(m.secret_key), m.initial_timestamp)
         except SigningError:
-            self.counters.refused += 1
+            self.counters.refuse("refused")
             return
         self.signing_changed = True
         text = f"Signing key {key_id(self.signing.key)} set" if self.signing.active else "Signing off"
