@@ -322,7 +322,7 @@ class SwarmSitl:
         self.att_target_rates = rates
 
     def _refresh_plant(self) -> None:
-        st, pl = self.fleet.state, self.plant  # the fleet replaces its state array each step
+        st, pl = self.fleet.state, self.plant  # views of the fleet's state, updated in place each step
         pl.pos_ned_m, pl.vel_ned_m_s, pl.q_wxyz = st.pos_ned_m, st.vel_ned_m_s, st.q_wxyz
         pl.on_ground = self.fleet.on_ground
 

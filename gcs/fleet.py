@@ -152,7 +152,6 @@ class Vehicle:
     custom_mode: int = 0
     system_status: int = 0
     armed: bool = False
-    heartbeat_t_s: float = -math.inf
     heartbeats: int = 0
     last_seen_t_s: float = -math.inf  # fleet time of the last frame of any kind
     last_seen_wall_s: float = -math.inf
@@ -421,7 +420,6 @@ class Fleet:
             v.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             v.autopilot = m.autopilot
             v.heartbeats += 1
-            v.heartbeat_t_s = self.t_s
             self._seen(v)
             return v
         if v is None:
@@ -601,9 +599,6 @@ class Fleet:
 
     def position_age_s(self, slots) -> np.ndarray:
         return self.t_s - self.pos_t_s[slots]
-
-    def attitude_age_s(self, slots) -> np.ndarray:
-        return self.t_s - self.att_t_s[slots]
 
 
 _FINITE_FIELDS = {

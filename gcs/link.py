@@ -384,7 +384,8 @@ class TlogWriter:
         self.path = Path(path)
         self._fd: int | None = None
         self._buf = bytearray()
-        self._clock = wall_clock
+        self.clock = wall_clock
+        """The receive and send stamps' clock (Unix seconds; the harness's simulated one in tests)."""
         self._monotonic = monotonic
         self.flush_interval_s = flush_interval_s
         self.deferred = deferred
@@ -399,7 +400,7 @@ class TlogWriter:
         if frame_msg_id(frame) == MSG_ID_SETUP_SIGNING:
             self.stripped += 1
             return
-        t = self._clock() if t_unix_s is None else t_unix_s
+        t = self.clock() if t_unix_s is None else t_unix_s
         self._buf += self._pack(int(t * 1e6)) + frame  # one whole record
         self.frames += 1
         if self._monotonic() - self._flushed_s >= self.flush_interval_s:
@@ -621,7 +622,7 @@ class GcsLink:
     def receive(self, max_datagrams: int = 4096) -> list[tuple[mavlink.MAVLink_message, Channel, Address]]:
         out: list[tuple[mavlink.MAVLink_message, Channel, Address]] = []
         tlog = self.tlog
-        now = tlog._clock() if tlog is not None else 0.0  # the tlog's own clock (the harness's simulated one)
+        now = tlog.clock() if tlog is not None else 0.0  # one receive stamp per poll, from the tlog's own clock
         if tlog is not None:
             tlog.poll()
         signing = self.signing if self.signing is not None and self.signing.active else None

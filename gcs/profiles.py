@@ -9,7 +9,7 @@ ArduPilot (Copter)
     echo (a refused set echoes the old value).  Modes by DO_SET_MODE(CUSTOM_MODE_ENABLED, number).
 PX4
     OFFBOARD needs setpoints above 2 Hz for more than 1 s before the switch: the mission streams level, zero-
-    thrust setpoints to a PX4 vehicle while it waits (`needs_stream_before_engage`), then switches.  Modes by
+    thrust setpoints to a PX4 vehicle while it waits (the commander commands every vehicle from setup on), then switches.  Modes by
     DO_SET_MODE(base, main mode, sub mode); custom_mode packs main mode in bits 16..23, sub mode in 24..31.
 
 Newtons -> normalised thrust: thrust_n / max_thrust_n, clipped to [0, 1].  The maximum collective thrust is
@@ -45,7 +45,6 @@ class Profile:
     land_mode = ""
     hold_mode = ""
     hover_param = ""
-    needs_stream_before_engage = False
     gcs_loss_param = ""
     """The GCS-loss failsafe's action parameter (only GCS HEARTBEATs refresh it) and its value for 'land'."""
     gcs_loss_land = 0
@@ -245,7 +244,6 @@ class Px4Profile(Profile):
     land_mode = "LAND"
     hold_mode = "HOLD"
     hover_param = "MPC_THR_HOVER"
-    needs_stream_before_engage = True
     gcs_loss_param = "NAV_DLL_ACT"
     gcs_loss_land = 3  # Land mode (PX4's gcs_connection_loss_failsafe_mode::Land_mode)
     gcs_loss_timeout_param = "COM_DL_LOSS_T"
@@ -273,7 +271,7 @@ class Px4Profile(Profile):
         """Stream setpoints, then switch to OFFBOARD.  PX4 answers TEMPORARILY_REJECTED while it has not seen
         a > 2 Hz stream for 1 s (a gap on a loaded machine restarts its count): keep streaming and ask again,
         up to `engage_attempts` times; any other refusal ends the procedure at once."""
-        # the mission streams setpoints from before this procedure starts (needs_stream_before_engage)
+        # the commander streams setpoints from setup on (gcs/commander.py: idle on the ground), before this starts
         for attempt in range(self.engage_attempts):
             t0 = st.fleet.t_s
             yield from st.wait_for(lambda: st.fleet.t_s - t0 >= self.stream_before_engage_s,

@@ -16,9 +16,9 @@ from tests.fake_swarm import FakeSwarm
 GCS_ADDR = ("gcs", 14550)
 
 
-def memory_rig(n=3, personalities=None, tlog=None, **swarm_kw):
+def memory_rig(n=3, personalities=None, tlog=None, clock=None, **swarm_kw):
     net = MemoryNetwork()
-    clock = SimClock()
+    clock = clock or SimClock()
     link = GcsLink.open([f"mem:{GCS_ADDR[0]}:{GCS_ADDR[1]}"], network=net, tlog=tlog)
     st = Station(link, wall_clock=clock)
     swarm = FakeSwarm([net.endpoint(("veh", 18570 + i)) for i in range(n)], GCS_ADDR,
@@ -67,8 +67,9 @@ def test_discovery_ignores_gcs_and_heartbeat_reaches_vehicles():
 
 @pytest.mark.timeout(20)
 def test_profiles_setup_engage_arm_ardupilot_and_px4(tmp_path):
-    tlog = TlogWriter(tmp_path / "run.tlog")
-    st, swarm, clock = memory_rig(2, personalities=["ardupilot", "px4"], tlog=tlog)
+    clock = SimClock()
+    tlog = TlogWriter(tmp_path / "run.tlog", wall_clock=clock)
+    st, swarm, clock = memory_rig(2, personalities=["ardupilot", "px4"], tlog=tlog, clock=clock)
     assert run_until(st, swarm, clock, lambda: len(st.fleet) == 2, 2.0)
     ap, px = st.fleet.vehicles[1], st.fleet.vehicles[2]
     pa, pp = profile_for(ap, 5.1, 0.26), profile_for(px, 5.1, 0.26)

@@ -20,9 +20,9 @@ from tests.clock import SimClock
 from tests.fake_swarm import FakeSwarm
 
 
-def rig(spec, personalities=None, spawn=None, tlog=None, cfg=None):
+def rig(spec, personalities=None, spawn=None, tlog=None, cfg=None, clock=None):
     net = MemoryNetwork()
-    clock = SimClock()
+    clock = clock or SimClock()
     st = Station(GcsLink.open(["mem:gcs:14550"], network=net, tlog=tlog), wall_clock=clock)
     n = spec.n_vehicles
     spawn = build_plan(spec).spawn_ned_m if spawn is None else spawn
@@ -51,8 +51,9 @@ def fly(st, swarm, clock, m, t_max_s, dt_s=0.005, hook=None):
 @pytest.mark.timeout(60)
 def test_paper_s1_mixed_ardupilot_px4_meets_thresholds(tmp_path):
     spec = load("paper-s1")
-    tlog = TlogWriter(tmp_path / "flight.tlog")
-    st, swarm, clock, m = rig(spec, personalities=["ardupilot", "px4", "ardupilot"], tlog=tlog)
+    clock = SimClock()
+    tlog = TlogWriter(tmp_path / "flight.tlog", wall_clock=clock)
+    st, swarm, clock, m = rig(spec, personalities=["ardupilot", "px4", "ardupilot"], tlog=tlog, clock=clock)
     pos = fly(st, swarm, clock, m, 60.0)
     assert m.phase == Phase.DONE, (m.error, m.events[-3:])
     assert m.succeeded and not swarm.armed.any()
