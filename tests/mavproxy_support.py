@@ -18,6 +18,24 @@ MAVPROXY = str(_BESIDE) if _BESIDE.exists() else shutil.which("mavproxy.py")
 needs_mavproxy = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed")
 
 
+def start_sitl(port: int, *extra: str) -> subprocess.Popen:
+    """One swarm-sitl vehicle on 127.0.0.1:`port`, no fixed ground station (MAVProxy connects with udpout)."""
+    root = Path(__file__).resolve().parents[1]
+    return subprocess.Popen([sys.executable, "-m", "agents.cli", "-n", "1", "--bind", "127.0.0.1", "--base-port",
+                             str(port), "--gcs", "none", "--speedup", "1", "--quiet", *extra], cwd=root,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def stop_sitl(sitl: subprocess.Popen) -> int:
+    """SIGTERM, then SIGKILL after 10 s; its exit code."""
+    sitl.terminate()
+    try:
+        return sitl.wait(10)
+    except subprocess.TimeoutExpired:
+        sitl.kill()
+        return sitl.wait()
+
+
 class MavproxyShell:
     """`mavproxy.py --master=MASTER` in `state_dir`; `wait(needle)` reads its output until it shows `needle`."""
 

@@ -4,13 +4,10 @@ its shell reads commands from a pipe, and the test sends each one when MAVProxy'
 done (no sleeps as synchronisation)."""
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import pytest
 
-from tests.mavproxy_support import MavproxyShell, needs_mavproxy
-from tests.test_agents_support import ROOT, free_port_block
+from tests.mavproxy_support import MavproxyShell, needs_mavproxy, start_sitl, stop_sitl
+from tests.test_agents_support import free_port_block
 
 pytestmark = pytest.mark.network
 
@@ -19,9 +16,7 @@ pytestmark = pytest.mark.network
 @needs_mavproxy
 def test_mavproxy_sees_a_copter_sets_guided_and_arms(tmp_path):
     port = free_port_block(1)
-    sitl = subprocess.Popen([sys.executable, "-m", "agents.cli", "-n", "1", "--bind", "127.0.0.1", "--base-port",
-                             str(port), "--gcs", "none", "--speedup", "1", "--quiet"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    sitl = start_sitl(port)
     mp = MavproxyShell(f"udpout:127.0.0.1:{port}", tmp_path)
     try:
         mp.wait("Detected vehicle 1:1")
@@ -36,10 +31,5 @@ def test_mavproxy_sees_a_copter_sets_guided_and_arms(tmp_path):
         assert "Arming checks disabled" not in mp.text
     finally:
         mp.close()
-        sitl.terminate()
-        try:
-            rc = sitl.wait(10)
-        except subprocess.TimeoutExpired:
-            sitl.kill()
-            rc = sitl.wait()
+        rc = stop_sitl(sitl)
     assert rc == 0, sitl.stderr.read().decode()

@@ -5,15 +5,13 @@ timestamp in its state file at exit (what `--signing-key FILE` with the passphra
 from __future__ import annotations
 
 import socket
-import subprocess
-import sys
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from link.signing import key_from_text, load_state
-from tests.mavproxy_support import MavproxyShell, needs_mavproxy
-from tests.test_agents_support import ROOT, free_port_block
+from tests.mavproxy_support import MavproxyShell, needs_mavproxy, start_sitl, stop_sitl
+from tests.test_agents_support import free_port_block
 
 pytestmark = pytest.mark.network
 
@@ -23,9 +21,7 @@ pytestmark = pytest.mark.network
 def test_mavproxy_signing_setup_then_signed_flight_and_unsigned_refused(tmp_path):
     port = free_port_block(1)
     state = tmp_path / "signing.json"
-    sitl = subprocess.Popen([sys.executable, "-m", "agents.cli", "-n", "1", "--bind", "127.0.0.1", "--base-port",
-                             str(port), "--gcs", "none", "--speedup", "1", "--quiet", "--signing-state", str(state)],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    sitl = start_sitl(port, "--signing-state", str(state))
     mp = MavproxyShell(f"udpout:127.0.0.1:{port}", tmp_path, modules="cmdlong,param,mode,arm,misc,signing")
     try:
         mp.wait("Detected vehicle 1:1")
@@ -47,12 +43,7 @@ def test_mavproxy_signing_setup_then_signed_flight_and_unsigned_refused(tmp_path
         assert "DISARMED" not in mp.text.split("ARMED")[-1]
     finally:
         mp.close()
-        sitl.terminate()
-        try:
-            rc = sitl.wait(10)
-        except subprocess.TimeoutExpired:
-            sitl.kill()
-            rc = sitl.wait()
+        rc = stop_sitl(sitl)
     assert rc == 0, sitl.stderr.read().decode()
     saved = load_state(state)
     assert saved[1]["key"] == key_from_text("quadswarm-passphrase") and saved[1]["timestamp"] > 0
