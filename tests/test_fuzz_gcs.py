@@ -13,135 +13,19 @@ from hypothesis import HealthCheck, given, settings, strategies as st_
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs import report
-from gcs.fleet import MAX_ACKS, MAX_OTHER_SOURCES, MAX_PARAMS, NON_VEHICLE_TYPES
+from gcs.fleet import MAX_ACKS, MAX_OTHER_SOURCES, MAX_PARAMS
 from gcs.link import DATAGRAM_FAULTS, MAX_LEARNED_PEERS, GcsLink, decode_datagram
 from gcs.station import Station
 from link.transport import MemoryNetwork
 from scenarios.spec import load
 from tests import harness
-from tests.fuzz_frames import KINDS, FrameSource, HostileStream, _floaty, decodes_as, rss_bytes
+from tests.fuzz_attacks import GCS_ATTACKER, VEHICLE_MESSAGES, GcsAttack
+from tests.fuzz_frames import FrameSource, rss_bytes
 from tests.clock import SimClock
 
 GCS = harness.GCS_ADDRESS
-ATTACKER = ("attacker", 6666)
+ATTACKER = GCS_ATTACKER
 N_HOSTILE = 100_000
-
-
-def _q(rng: random.Random) -> list[float]:
-    """A quaternion: NaN/inf, zero, huge, slightly or far from unit, or (rarely) unit."""
-    k = rng.randrange(5)
-    if k == 0:
-        return [_floaty(rng, 1.0) for _ in range(4)]
-    if k == 1:
-        return [0.0, 0.0, 0.0, 0.0]
-    if k == 2:
-        return [rng.choice((1e20, -3e38, 7.0)), 0.0, 0.0, 0.0]
-    if k == 3:
-        return [1.0 + rng.choice((2e-3, -5e-3, 0.5)), 0.0, 0.0, 0.0]
-    return [1.0, 0.0, 0.0, 0.0]
-
-
-def _ms(rng: random.Random) -> int:
-    return rng.choice((0, 1, 2**32 - 1, rng.randrange(2**32)))
-
-
-VEHICLE_MESSAGES = [  # what vehicles send a GCS, with random and hostile fields
-    lambda r, e: e.heartbeat_encode(r.randrange(40), r.randrange(20), r.randrange(256), r.randrange(2**32),
-                                    r.randrange(10)),
-    lambda r, e: e.local_position_ned_encode(_ms(r), *[_floaty(r, r.uniform(-5, 5)) for _ in range(6)]),
-    lambda r, e: e.attitude_quaternion_encode(_ms(r), *_q(r), *[_floaty(r, 0.0) for _ in range(3)]),
-    lambda r, e: e.attitude_encode(_ms(r), *[_floaty(r, 0.1) for _ in range(6)]),
-    lambda r, e: e.attitude_target_encode(_ms(r), r.randrange(256), _q(r), *[_floaty(r, 0.0) for _ in range(3)],
-                                          _floaty(r, 0.5)),
-    lambda r, e: e.home_position_encode(r.randrange(-2**31, 2**31), r.randrange(-2**31, 2**31),
-                                        r.randrange(-2**31, 2**31), *[_floaty(r, 0.0) for _ in range(3)], _q(r),
-                                        *[_floaty(r, 0.0) for _ in range(3)]),
-    lambda r, e: e.command_ack_encode(r.randrange(65536), r.randrange(256)),
-    lambda r, e: e.param_value_encode(r.randbytes(16), _floaty(r, 1.0), r.randrange(256), r.randrange(65536),
-                                      r.randrange(65536)),
-    lambda r, e: e.sys_status_encode(*[r.randrange(2**32)] * 3, r.randrange(65536), r.randrange(65536),
-                                     r.randrange(-32768, 32768), r.randrange(-128, 128), *[r.randrange(65536)] * 6),
-    lambda r, e: e.statustext_encode(r.randrange(256), r.randbytes(50)),
-    lambda r, e: e.servo_output_raw_encode(r.randrange(2**32), r.randrange(256), *[r.randrange(65536)] * 8),
-    lambda r, e: e.global_position_int_encode(_ms(r), *[r.randrange(-2**31, 2**31)] * 4,
-                                              *[r.randrange(-32768, 32768)] * 3, r.randrange(65536)),
-    lambda r, e: e.extended_sys_state_encode(r.randrange(256), r.randrange(256)),
-    lambda r, e: e.system_time_encode(r.randrange(2**64), _ms(r)),
-]
-
-# valid frames whose content the fleet must refuse: each has a NaN, an inf or a quaternion off unit length
-REFUSED_CONTENT = [
-    lambda r, e: e.local_position_ned_encode(_ms(r), *_one_bad(r, 6)),
-    lambda r, e: e.attitude_quaternion_encode(_ms(r), *_bad_q(r), 0.0, 0.0, 0.0),
-    lambda r, e: e.attitude_quaternion_encode(_ms(r), 1.0, 0.0, 0.0, 0.0, *_one_bad(r, 3)),
-    lambda r, e: e.attitude_encode(_ms(r), *_one_bad(r, 6)),
-    lambda r, e: e.attitude_target_encode(_ms(r), 7, _bad_q(r), 0.0, 0.0, 0.0, 0.5),
-    lambda r, e: e.home_position_encode(0, 0, 0, *_one_bad(r, 3), [1, 0, 0, 0], 0, 0, 0),
-    lambda r, e: e.param_value_encode(b"ANGLE_MAX", r.choice((float("nan"), float("inf"))), 9, 1, 0),
-]
-
-
-def _one_bad(rng: random.Random, n: int) -> list[float]:
-    vals = [rng.uniform(-5, 5) for _ in range(n)]
-    vals[rng.randrange(n)] = rng.choice((float("nan"), float("inf"), -float("inf")))
-    return vals
-
-
-def _bad_q(rng: random.Random) -> list[float]:
-    q = _q(rng)
-    while all(np.isfinite(q)) and abs(np.linalg.norm(q) - 1.0) <= 1e-3:
-        q = _q(rng)
-    return q
-
-
-def _is_vehicle_heartbeat_of(sysids) -> callable:
-    def reject(data: bytes) -> bool:
-        return any(m.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT and m.get_srcSystem() in sysids
-                   and m.type not in NON_VEHICLE_TYPES and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID
-                   and m.get_srcComponent() == 1 for m in decodes_as(data))
-    return reject
-
-
-class Attack:
-    """Hostile datagrams at the GCS: from an attacker's own address (any sysid: the genuine ones, phantoms,
-    the GCS's own, 0) and, with content the fleet must refuse or mutated past decoding, forged from the
-    vehicles' own addresses (as anyone on a UDP link can)."""
-
-    def __init__(self, net: MemoryNetwork, genuine: dict[int, tuple], seed: int) -> None:
-        self.net = net
-        self.genuine = genuine
-        self.vocab = FrameSource(VEHICLE_MESSAGES)
-        self.refused = FrameSource(REFUSED_CONTENT)
-        self.rng = random.Random(seed + 1)
-        sysids = list(genuine) + [0, 255] + list(range(100, 110))
-        self.stream = HostileStream(
-            seed, valid=lambda r: self.vocab.frame(r, r.choice(sysids), r.choice((1, 1, 0, 190, r.randrange(256))),
-                                                   v1=r.random() < 0.3),
-            hostile=lambda r: self.vocab.frame(r, r.choice(sysids), r.choice((1, 1, 190, r.randrange(256)))),
-            reject=_is_vehicle_heartbeat_of(set(genuine)))
-        self.attacker = net.endpoint(ATTACKER)
-        self.by_kind = dict.fromkeys(KINDS + ("forged_refused", "forged_mutated"), 0)
-        self.sent = 0
-        self.forged: set[bytes] = set()  # frames forged from a vehicle's address (none may be accepted)
-
-    def send(self, n: int) -> None:
-        rng = self.rng
-        for _ in range(n):
-            if rng.random() < 0.1:  # forged from a genuine vehicle's address
-                sysid = rng.choice(list(self.genuine))
-                src = self.genuine[sysid]
-                if rng.random() < 0.6:
-                    data, kind = self.refused.frame(rng, sysid, 1), "forged_refused"
-                    self.forged.add(data)
-                else:  # only what holds no valid frame: nothing believable from there
-                    data, kind = self.stream.next_undecodable()[1], "forged_mutated"
-            else:
-                kind, data = self.stream.next()
-                src = ATTACKER
-            self.net._deliver(data, src, GCS)
-            self.by_kind[kind] += 1
-            self.sent += 1
-        self.attacker.receive(1 << 20)  # what vehicles and the GCS sent back to the attacker: discarded
 
 
 @pytest.mark.timeout(240)
@@ -150,7 +34,7 @@ def test_100000_hostile_datagrams_at_the_gcs_in_flight_are_all_counted_and_chang
     h = harness.build(spec)
     st, m = h.station, h.mission
     genuine = {1 + i: ("veh", 18570 + i) for i in range(spec.n_vehicles)}
-    attack = Attack(h.network, genuine, seed=11)
+    attack = GcsAttack(h.network, genuine, seed=11)
 
     delivered = {"n": 0}  # every datagram delivered to the GCS (genuine, its own broadcasts, hostile)
     deliver = h.network._deliver

@@ -6,116 +6,19 @@ refused and counted by its reason, exactly; the flight as a clean one; telemetry
 simulated time within 2x of nominal); the peer and parser tables bounded (exact sizes, and RSS)."""
 from __future__ import annotations
 
-import math
-import random
-
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agents.decode import MAX_BODY_RATE_RAD_S
 from agents.mavlink_endpoint import MAX_PARSERS, MAX_PEERS, MavlinkEndpoint
 from gcs import report
 from link.transport import MemoryNetwork
 from scenarios.spec import load
 from tests import harness
-from tests.fuzz_frames import KINDS, FrameSource, HostileStream, rss_bytes
+from tests.fuzz_attacks import VehicleAttack
+from tests.fuzz_frames import rss_bytes
 
-ATTACKER = ("attacker", 7777)
 N_HOSTILE = 100_000
-NAN, INF = math.nan, math.inf
-
-# valid frames a vehicle answers or ignores without changing what it flies (the bases of the mutations)
-HARMLESS = [
-    lambda r, e: e.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0),
-    lambda r, e: e.timesync_encode(0, r.randrange(2**62)),
-    lambda r, e: e.timesync_encode(r.randrange(1, 2**62), r.randrange(2**62)),
-    lambda r, e: e.param_request_read_encode(0, 0, b"ANGLE_MAX", -1),
-    lambda r, e: e.command_long_encode(0, 0, mavlink.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0),
-    lambda r, e: e.mission_request_list_encode(0, 0),
-    lambda r, e: e.command_ack_encode(r.randrange(65536), r.randrange(256)),
-    lambda r, e: e.attitude_encode(0, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0),
-]
-
-
-def _unit_q(r):
-    v = np.array([r.gauss(0, 1) for _ in range(4)])
-    return list(v / np.linalg.norm(v))
-
-
-# (reason the vehicle must count, builder): valid frames addressed to the vehicle (target 0: every vehicle)
-REFUSALS = [
-    ("nonfinite", lambda r, e: e.set_attitude_target_encode(0, 0, 0, 0b111, [r.choice((NAN, INF)), 0, 0, 0], 0, 0, 0,
-                                                            0.5)),
-    ("nonfinite", lambda r, e: e.set_attitude_target_encode(0, 0, 0, 0, [1, 0, 0, 0], 0, -INF, NAN, 0.5)),
-    ("nonfinite", lambda r, e: e.set_attitude_target_encode(0, 0, 0, 0b111, [1, 0, 0, 0], 0, 0, 0,
-                                                            r.choice((NAN, INF, -INF)))),
-    ("bad_quaternion", lambda r, e: e.set_attitude_target_encode(
-        0, 0, 0, r.choice((0, 0b111)), r.choice(([0, 0, 0, 0], [1e20, 0, 0, 0], [3e38, 3e38, 0, 0], [0.5, 0.5, 0, 0],
-                                                  [1.01, 0, 0, 0])), 0, 0, 0, 0.5)),
-    ("absurd_rate", lambda r, e: e.set_attitude_target_encode(0, 0, 0, 0, _unit_q(r),
-                                                              r.choice((1e6, -3e38, 2 * MAX_BODY_RATE_RAD_S)), 0, 0,
-                                                              0.5)),
-    ("bad_mask", lambda r, e: e.set_attitude_target_encode(0, 0, 0, 0b1000_0111, [1, 0, 0, 0], 0, 0, 0, 0.5)),
-    ("nonfinite", lambda r, e: e.set_position_target_local_ned_encode(
-        0, 0, 0, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000, r.choice((NAN, INF)), 0, -1, 0, 0, 0, 0, 0, 0, 0, 0)),
-    ("bad_mask", lambda r, e: e.set_position_target_local_ned_encode(
-        0, 0, 0, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111111, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0)),
-    ("bad_frame", lambda r, e: e.set_position_target_local_ned_encode(
-        0, 0, 0, r.choice((0, 6, 99)), 0b110111111000, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0)),
-    ("refused", lambda r, e: e.command_long_encode(0, 0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
-                                                   r.choice((NAN, INF, 2.0, -1.0)), 21196, 0, 0, 0, 0, 0)),
-    ("refused", lambda r, e: e.command_long_encode(0, 0, mavlink.MAV_CMD_DO_SET_MODE, 0, NAN, r.choice((NAN, INF)),
-                                                   0, 0, 0, 0, 0)),
-    ("refused", lambda r, e: e.command_int_encode(0, 0, 0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, NAN, INF, 0,
-                                                  0, 0, 0, 0)),
-    ("refused", lambda r, e: e.param_set_encode(0, 0, b"ANGLE_MAX", r.choice((NAN, INF, -INF)),
-                                                mavlink.MAV_PARAM_TYPE_REAL32)),
-    ("refused", lambda r, e: e.param_set_encode(0, 0, r.randbytes(8).hex().upper().encode()[:16], 1.0,
-                                                mavlink.MAV_PARAM_TYPE_REAL32)),
-    ("not_for_us", lambda r, e: e.command_long_encode(77, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0,
-                                                      0, 0, 0)),
-    ("not_for_us", lambda r, e: e.set_attitude_target_encode(0, r.randrange(4, 250), 1, 0b111, [0.7, 0.7, 0, 0], 0,
-                                                             0, 0, 1.0)),
-]
-
-
-class VehicleAttack:
-    """Hostile datagrams at every vehicle's address: the mutations of `tests.fuzz_frames` built on harmless frames,
-    and every refusal of REFUSALS (with spoofed source sysids and compids: a GCS's, a vehicle's, any)."""
-
-    def __init__(self, net: MemoryNetwork, vehicles: list[tuple], seed: int) -> None:
-        self.net, self.vehicles = net, vehicles
-        self.rng = random.Random(seed + 1)
-        self.harmless = FrameSource(HARMLESS)
-        self.refusals = [FrameSource([b]) for _, b in REFUSALS]
-        srcs = (255, 250, 245, 1, 2, 3, 0)
-        self.stream = HostileStream(
-            seed, valid=lambda r: self.harmless.frame(r, r.choice(srcs), r.choice((190, 1, 0)), v1=r.random() < 0.3),
-            hostile=self._refusal)
-        self.attacker = net.endpoint(ATTACKER)
-        self.by_kind = dict.fromkeys(KINDS, 0)
-        self.expected = [dict() for _ in vehicles]  # per vehicle: reason -> refusals sent
-        self._last_reason = None
-        self.sent = 0
-
-    def _refusal(self, r) -> bytes:
-        k = r.randrange(len(REFUSALS))
-        self._last_reason = REFUSALS[k][0]
-        return self.refusals[k].frame(r, r.choice((255, 250, 1, 2, 3, 0)), r.choice((190, 1, 0, r.randrange(256))),
-                                      v1=r.random() < 0.2)
-
-    def send(self, n: int) -> None:
-        for _ in range(n):
-            i = self.rng.randrange(len(self.vehicles))
-            kind, data = self.stream.next()
-            if kind == "hostile_values":
-                e = self.expected[i]
-                e[self._last_reason] = e.get(self._last_reason, 0) + 1
-            self.net._deliver(data, ATTACKER, self.vehicles[i])
-            self.by_kind[kind] += 1
-            self.sent += 1
-        self.attacker.receive(1 << 20)  # the vehicles' answers to the attacker: discarded
 
 
 def _counters(h):
