@@ -54,35 +54,35 @@ def _raw_rate(data: list[bytes]) -> float:
     return len(data) / (time.perf_counter() - t0)
 
 
-def _gcs_rate(data: list[bytes]) -> float:
-    net = MemoryNetwork()
-    clock = SimClock()
-    st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=clock)
+def _rate(data: list[bytes], dst, net: MemoryNetwork, take) -> float:
+    """Datagrams per second `take(k)` decodes, fed 1,000 at a time from an attacker's address to `dst`."""
     src = net.endpoint(("attacker", 1))
     t = 0.0
     for k in range(0, len(data), 1000):
         for d in data[k:k + 1000]:
-            src.send(d, ("gcs", 14550))
+            src.send(d, dst)
         t0 = time.perf_counter()
-        st.poll()
+        take(k)
         t += time.perf_counter() - t0
-    st.close()
     return len(data) / t
+
+
+def _gcs_rate(data: list[bytes]) -> float:
+    net = MemoryNetwork()
+    st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=SimClock())
+    try:
+        return _rate(data, ("gcs", 14550), net, lambda k: st.poll())
+    finally:
+        st.close()
 
 
 def _vehicle_rate(data: list[bytes]) -> float:
     net = MemoryNetwork()
     ep = MavlinkEndpoint(net.endpoint(("veh", 1)), 1, gcs_address=("gcs", 14550))
-    src = net.endpoint(("attacker", 1))
-    t = 0.0
-    for k in range(0, len(data), 1000):
-        for d in data[k:k + 1000]:
-            src.send(d, ("veh", 1))
-        t0 = time.perf_counter()
-        ep.receive(k * 0.001, max_datagrams=1000)
-        t += time.perf_counter() - t0
-    ep.close()
-    return len(data) / t
+    try:
+        return _rate(data, ("veh", 1), net, lambda k: ep.receive(k * 0.001, max_datagrams=1000))
+    finally:
+        ep.close()
 
 
 def decoders(n: int) -> list[dict]:
