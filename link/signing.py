@@ -251,7 +251,9 @@ class Signing:
             return Verdict.ACCEPTED
         signed = frame_is_signed(frame)
         n = len(frame)
-        if not signed or n < 10 + 2 + SIGNATURE_LEN:
+        if signed and n < 10 + 2 + SIGNATURE_LEN:  # flagged signed, too short to hold a signature
+            return Verdict.BAD_SIGNATURE
+        if not signed:
             if (frame_msg_id(frame) if msg_id is None else msg_id) in self.unsigned_ok:
                 return Verdict.UNSIGNED_OK
             sysid = frame[5] if n > 5 and frame[0] == MAVLINK2_MAGIC else (frame[3] if n > 3 else -1)

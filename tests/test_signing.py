@@ -365,3 +365,4 @@ def test_setup_signing_refused_while_armed_and_the_off_key():
              if m.get_type() == "STATUSTEXT"]
     assert texts[0].startswith("ERROR: Won't setup signing when armed") and texts[-1] == "Signing off"
     assert Signing(KEY).check(b"") is Verdict.UNSIGNED
+    assert Signing(KEY).check(bytes([0xFD, 0, 1, 0, 0, 1, 1, 109, 0, 0, 0, 0])) is Verdict.BAD_SIGNATURE  # no room
