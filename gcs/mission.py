@@ -102,7 +102,14 @@ class MissionConfig:
             raise MissionError(f"control rate must be within 1..400 Hz, got {self.control_hz:g}")
 
 
+def _view(room: str, name: str) -> property:
+    """A read-only view of a field one of the mission's rooms owns."""
+    return property(lambda self: getattr(getattr(self, room), name), doc=f"{room}.{name}")
+
+
 class Mission:
+    """One scenario flown over MAVLink, stepped by the event loop (`step(fresh)`); the module docstring says how."""
+
     def __init__(self, station: Station, spec: ScenarioSpec, config: MissionConfig | None = None) -> None:
         self.st = station
         self.spec = spec
@@ -141,66 +148,22 @@ class Mission:
         if self._recorder.on_message in self.st.on_message:
             self.st.on_message.remove(self._recorder.on_message)
 
-    # ---- what the rooms own, read here -----------------------------------------------------------
-    @property
-    def leader(self) -> Vehicle | None:
-        return self.formation.leader
-
-    @property
-    def followers(self) -> list[Vehicle]:
-        return self.formation.followers
-
-    @property
-    def plan(self):
-        return self.formation.plan
-
-    @property
-    def t0_s(self) -> float:
-        return self.formation.t0_s
-
-    @property
-    def trajectory(self):
-        return self.formation.trajectory
-
-    @property
-    def shift_ned_m(self) -> np.ndarray:
-        return self.formation.shift_ned_m
-
-    @property
-    def transition(self):
-        return self.formation.transition
-
-    @property
-    def initial_order(self) -> list[int]:
-        return self.formation.initial_order
-
-    @property
-    def dropped(self) -> list[int]:
-        return self.formation.dropped
-
-    @property
-    def promotions(self) -> list[tuple[float, int, int]]:
-        return self.formation.promotions
-
-    @property
-    def ctrl(self):
-        return self.commander.ctrl
-
-    @property
-    def watch(self):
-        return self.commander.watch
-
-    @property
-    def commands_sent(self) -> int:
-        return self.commander.commands_sent
-
-    @property
-    def form_err_m(self) -> dict[int, float]:
-        return self.commander.form_err_m
-
-    @property
-    def lead_err_m(self) -> float:
-        return self.commander.lead_err_m
+    # ---- what the rooms own, read here (read-only) -------------------------------------------------
+    leader = _view("formation", "leader")
+    followers = _view("formation", "followers")
+    plan = _view("formation", "plan")
+    t0_s = _view("formation", "t0_s")
+    trajectory = _view("formation", "trajectory")
+    shift_ned_m = _view("formation", "shift_ned_m")
+    transition = _view("formation", "transition")
+    initial_order = _view("formation", "initial_order")
+    dropped = _view("formation", "dropped")
+    promotions = _view("formation", "promotions")
+    ctrl = _view("commander", "ctrl")
+    watch = _view("commander", "watch")
+    commands_sent = _view("commander", "commands_sent")
+    form_err_m = _view("commander", "form_err_m")
+    lead_err_m = _view("commander", "lead_err_m")
 
     # ---- helpers ---------------------------------------------------------------------------------
     @property
