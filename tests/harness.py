@@ -34,7 +34,8 @@ _SAME = object()
 class Harness:
     swarm: SwarmSitl
     station: Station
-    mission: Mission
+    mission: Mission | None
+    """None when built without one (a test that drives the station itself: the console)."""
     clock: SimClock
     network: MemoryNetwork
     positions: list
@@ -63,7 +64,7 @@ class Harness:
 def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_path=None,
           mission_config: MissionConfig | None = None, param_overrides: dict | None = None,
           signing_key: bytes | None = None, gcs_signing_key=_SAME, allow_unsigned: bool = False,
-          unsigned_vehicles: tuple[int, ...] = ()) -> Harness:
+          unsigned_vehicles: tuple[int, ...] = (), with_mission: bool = True) -> Harness:
     """`signing_key`: every vehicle (but the sysids in `unsigned_vehicles`) and the ground station sign with it
     (`gcs_signing_key` gives the ground station another, or None for none); their signing clocks are
     SIGNING_EPOCH_UNIX_S + simulated time."""
@@ -94,5 +95,5 @@ def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_pa
                    if gcs_key is not None else None)
     station = Station(GcsLink.open([f"mem:{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"], network=net, tlog=tlog,
                                    signing=gcs_signing), wall_clock=clock)
-    mission = Mission(station, spec, mission_config or MissionConfig(control_hz=50.0))
+    mission = Mission(station, spec, mission_config or MissionConfig(control_hz=50.0)) if with_mission else None
     return Harness(swarm, station, mission, clock, net, [])

@@ -1,33 +1,26 @@
-"""swarm-gcs console, driven without a terminal against fake vehicles on an in-memory network."""
+"""swarm-gcs console, driven without a terminal against the real firmware (swarm-sitl's vehicles) on the
+in-memory link of the deterministic harness."""
 from __future__ import annotations
 
 import pytest
 
 from gcs.console import Console
-from gcs.link import GcsLink
 from gcs.mission import Phase
-from gcs.station import Station
-from link.transport import MemoryNetwork
-from scenarios.mission import build_plan
 from scenarios.spec import load
-from tests.clock import SimClock
-from tests.fake_swarm import FakeSwarm
+from tests import harness
 
 
 @pytest.mark.timeout(60)
 def test_console_commands_and_a_formation_path():
-    net = MemoryNetwork()
-    clock = SimClock()
-    st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=clock)
-    spawn = build_plan(load("paper-s1-d1")).spawn_ned_m
-    swarm = FakeSwarm([net.endpoint(("veh", 18570 + i)) for i in range(3)], ("gcs", 14550),
-                      personalities=["ardupilot", "px4", "ardupilot"], spawn_ned_m=spawn)
+    h = harness.build(load("paper-s1-d1"), personalities=["ardupilot", "px4", "ardupilot"], with_mission=False)
+    st, swarm, clock = h.station, h.swarm, h.clock
+    seen = st.fleet.vehicles  # what each vehicle's HEARTBEAT says
     lines: list[str] = []
     con = Console(st, out=lines.append)
 
     def run(t_s, until=None):
-        for _ in range(int(t_s / 0.005)):
-            swarm.step(0.005)
+        for _ in range(int(t_s * swarm.config.control_hz)):
+            swarm.step()
             clock.t = swarm.t_s
             con.step()
             if until is not None and until():
@@ -44,14 +37,14 @@ def test_console_commands_and_a_formation_path():
     run(2.0)
     assert "vehicle 1: param set GUID_OPTIONS=8 ok" in lines
     assert "vehicle 1: GUID_OPTIONS = 8" in lines
-    assert "vehicle 1: mode GUIDED_NOGPS ok" in lines and swarm.mode[0] == 20
-    assert "vehicle 3: arm ok" in lines and swarm.armed[2]
+    assert "vehicle 1: mode GUIDED_NOGPS ok" in lines and seen[1].custom_mode == 20
+    assert "vehicle 3: arm ok" in lines and seen[3].armed
     con.handle("disarm 3")
     con.handle("mode BOGUS 1")
     con.handle("warp 9")
     con.handle("arm 42")
     run(1.0)
-    assert "vehicle 3: disarm ok" in lines and not swarm.armed[2]
+    assert "vehicle 3: disarm ok" in lines and not seen[3].armed
     assert any("unknown ArduPilot mode 'BOGUS'" in line for line in lines)
     assert any(line.startswith("unknown command 'warp'") for line in lines)
     assert any(line.startswith("error: no vehicle 42") for line in lines)
@@ -62,4 +55,4 @@ def test_console_commands_and_a_formation_path():
     assert "formation -> line 1.5 m" in lines
     con.handle("quit")
     assert run(30.0, con.done)
-    assert con.mission.phase == Phase.DONE and not swarm.armed.any()
+    assert con.mission.phase == Phase.DONE and not any(v.armed for v in seen.values())
