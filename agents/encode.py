@@ -15,7 +15,8 @@ import struct
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agents import personality as P
-from agents.telemetry import EARTH_RADIUS_M, TelemetrySnapshot
+from agents.telemetry import TelemetrySnapshot
+from model.geometry import ned_to_lla
 
 MAV_LANDED_STATE = {"on_ground": mavlink.MAV_LANDED_STATE_ON_GROUND, "in_air": mavlink.MAV_LANDED_STATE_IN_AIR,
                     "takeoff": mavlink.MAV_LANDED_STATE_TAKEOFF, "landing": mavlink.MAV_LANDED_STATE_LANDING}
@@ -113,21 +114,19 @@ def sys_status(snap: TelemetrySnapshot, i: int, counters, prearm_ok: bool):
     present = SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK
     health = SENSORS | (mavlink.MAV_SYS_STATUS_PREARM_CHECK if prearm_ok else 0)
     c = counters
+    vt = snap.vehicles[i]
     drop = int(min(10000, 10000 * c.rejected / max(1, c.rx_messages + c.rejected)))
     return mavlink.MAVLink_sys_status_message(
-        present, present, health, 0, int(min(65535, max(0, snap.battery_v[i] * 1000))),
-        int(min(32767, max(-1, snap.battery_a[i] * 100))), int(max(0, min(100, snap.battery_remaining_pct[i]))),
+        present, present, health, 0, int(min(65535, max(0, vt.battery_v * 1000))),
+        int(min(32767, max(-1, vt.battery_a * 100))), int(max(0, min(100, vt.battery_remaining_pct))),
         drop, min(65535, c.rejected), min(65535, c.bad_crc), min(65535, c.bad_truncated + c.bad_prefix),
         min(65535, c.bad_unknown_id), min(65535, c.refused), 0, 0, 0)
 
 
 def home_position_wire(origin_lat_lon_alt, home_ned_m) -> tuple[int, int, int]:
     """The home's latitude, longitude (degrees * 1e7) and altitude AMSL (mm): the origin plus its NED offset."""
-    lat0, lon0, alt0 = origin_lat_lon_alt
-    h = home_ned_m
-    lat = lat0 + math.degrees(h[0] / EARTH_RADIUS_M)
-    lon = lon0 + math.degrees(h[1] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
-    return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((alt0 - h[2]) * 1000))
+    lat, lon, alt = (float(x) for x in ned_to_lla(home_ned_m, origin_lat_lon_alt))
+    return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000))
 
 
 def home_position(origin_lat_lon_alt, home_ned_m, t_s: float):
@@ -157,51 +156,52 @@ def extended_sys_state(landed_state: str):
 def stream_message(msgid: int, snap: TelemetrySnapshot, i: int, vehicle):
     """The MAVLink message `msgid` for vehicle row `i` (None: not one we stream)."""
     ms = int(snap.t_s * 1000.0) & 0xFFFFFFFF
+    vt = snap.vehicles[i]
     if msgid == P.MSG_ATTITUDE_QUATERNION:
-        w, x, y, z = snap.q_wxyz[i]
-        p, q, r = snap.omega_frd_rad_s[i]
+        w, x, y, z = vt.q_wxyz
+        p, q, r = vt.omega_frd_rad_s
         return mavlink.MAVLink_attitude_quaternion_message(ms, w, x, y, z, p, q, r, [0.0, 0.0, 0.0, 0.0])
     if msgid == P.MSG_ATTITUDE:
-        ro, pi, ya = snap.euler_rad[i]
-        p, q, r = snap.omega_frd_rad_s[i]
+        ro, pi, ya = vt.euler_rad
+        p, q, r = vt.omega_frd_rad_s
         return mavlink.MAVLink_attitude_message(ms, ro, pi, ya, p, q, r)
     if msgid == P.MSG_LOCAL_POSITION_NED:
-        x, y, z = snap.pos_local_ned_m[i]
-        vx, vy, vz = snap.vel_ned_m_s[i]
+        x, y, z = vt.pos_local_ned_m
+        vx, vy, vz = vt.vel_ned_m_s
         return mavlink.MAVLink_local_position_ned_message(ms, x, y, z, vx, vy, vz)
     if msgid == P.MSG_SERVO_OUTPUT_RAW:
-        s = snap.servo_pwm_us[i]
+        s = vt.servo_pwm_us
         return mavlink.MAVLink_servo_output_raw_message(int(snap.t_s * 1e6) & 0xFFFFFFFF, 0, s[0], s[1], s[2], s[3],
                                                         0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     if msgid == P.MSG_GLOBAL_POSITION_INT:
-        vx, vy, vz = snap.vel_ned_m_s[i]
-        yaw_deg = math.degrees(snap.euler_rad[i][2]) % 360.0
-        rel = -snap.pos_local_ned_m[i][2]
+        vx, vy, vz = vt.vel_ned_m_s
+        yaw_deg = math.degrees(vt.euler_rad[2]) % 360.0
+        rel = -vt.pos_local_ned_m[2]
         return mavlink.MAVLink_global_position_int_message(
-            ms, _clamp_i(snap.lat_deg[i] * 1e7, -900000000, 900000000),
-            _clamp_i(snap.lon_deg[i] * 1e7, -1800000000, 1800000000),
-            _clamp_i(snap.alt_amsl_m[i] * 1000.0, -2**31, 2**31 - 1), _clamp_i(rel * 1000.0, -2**31, 2**31 - 1),
+            ms, _clamp_i(vt.lat_deg * 1e7, -900000000, 900000000),
+            _clamp_i(vt.lon_deg * 1e7, -1800000000, 1800000000),
+            _clamp_i(vt.alt_amsl_m * 1000.0, -2**31, 2**31 - 1), _clamp_i(rel * 1000.0, -2**31, 2**31 - 1),
             _clamp_i(vx * 100, -32768, 32767), _clamp_i(vy * 100, -32768, 32767), _clamp_i(vz * 100, -32768, 32767),
             _clamp_i(yaw_deg * 100, 0, 35999))
     if msgid == P.MSG_ATTITUDE_TARGET:
-        w, x, y, z = snap.att_target_q[i]
-        p, q, r = snap.att_target_rates[i]
-        return mavlink.MAVLink_attitude_target_message(ms, 0, [w, x, y, z], p, q, r, snap.att_target_thrust[i])
+        w, x, y, z = vt.att_target_q
+        p, q, r = vt.att_target_rates
+        return mavlink.MAVLink_attitude_target_message(ms, 0, [w, x, y, z], p, q, r, vt.att_target_thrust)
     if msgid == P.MSG_VFR_HUD:
-        vx, vy, vz = snap.vel_ned_m_s[i]
+        vx, vy, vz = vt.vel_ned_m_s
         gs = math.hypot(vx, vy)
-        hdg = _clamp_i(math.degrees(snap.euler_rad[i][2]) % 360.0, 0, 359)
-        thr = _clamp_i(100.0 * snap.att_target_thrust[i], 0, 100)
-        return mavlink.MAVLink_vfr_hud_message(gs, gs, hdg, thr, snap.alt_amsl_m[i], -vz)
+        hdg = _clamp_i(math.degrees(vt.euler_rad[2]) % 360.0, 0, 359)
+        thr = _clamp_i(100.0 * vt.att_target_thrust, 0, 100)
+        return mavlink.MAVLink_vfr_hud_message(gs, gs, hdg, thr, vt.alt_amsl_m, -vz)
     if msgid == P.MSG_GPS_RAW_INT:  # a perfect 3D fix (the telemetry is the true state)
-        vx, vy, _vz = snap.vel_ned_m_s[i]
+        vx, vy, _vz = vt.vel_ned_m_s
         cog = math.degrees(math.atan2(vy, vx)) % 360.0 if math.hypot(vx, vy) > 0.05 else 0.0
         return mavlink.MAVLink_gps_raw_int_message(
-            int(snap.t_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, _clamp_i(snap.lat_deg[i] * 1e7, -900000000, 900000000),
-            _clamp_i(snap.lon_deg[i] * 1e7, -1800000000, 1800000000),
-            _clamp_i(snap.alt_amsl_m[i] * 1000.0, -2**31, 2**31 - 1), 80, 120,
+            int(snap.t_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, _clamp_i(vt.lat_deg * 1e7, -900000000, 900000000),
+            _clamp_i(vt.lon_deg * 1e7, -1800000000, 1800000000),
+            _clamp_i(vt.alt_amsl_m * 1000.0, -2**31, 2**31 - 1), 80, 120,
             _clamp_i(math.hypot(vx, vy) * 100.0, 0, 65534), _clamp_i(cog * 100.0, 0, 35999), 12,
-            _clamp_i(snap.alt_amsl_m[i] * 1000.0, -2**31, 2**31 - 1), 300, 500, 100, 0, 0)
+            _clamp_i(vt.alt_amsl_m * 1000.0, -2**31, 2**31 - 1), 300, 500, 100, 0, 0)
     if msgid == P.MSG_EKF_STATUS_REPORT:
         flags = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT
                  | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS
@@ -210,13 +210,13 @@ def stream_message(msgid: int, snap: TelemetrySnapshot, i: int, vehicle):
     if msgid == P.MSG_SYS_STATUS:
         return sys_status(snap, i, vehicle.link_counters, vehicle.prearm_ok())
     if msgid == P.MSG_BATTERY_STATUS:
-        v = snap.battery_v[i]
+        v = vt.battery_v
         cells = [_clamp_i(v / 3.0 * 1000.0, 0, 65534)] * 3 + [65535] * 7
         return mavlink.MAVLink_battery_status_message(
             0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells,
-            _clamp_i(snap.battery_a[i] * 100, -1, 32767), _clamp_i(snap.battery_used_mah[i], -1, 2**31 - 1),
-            _clamp_i(snap.battery_energy_j[i] / 100.0, -1, 2**31 - 1),
-            _clamp_i(snap.battery_remaining_pct[i], 0, 100), 0, mavlink.MAV_BATTERY_CHARGE_STATE_OK,
+            _clamp_i(vt.battery_a * 100, -1, 32767), _clamp_i(vt.battery_used_mah, -1, 2**31 - 1),
+            _clamp_i(vt.battery_energy_j / 100.0, -1, 2**31 - 1),
+            _clamp_i(vt.battery_remaining_pct, 0, 100), 0, mavlink.MAV_BATTERY_CHARGE_STATE_OK,
             [0, 0, 0, 0], 0, 0)
     if msgid == P.MSG_SYSTEM_TIME:
         return system_time(vehicle.unix_epoch_s, snap.t_s)

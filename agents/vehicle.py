@@ -31,7 +31,7 @@ from agents.mavlink_endpoint import MavlinkEndpoint
 from agents.mission import NAV_COMMANDS, RELATIVE_FRAMES, MissionItem, MissionStore
 from agents.personality import ParamSpec, Personality
 from agents.streams import StreamScheduler
-from agents.telemetry import EARTH_RADIUS_M
+from model.geometry import lla_to_ned
 from model.quaternion import from_euler, from_rotation_vector, multiply, normalize, to_euler, yaw_of
 
 # ---- control demand kinds (one per vehicle row) -----------------------------------------------------------
@@ -991,8 +991,7 @@ class Vehicle:
         if lat is None or not (math.isfinite(lat) and math.isfinite(lon)) or (lat == 0 and lon == 0):
             north, east = float(here[0]), float(here[1])
         else:
-            north = math.radians(lat - lat0) * EARTH_RADIUS_M
-            east = math.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+            north, east = (float(x) for x in lla_to_ned(lat, lon, alt0, self.home_lat_lon_alt)[:2])
         if not math.isfinite(z):
             down = float(here[2])
         elif frame in RELATIVE_FRAMES:
