@@ -224,7 +224,7 @@ class SigningPersistence:
         self.saves = 0
 
     def poll(self) -> None:
-        eps = [v.ep for v in self.swarm.vehicles]
+        eps = [v.endpoint for v in self.swarm.vehicles]
         if any(ep.signing_changed for ep in eps) or self.clock() - self._saved >= self.every_s:
             self.save()
 
@@ -234,8 +234,8 @@ class SigningPersistence:
 
         entries = {}
         for v in self.swarm.vehicles:
-            s = v.ep.signing
-            v.ep.signing_changed = False
+            s = v.endpoint.signing
+            v.endpoint.signing_changed = False
             entries[v.sysid] = {"timestamp": s.timestamp, "clean": clean,
                                 **({"key": s.key} if s.key != self.file_key else {})}
         save_state(self.path, entries)
@@ -397,19 +397,19 @@ def build_swarm(args):
 def vehicle_table(swarm) -> str:
     lines = [f"{'sysid':>5}  {'personality':<11}  {'listens on':<21}  {'sends to':<21}  {'spawn NED (m)':<18}"]
     for v in swarm.vehicles:
-        t = v.ep.transport
+        t = v.endpoint.transport
         host, port = t.local_address
-        gcs = v.ep.gcs_address
-        h = swarm.home_ned_m[v.i]
+        gcs = v.endpoint.gcs_address
+        h = swarm.home_ned_m[v.index]
         where = ("tcp " if isinstance(t, TcpServerTransport) else "") + host + ":" + str(port)
-        lines.append(f"{v.sysid:>5}  {v.p.name:<11}  {where:<21}  "
+        lines.append(f"{v.sysid:>5}  {v.personality.name:<11}  {where:<21}  "
                      f"{(gcs[0] + ':' + str(gcs[1])) if gcs else '(clients only)':<21}  "
                      f"{h[0]:6.1f} {h[1]:6.1f} {h[2]:5.1f}")
-    signed = [v for v in swarm.vehicles if v.ep.signing.active]
+    signed = [v for v in swarm.vehicles if v.endpoint.signing.active]
     if signed:
         from link.signing import key_id
 
-        keys = sorted({key_id(v.ep.signing.key) for v in signed})
+        keys = sorted({key_id(v.endpoint.signing.key) for v in signed})
         lines.append(f"signing on for {len(signed)}/{swarm.n} vehicles (key {', '.join(keys)})"
                      + (f"; state {swarm.signing_persistence.path}" if swarm.signing_persistence else ""))
     return "\n".join(lines)

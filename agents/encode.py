@@ -15,11 +15,14 @@ import struct
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agents import personality as P
+from agents.land_detector import LandedState
 from agents.telemetry import TelemetrySnapshot
 from model.geometry import ned_to_lla
 
-MAV_LANDED_STATE = {"on_ground": mavlink.MAV_LANDED_STATE_ON_GROUND, "in_air": mavlink.MAV_LANDED_STATE_IN_AIR,
-                    "takeoff": mavlink.MAV_LANDED_STATE_TAKEOFF, "landing": mavlink.MAV_LANDED_STATE_LANDING}
+MAV_LANDED_STATE = {LandedState.ON_GROUND: mavlink.MAV_LANDED_STATE_ON_GROUND,
+                    LandedState.IN_AIR: mavlink.MAV_LANDED_STATE_IN_AIR,
+                    LandedState.TAKEOFF: mavlink.MAV_LANDED_STATE_TAKEOFF,
+                    LandedState.LANDING: mavlink.MAV_LANDED_STATE_LANDING}
 
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
@@ -147,7 +150,7 @@ def system_time(unix_epoch_s: float, t_s: float):
     return mavlink.MAVLink_system_time_message(int((unix_epoch_s + t_s) * 1e6), int(t_s * 1000.0) & 0xFFFFFFFF)
 
 
-def extended_sys_state(landed_state: str):
+def extended_sys_state(landed_state: LandedState):
     return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED,
                                                       MAV_LANDED_STATE[landed_state])
 

@@ -9,8 +9,12 @@ COM_DISARM_LAND, NAV_DLL_ACT, MIS_TAKEOFF_ALT, MPC_*).
 from __future__ import annotations
 
 import dataclasses
+import enum
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from model.modes import (ARDUPILOT_COPTER_MODES, PX4_MAIN_AUTO, PX4_MODES, PX4_SUB_AUTO_LOITER, px4_custom_mode,
+                         px4_mode_parts)
 
 # ---- message ids used as stream keys ---------------------------------------------------------------------
 MSG_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
@@ -54,18 +58,6 @@ ARDUPILOT_STREAM_GROUPS: dict[int, tuple[str, tuple[int, ...]]] = {
                                                    MSG_EKF_STATUS_REPORT)),
 }
 
-# ---- PX4 mode packing -------------------------------------------------------------------------------------
-PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_AUTO = 1, 2, 3, 4
-PX4_MAIN_ACRO, PX4_MAIN_OFFBOARD, PX4_MAIN_STABILIZED = 5, 6, 7
-PX4_SUB_AUTO_READY, PX4_SUB_AUTO_TAKEOFF, PX4_SUB_AUTO_LOITER, PX4_SUB_AUTO_MISSION = 1, 2, 3, 4
-PX4_SUB_AUTO_RTL, PX4_SUB_AUTO_LAND = 5, 6
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    """PX4's HEARTBEAT custom_mode: main mode in bits 16..23, sub mode in bits 24..31."""
-    return (int(main_mode) & 0xFF) << 16 | (int(sub_mode) & 0xFF) << 24
-
-
 # ---- parameters -------------------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class ParamSpec:
@@ -108,22 +100,79 @@ def _p(name, default, is_int=False, lo=float("-inf"), hi=float("inf"), doc="", r
 
 
 # ---- the personality --------------------------------------------------------------------------------------
+class Behaviour(enum.Enum):
+    """What the firmware flies in a mode (the personality maps each of its modes onto one)."""
+
+    POSHOLD = "POSHOLD"  # hold the position held on entry (ArduPilot LOITER/BRAKE, PX4 POSCTL/HOLD)
+    GUIDED = "GUIDED"  # position targets (SET_POSITION_TARGET_LOCAL_NED, NAV_TAKEOFF) or attitude targets
+    ATTITUDE_ONLY = "ATTITUDE_ONLY"  # attitude targets only; level, zero climb rate without them (GUIDED_NOGPS)
+    OFFBOARD = "OFFBOARD"  # PX4 offboard: the latest attitude or position setpoint stream
+    TAKEOFF = "TAKEOFF"  # PX4 AUTO.TAKEOFF: climb to the takeoff altitude, then HOLD
+    MISSION = "MISSION"  # fly the stored mission (ArduPilot AUTO, PX4 AUTO.MISSION)
+    LAND = "LAND"  # descend at the landing speed, then (auto-)disarm
+    RTL = "RTL"  # climb to the return altitude, fly home, land
+    STABILIZE = "STABILIZE"  # sticks (ArduPilot's RC override) or level with zero climb rate; on the ground idle
+
+
+B = Behaviour
+GUIDED_FLAG_BEHAVIOURS = frozenset(B) - {B.STABILIZE}
+"""Behaviours whose HEARTBEAT has MAV_MODE_FLAG_GUIDED_ENABLED."""
+AUTO_FLAG_BEHAVIOURS = frozenset((B.TAKEOFF, B.LAND, B.RTL, B.MISSION))
+"""Behaviours whose HEARTBEAT has MAV_MODE_FLAG_AUTO_ENABLED (and a personality's `auto_flag_modes`)."""
+SETPOINT_BEHAVIOURS = frozenset((B.GUIDED, B.ATTITUDE_ONLY, B.OFFBOARD))
+"""Behaviours that fly the ground station's attitude setpoints."""
+
+
+class ModePacking(enum.Enum):
+    """How DO_SET_MODE / SET_MODE name a mode: ArduCopter's mode number, or PX4's main and sub mode."""
+
+    NUMBER = "number"
+    PX4_MAIN_SUB = "px4-main-sub"
+
+
+class Reposition(enum.Enum):
+    """How MAV_CMD_DO_REPOSITION is flown."""
+
+    GUIDED_TARGET = "guided-target"  # ArduCopter: a position target in GUIDED (global frames only, yaw ignored)
+    NAVIGATOR_HOLD = "navigator-hold"  # PX4: the commander switches to HOLD and its navigator flies there
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamRef:
+    """A parameter read in SI units: ``value / per_si`` (WPNAV_SPEED in cm/s: per_si 100)."""
+
+    name: str
+    per_si: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Results:
+    """The MAV_RESULT a personality answers in each refusal (ArduPilot FAILED; PX4's commander
+    TEMPORARILY_REJECTED or DENIED)."""
+
+    refused: int
+    """A command refused in the present state (pre-arm check, disarm in flight, mode change refused)."""
+    bad_arm_param: int
+    """ARM_DISARM with param1 neither 0 nor 1."""
+    unknown_mode: int
+    unknown_message: int
+    """SET_MESSAGE_INTERVAL / REQUEST_MESSAGE for a message id we do not send."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Personality:
-    """Everything that differs between the two autopilots, as data.
+    """Everything that differs between the two autopilots, as data: no firmware code branches on `name`.
 
-    ``modes`` maps our mode names to the personality's custom_mode numbers; ``behaviour`` maps each mode name
-    to the flight behaviour the firmware runs (see `agents.vehicle`): POSHOLD, GUIDED, ATTITUDE_ONLY, LAND,
-    RTL, TAKEOFF, OFFBOARD, STABILIZE.
+    ``modes`` maps our mode names to the personality's custom_mode numbers (from `model.modes`); ``behaviour``
+    maps each mode name to the `Behaviour` the firmware runs.  The fields after ``gcs_loss_actions`` are the
+    policy: which parameter holds what, and how the autopilot answers.
     """
 
     name: str
     autopilot: int
     modes: dict[str, int]
-    behaviour: dict[str, str]
+    behaviour: dict[str, Behaviour]
     boot_mode: str
-    hold_mode: str
-    """The mode a failsafe falls back to when it holds (ArduPilot: GUIDED keeps the mode; PX4: HOLD)."""
     land_mode: str
     default_streams_hz: dict[int, float]
     params: tuple[ParamSpec, ...]
@@ -137,8 +186,71 @@ class Personality:
     """Modes in which SET_ATTITUDE_TARGET is acted on."""
     position_target_modes: tuple[str, ...]
     """Modes in which SET_POSITION_TARGET_LOCAL_NED is acted on."""
-    gcs_loss_actions: dict[int, str] = dataclasses.field(default_factory=dict)
+    gcs_loss_actions: dict[int, str]
     """GCS-loss failsafe parameter value -> a mode name, or DISARM (motors stop); values not listed: no action."""
+    results: Results
+    mode_packing: ModePacking
+    auto_flag_modes: tuple[str, ...]
+    """Modes with MAV_MODE_FLAG_AUTO_ENABLED besides the `AUTO_FLAG_BEHAVIOURS` (PX4's HOLD is AUTO.LOITER)."""
+    stream_groups: dict[int, tuple[str, tuple[int, ...]]]
+    """REQUEST_DATA_STREAM stream id -> (its SR0_* parameter, its messages); empty: the request is ignored."""
+    fast_stream_param: str | None
+    """The parameter that sets the rate of every 50 Hz default stream (PX4's QS_STREAM_HZ), or None."""
+    takes_rc_override: bool
+    """RC_CHANNELS_OVERRIDE moves the sticks (ArduPilot; PX4 takes MANUAL_CONTROL, which is not simulated)."""
+    setpoints_stored_outside_their_modes: bool
+    """PX4 takes attitude and position setpoints in any mode and flies them once in OFFBOARD; ArduCopter refuses
+    them outside `attitude_modes` / `position_target_modes`."""
+    attitude_target_strict_masks: bool
+    """ArduCopter refuses SET_ATTITUDE_TARGET with the throttle ignored or only some body rates ignored."""
+    thrust_option: tuple[str, int] | None
+    """(parameter, bit) that makes SET_ATTITUDE_TARGET's thrust a normalised thrust (-1..1) instead of a climb
+    rate (ArduPilot GUID_OPTIONS bit 3); None: always normalised thrust 0..1 (PX4)."""
+    lean_limit_cdeg: str | None
+    """The parameter limiting the lean of attitude targets, cdeg (ArduCopter ANGLE_MAX), or None."""
+    attitude_timeout_param: str | None
+    """Seconds without SET_ATTITUDE_TARGET before the vehicle levels and holds its height (GUID_TIMEOUT)."""
+    auto_modes_need_arming: bool
+    """LAND, RTL and TAKEOFF are refused while disarmed (ArduCopter)."""
+    takeoff_mode: str | None
+    """NAV_TAKEOFF switches to this mode, param7 an AMSL altitude (PX4 AUTO.TAKEOFF); None: a climb in GUIDED,
+    param7 the height above home, armed and on the ground only (ArduCopter)."""
+    takeoff_alt_param: str | None
+    """The takeoff altitude when NAV_TAKEOFF gives none (PX4's MIS_TAKEOFF_ALT)."""
+    reposition: Reposition
+    reposition_mode: str
+    """The mode DO_REPOSITION flies in (ArduCopter GUIDED; PX4 HOLD, its navigator's AUTO.LOITER)."""
+    navigator_hold_mode: str | None
+    """Where PX4's navigator holds after AUTO.TAKEOFF and on offboard loss (HOLD); None: no such mode."""
+    manual_throttle_modes: tuple[str, ...]
+    """Modes whose throttle stick is a thrust (STABILIZE) rather than a climb rate (ALT_HOLD)."""
+    hover_thrust_param: str
+    """The hover thrust, normalised (ArduPilot MOT_THST_HOVER, PX4 MPC_THR_HOVER; set from the airframe)."""
+    mission_mode: str
+    mission_label: str
+    """The prefix of the STATUSTEXT that refuses the mission mode ("Auto: no mission")."""
+    mission_home_at_zero: bool
+    """Item 0 is home and never flown (ArduPilot)."""
+    mission_needs_takeoff_on_ground: bool
+    """Armed on the ground, the next navigation item must be a NAV_TAKEOFF (ArduCopter's ModeAuto::init)."""
+    arms_in_mission_mode: bool
+    """Arming is allowed in the mission mode with a mission to fly (PX4; ArduCopter's AUTO_OPTIONS 0 refuses)."""
+    mission_rtl_mode: str | None
+    """A mission's NAV_RETURN_TO_LAUNCH hands over to this mode (PX4's navigator: RTL); None: RTL inside AUTO."""
+    speed_xy: ParamRef
+    speed_up: ParamRef
+    speed_dn: ParamRef
+    land_speed: ParamRef
+    land_speed_high: ParamRef | None
+    """The descent rate above `LAND_HIGH_M` (ArduCopter descends at WPNAV_SPEED_DN there), or None."""
+    rtl_alt: ParamRef
+    disarm_delay: ParamRef
+    """Armed on the ground without a takeoff, disarm after this long (<= 0: never)."""
+    land_disarm_param: str | None
+    """After landing in any mode, disarm this long after touchdown (PX4's COM_DISARM_LAND); None: disarm at once
+    when landing in LAND, RTL or a mission's landing, otherwise after `disarm_delay` (ArduCopter)."""
+    gcs_loss_enable_param: str
+    gcs_loss_timeout_param: str
 
     def custom_mode(self, mode_name: str) -> int:
         return self.modes[mode_name]
@@ -150,22 +262,32 @@ class Personality:
         return None
 
     def decode_do_set_mode(self, param1: float, param2: float, param3: float) -> str | None:
-        """MAV_CMD_DO_SET_MODE (or SET_MODE) -> our mode name, None when unknown.
+        """MAV_CMD_DO_SET_MODE -> our mode name, None when unknown.
 
         ArduPilot: param1 has MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 is the Copter mode number.
-        PX4: param1 base mode (custom flag set), param2 main mode, param3 sub mode.
+        PX4: param1 base mode (custom flag set), param2 main mode, param3 sub mode (AUTO alone: AUTO.LOITER).
         """
         if not int(param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return None
-        if self.name == "px4":
+        if self.mode_packing is ModePacking.PX4_MAIN_SUB:
             main, sub = int(param2), int(param3)
             if main == PX4_MAIN_AUTO and sub == 0:
                 sub = PX4_SUB_AUTO_LOITER
             return self.mode_name(px4_custom_mode(main, sub))
         return self.mode_name(int(param2))
 
+    def decode_set_mode(self, base_mode: int, custom_mode: int) -> str | None:
+        """The deprecated SET_MODE message -> our mode name (its custom_mode as the HEARTBEAT carries it)."""
+        if self.mode_packing is ModePacking.PX4_MAIN_SUB:
+            return self.decode_do_set_mode(base_mode | 1, *px4_mode_parts(custom_mode))
+        return self.decode_do_set_mode(base_mode | 1, custom_mode, 0)
+
     def param_specs(self) -> dict[str, ParamSpec]:
         return {p.name: p for p in self.params}
+
+
+LAND_HIGH_M = 10.0
+"""Above this height over home ArduCopter's LAND descends at `land_speed_high`."""
 
 
 def _version(major: int, minor: int, patch: int) -> int:
@@ -181,13 +303,12 @@ _COMMON_PARAMS = (
 ARDUPILOT = Personality(
     name="ardupilot",
     autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-    modes={"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17,
-           "GUIDED_NOGPS": 20},
-    behaviour={"STABILIZE": "STABILIZE", "ALT_HOLD": "STABILIZE", "AUTO": "MISSION", "GUIDED": "GUIDED",
-               "LOITER": "POSHOLD", "BRAKE": "POSHOLD", "RTL": "RTL", "LAND": "LAND",
-               "GUIDED_NOGPS": "ATTITUDE_ONLY"},
+    modes={name: ARDUPILOT_COPTER_MODES[name] for name in ("STABILIZE", "ALT_HOLD", "AUTO", "GUIDED", "LOITER",
+                                                           "RTL", "LAND", "BRAKE", "GUIDED_NOGPS")},
+    behaviour={"STABILIZE": B.STABILIZE, "ALT_HOLD": B.STABILIZE, "AUTO": B.MISSION, "GUIDED": B.GUIDED,
+               "LOITER": B.POSHOLD, "BRAKE": B.POSHOLD, "RTL": B.RTL, "LAND": B.LAND,
+               "GUIDED_NOGPS": B.ATTITUDE_ONLY},
     boot_mode="STABILIZE",
-    hold_mode="GUIDED",
     land_mode="LAND",
     default_streams_hz={MSG_HEARTBEAT: 1.0},
     params=(
@@ -229,27 +350,53 @@ ARDUPILOT = Personality(
     # ArduCopter's failsafe_gcs_on_event: 1 RTL, 2 RTL (outside AUTO), 3 SmartRTL or RTL, 4 SmartRTL or LAND,
     # 5 LAND, 6 DO_LAND_START or RTL, 7 BRAKE or LAND (no SmartRTL path or DO_LAND_START here: the fallbacks)
     gcs_loss_actions={1: "RTL", 2: "RTL", 3: "RTL", 4: "LAND", 5: "LAND", 6: "RTL", 7: "BRAKE"},
+    results=Results(refused=mavlink.MAV_RESULT_FAILED, bad_arm_param=mavlink.MAV_RESULT_UNSUPPORTED,
+                    unknown_mode=mavlink.MAV_RESULT_FAILED, unknown_message=mavlink.MAV_RESULT_FAILED),
+    mode_packing=ModePacking.NUMBER,
+    auto_flag_modes=(),
+    stream_groups=ARDUPILOT_STREAM_GROUPS,
+    fast_stream_param=None,
+    takes_rc_override=True,
+    setpoints_stored_outside_their_modes=False,
+    attitude_target_strict_masks=True,
+    thrust_option=("GUID_OPTIONS", 1 << 3),
+    lean_limit_cdeg="ANGLE_MAX",
+    attitude_timeout_param="GUID_TIMEOUT",
+    auto_modes_need_arming=True,
+    takeoff_mode=None,
+    takeoff_alt_param=None,
+    reposition=Reposition.GUIDED_TARGET,
+    reposition_mode="GUIDED",
+    navigator_hold_mode=None,
+    manual_throttle_modes=("STABILIZE",),
+    hover_thrust_param="MOT_THST_HOVER",
+    mission_mode="AUTO",
+    mission_label="Auto",
+    mission_home_at_zero=True,
+    mission_needs_takeoff_on_ground=True,
+    arms_in_mission_mode=False,
+    mission_rtl_mode=None,
+    speed_xy=ParamRef("WPNAV_SPEED", 100.0),
+    speed_up=ParamRef("WPNAV_SPEED_UP", 100.0),
+    speed_dn=ParamRef("WPNAV_SPEED_DN", 100.0),
+    land_speed=ParamRef("LAND_SPEED", 100.0),
+    land_speed_high=ParamRef("WPNAV_SPEED_DN", 100.0),
+    rtl_alt=ParamRef("RTL_ALT", 100.0),
+    disarm_delay=ParamRef("DISARM_DELAY"),
+    land_disarm_param=None,
+    gcs_loss_enable_param="FS_GCS_ENABLE",
+    gcs_loss_timeout_param="FS_GCS_TIMEOUT",
 )
 
 _PX4_FAST = 50.0
 PX4 = Personality(
     name="px4",
     autopilot=mavlink.MAV_AUTOPILOT_PX4,
-    modes={
-        "STABILIZED": px4_custom_mode(PX4_MAIN_STABILIZED),
-        "ALTCTL": px4_custom_mode(PX4_MAIN_ALTCTL),
-        "POSCTL": px4_custom_mode(PX4_MAIN_POSCTL),
-        "OFFBOARD": px4_custom_mode(PX4_MAIN_OFFBOARD),
-        "TAKEOFF": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_TAKEOFF),
-        "MISSION": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION),
-        "HOLD": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
-        "RTL": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL),
-        "LAND": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND),
-    },
-    behaviour={"STABILIZED": "STABILIZE", "ALTCTL": "STABILIZE", "POSCTL": "POSHOLD", "OFFBOARD": "OFFBOARD",
-               "TAKEOFF": "TAKEOFF", "MISSION": "MISSION", "HOLD": "POSHOLD", "RTL": "RTL", "LAND": "LAND"},
+    modes={name: px4_custom_mode(*PX4_MODES[name]) for name in ("STABILIZED", "ALTCTL", "POSCTL", "OFFBOARD",
+                                                                "TAKEOFF", "MISSION", "HOLD", "RTL", "LAND")},
+    behaviour={"STABILIZED": B.STABILIZE, "ALTCTL": B.STABILIZE, "POSCTL": B.POSHOLD, "OFFBOARD": B.OFFBOARD,
+               "TAKEOFF": B.TAKEOFF, "MISSION": B.MISSION, "HOLD": B.POSHOLD, "RTL": B.RTL, "LAND": B.LAND},
     boot_mode="HOLD",
-    hold_mode="HOLD",
     land_mode="LAND",
     default_streams_hz={
         MSG_HEARTBEAT: 1.0, MSG_ATTITUDE: _PX4_FAST, MSG_ATTITUDE_QUATERNION: _PX4_FAST,
@@ -290,6 +437,42 @@ PX4 = Personality(
     # PX4 commander's failsafe (fromNavDllOrRclActParam): 0 disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate,
     # 6 Disarm (lockdown); any other value: no action.  Termination stops the motors as a disarm does here.
     gcs_loss_actions={1: "HOLD", 2: "RTL", 3: "LAND", 5: "DISARM", 6: "DISARM"},
+    results=Results(refused=mavlink.MAV_RESULT_TEMPORARILY_REJECTED, bad_arm_param=mavlink.MAV_RESULT_DENIED,
+                    unknown_mode=mavlink.MAV_RESULT_DENIED, unknown_message=mavlink.MAV_RESULT_DENIED),
+    mode_packing=ModePacking.PX4_MAIN_SUB,
+    auto_flag_modes=("HOLD",),
+    stream_groups={},
+    fast_stream_param="QS_STREAM_HZ",
+    takes_rc_override=False,
+    setpoints_stored_outside_their_modes=True,
+    attitude_target_strict_masks=False,
+    thrust_option=None,
+    lean_limit_cdeg=None,
+    attitude_timeout_param=None,
+    auto_modes_need_arming=False,
+    takeoff_mode="TAKEOFF",
+    takeoff_alt_param="MIS_TAKEOFF_ALT",
+    reposition=Reposition.NAVIGATOR_HOLD,
+    reposition_mode="HOLD",
+    navigator_hold_mode="HOLD",
+    manual_throttle_modes=(),
+    hover_thrust_param="MPC_THR_HOVER",
+    mission_mode="MISSION",
+    mission_label="Mission",
+    mission_home_at_zero=False,
+    mission_needs_takeoff_on_ground=False,
+    arms_in_mission_mode=True,
+    mission_rtl_mode="RTL",
+    speed_xy=ParamRef("MPC_XY_CRUISE"),
+    speed_up=ParamRef("MPC_Z_VEL_MAX_UP"),
+    speed_dn=ParamRef("MPC_Z_VEL_MAX_DN"),
+    land_speed=ParamRef("MPC_LAND_SPEED"),
+    land_speed_high=None,
+    rtl_alt=ParamRef("RTL_RETURN_ALT"),
+    disarm_delay=ParamRef("COM_DISARM_PRFLT"),
+    land_disarm_param="COM_DISARM_LAND",
+    gcs_loss_enable_param="NAV_DLL_ACT",
+    gcs_loss_timeout_param="COM_DL_LOSS_T",
 )
 
 PERSONALITIES = {"ardupilot": ARDUPILOT, "px4": PX4}

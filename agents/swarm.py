@@ -4,10 +4,10 @@ One `step()` is the whole firmware + world of every vehicle for one control peri
 
     1. receive and dispatch every datagram of every vehicle (bad input counted, never raised)
     2. firmware logic of every vehicle (modes, failsafes, arming) -> its row of the `ControlDemand`
-    3. vectorised onboard loops: reference shaping -> PositionLqr -> (or attitude setpoints, climb-rate loop)
-       -> AttitudeLqr -> ESC pulses (N, 4)
+    3. vectorised onboard loops: reference shaping (`flight.onboard`) -> PositionLqr -> (or attitude setpoints,
+       the climb-rate loop of `flight.onboard`) -> AttitudeLqr -> ESC pulses (N, 4)
     4. `Fleet.step(pwm)`: the physics of every vehicle for one control period
-    5. battery (drained by rotor power), then the telemetry due at the new simulated time
+    5. the batteries (`sim.battery`, drained by rotor power), then the telemetry due at the new simulated time
 
 No wall clock anywhere: time is the fleet's simulated time.  No module state: build as many swarms as you like
 in one process, on UDP or on a `link.transport.MemoryNetwork`.
@@ -15,7 +15,6 @@ in one process, on UDP or on a `link.transport.MemoryNetwork`.
 from __future__ import annotations
 
 import dataclasses
-import math
 import select
 import sys
 from typing import Callable, Sequence
@@ -23,37 +22,27 @@ from typing import Callable, Sequence
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agents.encode import stream_message
 from agents.mavlink_endpoint import MavlinkEndpoint
 from agents.personality import ParamSpec, Personality
-from agents.encode import stream_message
+from agents.setpoints import ControlDemand, DemandKind
 from agents.telemetry import TelemetrySnapshot
-from agents.vehicle import K_ATT, K_ATT_CLIMB, K_IDLE, K_OFF, K_POS, ControlDemand, PlantView, Vehicle
+from agents.vehicle import PlantView, Vehicle
 from flight.attitude import AttitudeLqr, AttitudeLqrWeights, AttitudeThrustSetpoint
+from flight.onboard import ClimbRateLoop, ReferenceShaper
 from flight.position import PositionLqr
 from link.signing import Signing
 from link.transport import Address, DatagramTransport
 from model.airframe import Airframe
+from sim.battery import FleetBattery
 from sim.fleet import Fleet
 
 SPIN_ARM_PWM_US = 1100.0
 """Armed and idle on the ground: ArduPilot's MOT_SPIN_ARM (0.10 throttle); well below hover."""
 
-CLIMB_KP_S2 = 16.0
-CLIMB_KD_S = 8.0
-"""Vertical loop of the climb-rate thrust semantics (ArduPilot's position controller in z): natural frequency 4
-rad/s, critically damped."""
-
 LQR_PARAMS = (("QS_LQR_Q_ATT", "q_att"), ("QS_LQR_Q_ATT_YAW", "q_att_yaw"), ("QS_LQR_Q_RATE", "q_rate"),
               ("QS_LQR_Q_RATE_YW", "q_rate_yaw"), ("QS_LQR_R", "r"))
 """Attitude LQR weights (flight.attitude.AttitudeLqrWeights) as parameters."""
-
-# battery model: 3S LiPo, ideal rotor power / figure of merit
-_CELLS = 3
-_RHO_AIR = 1.225
-_ROTOR_DISC_M2 = math.pi * 0.0635 ** 2  # 5-inch props
-_FIGURE_OF_MERIT = 0.6
-_AVIONICS_W = 2.0
-_R_INTERNAL_OHM = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,21 +90,15 @@ class SwarmSitl:
         self.home_ned_m = self.fleet.state.pos_ned_m.copy()
         self.demand = ControlDemand(n)
         st = self.fleet.state
-        self.demand.ref_pos_ned_m[:] = st.pos_ned_m
-        self.demand.goal_pos_ned_m[:] = st.pos_ned_m
+        self.shaper = ReferenceShaper(st.pos_ned_m)
+        self.climb_loop = ClimbRateLoop(self.airframe)
         self.pwm_us = np.full((n, 4), 1000.0)
         self.att_target_q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
         self.att_target_thrust = np.zeros(n)
         self.att_target_rates = np.zeros((n, 3))
-        # battery
-        self.batt_capacity_mah = np.full(n, 1000.0)
-        self.batt_used_mah = np.zeros(n)
-        self.batt_energy_j = np.zeros(n)
-        self.batt_v = np.full(n, 4.2 * _CELLS)
-        self.batt_a = np.zeros(n)
-        self.batt_pct = np.full(n, 100.0)
-        self.plant = PlantView(st.pos_ned_m, st.vel_ned_m_s, st.q_wxyz, self.fleet.on_ground, self.batt_pct,
-                               self.home_ned_m, self.batt_capacity_mah)
+        self.battery = FleetBattery(n)
+        self.plant = PlantView(st.pos_ned_m, st.vel_ned_m_s, st.q_wxyz, self.fleet.on_ground,
+                               self.battery.remaining_pct, self.home_ned_m, self.battery.capacity_mah)
         self.position_lqr = PositionLqr(self.airframe)
         self._lqr_cache: dict[AttitudeLqrWeights, AttitudeLqr] = {}
         self._vehicle_weights: list[AttitudeLqrWeights] = [AttitudeLqrWeights()] * n
@@ -129,16 +112,16 @@ class SwarmSitl:
         for i, s in enumerate(specs):
             ep = MavlinkEndpoint(s.transport, s.sysid, gcs_address=s.gcs_address or config.gcs_address,
                                  peer_timeout_s=config.peer_timeout_s, signing=s.signing)
-            overrides = {"MOT_THST_HOVER": hover, "MPC_THR_HOVER": hover,
+            overrides = {s.personality.hover_thrust_param: hover,
                          "QS_HOME_LAT": config.home_lat_lon_alt[0], "QS_HOME_LON": config.home_lat_lon_alt[1],
                          "QS_HOME_ALT": config.home_lat_lon_alt[2]}
             overrides.update(config.param_overrides)
-            v = Vehicle(i, s.sysid, s.personality, ep, self.demand, self.plant, control_hz=config.control_hz,
-                        airframe=self.airframe, home_lat_lon_alt=config.home_lat_lon_alt,
-                        param_overrides=overrides, weights_changed=self._weights_changed)
+            v = Vehicle(i, s.sysid, s.personality, ep, self.demand, self.shaper, self.plant,
+                        control_hz=config.control_hz, airframe=self.airframe,
+                        home_lat_lon_alt=config.home_lat_lon_alt, param_overrides=overrides,
+                        weights_changed=self._weights_changed)
             v.add_params(lqr_specs, config.param_overrides)
             ep.is_armed = lambda v=v: v.armed
-            self.batt_capacity_mah[i] = v.params[s.personality.capacity_param]
             self.vehicles.append(v)
             self._vehicle_weights[i] = self._weights_of(v)
         self._regroup()
@@ -154,7 +137,7 @@ class SwarmSitl:
         # one poll() per tick tells which sockets have data (instead of one recvfrom per vehicle per tick)
         self._poller = None
         self._fd_vehicle: dict[int, Vehicle] = {}
-        fds = [v.ep.transport.fileno() for v in self.vehicles]
+        fds = [v.endpoint.transport.fileno() for v in self.vehicles]
         if all(fd is not None for fd in fds) and hasattr(select, "poll"):
             self._poller = select.poll()
             for fd, v in zip(fds, self.vehicles):
@@ -190,14 +173,14 @@ class SwarmSitl:
             self._lqr(w)
         except Exception:  # noqa: BLE001 - a weight set the Riccati solver rejects is a refused PARAM_SET
             return False
-        self._vehicle_weights[v.i] = w
+        self._vehicle_weights[v.index] = w
         self._regroup()
         return True
 
     def _handler_failed(self, v: Vehicle, msg, exc: Exception) -> None:
         """A message handler raised (a firmware bug): counted, and each distinct failure logged once (stderr)
         and announced once to the ground station (STATUSTEXT ERROR), so that it is never silently swallowed."""
-        v.ep.counters.handler_errors += 1
+        v.endpoint.counters.handler_errors += 1
         self.handler_errors += 1
         self.last_handler_error = f"{msg.get_type()}: {type(exc).__name__}: {exc}"[:200]
         key = (msg.get_type(), type(exc).__name__)
@@ -212,8 +195,8 @@ class SwarmSitl:
         telemetry from now on) and the messages to act on in the first tick."""
         for v, addrs, msgs in zip(self.vehicles, peers, held):
             for addr in addrs:
-                v.ep.add_peer(addr, self.t_s)
-            self._boot_backlog[v.i] = list(msgs)
+                v.endpoint.add_peer(addr, self.t_s)
+            self._boot_backlog[v.index] = list(msgs)
 
     # ---- the tick ------------------------------------------------------------------------------------
     @property
@@ -229,7 +212,7 @@ class SwarmSitl:
         if self._boot_backlog:
             ready = self.vehicles
         for v in ready:
-            msgs = self._boot_backlog.pop(v.i, []) + v.ep.receive(t)
+            msgs = self._boot_backlog.pop(v.index, []) + v.endpoint.receive(t)
             for msg, addr in msgs:
                 try:
                     v.handle(msg, addr)
@@ -239,72 +222,41 @@ class SwarmSitl:
             v.update(t)
         self._control()
         self.fleet.step(self.pwm_us)
-        self._refresh_plant()
-        self._battery()
+        self.battery.step(self.fleet.rotor_thrust_n, self.fleet.dt_s)
         self.ticks += 1
         self._telemetry(self.fleet.t_s)
 
     def _control(self) -> None:
-        d, st, dt = self.demand, self.fleet.state, self.fleet.dt_s
+        d, st, dt, shaper = self.demand, self.fleet.state, self.fleet.dt_s, self.shaper
         pos, vel, q = st.pos_ned_m, st.vel_ned_m_s, st.q_wxyz
-        if d.reset_ref.any():
-            r = d.reset_ref
-            d.ref_pos_ned_m[r] = pos[r]
-            d.ref_vel_ned_m_s[r] = vel[r]
-            d.reset_ref[:] = False
+        shaper.apply_snaps(pos, vel)
         kind = d.kind
-        active = (kind == K_POS) | (kind == K_ATT_CLIMB)
-        if not active.any():
+        position = kind == DemandKind.POSITION
+        climb = kind == DemandKind.ATTITUDE_CLIMB
+        if not (position | climb).any():
             # No vehicle needs the onboard position loop this tick (stopped, idling, or flying its ground
             # station's attitude setpoints): skip the reference shaping and the position LQR.
-            d.ref_pos_ned_m[:] = pos
-            d.ref_vel_ned_m_s[:] = 0.0
-            att = kind == K_ATT
+            shaper.follow(pos)
+            att = kind == DemandKind.ATTITUDE
             q_sp = np.where(att[:, None], d.att_q_wxyz, q)
             thrust = np.where(att, d.att_thrust_n, 0.0)
             rates = np.where(att[:, None], d.att_rates_frd_rad_s, 0.0)
         else:
-            # velocity-mode goals move; the reference moves towards its goal within the speed limits
-            vm = d.vel_mode & (kind == K_POS)
-            if vm.any():
-                d.goal_pos_ned_m[vm] += d.goal_vel_ned_m_s[vm] * dt
-            old = d.ref_pos_ned_m.copy()
-            delta = d.goal_pos_ned_m - old
-            dxy = delta[:, :2]
-            nxy = np.hypot(dxy[:, 0], dxy[:, 1])
-            lim = d.speed_xy_m_s * dt
-            scale = np.where(nxy > lim, lim / np.maximum(nxy, 1e-12), 1.0)
-            new = old.copy()
-            new[:, :2] += dxy * scale[:, None]
-            new[:, 2] += np.clip(delta[:, 2], -d.speed_up_m_s * dt, d.speed_dn_m_s * dt)
-            climb = kind == K_ATT_CLIMB
-            if climb.any():  # the climb-rate demand moves the vertical reference, kept within 1 m of the vehicle
-                zc = old[climb, 2] - d.att_climb_m_s[climb] * dt
-                new[climb, 2] = np.clip(zc, pos[climb, 2] - 1.0, pos[climb, 2] + 1.0)
-                new[climb, :2] = pos[climb, :2]
-            ref_vel = (new - old) / dt
-            d.ref_pos_ned_m[active] = new[active]
-            d.ref_vel_ned_m_s[active] = ref_vel[active]
-            d.ref_pos_ned_m[~active] = pos[~active]
-            d.ref_vel_ned_m_s[~active] = 0.0
-            sp = self.position_lqr.update(pos, vel, d.ref_pos_ned_m, d.ref_vel_ned_m_s, None, d.yaw_rad)
+            shaper.step(pos, position, climb, d.att_climb_m_s, dt)
+            sp = self.position_lqr.update(pos, vel, shaper.ref_pos_ned_m, shaper.ref_vel_ned_m_s, None, d.yaw_rad)
             q_sp = sp.q_wxyz
             thrust = sp.thrust_n
             rates = np.zeros((self.n, 3))
-            att = (kind == K_ATT) | climb
+            att = (kind == DemandKind.ATTITUDE) | climb
             if att.any():
                 q_sp = np.where(att[:, None], d.att_q_wxyz, q_sp)
                 rates[att] = d.att_rates_frd_rad_s[att]
-                thrust = np.where(kind == K_ATT, d.att_thrust_n, thrust)
+                thrust = np.where(kind == DemandKind.ATTITUDE, d.att_thrust_n, thrust)
                 if climb.any():
-                    m, g = self.airframe.mass_kg, self.airframe.gravity_m_s2
-                    ez = pos[climb, 2] - d.ref_pos_ned_m[climb, 2]
-                    ev = vel[climb, 2] + d.att_climb_m_s[climb]
-                    a_z = -CLIMB_KP_S2 * ez - CLIMB_KD_S * ev  # NED, down positive
-                    r22 = 1.0 - 2.0 * (q[climb, 1] ** 2 + q[climb, 2] ** 2)  # cos(tilt)
-                    tc = m * (g - a_z) / np.maximum(r22, 0.5)
                     thrust = thrust.copy()
-                    thrust[climb] = np.clip(tc, 0.1 * m * g, 0.9 * self.airframe.max_collective_thrust_n)
+                    thrust[climb] = self.climb_loop.thrust_n(pos[climb, 2], vel[climb, 2],
+                                                             shaper.ref_pos_ned_m[climb, 2],
+                                                             d.att_climb_m_s[climb], q[climb])
         setpoint = AttitudeThrustSetpoint(q_sp, thrust, rates)
         pwm = np.empty((self.n, 4))
         for lqr, idx in self._groups:
@@ -313,32 +265,13 @@ class SwarmSitl:
             else:
                 sub = AttitudeThrustSetpoint(q_sp[idx], thrust[idx], rates[idx])
                 pwm[idx] = lqr.update(q[idx], st.omega_frd_rad_s[idx], sub)
-        pwm[kind == K_OFF] = 1000.0
-        pwm[kind == K_IDLE] = SPIN_ARM_PWM_US
+        pwm[kind == DemandKind.OFF] = 1000.0
+        pwm[kind == DemandKind.IDLE] = SPIN_ARM_PWM_US
         self.pwm_us = pwm
         self.att_target_q = q_sp
         self.att_target_thrust = np.clip(thrust / self.airframe.max_collective_thrust_n, 0.0, 1.0)
-        self.att_target_thrust[(kind == K_OFF) | (kind == K_IDLE)] = 0.0
+        self.att_target_thrust[(kind == DemandKind.OFF) | (kind == DemandKind.IDLE)] = 0.0
         self.att_target_rates = rates
-
-    def _refresh_plant(self) -> None:
-        st, pl = self.fleet.state, self.plant  # views of the fleet's state, updated in place each step
-        pl.pos_ned_m, pl.vel_ned_m_s, pl.q_wxyz = st.pos_ned_m, st.vel_ned_m_s, st.q_wxyz
-        pl.on_ground = self.fleet.on_ground
-
-    def _battery(self) -> None:
-        dt = self.fleet.dt_s
-        t = np.maximum(self.fleet.rotor_thrust_n, 0.0)
-        p_rotor = np.sum(t ** 1.5, axis=1) / math.sqrt(2.0 * _RHO_AIR * _ROTOR_DISC_M2) / _FIGURE_OF_MERIT
-        power = p_rotor + _AVIONICS_W
-        used = np.clip(self.batt_used_mah / self.batt_capacity_mah, 0.0, 1.0)
-        v_open = _CELLS * (4.2 - 0.9 * used)
-        amps = power / v_open
-        self.batt_a = amps
-        self.batt_v = v_open - _R_INTERNAL_OHM * amps
-        self.batt_used_mah = self.batt_used_mah + amps * dt / 3.6
-        self.batt_energy_j = self.batt_energy_j + power * dt
-        self.batt_pct[:] = 100.0 * (1.0 - np.clip(self.batt_used_mah / self.batt_capacity_mah, 0.0, 1.0))
 
     def _telemetry(self, t: float) -> None:
         snap = None
@@ -353,9 +286,9 @@ class SwarmSitl:
                 for msgid in due:
                     msg = stream_message(msgid, snap, i, v)
                     if msg is not None:
-                        v.ep.send(msg)
-            if v.ep.pending():
-                v.ep.flush(t)
+                        v.endpoint.send(msg)
+            if v.endpoint.pending():
+                v.endpoint.flush(t)
 
     def snapshot(self, t: float | None = None) -> TelemetrySnapshot:
         st = self.fleet.state
@@ -363,15 +296,16 @@ class SwarmSitl:
             self.fleet.t_s if t is None else t, st.pos_ned_m, self.home_ned_m, st.vel_ned_m_s,
             self.fleet.acc_ned_m_s2, st.q_wxyz, st.omega_frd_rad_s, self.fleet.pwm_us,
             self.config.home_lat_lon_alt, self.att_target_q, self.att_target_thrust, self.att_target_rates,
-            self.batt_v, self.batt_a, self.batt_used_mah, self.batt_pct, self.batt_energy_j)
+            self.battery.voltage_v, self.battery.current_a, self.battery.used_mah, self.battery.remaining_pct,
+            self.battery.energy_j)
 
     # ---- reporting -------------------------------------------------------------------------------------
     def totals(self) -> dict[str, int]:
         out: dict[str, int] = {}
         for v in self.vehicles:
-            for k, val in dataclasses.asdict(v.ep.counters).items():
+            for k, val in dataclasses.asdict(v.endpoint.counters).items():
                 out[k] = out.get(k, 0) + val
-            out["rejected"] = out.get("rejected", 0) + v.ep.counters.rejected
+            out["rejected"] = out.get("rejected", 0) + v.endpoint.counters.rejected
         out["armed"] = sum(v.armed for v in self.vehicles)
         out["flying"] = sum(v.flying for v in self.vehicles)
         return out
@@ -380,7 +314,7 @@ class SwarmSitl:
         self._poller = None
         for v in self.vehicles:
             try:
-                v.ep.close()
+                v.endpoint.close()
             except OSError:
                 pass
 

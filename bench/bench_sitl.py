@@ -89,9 +89,9 @@ def build(n: int, telemetry_hz: float, gcs_port: int, physics_hz: float, control
     for v in swarm.vehicles:
         for m in ids:
             v.streams.set_interval_us(m, 1e6 / telemetry_hz)  # what SET_MESSAGE_INTERVAL does
-        v.set_mode("GUIDED", announce=False)
-        v.arm()
-        v.takeoff(1.0)
+        v.modes.set_mode("GUIDED", announce=False)
+        v.modes.arm()
+        v.modes.takeoff(1.0)
     return swarm
 
 

@@ -12,6 +12,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from agents import personality as P
 from agents.boot import BootResponder
 from link.transport import MemoryNetwork
+from model import modes as M
 from tests.test_agents_unit import Harness
 
 NAN = float("nan")
@@ -62,7 +63,7 @@ def test_nan_in_unused_command_parameters_is_accepted_as_px4_and_ardupilot_do():
 def test_nan_where_the_command_needs_the_value_is_refused_per_firmware():
     h = Harness(n=2, personalities=(P.PX4, P.ARDUPILOT))
     px4, ap = 1, 2
-    refused = h.vehicle(px4).ep.counters.refused
+    refused = h.vehicle(px4).endpoint.counters.refused
     assert nan_command(h, px4, mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == mavlink.MAV_RESULT_DENIED
     assert h.command(ap, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, NAN) == mavlink.MAV_RESULT_UNSUPPORTED
     assert nan_command(h, px4, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, p2=1e5) == mavlink.MAV_RESULT_DENIED
@@ -75,7 +76,7 @@ def test_nan_where_the_command_needs_the_value_is_refused_per_firmware():
     h.command(ap, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert h.command(ap, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, NAN) == mavlink.MAV_RESULT_FAILED
     assert not h.vehicle(px4).armed and h.vehicle(px4).mode == "HOLD"
-    assert h.vehicle(px4).ep.counters.refused - refused == 5
+    assert h.vehicle(px4).endpoint.counters.refused - refused == 5
     assert h.swarm.handler_errors == 0
 
 
@@ -88,7 +89,7 @@ def _position_sp(h: Harness, z: float):
 @pytest.mark.timeout(30)
 def test_px4_offboard_starts_after_one_setpoint_newer_than_com_of_loss_t_as_px4s_code():
     h = Harness(personalities=(P.PX4,))
-    px4_offboard = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, P.PX4_MAIN_OFFBOARD, 0)
+    px4_offboard = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.PX4_MAIN_OFFBOARD, 0)
     assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, *px4_offboard) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     _position_sp(h, -1.0)  # one setpoint, then start (MAVSDK's offboard pattern)
     h.step(0.02)
@@ -102,7 +103,7 @@ def test_px4_offboard_starts_after_one_setpoint_newer_than_com_of_loss_t_as_px4s
 def test_px4_offboard_strict_rule_is_a_parameter_and_off_by_default():
     assert dict((s.name, s.default) for s in P.PX4.params)["QS_OF_STRICT"] == 0
     h = Harness(personalities=(P.PX4,), param_overrides={"QS_OF_STRICT": 1})
-    px4_offboard = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, P.PX4_MAIN_OFFBOARD, 0)
+    px4_offboard = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, M.PX4_MAIN_OFFBOARD, 0)
     k = [0]
 
     def every():  # 10 Hz of simulated time
@@ -248,7 +249,7 @@ def test_a_raising_handler_is_counted_logged_once_and_announced(monkeypatch):
     for _ in range(3):
         h.send(h.enc.param_request_list_encode(1, 1))
         h.step(0.01)
-    assert h.swarm.handler_errors == 3 and h.vehicle().ep.counters.handler_errors == 3
+    assert h.swarm.handler_errors == 3 and h.vehicle().endpoint.counters.handler_errors == 3
     assert len(lines) == 1 and "PARAM_REQUEST_LIST: RuntimeError: broken" in lines[0]
     texts = [m.text for m in h.msgs if m.get_type() == "STATUSTEXT"]
     assert texts.count("Internal error: PARAM_REQUEST_LIST RuntimeError") == 1
@@ -386,7 +387,7 @@ def test_a_three_waypoint_mission_is_flown_in_auto_or_mission_mode_then_landed_a
     items += [_item(h, len(items), mavlink.MAV_CMD_NAV_LAND, 0.0, 6.0, 0.0)]
     assert _upload(h, items) == mavlink.MAV_MISSION_ACCEPTED
     first = 1 if pers is P.ARDUPILOT else 0
-    auto = ("AUTO", (1, 3)) if pers is P.ARDUPILOT else ("MISSION", (29, P.PX4_MAIN_AUTO, P.PX4_SUB_AUTO_MISSION))
+    auto = ("AUTO", (1, 3)) if pers is P.ARDUPILOT else ("MISSION", (29, M.PX4_MAIN_AUTO, M.PX4_SUB_AUTO_MISSION))
     if pers is P.ARDUPILOT:  # ArduCopter cannot arm in AUTO: arm in GUIDED, then AUTO starts with the take-off
         assert h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4) == ACCEPTED
         assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
@@ -437,7 +438,7 @@ def test_mission_return_to_launch_item_per_personality():
     h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
     h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert h.command(1, mavlink.MAV_CMD_MISSION_START) == ACCEPTED
-    assert h.command(2, mavlink.MAV_CMD_DO_SET_MODE, 29, P.PX4_MAIN_AUTO, P.PX4_SUB_AUTO_MISSION) == ACCEPTED
+    assert h.command(2, mavlink.MAV_CMD_DO_SET_MODE, 29, M.PX4_MAIN_AUTO, M.PX4_SUB_AUTO_MISSION) == ACCEPTED
     h.command(2, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     modes = set()
     for _ in range(40 * 20):

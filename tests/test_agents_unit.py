@@ -112,10 +112,10 @@ def test_guid_options_bit_3_switches_climb_rate_to_normalised_thrust():
     v0 = h.vz()
     h.step(1.0, every=lambda: sp(0.6))  # normalised: 0.6 of 2 W -> 0.2 g upwards
     assert (h.vz() - v0) == pytest.approx(-0.2 * 9.80665, rel=0.15)
-    refused = h.vehicle().ep.counters.refused
+    refused = h.vehicle().endpoint.counters.refused
     sp(1.5)
     h.step(0.01)
-    assert h.vehicle().ep.counters.refused == refused + 1
+    assert h.vehicle().endpoint.counters.refused == refused + 1
 
 
 @pytest.mark.timeout(30)
@@ -196,7 +196,7 @@ def test_only_messages_for_the_vehicle_or_broadcast_are_acted_on_and_bad_command
     assert hbs == {1: mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 2: mavlink.MAV_AUTOPILOT_PX4}
     h.send(h.enc.command_long_encode(2, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0), 1)
     h.step(0.02)
-    assert not h.vehicle(1).armed and h.vehicle(1).ep.counters.not_for_us == 1
+    assert not h.vehicle(1).armed and h.vehicle(1).endpoint.counters.not_for_us == 1
     # ArduCopter arms on param1 1 and disarms on 0, anything else (NaN too) is UNSUPPORTED; PX4's commander DENIES
     assert h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, float("nan")) == mavlink.MAV_RESULT_UNSUPPORTED
     assert h.command(2, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, float("nan")) == mavlink.MAV_RESULT_DENIED
@@ -258,7 +258,7 @@ def test_px4_offboard_loss_holds_after_com_of_loss_t_then_lands():
     h.step(3.0, every=every)
     assert h.vehicle().mode == "OFFBOARD" and h.z() == pytest.approx(-1.5, abs=0.05)
     h.step(0.05, every=every)
-    t_last = h.vehicle().sp_t_s
+    t_last = h.vehicle().setpoints.any_t_s
     while h.vehicle().mode == "OFFBOARD":
         h.step(0.005)
     assert h.swarm.t_s - t_last == pytest.approx(1.0, abs=0.02)  # COM_OF_LOSS_T
@@ -332,7 +332,7 @@ def test_random_valid_messages_never_raise_and_never_poison_the_loops(data):
     st_ = h.swarm.fleet.state
     assert np.all(np.isfinite(st_.pos_ned_m)) and np.all(np.isfinite(st_.q_wxyz))
     assert np.all(np.isfinite(h.swarm.pwm_us))
-    assert np.all(np.isfinite(h.swarm.demand.ref_pos_ned_m))
+    assert np.all(np.isfinite(h.swarm.shaper.ref_pos_ned_m))
 
 
 @pytest.mark.timeout(20)
@@ -381,7 +381,7 @@ def test_battery_drains_with_rotor_power_and_reports_critical_then_emergency():
     h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0)
     h.step(2.0)
-    amps = float(h.swarm.batt_a[0])
+    amps = float(h.swarm.battery.current_a[0])
     assert 1.0 < amps < 10.0  # about 26 W hover on 3S
     h.send(h.enc.param_set_encode(1, 1, b"BATT_CAPACITY", 2, mavlink.MAV_PARAM_TYPE_INT32))
     h.step(0.01)
@@ -391,7 +391,7 @@ def test_battery_drains_with_rotor_power_and_reports_critical_then_emergency():
         assert h.swarm.t_s < t0 + 10
     assert any("Battery low" in e for e in h.vehicle().events)
     assert any("Battery critical" in e for e in h.vehicle().events)
-    assert h.swarm.batt_v[0] < 12.0
+    assert h.swarm.battery.voltage_v[0] < 12.0
 
 
 @pytest.mark.timeout(30)

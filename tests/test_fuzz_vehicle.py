@@ -22,7 +22,7 @@ N_HOSTILE = 100_000
 
 
 def _counters(h):
-    return [v.ep.counters for v in h.swarm.vehicles]
+    return [v.endpoint.counters for v in h.swarm.vehicles]
 
 
 @pytest.mark.timeout(240)

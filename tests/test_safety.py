@@ -295,7 +295,7 @@ def _fly_leader_loss(spec, t_loss_s: float, stop_below_m: float | None = None):
     from tests import harness
 
     h = harness.build(spec, personalities=["px4", "ardupilot", "ardupilot"])
-    lead = h.swarm.vehicles[0].ep.transport
+    lead = h.swarm.vehicles[0].endpoint.transport
     lost = False
     d_min = np.inf
     try:

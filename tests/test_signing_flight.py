@@ -157,7 +157,7 @@ def test_signed_mission_completes_under_attack_at_both_ends(tmp_path):
 
     # the vehicles: 10,000 hostile frames, every one refused and counted by reason
     assert sum(at_vehicles.counts.values()) == 10_000
-    eps = [v.ep for v in h.swarm.vehicles]
+    eps = [v.endpoint for v in h.swarm.vehicles]
     total = {r: sum(getattr(ep.signing.counters, r) for ep in eps)
              for r in ("unsigned", "bad_signature", "replayed", "out_of_window", "too_many_streams")}
     c = at_vehicles.counts
@@ -206,7 +206,7 @@ def test_a_mixed_swarm_needs_allow_unsigned_and_shows_it(allow):
     live = sorted(v.sysid for v in h.station.fleet.live())
     report_ = link.signing_report()
     assert report_["signed_vehicles"] == [1, 2]
-    v3 = h.swarm.vehicles[2].ep
+    v3 = h.swarm.vehicles[2].endpoint
     assert not v3.signing.active and v3.counters.signing_rejected == 0
     if allow:
         assert v3.counters.rx_messages > 0  # the ground station's signed frames, taken by a vehicle without a key
@@ -238,7 +238,7 @@ def test_setup_signing_from_the_console_and_the_tlog_never_holds_a_key(tmp_path)
     assert len(h.station.fleet.live()) == 3
     con.handle("signing setup " + KEY.hex())
     run_s(1.0)
-    eps = [v.ep for v in h.swarm.vehicles]
+    eps = [v.endpoint for v in h.swarm.vehicles]
     assert all(ep.signing.active and ep.signing.key == KEY for ep in eps)
     assert all(ep.signing_changed for ep in eps)
     assert h.station.link.signing.key == KEY

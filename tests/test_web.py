@@ -160,8 +160,8 @@ def test_killed_vehicle_is_marked_lost_within_2_s(live, tmp_path):
     lv, page = live
     victim = lv.h.swarm.vehicles[2]  # sysid 3, a follower
     assert victim.sysid == 3
-    victim.ep.transport.send = lambda data, addr: False  # killed: silent ...
-    victim.ep.transport.close()  # ... and deaf
+    victim.endpoint.transport.send = lambda data, addr: False  # killed: silent ...
+    victim.endpoint.transport.close()  # ... and deaf
     t_kill = lv.h.station.fleet.t_s
     while "3" not in page.js("Object.keys(window.quadswarm.lostAt)"):
         assert lv.h.station.fleet.t_s - t_kill < 4.0, "the page never marked vehicle 3 lost"
