@@ -306,7 +306,7 @@ def test_sitl_persists_timestamps_every_30_s_on_a_key_change_and_reloads_them_pl
     assert path == default_state_path(key_file) and file_key == key_from_text("passphrase")
     assert [s.timestamp for s in signings] == [timestamp_at(1.75e9)] * 2  # nothing saved yet: the clock
     eps = [SimpleNamespace(signing=s, signing_changed=False) for s in signings]
-    swarm = SimpleNamespace(vehicles=[SimpleNamespace(sysid=i + 1, ep=ep) for i, ep in enumerate(eps)])
+    swarm = SimpleNamespace(vehicles=[SimpleNamespace(sysid=i + 1, endpoint=ep) for i, ep in enumerate(eps)])
     wall = {"t": 0.0}
     p = SigningPersistence(path, swarm, file_key, clock=lambda: wall["t"])
     for t in (1.0, 15.0, 29.9):
