@@ -56,11 +56,12 @@ def raw_decode_rate(seconds: float = 1.0) -> float:
 
 
 def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=time.process_time,
-               handover=None) -> dict:
+               handover=None, telemetry_hz: float = 25.0) -> dict:
     """attach(station, mission) -> (tick, detach), when given, is attached once flying; tick() runs in the timed
     part of every loop turn (bench_web: the web view's hook), detach() at the end.  cpu_clock: what is timed.
     handover(station, mission, swarm, clock), when given, takes over once flying instead of the timed loop (its
-    result is returned; clock: [the station's wall time], which it drives); everything is closed after it."""
+    result is returned; clock: [the station's wall time], which it drives); everything is closed after it.
+    telemetry_hz: the position and attitude stream rate the mission asks of each vehicle."""
     from gcs.link import GcsLink
     from gcs.mission import Mission, MissionConfig, Phase
     from gcs.station import Station
@@ -78,7 +79,7 @@ def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=tim
     st = Station(link, wall_clock=lambda: clock[0], lost_timeout_s=5.0, wall_timeout_s=60.0)
     vehicles = [UdpTransport(("127.0.0.1", 0)) for _ in range(n)]
     swarm = FakeSwarm(vehicles, gcs_addr, spawn_ned_m=plan.spawn_ned_m)
-    m = Mission(st, spec, MissionConfig(control_hz=rate_hz, telemetry_hz=25.0, wait_timeout_s=60.0,
+    m = Mission(st, spec, MissionConfig(control_hz=rate_hz, telemetry_hz=telemetry_hz, wait_timeout_s=60.0,
                                         setup_timeout_s=60.0))
     sent_at: dict[int, float] = {}
     orig_send = link.send

@@ -22,6 +22,7 @@ import os
 import platform
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -136,9 +137,71 @@ def with_web(n: int, rate_hz: float, ticks: int, client: str) -> dict:
     return r
 
 
-def _thread_cpu_s(view) -> float:
-    """CPU seconds of the view's server thread so far."""
-    return time.clock_gettime(time.pthread_getcpuclockid(view.server._thread.ident))
+def page_alone(n: int, rate_hz: float, seconds: float, client: str) -> dict:
+    """The page's side alone: snapshots of N flying fake vehicles (taken from bench_gcs's fleet load in lockstep,
+    20 per second of flight) are published at `rate_hz` of wall time from a thread, in a loop; reported are the
+    updates per second the page takes (it acknowledges each once drawn) and its own main-thread ms per update."""
+    snaps: list = []
+
+    def attach(st, m):
+        from gcs.web.snapshot import SnapshotBuilder
+
+        b = SnapshotBuilder(st, lambda: m)
+
+        def tick():
+            if len(snaps) < 200 and st.fleet.t_s * 20 >= len(snaps):  # (fleet time 0 at the first frame)
+                b.sample()
+                snaps.append(b.build())
+        return tick, b.close
+
+    r = fleet_load(n, 50.0, 500, attach=attach)
+    if "error" in r or not snaps:
+        return {"n": n, "error": r.get("error", "no snapshot")}
+    from gcs.web.server import WebServer
+    from gcs.web.snapshot import Encoder
+
+    srv = WebServer("127.0.0.1", 0, encode=Encoder(), rate_hz=rate_hz).start()
+    stop = threading.Event()
+
+    def feed():
+        k = 0
+        while not stop.wait(1.0 / rate_hz):  # a benchmark's pacing at wall time
+            srv.publish(snaps[k % len(snaps)])
+            k += 1
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    try:
+        c = _Client(client, srv.url)
+        time.sleep(seconds)  # the page runs on its own meanwhile (a benchmark, not a test)
+        c.before_close()
+        cpu_s = _thread_cpu_s(srv)
+    finally:
+        stop.set()
+        th.join(5)
+        srv.close()
+    c.after_close()
+    return {"n": n, "published_hz": rate_hz, "snapshots": len(snaps), "page_updates_per_s": c.result[0],
+            "page_updates": c.result[1], "page_ms_per_update": c.busy_ms / max(c.result[1], 1),
+            "server_cpu_ms_per_update": 1e3 * cpu_s / max(srv.counters["sent"], 1),
+            "bytes_per_update": _steady_bytes(snaps[-1])}
+
+
+def _steady_bytes(snap) -> int:
+    """The size of a snapshot's message to a client that has everything but its columns (the usual update)."""
+    from gcs.web.snapshot import Encoder
+
+    enc = Encoder()
+    client: dict = {}
+    enc(snap, client)  # the first: everything
+    enc._base = (None, "", "", b"")  # as if a new snapshot with the same history, path, events and columns
+    return len(enc(snap, client))
+
+
+def _thread_cpu_s(obj) -> float:
+    """CPU seconds so far of the server thread of a view (or of a server)."""
+    srv = getattr(obj, "server", obj)
+    return time.clock_gettime(time.pthread_getcpuclockid(srv._thread.ident))
 
 
 def _paced(swarm, dt: float, seconds: float, out_fd: int) -> None:
@@ -157,7 +220,7 @@ def _paced(swarm, dt: float, seconds: float, out_fd: int) -> None:
     os.write(out_fd, json.dumps({"steps": k, "seconds": time.monotonic() - t0, "behind": behind}).encode())
 
 
-def real_time(n: int, rate_hz: float, seconds: float, page: str | None) -> dict:
+def real_time(n: int, rate_hz: float, seconds: float, page: str | None, telemetry_hz: float = 25.0) -> dict:
     """The GCS loop as swarm-gcs run turns it (event-driven, real wall clock) against N fake vehicles paced at
     wall time in their own process, with or without a page: vehicle-updates handled per second, GCS-thread CPU
     per vehicle-update, the command lag, and the page's updates per second.
@@ -165,7 +228,7 @@ def real_time(n: int, rate_hz: float, seconds: float, page: str | None) -> dict:
     The set-up (discovery, parameters, arming, take-off) runs in lockstep in this process, as in fleet_load (at
     N = 250 over real time it overflows the GCS's socket and times out on a loaded machine); once the swarm
     flies, the process forks: the child steps the fake vehicles at wall time, the parent is the GCS."""
-    r = fleet_load(n, rate_hz, 0, cpu_clock=time.thread_time,
+    r = fleet_load(n, rate_hz, 0, cpu_clock=time.thread_time, telemetry_hz=telemetry_hz,
                    handover=lambda st, m, swarm, clock: _real_time(st, m, swarm, clock, seconds, page))
     r.setdefault("n", n)
     return r
@@ -247,9 +310,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=2, help="runs of each variant, alternated (the least is kept)")
     p.add_argument("--client", choices=("chromium", "ws"), default="chromium" if os.path.exists("/usr/bin/chromium")
                    else "ws")
+    p.add_argument("--page-n", type=int, default=250, help="N of the page-alone part (0: skip it)")
+    p.add_argument("--page-hz", type=float, default=30.0, help="snapshots per second published in the page-alone part")
     p.add_argument("--realtime-n", type=int, default=250, help="N of the real-time part (0: skip it)")
     p.add_argument("--realtime-s", type=float, default=10.0, help="wall seconds of each real-time run")
+    p.add_argument("--realtime-telemetry-hz", type=float, default=25.0,
+                   help="position and attitude stream rate the real-time part's mission asks for (swarm-gcs run: 25)")
     args = p.parse_args(argv)
+    load0 = os.getloadavg()
     sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
     rows = []
     for n in sizes:
@@ -278,13 +346,23 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['gcs_thread_ratio']:>6.2f} {w['view_hook_cpu_us_per_snapshot']:>12.0f} "
               f"{w['server_cpu_us_per_vehicle_update']:>14.1f} {r['total_ratio']:>11.2f} "
               f"{w['page_updates_per_s']:>10.1f} {w['loop_turns_per_s']:>8.1f} {w['snapshots_dropped']:>8}")
+    alone = None
+    if args.page_n:
+        alone = page_alone(args.page_n, args.page_hz, 8.0, args.client)
+        print(json.dumps(alone), flush=True)
+        if "error" not in alone:
+            print(f"\npage alone, N = {alone['n']}, {args.page_hz:g} snapshots/s published: "
+                  f"{alone['page_updates_per_s']:.1f} updates/s taken, {alone['page_ms_per_update']:.1f} ms of the "
+                  f"page's main thread per update, server {alone['server_cpu_ms_per_update']:.2f} ms per update, "
+                  f"{alone['bytes_per_update']} bytes per update")
     rt = []
     if args.realtime_n:
         for page in (None, args.client, None, args.client):
-            r = real_time(args.realtime_n, args.rate, args.realtime_s, page)
+            r = real_time(args.realtime_n, args.rate, args.realtime_s, page, args.realtime_telemetry_hz)
             rt.append(r)
             print(json.dumps(r), flush=True)
-        print(f"\nreal time, N = {args.realtime_n} fake vehicles in another process at {args.rate:g} Hz, "
+        print(f"\nreal time, N = {args.realtime_n} fake vehicles in another process at {args.rate:g} Hz "
+              f"(telemetry {args.realtime_telemetry_hz:g} Hz), "
               f"{args.realtime_s:g} s each (ratio: GCS-thread CPU per vehicle-update / the mean without a page):")
         print(f"{'page':>9} {'veh-upd/s':>10} {'us/upd':>7} {'ratio':>6} {'GCS CPU':>8} {'server us/upd':>13} "
               f"{'lag p50 ms':>10} {'p99 ms':>7} {'turns/s':>7} {'page upd/s':>10} {'page ms/upd':>11}")
@@ -301,8 +379,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r.get('server_cpu_us_per_vehicle_update', nan):>13.1f} {r['command_lag_p50_ms']:>10.1f} "
                   f"{r['command_lag_p99_ms']:>7.1f} {r['loop_turns_per_s']:>7.1f} {r.get('page_updates_per_s', nan):>10.1f} "
                   f"{r.get('page_ms_per_update', nan):>11.1f}")
-    result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_avg": os.getloadavg()},
-              "rows": rows, "real_time": rt}
+    result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_avg": os.getloadavg(),
+                          "load_avg_at_start": load0},
+              "rows": rows, "page_alone": alone, "real_time": rt}
     write_json(args.out, result)
     return 0
 
