@@ -9,7 +9,9 @@
    GCS's poll and mission step) during paper-s1-d1's path, clean and with about 20 hostile datagrams per step
    at the GCS and 20 at the vehicles (100,000 each way over the path, as the tests send), generation excluded.
    The tests check the loop period in simulated time (no stall by construction of the harness); this is the
-   wall-time figure: p50, p99 and max per step, and the ratio under fuzz / clean.
+   wall-time figure: p50, p99 and max per step, and the ratio under fuzz / clean, with the process's CPU time
+   per step beside it (on a shared machine a longer step is more often preempted, so the wall ratio grows with
+   the load; the CPU ratio does not).
 """
 from __future__ import annotations
 
@@ -105,6 +107,7 @@ def loop_period(fuzz: bool, n_each: int) -> dict:
     at_gcs = GcsAttack(h.network, genuine, seed=11) if fuzz else None
     at_veh = VehicleAttack(h.network, list(genuine.values()), seed=21) if fuzz else None
     steps_s: list[float] = []
+    cpu_s: list[float] = []
     per_step = owed = 0.0
     for _ in range(int(60.0 * h.swarm.config.control_hz)):
         flying = m.phase.name == "FLY"
@@ -116,19 +119,21 @@ def loop_period(fuzz: bool, n_each: int) -> dict:
             owed -= k
             at_gcs.send(k)
             at_veh.send(k)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         h.swarm.step()
         h.clock.t = h.swarm.t_s
         m.step(st.poll())
         if flying:
             steps_s.append(time.perf_counter() - t0)
+            cpu_s.append(time.process_time() - c0)
         if m.finished:
             break
     ok = m.succeeded
     h.close()
-    a = np.array(steps_s) * 1e3
+    a, c = np.array(steps_s) * 1e3, np.array(cpu_s) * 1e3
     return {"fuzz": fuzz, "hostile_each_way": at_gcs.sent if fuzz else 0, "steps": len(a), "completed": ok,
-            "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+            "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
+            "cpu_mean_ms": float(c.mean()), "wall_total_s": float(a.sum() / 1e3), "cpu_total_s": float(c.sum() / 1e3)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -145,12 +150,15 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['ours_per_s']:>10,.0f} {r['ratio']:>6.2f}")
     clean = loop_period(False, 0)
     fuzz = loop_period(True, args.hostile)
-    print(f"{'loop':>8} {'hostile/way':>12} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'COMPLETE':>9}")
+    print(f"{'loop':>8} {'hostile/way':>12} {'steps':>6} {'wall p50 ms':>12} {'p99 ms':>8} {'max ms':>8} "
+          f"{'CPU mean ms':>12} {'COMPLETE':>9}")
     for r in (clean, fuzz):
-        print(f"{'fuzz' if r['fuzz'] else 'clean':>8} {r['hostile_each_way']:>12,} {r['steps']:>6} {r['p50_ms']:>8.3f} "
-              f"{r['p99_ms']:>8.3f} {r['max_ms']:>8.2f} {str(r['completed']):>9}")
-    ratio = {"p50": fuzz["p50_ms"] / clean["p50_ms"], "p99": fuzz["p99_ms"] / clean["p99_ms"]}
-    print(f"loop period under fuzz / clean: p50 x{ratio['p50']:.2f}, p99 x{ratio['p99']:.2f}")
+        print(f"{'fuzz' if r['fuzz'] else 'clean':>8} {r['hostile_each_way']:>12,} {r['steps']:>6} {r['p50_ms']:>12.3f} "
+              f"{r['p99_ms']:>8.3f} {r['max_ms']:>8.2f} {r['cpu_mean_ms']:>12.3f} {str(r['completed']):>9}")
+    ratio = {"p50": fuzz["p50_ms"] / clean["p50_ms"], "p99": fuzz["p99_ms"] / clean["p99_ms"],
+             "cpu_mean": fuzz["cpu_mean_ms"] / clean["cpu_mean_ms"]}
+    print(f"loop period under fuzz / clean: wall p50 x{ratio['p50']:.2f}, p99 x{ratio['p99']:.2f}; "
+          f"CPU per step x{ratio['cpu_mean']:.2f} (wall includes other processes' share of a loaded machine)")
     write_json(args.out, {"decoders": dec, "loop": [clean, fuzz], "loop_ratio": ratio})
     return 0
 
