@@ -104,30 +104,29 @@ def test_100000_hostile_datagrams_at_flying_vehicles_are_refused_by_reason_and_c
 
 @pytest.mark.timeout(120)
 def test_a_flood_of_100000_source_addresses_at_a_vehicle_keeps_its_peers_and_parsers_bounded():
-    """Every address sends one valid frame (a TIMESYNC request: answered to every peer) or a truncated one: the
-    vehicle keeps at most MAX_PEERS peers besides its GCS (the least recently heard evicted, counted exactly),
-    MAX_PARSERS parsers, sends each tick's telemetry to at most MAX_PEERS + 1 addresses, and its RSS grows by
-    less than 20 MB."""
+    """Every address sends one valid frame (a TIMESYNC request, answered to every peer, each from another sysid
+    and compid) or a truncated one: the vehicle keeps at most MAX_PEERS peers besides its GCS (the least recently
+    heard evicted, counted exactly) and MAX_PARSERS parsers, sends each tick's telemetry to at most MAX_PEERS + 1
+    addresses, its GCS among them every tick, and its RSS grows by less than 20 MB (it keeps no state per sysid)."""
     net = MemoryNetwork()
     gcs = net.endpoint(("gcs", 14550))
     ep = MavlinkEndpoint(net.endpoint(("veh", 1)), 1, gcs_address=("gcs", 14550))
     enc = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-    ts = bytes(enc.timesync_encode(0, 1).pack(enc))
     n = 100_000
     rss0 = rss_bytes()
     t = 0.0
-    sent_to = set()
     for i in range(n):
+        enc.srcSystem, enc.srcComponent = 1 + i % 255, (i // 255) % 256
+        ts = bytes(enc.timesync_encode(0, i).pack(enc))
         net._deliver(ts if i % 2 == 0 else ts[:-3], ("flood", i), ("veh", 1))
         if i % 500 == 499:
             t += 0.005
             for msg, _addr in ep.receive(t, max_datagrams=1000):
                 ep.send(mavlink.MAVLink_timesync_message(1, msg.ts1))
             dests = ep.destinations(t)
-            assert len(dests) <= MAX_PEERS + 1
-            sent_to.update(dests)
+            assert len(dests) <= MAX_PEERS + 1 and ("gcs", 14550) in dests
             ep.flush(t)
-            gcs.receive(1 << 20)
+            assert gcs.receive(1 << 20)  # the GCS heard this tick's answers
     c = ep.counters
     assert c.rx_datagrams == n and c.rx_messages == n // 2 and c.bad_truncated == n // 2
     assert len(ep.peers) == MAX_PEERS and ep.peers.evicted == n // 2 - MAX_PEERS
