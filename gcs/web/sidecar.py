@@ -62,7 +62,9 @@ class ViewRecorder:
         return self.save(sidecar_path(tlog))
 
     def save(self, path: Path) -> Path | None:
+        """Write the record (None when there is nothing: then an earlier flight's is removed, its tlog is gone)."""
         if not self.rows:
+            Path(path).unlink(missing_ok=True)
             return None
         ids = sorted({s for r in self.rows for s in r[5]})
         col = {s: i for i, s in enumerate(ids)}
