@@ -23,7 +23,7 @@ import pytest
 
 from gcs.mission import Phase
 from gcs.web.sidecar import ViewRecorder, sidecar_path
-from gcs.web.server import ACK_TIMEOUT_S, WINDOW, LatestSlot, WebServer, parse_web_address
+from gcs.web.server import WINDOW, LatestSlot, WebServer, parse_web_address
 from gcs.web.view import WebView
 from link.transport import free_udp_port
 from scenarios.mission import build_plan
@@ -315,7 +315,8 @@ def test_latest_slot_and_json_safety():
 
 @pytest.mark.timeout(30)
 def test_server_serves_only_its_own_files_and_drops_for_slow_clients():
-    srv = WebServer("127.0.0.1", 0, encode=lambda snap, client: json.dumps({"type": "snapshot", "n": snap}), rate_hz=50).start()
+    srv = WebServer("127.0.0.1", 0, encode=lambda snap, client: json.dumps({"type": "snapshot", "n": snap}), rate_hz=50,
+                    ack_timeout_s=120.0).start()  # (no acknowledgement is given up on within the test)
     try:
         assert srv.host == "127.0.0.1"
         page = urllib.request.urlopen(srv.url, timeout=5).read().decode()
@@ -346,10 +347,13 @@ def test_server_serves_only_its_own_files_and_drops_for_slow_clients():
             for i in range(WINDOW):
                 srv.slot.put(2000 + i)
                 assert json.loads(ws.recv(timeout=5))["n"] == 2000 + i
-            srv.slot.put(3000)
-            with pytest.raises(TimeoutError):
-                ws.recv(timeout=ACK_TIMEOUT_S / 4)
+            srv.publish(3000)
+            t_end = time.monotonic() + 10.0  # the feeding task sees it and waits for the window: wants none more
+            while srv.wants_snapshot() and time.monotonic() < t_end:
+                threading.Event().wait(0.01)
             assert not srv.wants_snapshot()
+            with pytest.raises(TimeoutError):
+                ws.recv(timeout=0.2)  # and sends nothing
             ws.send(json.dumps({"type": "ack"}))
             assert json.loads(ws.recv(timeout=5))["n"] == 3000
             ws.send("not json")

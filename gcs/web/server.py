@@ -80,13 +80,14 @@ class WebServer:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, encode: Callable[[object, dict], str],
                  token: str | None = None, rate_hz: float = 20.0,
-                 on_control: Callable[[dict], None] | None = None) -> None:
+                 on_control: Callable[[dict], None] | None = None, ack_timeout_s: float = ACK_TIMEOUT_S) -> None:
         self.host, self.port = host, port
         self.slot = LatestSlot()
         self.commands: deque[str] = deque(maxlen=64)
         self._encode = encode
         self.token = token
         self.rate_hz = rate_hz
+        self.ack_timeout_s = ack_timeout_s
         self.on_control = on_control
         self.counters = {"clients": 0, "sent": 0, "dropped": 0, "refused": 0, "bad_messages": 0, "commands": 0}
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -204,7 +205,7 @@ class WebServer:
             while True:
                 wake.clear()
                 seq, snap = self.slot.get()
-                if flow["unacked"] >= WINDOW and loop.time() - flow["sent_at"] > ACK_TIMEOUT_S:
+                if flow["unacked"] >= WINDOW and loop.time() - flow["sent_at"] > self.ack_timeout_s:
                     flow["unacked"] = 0  # an acknowledgement lost (or a client that never sends them)
                 if flow["unacked"] < WINDOW and seq != last and snap is not None:
                     if last and seq > last + 1:
