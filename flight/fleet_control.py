@@ -50,6 +50,8 @@ class SafetyScene:
     vel_ned_m_s: np.ndarray
     rows: np.ndarray
     others: UncontrolledVehicles
+    delay_s: float = 0.0
+    """How much later than the states' time the commands act (the link's delay, added to the barrier's)."""
 
 
 @dataclasses.dataclass
@@ -80,7 +82,8 @@ class FleetController:
         if self.safety is None or scene is None:
             self.last_changed = np.zeros(len(acc_ned_m_s2), dtype=bool)
             return acc_ned_m_s2
-        out = self.safety.filter(scene.pos_ned_m, scene.vel_ned_m_s, acc_ned_m_s2, scene.rows, scene.others)
+        out = self.safety.filter(scene.pos_ned_m, scene.vel_ned_m_s, acc_ned_m_s2, scene.rows, scene.others,
+                                 delay_s=scene.delay_s)
         self.stats.updates += len(acc_ned_m_s2)
         self.stats.changed += int(out.changed.sum())
         if out.changed.any():

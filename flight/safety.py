@@ -6,17 +6,24 @@ commanded acceleration u0 (NED, m/s^2) becomes the closest u (least squares) tha
 constraint per neighbour.  Pure: no I/O, no clocks; times (ages) are passed in.  docs/safety.md argues the
 choice and states the assumptions.
 
-The barrier (Wang, Ames and Egerstedt, "Safety barrier certificates for collisions-free multirobot systems",
-IEEE T-RO 2017), for vehicle i and a neighbour j with dp = p_i - p_j, d = |dp|, n = dp / d, dv = v_i - v_j:
+The barrier (after Wang, Ames and Egerstedt, "Safety barrier certificates for collisions-free multirobot
+systems", IEEE T-RO 2017, with a reaction time), for vehicle i and a neighbour j with dp = p_i - p_j, d = |dp|,
+n = dp / d, dv = v_i - v_j, s = -n . dv the closing speed and s+ = max(s, 0):
 
-    h = sqrt(2 alpha (d - D_s)) + n . dv
+    h = d - D_s - tau s+ - s+^2 / (2 alpha)
 
 h >= 0 says the two can still stop before closing to D_s when they brake with a combined deceleration alpha
-(alpha = the sum of their braking shares, or only one's for an obstacle).  Enforcing dh/dt >= -gamma h
-keeps h >= 0 for all time (the set {h >= 0} is forward invariant, and inside it d >= D_s).  It is linear in
+(alpha = the sum of their braking shares, or only one's for an obstacle) that starts tau late: tau is the delay
+from a command to the acceleration it asks for (the attitude loop's lag, `reaction_s`, plus a ground station's
+link, `delay_s`).  Enforcing dh/dt >= -gamma h keeps h >= 0 for all time (the set {h >= 0} is forward
+invariant, and inside it d >= D_s); with ds/dt = -n . (a_i - a_j) - t, t = (|dv|^2 - s^2) / d, it is linear in
 the relative acceleration:
 
-    -n . (a_i - a_j) <= b,   b = gamma h + (|dv|^2 - (n . dv)^2) / d + alpha (n . dv) / sqrt(2 alpha (d - D_s))
+    -n . (a_i - a_j) <= b,   b = (gamma h - s) / (tau + s+ / alpha) + t
+
+With tau = 0 this is Wang et al.'s barrier in its distance form; with tau > 0 the coefficient never vanishes, so
+b stays bounded at the boundary (Wang et al.'s square-root form demands an unbounded brake there: one control
+period late, it asks for more than the tilt limit allows and the pair closes further).
 
 Two controlled vehicles split b by their braking shares (each takes alpha_i / alpha of it, so if both keep
 their half the pair is safe: Wang et al.'s decentralised form); an obstacle (a static cylinder or box, or a
@@ -76,9 +83,13 @@ class SafetyConfig:
     gravity_m_s2: float = 9.80665
     iterations: int = 40
     """Sweeps of the dual coordinate ascent at most (it stops once no multiplier moves by 1e-9)."""
+    reaction_s: float = 0.1
+    """The barrier's reaction time tau (s): the delay from a command to the acceleration it asks for, here the
+    attitude loop's lag (docs/safety.md); a ground station adds its link's (`filter(delay_s=...)`)."""
 
     def __post_init__(self) -> None:
-        for name in ("r_safe_m", "brake_acc_m_s2", "gamma_s", "neighbour_radius_m", "tilt_max_rad", "gravity_m_s2"):
+        for name in ("r_safe_m", "brake_acc_m_s2", "gamma_s", "neighbour_radius_m", "tilt_max_rad", "gravity_m_s2",
+                     "reaction_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"safety {name} must be a positive number, got {v!r}")
@@ -187,11 +198,13 @@ class SafetyFilter:
         return pos, vel, radius, growing
 
     def filter(self, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, acc_ned_m_s2: np.ndarray,
-               rows: np.ndarray | None = None, others: UncontrolledVehicles | None = None) -> SafetyOutput:
+               rows: np.ndarray | None = None, others: UncontrolledVehicles | None = None, *,
+               delay_s: float = 0.0) -> SafetyOutput:
         """Filter the nominal commands `acc_ned_m_s2` (K, 3) of vehicles `rows` (K,) of the controlled fleet
         (pos, vel (N, 3): every vehicle the ground station commands, at the commands' time); `rows` None: all N.
         Neighbours are the other controlled vehicles (half of each pair's constraint), `others` and the
-        static obstacles (the whole constraint)."""
+        static obstacles (the whole constraint).  `delay_s`: the commands act this much later than the states
+        given (a ground station's link), added to the barrier's reaction time."""
         c = self.config
         pos = np.asarray(pos_ned_m, float)
         vel = np.asarray(vel_ned_m_s, float)
@@ -251,7 +264,8 @@ class SafetyFilter:
         d_s = np.concatenate(ds_parts)
         alpha = np.concatenate(al_parts)
         share = np.concatenate(sh_parts)
-        b = share * barrier_bound(d, n, dv, d_s, alpha, c.gamma_s, np.concatenate(pt_parts))
+        tau = c.reaction_s + (float(delay_s) if math.isfinite(delay_s) and delay_s > 0.0 else 0.0)
+        b = share * barrier_bound(d, n, dv, d_s, alpha, c.gamma_s, tau, np.concatenate(pt_parts))
         g = -n  # constraint g . u_i <= b
         n_constraints = int(owner.size)
         viol = np.einsum("ij,ij->i", g, u0[owner]) - b
@@ -322,23 +336,25 @@ class SafetyFilter:
 
 
 def barrier_bound(d: np.ndarray, n: np.ndarray, dv: np.ndarray, d_s: np.ndarray, alpha: np.ndarray,
-                  gamma_s: float, point: np.ndarray) -> np.ndarray:
-    """b of -n . (a_i - a_j) <= b (module docstring), vectorised over pairs.
+                  gamma_s: float, tau_s: float, point: np.ndarray) -> np.ndarray:
+    """b of -n . (a_i - a_j) <= b (module docstring), vectorised over pairs: with s = -n . dv, s+ = max(s, 0),
 
-    Within 1 mm of D_s, or inside it (a start too close, a growing uncertainty), the square root's barrier is
-    replaced by the linear h = n . dv + gamma (d - D_s) (equal to it at the boundary, up to the 1 mm), whose
-    condition dh/dt >= -gamma h drives the gap back to zero like a critically damped spring.
+        h = d - D_s - tau s+ - s+^2 / (2 alpha),   b = (gamma h - s) / (tau + s+ / alpha) + t
 
-    `point`: the neighbour is a point (a vehicle), whose distance curves by (|dv|^2 - (n . dv)^2) / d.  For a
+    For s <= 0 (opening) the same expression is kept (continuous at s = 0, where h = d - D_s): a bound on how
+    hard the two may start closing.  Inside D_s (a start too close, a growing uncertainty) it drives the gap
+    back: at rest, -n . da <= gamma (d - D_s) / tau < 0.
+
+    `point`: the neighbour is a point (a vehicle), whose distance curves by t = (|dv|^2 - (n . dv)^2) / d.  For a
     convex obstacle (cylinder, box) the distance's curvature term is >= 0 but smaller (0 on a face, over the
     axis distance on a cylinder's side): it is dropped, which is conservative."""
     gap = d - d_s
-    root = np.sqrt(2.0 * alpha * np.maximum(gap, 1e-3))
     nv = np.einsum("ij,ij->i", n, dv)
+    s = -nv
+    sp = np.maximum(s, 0.0)
+    h = gap - tau_s * sp - sp * sp / (2.0 * alpha)
     tangential = np.where(point, (np.einsum("ij,ij->i", dv, dv) - nv * nv) / d, 0.0)
-    outside = gamma_s * (root + nv) + alpha * nv / root
-    inside = 2.0 * gamma_s * nv + gamma_s * gamma_s * gap
-    return np.where(gap > 1e-3, outside, inside) + tangential
+    return (gamma_s * h - s) / (tau_s + sp / alpha) + tangential
 
 
 def solve_halfspace_qp(u0: np.ndarray, owner: np.ndarray, act: np.ndarray, g: np.ndarray, b: np.ndarray,

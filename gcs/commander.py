@@ -43,7 +43,7 @@ clipped by the firmware, and the clipped echo would read as another sender's (tr
 class Commander:
     def __init__(self, station: Station, spec: ScenarioSpec, airframe: Airframe, formation: Formation,
                  profiles: dict[int, Profile], *, stale_s: float, cross_domain_stale_s: float,
-                 airborne_height_m: float, recording: Recording | None) -> None:
+                 airborne_height_m: float, recording: Recording | None, safety_link_delay_s: float = 0.0) -> None:
         self.st = station
         self.formation = formation
         self.profiles = profiles  # the mission's: sysid -> profile, read here
@@ -53,6 +53,7 @@ class Commander:
         self.rec = recording
         self.ctrl = FleetController(airframe, safety=spec.safety_filter(airframe),
                                     limits=ThrustLimits(tilt_max_rad=GCS_TILT_MAX_RAD))
+        self.safety_link_delay_s = safety_link_delay_s
         self.watch: dict[int, AttitudeWatch] = {}  # sysid -> what it was commanded and how it followed
         self.hold_ned_m: dict[int, np.ndarray] = {}
         self.commands_sent = 0
@@ -204,6 +205,11 @@ class Commander:
                 self.form_err_m[v.sysid] = float(err[n_])
 
     # ---- safety (flight.safety through FleetController) ------------------------------------------
+    def place_obstacles(self, spec: ScenarioSpec, airframe: Airframe, obstacles) -> None:
+        """The filter's static obstacles where the flight puts them (`ScenarioSpec.static_obstacles`)."""
+        if self.ctrl.safety is not None:
+            self.ctrl.safety = spec.safety_filter(airframe, obstacles=obstacles)
+
     def _safety_scene(self, t_s: float, slots) -> SafetyScene | None:
         """The filter's view for commands at fleet time t_s to the vehicles in `slots`: the vehicles flying in
         the formation (carried to t_s), and every other vehicle heard (lost, silent, not in the mission) as an
@@ -220,7 +226,8 @@ class Commander:
         other = np.array(sorted(v.slot for v in fleet.vehicles.values() if v.slot not in set(flying)), dtype=int)
         others = UncontrolledVehicles(fleet.pos_ned_m[other], fleet.vel_ned_m_s[other], t_s - fleet.pos_t_s[other])
         rows = np.array([flying.index(s) for s in slots], dtype=int)
-        return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others)
+        delay = self.safety_link_delay_s + max(fleet.t_s - t_s, 0.0)
+        return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others, delay)
 
     def _note_safety(self, t_s: float, vehicles: list[Vehicle]) -> None:
         if self.rec is not None and self.ctrl.last_changed.any():

@@ -96,10 +96,15 @@ class MissionConfig:
     record: bool = True
     set_gcs_loss_failsafe: bool = True
     """During setup, set every vehicle's GCS-loss failsafe to land (False: leave it as it is, --keep-failsafes)."""
+    safety_link_delay_s: float = 0.1
+    """The safety filter's allowance (vehicle time) for the link, sample to command to vehicle (docs/safety.md);
+    how far the fleet clock has run past a sample when its command is computed is added."""
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.control_hz <= 400.0:
             raise MissionError(f"control rate must be within 1..400 Hz, got {self.control_hz:g}")
+        if not 0.0 <= self.safety_link_delay_s <= 2.0:  # also refuses nan
+            raise MissionError(f"safety link delay must be within 0..2 s, got {self.safety_link_delay_s:g}")
 
 
 def _view(room: str, name: str) -> property:
@@ -125,7 +130,8 @@ class Mission:
         self.commander = Commander(station, spec, cfg.airframe, self.formation, self.profiles, stale_s=cfg.stale_s,
                                    cross_domain_stale_s=cfg.cross_domain_stale_s,
                                    airborne_height_m=cfg.airborne_height_m,
-                                   recording=self.rec if cfg.record else None)
+                                   recording=self.rec if cfg.record else None,
+                                   safety_link_delay_s=cfg.safety_link_delay_s)
         self.t_end_s = math.nan
         self.landing_requested = False
         self.aborted = False
@@ -135,6 +141,8 @@ class Mission:
         self._phase_wall0 = station.wall()
         self._phase_t0 = station.fleet.t_s
         self.ground_ned_m = np.zeros(3)
+        self.obstacles = spec.static_obstacles()
+        """The scenario's static obstacles in the fleet's frame (about the leader's pad from the take-off on)."""
         self.interference: list[tuple[float, int, str]] = []  # (mission time, sysid, what)
         self.taken_out: dict[int, str] = {}  # sysid -> why: never commanded again
         self._interference = InterferenceCheck(cfg.control_hz)
@@ -456,6 +464,8 @@ class Mission:
             self._event(EventKind.OFF_PADS, f"followers are not on the scenario's pads (up to {fitted.off_pads_m:.1f} "
                         f"m off): spreading from where they stand")
         plan = fitted.plan
+        self.obstacles = spec.static_obstacles(ground_ned_m=ground)  # where the path is: about the leader's pad
+        self.commander.place_obstacles(spec, self.cfg.airframe, self.obstacles)
         fm = self.formation
         fm.start(plan, lead, [others[i] for i in fitted.order], fleet.t_s + 0.2)
         fleet.set_reference(lead)

@@ -99,7 +99,7 @@ def compute(m: Mission, log: GcsLog) -> dict:
                           t_land_start_s=plan.t_land_start_s, t_land_end_s=plan.t_land_end_s,
                           t_hover_window_s=hover_window, burst_onset_s=burst, outcome=outcome,
                           t_motion_end_s=plan.t_motion_end_s)
-    cylinders, boxes = spec.static_obstacles()
+    cylinders, boxes = m.obstacles
     obstacle_m = (float(nearest_on_obstacles(pos.reshape(-1, 3), cylinders, boxes)[1].min())
                   if cylinders or boxes else None)
     st = m.ctrl.stats
@@ -165,7 +165,7 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
                 pwm_us=np.nan_to_num(log.pwm_us, nan=1000.0), leader_ref_ned_m=log.leader_ref_ned_m,
                 follower_target_ned_m=tgt, title=f"{m.spec.name} (swarm-gcs, from telemetry)",
                 names=[f"UAV {s}" + (" (leader)" if k == 0 else "") for k, s in enumerate(log.sysids)],
-                safety_changed=safety_marks(m, log), obstacles=sum(m.spec.static_obstacles(), ()))
+                safety_changed=safety_marks(m, log), obstacles=sum(m.obstacles, ()))
     return metrics, written
 
 

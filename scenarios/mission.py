@@ -149,7 +149,8 @@ def build_plan(spec: ScenarioSpec, *, ground_ned_m=(0.0, 0.0, 0.0), yaw_rad: flo
     t_spread_end = t_spread_start + spread_s
     hold_before = max(0.0, t_spread_end + spec.hold_after_spread_s - climb_s) if dist > 0 else 0.0
     top = np.array([ground[0], ground[1], -spec.altitude_m])
-    wps = [np.asarray(w, float) for w in spec.path_ned_m]
+    # the path is the scenario's, whose frame has the leader's pad at the origin: moved to where it stands
+    wps = [np.asarray(w, float) + (ground[0], ground[1], 0.0) for w in spec.path_ned_m]
     while wps and np.linalg.norm(wps[0] - top) < 1e-9:
         wps.pop(0)
     if not wps:

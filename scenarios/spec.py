@@ -166,18 +166,29 @@ class ScenarioSpec:
     def replace(self, **changes) -> "ScenarioSpec":
         return dataclasses.replace(self, **changes)
 
-    def static_obstacles(self) -> tuple[tuple[Cylinder, ...], tuple[Box, ...]]:
+    def static_obstacles(self, ground_ned_m=None) -> tuple[tuple[Cylinder, ...], tuple[Box, ...]]:
+        """The obstacles in the scenario's frame (the leader's pad at the origin), or in a ground station's frame
+        where the leader stands at `ground_ned_m` (moved with the path, as `build_plan` moves it)."""
         built = [o.build() for o in self.obstacles]
-        return tuple(o for o in built if isinstance(o, Cylinder)), tuple(o for o in built if isinstance(o, Box))
+        cyl = tuple(o for o in built if isinstance(o, Cylinder))
+        box = tuple(o for o in built if isinstance(o, Box))
+        if ground_ned_m is None:
+            return cyl, box
+        n, e = float(ground_ned_m[0]), float(ground_ned_m[1])
+        cyl = tuple(dataclasses.replace(o, center_ne_m=(o.center_ne_m[0] + n, o.center_ne_m[1] + e)) for o in cyl)
+        box = tuple(Box((o.min_ned_m[0] + n, o.min_ned_m[1] + e, o.min_ned_m[2]),
+                        (o.max_ned_m[0] + n, o.max_ned_m[1] + e, o.max_ned_m[2])) for o in box)
+        return cyl, box
 
     def r_safe_for(self, airframe: Airframe | None = None) -> float:
         return self.r_safe_m if self.r_safe_m is not None else default_r_safe_m(airframe)
 
-    def safety_filter(self, airframe: Airframe | None = None) -> SafetyFilter | None:
-        """The scenario's collision-avoidance filter (its r_safe and static obstacles); None when it is off."""
+    def safety_filter(self, airframe: Airframe | None = None, obstacles=None) -> SafetyFilter | None:
+        """The scenario's collision-avoidance filter (its r_safe and static obstacles, or `obstacles` as
+        `static_obstacles` gives them in a fleet's frame); None when it is off."""
         if not self.safety:
             return None
-        cylinders, boxes = self.static_obstacles()
+        cylinders, boxes = self.static_obstacles() if obstacles is None else obstacles
         return SafetyFilter(SafetyConfig(r_safe_m=self.r_safe_for(airframe)), cylinders=cylinders, boxes=boxes)
 
 

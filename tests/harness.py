@@ -95,5 +95,7 @@ def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_pa
                    if gcs_key is not None else None)
     station = Station(GcsLink.open([f"mem:{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"], network=net, tlog=tlog,
                                    signing=gcs_signing), wall_clock=clock)
-    mission = Mission(station, spec, mission_config or MissionConfig(control_hz=50.0)) if with_mission else None
+    # the in-memory link delivers within a control period: no link allowance in the safety filter
+    mission = (Mission(station, spec, mission_config or MissionConfig(control_hz=50.0, safety_link_delay_s=0.0))
+               if with_mission else None)
     return Harness(swarm, station, mission, clock, net, [])

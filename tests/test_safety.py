@@ -45,9 +45,11 @@ def test_one_active_constraint_is_the_analytic_projection():
     n = dp / d
     dv = vel[0] - vel[1]
     alpha = 2 * cfg.brake_acc_m_s2
-    root = np.sqrt(2 * alpha * (d - cfg.d_s_m))
-    nv = n @ dv
-    b = 0.5 * (cfg.gamma_s * (root + nv) + (dv @ dv - nv * nv) / d + alpha * nv / root)
+    tau = cfg.reaction_s
+    closing = -(n @ dv)
+    assert closing > 0
+    h = d - cfg.d_s_m - tau * closing - closing ** 2 / (2 * alpha)
+    b = 0.5 * ((cfg.gamma_s * h - closing) / (tau + closing / alpha) + (dv @ dv - closing ** 2) / d)
     g = -n
     expect = u0[0] - max(0.0, g @ u0[0] - b) * g
     assert g @ u0[0] > b  # the nominal command breaks the barrier
@@ -337,6 +339,21 @@ def test_leader_loss_hover_the_reformed_swarm_keeps_clear_of_the_silent_leader()
     assert d_off < R_SAFE
 
 
+UDP_SPEEDUP = 3.0
+"""The scenarios of three or four vehicles fly over UDP at 3x."""
+
+
+def _udp_meets_every_criterion(m: dict, off_plan: dict) -> None:
+    """The issue's criteria on a ground station's metrics: r_safe at every sample (pairs and obstacles),
+    COMPLETE, the steady formation, on time against the same plan with nothing in its way."""
+    assert m["outcome"] == "COMPLETE" and m["safety_filter"] is True, m
+    assert m["min_pair_distance_m"] >= R_SAFE, m
+    assert m["min_obstacle_distance_m"] is None or m["min_obstacle_distance_m"] >= R_SAFE, m
+    assert m["formation_rms_m"] is not None and m["formation_rms_m"] < 0.01, m
+    assert m["t_complete_s"] is not None and m["t_complete_s"] <= 1.3 * off_plan["t_complete_s"], m
+    assert 0.0 < m["safety_active_fraction"] < 0.5, m
+
+
 @pytest.mark.slow
 @pytest.mark.network
 @pytest.mark.timeout(120)
@@ -349,13 +366,26 @@ def test_swap_4_over_udp_with_and_without_the_filter(conflict_runs, tmp_path, ca
     from tests.test_gcs_e2e import fly_over_udp
 
     if not on:  # the GCS judges the breach a COLLISION and exits 1
-        m, _ = fly_over_udp(tmp_path, capsys, "swap-4", 3.0, "ardupilot,px4", ("--no-safety",), expect_exit=1)
+        m, _ = fly_over_udp(tmp_path, capsys, "swap-4", UDP_SPEEDUP, "ardupilot,px4", ("--no-safety",), expect_exit=1)
         assert m["outcome"] == "COLLISION" and m["safety_filter"] is False, m
         assert m["min_pair_distance_m"] < R_SAFE and m["safety_active_fraction"] == 0.0, m
         return
-    m, _ = fly_over_udp(tmp_path, capsys, "swap-4", 3.0, "ardupilot,px4")
-    assert m["outcome"] == "COMPLETE" and m["safety_filter"] is True, m
-    assert m["min_pair_distance_m"] >= R_SAFE, m
-    assert m["formation_rms_m"] < 0.01, m
-    assert m["t_complete_s"] <= 1.3 * conflict_runs("swap-4", False).metrics["t_complete_s"], m
-    assert 0.0 < m["safety_active_fraction"] < 0.5, m
+    m, _ = fly_over_udp(tmp_path, capsys, "swap-4", UDP_SPEEDUP, "ardupilot,px4")
+    _udp_meets_every_criterion(m, conflict_runs("swap-4", False).metrics)
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("name, speedup", [("pillars", UDP_SPEEDUP), ("cross-10", 1.0), ("reshape-10", 1.0)])
+def test_conflict_scenario_over_udp_with_the_filter(conflict_runs, tmp_path, capsys, name, speedup):
+    """The other conflict scenarios the same way, filter on (their filter-off breach is shown offline, by
+    test_conflict_scenario_with_and_without_the_filter, on the same plan): every criterion of the issue in the
+    vehicles' own telemetry.  Ten vehicles fly in real time: at 2x or 3x on a loaded machine the ground station
+    (pymavlink's decoding, the laws and the filter: about half a core per simulated second for ten vehicles)
+    falls behind, and its commands reach the vehicles 0.1-0.3 s after their samples, beyond the filter's
+    allowance for the link (docs/safety.md)."""
+    from tests.test_gcs_e2e import fly_over_udp
+
+    m, _ = fly_over_udp(tmp_path, capsys, name, speedup, "ardupilot,px4")
+    _udp_meets_every_criterion(m, conflict_runs(name, False).metrics)
