@@ -141,6 +141,14 @@ def leader_at(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, acc_ned_m_s2: np.n
     return pos, vel
 
 
+def promoted_shift(new_leader_pos_ned_m: np.ndarray, ref_pos_ned_m: np.ndarray) -> np.ndarray:
+    """A promoted leader flies the trajectory shifted to where it stands: the shift from the (unshifted)
+    reference to it; a height shift under 0.3 m is ignored (the formation flies level)."""
+    shift = np.asarray(new_leader_pos_ned_m, float) - np.asarray(ref_pos_ned_m, float)
+    shift[2] = 0.0 if abs(shift[2]) < 0.3 else shift[2]
+    return shift
+
+
 def assign_slots(current_frd_m: np.ndarray, targets_frd_m: np.ndarray) -> np.ndarray:
     """perm with follower j -> targets[perm[j]], minimising the sum of squared displacements (M <= K)."""
     if current_frd_m.shape[0] == 0:

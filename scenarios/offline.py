@@ -19,11 +19,14 @@ from typing import Callable
 import numpy as np
 
 from flight.attitude import AttitudeLqr, AttitudeThrustSetpoint
-from flight.fleet_control import FleetController
-from flight.safety import nearest_on_obstacles
+from flight.fleet_control import FleetController, SafetyScene, SlotTransition, assign_slots, promoted_shift
+from flight.formation import LeaderState, SlotReference
+from flight.position import PositionLqr, acceleration_to_attitude_thrust
+from flight.safety import UncontrolledVehicles, nearest_on_obstacles
+from flight.shapes import formation_slots
 from model import quaternion as quat
 from model.airframe import Airframe
-from model.geometry import heading_to_ned
+from model.geometry import heading_to_ned, ned_to_heading
 from scenarios.metrics import MetricsStream, RunOutcome, safety_figures
 from scenarios.mission import MissionPlan, build_plan
 from scenarios.outputs import write_log_npz, write_metrics_json
@@ -119,9 +122,101 @@ class OfflineSwarm:
         self.follower_target = np.zeros((n - 1, 3))
         self.safety_changed = np.zeros(n, dtype=bool)
         """Vehicles whose command the filter changed since `safety_changed` was last cleared (by the log)."""
+        self.silence: _Silence | None = None
+        """A vehicle fallen silent (the spec's [[events]]): from then on the fleet is commanded as the ground
+        station commands it after a loss (promotion, re-formation, the silent vehicle an obstacle)."""
+        self.promotions: list[tuple[float, int, int]] = []
+        """(mission time, vehicle silenced, vehicle promoted), indices from 0."""
+        self._failsafe = PositionLqr(self.airframe)
+
+    def _silence_due(self, t_s: float) -> bool:
+        ev = next((e for e in self.spec.events if e.kind == "silence" and t_s >= e.t_s), None)
+        if ev is None or self.fleet.n < 2:
+            return False
+        st = self.fleet.state
+        j = ev.vehicle
+        k = min(self.fleet.steps, self.horizon_steps)
+        live = [i for i in range(self.fleet.n) if i != j]
+        sil = _Silence(j, t_s, st.pos_ned_m[j].copy(), st.vel_ned_m_s[j].copy(), ev.land_after_s, live[0], live[1:])
+        if j == 0:  # the leader: the first follower leads the rest of the trajectory, shifted to where it is
+            sil.shift_ned_m = promoted_shift(st.pos_ned_m[sil.leader], self.ref["pos_ned_m"][k])
+            self.promotions.append((t_s, j, sil.leader))
+            m = len(sil.followers)
+            if m:
+                slots = formation_slots(self.spec.shape, m, self.spec.spacing_m)
+                goal = np.column_stack((slots.offset_fr_m, slots.dz_m))
+                yaw = float(self.ref["yaw_rad"][k])
+                cur = ned_to_heading(yaw, st.pos_ned_m[sil.followers] - st.pos_ned_m[sil.leader])
+                perm = assign_slots(cur, goal)
+                sil.transition = SlotTransition.plan(cur, goal[perm], t_s, self.spec.spread_v_max_m_s,
+                                                     self.spec.spread_a_max_m_s2)
+        else:
+            sil.leader, sil.followers = 0, [i for i in range(1, self.fleet.n) if i != j]
+        self.silence = sil
+        return True
+
+    def _after_silence(self, k: int) -> AttitudeThrustSetpoint:
+        """One period after a vehicle fell silent: it holds where it was on its own failsafe (then lands); the
+        others fly as the ground station flies them, with it an obstacle of growing uncertainty."""
+        sil, st, ref, c = self.silence, self.fleet.state, self.ref, self.control
+        t = k * self.fleet.dt_s
+        n = self.fleet.n
+        acc_sp = AttitudeThrustSetpoint(np.zeros((n, 4)), np.zeros(n), None)
+        live = np.array([sil.leader] + sil.followers)
+        others = UncontrolledVehicles(sil.pos_ned_m[None], sil.vel_ned_m_s[None], np.array([t - sil.t_s]))
+        scene = SafetyScene(st.pos_ned_m[live], st.vel_ned_m_s[live], np.array([0]), others)
+        l = sil.leader
+        yaw_l = float(quat.yaw_of(st.q_wxyz[l]))
+        if sil.vehicle == 0:
+            p_ref = ref["pos_ned_m"][k] + sil.shift_ned_m
+        else:
+            p_ref = ref["pos_ned_m"][k]
+        sp = c.track(st.pos_ned_m[l:l + 1], st.vel_ned_m_s[l:l + 1], p_ref[None], ref["vel_ned_m_s"][k:k + 1],
+                     ref["acc_ned_m_s2"][k:k + 1], np.array([ref["yaw_rad"][k]]), scene=scene)
+        self._put(acc_sp, [l], sp, c.last_changed)
+        acc_l = c.position.acceleration(st.pos_ned_m[l:l + 1], st.vel_ned_m_s[l:l + 1], p_ref[None],
+                                        ref["vel_ned_m_s"][k:k + 1], ref["acc_ned_m_s2"][k:k + 1])[0]
+        if sil.followers:
+            f = sil.followers
+            if sil.transition is not None:
+                slots = sil.transition.reference(t)
+            else:
+                full = self.plan.slot_reference_at(self.slot_s[k], self.slot_ds[k], self.slot_dds[k])
+                rows = np.array(f) - 1
+                slots = SlotReference(full.offset_frd_m[rows],
+                                      None if full.rate_frd_m_s is None else np.broadcast_to(full.rate_frd_m_s, full.offset_frd_m.shape)[rows],
+                                      None if full.acc_frd_m_s2 is None else np.broadcast_to(full.acc_frd_m_s2, full.offset_frd_m.shape)[rows])
+            m = len(f)
+            leader = LeaderState(st.pos_ned_m[l], st.vel_ned_m_s[l], acc_l, np.full(m, yaw_l),
+                                 np.full(m, ref["yaw_rate_rad_s"][k]), np.full(m, ref["yaw_acc_rad_s2"][k]))
+            scene_f = dataclasses.replace(scene, rows=np.arange(1, m + 1))
+            sp_f, out = c.follow(leader, st.pos_ned_m[f], st.vel_ned_m_s[f], slots, scene=scene_f)
+            self._put(acc_sp, f, sp_f, c.last_changed)
+        # the silent vehicle on its own failsafe: hold where it fell silent, then descend at 0.5 m/s
+        j = sil.vehicle
+        hold = sil.pos_ned_m.copy()
+        t_land = t - sil.t_s - sil.land_after_s
+        vz = 0.0
+        if t_land > 0:
+            hold[2] = min(hold[2] + 0.5 * t_land, 0.0)
+            vz = 0.5 if hold[2] < 0.0 else 0.0
+        a = self._failsafe.acceleration(st.pos_ned_m[j:j + 1], st.vel_ned_m_s[j:j + 1], hold[None],
+                                        np.array([[0.0, 0.0, vz]]), np.zeros((1, 3)))
+        sp_j = acceleration_to_attitude_thrust(a, np.array([quat.yaw_of(st.q_wxyz[j])]), self.airframe,
+                                               self._failsafe.limits)
+        self._put(acc_sp, [j], sp_j, np.zeros(1, bool))
+        return acc_sp
+
+    def _put(self, into: AttitudeThrustSetpoint, idx, sp: AttitudeThrustSetpoint, changed) -> None:
+        into.q_wxyz[idx] = sp.q_wxyz
+        into.thrust_n[idx] = sp.thrust_n
+        if changed is not None and len(changed) == len(idx):
+            self.safety_changed[idx] |= changed
 
     def setpoints(self) -> AttitudeThrustSetpoint:
         k = min(self.fleet.steps, self.horizon_steps)
+        if self.silence is not None or self._silence_due(k * self.fleet.dt_s):
+            return self._after_silence(k)
         st = self.fleet.state
         ref = self.ref
         q0 = st.q_wxyz[0]
@@ -149,6 +244,20 @@ class OfflineSwarm:
             self.armed &= ~self.fleet.on_ground  # disarm once landed after the mission
             pwm[~self.armed] = 1000.0
         self.fleet.step(pwm)
+
+
+@dataclasses.dataclass
+class _Silence:
+    vehicle: int
+    t_s: float
+    pos_ned_m: np.ndarray
+    """Its state when it fell silent: the others' obstacle (flight.safety carries it forward)."""
+    vel_ned_m_s: np.ndarray
+    land_after_s: float
+    leader: int
+    followers: list[int]
+    shift_ned_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    transition: SlotTransition | None = None
 
 
 def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
@@ -216,6 +325,8 @@ def run_scenario(spec: ScenarioSpec, *, airframe: Airframe | None = None,
                                   updates=stats.updates, changed=stats.changed, max_change_m_s2=stats.max_change_m_s2,
                                   min_obstacle_distance_m=min_obstacle_m if cylinders or boxes else None))
     metrics["sim_duration_s"] = done * fleet.dt_s
+    if spec.events:
+        metrics["promotions"] = [{"t_s": t, "lost": a + 1, "promoted": b + 1} for t, a, b in swarm.promotions]
     if aborted_by is not None:
         metrics["aborted_by"] = aborted_by
     return RunResult(spec, plan, log, metrics, metrics["outcome"], time.perf_counter() - wall0)

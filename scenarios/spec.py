@@ -66,6 +66,19 @@ class WindSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class EventSpec:
+    """Something that happens to a vehicle in flight.  `silence`: vehicle `vehicle` (0 = the leader) falls silent
+    and deaf at mission time `t_s` (from the take-off), and flies on its own failsafe (PX4's offboard loss:
+    hold where it is, land after `land_after_s`); the ground station (or the offline runner) promotes the first
+    follower if it led, and the others re-form about it (docs/safety.md, leader-loss-hover)."""
+
+    kind: str = "silence"
+    vehicle: int = 0
+    t_s: float = 0.0
+    land_after_s: float = 5.0
+
+
+@dataclasses.dataclass(frozen=True)
 class ObstacleSpec:
     """A static obstacle: a vertical cylinder standing on the ground (`center_ne_m`, `radius_m`, `height_m`)
     or an axis-aligned box (`min_ned_m`, `max_ned_m`)."""
@@ -151,6 +164,8 @@ class ScenarioSpec:
     reshape: tuple[ReshapeSpec, ...] = ()
     """In-flight formation changes, in order (docs/scenarios.md)."""
     obstacles: tuple[ObstacleSpec, ...] = ()
+    events: tuple[EventSpec, ...] = ()
+    """Vehicles falling silent in flight (EventSpec)."""
     safety: bool = True
     """The collision-avoidance filter (flight.safety, docs/safety.md) on every commanded acceleration."""
     r_safe_m: float | None = None
@@ -246,6 +261,16 @@ def validate(s: ScenarioSpec) -> None:
             raise ScenarioError(f"scenario {s.name!r}: reshape t_after_path_start_s must be a number")
     for ob in s.obstacles:
         ob.build()
+    for ev in s.events:
+        if ev.kind != "silence":
+            raise ScenarioError(f"scenario {s.name!r}: event kind must be silence, got {ev.kind!r}")
+        if not (isinstance(ev.vehicle, int) and not isinstance(ev.vehicle, bool) and 0 <= ev.vehicle < s.n_vehicles):
+            raise ScenarioError(f"scenario {s.name!r}: event vehicle must be a vehicle index 0..{s.n_vehicles - 1}, "
+                                f"got {ev.vehicle!r}")
+        for name in ("t_s", "land_after_s"):
+            v = getattr(ev, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+                raise ScenarioError(f"scenario {s.name!r}: event {name} must be a number >= 0, got {v!r}")
     for nz in s.noise:
         if nz.channel not in NOISE_CHANNELS:
             raise ScenarioError(f"scenario {s.name!r}: noise channel must be one of {NOISE_CHANNELS}")
@@ -338,8 +363,8 @@ def from_mapping(data: dict[str, Any], *, origin: str, bases: dict[str, Scenario
                 changes[key] = tuple(_tuple3(w) for w in value)
             except (TypeError, ValueError):
                 raise ScenarioError(f"{origin}: {key}: every slot must be three numbers [forward, right, down]") from None
-        elif key in ("reshape", "obstacles"):
-            cls = ReshapeSpec if key == "reshape" else ObstacleSpec
+        elif key in ("reshape", "obstacles", "events"):
+            cls = {"reshape": ReshapeSpec, "obstacles": ObstacleSpec, "events": EventSpec}[key]
             items = value if isinstance(value, list) else [value]
             if not all(isinstance(it, dict) for it in items):
                 raise ScenarioError(f"{origin}: {key} must be an array of tables ([[{key}]])")

@@ -291,6 +291,32 @@ def test_swap_4_through_the_real_firmware_and_ground_station(conflict_runs, tmp_
     assert (tmp_path / "top_view.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_leader_loss_hover_offline_with_and_without_the_filter():
+    """The built-in leader-loss-hover offline: the leader falls silent at 5 s and holds where it is (then lands),
+    the first follower is promoted and flies the rest of the path shifted to where it is, the other re-forms
+    about it; both paths run through the silent leader.  With the filter (the silent leader an obstacle of
+    growing uncertainty) every live vehicle keeps r_safe from it and the line re-forms 1.5 m apart at the end
+    of the path; without, they fly into it."""
+    spec = load("leader-loss-hover")
+    (ev,) = spec.events
+    for on in (True, False):
+        r = run_scenario(spec.replace(safety=on))
+        pos, t = r.log.pos_ned_m, r.log.t_s
+        after = t >= ev.t_s
+        to_silent = np.linalg.norm(pos[after][:, 1:] - pos[after][:, :1], axis=-1).min()
+        assert r.metrics["promotions"] == [{"t_s": pytest.approx(ev.t_s, abs=0.01), "lost": 1, "promoted": 2}]
+        if on:
+            assert to_silent >= R_SAFE and r.metrics["outcome"] == "COMPLETE"
+            assert r.metrics["safety_active_fraction"] > 0.0
+            k = np.searchsorted(t, r.plan.t_land_start_s)  # re-formed: the line 1.5 m apart, 3 m west of the spot
+            np.testing.assert_allclose(pos[k, 1, :2], (0.0, -4.5), atol=0.05)
+            np.testing.assert_allclose(pos[k, 2, :2], (0.0, -3.0), atol=0.05)
+        else:
+            assert to_silent < R_SAFE and r.metrics["outcome"] == "COLLISION"
+
+
 def _fly_leader_loss(spec, t_loss_s: float, stop_below_m: float | None = None):
     """The harness with a PX4 leader (offboard loss: HOLD where it is, then LAND) that falls silent and deaf at
     mission time t_loss_s; returns the mission and the smallest distance from any other vehicle to it."""
