@@ -43,6 +43,7 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+from flight.safety_kernel import hildreth
 from model.airframe import Airframe
 
 ALL_PAIRS_MAX_N = 16
@@ -358,12 +359,13 @@ def barrier_bound(d: np.ndarray, n: np.ndarray, dv: np.ndarray, d_s: np.ndarray,
 
 
 def solve_halfspace_qp(u0: np.ndarray, owner: np.ndarray, act: np.ndarray, g: np.ndarray, b: np.ndarray,
-                       iterations: int) -> np.ndarray:
+                       iterations: int, *, compiled: bool = True) -> np.ndarray:
     """min |u - u0|^2 s.t. g_r . u_owner(r) <= b_r, for every vehicle in `act` at once (rows g unit length).
 
     Hildreth's dual coordinate ascent: lambda_r <- max(0, lambda_r + g_r . u - b_r), u = u0 - sum lambda_r g_r;
     it converges to the QP's exact solution (the Euclidean projection onto the polyhedron) when it is not
-    empty.  Vectorised: the constraints are packed per vehicle (A, R, 3) and swept column by column.
+    empty.  The constraints are packed per vehicle (A, R, 3) and swept column by column: by the compiled kernel
+    (flight.safety_kernel), or with `compiled=False` by `hildreth_numpy`, its oracle.
     """
     loc = np.searchsorted(act, owner)
     order = np.argsort(loc, kind="stable")
@@ -377,13 +379,20 @@ def solve_halfspace_qp(u0: np.ndarray, owner: np.ndarray, act: np.ndarray, g: np
     bp[loc_s, rank] = b[order]
     valid = np.isfinite(bp)
     bp = np.where(valid, bp, 0.0)
-    lam = np.zeros((act.size, r_max))
-    u = u0.copy()
+    u = np.array(u0, dtype=float)  # a copy, C-ordered
+    if compiled:
+        return hildreth(gp, bp, valid, u, int(iterations))
+    return hildreth_numpy(gp, bp, valid, u, iterations)
+
+
+def hildreth_numpy(gp: np.ndarray, bp: np.ndarray, valid: np.ndarray, u: np.ndarray, iterations: int) -> np.ndarray:
+    """The dual ascent over arrays (the kernel's oracle): the same sweeps, the same stopping rule."""
+    lam = np.zeros(bp.shape)
     for _ in range(max(1, iterations)):
         moved = 0.0
-        for r in range(r_max):
+        for r in range(bp.shape[1]):
             gr = gp[:, r]
-            step = np.einsum("ij,ij->i", gr, u) - bp[:, r]
+            step = gr[:, 0] * u[:, 0] + gr[:, 1] * u[:, 1] + gr[:, 2] * u[:, 2] - bp[:, r]
             new = np.where(valid[:, r], np.maximum(0.0, lam[:, r] + step), 0.0)
             dl = new - lam[:, r]
             u -= dl[:, None] * gr

@@ -148,6 +148,29 @@ def test_an_uncontrolled_vehicle_is_kept_clear_of_with_its_growing_uncertainty()
     assert worst >= R_SAFE
 
 
+@pytest.mark.timeout(60)
+def test_the_compiled_dual_ascent_matches_its_numpy_oracle():
+    """flight.safety_kernel.hildreth against hildreth_numpy on seeded random QPs (feasible and not, up to 12
+    constraints per vehicle, every multiplier active or not): the same answers to 1e-12, and feasible ones."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        a, r = int(rng.integers(1, 40)), int(rng.integers(1, 13))
+        g = rng.normal(size=(a, r, 3))
+        g /= np.linalg.norm(g, axis=-1, keepdims=True)
+        b = rng.normal(0.0, 1.0, (a, r))
+        valid = rng.random((a, r)) < 0.8
+        u0 = rng.normal(0.0, 2.0, (a, 3))
+        got = safety.hildreth(g, np.where(valid, b, 0.0), valid, u0.copy(), 40)
+        want = safety.hildreth_numpy(g, np.where(valid, b, 0.0), valid, u0.copy(), 40)
+        np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-12)
+    # one feasible QP to convergence: every constraint met
+    g = rng.normal(size=(5, 8, 3))
+    g /= np.linalg.norm(g, axis=-1, keepdims=True)
+    b = np.abs(rng.normal(0.0, 1.0, (5, 8)))  # u = 0 is feasible
+    u = safety.hildreth(g, b, np.ones((5, 8), bool), rng.normal(0.0, 3.0, (5, 3)), 10_000)
+    assert (np.einsum("ark,ak->ar", g, u) - b).max() < 1e-7
+
+
 def test_the_kd_tree_finds_the_same_neighbours_as_all_pairs(monkeypatch):
     rng = np.random.default_rng(3)
     n = 60
