@@ -258,7 +258,7 @@ def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None) -> d
             client = _Client(page, view.server.url)
             srv0 = _thread_cpu_s(view)
         lag0 = len(m.rec.latency_s)
-        cpu = 0.0
+        cpu = hook = 0.0
         updates = turns = 0
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds and not m.finished:
@@ -268,7 +268,9 @@ def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None) -> d
             fresh = st.poll()
             m.step(fresh)
             if view is not None:
+                c1 = time.thread_time()
                 view.tick()
+                hook += time.thread_time() - c1
             cpu += time.thread_time() - c0
             updates += len(fresh)
             if not fresh:
@@ -283,6 +285,7 @@ def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None) -> d
                "command_lag_p99_ms": 1e3 * float(np.percentile(lag, 99)), "phase": m.phase_label(),
                "loop_turns_per_s": turns / wall_s}
         if client is not None:
+            out["view_hook_cpu_us_per_vehicle_update"] = 1e6 * hook / max(updates, 1)  # of the GCS thread's
             out["server_cpu_us_per_vehicle_update"] = 1e6 * (_thread_cpu_s(view) - srv0) / max(updates, 1)
             client.before_close()
             out["snapshots_built"] = view.snapshots
@@ -364,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nreal time, N = {args.realtime_n} fake vehicles in another process at {args.rate:g} Hz "
               f"(telemetry {args.realtime_telemetry_hz:g} Hz), "
               f"{args.realtime_s:g} s each (ratio: GCS-thread CPU per vehicle-update / the mean without a page):")
-        print(f"{'page':>9} {'veh-upd/s':>10} {'us/upd':>7} {'ratio':>6} {'GCS CPU':>8} {'server us/upd':>13} "
+        print(f"{'page':>9} {'veh-upd/s':>10} {'us/upd':>7} {'ratio':>6} {'hook us/upd':>11} {'GCS CPU':>8} {'server us/upd':>13} "
               f"{'lag p50 ms':>10} {'p99 ms':>7} {'turns/s':>7} {'page upd/s':>10} {'page ms/upd':>11}")
         base = [r["cpu_us_per_vehicle_update"] for r in rt if r.get("page") is None and "error" not in r]
         base_us = sum(base) / len(base) if base else float("nan")
@@ -375,7 +378,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             r["gcs_thread_ratio"] = r["cpu_us_per_vehicle_update"] / base_us
             print(f"{r['page'] or 'none':>9} {r['vehicle_updates_per_s']:>10.0f} {r['cpu_us_per_vehicle_update']:>7.1f} "
-                  f"{r['gcs_thread_ratio']:>6.2f} {100 * r['gcs_thread_cpu_share']:>7.0f}% "
+                  f"{r['gcs_thread_ratio']:>6.2f} {r.get('view_hook_cpu_us_per_vehicle_update', nan):>11.1f} "
+                  f"{100 * r['gcs_thread_cpu_share']:>7.0f}% "
                   f"{r.get('server_cpu_us_per_vehicle_update', nan):>13.1f} {r['command_lag_p50_ms']:>10.1f} "
                   f"{r['command_lag_p99_ms']:>7.1f} {r['loop_turns_per_s']:>7.1f} {r.get('page_updates_per_s', nan):>10.1f} "
                   f"{r.get('page_ms_per_update', nan):>11.1f}")
