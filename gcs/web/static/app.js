@@ -214,7 +214,8 @@ function drawTop(s) {
     g.beginPath(); g.moveTo(X(e), 0); g.lineTo(X(e), H); g.stroke(); g.fillText(`${+e.toFixed(2)}`, X(e) + 2, H - 4);
   }
   for (let n = Math.ceil(nMin / step) * step; n <= nMax; n += step) {
-    g.beginPath(); g.moveTo(0, Y(n)); g.lineTo(W, Y(n)); g.stroke(); g.fillText(`${+n.toFixed(2)}`, 2, Y(n) - 2);
+    g.beginPath(); g.moveTo(0, Y(n)); g.lineTo(W, Y(n)); g.stroke();
+    if (Y(n) > 24) g.fillText(`${+n.toFixed(2)}`, 2, Y(n) - 2);  // (not under the axis label)
   }
   g.fillStyle = "#374151"; g.font = "12px system-ui";
   g.fillText("N (m) \u2191", 4, 14); g.fillText("E (m) \u2192", W - 62, H - 18);
