@@ -46,9 +46,11 @@ SIGNING_TEXT_PERIOD_S = 5.0
 class LinkCounters:
     """What arrived and what was done with it.  ``bad_*`` are dropped frames (a datagram may hold several: each
     candidate frame is counted once), ``bad_empty`` and ``bad_oversize`` dropped datagrams; every valid frame
-    (``rx_messages``) is acted on, or counted once: ``ignored`` (a type the firmware does not act on),
-    ``not_for_us``, ``refused`` (by reason in ``refused_by``: nonfinite, bad_quaternion, absurd_rate, bad_mask,
-    bad_frame, refused), ``handler_errors`` or ``signing_rejected``."""
+    (``rx_messages``) is counted once more: ``signing_rejected``, ``heartbeats``, ``ignored`` (a type the
+    firmware does not act on, or nothing to do), ``not_for_us``, refused as it decodes (``refused_by``:
+    nonfinite, bad_quaternion, absurd_rate, bad_mask, bad_frame) or ``dispatched`` to its handler, which acts
+    or refuses it (``refused_by["refused"]``) or raises (``handler_errors``).  (A SETUP_SIGNING is handled here
+    and counted in none of them.)"""
 
     rx_datagrams: int = 0
     rx_bytes: int = 0
@@ -60,6 +62,8 @@ class LinkCounters:
     bad_other: int = 0
     bad_empty: int = 0
     bad_oversize: int = 0
+    heartbeats: int = 0
+    dispatched: int = 0
     ignored: int = 0
     not_for_us: int = 0
     refused: int = 0

@@ -198,7 +198,9 @@ class Vehicle:
     def handle(self, msg, addr) -> None:
         """Act on one decoded message (the swarm wraps this so that nothing raised can stop the loop)."""
         mtype = msg.get_type()
+        counters = self.endpoint.counters
         if mtype == "HEARTBEAT":
+            counters.heartbeats += 1
             hb = D.decode_heartbeat(msg)
             if hb.from_gcs and hb.src_sysid == int(self.params.get("MAV_GCS_SYSID", 255)):
                 self.failsafes.gcs_heard(self.t_s)
@@ -206,12 +208,15 @@ class Vehicle:
         if not D.acted_on(mtype):
             return  # a valid message we do not act on (COMMAND_ACK, ...)
         if not D.addressed_to(msg, self.sysid, self.compid):
-            self.endpoint.counters.not_for_us += 1
+            counters.not_for_us += 1
             return
         typed = D.decode(msg)
         if isinstance(typed, D.Refused):
             self.refuse(typed.reason)
-        elif typed is not None:
+        elif typed is None:
+            counters.ignored += 1  # nothing to do (a TIMESYNC answer, ...)
+        else:
+            counters.dispatched += 1  # to its handler, which acts or refuses (counted)
             _HANDLERS[type(typed)](self, typed)
 
     def refuse(self, reason: str = "refused") -> None:

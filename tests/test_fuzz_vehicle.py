@@ -2,7 +2,8 @@
 firmware, ArduPilot and PX4 personalities, and the real GCS in the deterministic harness), and a flood of
 100,000 source addresses at one vehicle's MAVLink edge.  Setpoints with NaN, inf, non-unit (zero, huge)
 quaternions, absurd body rates, bad type masks and unknown frames, commands and parameters with NaN/inf: each
-refused and counted by its reason, exactly; the flight as a clean one; telemetry never stalls (its period in
+refused and counted by its reason, exactly, and every valid frame counted once more (acted on or dropped, by
+why); the flight as a clean one; telemetry never stalls (its period in
 simulated time within 2x of nominal); the peer and parser tables bounded (exact sizes, and RSS)."""
 from __future__ import annotations
 
@@ -96,6 +97,11 @@ def test_100000_hostile_datagrams_at_flying_vehicles_are_refused_by_reason_and_c
         assert got_nfu == not_for_us
         assert d["refused"] == sum(want.values()) and d["handler_errors"] == 0
         assert d["ignored"] > 100  # valid frames of types the firmware does not act on, counted
+        # every valid frame (genuine and hostile) counted once more, exactly
+        decode_refused = sum(got.get(r, 0) for r in ("nonfinite", "bad_quaternion", "absurd_rate", "bad_mask",
+                                                      "bad_frame"))
+        assert d["rx_messages"] == (d["signing_rejected"] + d["heartbeats"] + d["ignored"] + d["not_for_us"]
+                                    + decode_refused + d["dispatched"]), (i, d)
     # no stall: each vehicle's LOCAL_POSITION_NED period, in its own simulated time, within 2x the nominal 20 ms
     for sysid, ts in heard.items():
         gaps = np.diff(ts)
