@@ -37,7 +37,8 @@ Trust.  No single frame is believed for more than it can prove (every drop is co
   `RESYNC_WALL_S` of wall time with none of the old clock in between.
 * Content: telemetry with a NaN or infinite number the GCS would use (position, velocity, attitude, rates, a
   home's local position, a parameter's value) is dropped (`nonfinite`), as is an attitude quaternion further
-  than `QUAT_NORM_TOL` from unit length (`bad_quaternion`) and a home outside the globe (`out_of_range`): none
+  than `QUAT_NORM_TOL` from unit length (`bad_quaternion`), and a position, speed or body rate no quadrotor has
+  or a home outside the globe (`out_of_range`: `MAX_POSITION_M`, `MAX_SPEED_M_S`): none
   reaches the arrays the controller reads, none counts as hearing the vehicle.  Frames the fleet has no use for
   are counted too: the GCS's own sysid (`own_frames`: its broadcasts looped back, or a spoofer), non-vehicle HEARTBEATs
   (`not_a_vehicle`) and frames of an undiscovered sysid (`unknown_sysid`).
@@ -122,6 +123,10 @@ MAX_ACKS = 256
 """Commands whose last acknowledgement is remembered per vehicle."""
 QUAT_NORM_TOL = 1e-3
 """A reported attitude quaternion is unit to this (ArduPilot's is_unit_length for attitude targets)."""
+MAX_POSITION_M = 1e6
+"""A local position further than this from its origin is no quadrotor's (a flat-earth frame means nothing there)."""
+MAX_SPEED_M_S = 1e3
+"""A velocity or a body rate (rad/s) above this is no quadrotor's."""
 ECHO_HEARTBEATS = 32
 """A HEARTBEAT from another source that repeats, byte for byte, one of the bound source's last this many is an
 echo or a replay (a looped link, a forwarder), not a second vehicle: dropped, but no duplicate."""
@@ -610,11 +615,24 @@ _FINITE_FIELDS = {
 }
 
 
+_RATES = tuple((n, MAX_SPEED_M_S) for n in ("rollspeed", "pitchspeed", "yawspeed"))
+_BOUNDS = {
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: tuple((n, MAX_POSITION_M) for n in ("x", "y", "z"))
+    + tuple((n, MAX_SPEED_M_S) for n in ("vx", "vy", "vz")),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: _RATES,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: _RATES,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: tuple((n, MAX_POSITION_M) for n in ("x", "y", "z")),
+}
+
+
 def _content_fault(m: mavlink.MAVLink_message, mid: int) -> str | None:
     """Why a decoded frame's content cannot be believed (module docstring, Content), or None."""
     names = _FINITE_FIELDS.get(mid)
     if names is not None and not all(math.isfinite(getattr(m, n)) for n in names):
         return "nonfinite"
+    bounds = _BOUNDS.get(mid)
+    if bounds is not None and not all(abs(getattr(m, n)) <= b for n, b in bounds):
+        return "out_of_range"
     if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
         return _quaternion_fault((m.q1, m.q2, m.q3, m.q4))
     if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET:

@@ -70,7 +70,8 @@ VEHICLE_MESSAGES = [  # what vehicles send a GCS, with random and hostile fields
     lambda r, e: e.system_time_encode(r.randrange(2**64), _ms(r)),
 ]
 
-# valid frames whose content the fleet must refuse: each has a NaN, an inf or a quaternion off unit length
+# valid frames whose content the fleet must refuse: a NaN, an inf, a quaternion off unit length, or a
+# position, speed or rate no quadrotor has
 REFUSED_CONTENT = [
     lambda r, e: e.local_position_ned_encode(_ms(r), *_one_bad(r, 6)),
     lambda r, e: e.attitude_quaternion_encode(_ms(r), *_bad_q(r), 0.0, 0.0, 0.0),
@@ -79,6 +80,8 @@ REFUSED_CONTENT = [
     lambda r, e: e.attitude_target_encode(_ms(r), 7, _bad_q(r), 0.0, 0.0, 0.0, 0.5),
     lambda r, e: e.home_position_encode(0, 0, 0, *_one_bad(r, 3), [1, 0, 0, 0], 0, 0, 0),
     lambda r, e: e.param_value_encode(b"ANGLE_MAX", r.choice((float("nan"), float("inf"))), 9, 1, 0),
+    lambda r, e: e.local_position_ned_encode(_ms(r), r.choice((3e38, -2e6)), 0.0, -1.0, 0.0, 0.0, 0.0),
+    lambda r, e: e.attitude_quaternion_encode(_ms(r), 1.0, 0.0, 0.0, 0.0, 0.0, r.choice((1e30, -5e3)), 0.0),
 ]
 
 
