@@ -5,6 +5,7 @@
 const COLORS = ["#2563eb", "#dc2626", "#059669", "#d97706", "#7c3aed", "#db2777", "#0891b2", "#65a30d"];
 const TRAIL_MAX = 600;
 const TRAIL_MAX_LARGE = 60;
+const JUMP_M_S = 40;
 const $ = (id) => document.getElementById(id);
 
 const state = {
@@ -110,8 +111,11 @@ function onSnapshot(s) {
     if (v.n[i] === null) continue;
     let tr = state.trails.get(id);
     if (!tr) { tr = []; state.trails.set(id, tr); }
-    const p = tr[tr.length - 1];
-    if (!p || Math.abs(p[0] - v.n[i]) + Math.abs(p[1] - v.e[i]) > 0.01) tr.push([v.n[i], v.e[i]]);
+    let p = tr[tr.length - 1];
+    const jump = p ? Math.hypot(p[0] - v.n[i], p[1] - v.e[i]) : 0;
+    // faster than any quadrotor (a home placing the vehicle in the common frame): the trail starts afresh there
+    if (p && jump > JUMP_M_S * Math.max(s.fleet_t_s - p[2], 0.05)) { tr.length = 0; p = undefined; }
+    if (!p || jump > 0.01) tr.push([v.n[i], v.e[i], s.fleet_t_s]);
     if (tr.length > trailMax) tr.shift();
     if (v.lost[i] && !(id in q.lostAt)) q.lostAt[id] = s.fleet_t_s;
   }
