@@ -30,7 +30,7 @@ from gcs.station import Station
 from link.transport import MemoryNetwork
 from scenarios.spec import load
 from tests import harness
-from tests.fuzz_attacks import HARMLESS, VEHICLE_MESSAGES, GcsAttack, VehicleAttack
+from tests.fuzz_attacks import HARMLESS, VEHICLE_MESSAGES, GcsAttack, Pace, VehicleAttack
 from tests.fuzz_frames import FrameSource, HostileStream
 from tests.clock import SimClock
 
@@ -108,15 +108,11 @@ def loop_period(fuzz: bool, n_each: int) -> dict:
     at_veh = VehicleAttack(h.network, list(genuine.values()), seed=21) if fuzz else None
     steps_s: list[float] = []
     cpu_s: list[float] = []
-    per_step = owed = 0.0
+    pace = Pace(n_each)
     for _ in range(int(60.0 * h.swarm.config.control_hz)):
         flying = m.phase.name == "FLY"
         if flying and fuzz:
-            if not per_step:
-                per_step = 1.1 * n_each / (m.t_end_s * h.swarm.config.control_hz)
-            owed += per_step
-            k = min(int(owed), n_each - at_gcs.sent)
-            owed -= k
+            k = pace.due(m, h.swarm.config.control_hz)
             at_gcs.send(k)
             at_veh.send(k)
         t0, c0 = time.perf_counter(), time.process_time()

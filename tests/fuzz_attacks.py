@@ -24,6 +24,25 @@ GCS = ("gcs", 14550)
 """tests.harness.GCS_ADDRESS"""
 
 
+class Pace:
+    """`n` hostile datagrams spread evenly over a mission's path (10 % ahead, so that all are sent before its end):
+    `due(mission, control_hz)` once per step of the path -> how many to send now."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.sent = n, 0
+        self._per_step: float | None = None
+        self._owed = 0.0
+
+    def due(self, mission, control_hz: float) -> int:
+        if self._per_step is None:  # the path's length is known once it starts
+            self._per_step = 1.1 * self.n / (mission.t_end_s * control_hz)
+        self._owed += self._per_step
+        k = min(int(self._owed), self.n - self.sent)
+        self._owed -= k
+        self.sent += k
+        return k
+
+
 # ---- at the ground station ---------------------------------------------------------------------------------
 GCS_ATTACKER = ("attacker", 6666)
 

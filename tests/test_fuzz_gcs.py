@@ -19,7 +19,7 @@ from gcs.station import Station
 from link.transport import MemoryNetwork
 from scenarios.spec import load
 from tests import harness
-from tests.fuzz_attacks import GCS_ATTACKER, VEHICLE_MESSAGES, GcsAttack
+from tests.fuzz_attacks import GCS_ATTACKER, VEHICLE_MESSAGES, GcsAttack, Pace
 from tests.fuzz_frames import FrameSource, rss_bytes
 from tests.clock import SimClock
 
@@ -66,21 +66,14 @@ def test_100000_hostile_datagrams_at_the_gcs_in_flight_are_all_counted_and_chang
     st.link.send = watched_send
 
     before, own0 = st.accounting(), st.fleet.own_frames
-    per_step = None
+    pace = Pace(N_HOSTILE)
     bad_state, fly = [], []
-    owed = 0.0
     for k in range(int(60.0 * h.swarm.config.control_hz)):
         h.swarm.step()
         h.clock.t = h.swarm.t_s
         if m.phase.name == "FLY":
             fly.append(h.swarm.t_s)
-            if per_step is None:  # spread over the path, done before its end
-                per_step = 1.1 * N_HOSTILE / (m.t_end_s * h.swarm.config.control_hz)
-            if attack.sent < N_HOSTILE:
-                owed += per_step
-                n = min(int(owed), N_HOSTILE - attack.sent)
-                owed -= n
-                attack.send(n)
+            attack.send(pace.due(m, h.swarm.config.control_hz))
         m.step(st.poll())
         slots = [v.slot for v in m.participants]
         if slots:

@@ -16,7 +16,7 @@ from gcs import report
 from link.transport import MemoryNetwork
 from scenarios.spec import load
 from tests import harness
-from tests.fuzz_attacks import VehicleAttack
+from tests.fuzz_attacks import Pace, VehicleAttack
 from tests.fuzz_frames import rss_bytes
 
 N_HOSTILE = 100_000
@@ -43,8 +43,7 @@ def test_100000_hostile_datagrams_at_flying_vehicles_are_refused_by_reason_and_c
     h.network._deliver = counting_deliver
 
     base = None
-    per_step = None
-    owed = 0.0
+    pace = Pace(N_HOSTILE)
     heard: dict[int, list[float]] = {1 + i: [] for i in range(spec.n_vehicles)}  # LOCAL_POSITION_NED stamps, s
     fly = []
     for k in range(int(60.0 * h.swarm.config.control_hz)):
@@ -55,12 +54,7 @@ def test_100000_hostile_datagrams_at_flying_vehicles_are_refused_by_reason_and_c
             if base is None:  # the counters as the path starts
                 base = [dict(vars(c), refused_by=dict(c.refused_by)) for c in _counters(h)]
                 delivered = [0] * len(addrs)
-                per_step = 1.1 * N_HOSTILE / (m.t_end_s * h.swarm.config.control_hz)
-            if attack.sent < N_HOSTILE:
-                owed += per_step
-                n = min(int(owed), N_HOSTILE - attack.sent)
-                owed -= n
-                attack.send(n)
+            attack.send(pace.due(m, h.swarm.config.control_hz))
         m.step(st.poll())
         for v in m.participants:
             t = st.fleet.pos_t_s[v.slot] + (v.clock_offset_s or 0.0)
