@@ -17,6 +17,7 @@ from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
 from gcs.link import GcsLink, TlogWriter
 from gcs.mission import Mission, MissionConfig
 from gcs.station import Station
+from link.impair import Impairment, ImpairedTransport
 from link.signing import Signing
 from link.transport import MemoryNetwork
 from scenarios.mission import build_plan
@@ -64,10 +65,13 @@ class Harness:
 def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_path=None,
           mission_config: MissionConfig | None = None, param_overrides: dict | None = None,
           signing_key: bytes | None = None, gcs_signing_key=_SAME, allow_unsigned: bool = False,
-          unsigned_vehicles: tuple[int, ...] = (), with_mission: bool = True) -> Harness:
+          unsigned_vehicles: tuple[int, ...] = (), with_mission: bool = True,
+          link_impair: tuple[Impairment | None, Impairment | None] | None = None, impair_seed: int = 0) -> Harness:
     """`signing_key`: every vehicle (but the sysids in `unsigned_vehicles`) and the ground station sign with it
     (`gcs_signing_key` gives the ground station another, or None for none); their signing clocks are
-    SIGNING_EPOCH_UNIX_S + simulated time."""
+    SIGNING_EPOCH_UNIX_S + simulated time.  `link_impair` (up, down): every vehicle's link passes a
+    link.impair.ImpairedTransport (in the vehicles' simulated time, one seeded stream per vehicle;
+    `transport.outage(until_s)` cuts it), up = vehicle -> ground station."""
     net = MemoryNetwork()
     clock = SimClock()
     n = spec.n_vehicles
@@ -82,9 +86,15 @@ def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_pa
             return None
         return Signing(signing_key, clock=vehicle_clock)
 
-    specs = [VehicleSpec(sysid=1 + i, personality=PERSONALITIES[names[i % len(names)]],
-                         transport=net.endpoint(("veh", 18570 + i)), signing=vehicle_signing(1 + i))
-             for i in range(n)]
+    def transport(i: int):
+        inner = net.endpoint(("veh", 18570 + i))
+        if link_impair is None:
+            return inner
+        return ImpairedTransport(inner, send=link_impair[0], receive=link_impair[1],
+                                 clock=lambda: swarm_box[0].t_s if swarm_box else 0.0, seed=impair_seed, stream=1 + i)
+
+    specs = [VehicleSpec(sysid=1 + i, personality=PERSONALITIES[names[i % len(names)]], transport=transport(i),
+                         signing=vehicle_signing(1 + i)) for i in range(n)]
     swarm = SwarmSitl(specs, config=SwarmConfig(control_hz=spec.control_hz, physics_hz=spec.physics_hz,
                                                 gcs_address=GCS_ADDRESS, param_overrides=param_overrides or {}),
                       pos0_ned_m=build_plan(spec).spawn_ned_m, disturbances=build_disturbances(spec, n))
