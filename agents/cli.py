@@ -21,6 +21,7 @@ import numpy as np
 
 from agents import personality as P
 from agents.boot import BootResponder
+from link import impair
 from link.stream import SerialTransport, TcpServerTransport, parse_serial_device
 from link.transport import RealtimeGc, TransportError, UdpTransport, parse_host_port
 from model.airframe import Airframe, AirframeError
@@ -162,6 +163,7 @@ def make_parser() -> argparse.ArgumentParser:
                    help="lease the vehicles announce: a hung process is declared lost within it (default 1)")
     z.add_argument("--zenoh-open-timeout", type=_positive(float), default=5.0, metavar="S",
                    help="give up connecting after this many seconds (default 5)")
+    impair.add_arguments(p)
     return p
 
 
@@ -369,6 +371,10 @@ def build_swarm(args):
             transports += [zlink.transport(args.sysid_base + i) for i in range(n)]
         else:
             transports += open_transports(args, n)
+        up, down = impair.from_args(args)
+        built: list = []  # the link's clock is the swarm's simulated time (0 while it boots)
+        transports = [impair.impaired(t, up, down, vehicle_side=True, clock=lambda: built[0].t_s if built else 0.0,
+                                      stream=args.sysid_base + i) for i, t in enumerate(transports)]
         boot = announce_boot(transports, personalities, [args.sysid_base + i for i in range(n)], gcs, signings)
         try:
             if args.boot_delay:
@@ -380,6 +386,7 @@ def build_swarm(args):
                                  home_lat_lon_alt=tuple(args.home), gcs_address=gcs,
                                  peer_timeout_s=args.peer_timeout, param_overrides=dict(args.param))
             swarm = SwarmSitl(specs, airframe=airframe, config=config, pos0_ned_m=pos0, disturbances=disturbances)
+            built.append(swarm)
         finally:
             boot.stop()
         swarm.take_over_boot(boot.peers, boot.held)

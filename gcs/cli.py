@@ -19,6 +19,7 @@ from gcs.station import Station
 from gcs.web import WebError
 from gcs.web import commands as web_commands
 from gcs.web.sidecar import ViewRecorder
+from link import impair
 from link.transport import RealtimeGc
 from scenarios.metrics import RunOutcome
 from scenarios.spec import ScenarioError, add_safety_arguments
@@ -63,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, type=Path, help="output directory (tlog, metrics.json, plots)")
     common(r)
     signing(r)
+    impair.add_arguments(r)
     r.add_argument("--rate", type=float, default=50.0, help="control rate, Hz (default 50, up to 200)")
     r.add_argument("--telemetry-rate", type=float, default=25.0, help="SERVO_OUTPUT_RAW rate, Hz")
     r.add_argument("--wait-timeout", type=float, default=30.0, metavar="S", help="wall seconds to find vehicles")
@@ -82,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("console", help="interactive console (vehicles, arm, mode, formation, param, ...)")
     common(c)
     signing(c)
+    impair.add_arguments(c)
     c.add_argument("--rate", type=float, default=50.0, help="control rate, Hz")
     web_commands.add_web_option(c)
     web_commands.add_subcommands(sub, common)
@@ -176,7 +179,8 @@ def run_command(args) -> int:
     # mission has its vehicles: a start that fails never touches an earlier flight's files in `out`
     signing = open_signing(args.signing_key, allow_unsigned=args.allow_unsigned)
     link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, zenoh_config=args.zenoh_config,
-                        zenoh_open_timeout_s=args.zenoh_open_timeout, signing=signing)
+                        zenoh_open_timeout_s=args.zenoh_open_timeout, signing=signing,
+                        impair=impair.from_args(args))
     tlog_path = out / "flight.tlog"
     station = Station(link, lost_timeout_s=args.lost_timeout)
     metrics: dict = {}

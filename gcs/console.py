@@ -40,6 +40,7 @@ from gcs.mission import Mission, MissionConfig, Phase
 from gcs.profiles import ArduPilotProfile, Profile, profile_for
 from gcs.station import Station
 from gcs.tasks import ProcedureFailed, StepTimeout
+from link import impair
 from link.signing import OFF_KEY, Signing, SigningError, key_from_text, key_id
 from model.airframe import Airframe
 
@@ -317,7 +318,8 @@ class Console:
 def console_command(args) -> int:
     link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, zenoh_config=args.zenoh_config,
                         zenoh_open_timeout_s=args.zenoh_open_timeout,
-                        signing=open_signing(args.signing_key, allow_unsigned=args.allow_unsigned))
+                        signing=open_signing(args.signing_key, allow_unsigned=args.allow_unsigned),
+                        impair=impair.from_args(args))
     st = Station(link, lost_timeout_s=args.lost_timeout)
     con = Console(st, control_hz=args.rate)
     web = None

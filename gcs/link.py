@@ -69,6 +69,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.trust import SeqWindow
+from link.impair import Impairment, impaired
 from link.signing import (MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningError, frame_msg_id, key_file_warning,
                           key_id, load_key)
 from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport, line_rate_bytes_s,
@@ -544,8 +545,10 @@ class GcsLink:
 
     @classmethod
     def open(cls, connections: list[str], *, network: MemoryNetwork | None = None,
-             zenoh_config: str | None = None, zenoh_open_timeout_s: float = 5.0, **kw) -> "GcsLink":
-        """`zenoh_config` (a Zenoh JSON5 file) and `zenoh_open_timeout_s` apply to every zenoh: connection."""
+             zenoh_config: str | None = None, zenoh_open_timeout_s: float = 5.0,
+             impair: tuple[Impairment | None, Impairment | None] = (None, None), **kw) -> "GcsLink":
+        """`zenoh_config` (a Zenoh JSON5 file) and `zenoh_open_timeout_s` apply to every zenoh: connection;
+        `impair` (up, down) wraps every channel in a link.impair.ImpairedTransport (the wall clock's time)."""
         specs = [parse_connection(c) for c in connections]
         zenoh = None
         if any(s.kind == "zenoh" for s in specs):
@@ -561,6 +564,8 @@ class GcsLink:
             for ch in channels:
                 ch.transport.close()
             raise
+        for ch in channels:
+            ch.transport = impaired(ch.transport, *impair, vehicle_side=False, clock=time.monotonic, stream=ch.index)
         return cls(channels, **kw)
 
     def poll_interval_s(self) -> float | None:

@@ -361,3 +361,30 @@ def impaired(inner: DatagramTransport, up: Impairment | None, down: Impairment |
         return inner
     send, receive = (up, down) if vehicle_side else (down, up)
     return ImpairedTransport(inner, send=send, receive=receive, clock=clock, seed=seed, stream=stream)
+
+
+# ---- the command lines' options (swarm-sitl and swarm-gcs share them) ----------------------------------------
+def add_arguments(parser) -> None:
+    """--link-impair SPEC (both ways), --link-impair-up / --link-impair-down SPEC (one way, over it)."""
+    import argparse
+
+    def spec(text: str) -> Impairment:
+        try:
+            return parse_spec(text)
+        except ImpairError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    g = parser.add_argument_group("link impairment (a bad radio in user space; docs/links.md)")
+    g.add_argument("--link-impair", type=spec, default=None, metavar="SPEC",
+                   help="impair every link both ways, e.g. loss=0.2,delay=50ms,jitter=10ms,dup=0.01,reorder=0.05,"
+                        "burst=0.1:0.5,rate=250kbit,seed=7")
+    g.add_argument("--link-impair-up", type=spec, default=None, metavar="SPEC",
+                   help="vehicle -> ground station only (over --link-impair)")
+    g.add_argument("--link-impair-down", type=spec, default=None, metavar="SPEC",
+                   help="ground station -> vehicle only (over --link-impair)")
+
+
+def from_args(args) -> tuple[Impairment | None, Impairment | None]:
+    """(up, down) from the options of `add_arguments`."""
+    both = args.link_impair
+    return (args.link_impair_up or both, args.link_impair_down or both)
