@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from gcs import quality
 from gcs.fleet import Fleet, Vehicle
 from gcs.link import GcsLink
 from gcs.tasks import ProcedureFailed, TaskRunner, Wait
@@ -53,8 +54,17 @@ class Station:
         self.newly_lost: list[Vehicle] = []
         self.accepted = 0
         """Frames the fleet accepted: with `dropped()`, every frame the link decoded (`accounting`)."""
+        self.uplink_loss: dict[int, quality.SeqLoss] = {}
+        """Each vehicle's uplink loss from its sequence numbers (gcs.quality): the HEARTBEAT rate and the
+        procedures' patience follow the worst live one."""
 
     # ---- the loop --------------------------------------------------------------------------------
+    def link_loss(self) -> float:
+        """The worst uplink loss rate among the live vehicles (0 on a perfect link)."""
+        live = self.fleet.vehicles
+        return max((q.loss for sid, q in self.uplink_loss.items() if sid in live and not live[sid].lost),
+                   default=0.0)
+
     def wall(self) -> float:
         return self._wall()
 
@@ -69,14 +79,21 @@ class Station:
                 continue  # ignored, or dropped by the fleet's trust checks: nobody else sees it
             self.accepted += 1
             link.delivered(m, ch, addr)
+            if m.get_srcComponent() == v.compid:
+                q = self.uplink_loss.get(v.sysid)
+                if q is None:
+                    q = self.uplink_loss[v.sysid] = quality.SeqLoss()
+                q.observe(m.get_seq())
             route = self.link.routes.get(v.sysid)
             if route is None or (route[0].index, route[1]) != v.source:
                 self.link.bind(v.sysid, *v.source)
             for cb in self.on_message:
                 cb(m)
         wall = self._wall()
-        if self.heartbeat_period_s is not None and (fleet.t_s - self._hb_t_s >= self.heartbeat_period_s
-                                                    or wall - self._hb_wall_s >= self.heartbeat_period_s):
+        loss = self.link_loss()
+        self.tasks.patience = quality.patience(loss)
+        hb = None if self.heartbeat_period_s is None else quality.heartbeat_period_s(self.heartbeat_period_s, loss)
+        if hb is not None and (fleet.t_s - self._hb_t_s >= hb or wall - self._hb_wall_s >= hb):
             self.send_heartbeat()
             self._hb_t_s, self._hb_wall_s = fleet.t_s, wall
         for sysid in self.link.take_lost():

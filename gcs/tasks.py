@@ -52,6 +52,8 @@ class TaskRunner:
         self.finished: set[object] = set()
         self._factor = wall_backstop_factor
         self._extra = wall_backstop_extra_s
+        self.patience = 1.0
+        """A factor on the timeout of every wait that resends (a lossy link: gcs.quality.patience)."""
 
     def start(self, key: object, gen: Procedure, t_s: float, wall_s: float) -> None:
         self.failed.pop(key, None)
@@ -108,7 +110,8 @@ class TaskRunner:
                     continue
                 fleet_elapsed = t_s - task.t0_s
                 wall_elapsed = wall_s - task.wall0_s
-                if fleet_elapsed > w.timeout_s or wall_elapsed > self._factor * w.timeout_s + self._extra:
+                timeout_s = w.timeout_s * self.patience if w.resend is not None else w.timeout_s
+                if fleet_elapsed > timeout_s or wall_elapsed > self._factor * timeout_s + self._extra:
                     self._advance(task, t_s, wall_s, StepTimeout(f"timed out waiting for {w.what}"))
                     continue
                 self._maybe_resend(task, t_s, wall_s)

@@ -1,0 +1,72 @@
+"""Link quality from MAVLink sequence numbers, and what the ground station does with it; pure (no I/O, no clocks).
+
+Every MAVLink component numbers its frames 0..255 in turn, so the gaps in a vehicle's accepted sequence
+numbers are the frames the uplink lost.  `SeqLoss` keeps an exponentially forgetting count of frames
+received and missed (a memory of about `memory` frames: 256, a few seconds of telemetry); a frame that
+arrives late (behind the latest, a reordering link) was counted missed and is taken back.  Duplicates never
+reach it (the link drops them first).
+
+The downlink's loss cannot be seen from the ground (a vehicle acknowledges commands, but not every setpoint),
+so the station takes it to be the uplink's (radios are close to symmetric) and scales what depends on it:
+
+* `heartbeat_period_s`: the GCS HEARTBEAT often enough that the vehicles' GCS-loss failsafe (ArduPilot's
+  FS_GCS_TIMEOUT, 5 s by default) misses every one of them in a window with probability at most `miss`
+  (1e-6): at 20 % loss every 0.5 s, at 40 % every 0.33 s, at no loss once a second (the perfect link's
+  traffic unchanged);
+* `patience`: a factor on the time a procedure resends a command or request before it gives up, so that an
+  exchange (request and answer, each lost with the loss rate) fails in a whole wait with probability at most
+  `miss`: 1 at no loss, 1.2 at 20 %, 3.6 at 40 % for the 3 s / 0.5 s command waits.
+"""
+from __future__ import annotations
+
+import math
+
+
+class SeqLoss:
+    """One stream's loss rate from its sequence numbers (module docstring)."""
+
+    def __init__(self, memory: int = 256) -> None:
+        self._keep = 1.0 - 1.0 / memory
+        self._last: int | None = None
+        self.received = 0.0
+        self.missed = 0.0
+
+    def observe(self, seq: int) -> None:
+        if self._last is None:
+            self._last = seq
+            self.received = 1.0
+            return
+        d = (seq - self._last) % 256
+        if d == 0:
+            return  # the same number again with other content (a restarted counter): no information
+        if d < 128:
+            k = self._keep ** d
+            self.received = self.received * k + 1.0
+            self.missed = self.missed * k + (d - 1) * k ** 0.5  # the gap's frames, aged to its middle
+            self._last = seq
+        else:  # late: it was counted missed when a later frame came
+            self.received += 1.0
+            self.missed = max(0.0, self.missed - 1.0)
+
+    @property
+    def loss(self) -> float:
+        n = self.received + self.missed
+        return self.missed / n if n > 0 else 0.0
+
+
+def heartbeat_period_s(base_s: float, loss: float, window_s: float = 5.0, miss: float = 1e-6,
+                       min_s: float = 0.1) -> float:
+    """The HEARTBEAT period for a link losing `loss` of its frames (module docstring)."""
+    if loss <= 0.0:
+        return base_s
+    n = math.log(miss) / math.log(min(loss, 0.99))
+    return max(min_s, min(base_s, window_s / math.ceil(n + 1.0)))
+
+
+def patience(loss: float, timeout_s: float = 3.0, every_s: float = 0.5, miss: float = 1e-6) -> float:
+    """How many times longer to keep resending an exchange that fails with 1 - (1 - loss)^2 per attempt."""
+    if loss <= 0.0:
+        return 1.0
+    fail = 1.0 - (1.0 - min(loss, 0.9)) ** 2
+    attempts = math.log(miss) / math.log(fail)
+    return max(1.0, attempts * every_s / timeout_s)
