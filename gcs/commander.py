@@ -24,6 +24,7 @@ from flight.fleet_control import FleetController, SafetyScene, leader_at
 from flight.formation import LeaderState, SlotReference
 from flight.position import ThrustLimits
 from flight.safety import UncontrolledVehicles
+from gcs.compensation import Compensation
 from gcs.fleet import Vehicle
 from gcs.profiles import Profile
 from gcs.recording import Recording
@@ -43,7 +44,8 @@ clipped by the firmware, and the clipped echo would read as another sender's (tr
 class Commander:
     def __init__(self, station: Station, spec: ScenarioSpec, airframe: Airframe, formation: Formation,
                  profiles: dict[int, Profile], *, stale_s: float, cross_domain_stale_s: float,
-                 airborne_height_m: float, recording: Recording | None, safety_link_delay_s: float = 0.0) -> None:
+                 airborne_height_m: float, recording: Recording | None, safety_link_delay_s: float = 0.0,
+                 control_hz: float = 50.0) -> None:
         self.st = station
         self.formation = formation
         self.profiles = profiles  # the mission's: sysid -> profile, read here
@@ -54,6 +56,7 @@ class Commander:
         self.ctrl = FleetController(airframe, safety=spec.safety_filter(airframe),
                                     limits=ThrustLimits(tilt_max_rad=GCS_TILT_MAX_RAD))
         self.safety_link_delay_s = safety_link_delay_s
+        self.comp = Compensation(airframe, control_hz)  # latency compensation and gap bridging
         self.watch: dict[int, AttitudeWatch] = {}  # sysid -> what it was commanded and how it followed
         self.hold_ned_m: dict[int, np.ndarray] = {}
         self.commands_sent = 0
@@ -79,6 +82,10 @@ class Commander:
         """Command the participants among the fresh slots (not taken out, recent enough); `flying`: the
         formation flight (else idle or hold); `on_back(v)` for an airborne participant out of the formation."""
         fleet = self.st.fleet
+        if flying:  # a flying vehicle whose sample the uplink lost: commanded from its last, carried to now
+            fm = self.formation
+            fresh = fresh + self.comp.bridge(fleet, ([fm.leader] if fm.leader is not None else []) + fm.followers,
+                                             fresh, self.stale_s)
         by_slot = fleet.by_slot
         part = {v.sysid for v in participants}
         fresh_v = [v for v in (by_slot[s] for s in fresh) if v.sysid in part and not v.lost
@@ -118,6 +125,7 @@ class Commander:
         msg = prof.attitude_target(self.st, v, tb, q_wxyz, float(prof.thrust_normalised(thrust_n)))
         self.st.link.send(msg, v.sysid)
         self.commands_sent += 1
+        self.comp.sent(v.sysid, t_fleet_s, msg.q, thrust_n)
         w = self.watch.get(v.sysid)
         if w is None:
             w = self.watch[v.sysid] = AttitudeWatch()
@@ -149,13 +157,15 @@ class Commander:
     def _command_leader(self, lead: Vehicle) -> None:
         fleet = self.st.fleet
         s = lead.slot
-        tm = fleet.pos_t_s[s] - self.formation.t0_s
+        tb = self.comp.base_t(fleet, lead)  # the sample's time, or now for a bridged gap
+        pos, vel, h = self.comp.state(fleet, lead, tb)  # carried to tb + h, h the latency (0 on a perfect link)
+        tm = tb - self.formation.t0_s + h
         p, vv, a, yaw, _, _ = self.formation.leader_sample(tm)
-        sp = self.ctrl.track(fleet.pos_ned_m[s:s + 1], fleet.vel_ned_m_s[s:s + 1], p[None], vv[None], a[None],
-                             np.array([yaw]), scene=self._safety_scene(fleet.pos_t_s[s], [s]))
-        self._send(lead, fleet.pos_t_s[s], sp.q_wxyz[0], sp.thrust_n[0])
-        self._note_safety(fleet.pos_t_s[s], [lead])
-        self.lead_err_m = float(np.linalg.norm(fleet.pos_ned_m[s] - p))
+        sp = self.ctrl.track(pos[None], vel[None], p[None], vv[None], a[None],
+                             np.array([yaw]), scene=self._safety_scene(tb + h, [s]))
+        self._send(lead, tb, sp.q_wxyz[0], sp.thrust_n[0])
+        self._note_safety(tb, [lead])
+        self.lead_err_m = float(np.linalg.norm(pos - p))
         if self.rec is not None:
             self.rec.leader_ref.append((tm, p[0], p[1], p[2], yaw, lead.sysid))
 
@@ -179,9 +189,11 @@ class Commander:
             self.hold_ned_m.pop(v.sysid, None)
         rows_map = fm.rows
         ls = lead.slot
-        # group by sample time (followers of one SITL share it): one vectorised call per group
-        for t in np.unique(t_f[idx]):
-            g = idx[t_f[idx] == t]
+        t_b = np.array([self.comp.base_t(fleet, v) for v in fol])  # the samples' times, or now for a bridged gap
+        t_act = t_b + np.array([self.comp.horizon_s(v.sysid) for v in fol])  # the time the commands act for
+        # group by that time (followers of one SITL share it): one vectorised call per group
+        for t in np.unique(t_act[idx]):
+            g = idx[t_act[idx] == t]
             tm = t - fm.t0_s
             lp, lv, la, yaw, yaw_rate, yaw_acc = fm.leader_sample(tm)
             dt = np.full(g.size, t - fleet.pos_t_s[ls])
@@ -195,14 +207,21 @@ class Commander:
                                  None if ref.rate_frd_m_s is None else np.broadcast_to(ref.rate_frd_m_s, ref.offset_frd_m.shape)[rows],
                                  None if ref.acc_frd_m_s2 is None else np.broadcast_to(ref.acc_frd_m_s2, ref.offset_frd_m.shape)[rows])
             fs = slots[g]
-            sp, out = self.ctrl.follow(leader, fleet.pos_ned_m[fs], fleet.vel_ned_m_s[fs], sref,
-                                       scene=self._safety_scene(t, fs))
+            states = [self.comp.state(fleet, fol[j], t_b[j]) for j in g]
+            sp, out = self.ctrl.follow(leader, np.array([x[0] for x in states]), np.array([x[1] for x in states]),
+                                       sref, scene=self._safety_scene(t, fs))
             self._note_safety(t, [fol[j] for j in g])
             err = np.linalg.norm(out.error_frd_m, axis=1)
             for n_, j in enumerate(g):
                 v = fol[j]
-                self._send(v, t, sp.q_wxyz[n_], sp.thrust_n[n_])
+                self._send(v, t_b[j], sp.q_wxyz[n_], sp.thrust_n[n_])
                 self.form_err_m[v.sysid] = float(err[n_])
+
+    def forget(self, sysid: int) -> None:
+        """A vehicle restarted (rejoin): what it was commanded, its hold and its latency are history."""
+        self.watch.pop(sysid, None)
+        self.hold_ned_m.pop(sysid, None)
+        self.comp.forget(sysid)
 
     # ---- safety (flight.safety through FleetController) ------------------------------------------
     def place_obstacles(self, spec: ScenarioSpec, airframe: Airframe, obstacles) -> None:

@@ -40,6 +40,8 @@ class Harness:
     clock: SimClock
     network: MemoryNetwork
     positions: list
+    times: list = dataclasses.field(default_factory=list)
+    """The simulated time of each row of `positions`."""
 
     def run(self, t_max_s: float, *, record_every: int = 4, before_step=None) -> np.ndarray:
         """Step vehicles and ground station in turn until the mission ends or t_max_s of simulated time
@@ -53,6 +55,7 @@ class Harness:
             self.mission.step(self.station.poll())
             if k % record_every == 0:
                 self.positions.append(self.swarm.fleet.state.pos_ned_m.copy())
+                self.times.append(self.swarm.t_s)
             if self.mission.finished:
                 break
         return np.array(self.positions)
@@ -60,6 +63,33 @@ class Harness:
     def close(self) -> None:
         self.station.close()
         self.swarm.close()
+
+    def true_metrics(self) -> dict:
+        """The mission's metrics (gcs.report) on the simulated truth (`true_log`)."""
+        from gcs import report
+
+        return report.compute(self.mission, self.true_log())
+
+    def true_log(self):
+        """The ground station's log (gcs.report.build_log) with the simulated truth (`positions`, linearly
+        interpolated onto the report's grid) instead of the telemetry the ground station recorded: on a lossy
+        uplink the recording holds a vehicle's last sample through each lost one, and counts its motion meanwhile
+        as error.  Positions go into the ground station's frame per vehicle (its origin from HOME_POSITION minus
+        the vehicle's home), simulated time onto fleet time by the leader's clock offset."""
+        from gcs import report
+
+        m = self.mission
+        log = report.build_log(m)
+        fleet = m.st.fleet
+        lead = fleet.vehicles[log.sysids[0]]
+        t = np.array(self.times) - (lead.clock_offset_s or 0.0) - m.t0_s  # the leader's clock is fleet time's
+        rows = [sid - 1 for sid in log.sysids]
+        off = np.array([fleet.origin_ned_m[fleet.vehicles[sid].slot] for sid in log.sysids]) \
+            - self.swarm.home_ned_m[rows]
+        truth = np.array(self.positions)[:, rows]
+        pos = np.stack([np.stack([np.interp(log.t_s, t, truth[:, j, c]) for c in range(3)], axis=1)
+                        for j in range(len(rows))], axis=1) + off
+        return dataclasses.replace(log, pos_ned_m=pos)
 
 
 def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_path=None,

@@ -1,0 +1,162 @@
+"""Latency compensation for a ground station that commands over a slow link; pure (no I/O, no clocks).
+
+A ground station computes a vehicle's command from a telemetry sample taken at the vehicle's time t; the
+command reaches the vehicle and acts from about t + tau (tau: the uplink's delay, the ground station's own
+time, the downlink's delay, and the wait for the firmware's next tick), and it keeps acting until the next
+command arrives.  On a perfect link tau is about one control period, which the gains were tuned with; a radio
+adds tens to hundreds of milliseconds, and the loop then acts on old news.  The compensation:
+
+* `LatencyEstimator` measures tau in the vehicle's own clock, with no traffic of its own: the vehicle echoes
+  the attitude target it flies (ATTITUDE_TARGET, stamped with its time T); the echo of the command made for
+  sample time t_k shows that command acting at T, so T - t_k is a sample of tau plus the age of the command the
+  vehicle flies at the echo (commands come faster than echoes: uniform over a command period, half of which
+  is taken off; a command echoed twice counts once).  A robust running estimate (the median of the last
+  `window` samples) follows the link.
+* `CommandHistory` keeps the commands sent to a vehicle (sample time, attitude, thrust) and `predict` carries
+  the vehicle's sampled state over the horizon with the accelerations those commands ask for, each acting
+  from its own sample time + tau (a Smith predictor on the double integrator: the attitude loop onboard is
+  taken as fast).  The commander then computes the command for the predicted state at t + horizon, and
+  samples the leader's reference and the formation slots at that time too.
+* `horizon_s` is the latency when it exceeds the perfect link's (`baseline_s`, one control period), else
+  zero: on a perfect link the commands are exactly those without compensation.
+"""
+from __future__ import annotations
+
+import bisect
+import collections
+import dataclasses
+import math
+
+import numpy as np
+
+from model import quaternion as quat
+
+
+@dataclasses.dataclass
+class LatencyEstimator:
+    """tau from attitude-target echoes (module docstring); times in the vehicle's clock, seconds."""
+
+    command_period_s: float = 0.02
+    window: int = 15
+    max_s: float = 1.0
+    """A sample beyond this (an echo of a command long held: the downlink lost what came after) is not tau."""
+    match_tol: float = 1e-6
+
+    def __post_init__(self) -> None:
+        self._sent: collections.deque = collections.deque(maxlen=256)  # (t_sample_s, q as float32)
+        self._samples: collections.deque = collections.deque(maxlen=self.window)
+        self._last_echo_t_s = -math.inf
+        self._last_match_t_s = -math.inf
+        self.tau_s = 0.0
+        self.samples = 0
+
+    def commanded(self, t_sample_s: float, q_wxyz) -> None:
+        self._sent.append((float(t_sample_s), np.asarray(q_wxyz, dtype=np.float32)))
+
+    def echo(self, t_s: float, q_wxyz) -> None:
+        """An ATTITUDE_TARGET at vehicle time t_s showing q_wxyz."""
+        if not t_s > self._last_echo_t_s:
+            return
+        self._last_echo_t_s = t_s
+        q = np.asarray(q_wxyz, dtype=np.float32)
+        sent = self._sent
+        for k in range(len(sent) - 1, -1, -1):
+            t_k, q_k = sent[k]
+            if t_k > t_s or not np.all(np.abs(q_k - q) <= self.match_tol):
+                continue
+            # a command like its neighbour (a steady hover) is ambiguous: the echo may be of either
+            same = lambda j: 0 <= j < len(sent) and np.all(np.abs(sent[j][1] - q) <= self.match_tol)  # noqa: E731
+            if t_k == self._last_match_t_s or same(k - 1) or (same(k + 1) and sent[k + 1][0] <= t_s):
+                return  # the same command echoed again (only its first echo is news), or ambiguous
+            self._last_match_t_s = t_k
+            d = t_s - t_k
+            if d <= self.max_s:
+                self._samples.append(max(0.0, d - 0.5 * self.command_period_s))
+                self.samples += 1
+                self.tau_s = float(np.median(self._samples))
+            return
+
+    def horizon_s(self, baseline_s: float) -> float:
+        """How far to predict: the latency when it exceeds `baseline_s` (what the loop was tuned with), else 0."""
+        return self.tau_s if self.tau_s > baseline_s else 0.0
+
+    def reset(self) -> None:
+        self._sent.clear()
+        self._samples.clear()
+        self._last_match_t_s = -math.inf
+        self.tau_s = 0.0
+
+
+@dataclasses.dataclass
+class CommandHistory:
+    """The commands sent to one vehicle: (sample time, commanded acceleration NED), oldest first."""
+
+    mass_kg: float
+    gravity_m_s2: float
+    keep_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        self._t: collections.deque = collections.deque()
+        self._acc: collections.deque = collections.deque()
+
+    def sent(self, t_sample_s: float, q_wxyz, thrust_n: float) -> None:
+        acc = quat.rotate(np.asarray(q_wxyz, float), np.array([0.0, 0.0, -float(thrust_n) / self.mass_kg]))
+        acc = acc + np.array([0.0, 0.0, self.gravity_m_s2])
+        self._t.append(float(t_sample_s))
+        self._acc.append(acc)
+        while self._t and self._t[0] < t_sample_s - self.keep_s:
+            self._t.popleft()
+            self._acc.popleft()
+
+    def segments(self, t_s: float, tau_s: float, horizon_s: float) -> list[tuple[float, np.ndarray]]:
+        """(duration, acceleration) pieces over [t_s, t_s + horizon_s]: at time u the command of the latest
+        sample time <= u - tau_s acts (before any: none, zero acceleration beyond gravity's balance)."""
+        if horizon_s <= 0.0:
+            return []
+        out = []
+        u = t_s
+        end = t_s + horizon_s
+        ts, accs = list(self._t), list(self._acc)
+        while u < end - 1e-12:
+            # the command acting at u, and when the next one takes over
+            k = bisect.bisect_right(ts, u - tau_s + 1e-12) - 1  # sample times never decrease
+            nxt = ts[k + 1] + tau_s if k + 1 < len(ts) else math.inf
+            stop = min(end, max(nxt, u + 1e-9))
+            out.append((stop - u, accs[k] if k >= 0 else np.zeros(3)))
+            u = stop
+        return out
+
+    def achieved_acc(self, t_s: float, tau_s: float, lag_s: float) -> np.ndarray:
+        """The acceleration the vehicle has reached at t_s: the commands (each acting from its sample time +
+        tau_s) through a first-order lag of lag_s (the onboard attitude loop), from the oldest one kept."""
+        if lag_s <= 0.0 or not self._t:
+            segs = self.segments(t_s, tau_s, 1e-9)
+            return segs[0][1] if segs else np.zeros(3)
+        a = np.zeros(3)
+        t0 = self._t[0] + tau_s
+        if t0 >= t_s:
+            return a
+        for dt, ac in self.segments(t0, tau_s, t_s - t0):
+            a = ac + (a - ac) * math.exp(-dt / lag_s)
+        return a
+
+
+def predict(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, segments, lag_s: float = 0.0,
+            acc0_ned_m_s2: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A state (3,) carried over (duration, commanded acceleration) pieces, exactly: with lag_s > 0 the
+    acceleration reached follows the commanded one through a first-order lag (time constant lag_s) from
+    acc0_ned_m_s2; with lag_s = 0 it is the commanded one (piecewise constant)."""
+    p = np.array(pos_ned_m, dtype=float)
+    v = np.array(vel_ned_m_s, dtype=float)
+    a = np.zeros(3) if acc0_ned_m_s2 is None else np.array(acc0_ned_m_s2, dtype=float)
+    for dt, ac in segments:
+        if lag_s <= 0.0:
+            p = p + v * dt + 0.5 * ac * dt * dt
+            v = v + ac * dt
+            continue
+        e = math.exp(-dt / lag_s)
+        d = a - ac
+        p = p + v * dt + 0.5 * ac * dt * dt + d * lag_s * (dt - lag_s * (1.0 - e))
+        v = v + ac * dt + d * lag_s * (1.0 - e)
+        a = ac + d * e
+    return p, v

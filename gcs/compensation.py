@@ -1,0 +1,115 @@
+"""Latency compensation in the commander (flight.prediction, docs/links.md): per vehicle, the latency from its
+attitude-target echoes and the commands sent to it; the state each command is computed for.
+
+`Compensation.observe(fleet, v)` feeds the vehicle's latest ATTITUDE_TARGET echo to its estimator;
+`state(fleet, v, t_s)` is (position, velocity, horizon): the vehicle's sample at t_s carried `horizon` seconds
+on by the commands already on their way; `sent(v, t_s, q, thrust)` records a command.  With no measured
+latency beyond the baseline (a perfect link) the horizon is 0 and the state is the sample itself, bit for bit.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flight.prediction import CommandHistory, LatencyEstimator, predict
+from model.airframe import Airframe
+
+
+LAG_S = 0.1
+"""The onboard attitude loop's response, as a first-order lag of the acceleration reached behind the one
+commanded (flight.prediction.predict), chosen in the harness (paper-s1 through the real firmware, seeds 0 and 1):
+with 20 % loss, 50 ms and 10 ms jitter the formation RMS is 0.38-0.44 cm at a lag of 0.05 s, 0.24-0.29 cm at
+0.1 s and 0.29-0.32 cm at 0.15 s (leader 0.62-0.69, 0.54-0.63, 0.49-0.58 cm); with 40 % loss, 100 ms and
+20 ms jitter 1.5-1.6, 1.9-2.2 cm, and at 0.15 s the formation never settles (a longer horizon, 0.2 s, over
+which a slower model over-predicts): 0.1 s holds both."""
+
+
+class Compensation:
+    def __init__(self, airframe: Airframe, control_hz: float, *, enabled: bool = True) -> None:
+        self.airframe = airframe
+        self.period_s = 1.0 / control_hz
+        self.baseline_s = self.period_s
+        """Latency up to this is not compensated: a perfect link's (5 ms on ArduPilot, 10 ms on PX4 in the
+        harness: one or two ticks of the firmware), which the gains were tuned with; a latency beyond it is
+        predicted whole."""
+        self.enabled = enabled
+        self.lag_s = LAG_S
+        self.latency: dict[int, LatencyEstimator] = {}
+        self.history: dict[int, CommandHistory] = {}
+        self._echo_t: dict[int, float] = {}
+        self._sent_at: dict[int, float] = {}
+        self._bridged: dict[int, float] = {}
+
+    def sent(self, sysid: int, t_s: float, q_wxyz, thrust_n: float) -> None:
+        if not self.enabled:
+            return
+        est = self.latency.get(sysid)
+        if est is None:
+            est = self.latency[sysid] = LatencyEstimator(command_period_s=self.period_s)
+            self.history[sysid] = CommandHistory(self.airframe.mass_kg, self.airframe.gravity_m_s2)
+        est.commanded(t_s, q_wxyz)
+        self.history[sysid].sent(t_s, q_wxyz, thrust_n)
+        self._sent_at[sysid] = t_s
+
+    def _observe(self, fleet, v) -> None:
+        est = self.latency.get(v.sysid)
+        t = float(fleet.target_t_s[v.slot])
+        if est is None or not t > self._echo_t.get(v.sysid, -math.inf):
+            return
+        self._echo_t[v.sysid] = t
+        est.echo(t, fleet.target_q_wxyz[v.slot])
+
+    def horizon_s(self, sysid: int) -> float:
+        est = self.latency.get(sysid)
+        return est.horizon_s(self.baseline_s) if est is not None else 0.0
+
+    def bridge(self, fleet, flying: list, fresh: list[int], stale_s: float) -> list[int]:
+        """The slots of flying vehicles whose sample did not come (lost on the way): no command for 1.5 control
+        periods of fleet time, a sample still within `stale_s`.  They are commanded from that sample carried to
+        now (`base_t`).  On a perfect link every sample comes and nothing is bridged."""
+        self._bridged.clear()
+        if not self.enabled:
+            return []
+        now = fleet.t_s
+        out = []
+        for v in flying:
+            if v.lost or v.slot in fresh:
+                continue
+            last = self._sent_at.get(v.sysid)
+            if last is None or now - last < 1.5 * self.period_s or fleet.own_age_s(v) > stale_s:
+                continue
+            self._bridged[v.sysid] = now
+            out.append(v.slot)
+        return out
+
+    def base_t(self, fleet, v) -> float:
+        """The time a command to v is made at: its sample's, or now for a bridged gap; takes its latest echo."""
+        self._observe(fleet, v)
+        return self._bridged.get(v.sysid, float(fleet.pos_t_s[v.slot]))
+
+    def state(self, fleet, v, t_base_s: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """(position, velocity, h): v's sample carried to t_base_s + h by the commands on their way."""
+        s = v.slot
+        h = self.horizon_s(v.sysid)
+        t_sample = float(fleet.pos_t_s[s])
+        span = t_base_s - t_sample + h
+        if span <= 0.0:
+            return fleet.pos_ned_m[s], fleet.vel_ned_m_s[s], h
+        est = self.latency.get(v.sysid)
+        tau = est.tau_s if est is not None else 0.0
+        hist = self.history[v.sysid]
+        segs = hist.segments(t_sample, tau, span)
+        p, vel = predict(fleet.pos_ned_m[s], fleet.vel_ned_m_s[s], segs, self.lag_s,
+                         hist.achieved_acc(t_sample, tau, self.lag_s))
+        ground_z = float(fleet.origin_ned_m[s][2])  # its home (LOCAL_POSITION_NED's origin): never below it
+        if p[2] > ground_z:
+            p[2], vel[2] = ground_z, min(float(vel[2]), 0.0)
+        return p, vel, h
+
+    def forget(self, sysid: int) -> None:
+        """A vehicle that comes back (restarted): its latency and commands are learnt afresh."""
+        self.latency.pop(sysid, None)
+        self.history.pop(sysid, None)
+        self._echo_t.pop(sysid, None)
+        self._sent_at.pop(sysid, None)

@@ -1,0 +1,106 @@
+"""flight.prediction (latency estimate from attitude-target echoes, command history, the predictor) and
+gcs.quality (loss from sequence numbers, the heartbeat period and patience it sets): analytic values."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from flight.prediction import CommandHistory, LatencyEstimator, predict
+from gcs import quality
+from model import quaternion as quat
+
+G = 9.80665
+
+
+def level(yaw: float = 0.0) -> np.ndarray:
+    return quat.from_euler(0.0, 0.0, yaw)
+
+
+def test_predict_is_exact_for_piecewise_constant_acceleration():
+    a1, a2 = np.array([1.0, 0.0, -0.5]), np.array([-2.0, 1.0, 0.0])
+    p, v = predict(np.zeros(3), np.array([0.5, 0.0, 0.0]), [(0.1, a1), (0.2, a2)])
+    v1 = np.array([0.5, 0, 0]) + a1 * 0.1
+    p1 = np.array([0.5, 0, 0]) * 0.1 + 0.5 * a1 * 0.01
+    assert np.allclose(v, v1 + a2 * 0.2) and np.allclose(p, p1 + v1 * 0.2 + 0.5 * a2 * 0.04)
+    assert np.allclose(predict(np.ones(3), np.ones(3), []), 1.0)
+
+
+def test_the_lagged_prediction_matches_a_fine_integration():
+    lag, a0 = 0.1, np.array([0.3, -0.2, 0.1])
+    segs = [(0.05, np.array([1.0, 0.0, 0.0])), (0.13, np.array([0.0, -1.0, 0.5]))]
+    p, v = predict(np.zeros(3), np.array([1.0, 0.0, 0.0]), segs, lag, a0)
+    pe, ve, ae = np.zeros(3), np.array([1.0, 0.0, 0.0]), a0.copy()
+    dt = 1e-5
+    for d, ac in segs:
+        for _ in range(int(round(d / dt))):
+            ae = ae + (ac - ae) * dt / lag
+            ve = ve + ae * dt
+            pe = pe + ve * dt
+    assert np.allclose(p, pe, atol=1e-6) and np.allclose(v, ve, atol=1e-5)
+    # a tiny lag is the unlagged prediction
+    q, w = predict(np.zeros(3), np.zeros(3), segs, 1e-9, np.zeros(3))
+    assert np.allclose((q, w), predict(np.zeros(3), np.zeros(3), segs), atol=1e-9)
+
+
+def test_command_history_acts_each_command_from_its_time_plus_tau():
+    h = CommandHistory(mass_kg=1.0, gravity_m_s2=G)
+    hover = G  # thrust of a 1 kg vehicle, level: zero acceleration
+    h.sent(0.00, level(), hover)
+    h.sent(0.02, quat.from_euler(0.0, -0.1, 0.0), hover / math.cos(0.1))  # pitch forward: north, height held
+    # over [0.02, 0.10]: nothing acts before 0.05 (none sent yet), command 0 until 0.07, command 1 after
+    segs = h.segments(0.02, 0.05, 0.08)
+    assert [round(d, 9) for d, _ in segs] == [0.03, 0.02, 0.03]
+    assert np.allclose(segs[0][1], 0.0) and np.allclose(segs[1][1], 0.0, atol=1e-12)
+    assert segs[2][1][0] == pytest.approx(G * math.tan(0.1)) and abs(segs[2][1][2]) < 1e-12
+    assert np.allclose(h.achieved_acc(0.02, 0.05, 0.0), 0.0)
+    assert h.achieved_acc(0.2, 0.05, 1e-6)[0] == pytest.approx(G * math.tan(0.1))
+
+
+def test_latency_from_echoes_is_the_delay_and_ambiguous_echoes_are_skipped():
+    est = LatencyEstimator(command_period_s=0.02)
+    tau = 0.105
+    t = np.arange(0, 4, 0.02)
+    qs = [quat.from_euler(0.0, 0.01 * math.sin(k), 0.0) for k in range(t.size)]
+    for k, tk in enumerate(t):
+        est.commanded(tk, qs[k])
+        # echoes at 10 Hz of the command in force: the latest whose time + tau has passed
+        te = tk + 0.013
+        if k % 5 == 0:
+            j = int(np.searchsorted(t, te - tau, side="right")) - 1
+            if j >= 0:
+                est.echo(te, qs[j])
+    assert est.samples > 10
+    # the echo lags a command by tau + its age (here 0.008 or 0.028 s): half a command period is taken off
+    assert abs(est.tau_s - tau) < 0.011 and est.horizon_s(0.02) == est.tau_s and est.horizon_s(0.2) == 0.0
+    # a steady hover (every command the same) tells nothing: no sample
+    flat = LatencyEstimator()
+    for tk in t:
+        flat.commanded(tk, level())
+    flat.echo(2.0, level())
+    assert flat.samples == 0 and flat.tau_s == 0.0
+
+
+def test_sequence_loss_estimate_is_binomial_and_late_frames_are_taken_back():
+    rng = np.random.default_rng(5)
+    for p in (0.0, 0.2, 0.4):
+        q = quality.SeqLoss()
+        for seq in range(20_000):
+            if rng.random() >= p:
+                q.observe(seq % 256)
+        assert abs(q.loss - p) < 0.06, (p, q.loss)
+    late = quality.SeqLoss()
+    for seq in (1, 2, 4, 3, 5):  # 3 arrives after 4: nothing lost
+        late.observe(seq)
+    assert late.loss == 0.0
+
+
+def test_heartbeat_period_and_patience_follow_the_loss():
+    assert quality.heartbeat_period_s(1.0, 0.0) == 1.0 and quality.patience(0.0) == 1.0  # a clean link
+    for loss in (0.1, 0.2, 0.4, 0.6):
+        hb = quality.heartbeat_period_s(1.0, loss)
+        assert loss ** math.floor(5.0 / hb) <= 1e-6 and hb >= 0.1  # a 5 s failsafe window misses every one
+        pat = quality.patience(loss)
+        attempts = 3.0 * pat / 0.5 + 1  # one at once, then one per 0.5 s over the stretched 3 s
+        assert (1 - (1 - loss) ** 2) ** attempts <= 1e-6  # a 3 s command wait fails that seldom
