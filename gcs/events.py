@@ -30,6 +30,8 @@ class EventKind(enum.Enum):
     """A vehicle no longer flies what the GCS commands: taken out of the formation."""
     BACK = "back"
     """A vehicle lost earlier is heard again, out of the formation: it is landed."""
+    REJOIN = "rejoin"
+    """A vehicle lost earlier is heard again on the ground, disarmed (restarted): set up to rejoin, rejoined."""
     LAND_MODE = "land-mode"
     """A vehicle is sent to its own LAND mode."""
     LANDING = "landing"
@@ -42,7 +44,7 @@ class EventKind(enum.Enum):
 
 
 NOTABLE = frozenset({EventKind.FAILSAFE, EventKind.OFF_PADS, EventKind.LOST, EventKind.DROPPED, EventKind.PROMOTED,
-                     EventKind.NO_LEADER, EventKind.INTERFERENCE, EventKind.WARNING, EventKind.FAILED})
+                     EventKind.NO_LEADER, EventKind.INTERFERENCE, EventKind.REJOIN, EventKind.WARNING, EventKind.FAILED})
 """The kinds a CLI shows as they happen (the others are in the status line, metrics.json and the web view)."""
 
 

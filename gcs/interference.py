@@ -25,6 +25,11 @@ class InterferenceCheck:
         self._tgt_checked: dict[int, float] = {}
         self._next_check_s = -math.inf
 
+    def forget(self, sysid: int) -> None:
+        """A vehicle restarted (rejoin): its heartbeats and checks start afresh."""
+        for d in (self._hb_departures, self._att_checked, self._tgt_checked):
+            d.pop(sysid, None)
+
     def check(self, fleet: Fleet, participants: list[Vehicle], profiles: dict[int, Profile],
               watch: dict[int, AttitudeWatch], taken_out, take_out: Callable[[Vehicle, str], None]) -> None:
         """Once per control period: `take_out(v, why)` for every participant (not lost, not taken out yet)

@@ -58,6 +58,9 @@ from scenarios.spec import ScenarioSpec
 
 __all__ = ["Mission", "MissionConfig", "MissionError", "Phase"]
 
+REJOIN_MARGIN_S = 8.0
+"""A vehicle back on the ground, restarted, rejoins only with this much flight left before the landing starts."""
+
 
 class MissionError(Exception):
     """The mission cannot go on; one line for users."""
@@ -125,13 +128,16 @@ class Mission:
         self.profiles: dict[int, Profile] = {}
         self.participants: list[Vehicle] = []
         self.lost_ever: list[int] = []
+        self.rejoining: set[int] = set()
+        self.rejoined: list[int] = []
+        self.rejoin_failed: set[int] = set()
         self.formation = Formation()
         self.rec = Recording()
         self.commander = Commander(station, spec, cfg.airframe, self.formation, self.profiles, stale_s=cfg.stale_s,
                                    cross_domain_stale_s=cfg.cross_domain_stale_s,
                                    airborne_height_m=cfg.airborne_height_m,
                                    recording=self.rec if cfg.record else None,
-                                   safety_link_delay_s=cfg.safety_link_delay_s)
+                                   safety_link_delay_s=cfg.safety_link_delay_s, control_hz=cfg.control_hz)
         self.t_end_s = math.nan
         self.landing_requested = False
         self.aborted = False
@@ -345,6 +351,9 @@ class Mission:
             self._on_lost(v)
         if self.phase == Phase.FLY:
             self._check_interference()
+            for v in self.participants:
+                if not v.lost and v is not self.formation.leader and v not in self.formation.followers:
+                    self._rejoin_step(v)
         elif self.phase in (Phase.WAIT, Phase.SETUP, Phase.ENGAGE):
             # a duplicate sysid before take-off is a set-up error (two simulators with the same sysids): stop
             who = self.participants or [v for v in st.fleet.live()
@@ -368,7 +377,8 @@ class Mission:
             self._step_disarm()
         elif self.phase == Phase.LAND:
             self._step_land()
-        if fresh and self.phase in (Phase.SETUP, Phase.ENGAGE, Phase.FLY, Phase.DISARM, Phase.LAND):
+        if (fresh or self.phase == Phase.FLY) and self.phase in (Phase.SETUP, Phase.ENGAGE, Phase.FLY, Phase.DISARM,
+                                                                 Phase.LAND):  # in flight, gaps are bridged
             self.commander.command(fresh, self.participants, self.taken_out, flying=self.phase == Phase.FLY,
                                    on_back=self._land_back)
 
@@ -555,8 +565,10 @@ class Mission:
         tm = self.mission_time()
         if self.formation.plan is None or tm > self.t_end_s - self.spec.ground_hold_s:
             return  # on the ground again: disarming (or the firmware's own auto-disarm) is expected
-        self._interference.check(self.st.fleet, self.participants, self.profiles, self.commander.watch,
-                                 self.taken_out, self._take_out)
+        fm = self.formation  # (a participant out of the formation, dropped or rejoining, is not checked)
+        flying = [v for v in self.participants if v is fm.leader or v in fm.followers]
+        self._interference.check(self.st.fleet, flying, self.profiles, self.commander.watch, self.taken_out,
+                                 self._take_out)
 
     def _take_out(self, v: Vehicle, why: str) -> None:
         self.interference.append((self.mission_time(), v.sysid, why))
@@ -571,6 +583,44 @@ class Mission:
         if self.formation.leader is None and self.phase == Phase.FLY:
             self._event(EventKind.NO_LEADER, "no vehicle left in the formation: the flight ends")
             self._start_disarm()
+
+    # ---- rejoin ----------------------------------------------------------------------------------
+    def _rejoin_step(self, v: Vehicle) -> None:
+        """A participant dropped from the formation and heard again, disarmed (its process restarted with the
+        same sysid, on the ground; it streams nothing until set up): set up, engaged and armed again, then given
+        a slot of a new assignment of every follower (`set_formation`), while the mission flies on.  Only with
+        REJOIN_MARGIN_S of flight left before the landing, and once (a failed attempt is an event, and the vehicle
+        stays idle on the ground).  With signing, only a vehicle with the right key is heard at all (link.signing)."""
+        sid = v.sysid
+        tasks = self.st.tasks
+        if sid in self.rejoining:
+            if sid in tasks.failed:
+                self.rejoining.discard(sid)
+                self.rejoin_failed.add(sid)
+                self._event(EventKind.WARNING, f"vehicle {sid} could not rejoin: {tasks.failed[sid]}", sid)
+            elif not tasks.running(sid):
+                self.rejoining.discard(sid)
+                self.rejoined.append(sid)
+                self.formation.rejoin(v)
+                self._event(EventKind.REJOIN, f"vehicle {sid} rejoined the formation", sid)
+                self.set_formation(self.spec.shape, self.spec.spacing_m)
+            return
+        plan = self.formation.plan
+        if (v.armed or sid in self.taken_out or sid in self.rejoin_failed or self.formation.leader is None
+                or plan is None or tasks.running(sid) or self.mission_time() > plan.t_land_start_s - REJOIN_MARGIN_S):
+            return
+        max_t = self.cfg.max_thrust_n or self.cfg.airframe.max_collective_thrust_n
+        self.profiles[sid] = profile_for(v, max_t, self.cfg.airframe.mass_kg)  # it may have rebooted as another
+        self.commander.forget(sid)
+        self._interference.forget(sid)
+        self.rejoining.add(sid)
+        self._event(EventKind.REJOIN, f"vehicle {sid} is back on the ground, disarmed: setting it up to rejoin", sid)
+
+        def rejoin():
+            yield from self._setup(v)
+            yield from self._engage(v)
+
+        tasks.start(sid, rejoin(), self.st.fleet.t_s, self.st.wall())
 
     def set_formation(self, shape: str, spacing_m: float) -> None:
         """Move the followers to a new shape/spacing from where they are (console `formation`)."""

@@ -87,6 +87,11 @@ class Formation:
         self.dropped.append(v.sysid)
         return True
 
+    def rejoin(self, v: Vehicle) -> None:
+        """A vehicle back in the formation as a follower (its slot comes with the next `reform`)."""
+        if v not in self.followers and v is not self.leader:
+            self.followers.append(v)
+
     def promote(self, fleet: Fleet, tm: float) -> Vehicle | None:
         """The leader is gone: the first live follower leads, flying the leader's trajectory shifted to where it
         is (a height shift under 0.3 m is ignored); None (and no leader) when no follower is left."""
