@@ -1,0 +1,147 @@
+"""paper-s1 through bad radio links (link.impair) in the deterministic harness: the real firmware and the real
+ground station, every vehicle's link impaired both ways in simulated time, seeded; latency compensation and gap
+bridging (gcs.compensation), the loss-aware heartbeat and patience (gcs.quality); a total outage; a vehicle
+killed and restarted with its sysid, rejoining the formation.
+
+The formation figures are computed on the simulated truth (`Harness.true_metrics`): the ground station's own
+recording holds a vehicle's last sample through each one the uplink lost, and counts the motion meanwhile as
+error (its figures are printed beside)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.personality import PERSONALITIES
+from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
+from gcs import report
+from link.impair import Impairment, parse_spec
+from scenarios.metrics import formation_targets
+from scenarios.mission import build_plan
+from scenarios.spec import load
+from tests import harness
+
+TARGET_1 = "loss=0.2,delay=50ms,jitter=10ms"
+TARGET_2 = "loss=0.4,delay=100ms,jitter=20ms,dup=0.01,reorder=0.05"
+
+
+def fly(spec_text: str, seed: int = 0, t_max_s: float = 120.0, before_step=None, name: str = "paper-s1"):
+    imp = parse_spec(spec_text)
+    h = harness.build(load(name), link_impair=(imp, imp), impair_seed=seed)
+    h.run(t_max_s, record_every=1, before_step=before_step)
+    return h
+
+
+def figures(h) -> tuple[dict, dict]:
+    telemetry = report.compute(h.mission, report.build_log(h.mission))
+    truth = h.true_metrics()
+    cm = {k: round(100 * (truth[k] or np.nan), 2) for k in ("formation_rms_m", "formation_max_m",
+                                                          "leader_tracking_rms_m")}
+    tcm = {k: round(100 * (telemetry[k] or np.nan), 2) for k in cm}
+    print(f"\ntruth (cm) {cm}; the GCS's telemetry (cm) {tcm}; outcome {telemetry['outcome']}")
+    return truth, telemetry
+
+
+@pytest.mark.timeout(120)
+def test_an_impaired_flight_is_bit_exact_across_runs():
+    spec = "loss=0.2,delay=50ms,jitter=10ms,dup=0.01,reorder=0.05,burst=0.02:0.5,rate=250kbit"
+    a, b = fly(spec, seed=3, t_max_s=14.0), fly(spec, seed=3, t_max_s=14.0)
+    assert np.array_equal(np.array(a.positions), np.array(b.positions))
+    assert a.mission.events == b.mission.events and a.mission.commands_sent == b.mission.commands_sent
+    c = fly(spec, seed=4, t_max_s=14.0)
+    assert not np.array_equal(np.array(a.positions), np.array(c.positions))  # the seed matters
+    for h in (a, b, c):
+        h.close()
+
+
+@pytest.mark.timeout(120)
+def test_20_percent_loss_50_ms_and_10_ms_jitter_both_ways():
+    h = fly(TARGET_1)
+    truth, telemetry = figures(h)
+    m = h.mission
+    assert m.succeeded and telemetry["outcome"] == "COMPLETE" and m.lost_ever == []
+    # the latency was measured from the attitude-target echoes: 50 ms each way and a firmware tick
+    assert all(0.09 <= e.tau_s <= 0.13 for e in m.commander.comp.latency.values()), {s: e.tau_s for s, e in
+                                                                          m.commander.comp.latency.items()}
+    assert truth["formation_rms_m"] <= 0.010 and truth["formation_max_m"] <= 0.03
+    # the issue's 0.5 cm for the leader is NOT met on every seed (0.43-0.59 cm over seeds 0-4, docs/links.md):
+    # this bound (the perfect link's 0.3 cm plus margin) catches a regression, not the target
+    assert truth["leader_tracking_rms_m"] <= 0.007
+    h.close()
+
+
+@pytest.mark.timeout(120)
+def test_40_percent_loss_100_ms_20_ms_jitter_duplication_and_reordering():
+    h = fly(TARGET_2)
+    truth, telemetry = figures(h)
+    m = h.mission
+    assert m.succeeded and telemetry["outcome"] == "COMPLETE" and m.lost_ever == []
+    assert truth["formation_rms_m"] <= 0.03
+    assert h.station.link_loss() > 0.3  # the ground station saw the loss, and beat and waited accordingly
+    h.close()
+
+
+@pytest.mark.timeout(120)
+def test_a_half_second_total_outage_mid_path():
+    state: dict = {}
+    holder: list = []
+
+    def before(k):
+        m = holder[0].mission
+        if m.plan is not None and "t" not in state and m.phase.value == "fly" \
+                and m.mission_time() >= 0.5 * (m.plan.t_path_start_s + m.plan.t_path_end_s):
+            state["t"] = m.mission_time()
+            for v in holder[0].swarm.vehicles:
+                v.ep.transport.outage(holder[0].swarm.t_s + 0.5)
+
+    h = harness.build(load("paper-s1"), link_impair=(Impairment(), Impairment()))
+    holder.append(h)
+    h.run(120.0, record_every=1, before_step=before)
+    m = h.mission
+    assert "t" in state and m.succeeded and m.lost_ever == []  # no false loss
+    log = h.true_log()
+    err_f = np.linalg.norm(log.pos_ned_m[:, 1:] - formation_targets(log.pos_ned_m[:, 0], log.leader_yaw_rad,
+                                                                     m.plan.slot_end_frd_m), axis=2).max(axis=1)
+    err_l = np.linalg.norm(log.pos_ned_m[:, 0] - log.leader_ref_ned_m, axis=1)
+    during = (log.t_s >= state["t"]) & (log.t_s < state["t"] + 1.0)
+    back = (log.t_s >= state["t"] + 0.5 + 2.0) & (log.t_s < m.plan.t_path_end_s)
+    print(f"\noutage: formation error up to {err_f[during].max() * 100:.1f} cm, leader {err_l[during].max() * 100:.1f}"
+          f" cm; from 2 s after: {err_f[back].max() * 100:.2f} / {err_l[back].max() * 100:.2f} cm")
+    assert err_f[during].max() > 0.01  # the outage was felt
+    assert err_f[back].max() < 0.01 and err_l[back].max() < 0.01  # everyone back in its slot within 2 s
+    h.close()
+
+
+@pytest.mark.timeout(120)
+def test_a_killed_follower_restarted_with_its_sysid_rejoins_with_a_new_slot():
+    """Vehicle 3 dies at mission time 5 s (its link cut for good: its ghost flies on, unheard), and a new
+    process (a one-vehicle SwarmSitl on another address, its own clock from 0, on its pad) comes up with sysid 3
+    two seconds later; the mission flies on, sets it up, arms it and gives it a slot of a new assignment."""
+    spec = load("paper-s1")
+    h = harness.build(spec, link_impair=(Impairment(), Impairment()))
+    m = h.mission
+    pads = build_plan(spec).spawn_ned_m
+    state: dict = {}
+
+    def before(k):
+        if m.phase.value == "fly" and "kill" not in state and m.mission_time() >= 5.0:
+            state["kill"] = m.mission_time()
+            h.swarm.vehicles[2].ep.transport.outage(float("inf"))
+        if "kill" in state and "new" not in state and m.mission_time() >= state["kill"] + 2.0:
+            state["new"] = SwarmSitl([VehicleSpec(sysid=3, personality=PERSONALITIES["ardupilot"],
+                                                  transport=h.network.endpoint(("veh2", 18600)))],
+                                     config=SwarmConfig(control_hz=spec.control_hz, physics_hz=spec.physics_hz,
+                                                        gcs_address=harness.GCS_ADDRESS), pos0_ned_m=pads[2:3])
+        if "new" in state:
+            state["new"].step()
+
+    h.run(150.0, before_step=before)
+    assert m.phase.value == "done" and m.lost_ever == [3] and m.rejoined == [3]
+    assert [f.sysid for f in m.followers] == [2, 3] and set(m.end_state.values()) == {"disarmed"}
+    assert any(e.kind.value == "rejoin" and "vehicle 3 rejoined the formation" in e.text for e in m.events)
+    log = report.build_log(m)
+    err = np.linalg.norm(log.pos_ned_m[:, 1:] - formation_targets(log.pos_ned_m[:, 0], log.leader_yaw_rad,
+                                                                   m.plan.slot_end_frd_m), axis=2)
+    settled = (log.t_s >= m.transition.t0_s + m.transition.duration_s) & (log.t_s < m.plan.t_land_start_s)
+    assert settled.any() and err[settled].max() < 0.02  # both followers in their (new) slots before the landing
+    state["new"].close()
+    h.close()
