@@ -11,11 +11,11 @@ so the station takes it to be the uplink's (radios are close to symmetric) and s
 
 * `heartbeat_period_s`: the GCS HEARTBEAT often enough that the vehicles' GCS-loss failsafe (ArduPilot's
   FS_GCS_TIMEOUT, 5 s by default) misses every one of them in a window with probability at most `miss`
-  (1e-6): at 20 % loss every 0.5 s, at 40 % every 0.33 s, at no loss once a second (the perfect link's
+  (1e-6): at 20 % loss every 0.5 s, at 40 % every 0.29 s, at no loss once a second (the perfect link's
   traffic unchanged);
 * `patience`: a factor on the time a procedure resends a command or request before it gives up, so that an
   exchange (request and answer, each lost with the loss rate) fails in a whole wait with probability at most
-  `miss`: 1 at no loss, 1.2 at 20 %, 3.6 at 40 % for the 3 s / 0.5 s command waits.
+  `miss`: 1 at no loss, 2.3 at 20 %, 5.2 at 40 % for the 3 s / 0.5 s command waits.
 """
 from __future__ import annotations
 
