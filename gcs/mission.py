@@ -606,7 +606,8 @@ class Mission:
                 self.set_formation(self.spec.shape, self.spec.spacing_m)
             return
         plan = self.formation.plan
-        if (v.armed or sid in self.taken_out or sid in self.rejoin_failed or self.formation.leader is None
+        if (v.armed or v.system_status in (mavlink.MAV_STATE_UNINIT, mavlink.MAV_STATE_BOOT)  # still booting
+                or sid in self.taken_out or sid in self.rejoin_failed or self.formation.leader is None
                 or plan is None or tasks.running(sid) or self.mission_time() > plan.t_land_start_s - REJOIN_MARGIN_S):
             return
         max_t = self.cfg.max_thrust_n or self.cfg.airframe.max_collective_thrust_n

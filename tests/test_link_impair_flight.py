@@ -91,7 +91,7 @@ def test_a_half_second_total_outage_mid_path():
                 and m.mission_time() >= 0.5 * (m.plan.t_path_start_s + m.plan.t_path_end_s):
             state["t"] = m.mission_time()
             for v in holder[0].swarm.vehicles:
-                v.ep.transport.outage(holder[0].swarm.t_s + 0.5)
+                v.endpoint.transport.outage(holder[0].swarm.t_s + 0.5)
 
     h = harness.build(load("paper-s1"), link_impair=(Impairment(), Impairment()))
     holder.append(h)
@@ -125,7 +125,7 @@ def test_a_killed_follower_restarted_with_its_sysid_rejoins_with_a_new_slot():
     def before(k):
         if m.phase.value == "fly" and "kill" not in state and m.mission_time() >= 5.0:
             state["kill"] = m.mission_time()
-            h.swarm.vehicles[2].ep.transport.outage(float("inf"))
+            h.swarm.vehicles[2].endpoint.transport.outage(float("inf"))
         if "kill" in state and "new" not in state and m.mission_time() >= state["kill"] + 2.0:
             state["new"] = SwarmSitl([VehicleSpec(sysid=3, personality=PERSONALITIES["ardupilot"],
                                                   transport=h.network.endpoint(("veh2", 18600)))],
