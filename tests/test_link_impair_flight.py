@@ -31,6 +31,15 @@ def fly(spec_text: str, seed: int = 0, t_max_s: float = 120.0, before_step=None,
     return h
 
 
+def fly_complete(spec_text: str):
+    """A whole flight that must COMPLETE with no vehicle lost; (harness, truth figures)."""
+    h = fly(spec_text)
+    truth, telemetry = figures(h)
+    m = h.mission
+    assert m.succeeded and telemetry["outcome"] == "COMPLETE" and m.lost_ever == [], (m.error, m.events[-4:])
+    return h, truth
+
+
 def figures(h) -> tuple[dict, dict]:
     telemetry = report.compute(h.mission, report.build_log(h.mission))
     truth = h.true_metrics()
@@ -55,15 +64,13 @@ def test_an_impaired_flight_is_bit_exact_across_runs():
 
 @pytest.mark.timeout(120)
 def test_20_percent_loss_50_ms_and_10_ms_jitter_both_ways():
-    h = fly(TARGET_1)
-    truth, telemetry = figures(h)
+    h, truth = fly_complete(TARGET_1)
     m = h.mission
-    assert m.succeeded and telemetry["outcome"] == "COMPLETE" and m.lost_ever == []
     # the latency was measured from the attitude-target echoes: 50 ms each way and a firmware tick
     assert all(0.09 <= e.tau_s <= 0.13 for e in m.commander.comp.latency.values()), {s: e.tau_s for s, e in
                                                                           m.commander.comp.latency.items()}
     assert truth["formation_rms_m"] <= 0.010 and truth["formation_max_m"] <= 0.03
-    # the issue's 0.5 cm for the leader is NOT met on every seed (0.43-0.59 cm over seeds 0-4, docs/links.md):
+    # the issue's 0.5 cm for the leader is NOT met (0.54 and 0.63 cm on seeds 0 and 1, docs/links.md):
     # this bound (the perfect link's 0.3 cm plus margin) catches a regression, not the target
     assert truth["leader_tracking_rms_m"] <= 0.007
     h.close()
@@ -71,10 +78,7 @@ def test_20_percent_loss_50_ms_and_10_ms_jitter_both_ways():
 
 @pytest.mark.timeout(120)
 def test_40_percent_loss_100_ms_20_ms_jitter_duplication_and_reordering():
-    h = fly(TARGET_2)
-    truth, telemetry = figures(h)
-    m = h.mission
-    assert m.succeeded and telemetry["outcome"] == "COMPLETE" and m.lost_ever == []
+    h, truth = fly_complete(TARGET_2)
     assert truth["formation_rms_m"] <= 0.03
     assert h.station.link_loss() > 0.3  # the ground station saw the loss, and beat and waited accordingly
     h.close()
