@@ -1,0 +1,314 @@
+"""A batch MAVLink 2 codec for the hot messages: whole fleets' telemetry encoded, and a ground station's receive
+buffer decoded, in numpy array operations instead of one pymavlink call per frame.
+
+No sockets, no clocks.  The message layouts (field order, types, CRC_EXTRA) are read from pymavlink's generated
+dialect (``pymavlink.dialects.v20.ardupilotmega``, which includes common), so nothing here restates the
+protocol's tables.  The frames are byte-identical to pymavlink 2.4.50's ``MAVLink_message._pack``: MAVLink 2
+header (0xFD, incompat_flags 0, compat_flags 0), payload with trailing zero bytes truncated (at least one byte
+kept), CRC-16/MCRF4XX over header[1:] + payload + CRC_EXTRA.  tests/test_batch_codec.py proves it both ways.
+
+Encoding (`FleetEncoder`): N senders, each with its own sysid, compid and sequence number (the sequence
+number advances once per frame a sender sends, over every message type, as pymavlink's ``MAVLink.seq`` does).
+Fields are given by their pymavlink names as arrays of shape (N,) (or (N, k) for array fields), in MAVLink's own
+units: the caller converts at its encode edge.  Out comes one `Frames`: the concatenated bytes and the offset
+of each sender's frame.  Integer values outside their field's range are refused (ValueError), as pymavlink's
+struct.pack refuses them; floats are rounded to float32 as struct.pack rounds them.
+
+Decoding (`decode_buffer`): a byte buffer of concatenated frames.  Only unsigned MAVLink 2 frames of a hot
+message (`DECODED`) whose CRC checks are decoded here, into one structured numpy array per message (the
+payload fields, zero-extended as pymavlink extends a truncated payload, plus sysid, compid, seq and the frame's
+offset in the buffer).  Everything else - signed frames, MAVLink 1, other or unknown messages, bad CRCs,
+garbage - is "not mine": handed back, byte for byte and in order, in `Decoded.rest`, for pymavlink's parser,
+which stays the parser for every other message.  A well-formed header of any other frame (MAVLink 1 or 2,
+signed or not) is skipped whole, so no hot frame is ever read out of the middle of another frame's payload.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+STX_V2 = 0xFD
+STX_V1 = 0xFE
+HEADER_LEN = 10          # STX, len, incompat, compat, seq, sysid, compid, msgid (3 bytes)
+CRC_LEN = 2
+SIGNATURE_LEN = 13
+IFLAG_SIGNED = 0x01
+
+ENCODED = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATTITUDE", "SERVO_OUTPUT_RAW", "HEARTBEAT",
+           "GLOBAL_POSITION_INT", "ATTITUDE_TARGET", "SYS_STATUS", "SET_ATTITUDE_TARGET")
+DECODED = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "SERVO_OUTPUT_RAW", "HEARTBEAT")
+
+_STRUCT_TO_NUMPY = {"B": "u1", "b": "i1", "H": "<u2", "h": "<i2", "I": "<u4", "i": "<i4", "Q": "<u8", "q": "<i8",
+                    "f": "<f4", "d": "<f8", "c": "S1"}
+
+
+def _crc_table() -> np.ndarray:
+    """CRC-16/MCRF4XX (MAVLink's X.25 CRC: reflected polynomial 0x8408, init 0xFFFF), one entry per byte."""
+    table = np.zeros(256, dtype=np.uint16)
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ 0x8408 if crc & 1 else crc >> 1
+        table[byte] = crc
+    return table
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc_rows(rows: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarray:
+    """The MAVLink CRC of each row's first `lengths[i]` bytes followed by `crc_extra`: rows (M, W) uint8."""
+    m, width = rows.shape
+    crc = np.full(m, 0xFFFF, dtype=np.uint16)
+    table = _CRC_TABLE
+    shortest = int(lengths.min()) if m else 0
+    for c in range(width):
+        step = (crc >> 8) ^ table[(crc ^ rows[:, c]) & 0xFF]
+        if c < shortest:
+            crc = step
+        else:
+            crc = np.where(c < lengths, step, crc)
+    return (crc >> 8) ^ table[(crc ^ crc_extra) & 0xFF]
+
+
+@dataclass(frozen=True)
+class Layout:
+    """One message's wire layout, read from pymavlink's generated class."""
+    name: str
+    msgid: int
+    crc_extra: int
+    dtype: np.dtype          # the full (untruncated) payload, fields in wire order
+    fields: tuple[str, ...]  # pymavlink's field names, in wire order
+
+    @property
+    def width(self) -> int:
+        return self.dtype.itemsize
+
+    @classmethod
+    def of(cls, name: str) -> "Layout":
+        klass = mavlink.mavlink_map[getattr(mavlink, f"MAVLINK_MSG_ID_{name}")]
+        codes = [c for c in klass.native_format.decode() if c != "<"]
+        # native_format lists one code per wire-ordered field (an array field's code once)
+        if len(codes) != len(klass.ordered_fieldnames):
+            raise ValueError(f"{name}: unexpected pymavlink layout {klass.native_format!r}")
+        spec = []
+        for fname, code, n in zip(klass.ordered_fieldnames, codes, klass.array_lengths):
+            np_code = _STRUCT_TO_NUMPY[code]
+            spec.append((fname, np_code, (n,)) if n else (fname, np_code))
+        dtype = np.dtype(spec)
+        if dtype.itemsize != klass.unpacker.size:
+            raise ValueError(f"{name}: payload {dtype.itemsize} bytes, pymavlink says {klass.unpacker.size}")
+        return cls(name, klass.id, klass.crc_extra, dtype, tuple(klass.ordered_fieldnames))
+
+
+LAYOUTS: dict[str, Layout] = {name: Layout.of(name) for name in ENCODED}
+_BY_MSGID: dict[int, Layout] = {LAYOUTS[name].msgid: LAYOUTS[name] for name in DECODED}
+
+
+def _truncated_lengths(payload: np.ndarray) -> np.ndarray:
+    """pymavlink's zero truncation: the payload up to its last non-zero byte, at least one byte."""
+    nonzero = payload != 0
+    width = payload.shape[1]
+    last = width - np.argmax(nonzero[:, ::-1], axis=1)
+    return np.where(nonzero.any(axis=1), last, 1)
+
+
+@dataclass(frozen=True)
+class Frames:
+    """Concatenated frames; sender i's frame is ``data[offsets[i]:offsets[i + 1]]``."""
+    data: bytes
+    offsets: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def __getitem__(self, i: int) -> bytes:
+        return self.data[self.offsets[i]:self.offsets[i + 1]]
+
+    def split(self) -> list[bytes]:
+        o = self.offsets.tolist()
+        d = self.data
+        return [d[a:b] for a, b in zip(o[:-1], o[1:])]
+
+
+def _payload(layout: Layout, n: int, fields: dict) -> np.ndarray:
+    unknown = set(fields) - set(layout.fields)
+    missing = set(layout.fields) - set(fields)
+    if unknown or missing:
+        raise ValueError(f"{layout.name}: unknown fields {sorted(unknown)}, missing fields {sorted(missing)}")
+    rec = np.zeros(n, dtype=layout.dtype)
+    for fname in layout.fields:
+        value = np.asarray(fields[fname])
+        ftype = layout.dtype.fields[fname][0]
+        base = ftype.base
+        if base.kind in "ui" and value.dtype.kind not in "ui" or base.kind in "ui" and value.size and (
+                value.min() < np.iinfo(base).min or value.max() > np.iinfo(base).max):
+            raise ValueError(f"{layout.name}.{fname}: integer values of {base} required")
+        rec[fname] = value
+    return rec.view(np.uint8).reshape(n, layout.width)
+
+
+class FleetEncoder:
+    """Encodes one message for N senders at once; holds each sender's sequence number (shared by every message
+    type it encodes, as a pymavlink ``MAVLink`` object's ``seq`` is)."""
+
+    def __init__(self, sysid, compid) -> None:
+        self.sysid = np.asarray(sysid, dtype=np.uint8).reshape(-1)
+        self.compid = np.broadcast_to(np.asarray(compid, dtype=np.uint8), self.sysid.shape).copy()
+        self.seq = np.zeros(self.sysid.shape, dtype=np.uint8)
+
+    def __len__(self) -> int:
+        return len(self.sysid)
+
+    def encode(self, name: str, **fields) -> Frames:
+        """Every sender's frame of message `name` (fields by pymavlink name, arrays of shape (N,) or (N, k))."""
+        layout = LAYOUTS[name]
+        n = len(self.sysid)
+        payload = _payload(layout, n, fields)
+        frames = encode_frames(layout, payload, self.seq, self.sysid, self.compid)
+        self.seq += np.uint8(1)     # wraps at 256, as pymavlink's (seq + 1) % 256
+        return frames
+
+
+def encode_frames(layout: Layout, payload: np.ndarray, seq: np.ndarray, sysid: np.ndarray,
+                  compid: np.ndarray) -> Frames:
+    """Frames of full payloads (N, width) uint8 with the given header bytes."""
+    n, width = payload.shape
+    plen = _truncated_lengths(payload) if n else np.zeros(0, dtype=np.int64)
+    out = np.zeros((n, HEADER_LEN + width + CRC_LEN), dtype=np.uint8)
+    out[:, 0] = STX_V2
+    out[:, 1] = plen
+    out[:, 4] = seq
+    out[:, 5] = sysid
+    out[:, 6] = compid
+    out[:, 7] = layout.msgid & 0xFF
+    out[:, 8] = (layout.msgid >> 8) & 0xFF
+    out[:, 9] = layout.msgid >> 16
+    out[:, HEADER_LEN:HEADER_LEN + width] = payload      # the bytes past plen are zeros
+    crc = crc_rows(out[:, 1:HEADER_LEN + width], plen + (HEADER_LEN - 1), layout.crc_extra)
+    rows = np.arange(n)
+    out[rows, HEADER_LEN + plen] = crc & 0xFF
+    out[rows, HEADER_LEN + plen + 1] = crc >> 8
+    total = HEADER_LEN + plen + CRC_LEN
+    keep = np.arange(out.shape[1])[None, :] < total[:, None]
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(total, out=offsets[1:])
+    return Frames(out[keep].tobytes(), offsets)
+
+
+# ---- decoding ----------------------------------------------------------------------------------------------
+
+_HEADER_FIELDS = [("sysid", "u1"), ("compid", "u1"), ("seq", "u1"), ("offset", "<i8")]
+
+
+def decoded_dtype(layout: Layout) -> np.dtype:
+    return np.dtype(_HEADER_FIELDS + [(f, layout.dtype.fields[f][0]) for f in layout.fields])
+
+
+@dataclass
+class Decoded:
+    """The hot frames of a buffer, one structured array per message name (header fields sysid, compid, seq,
+    offset, then the payload fields by pymavlink name, in buffer order), and every other byte in `rest`."""
+    messages: dict[str, np.ndarray]
+    rest: bytes
+    bad_crc: int = 0
+
+    def count(self) -> int:
+        return sum(len(a) for a in self.messages.values())
+
+
+def _known_frame_len(buf: bytes, i: int, n: int) -> int:
+    """The length of a well-formed frame of a message the dialect knows starting at i (0 if none): MAVLink 1 or
+    2, signed or not.  Its CRC is not checked: pymavlink will, from `rest`."""
+    stx = buf[i]
+    if stx == STX_V2:
+        if i + HEADER_LEN > n:
+            return 0
+        msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+        if msgid not in mavlink.mavlink_map or buf[i + 2] & ~IFLAG_SIGNED:
+            return 0
+        size = HEADER_LEN + buf[i + 1] + CRC_LEN + (SIGNATURE_LEN if buf[i + 2] & IFLAG_SIGNED else 0)
+    else:
+        if i + 6 > n or buf[i + 5] not in mavlink.mavlink_map:
+            return 0
+        size = 6 + buf[i + 1] + CRC_LEN
+    return size if i + size <= n else 0
+
+
+def decode_buffer(buf: bytes) -> Decoded:
+    """Decode the hot frames of `buf` (concatenated frames, possibly with other bytes); the rest is handed back."""
+    n = len(buf)
+    starts: dict[int, list[int]] = {msgid: [] for msgid in _BY_MSGID}
+    spans: list[tuple[int, int]] = []    # candidate hot frames, in order: (start, end)
+    i = 0
+    find = buf.find
+    while i < n:
+        b = buf[i]
+        if b != STX_V2 and b != STX_V1:
+            j2, j1 = find(b"\xfd", i), find(b"\xfe", i)
+            i = min(j for j in (j2, j1, n) if j >= 0)
+            continue
+        if b == STX_V2 and i + HEADER_LEN <= n and buf[i + 2] == 0 and buf[i + 3] == 0:
+            msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+            lst = starts.get(msgid)
+            if lst is not None:
+                plen = buf[i + 1]
+                end = i + HEADER_LEN + plen + CRC_LEN
+                if plen <= _BY_MSGID[msgid].width and end <= n:
+                    lst.append(i)
+                    spans.append((i, end))
+                    i = end
+                    continue
+        size = _known_frame_len(buf, i, n)
+        i += size if size else 1
+    arr = np.frombuffer(buf, dtype=np.uint8)
+    messages: dict[str, np.ndarray] = {}
+    bad: list[int] = []
+    for msgid, lst in starts.items():
+        layout = _BY_MSGID[msgid]
+        rec, bad_starts = _decode_group(arr, np.asarray(lst, dtype=np.int64), layout)
+        messages[layout.name] = rec
+        bad.extend(bad_starts)
+    return Decoded(messages, _rest(buf, spans, set(bad)), len(bad))
+
+
+def _decode_group(arr: np.ndarray, starts: np.ndarray, layout: Layout) -> tuple[np.ndarray, list[int]]:
+    width = layout.width
+    if len(starts) == 0:
+        return np.zeros(0, dtype=decoded_dtype(layout)), []
+    plen = arr[starts + 1].astype(np.int64)
+    cols = np.arange(HEADER_LEN + width + CRC_LEN)
+    idx = np.minimum(starts[:, None] + cols[None, :], len(arr) - 1)
+    rows = arr[idx]
+    frame_len = HEADER_LEN + plen
+    rows = np.where(cols[None, :] < (frame_len + CRC_LEN)[:, None], rows, 0).astype(np.uint8)
+    r = np.arange(len(starts))
+    wire_crc = rows[r, frame_len].astype(np.uint16) | rows[r, frame_len + 1].astype(np.uint16) << 8
+    crc_in = np.where(cols[None, 1:HEADER_LEN + width] < frame_len[:, None], rows[:, 1:HEADER_LEN + width], 0)
+    ok = crc_rows(crc_in.astype(np.uint8), frame_len - 1, layout.crc_extra) == wire_crc
+    payload = np.ascontiguousarray(crc_in[ok, HEADER_LEN - 1:], dtype=np.uint8)
+    fields = payload.view(layout.dtype).reshape(-1)
+    good = rows[ok]
+    out = np.zeros(len(fields), dtype=decoded_dtype(layout))
+    out["sysid"] = good[:, 5]
+    out["compid"] = good[:, 6]
+    out["seq"] = good[:, 4]
+    out["offset"] = starts[ok]
+    for f in layout.fields:
+        out[f] = fields[f]
+    return out, starts[~ok].tolist()
+
+
+def _rest(buf: bytes, spans: list[tuple[int, int]], bad: set[int]) -> bytes:
+    """Every byte of `buf` outside the decoded frames, in order (a hot frame with a bad CRC stays in)."""
+    pieces = []
+    at = 0
+    for start, end in spans:
+        if start in bad:
+            continue
+        pieces.append(buf[at:start])
+        at = end
+    pieces.append(buf[at:])
+    return b"".join(pieces)
