@@ -56,10 +56,29 @@ def _crc_table() -> np.ndarray:
 
 
 _CRC_TABLE = _crc_table()
+_MCRF4XX = getattr(mavlink, "mcrf4xx", None)
 
 
 def crc_rows(rows: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarray:
-    """The MAVLink CRC of each row's first `lengths[i]` bytes followed by `crc_extra`: rows (M, W) uint8."""
+    """The MAVLink CRC of each row's first `lengths[i]` bytes followed by `crc_extra`: rows (M, W) uint8.
+    pymavlink's own C CRC (``mcrf4xx``, from fastcrc) row by row where it is installed: faster than numpy's
+    column loop at every fleet size measured (bench_codec); else the numpy table, column by column."""
+    if _MCRF4XX is not None:
+        return _crc_rows_c(rows, lengths, crc_extra)
+    return crc_rows_numpy(rows, lengths, crc_extra)
+
+
+def _crc_rows_c(rows: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarray:
+    width = rows.shape[1]
+    data = np.ascontiguousarray(rows).tobytes()
+    extra = bytes((crc_extra,))
+    f = _MCRF4XX
+    return np.array([f(data[a:a + n] + extra, 0xFFFF) for a, n in zip(range(0, len(data), width), lengths.tolist())],
+                    dtype=np.uint16)
+
+
+def crc_rows_numpy(rows: np.ndarray, lengths: np.ndarray, crc_extra: int) -> np.ndarray:
+    """`crc_rows` in numpy alone (the fallback without fastcrc): a table step per column over all rows."""
     m, width = rows.shape
     crc = np.full(m, 0xFFFF, dtype=np.uint16)
     table = _CRC_TABLE

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from link.batch_codec import DECODED, ENCODED, LAYOUTS, FleetEncoder, decode_buffer
+from link.batch_codec import DECODED, ENCODED, LAYOUTS, FleetEncoder, crc_rows, crc_rows_numpy, decode_buffer
 
 PROPS = settings(max_examples=200, derandomize=True, deadline=None, suppress_health_check=list(HealthCheck))
 pytestmark = pytest.mark.timeout(120)
@@ -219,3 +219,14 @@ def test_out_of_range_integers_are_refused_as_pymavlink_refuses_them():
         enc.encode("HEARTBEAT", **fields)
     with pytest.raises(struct.error):
         mavlink.MAVLink(_Sink()).heartbeat_encode(256, 0, 0, 0, 0).pack(mavlink.MAVLink(_Sink()))
+
+
+@PROPS
+@given(st.lists(st.binary(min_size=1, max_size=60), min_size=1, max_size=8), st.integers(0, 255))
+def test_both_crc_paths_equal_pymavlinks_x25crc(rows, crc_extra):
+    width = max(len(r) for r in rows)
+    arr = np.array([list(r.ljust(width, b"\0")) for r in rows], dtype=np.uint8)
+    lengths = np.array([len(r) for r in rows])
+    want = [mavlink.x25crc(r + bytes((crc_extra,))).crc for r in rows]
+    assert crc_rows(arr, lengths, crc_extra).tolist() == want
+    assert crc_rows_numpy(arr, lengths, crc_extra).tolist() == want
