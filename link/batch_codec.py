@@ -124,6 +124,7 @@ class Layout:
 
 LAYOUTS: dict[str, Layout] = {name: Layout.of(name) for name in ENCODED}
 _BY_MSGID: dict[int, Layout] = {LAYOUTS[name].msgid: LAYOUTS[name] for name in DECODED}
+_WIDTH_BY_MSGID: dict[int, int] = {msgid: layout.width for msgid, layout in _BY_MSGID.items()}
 
 
 def _truncated_lengths(payload: np.ndarray) -> np.ndarray:
@@ -260,56 +261,69 @@ def decode_buffer(buf: bytes) -> Decoded:
     """Decode the hot frames of `buf` (concatenated frames, possibly with other bytes); the rest is handed back."""
     n = len(buf)
     starts: dict[int, list[int]] = {msgid: [] for msgid in _BY_MSGID}
-    spans: list[tuple[int, int]] = []    # candidate hot frames, in order: (start, end)
+    width = _WIDTH_BY_MSGID
     i = 0
     find = buf.find
     while i < n:
         b = buf[i]
-        if b != STX_V2 and b != STX_V1:
+        if b == STX_V2:
+            if i + HEADER_LEN <= n and not buf[i + 2] and not buf[i + 3]:
+                msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+                w = width.get(msgid)
+                if w is not None:
+                    plen = buf[i + 1]
+                    end = i + HEADER_LEN + CRC_LEN + plen
+                    if plen <= w and end <= n:
+                        starts[msgid].append(i)
+                        i = end
+                        continue
+        elif b != STX_V1:
             j2, j1 = find(b"\xfd", i), find(b"\xfe", i)
             i = min(j for j in (j2, j1, n) if j >= 0)
             continue
-        if b == STX_V2 and i + HEADER_LEN <= n and buf[i + 2] == 0 and buf[i + 3] == 0:
-            msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
-            lst = starts.get(msgid)
-            if lst is not None:
-                plen = buf[i + 1]
-                end = i + HEADER_LEN + plen + CRC_LEN
-                if plen <= _BY_MSGID[msgid].width and end <= n:
-                    lst.append(i)
-                    spans.append((i, end))
-                    i = end
-                    continue
         size = _known_frame_len(buf, i, n)
         i += size if size else 1
     arr = np.frombuffer(buf, dtype=np.uint8)
     messages: dict[str, np.ndarray] = {}
-    bad: list[int] = []
+    bad = 0
+    spans = []
     for msgid, lst in starts.items():
         layout = _BY_MSGID[msgid]
-        rec, bad_starts = _decode_group(arr, np.asarray(lst, dtype=np.int64), layout)
+        rec, ends, n_bad = _decode_group(buf, arr, np.asarray(lst, dtype=np.int64), layout)
         messages[layout.name] = rec
-        bad.extend(bad_starts)
-    return Decoded(messages, _rest(buf, spans, set(bad)), len(bad))
+        bad += n_bad
+        if len(rec):
+            spans.append((rec["offset"], ends))
+    return Decoded(messages, _rest(buf, arr, spans), bad)
 
 
-def _decode_group(arr: np.ndarray, starts: np.ndarray, layout: Layout) -> tuple[np.ndarray, list[int]]:
+def _frame_crcs(buf: bytes, rows: np.ndarray, starts: np.ndarray, frame_len: np.ndarray, crc_extra: int):
+    """The CRC of each frame (header[1:] + payload + crc_extra); rows: the frames, zero past their CRC."""
+    if _MCRF4XX is None:
+        return crc_rows_numpy(rows[:, 1:], frame_len - 1, crc_extra)
+    f = _MCRF4XX
+    extra = bytes((crc_extra,))
+    return np.array([f(extra, f(buf[s + 1:s + n], 0xFFFF)) for s, n in zip(starts.tolist(), frame_len.tolist())],
+                    dtype=np.uint16)
+
+
+def _decode_group(buf: bytes, arr: np.ndarray, starts: np.ndarray, layout: Layout):
+    """The records of one message's candidate frames whose CRC checks, their frames' ends, how many failed."""
     width = layout.width
     if len(starts) == 0:
-        return np.zeros(0, dtype=decoded_dtype(layout)), []
+        return np.zeros(0, dtype=decoded_dtype(layout)), starts, 0
     plen = arr[starts + 1].astype(np.int64)
     cols = np.arange(HEADER_LEN + width + CRC_LEN)
-    idx = np.minimum(starts[:, None] + cols[None, :], len(arr) - 1)
-    rows = arr[idx]
+    rows = arr[np.minimum(starts[:, None] + cols[None, :], len(arr) - 1)]
     frame_len = HEADER_LEN + plen
-    rows = np.where(cols[None, :] < (frame_len + CRC_LEN)[:, None], rows, 0).astype(np.uint8)
+    rows[cols[None, :] >= (frame_len + CRC_LEN)[:, None]] = 0
     r = np.arange(len(starts))
     wire_crc = rows[r, frame_len].astype(np.uint16) | rows[r, frame_len + 1].astype(np.uint16) << 8
-    crc_in = np.where(cols[None, 1:HEADER_LEN + width] < frame_len[:, None], rows[:, 1:HEADER_LEN + width], 0)
-    ok = crc_rows(crc_in.astype(np.uint8), frame_len - 1, layout.crc_extra) == wire_crc
-    payload = np.ascontiguousarray(crc_in[ok, HEADER_LEN - 1:], dtype=np.uint8)
-    fields = payload.view(layout.dtype).reshape(-1)
+    ok = _frame_crcs(buf, rows, starts, frame_len, layout.crc_extra) == wire_crc
     good = rows[ok]
+    payload = good[:, HEADER_LEN:HEADER_LEN + width]
+    payload[cols[None, :width] >= plen[ok, None]] = 0          # the CRC bytes of a truncated payload
+    fields = np.ascontiguousarray(payload).view(layout.dtype).reshape(-1)
     out = np.zeros(len(fields), dtype=decoded_dtype(layout))
     out["sysid"] = good[:, 5]
     out["compid"] = good[:, 6]
@@ -317,17 +331,16 @@ def _decode_group(arr: np.ndarray, starts: np.ndarray, layout: Layout) -> tuple[
     out["offset"] = starts[ok]
     for f in layout.fields:
         out[f] = fields[f]
-    return out, starts[~ok].tolist()
+    return out, starts[ok] + frame_len[ok] + CRC_LEN, int((~ok).sum())
 
 
-def _rest(buf: bytes, spans: list[tuple[int, int]], bad: set[int]) -> bytes:
-    """Every byte of `buf` outside the decoded frames, in order (a hot frame with a bad CRC stays in)."""
-    pieces = []
-    at = 0
-    for start, end in spans:
-        if start in bad:
-            continue
-        pieces.append(buf[at:start])
-        at = end
-    pieces.append(buf[at:])
-    return b"".join(pieces)
+def _rest(buf: bytes, arr: np.ndarray, spans: list[tuple[np.ndarray, np.ndarray]]) -> bytes:
+    """Every byte of `buf` outside the decoded frames (spans: their starts and ends), in order."""
+    if not spans:
+        return buf
+    edges = np.zeros(len(buf) + 1, dtype=np.int8)
+    for starts, ends in spans:
+        edges[starts] += 1
+        edges[ends] -= 1       # an end may be another frame's start: the frames never overlap, the sum stays 0/1
+    inside = np.cumsum(edges[:-1], dtype=np.int8)
+    return arr[inside == 0].tobytes()

@@ -230,3 +230,21 @@ def test_both_crc_paths_equal_pymavlinks_x25crc(rows, crc_extra):
     want = [mavlink.x25crc(r + bytes((crc_extra,))).crc for r in rows]
     assert crc_rows(arr, lengths, crc_extra).tolist() == want
     assert crc_rows_numpy(arr, lengths, crc_extra).tolist() == want
+
+
+def test_without_fastcrc_the_numpy_crc_gives_the_same_frames_and_decode(monkeypatch):
+    import link.batch_codec as bc
+    rng = np.random.default_rng(5)
+    fields = {f: rng.integers(0, 3, size=(40,) + LAYOUTS["SERVO_OUTPUT_RAW"].dtype.fields[f][0].shape)
+              for f in LAYOUTS["SERVO_OUTPUT_RAW"].fields}       # many zeros: many truncated lengths
+    fast = FleetEncoder(np.arange(40), 1).encode("SERVO_OUTPUT_RAW", **fields)
+    bad = bytearray(fast[3])
+    bad[-1] ^= 0x5A
+    buf = fast.data + bytes(bad) + b"\x01\x02"
+    want = decode_buffer(buf)
+    monkeypatch.setattr(bc, "_MCRF4XX", None)
+    assert FleetEncoder(np.arange(40), 1).encode("SERVO_OUTPUT_RAW", **fields).data == fast.data
+    got = decode_buffer(buf)
+    assert got.rest == want.rest == bytes(bad) + b"\x01\x02" and got.bad_crc == want.bad_crc == 1
+    assert got.messages["SERVO_OUTPUT_RAW"].tobytes() == want.messages["SERVO_OUTPUT_RAW"].tobytes()
+    assert len(got.messages["SERVO_OUTPUT_RAW"]) == 40
