@@ -175,8 +175,13 @@ class FleetEncoder:
     type it encodes, as a pymavlink ``MAVLink`` object's ``seq`` is)."""
 
     def __init__(self, sysid, compid) -> None:
-        self.sysid = np.asarray(sysid, dtype=np.uint8).reshape(-1)
-        self.compid = np.broadcast_to(np.asarray(compid, dtype=np.uint8), self.sysid.shape).copy()
+        ids = np.asarray(sysid).reshape(-1)
+        comps = np.broadcast_to(np.asarray(compid), ids.shape)
+        for what, v in (("sysid", ids), ("compid", comps)):
+            if v.dtype.kind not in "ui" or v.size and (v.min() < 0 or v.max() > 255):
+                raise ValueError(f"FleetEncoder: every {what} must be an integer 0..255")
+        self.sysid = ids.astype(np.uint8)
+        self.compid = comps.astype(np.uint8)
         self.seq = np.zeros(self.sysid.shape, dtype=np.uint8)
 
     def __len__(self) -> int:

@@ -248,3 +248,8 @@ def test_without_fastcrc_the_numpy_crc_gives_the_same_frames_and_decode(monkeypa
     assert got.rest == want.rest == bytes(bad) + b"\x01\x02" and got.bad_crc == want.bad_crc == 1
     assert got.messages["SERVO_OUTPUT_RAW"].tobytes() == want.messages["SERVO_OUTPUT_RAW"].tobytes()
     assert len(got.messages["SERVO_OUTPUT_RAW"]) == 40
+
+
+def test_a_sysid_beyond_a_byte_is_refused():
+    with pytest.raises(ValueError, match="sysid must be an integer 0..255"):
+        FleetEncoder(np.array([1, 256]), 1)
