@@ -21,8 +21,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from link.transport import Address, DatagramTransport
 from model import quaternion as quat
 from model.geometry import GRAVITY_M_S2, ned_to_lla
+from model.modes import (ARDUPILOT_COPTER_MODES, PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL, px4_custom_mode,
+                         px4_mode_parts)
 
-AP_MODES = {0: "STABILIZE", 4: "GUIDED", 5: "LOITER", 9: "LAND", 20: "GUIDED_NOGPS"}
+AP_MODES = {ARDUPILOT_COPTER_MODES[name]: name for name in ("STABILIZE", "GUIDED", "LOITER", "LAND", "GUIDED_NOGPS")}
+"""The ArduCopter modes the fake knows, number -> name."""
 PX4_COM_OF_LOSS_T_S = 1.0
 
 
@@ -75,7 +78,7 @@ class FakeSwarm:
         self.max_thrust_n = max_thrust_n
         self.tau = attitude_tau_s
         self.armed = np.zeros(n, dtype=bool)
-        self.mode = np.array([0 if p == "ardupilot" else (3 << 16) for p in self.personalities], dtype=np.int64)
+        self.mode = np.array([0 if p == "ardupilot" else px4_custom_mode(PX4_MAIN_POSCTL) for p in self.personalities], dtype=np.int64)
         self.params = [{"GUID_OPTIONS": 0.0, "SYSID_THISMAV": float(s), "FS_GCS_ENABLE": 0.0, "FS_GCS_TIMEOUT": 5.0,
                         "NAV_DLL_ACT": 0.0, "COM_DL_LOSS_T": 10.0} for s in self.sysids]
         self.refuse = set(refuse_params)
@@ -117,8 +120,8 @@ class FakeSwarm:
 
     def in_control_mode(self, i: int) -> bool:
         if self.personalities[i] == "px4":
-            return (self.mode[i] >> 16) & 0xFF == 6
-        return self.mode[i] in (4, 20)
+            return px4_mode_parts(self.mode[i])[0] == PX4_MAIN_OFFBOARD
+        return self.mode[i] in (ARDUPILOT_COPTER_MODES["GUIDED"], ARDUPILOT_COPTER_MODES["GUIDED_NOGPS"])
 
     # ---- receive ---------------------------------------------------------------------------------
     def _receive(self) -> None:
@@ -188,12 +191,12 @@ class FakeSwarm:
         elif c == mavlink.MAV_CMD_DO_SET_MODE:
             if self.personalities[i] == "px4":
                 main, sub = int(m.param2), int(m.param3)
-                if main == 6 and not self.t_s - self.last_setpoint_t[i] <= PX4_COM_OF_LOSS_T_S:
+                if main == PX4_MAIN_OFFBOARD and not self.t_s - self.last_setpoint_t[i] <= PX4_COM_OF_LOSS_T_S:
                     # as swarm-sitl's PX4 (and PX4's commander): a setpoint newer than COM_OF_LOSS_T, else
                     # TEMPORARILY_REJECTED (the GCS streams on and asks again)
                     self._ack(i, c, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
                     return
-                self.mode[i] = (main << 16) | (sub << 24)
+                self.mode[i] = px4_custom_mode(main, sub)
             else:
                 number = int(m.param2)
                 if number not in AP_MODES:
