@@ -76,7 +76,7 @@ def heat_map(rows: list[dict], losses, delays, path: Path, title: str) -> None:
     im = ax.imshow(np.log10(grid), origin="lower", cmap="viridis", aspect="auto")
     for r in rows:
         i, j = losses.index(r["loss"]), delays.index(r["delay_ms"])
-        text = _cm(r["formation_rms_m"]) if r["outcome"] == "COMPLETE" else (r["outcome"] or "")[:8]
+        text = _cm(r["formation_rms_m"]) if r["outcome"] == "COMPLETE" else (r["outcome"] or "").split(":")[0]
         ax.text(j, i, text, ha="center", va="center", color="white" if _ok(r) else "red", fontsize=8)
     ax.set_xticks(range(len(delays)), [f"{d}" for d in delays])
     ax.set_yticks(range(len(losses)), [f"{100 * x:.0f}" for x in losses])
