@@ -50,12 +50,13 @@ NOTABLE = frozenset({EventKind.FAILSAFE, EventKind.OFF_PADS, EventKind.LOST, Eve
 
 @dataclasses.dataclass(frozen=True)
 class MissionEvent:
+    """What happened (`kind`), at `t_s` (mission time; fleet time before take-off), the line a person reads
+    (`text`), and the vehicle it is about (`sysid`, None for the whole mission)."""
+
     kind: EventKind
     t_s: float
-    """Mission time (fleet time before take-off)."""
     text: str
     sysid: int | None = None
-    """The vehicle it is about, if one."""
 
     def line(self) -> str:
         """As metrics.json keeps it."""
