@@ -78,8 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress line")
     web_commands.add_web_option(r)
     add_safety_arguments(r)
-    r.add_argument("--safety-link-delay", type=float, default=0.1, metavar="S",
-                   help="the safety filter's allowance for the link, vehicle seconds (default 0.1; docs/safety.md)")
+    r.add_argument("--safety-link-delay", type=float, default=0.0, metavar="S",
+                   help="the safety filter's allowance for the link, vehicle seconds (default 0; 0.1 for conflict "
+                        "flights over a network: docs/safety.md)")
 
     c = sub.add_parser("console", help="interactive console (vehicles, arm, mode, formation, param, ...)")
     common(c)

@@ -99,9 +99,10 @@ class MissionConfig:
     record: bool = True
     set_gcs_loss_failsafe: bool = True
     """During setup, set every vehicle's GCS-loss failsafe to land (False: leave it as it is, --keep-failsafes)."""
-    safety_link_delay_s: float = 0.1
-    """The safety filter's allowance (vehicle time) for the link, sample to command to vehicle (docs/safety.md);
-    how far the fleet clock has run past a sample when its command is computed is added."""
+    safety_link_delay_s: float = 0.0
+    """The safety filter's allowance (vehicle time) for the link, sample to command to vehicle (docs/safety.md;
+    0.1 for conflict flights over a network); how far the fleet clock has run past a sample when its command
+    is computed is added."""
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.control_hz <= 400.0:

@@ -390,6 +390,9 @@ def test_leader_loss_hover_the_reformed_swarm_keeps_clear_of_the_silent_leader()
 
 UDP_SPEEDUP = 3.0
 """The scenarios of three or four vehicles fly over UDP at 3x."""
+LINK_ALLOWANCE = ("--safety-link-delay", "0.1")
+"""The conflict flights over UDP allow the filter 0.1 s for the link (docs/safety.md: the default 0 keeps the
+paper's 1 m formations untouched)."""
 
 
 def _udp_meets_every_criterion(m: dict, off_plan: dict) -> None:
@@ -419,7 +422,7 @@ def test_swap_4_over_udp_with_and_without_the_filter(conflict_runs, tmp_path, ca
         assert m["outcome"] == "COLLISION" and m["safety_filter"] is False, m
         assert m["min_pair_distance_m"] < R_SAFE and m["safety_active_fraction"] == 0.0, m
         return
-    m, _ = fly_over_udp(tmp_path, capsys, "swap-4", UDP_SPEEDUP, "ardupilot,px4")
+    m, _ = fly_over_udp(tmp_path, capsys, "swap-4", UDP_SPEEDUP, "ardupilot,px4", LINK_ALLOWANCE)
     _udp_meets_every_criterion(m, conflict_runs("swap-4", False).metrics)
 
 
@@ -436,5 +439,5 @@ def test_conflict_scenario_over_udp_with_the_filter(conflict_runs, tmp_path, cap
     allowance for the link (docs/safety.md)."""
     from tests.test_gcs_e2e import fly_over_udp
 
-    m, _ = fly_over_udp(tmp_path, capsys, name, speedup, "ardupilot,px4")
+    m, _ = fly_over_udp(tmp_path, capsys, name, speedup, "ardupilot,px4", LINK_ALLOWANCE)
     _udp_meets_every_criterion(m, conflict_runs(name, False).metrics)
