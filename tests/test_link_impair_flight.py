@@ -56,9 +56,8 @@ def test_an_impaired_flight_is_bit_exact_across_runs():
     a, b = fly(spec, seed=3, t_max_s=14.0), fly(spec, seed=3, t_max_s=14.0)
     assert np.array_equal(np.array(a.positions), np.array(b.positions))
     assert a.mission.events == b.mission.events and a.mission.commands_sent == b.mission.commands_sent
-    c = fly(spec, seed=4, t_max_s=14.0)
-    assert not np.array_equal(np.array(a.positions), np.array(c.positions))  # the seed matters
-    for h in (a, b, c):
+    assert a.mission.phase.value == "fly" and a.swarm.t_s >= 13.9  # it flew (the seed matters: test_link_impair)
+    for h in (a, b):
         h.close()
 
 
