@@ -90,6 +90,13 @@ def _non_negative(name: str, value) -> float:
     return v
 
 
+def _validate_fields(obj, *, vec3=(), non_negative=(), finite=()) -> None:
+    """A frozen dataclass's fields checked and normalised in place (``__post_init__``)."""
+    for checks, names in ((_finite_vec3, vec3), (_non_negative, non_negative), (_finite, finite)):
+        for name in names:
+            object.__setattr__(obj, name, checks(name, getattr(obj, name)))
+
+
 # ---------------------------------------------------------------------------------------------------------
 # the quintic
 
@@ -180,8 +187,19 @@ def _yaw_eval(yaw_start_rad: float, yaw_delta_rad: float, t_s: np.ndarray, durat
     return yaw_start_rad + yaw_delta_rad * s, yaw_delta_rad * ds, yaw_delta_rad * dds
 
 
+class _Turning:
+    """What both segment kinds share: a yaw turned by ``yaw_delta_rad`` from ``yaw_start_rad``."""
+
+    yaw_start_rad: float
+    yaw_delta_rad: float
+
+    @property
+    def yaw_end_rad(self) -> float:
+        return self.yaw_start_rad + self.yaw_delta_rad
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
-class MinJerkSegment:
+class MinJerkSegment(_Turning):
     """Straight line from ``start_ned_m`` to ``end_ned_m`` in ``duration_s``, rest to rest (quintic).
 
     Yaw goes from ``yaw_start_rad`` by ``yaw_delta_rad`` (already the short way; see `min_jerk_segment`)
@@ -198,11 +216,8 @@ class MinJerkSegment:
     kind = "min-jerk"
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "start_ned_m", _finite_vec3("start_ned_m", self.start_ned_m))
-        object.__setattr__(self, "end_ned_m", _finite_vec3("end_ned_m", self.end_ned_m))
-        object.__setattr__(self, "duration_s", _non_negative("duration_s", self.duration_s))
-        object.__setattr__(self, "yaw_start_rad", _finite("yaw_start_rad", self.yaw_start_rad))
-        object.__setattr__(self, "yaw_delta_rad", _finite("yaw_delta_rad", self.yaw_delta_rad))
+        _validate_fields(self, vec3=("start_ned_m", "end_ned_m"), non_negative=("duration_s",),
+                         finite=("yaw_start_rad", "yaw_delta_rad"))
         if self.duration_s == 0.0 and (self.length_m > 0.0 or self.yaw_delta_rad != 0.0):
             raise ValueError(
                 f"segment {self.name!r}: a zero duration cannot move {self.length_m:.3g} m "
@@ -212,10 +227,6 @@ class MinJerkSegment:
     @property
     def length_m(self) -> float:
         return float(np.linalg.norm(self.end_ned_m - self.start_ned_m))
-
-    @property
-    def yaw_end_rad(self) -> float:
-        return self.yaw_start_rad + self.yaw_delta_rad
 
     def _evaluate(self, t_s: np.ndarray) -> _Eval:
         """Reference at times ``t_s`` (m,) since the segment start (clipped to [0, T])."""
@@ -238,7 +249,7 @@ class MinJerkSegment:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class HoldSegment:
+class HoldSegment(_Turning):
     """Stay at ``pos_ned_m`` for ``duration_s``; yaw held, or turned by ``yaw_delta_rad`` (quintic)."""
 
     pos_ned_m: np.ndarray
@@ -250,10 +261,8 @@ class HoldSegment:
     kind = "hold"
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "pos_ned_m", _finite_vec3("pos_ned_m", self.pos_ned_m))
-        object.__setattr__(self, "duration_s", _non_negative("duration_s", self.duration_s))
-        object.__setattr__(self, "yaw_start_rad", _finite("yaw_start_rad", self.yaw_start_rad))
-        object.__setattr__(self, "yaw_delta_rad", _finite("yaw_delta_rad", self.yaw_delta_rad))
+        _validate_fields(self, vec3=("pos_ned_m",), non_negative=("duration_s",),
+                         finite=("yaw_start_rad", "yaw_delta_rad"))
         if self.duration_s == 0.0 and self.yaw_delta_rad != 0.0:
             raise ValueError(f"segment {self.name!r}: a zero duration cannot turn {self.yaw_delta_rad:.3g} rad")
 
@@ -268,10 +277,6 @@ class HoldSegment:
     @property
     def length_m(self) -> float:
         return 0.0
-
-    @property
-    def yaw_end_rad(self) -> float:
-        return self.yaw_start_rad + self.yaw_delta_rad
 
     def _evaluate(self, t_s: np.ndarray) -> _Eval:
         m = t_s.shape[0]
