@@ -21,22 +21,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from bench import write_json
 from link.batch_codec import LAYOUTS, FleetEncoder, decode_buffer
+from link.transport import LastWrite
 
 REPEATS = 5
 SIZES = (3, 100, 250, 1000)
 CLOCK = time.process_time
 TELEMETRY = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATTITUDE", "SERVO_OUTPUT_RAW")
 GCS_HOT = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "SERVO_OUTPUT_RAW", "HEARTBEAT")
-
-
-class _Sink:
-    __slots__ = ("buf",)
-
-    def __init__(self) -> None:
-        self.buf = b""
-
-    def write(self, data) -> None:
-        self.buf = data
 
 
 def _fields(name: str, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -70,7 +61,7 @@ def _median_us(fn, frames: int) -> float:
 def measure_encode(n: int, names: tuple[str, ...], rng: np.random.Generator) -> dict:
     fields = {name: _fields(name, n, rng) for name in names}
     enc = FleetEncoder(np.arange(1, n + 1) % 256, 1)
-    sinks = [_Sink() for _ in range(n)]
+    sinks = [LastWrite() for _ in range(n)]
     mavs = [mavlink.MAVLink(s, srcSystem=(i + 1) % 256, srcComponent=1) for i, s in enumerate(sinks)]
     klasses = {name: mavlink.mavlink_map[LAYOUTS[name].msgid] for name in names}
     args = {name: [_records(fields[name], i, klasses[name]) for i in range(n)] for name in names}

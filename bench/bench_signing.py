@@ -20,21 +20,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from bench import write_json
 from link.signing import Signing, key_from_text, timestamp_at
+from link.transport import LastWrite
 
 REPEATS = 5
 FRAMES = 20_000
 CLOCK = time.process_time
 KEY = key_from_text("bench")
-
-
-class _Sink:
-    __slots__ = ("buf",)
-
-    def __init__(self) -> None:
-        self.buf = b""
-
-    def write(self, data) -> None:
-        self.buf = data
 
 
 def _messages(mav) -> dict[str, object]:
@@ -55,8 +46,8 @@ def _median_us(fn, n: int) -> float:
 def measure(frames: int = FRAMES) -> list[dict]:
     rows = []
     t0_unix = 1.75e9
-    for name in _messages(mavlink.MAVLink(_Sink())):
-        sink = _Sink()
+    for name in _messages(mavlink.MAVLink(LastWrite())):
+        sink = LastWrite()
         mav = mavlink.MAVLink(sink, srcSystem=1, srcComponent=1)
         msg = _messages(mav)[name]
         tx = Signing(KEY, timestamp=timestamp_at(t0_unix))
@@ -117,7 +108,7 @@ def measure_gcs_receive(n_vehicles: int = 100, ticks: int = 60) -> list[dict]:
     rows = []
     base = None
     for signed in (False, True):
-        sinks = [_Sink() for _ in range(n_vehicles)]
+        sinks = [LastWrite() for _ in range(n_vehicles)]
         mavs = [mavlink.MAVLink(s, srcSystem=1 + i, srcComponent=1) for i, s in enumerate(sinks)]
         tx = [Signing(KEY if signed else bytes(32), timestamp=timestamp_at(1.75e9)) for _ in range(n_vehicles)]
         datagrams = []

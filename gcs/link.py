@@ -75,7 +75,8 @@ from link.signing import (MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningE
 from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport, line_rate_bytes_s,
                          parse_serial_device)
 from link.tables import BoundedTable
-from link.transport import Address, DatagramTransport, MemoryNetwork, TransportError, UdpTransport, parse_host_port
+from link.transport import (Address, DatagramTransport, LastWrite, MemoryNetwork, TransportError, UdpTransport,
+                            parse_host_port)
 
 GCS_SYSID_DEFAULT = 255
 GCS_COMPID_DEFAULT = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190, as MAVProxy
@@ -469,18 +470,6 @@ def _warn_stderr(text: str) -> None:
     print(f"swarm-gcs: warning: {text}", file=sys.stderr, flush=True)
 
 
-class _Sink:
-    """The 'file' of the encoding MAVLink object: keeps the last packed frame."""
-
-    __slots__ = ("buf",)
-
-    def __init__(self) -> None:
-        self.buf = b""
-
-    def write(self, data: bytes) -> None:
-        self.buf = data
-
-
 @dataclasses.dataclass
 class LinkCounters:
     frames_received: int = 0
@@ -530,7 +519,7 @@ class GcsLink:
             raise LinkError(f"GCS sysid must be 1..255, got {sysid}")
         self.channels = channels
         self.tlog = tlog
-        self._sink = _Sink()
+        self._sink = LastWrite()
         self.mav = mavlink.MAVLink(self._sink, srcSystem=sysid, srcComponent=compid)
         self.sysid = sysid
         self.compid = compid

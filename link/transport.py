@@ -33,6 +33,19 @@ class DatagramTransport(Protocol):
     def close(self) -> None: ...
 
 
+class LastWrite:
+    """A file-like object that keeps the last bytes written to it: the 'file' a pymavlink MAVLink object
+    packs each frame into, when the caller sends the frame itself."""
+
+    __slots__ = ("buf",)
+
+    def __init__(self) -> None:
+        self.buf = b""
+
+    def write(self, data) -> None:
+        self.buf = bytes(data)
+
+
 def parse_host_port(text: str) -> Address:
     """'HOST:PORT' -> (host, port), with a clear error."""
     host, sep, port = text.rpartition(":")

@@ -18,7 +18,7 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from link.transport import Address, DatagramTransport
+from link.transport import Address, DatagramTransport, LastWrite
 from model import quaternion as quat
 from model.geometry import GRAVITY_M_S2, ned_to_lla
 from model.modes import (ARDUPILOT_COPTER_MODES, PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL, px4_custom_mode,
@@ -27,14 +27,6 @@ from model.modes import (ARDUPILOT_COPTER_MODES, PX4_MAIN_OFFBOARD, PX4_MAIN_POS
 AP_MODES = {ARDUPILOT_COPTER_MODES[name]: name for name in ("STABILIZE", "GUIDED", "LOITER", "LAND", "GUIDED_NOGPS")}
 """The ArduCopter modes the fake knows, number -> name."""
 PX4_COM_OF_LOSS_T_S = 1.0
-
-
-class _Sink:
-    def __init__(self) -> None:
-        self.buf = b""
-
-    def write(self, b: bytes) -> None:
-        self.buf = b
 
 
 class FakeSwarm:
@@ -59,7 +51,7 @@ class FakeSwarm:
         self.peers: list[dict[Address, None]] = [dict() for _ in range(n)]
         self.personalities = personalities or ["ardupilot"] * n
         self.sysids = [sysid_base + i for i in range(n)]
-        self.sinks = [_Sink() for _ in range(n)]
+        self.sinks = [LastWrite() for _ in range(n)]
         self.enc = [mavlink.MAVLink(self.sinks[i], srcSystem=self.sysids[i], srcComponent=1) for i in range(n)]
         self.dec = []
         for _ in range(n):

@@ -14,25 +14,18 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from link.signing import (EPOCH_2015_UNIX_S, NEW_STREAM_WINDOW, OFF_KEY, RESUME_MARGIN, Signing, SigningError,
                           Verdict, default_state_path, key_file_warning, key_from_text, load_key, load_state,
                           resume_timestamp, save_state, timestamp_at)
+from link.transport import LastWrite
 
 KEY = key_from_text("correct horse battery staple")
 OTHER = key_from_text("another passphrase")
 PROPS = settings(max_examples=60, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-class _Sink:
-    def __init__(self) -> None:
-        self.buf = b""
-
-    def write(self, data) -> None:
-        self.buf = bytes(data)
-
-
 class Sender:
     """A pymavlink system signing with `key` through link.signing (or unsigned, key None)."""
 
     def __init__(self, key: bytes | None, timestamp: int, sysid: int = 1, compid: int = 1, link_id: int = 0):
-        self.sink = _Sink()
+        self.sink = LastWrite()
         self.mav = mavlink.MAVLink(self.sink, srcSystem=sysid, srcComponent=compid)
         self.signing = Signing(key if key is not None else OFF_KEY, timestamp=timestamp, link_id=link_id)
 
@@ -340,7 +333,7 @@ def test_setup_signing_refused_while_armed_and_the_off_key():
     net = MemoryNetwork()
     ep = MavlinkEndpoint(net.endpoint(("veh", 1)), 1, gcs_address=("gcs", 2))
     gcs = net.endpoint(("gcs", 2))
-    mav = mavlink.MAVLink(_Sink(), 255, 190)
+    mav = mavlink.MAVLink(LastWrite(), 255, 190)
     armed = {"v": True}
     ep.is_armed = lambda: armed["v"]
     mav.send(mav.setup_signing_encode(1, 1, KEY, 123))

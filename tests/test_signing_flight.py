@@ -13,19 +13,12 @@ from gcs import report
 from gcs.console import Console
 from gcs.link import TlogWriter
 from link.signing import Signing, key_from_text
+from link.transport import LastWrite
 from scenarios.spec import load
 from tests import harness
 
 KEY = key_from_text("swarm key")
 WRONG = key_from_text("not the swarm key")
-
-
-class _Sink:
-    def __init__(self) -> None:
-        self.buf = b""
-
-    def write(self, data) -> None:
-        self.buf = bytes(data)
 
 
 def _first_frame(datagram: bytes) -> bytes:
@@ -44,8 +37,8 @@ class Attacker:
     KINDS = ("unsigned", "wrong_key", "bitflip", "future", "past", "replay")
 
     def __init__(self, sysid: int, compid: int, clock) -> None:
-        self.plain = mavlink.MAVLink(_Sink(), srcSystem=sysid, srcComponent=compid)
-        self.keyed = mavlink.MAVLink(_Sink(), srcSystem=sysid, srcComponent=compid)
+        self.plain = mavlink.MAVLink(LastWrite(), srcSystem=sysid, srcComponent=compid)
+        self.keyed = mavlink.MAVLink(LastWrite(), srcSystem=sysid, srcComponent=compid)
         self.wrong = Signing(WRONG, clock=clock)
         self.clock = clock
         self.counts = dict.fromkeys(self.KINDS, 0)
@@ -255,7 +248,7 @@ def test_setup_signing_from_the_console_and_the_tlog_never_holds_a_key(tmp_path)
     # an attacker's SETUP_SIGNING (unsigned, or signed with its own key) cannot take the vehicles over
     evil = h.network.endpoint(("evil", 1))
     for key in (None, WRONG):
-        mav = mavlink.MAVLink(_Sink(), srcSystem=255, srcComponent=190)
+        mav = mavlink.MAVLink(LastWrite(), srcSystem=255, srcComponent=190)
         msg = mav.setup_signing_encode(0, 0, WRONG, 0)
         if key is None:
             mav.send(msg)
@@ -287,7 +280,7 @@ def test_setup_signing_from_the_console_and_the_tlog_never_holds_a_key(tmp_path)
 
 def test_tlog_writer_strips_setup_signing(tmp_path):
     w = TlogWriter(tmp_path / "t.tlog", wall_clock=lambda: 1.0)
-    mav = mavlink.MAVLink(_Sink(), 255, 190)
+    mav = mavlink.MAVLink(LastWrite(), 255, 190)
     for msg in (mav.heartbeat_encode(6, 8, 0, 0, 4), mav.setup_signing_encode(1, 1, KEY, 5)):
         for sign in (False, True):
             (Signing(KEY).send if sign else lambda m, x: m.send(x))(mav, msg)
