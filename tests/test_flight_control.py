@@ -84,8 +84,9 @@ def _heavy_modules_after(setup: str) -> list[str]:
 
 @pytest.mark.timeout(60)
 def test_start_up_does_not_import_python_control():
-    """The vehicles', the ground station's and the offline runner's start-up designs come from the cache; the
-    ground station loads no numba either (only the vehicles' and the offline runner's kernels need it)."""
+    """The vehicles', the ground station's and the offline runner's start-up designs come from the cache.  (The
+    ground station loads numba since its safety filter's dual ascent is a compiled kernel, flight/safety_kernel.py,
+    cached on disk like the others; python-control stays out of every start-up.)"""
     everything = ("import agents.cli, gcs.cli, scenarios.cli\n"
                   "from flight.fleet_control import FleetController\n"
                   "FleetController()\n"
@@ -94,7 +95,8 @@ def test_start_up_does_not_import_python_control():
                   "agents.cli.build_swarm(agents.cli.make_parser().parse_args(['-n', '2', '--gcs', 'none']))\n"
                   "OfflineSwarm(load('paper-s1'))")
     assert "control" not in _heavy_modules_after(everything)
-    assert _heavy_modules_after("import gcs.cli\nfrom flight.fleet_control import FleetController\nFleetController()") == []
+    assert _heavy_modules_after("import gcs.cli\nfrom flight.fleet_control import FleetController\nFleetController()") \
+        == ["numba"]
 
 
 @pytest.mark.timeout(20)
