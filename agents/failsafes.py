@@ -63,9 +63,15 @@ class Failsafes:
                 sp.attitude_timed_out()
                 fw.statustext(mavlink.MAV_SEVERITY_WARNING, "Guided setpoint timeout: level, hold alt")
         if b is Behaviour.OFFBOARD and t_s - sp.any_t_s > params["COM_OF_LOSS_T"]:
-            fw.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, hold")
-            modes.set_mode(p.navigator_hold_mode, announce=False)
-            self.offboard_lost_s = t_s
+            action = p.offboard_loss_actions.get(int(params[p.offboard_loss_param]))
+            fw.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: offboard lost, {(action or 'hold').lower()}")
+            if action == "DISARM":
+                modes.disarm("offboard lost")
+                sp.off()
+                return
+            modes.set_mode(action or p.navigator_hold_mode, announce=False)
+            if action is None:
+                self.offboard_lost_s = t_s  # hold, then land after QS_OFL_LAND_T
         if self.offboard_lost_s is not None and modes.mode == p.navigator_hold_mode and fw.land.flying:
             if t_s - self.offboard_lost_s >= params["QS_OFL_LAND_T"]:
                 fw.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, land")

@@ -251,6 +251,11 @@ class Personality:
     when landing in LAND, RTL or a mission's landing, otherwise after `disarm_delay` (ArduCopter)."""
     gcs_loss_enable_param: str
     gcs_loss_timeout_param: str
+    offboard_loss_param: str | None
+    """The offboard-loss action parameter (PX4's COM_OBL_RC_ACT; its values in `offboard_loss_actions`)."""
+    offboard_loss_actions: dict[int, str]
+    """Offboard-loss parameter value -> a mode name or DISARM; values not listed: `navigator_hold_mode`, then
+    `land_mode` after QS_OFL_LAND_T (PX4's position, altitude and manual modes need RC, which is not simulated)."""
 
     def custom_mode(self, mode_name: str) -> int:
         return self.modes[mode_name]
@@ -386,6 +391,8 @@ ARDUPILOT = Personality(
     land_disarm_param=None,
     gcs_loss_enable_param="FS_GCS_ENABLE",
     gcs_loss_timeout_param="FS_GCS_TIMEOUT",
+    offboard_loss_param=None,
+    offboard_loss_actions={},
 )
 
 _PX4_FAST = 50.0
@@ -411,7 +418,7 @@ PX4 = Personality(
         _p("COM_OF_LOSS_T", 1.0, False, 0.0, 60.0, "s without offboard setpoints before the offboard failsafe"),
         _p("QS_OF_STRICT", 0, True, 0, 1, "QuadSwarm: 1 = OFFBOARD only after > 1 s of setpoints at > 2 Hz (PX4's "
            "documented rule); 0 = one setpoint newer than COM_OF_LOSS_T (PX4's code)"),
-        _p("COM_OBL_RC_ACT", 0, True, 0, 7, "offboard-loss action (all values: hold, then land)"),
+        _p("COM_OBL_RC_ACT", 0, True, 0, 7, "offboard-loss action: 3 return, 4 land, 6/7 disarm; else hold, land"),
         _p("QS_OFL_LAND_T", 5.0, False, 0.0, 600.0, "QuadSwarm: s of hold after offboard loss before landing"),
         _p("COM_DISARM_LAND", 2.0, False, -1.0, 20.0, "s after landing before auto-disarm (<= 0 never)"),
         _p("COM_DISARM_PRFLT", 10.0, False, -1.0, 20.0, "s armed on the ground without takeoff before disarm"),
@@ -473,6 +480,10 @@ PX4 = Personality(
     land_disarm_param="COM_DISARM_LAND",
     gcs_loss_enable_param="NAV_DLL_ACT",
     gcs_loss_timeout_param="COM_DL_LOSS_T",
+    # PX4 commander's offboard-loss actions (COM_OBL_RC_ACT): 3 Return, 4 Land, 6 Terminate, 7 Disarm; 0..2
+    # (position, altitude, manual: they need RC) and 5 Hold: hold, then land
+    offboard_loss_param="COM_OBL_RC_ACT",
+    offboard_loss_actions={3: "RTL", 4: "LAND", 6: "DISARM", 7: "DISARM"},
 )
 
 PERSONALITIES = {"ardupilot": ARDUPILOT, "px4": PX4}

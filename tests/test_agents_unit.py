@@ -240,9 +240,10 @@ def test_pacing_loop_follows_the_injected_clock():
     assert math.isfinite(float(np.sum(h.swarm.fleet.state.pos_ned_m)))
 
 
-@pytest.mark.timeout(30)
-def test_px4_offboard_loss_holds_after_com_of_loss_t_then_lands():
-    h = Harness(personalities=(P.PX4,))
+def _px4_in_offboard_then_silent(**config) -> tuple[Harness, float]:
+    """A PX4 vehicle flown in OFFBOARD at 1.5 m by a 20 Hz position stream, then the stream stops: the harness and
+    the time of the last setpoint, once the vehicle left OFFBOARD."""
+    h = Harness(personalities=(P.PX4,), **config)
     h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     sp = lambda: h.send(h.enc.set_position_target_local_ned_encode(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
                                                                    0b110111111000, 0, 0, -1.5, 0, 0, 0, 0, 0, 0, 0, 0))
@@ -261,12 +262,25 @@ def test_px4_offboard_loss_holds_after_com_of_loss_t_then_lands():
     t_last = h.vehicle().setpoints.any_t_s
     while h.vehicle().mode == "OFFBOARD":
         h.step(0.005)
+    return h, t_last
+
+
+@pytest.mark.timeout(30)
+def test_px4_offboard_loss_holds_after_com_of_loss_t_then_lands():
+    h, t_last = _px4_in_offboard_then_silent()
     assert h.swarm.t_s - t_last == pytest.approx(1.0, abs=0.02)  # COM_OF_LOSS_T
     assert h.vehicle().mode == "HOLD"
     h.step(4.9)
     assert h.vehicle().mode == "HOLD" and h.z() == pytest.approx(-1.5, abs=0.05)
     h.step(0.2)
     assert h.vehicle().mode == "LAND"  # QS_OFL_LAND_T after the loss
+
+
+@pytest.mark.timeout(30)
+def test_px4_offboard_loss_action_com_obl_rc_act_return():
+    h, t_last = _px4_in_offboard_then_silent(param_overrides={"COM_OBL_RC_ACT": 3})
+    assert h.swarm.t_s - t_last == pytest.approx(1.0, abs=0.02)  # COM_OF_LOSS_T
+    assert h.vehicle().mode == "RTL" and "Failsafe: offboard lost, rtl" in h.vehicle().events[-1]
 
 
 _FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32), st.sampled_from([0.0, 0.5, 1.0, -1.0]))
