@@ -430,7 +430,6 @@ PX4 = Personality(
         _p("MPC_Z_VEL_MAX_UP", 3.0, False, 0.5, 8.0, "largest climb rate, m/s"),
         _p("MPC_Z_VEL_MAX_DN", 1.5, False, 0.5, 4.0, "largest descent rate, m/s"),
         _p("MPC_LAND_SPEED", 0.7, False, 0.6, 4.0, "landing descent rate, m/s"),
-        _p("MPC_TILTMAX_AIR", 45.0, False, 20.0, 89.0, "largest lean angle, deg"),
         _p("RTL_RETURN_ALT", 60.0, False, 0.0, 150.0, "RTL return altitude, m"),
         _p("QS_STREAM_HZ", _PX4_FAST, False, 0.0, 400.0, "QuadSwarm: rate of the default fast GCS-link streams"),
         _p("BAT1_CAPACITY", 1000, False, 1, 100000, "battery capacity, mAh"),
