@@ -18,6 +18,7 @@ import dataclasses
 import enum
 import math
 import struct
+from typing import NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -118,70 +119,23 @@ class Command:
     src_compid: int
 
 
-@dataclasses.dataclass(frozen=True)
-class SetModeMessage:
-    """The deprecated SET_MODE: base mode and custom mode, as sent."""
-
-    base_mode: int
-    custom_mode: int
-
-
-@dataclasses.dataclass(frozen=True)
-class ParamRequestList:
-    pass
-
-
-@dataclasses.dataclass(frozen=True)
-class ParamRequestRead:
-    index: int
-    name: str
-
-
-@dataclasses.dataclass(frozen=True)
-class ParamSet:
-    """PARAM_SET: the name and the float and type as sent (`param_value_from_wire` reads them)."""
-
-    name: str
-    wire_value: float
-    wire_type: int
-
-
-@dataclasses.dataclass(frozen=True)
-class DataStreamRequest:
-    """ArduPilot's REQUEST_DATA_STREAM: a stream group (MAV_DATA_STREAM_*), its rate, Hz (0: stop)."""
-
-    stream_id: int
-    rate_hz: float
-
-
-@dataclasses.dataclass(frozen=True)
-class TimesyncRequest:
-    ts1: int
-
-
-@dataclasses.dataclass(frozen=True)
-class FileTransferRequest:
-    """A MAVFTP request (the firmware answers every one with a NAK)."""
-
-    seq: int
-    session: int
-    opcode: int
-    src_sysid: int
-    src_compid: int
-
-
-@dataclasses.dataclass(frozen=True)
-class RcOverride:
-    """RC_CHANNELS_OVERRIDE channels 1..4, us (0 and 65535: released / ignored)."""
-
-    channels_us: tuple[int, int, int, int]
-
-
-@dataclasses.dataclass(frozen=True)
-class MissionProtocol:
-    """A mission-protocol message, passed whole to `agents.mission.MissionStore` (its own protocol)."""
-
-    msg: object
+# The small ones, one line each (typed tuples: compared, hashed and dispatched by type like the dataclasses above)
+SetModeMessage = NamedTuple("SetModeMessage", [("base_mode", int), ("custom_mode", int)])
+"""The deprecated SET_MODE: base mode and custom mode, as sent."""
+ParamRequestList = NamedTuple("ParamRequestList", [])
+ParamRequestRead = NamedTuple("ParamRequestRead", [("index", int), ("name", str)])
+ParamSet = NamedTuple("ParamSet", [("name", str), ("wire_value", float), ("wire_type", int)])
+"""PARAM_SET: the name, and the float and type as sent (`param_value_from_wire` reads them)."""
+DataStreamRequest = NamedTuple("DataStreamRequest", [("stream_id", int), ("rate_hz", float)])
+"""ArduPilot's REQUEST_DATA_STREAM: a stream group (MAV_DATA_STREAM_*), its rate, Hz (0: stop)."""
+TimesyncRequest = NamedTuple("TimesyncRequest", [("ts1", int)])
+FileTransferRequest = NamedTuple("FileTransferRequest", [("seq", int), ("session", int), ("opcode", int),
+                                                         ("src_sysid", int), ("src_compid", int)])
+"""A MAVFTP request (the firmware answers every one with a NAK)."""
+RcOverride = NamedTuple("RcOverride", [("channels_us", tuple)])
+"""RC_CHANNELS_OVERRIDE channels 1..4, us (0 and 65535: released / ignored)."""
+MissionProtocol = NamedTuple("MissionProtocol", [("msg", object)])
+"""A mission-protocol message, passed whole to `agents.mission.MissionStore` (its own protocol)."""
 
 
 # ---- decoding -------------------------------------------------------------------------------------------

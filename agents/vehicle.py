@@ -105,30 +105,13 @@ class Vehicle:
         self.mission_flight = MissionFlight(self, self.mission)
         self.modes.set_mode(self.modes.mode, announce=False)
 
-    # ---- what others read ----------------------------------------------------------------------------------
-    @property
-    def armed(self) -> bool:
-        return self.modes.armed
-
-    @property
-    def mode(self) -> str:
-        return self.modes.mode
-
-    @property
-    def flying(self) -> bool:
-        return self.land.flying
-
-    @property
-    def system_status(self) -> int:
-        return self.modes.system_status
-
-    @property
-    def landed_state(self):
-        return self.land.landed_state
-
-    @property
-    def link_counters(self):
-        return self.endpoint.counters
+    # ---- what others read (each field's owner is the room named) --------------------------------------------
+    armed = property(lambda self: self.modes.armed)
+    mode = property(lambda self: self.modes.mode)
+    system_status = property(lambda self: self.modes.system_status)
+    flying = property(lambda self: self.land.flying)
+    landed_state = property(lambda self: self.land.landed_state)
+    link_counters = property(lambda self: self.endpoint.counters)
 
     # ---- parameters ------------------------------------------------------------------------------------
     def add_params(self, specs, values: dict[str, float]) -> None:

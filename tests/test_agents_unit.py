@@ -51,6 +51,12 @@ class Harness:
         assert len(acks) == 1
         return acks[0].result
 
+    def guided_takeoff(self, alt_m: float, sysid=1) -> None:
+        """ArduPilot: GUIDED, arm, NAV_TAKEOFF to alt_m (each command acknowledged in its own 10 ms)."""
+        self.command(sysid, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+        self.command(sysid, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        self.command(sysid, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m)
+
     def vehicle(self, sysid=1):
         return self.swarm.vehicles[sysid - 1]
 
@@ -122,9 +128,7 @@ def test_guid_options_bit_3_switches_climb_rate_to_normalised_thrust():
 def test_gcs_failsafe_lands_after_fs_gcs_timeout():
     h = Harness(param_overrides={"FS_GCS_ENABLE": 5})
     hb = lambda: h.send(h.enc.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
-    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
-    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)
+    h.guided_takeoff(2.0)
     h.step(4.0, every=hb)
     assert h.z() == pytest.approx(-2.0, abs=0.05)
     hb()
@@ -333,9 +337,7 @@ def _random_message(draw, enc):
 @given(st.data())
 def test_random_valid_messages_never_raise_and_never_poison_the_loops(data):
     h = Harness(n=2, personalities=(P.ARDUPILOT, P.PX4))
-    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
-    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0)
+    h.guided_takeoff(1.0)
     h.step(0.5)
     for _ in range(30):
         msg = _random_message(data.draw, h.enc)
@@ -376,9 +378,7 @@ def test_global_position_and_home_are_the_world_origin_plus_the_spawn_point():
 @pytest.mark.timeout(20)
 def test_ardupilot_limits_attitude_targets_to_angle_max():
     h = Harness(param_overrides={"ANGLE_MAX": 2000})
-    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
-    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0)
+    h.guided_takeoff(3.0)
     h.step(3.0)
     pitch = math.radians(-40)
     q = [math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0]
@@ -391,9 +391,7 @@ def test_ardupilot_limits_attitude_targets_to_angle_max():
 @pytest.mark.timeout(30)
 def test_battery_drains_with_rotor_power_and_reports_critical_then_emergency():
     h = Harness()
-    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
-    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0)
+    h.guided_takeoff(1.0)
     h.step(2.0)
     amps = float(h.swarm.battery.current_a[0])
     assert 1.0 < amps < 10.0  # about 26 W hover on 3S
@@ -430,9 +428,7 @@ def test_rc_override_flies_stabilize_and_alt_hold_by_sticks():
 def test_body_rate_only_setpoints_turn_the_vehicle_at_that_rate():
     from model.quaternion import yaw_of
     h = Harness()
-    h.command(1, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
-    h.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    h.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)
+    h.guided_takeoff(2.0)
     h.step(3.0)
     mask = 0b1000_0000  # attitude ignored, all three body rates given
     sp = lambda: h.send(h.enc.set_attitude_target_encode(0, 1, 1, mask, [1, 0, 0, 0], 0, 0, 0.5, 0.5))
