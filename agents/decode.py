@@ -2,7 +2,7 @@
 
 `decode(msg)` is the only place the firmware reads a wire message's fields: type masks become flags, scaled
 integers become degrees (COMMAND_INT x, y), parameter names lose their NUL padding, PX4's byte-wise integer
-parameters become numbers.  What comes out is plain data (frozen dataclasses below); `agents.vehicle` and its
+parameters become numbers.  What comes out is plain data (frozen dataclasses and typed tuples below); `agents.vehicle` and its
 rooms act on it and never see a pymavlink object.  A message whose content no firmware could act on (NaN where a
 number is needed, no position and no velocity, a non-unit quaternion, absurd body rates, an unknown frame) decodes
 to a `Refused` with its reason (the vehicle counts it in `LinkCounters.refused` and `refused_by`); a message type

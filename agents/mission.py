@@ -1,5 +1,5 @@
 """The MAVLink mission protocol of one vehicle (upload, download, clear, set current), as pure state: messages
-in, messages out, time passed in.  What a stored mission makes the vehicle fly is `agents.vehicle`'s AUTO
+in, messages out, time passed in.  What a stored mission makes the vehicle fly is `agents.mission_flight`'s AUTO
 (ArduPilot) / MISSION (PX4) behaviour; this module holds the items and speaks the protocol.
 
 Personality differences (ArduPilot's AP_Mission and GCS_MAVLink mission handlers, PX4's MavlinkMissionManager):
