@@ -1,6 +1,7 @@
-"""A small fake MAVLink swarm for the GCS's tests that need what the real firmware does not offer (a refusal
-list for PARAM_SET, per-vehicle stream defaults, a point mass cheap enough for attack floods and bench_gcs's
-hundreds of vehicles).  The GCS's closed-loop tests that can, fly the real firmware (tests/harness.py).
+"""A small fake MAVLink swarm for what the real firmware cannot serve: bench/bench_gcs.py, which measures the ground
+station alone (hundreds of point masses cheap enough not to be what is measured), and the GCS's tests that need a
+behaviour swarm-sitl does not produce (a scripted PARAM_SET refusal, per-vehicle stream defaults, attack floods;
+each such test says why in its docstring).  Every other GCS test flies the real firmware (tests/harness.py).
 Where the two meet, the fake answers as swarm-sitl does (an early OFFBOARD: TEMPORARILY_REJECTED).
 
 Each fake vehicle is a MAVLink system on its own transport (pymavlink encodes and decodes), with an ArduPilot
@@ -18,11 +19,16 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from link.transport import Address, DatagramTransport, LastWrite
+from gcs.link import GcsLink
+from gcs.mission import Mission, MissionConfig
+from gcs.station import Station
+from link.transport import Address, DatagramTransport, LastWrite, MemoryNetwork
 from model import quaternion as quat
 from model.geometry import GRAVITY_M_S2, ned_to_lla
 from model.modes import (ARDUPILOT_COPTER_MODES, PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL, px4_custom_mode,
                          px4_mode_parts)
+from scenarios.mission import build_plan
+from tests.clock import SimClock
 
 AP_MODES = {ARDUPILOT_COPTER_MODES[name]: name for name in ("STABILIZE", "GUIDED", "LOITER", "LAND", "GUIDED_NOGPS")}
 """The ArduCopter modes the fake knows, number -> name."""
@@ -269,3 +275,15 @@ class FakeSwarm:
                 mavlink.MAV_LANDED_STATE_IN_AIR
             return e.extended_sys_state_encode(0, landed)
         return e.system_time_encode(0, tb)
+
+
+def fake_rig(spec, personalities=None):
+    """A ground station (Station + Mission) and a FakeSwarm of the scenario's vehicles on an in-memory network:
+    (station, swarm, clock, mission), stepped by the caller (`swarm.step(dt_s)`, `clock.t = swarm.t_s`,
+    `mission.step(station.poll())`)."""
+    net = MemoryNetwork()
+    clock = SimClock()
+    st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=clock)
+    swarm = FakeSwarm([net.endpoint(("veh", 18570 + i)) for i in range(spec.n_vehicles)], ("gcs", 14550),
+                      personalities=personalities, spawn_ned_m=build_plan(spec).spawn_ned_m)
+    return st, swarm, clock, Mission(st, spec, MissionConfig(control_hz=50.0))

@@ -60,6 +60,20 @@ class Harness:
                 break
         return np.array(self.positions)
 
+    def armed(self) -> list[bool]:
+        """What each simulated vehicle's own firmware says (not the ground station's view)."""
+        return [v.armed for v in self.swarm.vehicles]
+
+    def cut(self, sysid: int) -> None:
+        """From now on the network drops every frame from and to vehicle `sysid` (a vehicle lost: silent and
+        deaf; its own GCS-loss failsafe then lands it)."""
+        addr, deliver = ("veh", 18570 + sysid - 1), self.network._deliver
+
+        def lossy(data, src, dst):
+            return True if addr in (src, dst) else deliver(data, src, dst)
+
+        self.network._deliver = lossy
+
     def close(self) -> None:
         self.station.close()
         self.swarm.close()
@@ -96,15 +110,18 @@ def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_pa
           mission_config: MissionConfig | None = None, param_overrides: dict | None = None,
           signing_key: bytes | None = None, gcs_signing_key=_SAME, allow_unsigned: bool = False,
           unsigned_vehicles: tuple[int, ...] = (), with_mission: bool = True,
-          link_impair: tuple[Impairment | None, Impairment | None] | None = None, impair_seed: int = 0) -> Harness:
+          link_impair: tuple[Impairment | None, Impairment | None] | None = None, impair_seed: int = 0,
+          extra_spawn_ned_m=()) -> Harness:
     """`signing_key`: every vehicle (but the sysids in `unsigned_vehicles`) and the ground station sign with it
     (`gcs_signing_key` gives the ground station another, or None for none); their signing clocks are
     SIGNING_EPOCH_UNIX_S + simulated time.  `link_impair` (up, down): every vehicle's link passes a
     link.impair.ImpairedTransport (in the vehicles' simulated time, one seeded stream per vehicle;
-    `transport.outage(until_s)` cuts it), up = vehicle -> ground station."""
+    `transport.outage(until_s)` cuts it), up = vehicle -> ground station.  `extra_spawn_ned_m`: more vehicles
+    than the scenario needs (sysids after its own), one per pad given."""
     net = MemoryNetwork()
     clock = SimClock()
-    n = spec.n_vehicles
+    spawn_ned_m = np.vstack([build_plan(spec).spawn_ned_m, *[np.reshape(p, (1, 3)) for p in extra_spawn_ned_m]])
+    n = len(spawn_ned_m)
     names = personalities or ["ardupilot"] * n
     swarm_box: list = []
 
@@ -127,7 +144,7 @@ def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_pa
                          signing=vehicle_signing(1 + i)) for i in range(n)]
     swarm = SwarmSitl(specs, config=SwarmConfig(control_hz=spec.control_hz, physics_hz=spec.physics_hz,
                                                 gcs_address=GCS_ADDRESS, param_overrides=param_overrides or {}),
-                      pos0_ned_m=build_plan(spec).spawn_ned_m, disturbances=build_disturbances(spec, n))
+                      pos0_ned_m=spawn_ned_m, disturbances=build_disturbances(spec, n))
     swarm_box.append(swarm)
     tlog = TlogWriter(tlog_path, wall_clock=clock) if tlog_path is not None else None
     gcs_key = signing_key if gcs_signing_key is _SAME else gcs_signing_key

@@ -280,35 +280,38 @@ def test_setup_sets_each_vehicles_gcs_loss_failsafe_to_land_unless_kept(keep):
     """ArduPilot FS_GCS_ENABLE = 5, PX4 NAV_DLL_ACT = 3 (checked in the echo) and one event line for the user;
     --keep-failsafes (set_gcs_loss_failsafe=False) leaves them; a refused set stops the setup with one line."""
     from gcs.mission import MissionConfig
-    from tests.test_gcs_mission import rig
 
-    spec = load("paper-s1-d1")
-    st, swarm, clock, m = rig(spec, personalities=["ardupilot", "px4", "ardupilot"],
-                              cfg=MissionConfig(control_hz=50.0, set_gcs_loss_failsafe=not keep))
-    for _ in range(2000):
-        swarm.step(0.005)
-        clock.t = swarm.t_s
-        m.step(st.poll())
-        if m.phase in (Phase.ENGAGE, Phase.FAILED, Phase.LAND):
-            break
+    h = harness.build(load("paper-s1-d1"), personalities=["ardupilot", "px4", "ardupilot"],
+                      mission_config=MissionConfig(control_hz=50.0, safety_link_delay_s=0.0,
+                                                   set_gcs_loss_failsafe=not keep))
+    m = h.mission
+    try:
+        for _ in range(2000):
+            h.swarm.step()
+            h.clock.t = h.swarm.t_s
+            m.step(h.station.poll())
+            if m.phase in (Phase.ENGAGE, Phase.FAILED, Phase.LAND):
+                break
+    finally:
+        h.close()
     assert m.phase == Phase.ENGAGE, (m.phase, m.error)
-    got = [(p["FS_GCS_ENABLE"], p["NAV_DLL_ACT"]) for p in swarm.params]
+    got = [(v.params.get("FS_GCS_ENABLE"), v.params.get("NAV_DLL_ACT")) for v in h.swarm.vehicles]
     lines = [text for text in (e.text for e in m.events) if "GCS-loss failsafe" in text]
     if keep:
-        assert got == [(0.0, 0.0)] * 3 and not lines
+        assert got == [(0.0, None), (None, 0.0), (0.0, None)] and not lines
     else:
-        assert got == [(5.0, 0.0), (0.0, 3.0), (5.0, 0.0)]
+        assert got == [(5.0, None), (None, 3.0), (5.0, None)]
         assert lines == ["GCS-loss failsafe set to land: vehicle 1 FS_GCS_ENABLE=5 after 5 s (was 0), vehicle 2 "
                          "NAV_DLL_ACT=3 after 10 s (was 0), vehicle 3 FS_GCS_ENABLE=5 after 5 s (was 0) "
                          "(--keep-failsafes leaves them)"]
-    st.close()
 
 
 @pytest.mark.timeout(30)
 def test_a_refused_gcs_loss_failsafe_stops_the_setup_with_one_line():
-    from tests.test_gcs_mission import rig
+    """On tests/fake_swarm.py: the real firmware accepts every FS_GCS_ENABLE in range, it cannot script a refusal."""
+    from tests.fake_swarm import fake_rig
 
-    st, swarm, clock, m = rig(load("paper-s1-d1"))
+    st, swarm, clock, m = fake_rig(load("paper-s1-d1"))
     swarm.refuse = {"FS_GCS_ENABLE"}
     for _ in range(2000):
         swarm.step(0.005)
