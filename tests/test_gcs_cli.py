@@ -73,30 +73,32 @@ def test_no_vehicle_and_unreachable_address(capsys, tmp_path):
 
 @pytest.mark.timeout(30)
 def test_fewer_vehicles_than_the_scenario_needs(capsys, tmp_path):
-    """Two fake vehicles reached by udpout (they answer who talks to them); paper-s1 needs three."""
+    """Two vehicles of the real firmware (agents.SwarmSitl, no GCS address: they answer who talks to them) reached
+    by udpout; paper-s1 needs three."""
     import threading
 
-    from tests.fake_swarm import FakeSwarm
+    from agents.personality import PERSONALITIES
+    from agents.swarm import SwarmConfig, SwarmSitl, build_specs
     from link.transport import UdpTransport
 
-    vehicles = [UdpTransport(("127.0.0.1", 0)) for _ in range(2)]
-    swarm = FakeSwarm(vehicles, None)
+    specs = build_specs(2, [PERSONALITIES["ardupilot"]], 1, lambda i: UdpTransport(("127.0.0.1", 0)))
+    swarm = SwarmSitl(specs, config=SwarmConfig(gcs_address=None), log=lambda line: None)
     stop = threading.Event()
+    period_s = 1.0 / swarm.config.control_hz
 
-    def serve() -> None:  # the vehicles' side, paced at 100 Hz; bounded by the test's timeout
-        while not stop.wait(0.01):
-            swarm.step(0.01)
+    def serve() -> None:  # the vehicles' side, paced at their control rate; bounded by the test's timeout
+        while not stop.wait(period_s):
+            swarm.step()
 
     th = threading.Thread(target=serve, daemon=True)
     th.start()
     try:
         args = ["run", "paper-s1", "--out", str(tmp_path), "--quiet", "--wait-timeout", "2"]
-        for tr in vehicles:
-            args += ["--connect", f"udpout:127.0.0.1:{tr.local_address[1]}"]
+        for s in specs:
+            args += ["--connect", f"udpout:127.0.0.1:{s.transport.local_address[1]}"]
         code = main(args)
     finally:
         stop.set()
         th.join(timeout=5)
-        for tr in vehicles:
-            tr.close()
+        swarm.close()
     one_line_error(capsys, code, "needs 3 vehicles, found 2 (sysids 1, 2)")
