@@ -42,6 +42,9 @@ class Harness:
     positions: list
     times: list = dataclasses.field(default_factory=list)
     """The simulated time of each row of `positions`."""
+    cut_sysids: set = dataclasses.field(default_factory=set)
+    """The vehicles whose link `cut` has cut."""
+    _deliver: object = None
 
     def run(self, t_max_s: float, *, record_every: int = 4, before_step=None) -> np.ndarray:
         """Step vehicles and ground station in turn until the mission ends or t_max_s of simulated time
@@ -64,15 +67,18 @@ class Harness:
         """What each simulated vehicle's own firmware says (not the ground station's view)."""
         return [v.armed for v in self.swarm.vehicles]
 
-    def cut(self, sysid: int) -> None:
+    def cut(self, sysid: int, lost: bool = True) -> None:
         """From now on the network drops every frame from and to vehicle `sysid` (a vehicle lost: silent and
-        deaf; its own GCS-loss failsafe then lands it)."""
-        addr, deliver = ("veh", 18570 + sysid - 1), self.network._deliver
+        deaf; its own GCS-loss failsafe then lands it); `lost=False` gives its link back."""
+        if self._deliver is None:
+            self._deliver = deliver = self.network._deliver
+            cut = self.cut_sysids
 
-        def lossy(data, src, dst):
-            return True if addr in (src, dst) else deliver(data, src, dst)
+            def lossy(data, src, dst):
+                return True if any(("veh", 18570 + s - 1) in (src, dst) for s in cut) else deliver(data, src, dst)
 
-        self.network._deliver = lossy
+            self.network._deliver = lossy
+        (self.cut_sysids.add if lost else self.cut_sysids.discard)(sysid)
 
     def close(self) -> None:
         self.station.close()

@@ -1,33 +1,43 @@
-"""GCS link, tlog, fleet discovery, loss, profiles and heartbeat, against tests/fake_swarm.py's fake pymavlink vehicles
-over link.transport.MemoryNetwork (stepped in simulated time) and over real UDP on 127.0.0.1."""
+"""GCS link, tlog, fleet discovery, loss, profiles and heartbeat, against the real firmware (agents.SwarmSitl) on the
+in-memory link of the deterministic harness (tests/harness.py, stepped in simulated time) and over real UDP on
+127.0.0.1; one test keeps tests/fake_swarm.py's fake vehicles (it says why)."""
 from __future__ import annotations
 
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from gcs.link import GcsLink, LinkError, TlogWriter, parse_connection
+from gcs.link import GcsLink, LinkError, parse_connection
 from gcs.profiles import ArduPilotProfile, Px4Profile, profile_for
 from gcs.station import Station
 from link.transport import MemoryNetwork, UdpTransport
+from scenarios.spec import load
+from tests import harness
 from tests.clock import SimClock
 from tests.fake_swarm import FakeSwarm
 
-GCS_ADDR = ("gcs", 14550)
+GCS_ADDR = harness.GCS_ADDRESS
 
 
-def memory_rig(n=3, personalities=None, tlog=None, clock=None, **swarm_kw):
-    net = MemoryNetwork()
-    clock = clock or SimClock()
-    link = GcsLink.open([f"mem:{GCS_ADDR[0]}:{GCS_ADDR[1]}"], network=net, tlog=tlog)
-    st = Station(link, wall_clock=clock)
-    swarm = FakeSwarm([net.endpoint(("veh", 18570 + i)) for i in range(n)], GCS_ADDR,
-                      personalities=personalities, **swarm_kw)
-    return st, swarm, clock
+def real_rig(n=3, personalities=None, tlog_path=None) -> harness.Harness:
+    """n vehicles of the real firmware and a bare ground station (no mission) on the in-memory link."""
+    return harness.build(load("paper-s1-d1").replace(n_vehicles=n), personalities=personalities,
+                         tlog_path=tlog_path, with_mission=False)
 
 
-def run_until(st, swarm, clock, cond, t_max_s, dt_s=0.01):
+def run_until(h: harness.Harness, cond, t_max_s):
     """Step vehicles and GCS in turn until cond() or t_max_s of simulated time; returns cond()."""
+    for _ in range(int(t_max_s * h.swarm.config.control_hz) + 1):
+        h.swarm.step()
+        h.clock.t = h.swarm.t_s
+        h.station.poll()
+        if cond():
+            return True
+    return cond()
+
+
+def run_fake_until(st, swarm, clock, cond, t_max_s, dt_s=0.01):
+    """run_until for tests/fake_swarm.py's vehicles."""
     for _ in range(int(t_max_s / dt_s) + 1):
         swarm.step(dt_s)
         clock.t = swarm.t_s
@@ -49,28 +59,30 @@ def test_connection_strings():
 
 @pytest.mark.timeout(10)
 def test_discovery_ignores_gcs_and_heartbeat_reaches_vehicles():
-    st, swarm, clock = memory_rig(3)
+    h = real_rig(3)
+    st = h.station
     # another ground station on the same network is not a vehicle
     net = st.link.channels[0].transport._net
     other = net.endpoint(("mavproxy", 1))
     mp = mavlink.MAVLink(None, srcSystem=250, srcComponent=190)
     other.send(mp.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mp), GCS_ADDR)
-    assert run_until(st, swarm, clock, lambda: len(st.fleet) == 3, 2.0)
+    assert run_until(h, lambda: len(st.fleet) == 3, 2.0)
     assert sorted(st.fleet.vehicles) == [1, 2, 3]
     assert st.fleet.ignored >= 1
-    run_until(st, swarm, clock, lambda: False, 2.5)
-    # 1 Hz GCS heartbeat seen by every vehicle (2-3 in 2.5 s; the first is sent at once)
-    assert all(2 <= n <= 4 for n in swarm.rx_frames), swarm.rx_frames
+    run_until(h, lambda: False, 2.5)
+    # 1 Hz GCS heartbeat seen by every vehicle (2-3 in 2.5 s; the first is sent at once), and nothing else
+    rx = [(v.link_counters.rx_messages, v.link_counters.heartbeats) for v in h.swarm.vehicles]
+    h.close()
+    assert all(2 <= n <= 4 and hb == n for n, hb in rx), rx
     v = st.fleet.vehicles[1]
     assert v.is_ardupilot and not v.armed and v.heartbeats >= 2
 
 
 @pytest.mark.timeout(20)
 def test_profiles_setup_engage_arm_ardupilot_and_px4(tmp_path):
-    clock = SimClock()
-    tlog = TlogWriter(tmp_path / "run.tlog", wall_clock=clock)
-    st, swarm, clock = memory_rig(2, personalities=["ardupilot", "px4"], tlog=tlog, clock=clock)
-    assert run_until(st, swarm, clock, lambda: len(st.fleet) == 2, 2.0)
+    h = real_rig(2, personalities=["ardupilot", "px4"], tlog_path=tmp_path / "run.tlog")
+    st, clock, tlog = h.station, h.clock, h.station.link.tlog
+    assert run_until(h, lambda: len(st.fleet) == 2, 2.0)
     ap, px = st.fleet.vehicles[1], st.fleet.vehicles[2]
     pa, pp = profile_for(ap, 5.1, 0.26), profile_for(px, 5.1, 0.26)
     assert isinstance(pa, ArduPilotProfile) and isinstance(pp, Px4Profile)
@@ -88,18 +100,19 @@ def test_profiles_setup_engage_arm_ardupilot_and_px4(tmp_path):
         st.link.send(pp.attitude_target(st, px, 0, (1, 0, 0, 0), 0.0), px.sysid)
         return not st.tasks.running()
 
-    assert run_until(st, swarm, clock, stream_and_check, 10.0)
+    assert run_until(h, stream_and_check, 10.0)
     assert st.tasks.failed == {}
-    assert swarm.params[0]["GUID_OPTIONS"] == 8.0
-    assert swarm.mode[0] == 20 and pa.mode_name(ap) == "GUIDED_NOGPS"
-    assert pp.mode_name(px) == "OFFBOARD" and swarm.armed.all() and ap.armed and px.armed
-    assert swarm.rates[0][mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(50.0)
+    fw = h.swarm.vehicles
+    assert fw[0].params["GUID_OPTIONS"] == 8.0
+    assert fw[0].mode == "GUIDED_NOGPS" and ap.custom_mode == 20 and pa.mode_name(ap) == "GUIDED_NOGPS"
+    assert pp.mode_name(px) == "OFFBOARD" and all(h.armed()) and ap.armed and px.armed
+    assert fw[0].streams.rates_hz()[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(50.0)
     # telemetry flows at the requested rate, stamped in vehicle time
     t0 = st.fleet.t_s
-    assert run_until(st, swarm, clock, lambda: st.fleet.t_s - t0 >= 1.0, 2.0)
+    assert run_until(h, lambda: st.fleet.t_s - t0 >= 1.0, 2.0)
     assert st.fleet.position_age_s([0, 1]).max() <= 0.021
     # the tlog holds every frame sent and received, readable by pymavlink
-    st.close()
+    h.close()
     log = mavutil.mavlink_connection(str(tmp_path / "run.tlog"), dialect="ardupilotmega")
     count = 0
     while log.recv_match(blocking=False) is not None:
@@ -110,12 +123,16 @@ def test_profiles_setup_engage_arm_ardupilot_and_px4(tmp_path):
 
 @pytest.mark.timeout(10)
 def test_refused_param_and_px4_offboard_without_stream_fail_with_one_line():
-    st, swarm, clock = memory_rig(2, personalities=["ardupilot", "px4"], refuse_params=("GUID_OPTIONS",))
-    assert run_until(st, swarm, clock, lambda: len(st.fleet) == 2, 2.0)
+    """On tests/fake_swarm.py: the real firmware accepts every GUID_OPTIONS in range, it cannot script a refusal."""
+    net, clock = MemoryNetwork(), SimClock()
+    st = Station(GcsLink.open([f"mem:{GCS_ADDR[0]}:{GCS_ADDR[1]}"], network=net), wall_clock=clock)
+    swarm = FakeSwarm([net.endpoint(("veh", 18570 + i)) for i in range(2)], GCS_ADDR,
+                      personalities=["ardupilot", "px4"], refuse_params=("GUID_OPTIONS",))
+    assert run_fake_until(st, swarm, clock, lambda: len(st.fleet) == 2, 2.0)
     ap, px = st.fleet.vehicles[1], st.fleet.vehicles[2]
     st.tasks.start(1, ArduPilotProfile(5.1, 0.26).setup(st, ap, 50, 25), 0.0, clock())
     st.tasks.start(2, Px4Profile(5.1, 0.26).set_mode(st, px, "OFFBOARD"), 0.0, clock())
-    assert run_until(st, swarm, clock, lambda: not st.tasks.running(), 10.0)
+    assert run_fake_until(st, swarm, clock, lambda: not st.tasks.running(), 10.0)
     assert "refused GUID_OPTIONS=8" in st.tasks.failed[1]
     assert "refused mode OFFBOARD: TEMPORARILY_REJECTED" in st.tasks.failed[2]
     assert all("\n" not in m for m in st.tasks.failed.values())
@@ -123,29 +140,33 @@ def test_refused_param_and_px4_offboard_without_stream_fail_with_one_line():
 
 @pytest.mark.timeout(10)
 def test_silent_vehicle_is_lost_in_fleet_time_and_found_again():
-    st, swarm, clock = memory_rig(3, personalities=["px4"] * 3)  # PX4 streams by default: fleet time runs
-    assert run_until(st, swarm, clock, lambda: len(st.fleet) == 3, 2.0)
-    swarm.silent[1] = True
-    t_silent = swarm.t_s
-    assert run_until(st, swarm, clock, lambda: st.fleet.vehicles[2].lost, 5.0)
-    detected = swarm.t_s - t_silent
+    h = real_rig(3, personalities=["px4"] * 3)  # PX4 streams by default: fleet time runs
+    st = h.station
+    assert run_until(h, lambda: len(st.fleet) == 3, 2.0)
+    h.cut(2)
+    t_silent = h.swarm.t_s
+    assert run_until(h, lambda: st.fleet.vehicles[2].lost, 5.0)
+    detected = h.swarm.t_s - t_silent
     assert 1.5 <= detected <= 1.6, detected
     assert not st.fleet.vehicles[1].lost and not st.fleet.vehicles[3].lost
-    swarm.silent[1] = False
-    assert run_until(st, swarm, clock, lambda: not st.fleet.vehicles[2].lost, 2.0)
+    h.cut(2, lost=False)
+    assert run_until(h, lambda: not st.fleet.vehicles[2].lost, 2.0)
+    h.close()
 
 
 @pytest.mark.timeout(10)
 def test_clock_offsets_for_vehicles_booted_at_different_times():
-    st, swarm, clock = memory_rig(1, personalities=["px4"])
-    assert run_until(st, swarm, clock, lambda: st.fleet.t_s > 0.5, 2.0)
+    h = real_rig(1, personalities=["px4"])
+    st, swarm = h.station, h.swarm
+    assert run_until(h, lambda: st.fleet.t_s > 0.5, 2.0)
     # a second vehicle whose clock reads 100 s more is mapped onto fleet time
     net = st.link.channels[0].transport._net
     tr = net.endpoint(("late", 1))
     enc = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
     tr.send(enc.heartbeat_encode(2, 12, 1, 0, 3).pack(enc), GCS_ADDR)
     tr.send(enc.local_position_ned_encode(int((swarm.t_s + 100.0) * 1000), 1, 2, -3, 0, 0, 0).pack(enc), GCS_ADDR)
-    run_until(st, swarm, clock, lambda: False, 0.05)
+    run_until(h, lambda: False, 0.05)
+    h.close()
     late = st.fleet.vehicles[7]
     assert late.clock_offset_s == pytest.approx(100.0, abs=0.05)
     assert st.fleet.pos_ned_m[late.slot].tolist() == [1, 2, -3]
@@ -154,17 +175,22 @@ def test_clock_offsets_for_vehicles_booted_at_different_times():
 
 @pytest.mark.timeout(15)
 def test_real_udp_udpin_fan_in_and_udpout():
-    """Two fake vehicles send to a udpin GCS port; a third only listens on its own port and is reached by
-    udpout (it answers the address that sent it a frame, as real vehicles and swarm-sitl do)."""
+    """Two vehicles of the real firmware (agents.SwarmSitl) send to a udpin GCS port; a third only listens on its
+    own port and is reached by udpout (it answers the address that sent it a frame, as real vehicles do)."""
+    from agents.personality import PERSONALITIES
+    from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
+
     vehicles = [UdpTransport(("127.0.0.1", 0)) for _ in range(3)]
     link = GcsLink.open(["udpin:127.0.0.1:0", f"udpout:127.0.0.1:{vehicles[2].local_address[1]}"])
     gcs_port = link.channels[0].transport.local_address[1]
     gcs = ("127.0.0.1", gcs_port)
-    swarm = FakeSwarm(vehicles, [gcs, gcs, None], personalities=["ardupilot", "px4", "ardupilot"])
+    swarm = SwarmSitl([VehicleSpec(1 + i, PERSONALITIES[p], tr, gcs_address=to) for i, (p, tr, to) in
+                       enumerate(zip(["ardupilot", "px4", "ardupilot"], vehicles, [gcs, gcs, None]))],
+                      config=SwarmConfig(gcs_address=None), log=lambda line: None)
     st = Station(link)
     try:
         for _ in range(2000):  # bounded; each turn waits at most 2 ms for a datagram
-            swarm.step(0.002)
+            swarm.step()
             st.poll()
             if len(st.fleet) == 3 and st.fleet.vehicles[3].heartbeats >= 2:
                 break
@@ -176,5 +202,4 @@ def test_real_udp_udpin_fan_in_and_udpout():
         assert st.fleet.vehicles[2].is_px4
     finally:
         st.close()
-        for tr in vehicles:
-            tr.close()
+        swarm.close()
