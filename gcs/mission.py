@@ -144,6 +144,7 @@ class Mission:
         self.aborted = False
         self.leave_when_acknowledged = False  # a second Ctrl-C: leave once every LAND is acknowledged
         self.end_state: dict[int, str] = {}  # sysid -> how the GCS left it (disarmed, lost, LAND mode, armed)
+        self._heartbeats_at_fail: dict[int, int] = {}  # sysid -> its HEARTBEATs counted when the mission failed
         self.idle_from: dict[int, float] = {}
         self._phase_wall0 = station.wall()
         self._phase_t0 = station.fleet.t_s
@@ -204,6 +205,7 @@ class Mission:
             return
         for v in self.participants:
             self.st.tasks.cancel(v.sysid)
+            self._heartbeats_at_fail[v.sysid] = v.heartbeats
         self._enter(Phase.LAND)
         self._step_land()
 
@@ -258,7 +260,13 @@ class Mission:
         tasks = self.st.tasks
         pending = []
         for v in self.participants:
-            if v.lost or not v.armed or v.sysid not in self.profiles:
+            if v.lost or v.sysid not in self.profiles:
+                continue
+            if not v.armed:
+                # a HEARTBEAT older than the failure may predate an arm just accepted (arming before take-off):
+                # disarmed is believed only from one heard since
+                if v.heartbeats == self._heartbeats_at_fail.get(v.sysid, -1):
+                    pending.append(v)
                 continue
             prof = self.profiles[v.sysid]
             if v.sysid in self.taken_out and not prof.in_mode(v, prof.control_mode):
