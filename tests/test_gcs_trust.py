@@ -1,7 +1,7 @@
 """Issue 7, input trust: no single frame moves the fleet.  The ground station's link and fleet fed frames by hand
 on an in-memory network with a driven clock (sources are forged with the network's delivery, as anyone on a UDP
-link can): sequence windows, binding to the discovery source, the clock checks; then flights against
-tests/fake_swarm.py's fake vehicles under attack (forged, stale, replayed, truncated and mutated frames at high rate)
+link can): sequence windows, binding to the discovery source, the clock checks; then flights of the
+real firmware (agents.SwarmSitl on the in-memory link of tests/harness.py) under attack (forged, stale, replayed, truncated and mutated frames at high rate)
 and with a foreign sender disarming a follower and switching the leader to LAND."""
 from __future__ import annotations
 
@@ -13,15 +13,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs import report
 from gcs.link import GcsLink
-from gcs.mission import Mission, MissionConfig, Phase
+from gcs.mission import Phase
 from gcs.station import Station
 from gcs.trust import SEQ_WINDOW, SeqWindow
 from link.transport import MemoryNetwork
 from scenarios.metrics import pair_distances
-from scenarios.mission import build_plan
 from scenarios.spec import load
+from tests import harness
 from tests.clock import SimClock
-from tests.fake_swarm import FakeSwarm
 
 GCS = ("gcs", 14550)
 
@@ -230,26 +229,17 @@ def test_a_reboot_is_relearnt_but_interleaved_forged_stamps_never_are():
 
 
 # ---- flights -----------------------------------------------------------------------------------------
-def fake_rig(spec, personalities=None):
-    net = MemoryNetwork()
-    clock = SimClock()
-    st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=clock)
-    n = spec.n_vehicles
-    swarm = FakeSwarm([net.endpoint(("veh", 18570 + i)) for i in range(n)], GCS,
-                      personalities=personalities, spawn_ned_m=build_plan(spec).spawn_ned_m)
-    return net, st, swarm, clock, Mission(st, spec, MissionConfig(control_hz=50.0))
-
-
-def fly(st, swarm, clock, m, t_max_s, hook, dt_s=0.005):
+def fly(h: harness.Harness, t_max_s: float, hook) -> np.ndarray:
+    """Step the real firmware and the GCS in turn (`hook(h)` between) until the mission ends or t_max_s."""
     positions = []
-    for k in range(int(t_max_s / dt_s)):
-        swarm.step(dt_s)
-        clock.t = swarm.t_s
-        hook(m, swarm)
-        m.step(st.poll())
+    for k in range(int(t_max_s * h.swarm.config.control_hz)):
+        h.swarm.step()
+        h.clock.t = h.swarm.t_s
+        hook(h)
+        h.mission.step(h.station.poll())
         if k % 4 == 0:
-            positions.append(swarm.pos.copy())
-        if m.finished:
+            positions.append(h.swarm.fleet.state.pos_ned_m.copy())
+        if h.mission.finished:
             break
     return np.array(positions)
 
@@ -260,24 +250,26 @@ def test_flight_under_forged_stale_replayed_and_mutated_frames_completes_within_
     (4e9 ms, 0, backwards), replays of earlier genuine frames, and truncated and mutated copies of genuine
     frames, about 2000 frames/s for 6 s: the mission completes as a clean one does."""
     spec = load("paper-s1-d1")
-    net, st, swarm, clock, m = fake_rig(spec)
+    h = harness.build(spec)
+    net, st, m = h.network, h.station, h.mission
+    transports = [v.endpoint.transport for v in h.swarm.vehicles]
     rng = random.Random(1)
     genuine: list[tuple[bytes, tuple]] = []
     sent = {"n": 0}
-    orig_send = [tr.send for tr in swarm.transports]
+    orig_send = [tr.send for tr in transports]
 
     def tap(i):
         def send(data, addr):
-            genuine.append((bytes(data), swarm.transports[i].local_address))
+            genuine.append((bytes(data), transports[i].local_address))
             del genuine[:-2000]
             return orig_send[i](data, addr)
         return send
 
-    for i, tr in enumerate(swarm.transports):
+    for i, tr in enumerate(transports):
         tr.send = tap(i)
     forger = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
 
-    def hook(m, swarm):
+    def hook(h):
         tm = m.mission_time()
         if m.phase != Phase.FLY or not 6.0 < tm < 12.0 or len(genuine) < 1500:
             return
@@ -293,19 +285,19 @@ def test_flight_under_forged_stale_replayed_and_mutated_frames_completes_within_
             elif kind == 2:  # a forged stamp from the leader's address, with a fresh seq
                 forger.seq = rng.randrange(256)
                 forger.srcSystem = rng.choice((1, 2, 3))
-                t_ms = rng.choice((4_000_000_000, 0, int((swarm.t_s - 1.0) * 1000)))
+                t_ms = rng.choice((4_000_000_000, 0, int((h.swarm.t_s - 1.0) * 1000)))
                 data = forger.local_position_ned_encode(t_ms, 9.0, 9.0, -9.0, 0, 0, 0).pack(forger)
-                src = swarm.transports[forger.srcSystem - 1].local_address
+                src = transports[forger.srcSystem - 1].local_address
             elif kind == 3:
                 src = ("spoofer", 6)  # a genuine frame re-sent from elsewhere
             net._deliver(data, src, GCS)
             sent["n"] += 1
 
-    pos = fly(st, swarm, clock, m, 60.0, hook)
+    pos = fly(h, 60.0, hook)
+    h.close()
     assert sent["n"] > 10000
     assert m.phase == Phase.DONE and m.succeeded, (m.error, m.events[-5:])
     metrics, _ = report.write_outputs(m, tmp_path, plots=False)
-    st.close()
     assert metrics["outcome"] == "COMPLETE" and not metrics["lost"]
     assert metrics["leader_tracking_rms_m"] < 0.01 and metrics["leader_tracking_max_m"] < 0.03
     assert metrics["formation_rms_m"] < 0.01 and metrics["formation_max_m"] < 0.05
@@ -315,7 +307,7 @@ def test_flight_under_forged_stale_replayed_and_mutated_frames_completes_within_
     assert d["stamp_ahead"] > 0 and d["stamp_far"] > 0
     assert st.link.counters.bad_frames > 0
     assert not any("re-synchronised" in w for w in metrics["trust_warnings"])
-    assert not swarm.armed.any()
+    assert not any(h.armed())
 
 
 @pytest.mark.timeout(60)
@@ -324,11 +316,12 @@ def test_foreign_disarm_and_mode_change_take_vehicles_out_and_the_rest_fly_on(tm
     event within two heartbeats, the vehicle leaves the formation (the leader by promotion), the remaining
     vehicle lands and disarms, and the outcome is INTERFERENCE, not COMPLETE."""
     spec = load("paper-s1-d1")
-    net, st, swarm, clock, m = fake_rig(spec, personalities=["ardupilot", "ardupilot", "px4"])
-    intruder = Sender(net, ("other-gcs", 1), 250, compid=190)
+    h = harness.build(spec, personalities=["ardupilot", "ardupilot", "px4"])
+    m = h.mission
+    intruder = Sender(h.network, ("other-gcs", 1), 250, compid=190)
     state = {}
 
-    def hook(m, swarm):
+    def hook(h):
         tm = m.mission_time()
         if m.phase != Phase.FLY:
             return
@@ -345,7 +338,8 @@ def test_foreign_disarm_and_mode_change_take_vehicles_out_and_the_rest_fly_on(tm
                 lead.sysid, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 9, 0, 0, 0, 0, 0)),
                 ("veh", 18570 + lead.sysid - 1))
 
-    fly(st, swarm, clock, m, 60.0, hook)
+    fly(h, 60.0, hook)
+    h.close()
     (t_dis, dis), (t_land, land) = state["disarm"], state["land"]
     found = {sid: (t, what) for t, sid, what in m.interference}
     assert set(found) == {dis, land}
@@ -356,24 +350,7 @@ def test_foreign_disarm_and_mode_change_take_vehicles_out_and_the_rest_fly_on(tm
     metrics, _ = report.write_outputs(m, tmp_path, plots=False)
     assert metrics["outcome"] == "INTERFERENCE" and len(metrics["interference"]) == 2
     survivor = next(sid for sid in (1, 2, 3) if sid not in (dis, land))
-    assert not swarm.armed[survivor - 1] and swarm.pos[survivor - 1, 2] > -0.05  # landed and disarmed
-    st.close()
-
-
-
-# ---- through the real firmware (tests/harness.py) --------------------------------------------------------
-def _step_harness(h, t_max_s: float, hook) -> np.ndarray:
-    positions = []
-    for k in range(int(t_max_s * h.swarm.config.control_hz)):
-        h.swarm.step()
-        h.clock.t = h.swarm.t_s
-        hook(h)
-        h.mission.step(h.station.poll())
-        if k % 4 == 0:
-            positions.append(h.swarm.fleet.state.pos_ned_m.copy())
-        if h.mission.finished:
-            break
-    return np.array(positions)
+    assert not h.armed()[survivor - 1] and h.swarm.fleet.state.pos_ned_m[survivor - 1, 2] > -0.05  # landed, disarmed
 
 
 @pytest.mark.timeout(120)
@@ -381,8 +358,6 @@ def test_foreign_attitude_override_of_the_leader_is_noticed_and_a_follower_promo
     """Another sender streams SET_ATTITUDE_TARGET (25 deg of roll) to the leader for 2 s during the path: the
     leader's attitude departs from the commands and the target it reports is not the GCS's: it is taken out and switched to LAND (it lands
     and disarms), a follower is promoted and the formation flies on; outcome INTERFERENCE."""
-    from tests import harness
-
     spec = load("paper-s1")
     h = harness.build(spec)
     intruder = Sender(h.network, ("intruder", 1), 250, compid=190)
@@ -398,7 +373,7 @@ def test_foreign_attitude_override_of_the_leader_is_noticed_and_a_follower_promo
             intruder.tr.send(intruder.frame(intruder.enc.set_attitude_target_encode(
                 int(h.swarm.t_s * 1000), sid, 1, 0b111, q_roll, 0, 0, 0, 0.5)), ("veh", 18570 + sid - 1))
 
-    pos = _step_harness(h, 90.0, hook)
+    pos = fly(h, 90.0, hook)
     m = h.mission
     t0, victim = state["start"]
     assert [(sid, "attitude" in what) for _t, sid, what in m.interference] == [(victim, True)]
@@ -422,8 +397,6 @@ def test_a_second_sitl_with_the_same_sysid_is_reported_within_1_s_and_that_vehic
     disarm phase ends on the flown vehicles' own heartbeats (every one of them disarmed)."""
     from agents.personality import PERSONALITIES
     from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
-    from tests import harness
-
     spec = load("paper-s1-d1")
     h = harness.build(spec)
     state = {}
@@ -439,7 +412,7 @@ def test_a_second_sitl_with_the_same_sysid_is_reported_within_1_s_and_that_vehic
         if "dup" in state:
             state["dup"].step()
 
-    _step_harness(h, 90.0, hook)
+    fly(h, 90.0, hook)
     m = h.mission
     warn = [e.t_s for e in m.events if "second source" in e.text and "dup:1" in e.text]
     assert warn and warn[0] - state["t0"] < 1.0
@@ -530,17 +503,18 @@ def test_a_second_swarm_sitl_on_the_gcs_port_over_udp(tmp_path, capsys, monkeypa
 
 @pytest.mark.timeout(30)
 def test_a_duplicate_sysid_before_take_off_stops_the_mission_with_one_line():
-    spec = load("paper-s1-d1")
-    net, st, swarm, clock, m = fake_rig(spec)
-    twin = Sender(net, ("twin", 2), 2)
+    h = harness.build(load("paper-s1-d1"))
+    m = h.mission
+    twin = Sender(h.network, ("twin", 2), 2)
     state = {"next": 0.5}
 
-    def hook(m, swarm):
-        if swarm.t_s >= state["next"]:  # a second simulator's vehicle 2, heartbeating at 1 Hz
+    def hook(h):
+        if h.swarm.t_s >= state["next"]:  # a second simulator's vehicle 2, heartbeating at 1 Hz
             state["next"] += 1.0
             twin.heartbeat()
 
-    fly(st, swarm, clock, m, 30.0, hook)
+    fly(h, 30.0, hook)
+    h.close()
     assert m.finished and not m.succeeded
     assert m.error.startswith("two sources for sysid 2") and "before take-off" in m.error and "\n" not in m.error
-    assert not swarm.armed.any()
+    assert not any(h.armed())
