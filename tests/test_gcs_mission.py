@@ -27,6 +27,8 @@ def pos(h: harness.Harness) -> np.ndarray:
 
 @pytest.mark.timeout(60)
 def test_paper_s1_mixed_ardupilot_px4_meets_thresholds(tmp_path):
+    """The harness's mixed-personality paper-s1 flight (tests/test_harness_inmemory.py flew the same deterministic
+    run with 2x-slack thresholds and the failsafe and hover checks: folded here), with the core issue's thresholds."""
     spec = load("paper-s1")
     h = harness.build(spec, personalities=["ardupilot", "px4", "ardupilot"], tlog_path=tmp_path / "flight.tlog")
     try:
@@ -38,6 +40,9 @@ def test_paper_s1_mixed_ardupilot_px4_meets_thresholds(tmp_path):
     finally:
         h.close()
     assert metrics["outcome"] == "COMPLETE"
+    # the failsafe timeouts as read from each firmware's typed parameters (PX4's COM_DL_LOSS_T is an INT32)
+    assert any("FS_GCS_ENABLE=5 after 5 s" in e and "NAV_DLL_ACT=3 after 10 s" in e for e in metrics["events"])
+    assert abs(metrics["pwm_hover_us"] - 1500.0) < 20.0
     assert metrics["leader_tracking_rms_m"] < 0.01 and metrics["leader_tracking_max_m"] < 0.03
     assert metrics["formation_settle_s"] < 15.0
     assert metrics["formation_rms_m"] < 0.01 and metrics["formation_max_m"] < 0.05

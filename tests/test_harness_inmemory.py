@@ -38,20 +38,6 @@ def test_paper_s1_d1_through_the_real_firmware_is_exact_and_meets_thresholds(tmp
 
 
 @pytest.mark.timeout(240)
-def test_paper_s1_mixed_personalities_through_the_real_firmware(tmp_path):
-    spec, m, pos = fly("paper-s1", tmp_path, personalities=["ardupilot", "px4", "ardupilot"])
-    assert m["outcome"] == "COMPLETE"
-    # the failsafe timeouts as read from each firmware's typed parameters (PX4's COM_DL_LOSS_T is an INT32)
-    assert any("FS_GCS_ENABLE=5 after 5 s" in e and "NAV_DLL_ACT=3 after 10 s" in e for e in m["events"])
-    assert m["leader_tracking_rms_m"] < 0.02 and m["leader_tracking_max_m"] < 0.06
-    assert m["formation_settle_s"] < 15.0 * 2
-    assert m["formation_rms_m"] < 0.02 and m["formation_max_m"] < 0.10
-    assert m["min_pair_distance_after_settle_m"] > spec.spacing_m - 0.3
-    assert abs(m["pwm_hover_us"] - 1500.0) < 20.0
-    assert pair_distances(pos).min() > 0.5
-
-
-@pytest.mark.timeout(240)
 def test_paper_s2_noise_through_the_real_firmware(tmp_path):
     """paper-s2's pitch noise acts on the SITL's vehicles; thresholds of the core issue with 2x slack."""
     spec, m, pos = fly("paper-s2", tmp_path)
