@@ -18,6 +18,7 @@ from gcs.cli import main
 from link.transport import free_udp_port, free_udp_port_block
 from scenarios.mission import build_plan
 from scenarios.spec import load
+from tests.processes import stop
 
 pytestmark = pytest.mark.network
 
@@ -65,16 +66,6 @@ def check_thresholds(m: dict, tlog: Path, checks: dict[str, bool]) -> None:
         gap = starved_s(tlog)  # reported, never excused: swarm-sitl pauses with a stalled host, it never bursts
         raise AssertionError(f"missed {', '.join(failed)} (longest telemetry gap {gap * 1e3:.0f} ms wall): "
                              f"{json.dumps(m)}")
-
-
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
 
 
 def fly_over_udp(tmp_path: Path, capsys, scenario: str, speedup: float, personality: str,

@@ -21,7 +21,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from scenarios.mission import build_plan
 from scenarios.spec import load
-from tests.test_gcs_e2e import ROOT, free_port_block, free_udp_port, stop
+from tests.test_gcs_e2e import ROOT, free_port_block, free_udp_port
+from tests.processes import stop
 from tests.test_gcs_failure import tlog_records
 
 pytestmark = pytest.mark.network

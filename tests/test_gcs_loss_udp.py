@@ -10,14 +10,14 @@ import sys
 import numpy as np
 import pytest
 
-from gcs.cli import fly
 from gcs.link import GcsLink
 from gcs.mission import Mission, MissionConfig, Phase
 from gcs.station import Station
 from scenarios.mission import build_plan
 from scenarios.spec import load
 from gcs.link import TlogWriter
-from tests.test_gcs_e2e import ROOT, check_thresholds, free_port_block, free_udp_port, stop
+from tests.test_gcs_e2e import ROOT, check_thresholds, free_port_block, free_udp_port
+from tests.processes import fly_then_stop
 
 pytestmark = pytest.mark.network
 
@@ -51,12 +51,7 @@ def run(tmp_path, scenario, split, kill_at_s, kill, speedup=5.0, safety=True):
         if "killed" in state and "reported" not in state and set(state["victims"]) <= set(m.lost_ever):
             state["reported"] = m.mission_time()
 
-    try:
-        fly(st, m, quiet=True, max_wall_s=90.0, on_step=hook)
-    finally:
-        st.close()
-        for p in procs:
-            stop(p)
+    fly_then_stop(st, m, procs, max_wall_s=90.0, on_step=hook)
     return m, state
 
 

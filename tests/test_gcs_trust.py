@@ -459,7 +459,8 @@ def test_a_second_swarm_sitl_on_the_gcs_port_over_udp(tmp_path, capsys, monkeypa
 
     from gcs.cli import main
     from link.transport import free_udp_port, free_udp_port_block
-    from tests.test_gcs_e2e import ROOT, start_sitl, stop
+    from tests.test_gcs_e2e import ROOT, start_sitl
+    from tests.processes import stop
 
     port = free_udp_port()
     sitl = start_sitl(tmp_path, "paper-s1-d1", port, 5.0, "ardupilot")

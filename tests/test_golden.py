@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 
 from gcs import report
-from gcs.link import TlogWriter
 from scenarios.spec import load
 from tests import harness
 

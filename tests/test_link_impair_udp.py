@@ -11,14 +11,15 @@ from pathlib import Path
 
 import pytest
 
-from gcs.cli import fly, main
+from gcs.cli import main
 from gcs.link import GcsLink, TlogWriter
 from gcs.mission import Mission, MissionConfig, Phase
 from gcs.station import Station
 from link.transport import free_udp_port, free_udp_port_block
 from scenarios.mission import build_plan
 from scenarios.spec import load
-from tests.test_gcs_e2e import ROOT, start_sitl, stop
+from tests.test_gcs_e2e import ROOT, start_sitl
+from tests.processes import fly_then_stop, stop
 
 pytestmark = pytest.mark.network
 
@@ -81,12 +82,7 @@ def test_a_killed_sitl_restarted_with_the_same_sysid_rejoins_over_udp(tmp_path):
             procs.append(_sitl(tmp_path, "b2", pads[2:], 3, free_udp_port_block(1), port))
             state["restarted"] = tm
 
-    try:
-        fly(st, m, quiet=True, max_wall_s=120.0, on_step=on_step)
-    finally:
-        st.close()
-        for p in procs:
-            stop(p)
+    fly_then_stop(st, m, procs, max_wall_s=120.0, on_step=on_step)
     events = [e.line() for e in m.events]
     # lost once when killed, and maybe again while the new process boots (its boot HEARTBEAT is 1 Hz of wall time)
     assert m.phase == Phase.DONE and set(m.lost_ever) == {3} and m.rejoined == [3], (m.error, events)

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.cli import fly
 from gcs.link import GcsLink, TlogWriter
 from gcs.mission import Mission, MissionConfig, Phase
 from gcs.report import build_log, compute
@@ -28,7 +27,8 @@ from scenarios.mission import build_plan
 from scenarios.spec import load
 from tests.mavproxy_support import MavproxyShell, needs_mavproxy
 from tests.relays import Radio, TcpRelay
-from tests.test_gcs_e2e import ROOT, check_thresholds, stop
+from tests.test_gcs_e2e import ROOT, check_thresholds
+from tests.processes import fly_then_stop, stop
 
 pytestmark = pytest.mark.network
 
@@ -64,12 +64,7 @@ def fly_mixed(tmp_path: Path, connections: list[str], procs: list[subprocess.Pop
         if on_step is not None:
             on_step(mission, st)
 
-    try:
-        fly(st, m, quiet=True, max_wall_s=100.0, on_step=hook)
-    finally:
-        st.close()
-        for p in procs:
-            stop(p)
+    fly_then_stop(st, m, procs, max_wall_s=100.0, on_step=hook)
     logs = "".join((tmp_path / f).read_text()[-1500:] for f in os.listdir(tmp_path) if f.endswith(".log"))
     assert m.phase == Phase.DONE and m.succeeded, f"{m.error} {m.events[-5:]}\n{logs}"
     assert warnings == [], warnings

@@ -12,7 +12,8 @@ import pytest
 from gcs.cli import main
 from link.signing import key_from_text, load_state, timestamp_at
 from link.transport import free_udp_port
-from tests.test_gcs_e2e import check_thresholds, paper_s1_checks, start_sitl, stop
+from tests.test_gcs_e2e import check_thresholds, paper_s1_checks, start_sitl
+from tests.processes import stop
 
 pytestmark = pytest.mark.network
 

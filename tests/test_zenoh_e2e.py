@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs.cli import fly, main
+from gcs.cli import main
 from gcs.link import GcsLink, TlogWriter
 from gcs.mission import Mission, MissionConfig, Phase
 from gcs.station import Station
@@ -24,7 +24,8 @@ from link.transport import free_udp_port
 from scenarios.mission import build_plan
 from scenarios.spec import load
 from tests.test_gcs_e2e import check_thresholds, paper_s1_checks
-from tests.zenoh_support import ROOT, free_tcp_port, router, stop, tls_configs, wait_until
+from tests.zenoh_support import ROOT, free_tcp_port, router, tls_configs, wait_until
+from tests.processes import fly_then_stop, stop
 
 pytestmark = pytest.mark.network
 
@@ -110,12 +111,7 @@ def test_killed_sitl_is_lost_within_50_ms_and_a_follower_is_promoted(tmp_path):
             if "killed" in state and "lost" not in state and 1 in m.lost_ever:
                 state["lost"] = time.monotonic()
 
-        try:
-            fly(st, m, quiet=True, max_wall_s=90.0, on_step=hook)
-        finally:
-            st.close()
-            for p in procs:
-                stop(p)
+        fly_then_stop(st, m, procs, max_wall_s=90.0, on_step=hook)
     assert "lost" in state, m.events
     assert m.lost_ever == [1] and m.promotions and m.promotions[0][1] == 1 and m.promotions[0][2] in (2, 3), m.events
     assert state["lost"] - state["killed"] < 0.050, f"reported lost {1e3 * (state['lost'] - state['killed']):.1f} ms"

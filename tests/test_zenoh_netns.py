@@ -22,7 +22,8 @@ import pytest
 
 from scenarios.mission import build_plan
 from scenarios.spec import load
-from tests.zenoh_support import ROOT, stop
+from tests.zenoh_support import ROOT
+from tests.processes import stop
 
 pytestmark = pytest.mark.network
 

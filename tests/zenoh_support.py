@@ -7,28 +7,15 @@ from __future__ import annotations
 import contextlib
 import selectors
 import shutil
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from link.transport import free_tcp_port  # noqa: F401 (the Zenoh tests import it from here)
+from tests.processes import stop
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def stop(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
-    """SIGCONT (a stopped process cannot act on SIGTERM), SIGTERM, then SIGKILL; always reaped."""
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            proc.send_signal(signal.SIGCONT)
-            proc.terminate()
-        try:
-            proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=timeout_s)
 
 
 @contextlib.contextmanager
