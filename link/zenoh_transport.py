@@ -66,6 +66,20 @@ def gcs_token(group: str, sysid: int) -> str:
     return f"{KEY_ROOT}/{group}/gcs/{sysid}"
 
 
+def _counted_put(transport, put, data: bytes) -> bool:
+    """One sample put by `put` (None: cannot be sent), counted in the transport's `sent` or `send_errors`."""
+    if put is None:
+        transport.send_errors += 1
+        return False
+    try:
+        put(data)
+    except Exception:  # noqa: BLE001 - a session closing under us
+        transport.send_errors += 1
+        return False
+    transport.sent += 1
+    return True
+
+
 @dataclasses.dataclass(frozen=True)
 class ZenohOptions:
     """How to open a session.  `mode` None: 'client' when only connecting (to a router or a listening peer),
@@ -225,16 +239,7 @@ class ZenohVehicleTransport:
         self._closed = False
 
     def send(self, data: bytes, addr: Address) -> bool:
-        if self._closed:
-            self.send_errors += 1
-            return False
-        try:
-            self._pub.put(data)
-        except Exception:  # noqa: BLE001 - a session closing under us
-            self.send_errors += 1
-            return False
-        self.sent += 1
-        return True
+        return _counted_put(self, None if self._closed else self._pub.put, data)
 
     def receive(self, max_datagrams: int = 1024) -> list[tuple[bytes, Address]]:
         out, gcs = [], self._gcs
@@ -346,18 +351,14 @@ class ZenohGroupTransport:
     def send(self, data: bytes, addr: Address) -> bool:
         sysid = addr[1] if addr[0] == self.prefix else -1
         if not 0 <= sysid <= 250 or self._session is None:
-            self.send_errors += 1
-            return False
+            return _counted_put(self, None, data)
+        return _counted_put(self, lambda d: self._publisher(sysid).put(d), data)
+
+    def _publisher(self, sysid: int):
         pub = self._pubs.get(sysid)
-        try:
-            if pub is None:
-                pub = self._pubs[sysid] = self._session.declare_publisher(down_key(self.group, sysid))
-            pub.put(data)
-        except Exception:  # noqa: BLE001 - a session closing under us
-            self.send_errors += 1
-            return False
-        self.sent += 1
-        return True
+        if pub is None:
+            pub = self._pubs[sysid] = self._session.declare_publisher(down_key(self.group, sysid))
+        return pub
 
     def receive(self, max_datagrams: int = 4096) -> list[tuple[bytes, Address]]:
         out: list[tuple[bytes, Address]] = []
