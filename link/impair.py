@@ -197,12 +197,19 @@ class ImpairCounters:
     """One direction's datagrams: offered, delivered, and why the others were not."""
 
     offered: int = 0
+    """datagrams handed to this direction"""
     delivered: int = 0
+    """datagrams (copies included) released to the far side"""
     lost_burst: int = 0
+    """lost in the Gilbert-Elliott chain's bad state"""
     lost_random: int = 0
+    """lost by the independent loss draw"""
     overflow: int = 0
+    """dropped at a full queue behind the bandwidth cap"""
     duplicated: int = 0
+    """second copies made"""
     reordered: int = 0
+    """datagrams that skipped the delay (overtaking those queued before them)"""
 
     @property
     def lost(self) -> int:

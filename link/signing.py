@@ -147,13 +147,19 @@ REJECTIONS = tuple(v for v in Verdict if not v.ok)
 
 @dataclasses.dataclass
 class SigningCounters:
+    """Received frames by verdict (`Verdict`): the two accepted kinds, then each reason for a refusal."""
+
     accepted: int = 0
+    """signed with our key, newer than its stream's last timestamp"""
     unsigned_ok: int = 0
     unsigned: int = 0
+    """unsigned, from a sender that must sign"""
     bad_signature: int = 0
+    """signed, but not with our key (or altered on the way)"""
     replayed: int = 0
     out_of_window: int = 0
     too_many_streams: int = 0
+    """a correctly signed new stream beyond the streams table's bound"""
 
     @property
     def rejected(self) -> int:
