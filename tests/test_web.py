@@ -70,6 +70,16 @@ class Live:
     def published(self):
         return self.view.server.slot.get()[1]
 
+    def settle(self, page, max_s: float = 10.0):
+        """Step until the view has published a snapshot of the fleet as it is now, and the page holds it.  (The
+        view builds a snapshot only once the page has taken the last one, so the snapshot published when a
+        slow page last asked may be much older than the fleet: a page must not be checked against it.)"""
+        t_now = self.h.station.fleet.t_s
+        self.until(lambda: self.published() is not None and self.published().fleet_t_s >= t_now, max_s)
+        snap = self.published()
+        page.wait_fleet_time(snap.fleet_t_s)
+        return snap
+
     def close(self) -> None:
         self.view.close()
         self.h.close()
@@ -93,7 +103,7 @@ def _no_errors(page: Page) -> None:
 def test_page_loads_without_console_errors_and_shows_every_vehicle(live, tmp_path):
     lv, page = live
     lv.step(0.2)
-    page.wait_fleet_time(lv.published().fleet_t_s)
+    lv.settle(page)
     rows = page.rows()
     assert [r["sysid"] for r in rows] == [1, 2, 3]
     cells = {r["sysid"]: r["cells"] for r in rows}
@@ -115,11 +125,10 @@ def test_positions_change_as_the_swarm_moves(live, tmp_path):
     lv, page = live
     lv.until(lambda: lv.h.mission.phase_label() == "path", 30.0)
     lv.step(0.1)
-    page.wait_fleet_time(lv.published().fleet_t_s)
+    lv.settle(page)
     before = page.js("window.quadswarm.last.v")
     lv.step(3.0)
-    snap = lv.published()
-    page.wait_fleet_time(snap.fleet_t_s)
+    snap = lv.settle(page)
     after = page.js("window.quadswarm.last.v")
     # the page shows exactly what the GCS published (mm), and the swarm moved along its path
     assert after["n"] == (np.round(snap.pos_ned_m[:, 0] * 1000) / 1000).tolist()  # int32 mm on the wire
@@ -149,7 +158,7 @@ def test_token_gate_refuses_commands_without_the_token(live, tmp_path):
     m = lv.h.mission
     assert not m.landing_requested and m.phase == Phase.FLY and not m.aborted
     assert lv.view.server.counters["refused"] >= 3 and not lv.view.server.commands
-    page.wait_fleet_time(lv.published().fleet_t_s)
+    lv.settle(page)
     assert "refused" in page.js("document.getElementById('events').innerText")
     page.screenshot(tmp_path / "refused.png")
     _no_errors(page)
@@ -166,7 +175,7 @@ def test_killed_vehicle_is_marked_lost_within_2_s(live, tmp_path):
     while "3" not in page.js("Object.keys(window.quadswarm.lostAt)"):
         assert lv.h.station.fleet.t_s - t_kill < 4.0, "the page never marked vehicle 3 lost"
         lv.step(0.1)
-        page.wait_fleet_time(lv.published().fleet_t_s)
+        lv.settle(page)
     t_marked = page.js("window.quadswarm.lostAt[3]")
     assert t_marked - t_kill <= 2.0, (t_kill, t_marked)
     row = {r["sysid"]: r for r in page.rows()}[3]
@@ -189,7 +198,7 @@ def test_hold_with_the_token_hands_the_vehicles_to_their_hold_mode(live, tmp_pat
     fleet = lv.h.station.fleet
     lv.until(lambda: not lv.view.busy(), 10.0)  # each switch confirmed in its HEARTBEAT
     lv.step(0.2)  # and a snapshot built since
-    page.wait_fleet_time(lv.published().fleet_t_s)
+    lv.settle(page)
     modes = {r["sysid"]: r["cells"][3] for r in page.rows()}
     assert modes[1] == "LOITER" and modes[2] == "HOLD", modes
     assert fleet.vehicles[1].armed and fleet.vehicles[2].armed  # held in the air, not landed
@@ -211,14 +220,14 @@ def test_rtl_with_the_token_sends_the_vehicles_home(live, tmp_path):
     assert page.js("window.quadswarm.replies")[n0]["text"].startswith("refused")
     lv.step(0.5)
     assert not lv.view.busy() and [fleet.vehicles[s].custom_mode for s in (1, 2)] == held
-    page.wait_fleet_time(lv.published().fleet_t_s)
+    lv.settle(page)
     assert {r["sysid"]: r["cells"][3] for r in page.rows()}[1] == "LOITER"
     page.page.fill("#token", lv.view.token)
     page.page.click("button[data-cmd=rtl]")
     page.wait("() => window.quadswarm.replies.some(r => r.ok && r.command === 'rtl')")
     lv.until(lambda: not lv.view.busy(), 10.0)  # each switch confirmed in its HEARTBEAT
     lv.step(4.0)  # and the vehicles' own RTL flies them: up to the return altitude, then home
-    page.wait_fleet_time(lv.published().fleet_t_s)
+    lv.settle(page)
     modes = {r["sysid"]: r["cells"][3] for r in page.rows()}
     assert modes[1] == "RTL" and modes[2] == "RTL", modes
     events = page.js("document.getElementById('events').innerText")
