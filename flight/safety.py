@@ -186,6 +186,11 @@ class SafetyFilter:
         self.config = config or SafetyConfig()
         self.cylinders = tuple(cylinders)
         self.boxes = tuple(boxes)
+        # Load the compiled dual ascent now (numba's on-disk cache: 0.1-0.2 s in a new process), not at its first
+        # real use: that is the moment a neighbour or a lost vehicle comes near, and a ground station that stalls
+        # then reports the loss late and commands nobody for that long.
+        solve_halfspace_qp(np.zeros((1, 3)), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64),
+                           np.array([[1.0, 0.0, 0.0]]), np.array([1.0]), 1)
 
     def predict(self, others: UncontrolledVehicles):
         """Uncontrolled vehicles carried forward: positions, velocities and uncertainty radii now."""
