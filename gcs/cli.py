@@ -179,6 +179,7 @@ def run_command(args) -> int:
     # outputs are opened only once the link is up, and the tlog (kept in memory until then) only once the
     # mission has its vehicles: a start that fails never touches an earlier flight's files in `out`
     signing = open_signing(args.signing_key, allow_unsigned=args.allow_unsigned)
+    wall0 = time.perf_counter()
     link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, zenoh_config=args.zenoh_config,
                         zenoh_open_timeout_s=args.zenoh_open_timeout, signing=signing,
                         impair=impair.from_args(args))
@@ -209,7 +210,9 @@ def run_command(args) -> int:
         if not tlog.deferred:
             metrics, written = report.write_outputs(mission, out, plots=not args.no_plots, extra={
                 "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
-                "tlog_frames": tlog.frames, "links": link.link_report(), "signing": link.signing_report()})
+                "tlog_frames": tlog.frames, "links": link.link_report(), "signing": link.signing_report(),
+                # as swarm-sim's: the simulated time flown (fleet time since the first stamp), the wall time run
+                "sim_duration_s": station.fleet.t_s, "wall_s": time.perf_counter() - wall0})
             view_record.save_beside(tlog_path)
     finally:
         if web is not None:

@@ -92,6 +92,11 @@ def fly_over_udp(tmp_path: Path, capsys, scenario: str, speedup: float, personal
 def test_paper_s1_mixed_swarm_over_udp_meets_thresholds(tmp_path, capsys):
     m, out = fly_over_udp(tmp_path, capsys, "paper-s1", 5.0, "ardupilot,px4")
     assert m["outcome"] == "COMPLETE"
+    # as swarm-sim's: the simulated time flown (the whole plan, from the first stamp) and the wall time it took
+    from scenarios.mission import build_plan
+    from scenarios.spec import load
+
+    assert m["sim_duration_s"] >= build_plan(load("paper-s1")).t_end_s and 0.0 < m["wall_s"] < 120.0
     assert m["min_pair_distance_after_settle_m"] > 10.0 - 0.15
     assert m["min_pair_distance_m"] > 0.5  # the co-located start (pads) included
     # the tlog: mavlogdump.py reads it, and it holds every frame sent and received
