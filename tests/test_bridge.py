@@ -183,10 +183,10 @@ def test_in_one_process_the_key_is_the_binding_and_broadcasts_reach_every_vehicl
         wait_until(lambda: live.update(str(s.key_expr) for s in iter(lambda: tokens.try_recv(), None))
                    or {"quadswarm/k/3", "quadswarm/k/4", "quadswarm/k/5"} <= live, "the vehicles' tokens")
         # the key is the binding: sysid 7's frame on vehicle 3's key
-        before = gb.counters.to_udp
         rogue.put(up_key("k", 3), _heartbeat(7))
         wait_until(lambda: both() or gb.counters.wrong_key == 1, "the wrong-key frame counted")
-        assert gb.counters.to_udp == before
+        both()
+        assert _heartbeat(7) not in b"".join(d for d, _a in gcs_udp.receive())
         # the ground station's heartbeat: broadcast, once per vehicle address; a command for 5: only to 5
         gcs_hb = _heartbeat(255)
         gcs_udp.send(gcs_hb, gb._udp[0].transport.local_address)
