@@ -21,7 +21,7 @@ import numpy as np
 
 from model.geometry import heading_to_ned
 
-SHAPES = ("triangle", "line", "v", "diamond", "circle")
+SHAPES = ("triangle", "line", "v", "diamond", "circle", "hex", "rings")
 """Names accepted by `formation_slots`."""
 
 _SQRT3_2 = math.sqrt(3.0) / 2.0
@@ -118,7 +118,50 @@ def _circle(n: int, d: float) -> np.ndarray:
     return np.column_stack((radius * np.cos(bearing), radius * np.sin(bearing)))
 
 
-_BUILDERS = {"triangle": _triangle, "line": _line, "v": _v, "diamond": _diamond, "circle": _circle}
+def _nearest_first(pts: np.ndarray, n: int) -> np.ndarray:
+    """The n points nearest the leader, nearest first; ties (equal distance to 1e-9 d) from straight behind
+    the leader, clockwise (the circle's order)."""
+    dist = np.round(np.hypot(pts[:, 0], pts[:, 1]), 9)
+    behind = np.round((np.arctan2(pts[:, 1], pts[:, 0]) - math.pi) % (2.0 * math.pi), 9) % round(2.0 * math.pi, 9)
+    return pts[np.lexsort((behind, dist))[:n]]
+
+
+def _hex(n: int, d: float) -> np.ndarray:
+    # The triangular lattice a u + b v, u = d (1, 0), v = d (1/2, sqrt3/2), leader at the origin: every point's six
+    # neighbours at d, the densest packing of the plane (2 / (sqrt3 d^2) slots per m^2).  |a|, |b| <= K covers the
+    # disc of radius K d sqrt3/2, so the n nearest are all inside once the n-th is within it.
+    k = max(2, math.ceil(math.sqrt((n + 1) / 2.7)) + 1)
+    while True:
+        a, b = np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij")
+        a, b = a.ravel(), b.ravel()
+        keep = (a != 0) | (b != 0)
+        pts = np.column_stack((a[keep] + 0.5 * b[keep], b[keep] * _SQRT3_2)) * d
+        out = _nearest_first(pts, n)
+        if not n or np.hypot(out[-1, 0], out[-1, 1]) <= k * d * _SQRT3_2 * (1 - 1e-12):
+            return out
+        k += 2
+
+
+def ring_capacity(k: int) -> int:
+    """Slots on ring k (radius k d) with neighbours at least d apart: the largest m with 2 k d sin(pi/m) >= d
+    (6 on the first ring, about 2 pi k further out)."""
+    return int(math.floor(math.pi / math.asin(1.0 / (2.0 * k)) + 1e-9))
+
+
+def _rings(n: int, d: float) -> np.ndarray:
+    # Ring k at radius k d, filled inside out; the outermost (partial) ring spreads its slots evenly.  Rings d
+    # apart radially and neighbours on a ring at least d apart: every pair, the leader included, at least d.
+    out, k = [], 1
+    while len(out) < n:
+        m = min(ring_capacity(k), n - len(out))
+        bearing = math.pi + 2.0 * math.pi * np.arange(m) / m  # from straight behind, clockwise
+        out.extend(zip(k * d * np.cos(bearing), k * d * np.sin(bearing)))
+        k += 1
+    return np.array(out, dtype=float).reshape(n, 2)
+
+
+_BUILDERS = {"triangle": _triangle, "line": _line, "v": _v, "diamond": _diamond, "circle": _circle, "hex": _hex,
+             "rings": _rings}
 
 
 def formation_slots(shape: str, n_followers: int, spacing_m: float, dz_m=0.0) -> FormationSlots:
@@ -138,6 +181,11 @@ def formation_slots(shape: str, n_followers: int, spacing_m: float, dz_m=0.0) ->
         (ties: nearest the centre line, left first); 3 followers = left, right and rear of a diamond.
         "circle": evenly around the leader from straight behind, clockwise, at radius
         max(d, d / (2 sin(pi / n))).
+        "hex": the triangular (hexagonal) lattice of edge d about the leader, nearest points first (ties from
+        straight behind, clockwise): the densest shape, 999 followers within 16.5 d of the leader.
+        "rings": concentric rings at radii d, 2 d, ..., ring k holding `ring_capacity(k)` slots (6, 12, 18, 25,
+        ...) from straight behind, clockwise, filled inside out, the outermost spread evenly: 999 followers
+        within 18 d.
     n_followers : int
         Number of followers, >= 0.
     spacing_m : float
@@ -181,4 +229,4 @@ def formation_slots(shape: str, n_followers: int, spacing_m: float, dz_m=0.0) ->
     )
 
 
-__all__ = ["SHAPES", "FormationSlots", "formation_slots"]
+__all__ = ["SHAPES", "FormationSlots", "formation_slots", "ring_capacity"]

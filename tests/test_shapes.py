@@ -1,4 +1,6 @@
-"""flight.shapes: separation invariant, closed-form slots, polar/Cartesian consistency, errors."""
+"""flight.shapes: separation invariant, closed-form slots, polar/Cartesian consistency, errors; the compact
+shapes (hex, rings) for large swarms: spacing and radius over many N up to 1000, and the co-located spread-out
+from the pads to them keeping every pair apart at every sampled instant (k-d tree, vectorised)."""
 from __future__ import annotations
 
 import math
@@ -8,7 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flight.shapes import SHAPES, FormationSlots, formation_slots
+from scipy.spatial import cKDTree
+
+from flight.shapes import SHAPES, FormationSlots, formation_slots, ring_capacity
 from model.geometry import yaw_rotation_2d
 
 S3 = math.sqrt(3.0)
@@ -117,7 +121,7 @@ def test_zero_followers_and_read_only():
 @pytest.mark.parametrize(
     "args, match",
     [
-        (("hexagon", 3, 1.0), "valid shapes: triangle, line, v, diamond, circle"),
+        (("octagon", 3, 1.0), "valid shapes: triangle, line, v, diamond, circle, hex, rings"),
         (("triangle", -1, 1.0), "n_followers"),
         (("triangle", 2.5, 1.0), "n_followers"),
         (("triangle", True, 1.0), "n_followers"),
@@ -133,3 +137,72 @@ def test_zero_followers_and_read_only():
 def test_bad_input_raises_value_error(args, match):
     with pytest.raises(ValueError, match=match):
         formation_slots(*args)
+
+
+def _nearest_pair_m(pts_m: np.ndarray) -> float:
+    """The smallest distance between two of the rows of `pts_m` (K, 2), by a k-d tree."""
+    dist, _ = cKDTree(pts_m).query(pts_m, k=2)
+    return float(dist[:, 1].min())
+
+
+@pytest.mark.timeout(20)
+def test_compact_shapes_keep_the_spacing_and_a_radius_bound_over_many_n():
+    """Random N (vehicles, the leader included) from 2 to 1000: no pair closer than d (exactly d for the nearest:
+    the shapes are tight), and every slot within the area bound of the shape's packing plus one d: the hex
+    lattice holds 2 / (sqrt3 d^2) slots per m^2, the rings about 1 / d^2 (ring k, radius k d, about 2 pi k)."""
+    rng = np.random.default_rng(1000)
+    ns = np.unique(np.concatenate(([2, 3, 7, 8, 19, 20, 999, 1000], rng.integers(2, 1001, 40))))
+    for n_vehicles in ns.tolist():
+        for shape, per_d2 in (("hex", 2.0 / S3), ("rings", 1.0)):  # slots per d^2
+            d = float(rng.uniform(0.3, 3.0))
+            s = formation_slots(shape, n_vehicles - 1, d)
+            assert s.n == n_vehicles - 1
+            sep = _nearest_pair_m(np.vstack(([0.0, 0.0], s.offset_fr_m)))
+            assert sep == pytest.approx(d, rel=1e-9), (shape, n_vehicles, sep / d)
+            bound = d * (math.sqrt(n_vehicles / (math.pi * per_d2)) + 1.0)
+            assert s.distance_m.max() <= bound, (shape, n_vehicles, s.distance_m.max() / d)
+    # the issue's figure: 1000 vehicles within about 35 m (at d = 1 m: 16.5 m and 18 m; at d = 2 m: 33 m, 36 m)
+    assert formation_slots("hex", 999, 1.0).distance_m.max() == pytest.approx(16.52, abs=0.01)
+    assert formation_slots("rings", 999, 1.0).distance_m.max() == pytest.approx(18.0, abs=1e-9)
+    assert formation_slots("circle", 999, 1.0).distance_m.max() > 158.0  # the one ring it replaces
+
+
+@pytest.mark.timeout(5)
+def test_compact_shapes_closed_form():
+    d = 2.0
+    hexagon = formation_slots("hex", 6, d)  # the first ring of the lattice: a regular hexagon at d, from behind
+    np.testing.assert_allclose(hexagon.distance_m, d, rtol=1e-12)
+    np.testing.assert_allclose(np.sort(np.degrees(hexagon.bearing_rad)), [-120, -60, 0, 60, 120, 180], atol=1e-9)
+    assert hexagon.bearing_rad[0] == pytest.approx(math.pi)
+    assert [ring_capacity(k) for k in range(1, 6)] == [6, 12, 18, 25, 31]
+    for k in range(1, 60):  # the most slots whose neighbours stay d apart on a ring of radius k d
+        m = ring_capacity(k)
+        assert 2 * k * math.sin(math.pi / m) >= 1 - 1e-12 > 2 * k * math.sin(math.pi / (m + 1))
+    rings = formation_slots("rings", 6 + 12 + 5, d)
+    np.testing.assert_allclose(rings.distance_m, [d] * 6 + [2 * d] * 12 + [3 * d] * 5, rtol=1e-12)
+    np.testing.assert_allclose(np.diff(np.unwrap(rings.bearing_rad[18:])), 2 * math.pi / 5, atol=1e-12)
+
+
+@pytest.mark.timeout(60)
+@settings(max_examples=12, deadline=None)
+@given(n_vehicles=st.integers(min_value=2, max_value=1000), shape=st.sampled_from(["hex", "rings"]),
+       spacing_m=st.floats(min_value=0.5, max_value=3.0))
+def test_spread_from_the_colocated_pads_keeps_every_pair_apart(n_vehicles, shape, spacing_m):
+    """The mission plan's spread-out (scenarios.mission: the pads are the formation scaled to spawn_radius_m,
+    then the formation grows about the leader on one minimum-jerk timing): at 41 instants from its start to its end,
+    every pair, the leader included, is at least the pads' spacing min(spawn_radius_m, d) apart, the closest
+    pair never comes closer than at the instant before, and it ends at d."""
+    from scenarios.mission import build_plan
+    from scenarios.spec import load
+
+    spec = load("paper-s1").replace(n_vehicles=n_vehicles, shape=shape, spacing_m=spacing_m)
+    plan = build_plan(spec)
+    ts = np.linspace(plan.t_spread_start_s, plan.t_spread_end_s, 41)
+    s, ds, dds = plan.slot_profile_many(ts)
+    nearest = []
+    for k in range(len(ts)):
+        ref = plan.slot_reference_at(float(s[k]), float(ds[k]), float(dds[k]))
+        nearest.append(_nearest_pair_m(np.vstack(([0.0, 0.0], ref.offset_frd_m[:, :2]))))
+    pads_m = min(spec.spawn_radius_m, spacing_m)
+    assert min(nearest) >= pads_m * (1 - 1e-9), (min(nearest), pads_m)
+    assert np.all(np.diff(nearest) >= -1e-9) and nearest[-1] == pytest.approx(spacing_m, rel=1e-9)
