@@ -35,7 +35,8 @@ from collections import deque
 from link.signing import IFLAG_SIGNED, MAVLINK2_MAGIC, SIGNATURE_LEN
 from link.tables import BoundedTable
 from link.transport import Address, TransportError, UdpTransport, parse_host_port
-from link.zenoh_transport import (MAX_SAMPLE_BYTES, ZenohOptions, check_group, down_key, gcs_token, group_prefix, open_session, parse_endpoints, up_key, vehicle_token)
+from link.zenoh_transport import (MAX_SAMPLE_BYTES, ZenohOptions, check_group, down_key, gcs_token, group_prefix,
+                                  open_session, parse_endpoints, up_key, vehicle_token)
 
 MAVLINK1_MAGIC = 0xFE
 QUEUE_SAMPLES = 65536
