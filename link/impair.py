@@ -41,6 +41,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from link.counts import Counts
 from link.transport import Address, DatagramTransport
 
 
@@ -67,7 +68,7 @@ class Impairment:
     reorder: float = 0.0
     rate_bit_s: float | None = None
     limit: int = 1000
-    """Datagrams waiting for the bandwidth cap at most (beyond: dropped, counted in `overflow`)."""
+    """Datagrams waiting for the bandwidth cap at most (beyond: dropped, counted as lost by `overflow`)."""
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -192,28 +193,24 @@ def parse_spec(text: str) -> Impairment:
     return Impairment(**kw)
 
 
+LOSSES = ("burst", "random", "overflow")
+"""Why a datagram was lost (`ImpairCounters.lost`): in the Gilbert-Elliott chain's bad state or an outage,
+by the independent loss draw, at a full queue behind the bandwidth cap."""
+
+
 @dataclasses.dataclass
 class ImpairCounters:
-    """One direction's datagrams: offered, delivered, and why the others were not."""
+    """One direction's datagrams: offered, delivered, and why the others were not (`lost`, by `LOSSES`)."""
 
     offered: int = 0
     """datagrams handed to this direction"""
     delivered: int = 0
     """datagrams (copies included) released to the far side"""
-    lost_burst: int = 0
-    """lost in the Gilbert-Elliott chain's bad state"""
-    lost_random: int = 0
-    """lost by the independent loss draw"""
-    overflow: int = 0
-    """dropped at a full queue behind the bandwidth cap"""
     duplicated: int = 0
     """second copies made"""
     reordered: int = 0
     """datagrams that skipped the delay (overtaking those queued before them)"""
-
-    @property
-    def lost(self) -> int:
-        return self.lost_burst + self.lost_random + self.overflow
+    lost: Counts = dataclasses.field(default_factory=lambda: Counts(LOSSES))
 
 
 class ImpairedPath:
@@ -245,17 +242,17 @@ class ImpairedPath:
         if imp.burst_p > 0.0:
             self._bad = (u[0] >= imp.burst_r) if self._bad else (u[0] < imp.burst_p)
         if now_s < self.outage_until_s or self._bad:
-            c.lost_burst += 1
+            c.lost.add("burst")
             return
         if u[1] < imp.loss:
-            c.lost_random += 1
+            c.lost.add("random")
             return
         t = now_s
         if imp.rate_bit_s is not None:
             while self._serialising and self._serialising[0] <= now_s + TIME_EPS_S:
                 heapq.heappop(self._serialising)
             if len(self._serialising) >= imp.limit:
-                c.overflow += 1
+                c.lost.add("overflow")
                 return
             t = max(now_s, self._link_free_s) + 8.0 * len(data) / imp.rate_bit_s
             self._link_free_s = t

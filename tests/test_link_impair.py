@@ -38,7 +38,7 @@ def run_path(imp: Impairment, n: int = N, dt_s: float = 0.001, seed: int = 0, si
 def test_independent_loss_rate_is_binomial(p):
     out, path = run_path(Impairment(loss=p))
     lost = N - len(out)
-    assert within_binomial(lost, N, p) and path.counters.lost_random == lost
+    assert within_binomial(lost, N, p) and path.counters.lost["random"] == lost
     assert [m for m, _ in out] == sorted(m for m, _ in out)  # no delay: in order, each at once
     assert all(t == m * 0.001 for m, t in out)
 
@@ -56,7 +56,7 @@ def test_burst_loss_has_the_gilbert_mean_and_burst_length():
     runs = np.diff(np.flatnonzero(np.diff(np.concatenate(([0], lost.astype(int), [0]))) != 0))[::2]
     sd = math.sqrt(1 - imp.burst_r) / imp.burst_r
     assert abs(runs.mean() - 1 / imp.burst_r) < 5 * sd / math.sqrt(len(runs))
-    assert bursts > 1000 and path.counters.lost_burst == lost.sum()
+    assert bursts > 1000 and path.counters.lost["burst"] == lost.sum()
     # independent loss would give bursts of mean 1/(1 - 1/6) = 1.2: these are bursts
     assert runs.mean() > 3.0
 
@@ -111,12 +111,12 @@ def test_bandwidth_cap_serialises_and_its_queue_overflows():
     small = ImpairedPath(Impairment(rate_bit_s=100e3, limit=10))
     for i in range(15):
         small.offer(bytes(125), i, 0.0)
-    assert small.counters.overflow == 5 and small.held == 10
+    assert small.counters.lost["overflow"] == 5 and small.held == 10
     # offered at the line rate, nothing waits
     paced = ImpairedPath(Impairment(rate_bit_s=100e3, limit=1))
     for i in range(50):
         paced.offer(bytes(125), i, 0.01 * i)
-    assert paced.counters.overflow == 0
+    assert paced.counters.lost["overflow"] == 0
 
 
 def test_seeded_runs_are_identical_and_seeds_differ():
@@ -157,7 +157,7 @@ def test_transport_directions_are_independent_and_outage_cuts_both():
     for _ in range(50):  # after the outage the link is back (30 % loss: some of 50 get through)
         peer.send(b"back", w.local_address)
         out += w.receive()
-    assert out and w.rx.counters.lost_burst >= 1 and w.tx.counters.lost_burst == 1
+    assert out and w.rx.counters.lost["burst"] >= 1 and w.tx.counters.lost["burst"] == 1
     assert w.fileno() is None
 
 
