@@ -134,7 +134,7 @@ def measure_gcs_receive(n_vehicles: int = 100, ticks: int = 60) -> list[dict]:
                     senders[i].send(frames, ("gcs", 14550))
                 n += len(link.receive())
             runs.append((CLOCK() - t0) / n * 1e6)
-            assert n == 3 * n_vehicles * ticks and link.counters.signing_rejected == 0
+            assert n == 3 * n_vehicles * ticks and link.counters.refused["signing"] == 0
             link.close()
         us = float(np.median(runs))
         base = base or us

@@ -209,7 +209,7 @@ def run_command(args) -> int:
         c = link.counters
         if not tlog.deferred:
             metrics, written = report.write_outputs(mission, out, plots=not args.no_plots, extra={
-                "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
+                "frames_sent": c.frames_sent, "frames_received": c.frames_received, "bad_frames": c.dropped.total,
                 "tlog_frames": tlog.frames, "links": link.link_report(), "signing": link.signing_report(),
                 # as swarm-sim's: the simulated time flown (fleet time since the first stamp), the wall time run
                 "sim_duration_s": station.fleet.t_s, "wall_s": time.perf_counter() - wall0})

@@ -126,7 +126,7 @@ class Console:
     def cmd_status(self, args) -> None:
         c = self.st.link.counters
         self.out(f"fleet time {self.st.fleet.t_s:.2f} s, {len(self.st.fleet.live())}/{len(self.st.fleet)} live; "
-                 f"frames rx {c.frames_received} tx {c.frames_sent} bad {c.bad_frames}")
+                 f"frames rx {c.frames_received} tx {c.frames_sent} bad {c.dropped.total}")
         dropped = {k: n for k, n in self.st.dropped().items() if n}
         if dropped:
             self.out("dropped (untrusted): " + ", ".join(f"{k} {n}" for k, n in sorted(dropped.items())))

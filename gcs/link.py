@@ -20,7 +20,7 @@ Connection strings (as MAVProxy's and mavutil's):
 
 Any but zenoh: may end with ``?budget=BYTES_PER_S``: the bytes per second the link carries (default the line
 rate baud / 10 for serial, none otherwise; 0 removes it).  The GCS measures what it sends per second on each
-link; over the budget it warns once (`on_warning`), counts (`LinkCounters.over_budget_frames`,
+link; over the budget it warns once (`on_warning`), counts (`LinkCounters.not_sent["over_budget"]`,
 `Channel.meter.over_budget_windows`) and drops the excess rather than let it queue (latency on a radio).
 
 TCP and serial links are byte streams (`link.stream`): their frames are re-synchronised across reads, and a
@@ -32,7 +32,8 @@ route); broadcasts go to every known peer and every udpout address.
 
 Sequence numbers: each stream (channel, source address, sysid, compid) has its window (`gcs.trust.SeqWindow`);
 a frame whose number was delivered in it with the same checksum (a duplicating link, a replayed recent frame) is
-counted (`duplicates`) and dropped by `is_duplicate`; `delivered` records a frame the fleet accepted.
+counted (`LinkCounters.refused["duplicate"]`) and dropped by `is_duplicate`; `delivered` records a frame the fleet
+accepted.
 
 Hostile input (docs/gcs.md, "Hostile input").  On a datagram channel (UDP, in-memory) a datagram is one sender's
 unit of whole frames: it is decoded on its own (a frame never spans datagrams), and a datagram with any fault is
@@ -40,7 +41,7 @@ dropped whole and counted once, by its first fault, in `LinkCounters.dropped` (`
 oversize (over `MAX_DATAGRAM_BYTES`, never parsed), garbage (bytes where a frame must begin, before or
 between frames), truncated (it ends inside a frame), crc, bad_length, bad_flags, signature, unknown_id (a
 message id this dialect does not know: no CRC_EXTRA to check it by), parse_error.  So every datagram is
-counted once: `rx_datagrams` = `clean_datagrams` + the sum of `dropped`.  On a byte stream, where line noise
+counted once: `rx_datagrams` = `clean_datagrams` + `dropped.total`.  On a byte stream, where line noise
 between frames is normal, each bad candidate frame is counted under the same names and the good frames around
 it are kept.  Every table keyed by where a frame came from is bounded (`link.tables.BoundedTable`: parsers,
 learned peers, sequence windows; least recently used evicted and counted, `table_report`), so a flood of
@@ -49,7 +50,7 @@ through the routes, and broadcasts go to every routed address too.
 
 Signing (`link.signing`, docs/signing.md): with a `Signing` whose key is set, every frame sent is signed and every
 frame received goes through its acceptance rules before anything else sees it (refused frames are counted in
-`Signing.counters` and `LinkCounters.signing_rejected`, never logged, never routed).
+`Signing.counters` and `LinkCounters.refused["signing"]`, never logged, never routed).
 
 A .tlog is the sequence of raw frames each preceded by a 64-bit big-endian count of microseconds since the Unix
 epoch (the wall clock: the tlog convention, read by mavlogdump.py); every frame sent and received is logged,
@@ -62,13 +63,13 @@ import dataclasses
 import os
 import struct
 import time
-from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.trust import SeqWindow
+from link.counts import Counts
 from link.impair import Impairment, impaired
 from link.signing import (MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningError, frame_msg_id, key_file_warning,
                           key_id, load_key)
@@ -92,6 +93,13 @@ MAX_SEQ_WINDOWS = 4096
 """Sequence windows kept (one per channel, address, sysid and compid)."""
 DATAGRAM_FAULTS = ("empty", "oversize", "garbage", "truncated", "crc", "bad_length", "bad_flags", "signature",
                    "unknown_id", "parse_error")
+FRAME_REFUSALS = ("duplicate", "wrong_key", "signing")
+"""Why the link dropped a frame it decoded: `duplicate` (its stream had delivered its sequence number already),
+`wrong_key` (on a vehicle's Zenoh key, a sysid that is another's: the key is the binding), `signing` (refused
+by the signing rules; by verdict in `GcsLink.signing.counters`)."""
+SEND_FAILURES = ("unroutable", "over_budget", "send_error")
+"""Why a frame was not sent: `unroutable` (no route to its target sysid; once per frame), `over_budget` (over its
+channel's budget) and `send_error` (the transport could not send it), once per destination."""
 _MAGIC = (mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2)
 
 
@@ -478,22 +486,12 @@ class LinkCounters:
     """Datagrams (on a stream: chunks) received, each once: on a datagram channel a clean one or one in
     `dropped`."""
     clean_datagrams: int = 0
-    dropped: Counter = dataclasses.field(default_factory=Counter)
+    dropped: Counts = dataclasses.field(default_factory=lambda: Counts(DATAGRAM_FAULTS))
     """By DATAGRAM_FAULTS name: datagrams dropped whole (datagram channels), bad candidate frames (streams)."""
-    send_errors: int = 0
-    unroutable: int = 0
-    wrong_key: int = 0
-    """Frames on a vehicle's Zenoh key whose sysid is another's: dropped (the key is the binding)."""
-    duplicates: int = 0
-    """frames dropped because their stream had already delivered their sequence number"""
-    over_budget_frames: int = 0
-    signing_rejected: int = 0
-    """frames refused by the signing rules (by reason in GcsLink.signing.counters)"""
-
-    @property
-    def bad_frames(self) -> int:
-        """Everything the decoders dropped (the sum of `dropped`)."""
-        return sum(self.dropped.values())
+    refused: Counts = dataclasses.field(default_factory=lambda: Counts(FRAME_REFUSALS))
+    """Frames decoded and dropped, by FRAME_REFUSALS reason."""
+    not_sent: Counts = dataclasses.field(default_factory=lambda: Counts(SEND_FAILURES))
+    """Frames not sent, by SEND_FAILURES reason."""
 
 
 class GcsLink:
@@ -593,7 +591,7 @@ class GcsLink:
         if ch.datagram:
             msgs, fault = decode_datagram(self._datagram_parser, data)
             if fault is not None:
-                c.dropped[fault] += 1
+                c.dropped.add(fault)
             else:
                 c.clean_datagrams += 1
             return msgs
@@ -601,14 +599,14 @@ class GcsLink:
         try:
             msgs = _parse_stream(parser, data)
         except Exception:  # noqa: BLE001 - pymavlink raises MAVError and, on some garbage, struct/index errors
-            c.dropped["parse_error"] += 1
+            c.dropped.add("parse_error")
             _reset(parser)
             return []
         out = []
         for m in msgs:
             fault = _fault_of(m)
             if fault is not None:
-                c.dropped[fault] += 1
+                c.dropped.add(fault)
             else:
                 out.append(m)
         return out
@@ -625,10 +623,10 @@ class GcsLink:
                 for m in self._decode(ch, data, addr):
                     src = m.get_srcSystem()
                     if ch.keyed and src != addr[1]:
-                        self.counters.wrong_key += 1
+                        self.counters.refused.add("wrong_key")
                         continue
                     if signing is not None and not signing.check(m.get_msgbuf(), m.get_msgId()).ok:
-                        self.counters.signing_rejected += 1
+                        self.counters.refused.add("signing")
                         continue
                     self.counters.frames_received += 1
                     if tlog is not None:
@@ -669,7 +667,7 @@ class GcsLink:
         window, so frames the fleet drops take no room in the table."""
         w = self._seqs.get((ch.index, addr, m.get_srcSystem(), m.get_srcComponent()))
         if w is not None and w.seen(m.get_seq(), m.get_crc()):
-            self.counters.duplicates += 1
+            self.counters.refused.add("duplicate")
             return True
         return False
 
@@ -693,7 +691,7 @@ class GcsLink:
         if target_sysid:
             route = self.routes.get(target_sysid)
             if route is None:
-                self.counters.unroutable += 1
+                self.counters.not_sent.add("unroutable")
                 return False
             buf = self.pack(msg)
             return self._transmit(buf, [route])
@@ -713,13 +711,13 @@ class GcsLink:
         ok = True
         for ch, addr in dests:
             if not ch.meter.offer(len(buf)):
-                self.counters.over_budget_frames += 1
+                self.counters.not_sent.add("over_budget")
                 self._check_budget(ch)
                 ok = False
                 continue
             self._check_budget(ch)
             if not ch.transport.send(buf, addr):
-                self.counters.send_errors += 1
+                self.counters.not_sent.add("send_error")
                 ok = False
         return ok
 

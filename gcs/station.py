@@ -106,25 +106,16 @@ class Station:
         """Drops by reason: duplicates and the decoders' faults (link: datagrams dropped whole, bad frames of a
         stream; `gcs.link.DATAGRAM_FAULTS`), and the fleet's trust and content checks (frames)."""
         c = self.link.counters
-        out = {"duplicate": c.duplicates}
-        if c.wrong_key:
-            out["wrong_key"] = c.wrong_key
-        if c.signing_rejected:
-            out["signing"] = c.signing_rejected
-        out.update(c.dropped)
-        out.update(self.fleet.dropped)
-        return out
+        return {"duplicate": 0} | c.refused.nonzero() | c.dropped.nonzero() | self.fleet.dropped
 
     def accounting(self) -> dict[str, int]:
         """Where every datagram and every frame went: `datagrams` = `clean_datagrams` + the link's faults (on
         datagram channels), `frames` (decoded from clean datagrams and streams) = `accepted` + `wrong_key` +
         `signing` refusals + `duplicate` + the fleet's own-sysid frames and drops."""
         c = self.link.counters
-        link_drops = c.wrong_key + c.signing_rejected + c.duplicates
-        return {"datagrams": c.rx_datagrams, "clean_datagrams": c.clean_datagrams,
-                "datagram_faults": sum(c.dropped.values()),
-                "frames": c.frames_received + c.wrong_key + c.signing_rejected, "accepted": self.accepted,
-                "frame_drops": link_drops + self.fleet.own_frames + sum(self.fleet.dropped.values())}
+        return {"datagrams": c.rx_datagrams, "clean_datagrams": c.clean_datagrams, "datagram_faults": c.dropped.total,
+                "frames": c.frames_received + c.refused.sum(("wrong_key", "signing")), "accepted": self.accepted,
+                "frame_drops": c.refused.total + self.fleet.own_frames + sum(self.fleet.dropped.values())}
 
     def wait(self, timeout_s: float) -> None:
         """Sleep until a datagram arrives on any channel or timeout_s (wall) passes (at most the link's poll

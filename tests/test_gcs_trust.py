@@ -123,7 +123,7 @@ def test_link_drops_duplicates_per_stream_and_components_count_apart():
     other.seq = (v.s.enc.seq - 1) % 256
     v.s.forge(other.statustext_encode(6, b"camera ready").pack(other), ("veh", 1))
     st.poll()
-    assert st.link.counters.duplicates == 2
+    assert st.link.counters.refused["duplicate"] == 2
     assert st.fleet.vehicles[1].frames == 1 + 10 + 1 + 1
     assert st.dropped()["duplicate"] == 2
 
@@ -305,7 +305,7 @@ def test_flight_under_forged_stale_replayed_and_mutated_frames_completes_within_
     d = metrics["dropped"]
     assert d["duplicate"] > 0 and d["foreign_source"] > 0
     assert d["stamp_ahead"] > 0 and d["stamp_far"] > 0
-    assert st.link.counters.bad_frames > 0
+    assert st.link.counters.dropped.total > 0
     assert not any("re-synchronised" in w for w in metrics["trust_warnings"])
     assert not any(h.armed())
 

@@ -79,7 +79,7 @@ def test_frames_split_at_every_byte_offset_with_garbage_between_reach_the_gcs_wh
         got = received(link) + received(link)
         assert got[:6] == want and len(got) == 46, cut
         assert link.counters.frames_received == 46
-        assert link.counters.bad_frames > 0  # the garbage was seen, counted and dropped
+        assert link.counters.dropped.total > 0  # the garbage was seen, counted and dropped
     # a frame split into single bytes
     link, t = stream_link()
     t.chunks = [bytes([b]) for b in stream + tail]
@@ -290,11 +290,11 @@ def test_gcs_link_warns_once_when_a_link_cannot_carry_its_setpoints():
         clock.t = k / 200
         link.send(msg, 1)
     assert len(warnings) == 1 and warnings[0].startswith("link serial:/dev/fake:57600 sends ")
-    assert link.counters.over_budget_frames > 300
+    assert link.counters.not_sent["over_budget"] > 300
     assert sum(map(len, t.sent)) <= 5 * 5760 + 0.25 * 5760 + 51
     (rep,) = link.link_report()
     assert rep["connection"] == "serial:/dev/fake:57600" and rep["budget_bytes_s"] == 5760.0
-    assert rep["over_budget_frames"] == link.counters.over_budget_frames and rep["over_budget_windows"] >= 3
+    assert rep["over_budget_frames"] == link.counters.not_sent["over_budget"] and rep["over_budget_windows"] >= 3
     assert rep["peak_tx_bytes_s"] == pytest.approx(200 * 51, rel=0.02)
     assert Pacer(100.0, 10.0, clock).take(10) and not Pacer(100.0, 10.0, clock).take(11)
 

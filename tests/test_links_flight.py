@@ -105,9 +105,9 @@ def test_paper_s1_with_one_vehicle_on_a_serial_radio_and_two_on_udp(tmp_path, ba
           f"(line {baud / 10:.0f} B/s each way)")
     # both directions fit the line, nothing was dropped on the way or over the budget
     assert down < baud / 10 and up < baud / 10
-    assert radio.dropped == [0, 0] and link.counters.over_budget_frames == 0
+    assert radio.dropped == [0, 0] and link.counters.not_sent["over_budget"] == 0
     assert ser.transport.send_errors == 0
-    assert link.counters.bad_frames == 0
+    assert link.counters.dropped.total == 0
     paper_s1_thresholds(m, tmp_path / "flight.tlog")
 
 

@@ -171,7 +171,7 @@ def test_signed_mission_completes_under_attack_at_both_ends(tmp_path):
     cg = at_gcs.counts
     assert (g.unsigned, g.bad_signature, g.replayed) == (
         cg["unsigned"], cg["wrong_key"] + cg["bitflip"] + cg["future"] + cg["past"], cg["replay"])
-    assert link.counters.signing_rejected == 10_000
+    assert link.counters.refused["signing"] == 10_000
     assert sorted(v.sysid for v in fleet.by_slot) == [1, 2, 3]
     # forged positions were 80 m and more off; the same mission without the attack gives 0.698 m here (at
     # t = 15.5 s, vehicle 2: the fleet's origin offset for it is not constant), and so does this one

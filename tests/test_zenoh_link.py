@@ -107,7 +107,7 @@ def test_routing_by_key_stream_parsing_and_the_key_as_binding(pair):
     got: list = []
     _wait(lambda: got.extend(gcs.receive()) or len(got) >= 5, "five frames", tr)
     assert sorted((m.get_srcSystem(), m.custom_mode) for m, _c, _a in got) == [(1, 0), (1, 1), (1, 2), (1, 3), (2, 0)]
-    assert gcs.counters.wrong_key == 1 and gcs.counters.bad_frames == 0
+    assert gcs.counters.refused["wrong_key"] == 1 and gcs.counters.dropped.total == 0
     assert gcs.routes[1] == (ch, ("quadswarm/g", 1)) and 9 not in gcs.routes
     # garbage keys and oversized samples are counted and dropped before they reach a queue
     s = vlink._shared.session
