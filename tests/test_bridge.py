@@ -4,8 +4,8 @@ bad CRCs and garbage counted.  In one process: the key is the binding (a frame o
 dropped and counted), the group's broadcast key reaches every vehicle once, an unreachable router is one line
 and exit 1.  Real processes, both ways: (a) swarm-sitl on Zenoh, the bridge exposes its group on UDP, a
 pymavlink client and MAVProxy see both vehicles and a mode change reaches its one vehicle and is acknowledged;
-(b) swarm-sitl on UDP bridged onto Zenoh, seen (and commanded) by a Zenoh ground station's transport, whose
-vehicles are lost by liveliness when the SITL stops.
+(b) swarm-sitl on UDP, signing on, bridged onto Zenoh, seen (and commanded) by a Zenoh ground station's
+transport, every frame's signature intact, its vehicles lost by liveliness when the SITL stops.
 
 Loopback only, Zenoh scouting off, explicit endpoints; every session closed and every process stopped in
 `finally`."""
@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from link.bridge import MAX_DATAGRAM_BYTES, Bridge, FrameCounters, FrameSplitter, main, pack_datagrams, parse_udp
 from link.bridge import _crc_function, _dialect_table
-from link.signing import Signing
+from link.signing import Signing, frame_is_signed, load_key
 from link.transport import LastWrite, TransportError, UdpTransport, free_udp_port, free_udp_port_block
 from link.zenoh_transport import ZenohGroupTransport, ZenohOptions, open_session, up_key
 from tests.mavproxy_support import MavproxyShell, needs_mavproxy
@@ -332,21 +332,26 @@ def _command_vehicle_2(client: _Client, mp: MavproxyShell) -> None:
 
 
 @pytest.mark.timeout(60)
-def test_sitl_on_udp_bridged_onto_zenoh_seen_commanded_and_lost_by_liveliness():
-    """(b) swarm-sitl -n 2 on UDP sends to `swarm-bridge vehicles` (udpin), whose session listens; a ground
-    station's Zenoh transport connects: both vehicles' tokens appear and their heartbeats come on their own keys;
-    its DO_SET_MODE for vehicle 1 (on 1's down key) is acknowledged on 1's up key by 1 alone; its heartbeat goes to
-    the group's broadcast key.  The SITL stops: after the bridge's vehicle timeout (1.5 s: a vehicle nobody asked
-    for streams heartbeats at 1 Hz) both tokens go and the transport reports both lost.  SIGTERM: exit 0, one
-    summary line."""
+def test_signed_sitl_on_udp_bridged_onto_zenoh_seen_commanded_and_lost_by_liveliness(tmp_path):
+    """(b) swarm-sitl -n 2 on UDP, signing on (--signing-key), sends to `swarm-bridge vehicles` (udpin), whose
+    session listens; a ground station's Zenoh transport with the same key connects: both vehicles' tokens
+    appear and their heartbeats come on their own keys, every frame still signed and its signature good (the
+    bridge has no key: it changed nothing); its signed DO_SET_MODE for vehicle 1 (on 1's down key) is accepted
+    by 1 alone; its signed heartbeat goes to the group's broadcast key.  The SITL stops: after the bridge's
+    vehicle timeout (1.5 s: a vehicle nobody asked for streams heartbeats at 1 Hz) both tokens go and the
+    transport reports both lost.  SIGTERM: exit 0, one summary line."""
+    key = tmp_path / "swarm.key"
+    key.write_text("a passphrase for the bridged swarm\n")
+    key.chmod(0o600)
     zport, uport, base = free_tcp_port(), free_udp_port(), free_udp_port_block(2)
     sitl = tr = None
     try:
         with _bridge("vehicles", "--udp", f"udpin:127.0.0.1:{uport}", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
                      "--group", "b", "--vehicle-timeout", "1.5", sig=signal.SIGTERM) as bridge:
-            sitl = _sitl("--bind", "127.0.0.1", "--base-port", str(base), "--gcs", f"127.0.0.1:{uport}")
+            sitl = _sitl("--bind", "127.0.0.1", "--base-port", str(base), "--gcs", f"127.0.0.1:{uport}",
+                         "--signing-key", str(key))
             tr = ZenohGroupTransport(ZenohOptions(connect=(f"tcp/127.0.0.1:{zport}",)), "b")
-            _command_vehicle_1_then_lose_both(tr, sitl)
+            _command_vehicle_1_then_lose_both(tr, sitl, Signing(load_key(key), clock=time.time))
     finally:
         if tr is not None:
             tr.close()
@@ -359,20 +364,23 @@ def test_sitl_on_udp_bridged_onto_zenoh_seen_commanded_and_lost_by_liveliness():
     assert bridge["counts"]["to_zenoh"] > 0 and bridge["counts"]["to_udp"] > 0, bridge
 
 
-def _command_vehicle_1_then_lose_both(tr: ZenohGroupTransport, sitl: subprocess.Popen) -> None:
-    parsers = {s: mavlink.MAVLink(None) for s in (1, 2)}
+def _command_vehicle_1_then_lose_both(tr: ZenohGroupTransport, sitl: subprocess.Popen, sig: Signing) -> None:
+    splitters = {s: _splitter(stream=True) for s in (1, 2)}
+    parser = mavlink.MAVLink(None)
     hbs: dict[int, object] = {}
     acks: list[int] = []
-    gcs_hb = _heartbeat(255)
+    mav, _w = _mav(255, 190)
     last_hb = [0.0]
 
     def poll():
         if time.monotonic() - last_hb[0] > 0.5:  # a ground station's heartbeat, at 2 Hz, to the group
-            tr.send(gcs_hb, (tr.prefix, 0))
+            tr.send(sig.pack(mav, mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                       mavlink.MAV_STATE_ACTIVE)), (tr.prefix, 0))
             last_hb[0] = time.monotonic()
         for data, (_p, sysid) in tr.receive():
-            for m in parsers[sysid].parse_buffer(data) or ():
-                assert m.get_srcSystem() == sysid
+            for src, _t, frame in splitters[sysid].split(data):
+                assert src == sysid and frame_is_signed(frame) and sig.check(frame).ok, (sysid, frame.hex())
+                m = parser.decode(bytearray(frame))
                 if m.get_type() == "HEARTBEAT":
                     hbs[sysid] = m
                 elif m.get_type() == "COMMAND_ACK" and m.result == mavlink.MAV_RESULT_ACCEPTED:
@@ -383,10 +391,13 @@ def _command_vehicle_1_then_lose_both(tr: ZenohGroupTransport, sitl: subprocess.
         s in hbs and hbs[s].system_status == mavlink.MAV_STATE_STANDBY for s in (1, 2)),
         "both vehicles' tokens and STANDBY heartbeats on Zenoh", tr, 30.0)
     tr.take_lost()  # a booting swarm-sitl is silent while it loads its kernels (seconds): a real silence
-    tr.send(_set_mode(1), (tr.prefix, 1))
+    tr.send(sig.pack(mav, mav.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                                  mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED, 0, 0, 0, 0, 0)),
+            (tr.prefix, 1))
     wait_until(lambda: poll() and 1 in acks and hbs[1].custom_mode == GUIDED, "vehicle 1's ACK", tr, 10.0)
     assert 2 not in acks and hbs[2].custom_mode != GUIDED
     assert tr.take_lost() == [] and tr.bad_keys == tr.after_loss == 0  # no false loss while they fly
+    assert sig.counters.accepted > 0 and sig.counters.rejected == 0
     stop(sitl)
     lost: list = []
     wait_until(lambda: lost.extend(tr.take_lost()) is None and len(lost) >= 2, "both lost by liveliness", tr, 10.0)
