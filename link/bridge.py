@@ -32,6 +32,7 @@ import sys
 import time
 from collections import deque
 
+from link.counts import Counts
 from link.signing import IFLAG_SIGNED, MAVLINK2_MAGIC, SIGNATURE_LEN
 from link.tables import BoundedTable
 from link.transport import Address, TransportError, UdpTransport, parse_host_port
@@ -40,7 +41,7 @@ from link.zenoh_transport import (MAX_SAMPLE_BYTES, ZenohOptions, check_group, d
 
 MAVLINK1_MAGIC = 0xFE
 QUEUE_SAMPLES = 65536
-"""Zenoh samples held between two turns of the loop; beyond, dropped and counted (`queue_drops`)."""
+"""Zenoh samples held between two turns of the loop; beyond, dropped and counted (`queue_full`)."""
 MAX_DATAGRAM_BYTES = 1472
 """Frames bound for UDP are packed into datagrams of at most this (an Ethernet MTU: no IP fragments)."""
 MAX_PEERS = 16
@@ -82,14 +83,10 @@ def _crc_function():
     return lambda data: mavlink.x25crc(data).crc
 
 
-@dataclasses.dataclass
-class FrameCounters:
-    """What a `FrameSplitter` threw away."""
-
-    bad_crc: int = 0
-    """Candidate frames of a known message whose CRC is wrong (their sysid cannot be trusted)."""
-    garbage_bytes: int = 0
-    """Bytes that start no frame (skipped to the next magic byte), and unfinished frames at a datagram's end."""
+FRAME_FAULTS = ("bad_crc", "garbage_bytes")
+"""What a `FrameSplitter` throws away: candidate frames of a known message whose CRC is wrong (their sysid cannot
+be trusted), and bytes that start no frame (skipped to the next magic byte; an unfinished frame at a datagram's
+end).  A `Counts` holding these reasons (and maybe more) is the splitter's `counts`."""
 
 
 class FrameSplitter:
@@ -102,10 +99,10 @@ class FrameSplitter:
     unfinished frame for the next call (Zenoh samples may end inside one), `False` counts it as garbage (a UDP
     datagram holds whole frames)."""
 
-    def __init__(self, table: dict[int, _MsgInfo], crc, counters: FrameCounters, *, stream: bool) -> None:
+    def __init__(self, table: dict[int, _MsgInfo], crc, counts: Counts, *, stream: bool) -> None:
         self._table = table
         self._crc = crc
-        self.counters = counters
+        self.counts = counts
         self._stream = stream
         self._pending = b""
 
@@ -114,7 +111,7 @@ class FrameSplitter:
         self._pending = b""
         out = []
         n, i = len(buf), 0
-        table, crc, c = self._table, self._crc, self.counters
+        table, crc, add = self._table, self._crc, self.counts.add
         while i < n:
             stx = buf[i]
             if stx == MAVLINK2_MAGIC:
@@ -123,7 +120,7 @@ class FrameSplitter:
                 head, sysid_at, msgid_at = 6, 3, 5
             else:
                 j = min((k for k in (buf.find(b"\xfd", i), buf.find(b"\xfe", i)) if k >= 0), default=n)
-                c.garbage_bytes += j - i
+                add("garbage_bytes", j - i)
                 i = j
                 continue
             if i + head > n:
@@ -132,7 +129,7 @@ class FrameSplitter:
             size = head + plen + 2
             if stx == MAVLINK2_MAGIC:
                 if buf[i + 2] & ~IFLAG_SIGNED:  # an incompatibility flag nobody defines: not a frame
-                    c.garbage_bytes += 1
+                    add("garbage_bytes")
                     i += 1
                     continue
                 size += SIGNATURE_LEN if buf[i + 2] & IFLAG_SIGNED else 0
@@ -146,8 +143,8 @@ class FrameSplitter:
             if info is not None:
                 got = buf[end_payload] | buf[end_payload + 1] << 8
                 if crc(buf[i + 1:end_payload] + bytes((info.crc_extra,))) != got:
-                    c.bad_crc += 1
-                    c.garbage_bytes += 1
+                    add("bad_crc")
+                    add("garbage_bytes")
                     i += 1
                     continue
             target = 0
@@ -160,7 +157,7 @@ class FrameSplitter:
             if self._stream and len(rest) <= MAX_PENDING_BYTES:
                 self._pending = rest
             else:
-                c.garbage_bytes += len(rest)
+                add("garbage_bytes", len(rest))
         return out
 
 
@@ -179,34 +176,31 @@ def pack_datagrams(frames: list[bytes]) -> list[bytes]:
 
 # -- the bridge ------------------------------------------------------------------------------------------------
 
+DROPS = ("wrong_key", "not_vehicle", "no_route", "bad_keys", "queue_full", "oversize", "send_errors") + FRAME_FAULTS
+"""Why the bridge dropped a frame or a sample:
+wrong_key    a frame on `<sysid>/up` whose MAVLink sysid is another (the key is the binding)
+not_vehicle  a frame from UDP with a sysid outside 1..250 (vehicles mode), or a target outside 0..250 (gcs mode)
+no_route     a frame for a vehicle never heard on UDP (vehicles mode), or with no UDP peer to go to (gcs mode)
+bad_keys     a Zenoh sample on a key outside the layout
+queue_full   a Zenoh sample past a full queue (QUEUE_SAMPLES)
+oversize     a Zenoh sample over MAX_SAMPLE_BYTES
+send_errors  a UDP send or a Zenoh put that failed
+and the `FrameSplitter`'s FRAME_FAULTS."""
+
+
 @dataclasses.dataclass
 class BridgeCounters:
-    """Every frame the bridge moved or dropped, by reason (the summary line prints them all)."""
+    """Every frame the bridge moved, and what it dropped by reason (the summary line prints them all)."""
 
     to_zenoh: int = 0
     """Frames put onto Zenoh (in samples: one per vehicle per datagram, one per target)."""
     to_udp: int = 0
     """Frames sent to a UDP peer (counted once per peer)."""
-    wrong_key: int = 0
-    """Frames on `<sysid>/up` whose MAVLink sysid is another (the key is the binding)."""
-    not_vehicle: int = 0
-    """Frames from UDP with a sysid outside 1..250 (vehicles mode), or a target outside 0..250 (gcs mode)."""
-    no_route: int = 0
-    """Frames for a vehicle never heard on UDP (vehicles mode), or with no UDP peer to go to (gcs mode)."""
-    bad_keys: int = 0
-    """Zenoh samples on a key outside the layout."""
-    queue_drops: int = 0
-    """Zenoh samples past a full queue (QUEUE_SAMPLES)."""
-    oversize: int = 0
-    """Zenoh samples over MAX_SAMPLE_BYTES."""
-    send_errors: int = 0
-    """UDP sends and Zenoh puts that failed."""
-    frames: FrameCounters = dataclasses.field(default_factory=FrameCounters)
+    dropped: Counts = dataclasses.field(default_factory=lambda: Counts(DROPS))
 
     def line(self) -> str:
-        d = dataclasses.asdict(self)
-        d.update(d.pop("frames"))
-        return " ".join(f"{k} {v}" for k, v in d.items())
+        moved = {"to_zenoh": self.to_zenoh, "to_udp": self.to_udp}
+        return " ".join(f"{k} {v}" for k, v in {**moved, **self.dropped.as_dict()}.items())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -303,10 +297,10 @@ class Bridge:
     def _on_sample(self, sample) -> None:
         p = sample.payload
         if len(p) > MAX_SAMPLE_BYTES:
-            self.counters.oversize += 1
+            self.counters.dropped.add("oversize")
             return
         if len(self._queue) >= QUEUE_SAMPLES:
-            self.counters.queue_drops += 1
+            self.counters.dropped.add("queue_full")
             return
         self._queue.append((str(sample.key_expr), p.to_bytes()))
         try:
@@ -336,7 +330,7 @@ class Bridge:
 
     # -- UDP -> Zenoh
     def _from_udp(self, u: _Udp, data: bytes, addr: Address, now: float) -> None:
-        frames = FrameSplitter(self._table, self._crc, self.counters.frames, stream=False).split(data)
+        frames = FrameSplitter(self._table, self._crc, self.counters.dropped, stream=False).split(data)
         if not frames:
             return
         u.heard[addr] = now
@@ -345,13 +339,13 @@ class Bridge:
         for sysid, target, frame in frames:
             if self.mode == "vehicles":
                 if not 1 <= sysid <= 250:
-                    c.not_vehicle += 1
+                    c.dropped.add("not_vehicle")
                     continue
                 self._heard_vehicle(sysid, u, addr, now)
                 key = up_key(self.group, sysid)
             else:
                 if target > 250:
-                    c.not_vehicle += 1
+                    c.dropped.add("not_vehicle")
                     continue
                 self._heard_gcs(sysid)
                 key = down_key(self.group, target)
@@ -360,7 +354,7 @@ class Bridge:
             try:
                 self._publisher(key).put(b"".join(fs))
             except Exception:  # noqa: BLE001 - a session closing under us
-                c.send_errors += 1
+                c.dropped.add("send_errors")
                 continue
             c.to_zenoh += len(fs)
 
@@ -409,15 +403,15 @@ class Bridge:
         c = self.counters
         sysid = self._key_sysid(key)
         if sysid is None:
-            c.bad_keys += 1
+            c.dropped.add("bad_keys")
             return
         splitter = self._splitters.get(key)
         if splitter is None:
-            splitter = self._splitters[key] = FrameSplitter(self._table, self._crc, c.frames, stream=True)
+            splitter = self._splitters[key] = FrameSplitter(self._table, self._crc, c.dropped, stream=True)
         frames = splitter.split(data)
         if self.mode == "gcs":
             good = [f for s, _t, f in frames if s == sysid]
-            c.wrong_key += len(frames) - len(good)
+            c.dropped.add("wrong_key", len(frames) - len(good))
             if good:
                 self._seen.add(sysid)
             dests = [(u, a) for u in self._udp for a in u.peers()]
@@ -432,7 +426,7 @@ class Bridge:
         if not good:
             return
         if not dests:
-            c.no_route += len(good)
+            c.dropped.add("no_route", len(good))
             return
         grams = pack_datagrams(good)
         for u, addr in dests:
@@ -440,7 +434,7 @@ class Bridge:
             if sent == len(grams):
                 c.to_udp += len(good)
             else:
-                c.send_errors += len(grams) - sent
+                c.dropped.add("send_errors", len(grams) - sent)
 
     def close(self) -> None:
         s, self._session = self._session, None
@@ -557,5 +551,5 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["Bridge", "BridgeCounters", "FrameCounters", "FrameSplitter", "UdpSpec", "main", "pack_datagrams",
+__all__ = ["DROPS", "FRAME_FAULTS", "Bridge", "BridgeCounters", "FrameSplitter", "UdpSpec", "main", "pack_datagrams",
            "parse_udp"]

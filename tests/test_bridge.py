@@ -21,8 +21,9 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from link.bridge import MAX_DATAGRAM_BYTES, Bridge, FrameCounters, FrameSplitter, main, pack_datagrams, parse_udp
+from link.bridge import FRAME_FAULTS, MAX_DATAGRAM_BYTES, Bridge, FrameSplitter, main, pack_datagrams, parse_udp
 from link.bridge import _crc_function, _dialect_table
+from link.counts import Counts
 from link.signing import Signing, frame_is_signed, load_key
 from link.transport import LastWrite, TransportError, UdpTransport, free_udp_port, free_udp_port_block
 from link.zenoh_transport import ZenohGroupTransport, ZenohOptions, open_session, up_key
@@ -59,7 +60,7 @@ def _set_mode(target: int, custom_mode: int = GUIDED) -> bytes:
 
 
 def _splitter(stream: bool = False) -> FrameSplitter:
-    return FrameSplitter(_dialect_table(), _crc_function(), FrameCounters(), stream=stream)
+    return FrameSplitter(_dialect_table(), _crc_function(), Counts(FRAME_FAULTS), stream=stream)
 
 
 # -- frames ----------------------------------------------------------------------------------------------------
@@ -85,7 +86,7 @@ def test_every_dialect_target_is_read_where_pymavlink_puts_it():
             (sysid, got, data), = sp.split(frame)
             assert (sysid, got, data) == (42, target, frame), cls.msgname
         checked += 1
-    assert checked > 80 and sp.counters == FrameCounters()
+    assert checked > 80 and sp.counts.total == 0
 
 
 def _value(ftype: str, cls, name: str, rng):
@@ -112,13 +113,13 @@ def test_frames_pass_unchanged_signed_ones_too_and_bad_bytes_are_counted():
     sp = _splitter()
     out = sp.split(b"junk" + signed + v1 + bytes(bad) + hb)
     assert out == [(3, 9, signed), (5, 11, v1), (4, 0, hb)]
-    assert sp.counters.bad_crc == 1 and sp.counters.garbage_bytes >= 4 + 1
+    assert sp.counts["bad_crc"] == 1 and sp.counts["garbage_bytes"] >= 4 + 1
     # a stream may end inside a frame: kept for the next sample (a datagram's unfinished frame is garbage)
     st = _splitter(stream=True)
     assert st.split(hb[:7]) == [] and st.split(hb[7:] + signed[:20]) == [(4, 0, hb)]
-    assert st.split(signed[20:]) == [(3, 9, signed)] and st.counters == FrameCounters()
+    assert st.split(signed[20:]) == [(3, 9, signed)] and st.counts.total == 0
     dg = _splitter()
-    assert dg.split(hb[:7]) == [] and dg.counters.garbage_bytes == 7
+    assert dg.split(hb[:7]) == [] and dg.counts["garbage_bytes"] == 7
     # datagrams for UDP: whole frames, at most an Ethernet MTU each
     grams = pack_datagrams([hb] * 200)
     assert b"".join(grams) == hb * 200 and max(map(len, grams)) <= MAX_DATAGRAM_BYTES
@@ -184,7 +185,7 @@ def test_in_one_process_the_key_is_the_binding_and_broadcasts_reach_every_vehicl
                    or {"quadswarm/k/3", "quadswarm/k/4", "quadswarm/k/5"} <= live, "the vehicles' tokens")
         # the key is the binding: sysid 7's frame on vehicle 3's key
         rogue.put(up_key("k", 3), _heartbeat(7))
-        wait_until(lambda: both() or gb.counters.wrong_key == 1, "the wrong-key frame counted")
+        wait_until(lambda: both() or gb.counters.dropped["wrong_key"] == 1, "the wrong-key frame counted")
         both()
         assert _heartbeat(7) not in b"".join(d for d, _a in gcs_udp.receive())
         # the ground station's heartbeat: broadcast, once per vehicle address; a command for 5: only to 5
@@ -204,8 +205,8 @@ def test_in_one_process_the_key_is_the_binding_and_broadcasts_reach_every_vehicl
         wait_until(down_seen, "the broadcast at both vehicle addresses and the command at 5's", timeout_s=10.0)
         both()
         assert b"".join(got3).count(gcs_hb) == 1 and _set_mode(5)[10:] not in b"".join(got3)
-        for c in (vb.counters, gb.counters):
-            assert c.send_errors == c.queue_drops == c.bad_keys == c.not_vehicle == c.frames.bad_crc == 0, c
+        for c in (vb.counters.dropped, gb.counters.dropped):
+            assert c.sum(("send_errors", "queue_full", "bad_keys", "not_vehicle", "bad_crc")) == 0, c
     finally:
         for b in (vb, gb):
             if b is not None:
@@ -300,7 +301,7 @@ def test_sitl_on_zenoh_seen_and_commanded_from_udp_by_pymavlink_and_mavproxy(tmp
     assert "2 vehicles bridged" in bridge["summary"], bridge
     counts = bridge["counts"]
     assert counts["to_udp"] > 0 and counts["to_zenoh"] > 0, counts
-    assert all(counts[k] == 0 for k in ("wrong_key", "not_vehicle", "bad_keys", "queue_drops", "oversize",
+    assert all(counts[k] == 0 for k in ("wrong_key", "not_vehicle", "bad_keys", "queue_full", "oversize",
                                          "bad_crc")), counts
 
 
