@@ -95,7 +95,14 @@ class Harness:
         interpolated onto the report's grid) instead of the telemetry the ground station recorded: on a lossy
         uplink the recording holds a vehicle's last sample through each lost one, and counts its motion meanwhile
         as error.  Positions go into the ground station's frame per vehicle (its origin from HOME_POSITION minus
-        the vehicle's home), simulated time onto fleet time by the leader's clock offset."""
+        the vehicle's home), simulated time onto fleet time by the leader's clock offset.
+
+        The leader's reference and heading likewise: the report holds the last one the commander used (one per
+        command, at the time the command was made for), so a command the uplink's loss skipped, or one made for
+        a time off the grid (a compensated latency, jitter), left the truth compared with a reference one period
+        old (a perfect link's figures too: 0.30 cm for the leader instead of 0.26).  Here each grid instant gets
+        the reference at that instant, linear between the exact points the commander sampled (20 ms apart: an
+        error of a dt^2 / 8, microns)."""
         from gcs import report
 
         m = self.mission
@@ -109,7 +116,15 @@ class Harness:
         truth = np.array(self.positions)[:, rows]
         pos = np.stack([np.stack([np.interp(log.t_s, t, truth[:, j, c]) for c in range(3)], axis=1)
                         for j in range(len(rows))], axis=1) + off
-        return dataclasses.replace(log, pos_ned_m=pos)
+        ref, yaw = log.leader_ref_ned_m.copy(), log.leader_yaw_rad.copy()
+        if m.rec.leader_ref:
+            r = np.array([row[:5] for row in m.rec.leader_ref], dtype=float)
+            r = r[np.argsort(r[:, 0], kind="stable")]
+            inside = (log.t_s >= r[0, 0]) & (log.t_s <= r[-1, 0])  # before the first: the plan's start, as built
+            for c in range(3):
+                ref[inside, c] = np.interp(log.t_s[inside], r[:, 0], r[:, 1 + c])
+            yaw[inside] = np.interp(log.t_s[inside], r[:, 0], np.unwrap(r[:, 4]))
+        return dataclasses.replace(log, pos_ned_m=pos, leader_ref_ned_m=ref, leader_yaw_rad=yaw)
 
 
 def build(spec: ScenarioSpec, *, personalities: list[str] | None = None, tlog_path=None,
