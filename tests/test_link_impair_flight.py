@@ -69,9 +69,7 @@ def test_20_percent_loss_50_ms_and_10_ms_jitter_both_ways():
     assert all(0.09 <= e.tau_s <= 0.13 for e in m.commander.comp.latency.values()), {s: e.tau_s for s, e in
                                                                           m.commander.comp.latency.items()}
     assert truth["formation_rms_m"] <= 0.010 and truth["formation_max_m"] <= 0.03
-    # the 0.5 cm for the leader is NOT met (0.54 and 0.63 cm on seeds 0 and 1, docs/links.md):
-    # this bound (the perfect link's 0.3 cm plus margin) catches a regression, not the target
-    assert truth["leader_tracking_rms_m"] <= 0.007
+    assert truth["leader_tracking_rms_m"] <= 0.005  # the target (seeds 0..7 checked: docs/links.md)
     h.close()
 
 
