@@ -16,6 +16,15 @@ so the station takes it to be the uplink's (radios are close to symmetric) and s
 * `patience`: a factor on the time a procedure resends a command or request before it gives up, so that an
   exchange (request and answer, each lost with the loss rate) fails in a whole wait with probability at most
   `miss`: 1 at no loss, 2.3 at 20 %, 5.2 at 40 % for the 3 s / 0.5 s command waits.
+
+`RoundTrip` measures a vehicle's round trip from the procedures' own exchanges (a command and its
+COMMAND_ACK, a parameter request and its PARAM_VALUE), as TCP does (Jacobson and Karels' smoothed mean and
+deviation; Karn's rule: only an exchange answered before it was sent again is a sample, since neither answer
+says which request it answers).  A request is resent no sooner than the round trip could bring its answer
+(`interval_s`: the smoothed mean plus four deviations, never under the procedure's own 0.5 s); until the first
+sample it backs off (each resend doubles the interval, up to `max_backoff` times), so that a round trip longer
+than 0.5 s is measured at all.  The waits that resend are stretched by the same factor (as many attempts
+as at 0.5 s).  On a perfect link every answer comes within a few ticks and nothing changes.
 """
 from __future__ import annotations
 
@@ -70,3 +79,36 @@ def patience(loss: float, timeout_s: float = 3.0, every_s: float = 0.5, miss: fl
     fail = 1.0 - (1.0 - min(loss, 0.9)) ** 2
     attempts = math.log(miss) / math.log(fail)
     return max(1.0, attempts * every_s / timeout_s)
+
+
+class RoundTrip:
+    """One vehicle's request -> answer round trip, in fleet time (module docstring)."""
+
+    def __init__(self, max_backoff: float = 4.0) -> None:
+        self.srtt_s: float | None = None
+        self.rttvar_s = 0.0
+        self.samples = 0
+        self.backoff = 1.0
+        self.max_backoff = max_backoff
+
+    def sample(self, rtt_s: float) -> None:
+        """An exchange answered `rtt_s` after its only request (RFC 6298's gains 1/8 and 1/4)."""
+        r = max(0.0, float(rtt_s))
+        if self.srtt_s is None:
+            self.srtt_s, self.rttvar_s = r, r / 2.0
+        else:
+            self.rttvar_s = 0.75 * self.rttvar_s + 0.25 * abs(self.srtt_s - r)
+            self.srtt_s = 0.875 * self.srtt_s + 0.125 * r
+        self.samples += 1
+        self.backoff = 1.0
+
+    def resent(self) -> None:
+        """A request went again before its answer came: with no sample yet, wait twice as long next time."""
+        if self.srtt_s is None:
+            self.backoff = min(self.max_backoff, 2.0 * self.backoff)
+
+    def interval_s(self, base_s: float) -> float:
+        """How long to wait for an answer before resending (at least `base_s`)."""
+        if self.srtt_s is None:
+            return base_s * self.backoff
+        return max(base_s, self.srtt_s + 4.0 * self.rttvar_s)

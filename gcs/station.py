@@ -57,6 +57,11 @@ class Station:
         self.uplink_loss: dict[int, quality.SeqLoss] = {}
         """Each vehicle's uplink loss from its sequence numbers (gcs.quality): the HEARTBEAT rate and the
         procedures' patience follow the worst live one."""
+        self.round_trips: dict[int, quality.RoundTrip] = {}
+        """Each vehicle's request -> answer round trip (gcs.quality.RoundTrip), from its procedures' exchanges."""
+        self._param_asked: dict[tuple[int, str], list] = {}
+        """(sysid, name) -> [fleet time of the last PARAM_REQUEST_READ sent, the answers it may still bring] (a
+        read resent before its answer came is answered twice: param_set takes the second for a late answer)."""
 
     # ---- the loop --------------------------------------------------------------------------------
     def link_loss(self) -> float:
@@ -157,6 +162,12 @@ class Station:
         self.send_command_long(v, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us))
 
     # ---- procedures (generators of Waits; see gcs.tasks) --------------------------------------------
+    def round_trip(self, v: Vehicle) -> quality.RoundTrip:
+        rt = self.round_trips.get(v.sysid)
+        if rt is None:
+            rt = self.round_trips[v.sysid] = quality.RoundTrip()
+        return rt
+
     def command(self, v: Vehicle, command: int, params: tuple[float, ...], what: str, *,
                 timeout_s: float = 3.0, accept: tuple[int, ...] = (mavlink.MAV_RESULT_ACCEPTED,)):
         seq0 = self.fleet._ack_seq
@@ -166,7 +177,7 @@ class Station:
             return a is not None and a.seq > seq0 and a.result != mavlink.MAV_RESULT_IN_PROGRESS
 
         yield Wait(done, timeout_s, f"vehicle {v.sysid} to acknowledge {what}",
-                   lambda: self.send_command_long(v, command, params), 0.5)
+                   lambda: self.send_command_long(v, command, params), 0.5, self.round_trip(v))
         result = v.acks[command].result
         if result not in accept:
             raise ProcedureFailed(f"vehicle {v.sysid} refused {what}: {RESULT_NAMES.get(result, result)}")
@@ -178,24 +189,45 @@ class Station:
             e = v.params.get(name)
             return e is not None and e.seq > seq0
 
-        yield Wait(done, timeout_s, f"vehicle {v.sysid} parameter {name}",
-                   lambda: self.link.send(self.mav.param_request_read_encode(v.sysid, v.compid,
-                                                                             name.encode(), -1), v.sysid), 0.5)
+        asked = self._param_asked[(v.sysid, name)] = [-math.inf, -1]  # its first answer ends the read
+
+        def ask() -> None:
+            asked[0] = self.fleet.t_s
+            asked[1] += 1
+            self.link.send(self.mav.param_request_read_encode(v.sysid, v.compid, name.encode(), -1), v.sysid)
+
+        yield Wait(done, timeout_s, f"vehicle {v.sysid} parameter {name}", ask, 0.5, self.round_trip(v))
 
     def param_set(self, v: Vehicle, name: str, value: float, param_type: int, *, timeout_s: float = 3.0,
                   tol: float = 1e-6):
-        """PARAM_SET, then check the PARAM_VALUE echo carries the new value (a refused set echoes the old)."""
+        """PARAM_SET, then check the PARAM_VALUE echo carries the new value (a refused set echoes the old).
+        An old value that comes within a round trip of a read of the same parameter sent more than once is
+        taken for that read's late answer (a request resent before its first answer came is answered twice),
+        not for a refusal, and the set goes on (a refusal echoes the old value again to the next PARAM_SET)."""
         seq0 = self.fleet._ack_seq
+        rt = self.round_trip(v)
+
+        def matches(got: float) -> bool:
+            return abs(got - value) <= tol * max(1.0, abs(value))
 
         def done() -> bool:
+            nonlocal seq0
             e = v.params.get(name)
-            return e is not None and e.seq > seq0
+            if e is None or e.seq <= seq0:
+                return False
+            asked = self._param_asked.get((v.sysid, name))
+            if (not matches(e.value) and asked is not None and asked[1] > 0
+                    and self.fleet.t_s - asked[0] < rt.interval_s(0.5)):
+                asked[1] -= 1
+                seq0 = e.seq  # the read's late answer: wait for the set's
+                return False
+            return True
 
         yield Wait(done, timeout_s, f"vehicle {v.sysid} to echo {name}",
                    lambda: self.link.send(self.mav.param_set_encode(v.sysid, v.compid, name.encode(),
-                                                                    float(value), param_type), v.sysid), 0.5)
+                                                                    float(value), param_type), v.sysid), 0.5, rt)
         got = v.params[name].value
-        if abs(got - value) > tol * max(1.0, abs(value)):
+        if not matches(got):
             raise ProcedureFailed(f"vehicle {v.sysid} refused {name}={value:g} (echoed {got:g})")
 
     def wait_for(self, done: Callable[[], bool], timeout_s: float, what: str,

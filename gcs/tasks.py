@@ -27,6 +27,9 @@ class Wait:
     what: str
     resend: Callable[[], None] | None = None
     resend_every_s: float = 0.5
+    round_trip: object | None = None
+    """An exchange (one request, one answer: `done`) with this gcs.quality.RoundTrip: resent no sooner than the
+    round trip (`interval_s`), its timeout stretched by as much, and measured when answered after one send."""
 
 
 Procedure = Generator[Wait, None, None]
@@ -41,6 +44,8 @@ class _Task:
     wall0_s: float = 0.0
     last_send_t_s: float = -math.inf
     last_send_wall_s: float = -math.inf
+    sends: int = 0
+    first_send_t_s: float = math.nan
 
 
 class TaskRunner:
@@ -88,14 +93,23 @@ class TaskRunner:
         task.wait = wait
         task.t0_s, task.wall0_s = t_s, wall_s
         task.last_send_t_s = task.last_send_wall_s = -math.inf
+        task.sends, task.first_send_t_s = 0, t_s
         self._maybe_resend(task, t_s, wall_s)
+
+    @staticmethod
+    def _every_s(w: Wait) -> float:
+        return w.resend_every_s if w.round_trip is None else w.round_trip.interval_s(w.resend_every_s)
 
     def _maybe_resend(self, task: _Task, t_s: float, wall_s: float) -> None:
         w = task.wait
         if w is None or w.resend is None:
             return
-        if t_s - task.last_send_t_s >= w.resend_every_s or wall_s - task.last_send_wall_s >= w.resend_every_s:
+        every = self._every_s(w)
+        if t_s - task.last_send_t_s >= every or wall_s - task.last_send_wall_s >= every:
+            if task.sends and w.round_trip is not None:
+                w.round_trip.resent()
             w.resend()
+            task.sends += 1
             task.last_send_t_s, task.last_send_wall_s = t_s, wall_s
 
     def step(self, t_s: float, wall_s: float) -> None:
@@ -106,11 +120,15 @@ class TaskRunner:
                 if w is None or task.key not in self._tasks:
                     break
                 if w.done():
+                    if w.round_trip is not None and task.sends == 1:  # Karn's rule: one request, its answer
+                        w.round_trip.sample(t_s - task.first_send_t_s)
                     self._advance(task, t_s, wall_s, None)
                     continue
                 fleet_elapsed = t_s - task.t0_s
                 wall_elapsed = wall_s - task.wall0_s
                 timeout_s = w.timeout_s * self.patience if w.resend is not None else w.timeout_s
+                if w.round_trip is not None:  # as many attempts as at the base interval
+                    timeout_s *= self._every_s(w) / w.resend_every_s
                 if fleet_elapsed > timeout_s or wall_elapsed > self._factor * timeout_s + self._extra:
                     self._advance(task, t_s, wall_s, StepTimeout(f"timed out waiting for {w.what}"))
                     continue

@@ -81,6 +81,21 @@ def test_40_percent_loss_100_ms_20_ms_jitter_duplication_and_reordering():
     h.close()
 
 
+@pytest.mark.timeout(60)
+def test_300_ms_each_way_the_setup_follows_the_measured_round_trip():
+    """0.6 s of round trip, longer than the procedures' 0.5 s resend: a parameter read was answered twice and the
+    second answer taken for the PARAM_SET's echo ("refused GUID_OPTIONS=8 (echoed 0)").  Now the resends wait for
+    the round trip measured (gcs.quality.RoundTrip) and a late answer is no refusal: set up and armed."""
+    h = fly("delay=300ms,jitter=60ms", t_max_s=8.0)
+    m = h.mission
+    assert m.error is None and m.phase.value in ("arm", "fly"), (m.error, m.events[-3:])
+    # measured in fleet time (the newest sample heard, itself late by the uplink's delay less its jitter)
+    assert all(0.5 <= rt.srtt_s <= 0.75 and rt.interval_s(0.5) > 0.6 and rt.samples >= 5
+               for rt in h.station.round_trips.values()), \
+        {s: (rt.srtt_s, rt.samples) for s, rt in h.station.round_trips.items()}
+    h.close()
+
+
 @pytest.mark.timeout(120)
 def test_a_half_second_total_outage_mid_path():
     state: dict = {}

@@ -1,5 +1,6 @@
 """flight.prediction (latency estimate from attitude-target echoes, command history, the predictor) and
-gcs.quality (loss from sequence numbers, the heartbeat period and patience it sets): analytic values."""
+gcs.quality (loss from sequence numbers, the heartbeat period and patience it sets, the round trip and the
+resends it paces through gcs.tasks): analytic values."""
 from __future__ import annotations
 
 import math
@@ -9,6 +10,7 @@ import pytest
 
 from flight.prediction import CommandHistory, LatencyEstimator, predict
 from gcs import quality
+from gcs.tasks import TaskRunner, Wait
 from model import quaternion as quat
 
 G = 9.80665
@@ -104,3 +106,47 @@ def test_heartbeat_period_and_patience_follow_the_loss():
         pat = quality.patience(loss)
         attempts = 3.0 * pat / 0.5 + 1  # one at once, then one per 0.5 s over the stretched 3 s
         assert (1 - (1 - loss) ** 2) ** attempts <= 1e-6  # a 3 s command wait fails that seldom
+
+
+def _exchanges(rtt_s: float, n: int, dt_s: float = 0.01):
+    """`n` exchanges in turn on a TaskRunner, each request answered rtt_s after it was sent (every copy, each
+    answer telling its exchange); (round trip, send times per exchange, the runner)."""
+    rt = quality.RoundTrip()
+    sends: list[list[float]] = []
+    answers: list[float] = []
+    box = {"t": 0.0, "answered": set()}
+
+    def proc():
+        for k in range(n):
+            sends.append([])
+
+            def send(k=k):
+                sends[k].append(box["t"])
+                answers.append((box["t"] + rtt_s, k))
+            yield Wait(lambda k=k: k in box["answered"], 3.0, "an answer", send, 0.5, rt)
+
+    runner = TaskRunner()
+    runner.start(1, proc(), 0.0, 0.0)
+    while runner.running() and box["t"] < 120.0:
+        box["t"] = round(box["t"] + dt_s, 6)
+        while answers and answers[0][0] <= box["t"] + 1e-9:
+            box["answered"].add(answers.pop(0)[1])
+        runner.step(box["t"], box["t"])
+    return rt, sends, runner
+
+
+def test_the_round_trip_paces_resends_and_a_perfect_link_keeps_half_a_second():
+    rt, sends, runner = _exchanges(0.02, 5)  # a perfect link: one request each, resends (none) at 0.5 s
+    assert runner.finished == {1} and all(len(s) == 1 for s in sends)
+    assert rt.samples == 5 and abs(rt.srtt_s - 0.02) < 1e-6 and rt.interval_s(0.5) == 0.5
+    rt, sends, runner = _exchanges(0.6, 6)  # 300 ms each way: longer than the 0.5 s resend
+    assert runner.finished == {1}, runner.failed
+    # the first exchange is resent at 0.5 s (its answer is ambiguous: Karn), the next waits 1 s: measured
+    assert len(sends[0]) == 2 and sends[0][1] - sends[0][0] == pytest.approx(0.5, abs=0.011)
+    assert all(len(s) == 1 for s in sends[1:]) and rt.samples == 5
+    assert abs(rt.srtt_s - 0.6) < 0.011 and rt.interval_s(0.5) > 0.6  # never resent before its answer can come
+    lossy = quality.RoundTrip()
+    lossy.sample(0.1)  # 40 % loss and 50 ms each way: once measured, a loss does not back off (patience covers it)
+    for _ in range(5):
+        lossy.resent()
+    assert lossy.interval_s(0.5) == 0.5
