@@ -92,7 +92,7 @@ def measure(frames: int = FRAMES) -> list[dict]:
         figures = {"encode": (enc, enc), "encode signed": (_median_us(encode_signed, frames), enc),
                    "decode": (dec, dec), "decode + verify": (_median_us(decode_verify, frames), dec),
                    "verify alone": (_median_us(verify, frames), dec)}
-        assert holder["rx"].counters.accepted == frames  # every genuine frame accepted: the rules were measured
+        assert holder["rx"].counters["accepted"] == frames  # every genuine frame accepted: the rules were measured
         for row, (us, base) in figures.items():
             rows.append({"message": name, "operation": row, "us_per_frame": round(us, 3),
                          "x_unsigned": round(us / base, 3), "frame_bytes": len(signed_frames[0]) if "sign" in row

@@ -253,8 +253,8 @@ def signing_hint(link: GcsLink) -> str:
     if s is None or not s.active or not s.counters.rejected:
         return ""
     c = s.counters
-    why = ("a wrong key?" if c.bad_signature else "vehicles without signing? (--allow-unsigned accepts them)"
-           if c.unsigned else "replayed or stale frames")
+    why = ("a wrong key?" if c["bad_signature"] else "vehicles without signing? (--allow-unsigned accepts them)"
+           if c["unsigned"] else "replayed or stale frames")
     return f"; signing refused {c.rejected} frames ({c.summary()}): {why}"
 
 

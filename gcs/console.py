@@ -263,7 +263,7 @@ class Console:
                 self.out("signing off")
             else:
                 self.out(f"signing on (key {key_id(s.key)}, timestamp {s.timestamp}); accepted "
-                         f"{s.counters.accepted}, unsigned allowed {s.counters.unsigned_ok}, refused "
+                         f"{s.counters['accepted']}, unsigned allowed {s.counters['unsigned_ok']}, refused "
                          f"{s.counters.rejected} ({s.counters.summary()})")
             return
         if sub not in ("setup", "off", "key"):

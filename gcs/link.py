@@ -759,7 +759,7 @@ class GcsLink:
             return None
         c = s.counters
         return {"active": s.active, "key_id": key_id(s.key) if s.active else None,
-                "allow_unsigned": s.allow_unsigned, "accepted": c.accepted, "unsigned_ok": c.unsigned_ok,
+                "allow_unsigned": s.allow_unsigned, "accepted": c["accepted"], "unsigned_ok": c["unsigned_ok"],
                 "rejected": c.rejected, "rejected_by_reason": c.rejected_by_reason(),
                 "signed_vehicles": sorted(s.signed_sysids - {self.sysid}),  # not our own frames heard back
                 "unsigned_vehicles": sorted(s.unsigned_sysids - {self.sysid})}

@@ -36,7 +36,6 @@ the only I/O besides reading a key file.
 """
 from __future__ import annotations
 
-import dataclasses
 import enum
 import hashlib
 import hmac
@@ -45,6 +44,8 @@ import os
 import string
 from collections.abc import Callable, Iterable
 from pathlib import Path
+
+from link.counts import Counts
 
 KEY_LEN = 32
 EPOCH_2015_UNIX_S = 1_420_070_400
@@ -126,16 +127,22 @@ def key_id(key: bytes) -> str:
 
 
 class Verdict(enum.Enum):
+    """What the acceptance rules make of one received frame (`Signing.check`); `SigningCounters` counts each."""
+
     ACCEPTED = "accepted"
+    """signed with our key, newer than its stream's last timestamp"""
     UNSIGNED_OK = "unsigned_ok"
     """unsigned, and allowed (the accept list, or a mixed swarm's unsigned vehicle)"""
     UNSIGNED = "unsigned"
+    """unsigned, from a sender that must sign"""
     BAD_SIGNATURE = "bad_signature"
+    """signed, but not with our key (or altered on the way)"""
     REPLAYED = "replayed"
     """not newer than its stream's last timestamp: old, or a replay"""
     OUT_OF_WINDOW = "out_of_window"
     """a new stream more than one minute behind the local timestamp"""
     TOO_MANY_STREAMS = "too_many_streams"
+    """a correctly signed new stream beyond the streams table's bound"""
 
     @property
     def ok(self) -> bool:
@@ -143,30 +150,24 @@ class Verdict(enum.Enum):
 
 
 REJECTIONS = tuple(v for v in Verdict if not v.ok)
+_REJECTION_NAMES = tuple(v.value for v in REJECTIONS)
 
 
-@dataclasses.dataclass
-class SigningCounters:
-    """Received frames by verdict (`Verdict`): the two accepted kinds, then each reason for a refusal."""
+class SigningCounters(Counts):
+    """Received frames by verdict (`Verdict` values: `c["accepted"]`): the two accepted kinds, then each reason
+    for a refusal."""
 
-    accepted: int = 0
-    """signed with our key, newer than its stream's last timestamp"""
-    unsigned_ok: int = 0
-    unsigned: int = 0
-    """unsigned, from a sender that must sign"""
-    bad_signature: int = 0
-    """signed, but not with our key (or altered on the way)"""
-    replayed: int = 0
-    out_of_window: int = 0
-    too_many_streams: int = 0
-    """a correctly signed new stream beyond the streams table's bound"""
+    __slots__ = ()
+
+    def __init__(self) -> None:
+        super().__init__(v.value for v in Verdict)
 
     @property
     def rejected(self) -> int:
-        return self.unsigned + self.bad_signature + self.replayed + self.out_of_window + self.too_many_streams
+        return self.sum(_REJECTION_NAMES)
 
     def rejected_by_reason(self) -> dict[str, int]:
-        return {v.value: getattr(self, v.value) for v in REJECTIONS}
+        return {r: self[r] for r in _REJECTION_NAMES}
 
     def summary(self) -> str:
         """'unsigned 3, bad_signature 2' (the non-zero rejections), or 'none'."""
@@ -248,8 +249,7 @@ class Signing:
     def check(self, frame: bytes | bytearray, msg_id: int | None = None) -> Verdict:
         """The verdict on one whole frame (counted).  With signing off every frame is accepted."""
         v = self._verdict(frame, msg_id)
-        c = self.counters
-        setattr(c, v.value, getattr(c, v.value) + 1)
+        self.counters.add(v.value)
         return v
 
     def _verdict(self, frame: bytes | bytearray, msg_id: int | None) -> Verdict:

@@ -109,7 +109,7 @@ def test_genuine_then_replay_and_tampering():
     assert rx.check(Sender(None, 0).frame()) is Verdict.UNSIGNED
     assert rx.check(Sender(OTHER, T0 + 10).frame()) is Verdict.BAD_SIGNATURE
     c = rx.counters
-    assert (c.accepted, c.replayed, c.bad_signature, c.unsigned) == (2, 1, 3, 1)
+    assert (c["accepted"], c["replayed"], c["bad_signature"], c["unsigned"]) == (2, 1, 3, 1)
 
 
 def test_new_stream_window_is_one_minute_behind_the_local_timestamp():
@@ -243,7 +243,7 @@ def test_no_attack_ever_refuses_a_genuine_frame(plan, start, rx_start):
             streams, ts_before = dict(rx.streams), rx.timestamp
             assert not rx.check(f).ok
             assert rx.streams == streams and rx.timestamp == ts_before
-    assert rx.counters.accepted == len(sent) and len(rx.streams) == 1
+    assert rx.counters["accepted"] == len(sent) and len(rx.streams) == 1
 
 
 @PROPS
@@ -276,12 +276,12 @@ def test_a_flood_of_forged_streams_does_not_grow_the_table():
     for i in range(100_000):
         base[5], base[6], base[-13] = 1 + i % 250, (i // 250) % 256, (i // 64000) % 256
         assert rx.check(forged_with_timestamp(bytes(base), T0 + i)) is Verdict.BAD_SIGNATURE
-    assert len(rx.streams) == 1 and rx.counters.bad_signature == 100_000
+    assert len(rx.streams) == 1 and rx.counters["bad_signature"] == 100_000
     assert rx.check(genuine.frame()) is Verdict.ACCEPTED
     # genuine streams are bounded too: past max_streams a new one is refused, the known ones keep flowing
     for sysid in range(2, 20):
         rx.check(Sender(KEY, T0, sysid=sysid).frame())
-    assert len(rx.streams) == 8 and rx.counters.too_many_streams == 11
+    assert len(rx.streams) == 8 and rx.counters["too_many_streams"] == 11
     assert rx.check(genuine.frame()) is Verdict.ACCEPTED
 
 

@@ -151,7 +151,7 @@ def test_signed_mission_completes_under_attack_at_both_ends(tmp_path):
     # the vehicles: 10,000 hostile frames, every one refused and counted by reason
     assert sum(at_vehicles.counts.values()) == 10_000
     eps = [v.endpoint for v in h.swarm.vehicles]
-    total = {r: sum(getattr(ep.signing.counters, r) for ep in eps)
+    total = {r: sum(ep.signing.counters[r] for ep in eps)
              for r in ("unsigned", "bad_signature", "replayed", "out_of_window", "too_many_streams")}
     c = at_vehicles.counts
     assert total == {"unsigned": c["unsigned"],
@@ -161,7 +161,7 @@ def test_signed_mission_completes_under_attack_at_both_ends(tmp_path):
     for ep in eps:
         assert list(ep.signing.streams) == [(255, 190, 0)]  # only the ground station's genuine stream
         assert 1 <= ep.signing_texts <= 25.0 / 5.0 + 1  # rate-limited STATUSTEXT
-        assert ep.signing.counters.accepted > 1000  # the genuine traffic kept flowing
+        assert ep.signing.counters["accepted"] > 1000  # the genuine traffic kept flowing
         assert ("evil", 6666) not in ep.peers  # a refused sender is never sent telemetry
 
     # the ground station: 10,000 forged frames refused and counted, never a phantom, never a forged position
@@ -169,7 +169,7 @@ def test_signed_mission_completes_under_attack_at_both_ends(tmp_path):
     assert sum(at_gcs.counts.values()) == 10_000
     g = link.signing.counters
     cg = at_gcs.counts
-    assert (g.unsigned, g.bad_signature, g.replayed) == (
+    assert (g["unsigned"], g["bad_signature"], g["replayed"]) == (
         cg["unsigned"], cg["wrong_key"] + cg["bitflip"] + cg["future"] + cg["past"], cg["replay"])
     assert link.counters.refused["signing"] == 10_000
     assert sorted(v.sysid for v in fleet.by_slot) == [1, 2, 3]
@@ -209,7 +209,7 @@ def test_a_mixed_swarm_needs_allow_unsigned_and_shows_it(allow):
     else:
         assert live == [1, 2] and report_["unsigned_vehicles"] == []
         assert v3.counters.rx_messages == 0  # never heard from, so never sent to
-        assert link.signing.counters.unsigned >= 3 and "refused" in link.signing_status()  # its 1 Hz HEARTBEATs
+        assert link.signing.counters["unsigned"] >= 3 and "refused" in link.signing_status()  # its 1 Hz HEARTBEATs
     h.close()
 
 
@@ -235,11 +235,11 @@ def test_setup_signing_from_the_console_and_the_tlog_never_holds_a_key(tmp_path)
     assert all(ep.signing.active and ep.signing.key == KEY for ep in eps)
     assert all(ep.signing_changed for ep in eps)
     assert h.station.link.signing.key == KEY
-    before = [ep.signing.counters.accepted for ep in eps]
+    before = [ep.signing.counters["accepted"] for ep in eps]
     run_s(1.0)
-    assert all(ep.signing.counters.accepted > b for ep, b in zip(eps, before))  # heartbeats, now signed
+    assert all(ep.signing.counters["accepted"] > b for ep, b in zip(eps, before))  # heartbeats, now signed
     assert all(ep.signing.counters.rejected == 0 for ep in eps)
-    assert h.station.link.signing.counters.accepted > 0 and h.station.link.signing.counters.rejected == 0
+    assert h.station.link.signing.counters["accepted"] > 0 and h.station.link.signing.counters.rejected == 0
     con.handle("signing")
     assert "signing on" in out[-1]
     con.handle("status")
@@ -258,8 +258,8 @@ def test_setup_signing_from_the_console_and_the_tlog_never_holds_a_key(tmp_path)
             evil.send(mav.file.buf, ("veh", 18570 + i))
     run_s(0.1)
     assert all(ep.signing.key == KEY for ep in eps)
-    assert sum(ep.signing.counters.unsigned for ep in eps) == 3
-    assert sum(ep.signing.counters.bad_signature for ep in eps) == 3
+    assert sum(ep.signing.counters["unsigned"] for ep in eps) == 3
+    assert sum(ep.signing.counters["bad_signature"] for ep in eps) == 3
 
     con.handle("signing off")
     run_s(1.0)

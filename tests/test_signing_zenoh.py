@@ -40,7 +40,7 @@ def test_signed_both_ways_over_zenoh_and_forgeries_refused(pair):
     wait_until(lambda: got.extend(gcs.receive()) or gcs.signing.counters.rejected == 2, "the two refusals", tr)
     assert [m.get_type() for m, _c, _a in got] == ["HEARTBEAT"] and got[0][0].get_msgbuf()[2] & 1
     c = gcs.signing.counters
-    assert (c.accepted, c.unsigned, c.bad_signature) == (1, 1, 1) and gcs.counters.refused["signing"] == 2
+    assert (c["accepted"], c["unsigned"], c["bad_signature"]) == (1, 1, 1) and gcs.counters.refused["signing"] == 2
     # down: the ground station's signed command is taken; the same command unsigned, put on the key, is not
     cmd = gcs.mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
     assert gcs.send(cmd, 1)
@@ -48,4 +48,4 @@ def test_signed_both_ways_over_zenoh_and_forgeries_refused(pair):
     tr.send(cmd.pack(intruder), ("quadswarm/g", 1))
     rx: list = []
     wait_until(lambda: rx.extend(e1.receive(0.0)) or e1.counters.signing_rejected == 1 and rx, "both frames", tr)
-    assert [m.get_type() for m, _ in rx] == ["COMMAND_LONG"] and e1.signing.counters.unsigned == 1
+    assert [m.get_type() for m, _ in rx] == ["COMMAND_LONG"] and e1.signing.counters["unsigned"] == 1
