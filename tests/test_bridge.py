@@ -398,7 +398,7 @@ def _command_vehicle_1_then_lose_both(tr: ZenohGroupTransport, sitl: subprocess.
     wait_until(lambda: poll() and 1 in acks and hbs[1].custom_mode == GUIDED, "vehicle 1's ACK", tr, 10.0)
     assert 2 not in acks and hbs[2].custom_mode != GUIDED
     assert tr.take_lost() == [] and tr.bad_keys == tr.after_loss == 0  # no false loss while they fly
-    assert sig.counters.accepted > 0 and sig.counters.rejected == 0
+    assert sig.counters["accepted"] > 0 and sig.counters.rejected == 0
     stop(sitl)
     lost: list = []
     wait_until(lambda: lost.extend(tr.take_lost()) is None and len(lost) >= 2, "both lost by liveliness", tr, 10.0)
