@@ -1,8 +1,10 @@
 """Link benchmark: MAVLink frames per second and telemetry-to-setpoint latency p50/p99 over Zenoh (through a
 swarm-router process) vs UDP (the same GcsLink on udpin) vs raw pymavlink (a bare UDP socket, one pymavlink
-parser per peer, nothing else), at N = 3, 100 and 250 vehicles.
+parser per peer, nothing else), at N = 3, 100 and 250 vehicles; and `bridge`: the vehicles on UDP, a
+`swarm-bridge vehicles` process putting them on Zenoh, the ground station on Zenoh through the router (two
+processes and two more hops than `zenoh`).
 
-    python -m bench.bench_link --out bench/results/link.json [--seconds 3] [--sizes 3,100,250]
+    python -m bench.bench_link --out bench/results/link.json [--seconds 3] [--sizes 3,100,250] [--kinds ...]
 
 Vehicles and ground station live in this process and are stepped in turn, as bench_gcs does.  Each tick every
 vehicle sends one sample / datagram of LOCAL_POSITION_NED + ATTITUDE_QUATERNION (its telemetry of a tick); the
@@ -31,7 +33,32 @@ from link.transport import UdpTransport, free_tcp_port, free_udp_port
 from bench import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
-KINDS = ("raw", "udp", "zenoh")
+KINDS = ("raw", "udp", "zenoh", "bridge")
+
+
+@contextlib.contextmanager
+def _bridge(ep: str, udp_port: int):
+    """`swarm-bridge vehicles` from udpin 127.0.0.1:udp_port onto group 'bench' through the router at `ep`."""
+    proc = subprocess.Popen([sys.executable, "-m", "link.bridge", "vehicles", "--udp", f"udpin:127.0.0.1:{udp_port}",
+                             "--zenoh", ep, "--group", "bench", "--quiet", "--vehicle-timeout", "30"], cwd=ROOT,
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        if not proc.stdout.readline().startswith("swarm-bridge: vehicles"):
+            raise RuntimeError("swarm-bridge did not start")
+        yield
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def _wait_alive(gcs, n: int, vehicles=()) -> None:
+    """Until the ground station's Zenoh transport sees n tokens (bridged vehicles get theirs when first heard)."""
+    tr = gcs.link.channels[0].transport
+    deadline = time.monotonic() + 30
+    while len(tr.alive) < n and time.monotonic() < deadline:
+        for v in vehicles:
+            v.t.send(v.telemetry(0), v.dest)
+        time.sleep(0.01)
 
 
 @contextlib.contextmanager
@@ -141,10 +168,14 @@ def _setup(kind: str, n: int):
             zlink = ZenohVehicleLink(ZenohOptions(connect=(ep,)), "bench")
             vehicles = [_Vehicle(i + 1, zlink.transport(i + 1), zlink.gcs_address) for i in range(n)]
             gcs = _LinkGcs(f"zenoh:bench@{ep}")
-            tr = gcs.link.channels[0].transport
-            deadline = time.monotonic() + 30
-            while len(tr.alive) < n and time.monotonic() < deadline:  # every vehicle's token seen
-                time.sleep(0.01)
+            _wait_alive(gcs, n)
+        elif kind == "bridge":
+            ep = stack.enter_context(_router())
+            port = free_udp_port()
+            stack.enter_context(_bridge(ep, port))
+            gcs = _LinkGcs(f"zenoh:bench@{ep}")
+            vehicles = [_Vehicle(i + 1, UdpTransport(("127.0.0.1", 0)), ("127.0.0.1", port)) for i in range(n)]
+            _wait_alive(gcs, n, vehicles)
         else:
             port = free_udp_port()
             gcs = _RawGcs(port) if kind == "raw" else _LinkGcs(f"udpin:127.0.0.1:{port}")
@@ -214,11 +245,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("bench/results/link.json"))
     p.add_argument("--seconds", type=float, default=3.0, help="wall seconds per throughput and latency run")
     p.add_argument("--sizes", default="3,100,250", help="fleet sizes")
+    p.add_argument("--kinds", default=",".join(KINDS), help=f"links to measure, raw always (default {','.join(KINDS)})")
     args = p.parse_args(argv)
+    kinds = ["raw"] + [k for k in args.kinds.split(",") if k in KINDS and k != "raw"]
     rows = []
     for n in (int(x) for x in args.sizes.split(",")):
-        by_kind = {k: measure(k, n, args.seconds) for k in KINDS}
-        for k in KINDS:
+        by_kind = {k: measure(k, n, args.seconds) for k in kinds}
+        for k in kinds:
             r = by_kind[k]
             r["fps_vs_raw"] = r["frames_per_s"] / by_kind["raw"]["frames_per_s"]
             r["p50_vs_raw"] = r["latency_p50_ms"] / by_kind["raw"]["latency_p50_ms"]
