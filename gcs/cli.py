@@ -223,6 +223,7 @@ def run_command(args) -> int:
     if mission.plan is not None:
         print(f"\n{spec.name}: {metrics.get('outcome')}  (vehicles {', '.join(map(str, metrics['vehicles']))}"
               + (f"; lost {', '.join(map(str, mission.lost_ever))}" if mission.lost_ever else "")
+              + (f"; rejoined {', '.join(map(str, mission.rejoined))}" if mission.rejoined else "")
             + (f"; taken out by interference {', '.join(map(str, mission.taken_out))}" if mission.taken_out else "")
             + ")")
         print(report.summary_table(metrics))

@@ -132,6 +132,7 @@ class Mission:
         self.rejoining: set[int] = set()
         self.rejoined: list[int] = []
         self.rejoin_failed: set[int] = set()
+        self._unrecovered: set[int] = set()  # lost, and not rejoined since (lost_for_good)
         self.formation = Formation()
         self.rec = Recording()
         self.commander = Commander(station, spec, cfg.airframe, self.formation, self.profiles, stale_s=cfg.stale_s,
@@ -187,8 +188,15 @@ class Mission:
         return self.phase in (Phase.DONE, Phase.FAILED)
 
     @property
+    def lost_for_good(self) -> list[int]:
+        """The vehicles lost and not back: a vehicle that rejoined after its last loss (restarted, set up, armed
+        and given a slot again, `_rejoin_step`) is recovered; lost again after that, it is lost."""
+        return sorted(self._unrecovered)
+
+    @property
     def succeeded(self) -> bool:
-        return (self.phase == Phase.DONE and not self.aborted and not self.lost_ever and self.error is None
+        """Done, not aborted, no error, no interference, and every vehicle lost came back (docs/links.md)."""
+        return (self.phase == Phase.DONE and not self.aborted and not self.lost_for_good and self.error is None
                 and not self.interference)
 
     def _event(self, kind: EventKind, text: str, sysid: int | None = None) -> None:
@@ -543,6 +551,7 @@ class Mission:
         if v not in self.participants:
             return
         self.lost_ever.append(v.sysid)
+        self._unrecovered.add(v.sysid)
         self._event(EventKind.LOST, f"vehicle {v.sysid} lost", v.sysid)
         self.st.tasks.cancel(v.sysid)
         if self.phase in (Phase.WAIT, Phase.SETUP, Phase.ENGAGE):
@@ -610,6 +619,7 @@ class Mission:
             elif not tasks.running(sid):
                 self.rejoining.discard(sid)
                 self.rejoined.append(sid)
+                self._unrecovered.discard(sid)
                 self.formation.rejoin(v)
                 self._event(EventKind.REJOIN, f"vehicle {sid} rejoined the formation", sid)
                 self.set_formation(self.spec.shape, self.spec.spacing_m)

@@ -77,7 +77,7 @@ def compute(m: Mission, log: GcsLog) -> dict:
         outcome = None  # judged from the data (collision, fly-away, NaN)
     elif m.interference:
         outcome = RunOutcome.INTERFERENCE
-    elif m.lost_ever:
+    elif m.lost_for_good:
         outcome = RunOutcome.LINK_LOST
     else:
         outcome = RunOutcome.ABORTED
@@ -133,6 +133,8 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
     metrics["hover_pwm_predicted_us"] = m.cfg.airframe.hover_pwm_us
     metrics["vehicles"] = m.initial_order or [v.sysid for v in m.participants]
     metrics["lost"] = list(m.lost_ever)
+    if m.rejoined:  # (only then: the golden record's flights have no rejoin)
+        metrics["rejoined"] = list(m.rejoined)
     metrics["promotions"] = [{"t_s": t, "lost": a, "promoted": b} for t, a, b in m.promotions]
     metrics["error"] = m.error
     metrics["end_state"] = {str(sid): state for sid, state in m.end_state.items()}

@@ -154,7 +154,10 @@ def test_a_killed_follower_restarted_with_its_sysid_rejoins_with_a_new_slot():
     assert m.phase.value == "done" and m.lost_ever == [3] and m.rejoined == [3]
     assert [f.sysid for f in m.followers] == [2, 3] and set(m.end_state.values()) == {"disarmed"}
     assert any(e.kind.value == "rejoin" and "vehicle 3 rejoined the formation" in e.text for e in m.events)
+    # lost and back: the mission completes (the loss and the rejoin in its events and metrics), exit 0
     log = report.build_log(m)
+    assert m.succeeded and m.lost_for_good == [] and report.compute(m, log)["outcome"] == "COMPLETE"
+    assert any(e.kind.value == "lost" and e.sysid == 3 for e in m.events)
     err = np.linalg.norm(log.pos_ned_m[:, 1:] - formation_targets(log.pos_ned_m[:, 0], log.leader_yaw_rad,
                                                                    m.plan.slot_end_frd_m), axis=2)
     settled = (log.t_s >= m.transition.t0_s + m.transition.duration_s) & (log.t_s < m.plan.t_land_start_s)

@@ -88,6 +88,7 @@ def test_a_killed_sitl_restarted_with_the_same_sysid_rejoins_over_udp(tmp_path):
     assert m.phase == Phase.DONE and set(m.lost_ever) == {3} and m.rejoined == [3], (m.error, events)
     assert [f.sysid for f in m.followers] == [2, 3] and set(m.end_state.values()) == {"disarmed"}, m.end_state
     assert any("vehicle 3 rejoined the formation" in e for e in events)
+    assert m.succeeded and m.lost_for_good == [], (m.error, events)  # lost, back and flown: the mission completes
     print(f"\nrejoin over UDP: killed at {state['killed']:.1f} s, restarted at {state['restarted']:.1f} s; "
           + "; ".join(e for e in events if "vehicle 3" in e or "formation" in e))
     tr = m.formation.transition
