@@ -363,6 +363,11 @@ class Fleet:
             self.t_s = t
         return t
 
+    def speedup(self) -> float:
+        """The vehicles' seconds per wall second: the reference clock's measured rate (1 before it is)."""
+        r = self._reference
+        return r.rate if r is not None else 1.0
+
     def _domain_for(self, v: Vehicle, vehicle_t_s: float) -> "ClockDomain":
         for other in self.by_slot:
             if other is v or other.domain is None or other.lost:

@@ -70,7 +70,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.trust import SeqWindow
 from link.counts import Counts
-from link.impair import Impairment, impaired
+from link.impair import ImpairedTransport, Impairment, impaired
 from link.signing import (MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningError, frame_msg_id, key_file_warning,
                           key_id, load_key)
 from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport, line_rate_bytes_s,
@@ -535,7 +535,8 @@ class GcsLink:
              zenoh_config: str | None = None, zenoh_open_timeout_s: float = 5.0,
              impair: tuple[Impairment | None, Impairment | None] = (None, None), **kw) -> "GcsLink":
         """`zenoh_config` (a Zenoh JSON5 file) and `zenoh_open_timeout_s` apply to every zenoh: connection;
-        `impair` (up, down) wraps every channel in a link.impair.ImpairedTransport (the wall clock's time)."""
+        `impair` (up, down) wraps every channel in a link.impair.ImpairedTransport, in the wall clock's time
+        until `impair_clock` gives it another (the Station gives its vehicle time)."""
         specs = [parse_connection(c) for c in connections]
         zenoh = None
         if any(s.kind == "zenoh" for s in specs):
@@ -554,6 +555,12 @@ class GcsLink:
         for ch in channels:
             ch.transport = impaired(ch.transport, *impair, vehicle_side=False, clock=time.monotonic, stream=ch.index)
         return cls(channels, **kw)
+
+    def impair_clock(self, clock) -> None:
+        """Count every impaired channel's delays in `clock` (link.impair.RateClock) from now on."""
+        for ch in self.channels:
+            if isinstance(ch.transport, ImpairedTransport):
+                ch.transport.clock = clock
 
     def poll_interval_s(self) -> float | None:
         """The longest sleep between two receives when a channel has no descriptor to wake a selector (Zenoh's

@@ -18,6 +18,7 @@ from gcs import quality
 from gcs.fleet import Fleet, Vehicle
 from gcs.link import GcsLink
 from gcs.tasks import ProcedureFailed, TaskRunner, Wait
+from link.impair import RateClock
 
 RESULT_NAMES = {
     mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
@@ -44,6 +45,8 @@ class Station:
         self._wall = wall_clock
         self.fleet = Fleet(gcs_sysid=link.sysid, lost_timeout_s=lost_timeout_s, wall_timeout_s=wall_timeout_s,
                            wall_clock=wall_clock)
+        # an impaired link (--link-impair) delays in the vehicles' time, at whatever speedup they run
+        link.impair_clock(RateClock(wall_clock, self.fleet.speedup))
         self.tasks = TaskRunner()
         self.heartbeat_period_s = heartbeat_period_s
         self._hb_t_s = -math.inf

@@ -19,8 +19,8 @@ per datagram, in this order:
   overtakes those queued before it; with no delay it has nothing to overtake);
 * duplication (`dup=`): a second copy, with its own jitter draw, follows the original.
 
-Time is the injected `clock` (seconds: the harness's simulated clock, the SITL's simulated time, a CLI's
-monotonic clock); nothing here reads a clock of its own, so with a simulated clock and a seed a run is the
+Time is the injected `clock` (seconds: the harness's simulated clock, the SITL's simulated time, the ground
+station's vehicle time, `RateClock`); nothing here reads a clock of its own, so with a simulated clock and a seed a run is the
 same bit for bit.  Held datagrams are released when the wrapper is next called (`send` or `receive`) at or
 after their time: in a stepped loop, a delay is rounded up to the caller's step.  The random draws come from
 one numpy generator per direction (seeded from `seed`, the direction and `stream`), a fixed number per
@@ -309,7 +309,9 @@ class ImpairedTransport:
                  stream: int = 0) -> None:
         self.inner = inner
         self.local_address = inner.local_address
-        self._clock = clock
+        self.clock = clock
+        """The time the delays are counted in (replaceable before traffic flows: the ground station's vehicle
+        time, `RateClock`)."""
         d = ImpairedPath.DIRECTIONS
         self.tx = ImpairedPath(send or Impairment(), seed=seed, direction=d["send"], stream=stream)
         self.rx = ImpairedPath(receive or Impairment(), seed=seed, direction=d["receive"], stream=stream)
@@ -330,13 +332,13 @@ class ImpairedTransport:
                 self.send_errors += 1
 
     def send(self, data: bytes, addr: Address) -> bool:
-        now = self._clock()
+        now = self.clock()
         self.tx.offer(bytes(data), addr, now)
         self._flush(now)
         return True
 
     def receive(self, max_datagrams: int = 1024) -> list[tuple[bytes, Address]]:
-        now = self._clock()
+        now = self.clock()
         self._flush(now)
         for data, addr in self.inner.receive(max_datagrams):
             self.rx.offer(data, addr, now)
@@ -353,6 +355,27 @@ class ImpairedTransport:
 
     def close(self) -> None:
         self.inner.close()
+
+
+class RateClock:
+    """Seconds of another clock, counted on the wall: each reading advances by the wall time elapsed since the
+    last times `rate()` (read then).  The ground station's vehicle time: `rate` is the vehicles' speedup that
+    gcs.fleet measures against the wall (1 until it is measured), so its delays are the vehicles' seconds at any
+    speedup; continuous and never decreasing (no jump when the vehicles' own clock is first heard)."""
+
+    def __init__(self, wall: Callable[[], float], rate: Callable[[], float]) -> None:
+        self._wall = wall
+        self._rate = rate
+        self._last_wall_s: float | None = None
+        self.t_s = 0.0
+
+    def __call__(self) -> float:
+        w = self._wall()
+        if self._last_wall_s is not None and w > self._last_wall_s:
+            self.t_s += (w - self._last_wall_s) * max(0.0, float(self._rate()))
+        if self._last_wall_s is None or w > self._last_wall_s:
+            self._last_wall_s = w
+        return self.t_s
 
 
 def impaired(inner: DatagramTransport, up: Impairment | None, down: Impairment | None, *, vehicle_side: bool,

@@ -1,5 +1,6 @@
 """link.impair: each impairment's statistics over seeded runs (rates within binomial bounds), delays exact in a
-stepped clock, the bandwidth cap's timing, determinism, and the spec parser's one-line errors."""
+stepped clock, the bandwidth cap's timing, determinism, the spec parser's one-line errors, and the ground
+station's impairment counted in the vehicles' time."""
 from __future__ import annotations
 
 import math
@@ -7,7 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from link.impair import Impairment, ImpairError, ImpairedPath, ImpairedTransport, impaired, parse_spec
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from gcs.link import GcsLink
+from gcs.station import Station
+from link.impair import Impairment, ImpairError, ImpairedPath, ImpairedTransport, RateClock, impaired, parse_spec
 from link.transport import MemoryNetwork
 
 N = 20_000
@@ -159,6 +164,33 @@ def test_transport_directions_are_independent_and_outage_cuts_both():
         out += w.receive()
     assert out and w.rx.counters.lost["burst"] >= 1 and w.tx.counters.lost["burst"] == 1
     assert w.fileno() is None
+
+
+def test_the_ground_stations_impairment_delays_in_the_vehicles_time_at_their_speedup():
+    """swarm-gcs --link-impair delay=150ms with vehicles at speedup 3: 150 ms of the vehicles' time is 50 ms of
+    wall time (the fleet measures the speedup from their stamps; RateClock counts in it), not 150 ms."""
+    net = MemoryNetwork()
+    wall = [0.0]
+    link = GcsLink.open(["mem:gcs:14550"], network=net, impair=(parse_spec("delay=150ms"), None))
+    st = Station(link, wall_clock=lambda: wall[0])
+    assert isinstance(link.channels[0].transport.clock, RateClock)
+    veh = net.endpoint(("veh", 18570))
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def frame(t_vehicle_s: float) -> bytes:
+        return mav.local_position_ned_encode(int(t_vehicle_s * 1000), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mav)
+
+    arrivals = {}
+    for k in range(300):  # 3 s of wall, 9 s of the vehicle's clock, a frame each 10 ms of wall
+        wall[0] = 0.01 * k
+        veh.send(mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                                      mavlink.MAV_STATE_STANDBY).pack(mav) + frame(3.0 * wall[0]), ("gcs", 14550))
+        st.poll()
+        arrivals.setdefault(round(st.fleet.t_s, 3), wall[0])  # vehicle time (the fleet's) -> wall time heard
+    assert abs(st.fleet.speedup() - 3.0) < 0.1
+    late = [wall_s - t_vehicle / 3.0 for t_vehicle, wall_s in arrivals.items() if t_vehicle > 3.0]
+    assert late and all(abs(d - 0.05) <= 0.011 for d in late), sorted(set(round(d, 3) for d in late))
+    st.close()
 
 
 def test_a_perfect_link_is_not_wrapped():
