@@ -66,9 +66,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.trust import SeqWindow
+from link.batch_codec import DECODED as BATCH_DECODED, LAYOUTS as BATCH_LAYOUTS, decode_at
 from link.counts import Counts
 from link.impair import ImpairedTransport, Impairment, impaired
 from link.signing import (MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningError, frame_msg_id, key_file_warning,
@@ -91,6 +93,11 @@ MAX_PARSERS = 1024
 """Byte-stream parsers kept (one per connection or Zenoh key); datagram channels need none per address."""
 MAX_SEQ_WINDOWS = 4096
 """Sequence windows kept (one per channel, address, sysid and compid)."""
+BATCH_MIN_DATAGRAMS = 24
+"""A poll that brings at least this many datagrams on a datagram channel decodes their hot frames in one batch
+(`decode_batch`); below it pymavlink decodes each (numpy's per-call overhead costs more: bench/bench_codec.py)."""
+POLL_MAX_DATAGRAMS = 4096
+"""The most datagrams one `receive` reads, over all channels (`Station.poll` asks for fewer: a bounded turn)."""
 DATAGRAM_FAULTS = ("empty", "oversize", "garbage", "truncated", "crc", "bad_length", "bad_flags", "signature",
                    "unknown_id", "parse_error")
 FRAME_REFUSALS = ("duplicate", "wrong_key", "signing")
@@ -376,6 +383,111 @@ def decode_datagram(parser: mavlink.MAVLink, data: bytes) -> tuple[list[mavlink.
     return ([], fault) if fault is not None else (out, None)
 
 
+def _hot_entry(name: str) -> tuple:
+    """(payload width, pymavlink class, name, the instance attributes pymavlink's decode sets that do not depend
+    on the frame) of a batch-decoded message."""
+    layout = BATCH_LAYOUTS[name]
+    cls = mavlink.mavlink_map[layout.msgid]
+    blank = cls(*(([0] * n if n else 0) for n in (layout.dtype.fields[f][0].shape[0] if layout.dtype.fields[f][0].shape
+                                                  else 0 for f in cls.fieldnames)))
+    fixed = {k: v for k, v in vars(blank).items()
+             if k not in cls.fieldnames and k not in ("_header", "_msgbuf", "_payload", "_crc")}
+    return layout.width, cls, name, fixed
+
+
+_HOT = {BATCH_LAYOUTS[name].msgid: _hot_entry(name) for name in BATCH_DECODED}
+
+
+def _hot_frames(data: bytes) -> list[tuple[int, int, int]] | None:
+    """(start, msgid, end) of every frame of a datagram that holds nothing but whole hot frames (unsigned MAVLink 2
+    frames of the batch codec's DECODED messages, no longer than their message, back to back from its first byte
+    to its last); None for any other datagram (empty, oversize, garbage, cut, signed, MAVLink 1, another
+    message).  Reads the headers only: the CRCs are the batch's."""
+    n = len(data)
+    if not 0 < n <= MAX_DATAGRAM_BYTES:
+        return None
+    out = []
+    i = 0
+    hot = _HOT
+    while i < n:
+        if n - i < 12 or data[i] != 0xFD or data[i + 2] or data[i + 3]:
+            return None
+        msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+        h = hot.get(msgid)
+        end = i + 12 + data[i + 1]
+        if h is None or data[i + 1] > h[0] or end > n:
+            return None
+        out.append((i, msgid, end))
+        i = end
+    return out
+
+
+def decode_batch(datagrams: list[bytes]) -> list[list[mavlink.MAVLink_message] | None]:
+    """The frames of each datagram that holds nothing but hot frames whose CRCs check, decoded together by
+    link.batch_codec into the very pymavlink message objects (class, fields, header, CRC, frame bytes) that
+    `decode_datagram` makes of them; None for every other datagram, which the caller decodes with
+    `decode_datagram` (so every fault is found, named and counted by the one decoder as before:
+    tests/test_gcs_link.py proves the two agree on hostile datagrams)."""
+    frames = [_hot_frames(d) for d in datagrams]
+    starts: dict[int, list[int]] = {}
+    parts = []
+    base = 0
+    for d, fr in zip(datagrams, frames):
+        if fr is None:
+            continue
+        for a, msgid, _ in fr:
+            lst = starts.get(msgid)
+            if lst is None:
+                lst = starts[msgid] = []
+            lst.append(base + a)
+        parts.append(d)
+        base += len(d)
+    out: list[list[mavlink.MAVLink_message] | None] = [None] * len(datagrams)
+    if not parts:
+        return out
+    dec = decode_at(b"".join(parts), starts, rest=False)
+    rows = {}
+    good = {}
+    for msgid in starts:
+        cls = _HOT[msgid][1]
+        rec = dec.messages[_HOT[msgid][2]]
+        rows[msgid] = iter(zip(*(rec[f].tolist() for f in cls.fieldnames)))
+        if dec.bad_crc:
+            good[msgid] = set(rec["offset"].tolist())
+    # the objects pymavlink's decode makes, built without its per-object __init__ calls (the same attributes)
+    new = object.__new__
+    header = mavlink.MAVLink_header
+    base = 0
+    for k, (d, fr) in enumerate(zip(datagrams, frames)):
+        if fr is None:
+            continue
+        msgs = []
+        for a, msgid, end in fr:
+            if good and base + a not in good[msgid]:
+                msgs = None  # a bad CRC: pymavlink decodes it, and counts the fault (its good frames consumed here)
+                continue
+            values = next(rows[msgid])
+            if msgs is None:
+                continue
+            _, cls, _, fixed = _HOT[msgid]
+            buf = bytearray(d) if a == 0 and end == len(d) else bytearray(d[a:end])
+            h = new(header)
+            h.__dict__ = {"mlen": buf[1], "seq": buf[4], "srcSystem": buf[5], "srcComponent": buf[6], "msgId": msgid,
+                          "incompat_flags": 0, "compat_flags": 0}
+            attrs = dict(fixed)
+            attrs.update(zip(cls.fieldnames, values))
+            attrs["_header"] = h
+            attrs["_msgbuf"] = buf
+            attrs["_payload"] = buf[6:-2]
+            attrs["_crc"] = buf[-2] | buf[-1] << 8
+            m = new(cls)
+            m.__dict__ = attrs
+            msgs.append(m)
+        out[k] = msgs
+        base += len(d)
+    return out
+
+
 class TlogWriter:
     """Writes every frame with its 64-bit big-endian wall-clock microsecond timestamp, so that a SIGKILL loses at
     most the last `flush_interval_s` (25 ms) of wall time and never leaves half a record.
@@ -529,6 +641,11 @@ class GcsLink:
         self.on_warning = on_warning if on_warning is not None else _warn_stderr
         self.signing = signing
         """MAVLink 2 signing of this ground station (None or an all-zero key: off)."""
+        self.batch_min_datagrams: int | None = BATCH_MIN_DATAGRAMS
+        """The batch decode's threshold (`decode_batch`; None: pymavlink for every datagram)."""
+        self.backlog = False
+        """The last `receive` stopped at its limit: more datagrams may be waiting."""
+        self._first_channel = 0  # where the next receive starts (after a channel its limit cut short)
 
     @classmethod
     def open(cls, connections: list[str], *, network: MemoryNetwork | None = None,
@@ -618,16 +735,40 @@ class GcsLink:
                 out.append(m)
         return out
 
-    def receive(self, max_datagrams: int = 4096) -> list[tuple[mavlink.MAVLink_message, Channel, Address]]:
+    def receive(self, max_datagrams: int = POLL_MAX_DATAGRAMS) -> list[tuple[mavlink.MAVLink_message, Channel, Address]]:
+        """The frames of at most `max_datagrams` datagrams (or stream chunks) over all channels, in the channels'
+        order; when the limit cuts a channel short (`backlog`), the next receive starts at the channel after it,
+        so no channel starves another.  A channel's datagrams are decoded in one batch when they are many and
+        unsigned (`decode_batch`), else one by one by pymavlink."""
         out: list[tuple[mavlink.MAVLink_message, Channel, Address]] = []
         tlog = self.tlog
         now = tlog.clock() if tlog is not None else 0.0  # one receive stamp per poll, from the tlog's own clock
         if tlog is not None:
             tlog.poll()
         signing = self.signing if self.signing is not None and self.signing.active else None
-        for ch in self.channels:
-            for data, addr in ch.transport.receive(max_datagrams):
-                for m in self._decode(ch, data, addr):
+        batch_min = self.batch_min_datagrams if signing is None else None
+        chans = self.channels
+        first = self._first_channel % len(chans) if chans else 0
+        left = max_datagrams
+        self.backlog = False
+        c = self.counters
+        for j in range(len(chans)):
+            ch = chans[(first + j) % len(chans)]
+            got = ch.transport.receive(left) if left > 0 else []
+            left -= len(got)
+            if left <= 0 and not self.backlog:
+                self.backlog = True
+                self._first_channel = (first + j + 1) % len(chans)
+            batch = (decode_batch([d for d, _ in got]) if batch_min is not None and ch.datagram
+                     and len(got) >= batch_min else None)
+            for k, (data, addr) in enumerate(got):
+                msgs = batch[k] if batch is not None else None
+                if msgs is None:
+                    msgs = self._decode(ch, data, addr)
+                else:
+                    c.rx_datagrams += 1
+                    c.clean_datagrams += 1
+                for m in msgs:
                     src = m.get_srcSystem()
                     if ch.keyed and src != addr[1]:
                         self.counters.refused.add("wrong_key")

@@ -1,8 +1,8 @@
 """The ground station's event loop: link + fleet + procedures + its own HEARTBEAT, for any number of vehicles.
 
-`Station.poll()` is one turn of the loop: read every datagram that has arrived, update the fleet, send the
-GCS HEARTBEAT when due (1 Hz of fleet time, and at least 1 Hz of wall time), declare silent vehicles lost, and
-advance the per-vehicle procedures.  It returns the slots whose fresh position arrived, for the controller to
+`Station.poll()` is one turn of the loop: read the datagrams that have arrived (at most `TURN_MAX_DATAGRAMS`),
+update the fleet, send the GCS HEARTBEAT when due (1 Hz of fleet time, and at least 1 Hz of wall time), declare
+silent vehicles lost, and advance the per-vehicle procedures.  It returns the slots whose fresh position arrived, for the controller to
 command at once.  `wait(timeout)` sleeps until a datagram arrives (selectors on the transports' descriptors).
 """
 from __future__ import annotations
@@ -19,6 +19,12 @@ from gcs.fleet import Fleet, Vehicle
 from gcs.link import GcsLink
 from gcs.tasks import ProcedureFailed, TaskRunner, Wait
 from link.impair import RateClock
+
+TURN_MAX_DATAGRAMS = 256
+"""The most datagrams one turn of the loop (`Station.poll`) reads: a turn is bounded in work, so at any fleet size
+the control, the commands and the web view get their turn at a steady rate (at N = 250, draining up to 4,096
+datagrams, the loop turned 1.5-1.9 times a second); the rest waits in the socket for the next turn, which comes
+at once (`GcsLink.backlog`)."""
 
 RESULT_NAMES = {
     mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
@@ -55,6 +61,7 @@ class Station:
         self._selector: selectors.BaseSelector | None = None
         self.on_message: list[Callable[[mavlink.MAVLink_message], None]] = []
         self.newly_lost: list[Vehicle] = []
+        self.turn_max_datagrams = TURN_MAX_DATAGRAMS
         self.accepted = 0
         """Frames the fleet accepted: with `dropped()`, every frame the link decoded (`accounting`)."""
         self.uplink_loss: dict[int, quality.SeqLoss] = {}
@@ -79,7 +86,7 @@ class Station:
     def poll(self) -> list[int]:
         fleet = self.fleet
         link = self.link
-        for m, ch, addr in link.receive():
+        for m, ch, addr in link.receive(self.turn_max_datagrams):
             if link.is_duplicate(m, ch, addr):
                 continue
             v = fleet.handle(m, (ch.index, addr))

@@ -288,6 +288,14 @@ def decode_buffer(buf: bytes) -> Decoded:
             continue
         size = _known_frame_len(buf, i, n)
         i += size if size else 1
+    return decode_at(buf, starts)
+
+
+def decode_at(buf: bytes, starts: dict[int, list[int]], *, rest: bool = True) -> Decoded:
+    """Decode the hot frames that start at the given offsets of `buf` (by message id, each list ascending; the
+    caller has checked each header: unsigned MAVLink 2, a hot message id, a payload no longer than the message's,
+    the frame inside `buf`).  Frames whose CRC fails are counted in `bad_crc` and left in `rest` (with
+    rest=False, `rest` is not computed: empty)."""
     arr = np.frombuffer(buf, dtype=np.uint8)
     messages: dict[str, np.ndarray] = {}
     bad = 0
@@ -299,7 +307,7 @@ def decode_buffer(buf: bytes) -> Decoded:
         bad += n_bad
         if len(rec):
             spans.append((rec["offset"], ends))
-    return Decoded(messages, _rest(buf, arr, spans), bad)
+    return Decoded(messages, _rest(buf, arr, spans) if rest else b"", bad)
 
 
 def _frame_crcs(buf: bytes, rows: np.ndarray, starts: np.ndarray, frame_len: np.ndarray, crc_extra: int):

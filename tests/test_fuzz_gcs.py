@@ -9,7 +9,7 @@ import random
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st_
+from hypothesis import HealthCheck, example, given, settings, strategies as st_
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs import report
@@ -180,7 +180,72 @@ def test_any_datagrams_decode_without_raising_and_every_one_is_accounted_for(dat
     st.close()
 
 
+_HOT_VALID = FrameSource(VEHICLE_MESSAGES[:3] + [
+    lambda r, e: e.servo_output_raw_encode(r.randrange(2**32), r.randrange(256), *[r.randrange(65536) for _ in range(8)]),
+    lambda r, e: e.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)])
+
+
+@st_.composite
+def _hot_datagram(draw):
+    """A datagram of the batch decoder's hot frames (HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE_QUATERNION,
+    SERVO_OUTPUT_RAW; vehicles 1-3 mostly, hostile values), whole, or flipped, cut, or joined to other bytes."""
+    rng = random.Random(draw(st_.integers(0, 2**32 - 1)))
+    frames = [_HOT_VALID.frame(rng, draw(st_.sampled_from((1, 2, 3, 3, 255, 7))), draw(st_.sampled_from((1, 1, 0))))
+              for _ in range(draw(st_.integers(1, 4)))]
+    data = bytearray(b"".join(frames))
+    if draw(st_.integers(0, 5)) == 0:
+        data[draw(st_.integers(0, len(data) - 1))] ^= 1 << draw(st_.integers(0, 7))
+    if draw(st_.integers(0, 7)) == 0:
+        data = data[:-draw(st_.integers(1, 3))]
+    if draw(st_.integers(0, 7)) == 0:
+        data += draw(_datagrams())
+    return bytes(data)
+
+
+_OVERSIZE_HOT = b"".join(bytes(_HOT_VALID.enc.local_position_ned_encode(k, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0)
+                                .pack(_HOT_VALID.enc)) for k in range(1, 700))  # whole hot frames, over 16 KiB
+
+
+@pytest.mark.timeout(120)
+@settings(max_examples=150, derandomize=True, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st_.lists(st_.one_of(_hot_datagram(), _hot_datagram(), _datagrams()), min_size=1, max_size=60))
+@example([_OVERSIZE_HOT[:len(_OVERSIZE_HOT) // 2], _OVERSIZE_HOT])
+def test_the_batch_decode_and_pymavlink_make_the_same_frames_counts_drops_fleet_and_tlog(datagrams):
+    """A poll's datagrams decoded in one batch (gcs.link.decode_batch, forced on at any count) and by pymavlink
+    one by one: the same frames to the fleet (class, every attribute, header, bytes), the same accounting and
+    drops by reason, the same fleet arrays and the same tlog records."""
+    from gcs.link import TlogWriter
+
+    seen, state = [], []
+    for batch_min in (1, None):
+        net, clock, st = _station()
+        st.link.batch_min_datagrams = batch_min
+        st.link.tlog = tlog = TlogWriter("unused", wall_clock=clock, deferred=True)
+        got = []
+        st.on_message.append(lambda m: got.append((type(m), {k: v for k, v in vars(m).items() if k != "_header"},
+                                                    vars(m.get_header()))))
+        src = net.endpoint(("veh", 1))
+        for data in datagrams:
+            src.send(data, GCS)
+        st.poll()
+        f = st.fleet
+        seen.append(got)
+        state.append((st.accounting(), st.dropped(), bytes(tlog._buf), f.t_s,
+                      [np.nan_to_num(a, nan=7e77).tobytes() for a in (f.pos_ned_m, f.vel_ned_m_s, f.q_wxyz,
+                                                                       f.omega_frd_rad_s, f.pwm_us, f.pos_t_s)]))
+        st.close()
+    assert seen[0] == seen[1]
+    assert state[0] == state[1]
+
+
 # ---- floods: memory stays bounded -----------------------------------------------------------------------------
+def _drain(st: Station) -> None:
+    """Turns of the loop until everything that arrived is read (a turn reads at most TURN_MAX_DATAGRAMS)."""
+    st.poll()
+    while st.link.backlog:
+        st.poll()
+
+
 @pytest.mark.timeout(120)
 def test_a_flood_of_100000_source_addresses_and_every_sysid_keeps_the_gcs_tables_bounded():
     """100,000 distinct source addresses, each sending a vehicle HEARTBEAT of one of 250 sysids (so every sysid
@@ -201,8 +266,8 @@ def test_a_flood_of_100000_source_addresses_and_every_sysid_keeps_the_gcs_tables
         net._deliver(hb[1 + i % 250], ("flood", i), GCS)
         if i % 1000 == 999:
             clock.t += 0.01
-            st.poll()
-    st.poll()
+            _drain(st)
+    _drain(st)
     f, link = st.fleet, st.link
     assert len(f.vehicles) == 250  # one per sysid: the first source of each is its binding
     peers = link.channels[0].learned_peers
@@ -225,8 +290,8 @@ def test_a_flood_of_100000_source_addresses_and_every_sysid_keeps_the_gcs_tables
             frames += enc.param_value_encode(f"P{i:014d}".encode(), 1.0, 9, 65535, i).pack(enc)
         net._deliver(frames, src, GCS)
         if i % 1000 == 999:
-            st.poll()
-    st.poll()
+            _drain(st)
+    _drain(st)
     t = f.table_report()
     assert len(v1.params) == MAX_PARAMS and v1.params.evicted == n_params - MAX_PARAMS
     assert len(v1.acks) == MAX_ACKS and v1.acks.evicted == 65536 - MAX_ACKS

@@ -203,3 +203,32 @@ def test_real_udp_udpin_fan_in_and_udpout():
     finally:
         st.close()
         swarm.close()
+
+
+@pytest.mark.timeout(10)
+def test_a_turn_reads_at_most_its_limit_and_the_starved_channel_goes_first_next():
+    """Station.poll reads at most TURN_MAX_DATAGRAMS datagrams over all channels (a turn bounded in work); the
+    rest wait for the next turns, every one counted once; a channel the limit cut short is read first next."""
+    from gcs.station import TURN_MAX_DATAGRAMS
+
+    net = MemoryNetwork()
+    clock = SimClock()
+    st = Station(GcsLink.open(["mem:gcs:1", "mem:gcs:2"], network=net), wall_clock=clock, heartbeat_period_s=None)
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    hb = bytes(enc.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 3).pack(enc))
+    a, b = net.endpoint(("veh", 1)), net.endpoint(("veh", 2))
+    n = 2 * TURN_MAX_DATAGRAMS + 10
+    for _ in range(n):
+        a.send(hb, ("gcs", 1))
+    for _ in range(5):
+        b.send(hb, ("gcs", 2))
+    st.poll()
+    assert st.accounting()["datagrams"] == TURN_MAX_DATAGRAMS and st.link.backlog
+    assert st.link.channels[1].transport.received == 0  # starved this turn...
+    st.poll()
+    assert st.link.channels[1].transport.received == 5  # ...first the next
+    assert st.accounting()["datagrams"] == 2 * TURN_MAX_DATAGRAMS and st.link.backlog
+    st.poll()
+    a_ = st.accounting()
+    assert a_["datagrams"] == n + 5 == a_["clean_datagrams"] and not st.link.backlog
+    st.close()
