@@ -448,12 +448,10 @@ class Bridge:
         for u in self._udp:
             u.transport.close()
         self._udp = []
-        for fd in (self._wake_r, self._wake_w):
-            try:
+        fds, self._wake_r, self._wake_w = (self._wake_r, self._wake_w), -1, -1  # a late callback writes to -1
+        for fd in fds:
+            if fd >= 0:
                 os.close(fd)
-            except OSError:
-                pass
-        self._wake_r = self._wake_w = -1
 
     def __enter__(self) -> "Bridge":
         return self
