@@ -423,11 +423,12 @@ def vehicle_table(swarm) -> str:
 
 
 def status_line(swarm, rtf: float) -> str:
-    t = swarm.totals()
-    return (f"t={swarm.t_s:9.2f} s  x{rtf:5.2f}  armed {t['armed']}/{swarm.n}  flying {t['flying']}  "
-            f"rx {t['rx_messages']}  tx {t['tx_messages']}  rejected {t['rejected']} "
-            f"(crc {t['bad_crc']}, trunc {t['bad_truncated']}, id {t['bad_unknown_id']}, "
-            f"refused {t['refused']}, signing {t['signing_rejected']}, not-for-us {t['not_for_us']})"
+    t = swarm.link_totals()
+    armed, flying = sum(v.armed for v in swarm.vehicles), sum(v.flying for v in swarm.vehicles)
+    return (f"t={swarm.t_s:9.2f} s  x{rtf:5.2f}  armed {armed}/{swarm.n}  flying {flying}  "
+            f"rx {t.rx_messages}  tx {t.tx_messages}  rejected {t.rejected} "
+            f"(crc {t.bad['crc']}, trunc {t.bad['truncated']}, id {t.bad['unknown_id']}, "
+            f"refused {t.refused.total}, signing {t.signing_rejected}, not-for-us {t.not_for_us})"
             + (f"  handler errors {swarm.handler_errors}: {swarm.last_handler_error}" if swarm.handler_errors else ""))
 
 

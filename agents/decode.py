@@ -5,7 +5,7 @@ integers become degrees (COMMAND_INT x, y), parameter names lose their NUL paddi
 parameters become numbers.  What comes out is plain data (frozen dataclasses and typed tuples below); `agents.vehicle` and its
 rooms act on it and never see a pymavlink object.  A message whose content no firmware could act on (NaN where a
 number is needed, no position and no velocity, a non-unit quaternion, absurd body rates, an unknown frame) decodes
-to a `Refused` with its reason (the vehicle counts it in `LinkCounters.refused` and `refused_by`); a message type
+to a `Refused` with its reason (the vehicle counts it in `LinkCounters.refused` by reason); a message type
 the firmware does not act on decodes to None.
 
 Which checks live here and which in the firmware: everything that depends only on the message is checked here;
@@ -43,7 +43,7 @@ either could fly."""
 @dataclasses.dataclass(frozen=True)
 class Refused:
     """`decode`'s answer for a message no firmware acts on as it stands, with why (the vehicle counts it in
-    `LinkCounters.refused` and `refused_by[reason]`)."""
+    `LinkCounters.refused` by reason)."""
 
     reason: str
 
@@ -54,6 +54,8 @@ BAD_QUATERNION = Refused("bad_quaternion")
 ABSURD_RATE = Refused("absurd_rate")
 BAD_MASK = Refused("bad_mask")
 BAD_FRAME = Refused("bad_frame")
+REFUSALS = tuple(r.reason for r in (NONFINITE, BAD_QUATERNION, ABSURD_RATE, BAD_MASK, BAD_FRAME, REFUSED))
+"""Every reason a message is refused (`LinkCounters.refused`): as it decodes, then the firmware's own."""
 
 
 def _finite(*xs) -> bool:

@@ -122,8 +122,8 @@ def sys_status(snap: TelemetrySnapshot, i: int, counters, prearm_ok: bool):
     return mavlink.MAVLink_sys_status_message(
         present, present, health, 0, int(min(65535, max(0, vt.battery_v * 1000))),
         int(min(32767, max(-1, vt.battery_a * 100))), int(max(0, min(100, vt.battery_remaining_pct))),
-        drop, min(65535, c.rejected), min(65535, c.bad_crc), min(65535, c.bad_truncated + c.bad_prefix),
-        min(65535, c.bad_unknown_id), min(65535, c.refused), 0, 0, 0)
+        drop, min(65535, c.rejected), min(65535, c.bad["crc"]), min(65535, c.bad.sum(("truncated", "garbage"))),
+        min(65535, c.bad["unknown_id"]), min(65535, c.refused.total), 0, 0, 0)
 
 
 def home_position_wire(origin_lat_lon_alt, home_ned_m) -> tuple[int, int, int]:

@@ -22,18 +22,18 @@ and the timestamp, unless the vehicle is armed; with a key set, only a correctly
 from __future__ import annotations
 
 import dataclasses
-from collections import Counter
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agents.decode import acted_on
+from agents.decode import REFUSALS, acted_on
+from link.counts import Counts
 from link.signing import MSG_ID_SETUP_SIGNING, OFF_KEY, Signing, SigningError, key_id
 from link.tables import BoundedTable
 from link.transport import Address, DatagramTransport
 
 MAX_DATAGRAM_BYTES = 1400
 MAX_RX_DATAGRAM_BYTES = 16384
-"""A longer datagram is dropped unparsed (`bad_oversize`): parsing 64 KB of garbage byte by byte would stall the
+"""A longer datagram is dropped unparsed (`bad["oversize"]`): parsing 64 KB of garbage byte by byte would stall the
 control loop, and no MAVLink sender packs that much into one datagram."""
 MAX_PEERS = 32
 """Addresses the vehicle sends to besides its ground station (the least recently heard evicted first)."""
@@ -42,52 +42,49 @@ MAX_PARSERS = 128
 SIGNING_TEXT_PERIOD_S = 5.0
 
 
+FRAME_FAULTS = ("crc", "garbage", "truncated", "unknown_id", "other", "empty", "oversize")
+"""Why a candidate frame or a datagram was dropped (`LinkCounters.bad`), named as the ground station's
+`DATAGRAM_FAULTS` where they mean the same: `crc`, `garbage` (bytes where a frame must begin), `truncated`,
+`unknown_id`, `other` (anything else pymavlink refuses or raises on); `empty` and `oversize` datagrams."""
+
+
 @dataclasses.dataclass
 class LinkCounters:
-    """What arrived and what was done with it.  ``bad_*`` are dropped frames (a datagram may hold several: each
-    candidate frame is counted once), ``bad_empty`` and ``bad_oversize`` dropped datagrams; every valid frame
-    (``rx_messages``) is counted once more: ``signing_rejected``, ``heartbeats``, ``ignored`` (a type the
-    firmware does not act on, or nothing to do), ``not_for_us``, refused as it decodes (``refused_by``:
-    nonfinite, bad_quaternion, absurd_rate, bad_mask, bad_frame) or ``dispatched`` to its handler, which acts
-    or refuses it (``refused_by["refused"]``) or raises (``handler_errors``).  (A SETUP_SIGNING is handled here
-    and counted in none of them.)"""
+    """What arrived and what was done with it.  ``bad`` counts dropped frames by `FRAME_FAULTS` reason (a
+    datagram may hold several: each candidate frame is counted once; ``empty`` and ``oversize`` are dropped
+    datagrams); every valid frame (``rx_messages``) is counted once more: ``signing_rejected``, ``heartbeats``,
+    ``ignored`` (a type the firmware does not act on, or nothing to do), ``not_for_us``, ``refused`` as it
+    decodes (by reason: nonfinite, bad_quaternion, absurd_rate, bad_mask, bad_frame) or ``dispatched`` to its
+    handler, which acts or refuses it (``refused["refused"]``) or raises (``handler_errors``).  (A SETUP_SIGNING
+    is handled here and counted in none of them.)"""
 
     rx_datagrams: int = 0
     rx_bytes: int = 0
     rx_messages: int = 0
-    bad_crc: int = 0
-    bad_prefix: int = 0
-    bad_truncated: int = 0
-    bad_unknown_id: int = 0
-    bad_other: int = 0
-    bad_empty: int = 0
-    bad_oversize: int = 0
     heartbeats: int = 0
     dispatched: int = 0
     ignored: int = 0
     not_for_us: int = 0
-    refused: int = 0
     handler_errors: int = 0
     signing_rejected: int = 0
     tx_messages: int = 0
     tx_datagrams: int = 0
-
-    @property
-    def bad_frames(self) -> int:
-        return (self.bad_crc + self.bad_prefix + self.bad_truncated + self.bad_unknown_id + self.bad_other
-                + self.bad_empty + self.bad_oversize)
-
-    def __post_init__(self) -> None:
-        self.refused_by: Counter[str] = Counter()  # not a field: the swarm's totals sum the fields
-
-    def refuse(self, reason: str) -> None:
-        self.refused += 1
-        self.refused_by[reason] += 1
+    bad: Counts = dataclasses.field(default_factory=lambda: Counts(FRAME_FAULTS))
+    refused: Counts = dataclasses.field(default_factory=lambda: Counts(REFUSALS))
 
     @property
     def rejected(self) -> int:
         """Everything that was dropped or refused (shown in the status line and in SYS_STATUS.errors_comm)."""
-        return self.bad_frames + self.refused + self.handler_errors + self.signing_rejected
+        return self.bad.total + self.refused.total + self.handler_errors + self.signing_rejected
+
+    def add(self, other: LinkCounters) -> None:
+        """Add `other`'s counts to these (a swarm's totals)."""
+        for f in dataclasses.fields(self):
+            mine = getattr(self, f.name)
+            if isinstance(mine, Counts):
+                mine.merge(getattr(other, f.name))
+            else:
+                setattr(self, f.name, mine + getattr(other, f.name))
 
 
 class _Encoder:
@@ -168,20 +165,20 @@ class MavlinkEndpoint:
             c.rx_datagrams += 1
             c.rx_bytes += len(data)
             if not data:
-                c.bad_empty += 1
+                c.bad.add("empty")
                 continue
             if len(data) > MAX_RX_DATAGRAM_BYTES and not stream:
-                c.bad_oversize += 1
+                c.bad.add("oversize")
                 continue
             parser = self._parser(addr)
             try:
                 msgs = parser.parse_buffer(data) or ()
             except Exception:  # noqa: BLE001 - a parser bug must not stop the loop
-                c.bad_other += 1
+                c.bad.add("other")
                 _reset_parser(parser)
                 continue
             if parser.buf_len() > 0 and not stream:  # a datagram ends every frame; a stream's sample need not
-                c.bad_truncated += 1
+                c.bad.add("truncated")
                 _reset_parser(parser)
             valid = False
             for m in msgs:
@@ -189,16 +186,16 @@ class MavlinkEndpoint:
                 if mid == mavlink.MAVLINK_MSG_ID_BAD_DATA:
                     reason = getattr(m, "reason", "")
                     if "CRC" in reason:
-                        c.bad_crc += 1
+                        c.bad.add("crc")
                     elif "prefix" in reason:
-                        c.bad_prefix += 1
+                        c.bad.add("garbage")
                     elif "length" in reason or "unpack" in reason.lower():
-                        c.bad_truncated += 1
+                        c.bad.add("truncated")
                     else:
-                        c.bad_other += 1
+                        c.bad.add("other")
                     continue
                 if isinstance(m, mavlink.MAVLink_unknown) or m.get_type().startswith("UNKNOWN"):
-                    c.bad_unknown_id += 1
+                    c.bad.add("unknown_id")
                     continue
                 c.rx_messages += 1
                 if signing.active and not self.admit(m, t_s):
@@ -241,7 +238,7 @@ class MavlinkEndpoint:
         try:
             self.signing.set_key(bytes(m.secret_key), m.initial_timestamp)
         except SigningError:
-            self.counters.refuse("refused")
+            self.counters.refused.add("refused")
             return
         self.signing_changed = True
         text = f"Signing key {key_id(self.signing.key)} set" if self.signing.active else "Signing off"

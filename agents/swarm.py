@@ -23,7 +23,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agents.encode import stream_message
-from agents.mavlink_endpoint import MavlinkEndpoint
+from agents.mavlink_endpoint import LinkCounters, MavlinkEndpoint
 from agents.personality import ParamSpec, Personality
 from agents.setpoints import ControlDemand, DemandKind
 from agents.telemetry import TelemetrySnapshot
@@ -300,14 +300,11 @@ class SwarmSitl:
             self.battery.energy_j)
 
     # ---- reporting -------------------------------------------------------------------------------------
-    def totals(self) -> dict[str, int]:
-        out: dict[str, int] = {}
+    def link_totals(self) -> LinkCounters:
+        """Every vehicle's link counters added up."""
+        out = LinkCounters()
         for v in self.vehicles:
-            for k, val in dataclasses.asdict(v.endpoint.counters).items():
-                out[k] = out.get(k, 0) + val
-            out["rejected"] = out.get("rejected", 0) + v.endpoint.counters.rejected
-        out["armed"] = sum(v.armed for v in self.vehicles)
-        out["flying"] = sum(v.flying for v in self.vehicles)
+            out.add(v.endpoint.counters)
         return out
 
     def close(self) -> None:

@@ -203,7 +203,7 @@ class Vehicle:
             _HANDLERS[type(typed)](self, typed)
 
     def refuse(self, reason: str = "refused") -> None:
-        self.endpoint.counters.refuse(reason)
+        self.endpoint.counters.refused.add(reason)
 
     def _on_param_request_list(self, req: D.ParamRequestList) -> None:
         for name in self.params.names:

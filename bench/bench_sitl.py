@@ -101,12 +101,12 @@ def measure(n: int, telemetry_hz: float, gcs_port: int, sim_s: float, physics_hz
     swarm = build(n, telemetry_hz, gcs_port, physics_hz, control_hz)
     try:
         run(swarm, speedup=0.0, duration_s=1.5)  # take off, settle
-        tx0 = swarm.totals()["tx_messages"]
+        tx0 = swarm.link_totals().tx_messages
         t0, c0, w0 = swarm.t_s, time.process_time(), time.perf_counter()
         rtf = run(swarm, speedup=0.0, duration_s=1.5 + sim_s)
         c1, w1 = time.process_time(), time.perf_counter()
         ticks = round((swarm.t_s - t0) / swarm.fleet.dt_s)
-        tx = swarm.totals()["tx_messages"] - tx0
+        tx = swarm.link_totals().tx_messages - tx0
         z = swarm.fleet.state.pos_ned_m[:, 2]
         return {"n": n, "telemetry_hz": telemetry_hz, "sim_s": swarm.t_s - t0, "wall_s": w1 - w0,
                 "cpu_s": c1 - c0, "real_time_factor": (swarm.t_s - t0) / (w1 - w0), "rtf_run": rtf,

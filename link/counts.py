@@ -32,6 +32,11 @@ class Counts:
             raise KeyError(f"{reason!r} is not one of the declared reasons {tuple(self._n)}")
         self._n[reason] += n
 
+    def merge(self, other: Counts) -> None:
+        """Add `other`'s counts to these (its reasons must be declared here too)."""
+        for reason, n in other._n.items():
+            self.add(reason, n)
+
     def __getitem__(self, reason: str) -> int:
         return self._n[reason]
 

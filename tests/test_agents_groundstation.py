@@ -63,7 +63,7 @@ def test_nan_in_unused_command_parameters_is_accepted_as_px4_and_ardupilot_do():
 def test_nan_where_the_command_needs_the_value_is_refused_per_firmware():
     h = Harness(n=2, personalities=(P.PX4, P.ARDUPILOT))
     px4, ap = 1, 2
-    refused = h.vehicle(px4).endpoint.counters.refused
+    refused = h.vehicle(px4).endpoint.counters.refused.total
     assert nan_command(h, px4, mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == mavlink.MAV_RESULT_DENIED
     assert h.command(ap, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, NAN) == mavlink.MAV_RESULT_UNSUPPORTED
     assert nan_command(h, px4, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, p2=1e5) == mavlink.MAV_RESULT_DENIED
@@ -76,7 +76,7 @@ def test_nan_where_the_command_needs_the_value_is_refused_per_firmware():
     h.command(ap, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert h.command(ap, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, NAN) == mavlink.MAV_RESULT_FAILED
     assert not h.vehicle(px4).armed and h.vehicle(px4).mode == "HOLD"
-    assert h.vehicle(px4).endpoint.counters.refused - refused == 5
+    assert h.vehicle(px4).endpoint.counters.refused.total - refused == 5
     assert h.swarm.handler_errors == 0
 
 

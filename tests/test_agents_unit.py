@@ -118,10 +118,10 @@ def test_guid_options_bit_3_switches_climb_rate_to_normalised_thrust():
     v0 = h.vz()
     h.step(1.0, every=lambda: sp(0.6))  # normalised: 0.6 of 2 W -> 0.2 g upwards
     assert (h.vz() - v0) == pytest.approx(-0.2 * 9.80665, rel=0.15)
-    refused = h.vehicle().endpoint.counters.refused
+    refused = h.vehicle().endpoint.counters.refused.total
     sp(1.5)
     h.step(0.01)
-    assert h.vehicle().endpoint.counters.refused == refused + 1
+    assert h.vehicle().endpoint.counters.refused.total == refused + 1
 
 
 @pytest.mark.timeout(30)

@@ -7,6 +7,8 @@ why); the flight as a clean one; telemetry never stalls (its period in
 simulated time within 2x of nominal); the peer and parser tables bounded (exact sizes, and RSS)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -24,6 +26,12 @@ N_HOSTILE = 100_000
 
 def _counters(h):
     return [v.endpoint.counters for v in h.swarm.vehicles]
+
+
+def _snapshot(c) -> dict:
+    """A vehicle's link counters as they are now (the counts by reason as plain dicts)."""
+    return {**{f.name: getattr(c, f.name) for f in dataclasses.fields(c)}, "bad": c.bad.as_dict(),
+            "refused": c.refused.as_dict()}
 
 
 @pytest.mark.timeout(240)
@@ -52,7 +60,7 @@ def test_100000_hostile_datagrams_at_flying_vehicles_are_refused_by_reason_and_c
         if m.phase.name == "FLY":
             fly.append(h.swarm.t_s)
             if base is None:  # the counters as the path starts
-                base = [dict(vars(c), refused_by=dict(c.refused_by)) for c in _counters(h)]
+                base = [_snapshot(c) for c in _counters(h)]
                 delivered = [0] * len(addrs)
             attack.send(pace.due(m, h.swarm.config.control_hz))
         m.step(st.poll())
@@ -75,21 +83,21 @@ def test_100000_hostile_datagrams_at_flying_vehicles_are_refused_by_reason_and_c
     assert metrics["formation_max_m"] < 0.10
     for i, c in enumerate(counters):
         b = base[i]
-        d = {k: getattr(c, k) - b[k] for k in b if k != "refused_by"}
+        now = _snapshot(c)
+        d = {k: now[k] - b[k] for k in b if k not in ("bad", "refused")}
+        bad = {r: n - b["bad"][r] for r, n in now["bad"].items()}
         # every datagram counted: each arrived, and each left at least one count (a fault or a valid frame)
         assert d["rx_datagrams"] == delivered[i]
-        faults = sum(d[k] for k in ("bad_crc", "bad_prefix", "bad_truncated", "bad_unknown_id", "bad_other",
-                                    "bad_empty", "bad_oversize"))
-        assert faults + d["rx_messages"] >= d["rx_datagrams"]
-        assert d["bad_empty"] > 50 and d["bad_oversize"] > 50 and d["bad_crc"] > 1000 and d["bad_unknown_id"] > 1000
+        assert sum(bad.values()) + d["rx_messages"] >= d["rx_datagrams"]
+        assert bad["empty"] > 50 and bad["oversize"] > 50 and bad["crc"] > 1000 and bad["unknown_id"] > 1000
         # every crafted refusal refused, by its reason, exactly (and nothing genuine refused)
         want = attack.expected[i]
-        got = {r: c.refused_by[r] - b["refused_by"].get(r, 0) for r in set(c.refused_by) | set(want)}
+        got = {r: n - b["refused"][r] for r, n in now["refused"].items()}
         not_for_us = want.pop("not_for_us", 0)
         got_nfu = d["not_for_us"]
         assert {r: n for r, n in got.items() if n} == want, (i, got, want)
         assert got_nfu == not_for_us
-        assert d["refused"] == sum(want.values()) and d["handler_errors"] == 0
+        assert sum(got.values()) == sum(want.values()) and d["handler_errors"] == 0
         assert d["ignored"] > 100  # valid frames of types the firmware does not act on, counted
         # every valid frame (genuine and hostile) counted once more, exactly
         decode_refused = sum(got.get(r, 0) for r in ("nonfinite", "bad_quaternion", "absurd_rate", "bad_mask",
@@ -128,7 +136,7 @@ def test_a_flood_of_100000_source_addresses_at_a_vehicle_keeps_its_peers_and_par
             ep.flush(t)
             assert gcs.receive(1 << 20)  # the GCS heard this tick's answers
     c = ep.counters
-    assert c.rx_datagrams == n and c.rx_messages == n // 2 and c.bad_truncated == n // 2
+    assert c.rx_datagrams == n and c.rx_messages == n // 2 and c.bad["truncated"] == n // 2
     assert len(ep.peers) == MAX_PEERS and ep.peers.evicted == n // 2 - MAX_PEERS
     assert len(ep._parsers) == MAX_PARSERS and ep._parsers.evicted == n - MAX_PARSERS
     grown = rss_bytes() - rss0

@@ -20,6 +20,16 @@ def test_counts_add_read_and_sum_in_declared_order():
     assert c == d
 
 
+def test_merge_adds_another_counts_reason_by_reason():
+    a, b = Counts(("x", "y")), Counts(("y",))
+    a.add("x")
+    b.add("y", 2)
+    a.merge(b)
+    assert a.as_dict() == {"x": 1, "y": 2}
+    with pytest.raises(KeyError):
+        b.merge(a)  # b does not declare x
+
+
 def test_an_undeclared_reason_is_an_error_not_a_new_key():
     c = Counts(("crc",))
     with pytest.raises(KeyError, match="'crcc' is not one of the declared reasons"):

@@ -124,14 +124,14 @@ def test_routing_by_key_stream_parsing_and_the_key_as_binding(pair):
           "the command and the broadcast heartbeat")
     assert [m.get_type() for m, _ in rx1] == ["HEARTBEAT"]
     assert sorted(m.get_type() for m, _ in rx2) == ["COMMAND_LONG", "HEARTBEAT"]
-    assert e1.counters.bad_frames == 0 and e2.counters.bad_frames == 0
+    assert e1.counters.bad.total == 0 and e2.counters.bad.total == 0
     # the vehicle side parses a stream too: a frame split over two samples is one frame, not two bad halves
     frame = gcs.pack(gcs.mav.heartbeat_encode(6, 8, 0, 0, 4))
     tr.send(frame[:5], ("quadswarm/g", 1))
     tr.send(frame[5:], ("quadswarm/g", 1))
     rx1.clear()
     _wait(lambda: rx1.extend(e1.receive(0.0)) or rx1, "the split frame")
-    assert len(rx1) == 1 and e1.counters.bad_truncated == 0
+    assert len(rx1) == 1 and e1.counters.bad["truncated"] == 0
     # the endpoint sends to the one group address: one put per flush
     e1.send(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
     e1.flush(0.0)
