@@ -42,7 +42,7 @@ from collections.abc import Callable
 import numpy as np
 
 from link.counts import Counts
-from link.transport import Address, DatagramTransport
+from link.transport import Address, CountedTransport, DatagramTransport
 
 
 TIME_EPS_S = 1e-9
@@ -293,7 +293,7 @@ class ImpairedPath:
         return len(self._heap)
 
 
-class ImpairedTransport:
+class ImpairedTransport(CountedTransport):
     """A DatagramTransport whose two directions pass an `ImpairedPath` each (module docstring).
 
     `fileno()` is None (a datagram held here wakes no selector): callers poll, at most `poll_interval_s`
@@ -315,9 +315,7 @@ class ImpairedTransport:
         d = ImpairedPath.DIRECTIONS
         self.tx = ImpairedPath(send or Impairment(), seed=seed, direction=d["send"], stream=stream)
         self.rx = ImpairedPath(receive or Impairment(), seed=seed, direction=d["receive"], stream=stream)
-        self.send_errors = 0
-        self.sent = 0
-        self.received = 0
+        super().__init__()
 
     def __getattr__(self, name: str):  # the inner transport's other attributes (counters, peers, rx_bytes...)
         if name == "inner":

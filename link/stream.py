@@ -28,7 +28,7 @@ import socket
 import time
 from collections.abc import Callable
 
-from link.transport import Address, TransportError
+from link.transport import Address, CountedTransport, TransportError
 
 Clock = Callable[[], float]
 
@@ -71,19 +71,17 @@ class _Conn:
         self.writing = False  # registered for EVENT_WRITE (while `out` holds bytes)
 
 
-class _StreamBase:
+class _StreamBase(CountedTransport):
     """Connections by address, the selector, bounded non-blocking writes and counters."""
 
     stream = True
 
     def __init__(self, max_pending_bytes: int = MAX_PENDING_BYTES) -> None:
+        super().__init__()
         self._sel = selectors.DefaultSelector()
         self._conns: dict[Address, _Conn] = {}
         self.max_pending_bytes = int(max_pending_bytes)
         self.local_address: Address = ("", 0)
-        self.sent = 0
-        self.received = 0
-        self.send_errors = 0
         self.dropped_units = 0
         self.tx_bytes = 0
         self.rx_bytes = 0

@@ -33,6 +33,16 @@ class DatagramTransport(Protocol):
     def close(self) -> None: ...
 
 
+class CountedTransport:
+    """What every transport counts: `sent` and `received` datagrams (on a byte stream: chunks), and
+    `send_errors`, the sends that failed (counted, never raised).  A transport's own counts come beside them."""
+
+    def __init__(self) -> None:
+        self.sent = 0
+        self.received = 0
+        self.send_errors = 0
+
+
 class LastWrite:
     """A file-like object that keeps the last bytes written to it: the 'file' a pymavlink MAVLink object
     packs each frame into, when the caller sends the frame itself."""
@@ -127,7 +137,7 @@ class RealtimeGc:
         gc.unfreeze()
 
 
-class UdpTransport:
+class UdpTransport(CountedTransport):
     """A non-blocking UDP socket bound to `bind` ('0.0.0.0', port) or an ephemeral port (port 0)."""
 
     def __init__(self, bind: Address = ("127.0.0.1", 0), *, recv_buffer_bytes: int = 4 << 20) -> None:
@@ -141,9 +151,7 @@ class UdpTransport:
             raise TransportError(f"cannot bind UDP {bind[0]}:{bind[1]}: {exc.strerror or exc}") from None
         self._sock.setblocking(False)
         self.local_address: Address = self._sock.getsockname()
-        self.send_errors = 0
-        self.sent = 0
-        self.received = 0
+        super().__init__()
 
     def send(self, data: bytes, addr: Address) -> bool:
         try:
@@ -218,13 +226,11 @@ class MemoryNetwork:
         self._queues.pop(addr, None)
 
 
-class MemoryTransport:
+class MemoryTransport(CountedTransport):
     def __init__(self, net: MemoryNetwork, addr: Address) -> None:
         self._net = net
         self.local_address = addr
-        self.send_errors = 0
-        self.sent = 0
-        self.received = 0
+        super().__init__()
 
     def send(self, data: bytes, addr: Address) -> bool:
         ok = self._net._deliver(data, self.local_address, addr)

@@ -28,7 +28,7 @@ import json
 import re
 from collections import deque
 
-from link.transport import Address, TransportError
+from link.transport import Address, CountedTransport, TransportError
 
 KEY_ROOT = "quadswarm"
 DEFAULT_GROUP = "swarm"
@@ -209,7 +209,7 @@ RING_SAMPLES = 4096
 ring drops the oldest (it does not say how many)."""
 
 
-class ZenohVehicleTransport:
+class ZenohVehicleTransport(CountedTransport):
     """A vehicle's end: sends on `<sysid>/up` (whatever the address), receives `<sysid>/down` and the group's
     broadcasts, holds the vehicle's liveliness token.  `stream`: a sample may end inside a frame.
 
@@ -225,9 +225,7 @@ class ZenohVehicleTransport:
         self._shared = shared
         self._gcs = gcs_address
         self.local_address: Address = (f"{group_prefix(group)}/{sysid}", 0)
-        self.send_errors = 0
-        self.sent = 0
-        self.received = 0
+        super().__init__()
         self.dropped = 0
         import zenoh
 
@@ -270,7 +268,7 @@ class ZenohVehicleTransport:
         self._shared.release()
 
 
-class ZenohGroupTransport:
+class ZenohGroupTransport(CountedTransport):
     """A ground station's end of one group: every vehicle's `up`, their liveliness, its own token.
 
     `receive()` yields (bytes, (prefix, sysid)); `send(data, (prefix, sysid))` puts on that vehicle's down key
@@ -292,9 +290,7 @@ class ZenohGroupTransport:
         self.group = check_group(group)
         self.prefix = group_prefix(group)
         self.local_address: Address = (self.prefix, 0)
-        self.send_errors = 0
-        self.sent = 0
-        self.received = 0
+        super().__init__()
         self.dropped = 0
         self.bad_keys = 0
         self.after_loss = 0
