@@ -1,7 +1,7 @@
 """The MAVLink edge, inbound: a decoded pymavlink message becomes a typed command or setpoint in SI units.
 
 `decode(msg)` is the only place the firmware reads a wire message's fields: type masks become flags, scaled
-integers become degrees (COMMAND_INT x, y), parameter names lose their NUL padding, PX4's byte-wise integer
+integers become degrees (COMMAND_INT x, y; a mission item's, `mission_item`), parameter names lose their NUL padding, PX4's byte-wise integer
 parameters become numbers.  What comes out is plain data (frozen dataclasses and typed tuples below); `agents.vehicle` and its
 rooms act on it and never see a pymavlink object.  A message whose content no firmware could act on (NaN where a
 number is needed, no position and no velocity, a non-unit quaternion, absurd body rates, an unknown frame) decodes
@@ -140,7 +140,43 @@ MissionProtocol = NamedTuple("MissionProtocol", [("msg", object)])
 """A mission-protocol message, passed whole to `agents.mission.MissionStore` (its own protocol)."""
 
 
+@dataclasses.dataclass(frozen=True)
+class MissionItem:
+    """One stored mission item (`mission_item` decodes it, `agents.encode.mission_item` sends it back): latitude
+    and longitude in degrees at the wire's resolution (1e-7 degree, as ArduPilot's and PX4's storage), `z` in m
+    in `frame`."""
+
+    seq: int
+    frame: int
+    command: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    lat_deg: float
+    lon_deg: float
+    z: float
+
+    @property
+    def has_position(self) -> bool:
+        """ArduPilot and PX4 read latitude and longitude 0, 0 as "here"."""
+        return not (self.lat_deg == 0.0 and self.lon_deg == 0.0)
+
+
 # ---- decoding -------------------------------------------------------------------------------------------
+def mission_item(msg) -> MissionItem:
+    """MISSION_ITEM_INT (degrees * 1e7), or MISSION_ITEM (float degrees, stored at 1e-7 degree, a non-finite
+    one as 0), as a MissionItem."""
+    if msg.get_type() == "MISSION_ITEM":
+        x = int(round(msg.x * 1e7)) if math.isfinite(msg.x) else 0
+        y = int(round(msg.y * 1e7)) if math.isfinite(msg.y) else 0
+    else:
+        x, y = int(msg.x), int(msg.y)
+    return MissionItem(int(msg.seq), int(msg.frame), int(msg.command), int(msg.autocontinue), float(msg.param1),
+                       float(msg.param2), float(msg.param3), float(msg.param4), x * 1e-7, y * 1e-7, float(msg.z))
+
+
 def param_name(raw) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", "replace")

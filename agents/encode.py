@@ -5,7 +5,7 @@ integers (degrees * 1e7, mm, cm/s, cdeg, ms, us) and PX4's byte-wise integer par
 telemetry (`stream_message`) comes from the fleet's `TelemetrySnapshot` (`agents.telemetry`) for the body and the
 battery, and from the vehicle's firmware state for HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION,
 MISSION_CURRENT, SYSTEM_TIME and AUTOPILOT_VERSION; replies (acks, parameter values, STATUSTEXT, TIMESYNC, the
-MAVFTP NAK) are built from the values the firmware passes.
+MAVFTP NAK, mission items) are built from the values the firmware passes.
 """
 from __future__ import annotations
 
@@ -82,6 +82,27 @@ def mission_item_reached(seq: int):
 def mission_current(seq: int, total: int, state: int, in_mission: bool):
     return mavlink.MAVLink_mission_current_message(min(seq, 65535), min(total, 65535), state,
                                                    1 if in_mission else 2)
+
+
+def mission_item(target_sysid: int, target_compid: int, seq: int, it, current: bool, as_int: bool,
+                 mission_type: int):
+    """A stored `agents.decode.MissionItem` (item `seq`) as MISSION_ITEM_INT (degrees * 1e7) or MISSION_ITEM
+    (float degrees)."""
+    if as_int:
+        return mavlink.MAVLink_mission_item_int_message(
+            target_sysid, target_compid, seq, it.frame, it.command, int(current), it.autocontinue, it.param1,
+            it.param2, it.param3, it.param4, int(round(it.lat_deg * 1e7)), int(round(it.lon_deg * 1e7)), it.z,
+            mission_type)
+    return mavlink.MAVLink_mission_item_message(
+        target_sysid, target_compid, seq, it.frame, it.command, int(current), it.autocontinue, it.param1,
+        it.param2, it.param3, it.param4, it.lat_deg, it.lon_deg, it.z, mission_type)
+
+
+def home_lat_lon_alt(origin_lat_lon_alt, home_ned_m) -> tuple[float, float, float]:
+    """The home's latitude, longitude (degrees) and altitude AMSL (m) as HOME_POSITION reports them (at the
+    wire's resolution: 1e-7 degree, 1 mm)."""
+    lat_e7, lon_e7, alt_mm = home_position_wire(origin_lat_lon_alt, home_ned_m)
+    return lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm / 1000.0
 
 
 def ftp_nak(req):

@@ -14,10 +14,13 @@ Personality differences (ArduPilot's AP_Mission and GCS_MAVLink mission handlers
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from agents import decode as D
+from agents import encode as E
+from agents.decode import MissionItem
 
 MAX_ITEMS = 700
 """Mission capacity (ArduPilot's SITL storage holds about 700 items; PX4 more)."""
@@ -35,47 +38,6 @@ GLOBAL_FRAMES = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT, mavlink
 RELATIVE_FRAMES = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 
 
-@dataclasses.dataclass(frozen=True)
-class MissionItem:
-    """One stored item, as on the wire (x, y: degrees * 1e7; z: m, in `frame`)."""
-
-    seq: int
-    frame: int
-    command: int
-    autocontinue: int
-    param1: float
-    param2: float
-    param3: float
-    param4: float
-    x: int
-    y: int
-    z: float
-
-    @property
-    def lat_deg(self) -> float:
-        return self.x * 1e-7
-
-    @property
-    def lon_deg(self) -> float:
-        return self.y * 1e-7
-
-    @property
-    def has_position(self) -> bool:
-        """ArduPilot and PX4 read latitude and longitude 0, 0 as "here"."""
-        return not (self.x == 0 and self.y == 0)
-
-
-def item_from_message(msg) -> MissionItem:
-    """MISSION_ITEM_INT, or MISSION_ITEM (float degrees), as a MissionItem."""
-    if msg.get_type() == "MISSION_ITEM":
-        x = int(round(msg.x * 1e7)) if math.isfinite(msg.x) else 0
-        y = int(round(msg.y * 1e7)) if math.isfinite(msg.y) else 0
-    else:
-        x, y = int(msg.x), int(msg.y)
-    return MissionItem(int(msg.seq), int(msg.frame), int(msg.command), int(msg.autocontinue), float(msg.param1),
-                       float(msg.param2), float(msg.param3), float(msg.param4), x, y, float(msg.z))
-
-
 def check_item(item: MissionItem) -> int:
     """MAV_MISSION_ACCEPTED, or the MISSION_ACK code refusing the item."""
     if item.command in NAV_COMMANDS:
@@ -83,7 +45,7 @@ def check_item(item: MissionItem) -> int:
             return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
         if item.command != mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH and not math.isfinite(item.z):
             return mavlink.MAV_MISSION_INVALID_PARAM7
-        if not (-900_000_000 <= item.x <= 900_000_000 and -1_800_000_000 <= item.y <= 1_800_000_000):
+        if not (-90.0 <= item.lat_deg <= 90.0 and -180.0 <= item.lon_deg <= 180.0):
             return mavlink.MAV_MISSION_INVALID_PARAM5_X
         return mavlink.MAV_MISSION_ACCEPTED
     if item.command in DO_COMMANDS:
@@ -198,7 +160,7 @@ class MissionStore:
         expected = len(self._up)
         if msg.seq != expected:  # a repeat or a jump: ask again for the one expected
             return [self._request(t_s)]
-        item = item_from_message(msg)
+        item = D.mission_item(msg)
         code = check_item(item)
         if code != mavlink.MAV_MISSION_ACCEPTED and not (self.home_at_zero and msg.seq == 0):
             self._up = None  # ArduPilot takes any item 0 as home's placeholder
@@ -216,14 +178,7 @@ class MissionStore:
         if mtype != MISSION or not 0 <= seq < self.count:
             return [self._ack(peer, mavlink.MAV_MISSION_INVALID_SEQUENCE, mtype)]
         it = home_item() if self.home_at_zero and seq == 0 else self.items[seq]
-        current = int(seq == self.current)
-        if as_int:
-            return [mavlink.MAVLink_mission_item_int_message(
-                *peer, seq, it.frame, it.command, current, it.autocontinue, it.param1, it.param2, it.param3,
-                it.param4, it.x, it.y, it.z, MISSION)]
-        return [mavlink.MAVLink_mission_item_message(
-            *peer, seq, it.frame, it.command, current, it.autocontinue, it.param1, it.param2, it.param3, it.param4,
-            it.lat_deg, it.lon_deg, it.z, MISSION)]
+        return [E.mission_item(*peer, seq, it, seq == self.current, as_int, MISSION)]
 
     def tick(self, t_s: float) -> list:
         """Re-request an awaited upload item every RETRY_S; give up after RETRIES tries."""

@@ -248,9 +248,9 @@ class Vehicle:
             self.refuse()
 
     def _home_item(self) -> MissionItem:
-        lat_e7, lon_e7, alt_mm = E.home_position_wire(self.home_lat_lon_alt, self.plant.home_ned_m[self.index])
-        return MissionItem(0, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, 1, 0.0, 0.0, 0.0, 0.0,
-                           lat_e7, lon_e7, alt_mm / 1000.0)
+        lat, lon, alt = E.home_lat_lon_alt(self.home_lat_lon_alt, self.plant.home_ned_m[self.index])
+        return MissionItem(0, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, 1, 0.0, 0.0, 0.0, 0.0, lat, lon,
+                           alt)
 
     def _on_mission(self, req: D.MissionProtocol) -> None:
         msg = req.msg

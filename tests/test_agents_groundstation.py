@@ -9,8 +9,11 @@ import struct
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agents import decode as D
+from agents import encode as E
 from agents import personality as P
 from agents.boot import BootResponder
+from agents.mission import check_item
 from link.transport import MemoryNetwork
 from model import modes as M
 from tests.test_agents_unit import Harness
@@ -304,6 +307,25 @@ def _download(h: Harness, sysid=1) -> list:
         got.append([m for m in h.msgs if m.get_type() == "MISSION_ITEM_INT"][-1])
     h.send(h.enc.mission_ack_encode(sysid, 1, 0, 0), sysid)
     return got
+
+
+@pytest.mark.timeout(10)
+def test_a_mission_item_is_stored_in_degrees_and_goes_back_to_the_wire_unchanged():
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    wp, rel = mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    for x, y in ((900_000_000, -1_800_000_000), (-900_000_000, 1_800_000_000), (473_977_419, 85_455_939), (1, -1)):
+        it = D.mission_item(mav.mission_item_int_encode(1, 1, 3, rel, wp, 0, 1, 0, 0, 0, NAN, x, y, 10.0))
+        assert it.lat_deg == x * 1e-7 and it.has_position and check_item(it) == mavlink.MAV_MISSION_ACCEPTED
+        back = E.mission_item(255, 190, 3, it, False, True, 0)
+        assert (back.x, back.y, back.seq, back.current) == (x, y, 3, 0)
+    for x, y in ((900_000_001, 0), (-900_000_001, 0), (0, 1_800_000_001), (0, -1_800_000_001)):
+        it = D.mission_item(mav.mission_item_int_encode(1, 1, 3, rel, wp, 0, 1, 0, 0, 0, NAN, x, y, 10.0))
+        assert check_item(it) == mavlink.MAV_MISSION_INVALID_PARAM5_X, (x, y)
+    # MISSION_ITEM (float degrees): stored at the wire's 1e-7 degree; a non-finite coordinate as 0 ("here")
+    it = D.mission_item(mav.mission_item_encode(1, 1, 2, 3, wp, 0, 1, 0, 0, 0, NAN, 47.39774191, 8.54559394, 5.0))
+    assert (it.lat_deg, it.lon_deg) == (473_977_419 * 1e-7, 85_455_939 * 1e-7)
+    assert E.mission_item(255, 190, 2, it, True, False, 0).x == it.lat_deg
+    assert not D.mission_item(mav.mission_item_encode(1, 1, 2, 3, wp, 0, 1, 0, 0, 0, NAN, NAN, NAN, 5.0)).has_position
 
 
 @pytest.mark.timeout(30)
