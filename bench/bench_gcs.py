@@ -56,12 +56,14 @@ def raw_decode_rate(seconds: float = 1.0) -> float:
 
 
 def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=time.process_time,
-               handover=None, telemetry_hz: float = 25.0) -> dict:
+               handover=None, telemetry_hz: float = 25.0, lean: bool = True) -> dict:
     """attach(station, mission) -> (tick, detach), when given, is attached once flying; tick() runs in the timed
     part of every loop turn (bench_web: the web view's hook), detach() at the end.  cpu_clock: what is timed.
     handover(station, mission, swarm, clock), when given, takes over once flying instead of the timed loop (its
     result is returned; clock: [the station's wall time], which it drives); everything is closed after it.
-    telemetry_hz: the position and attitude stream rate the mission asks of each vehicle."""
+    telemetry_hz: the position and attitude stream rate the mission asks of each vehicle.  lean=False: the
+    ground station as it was before its lean loop (every frame decoded and every setpoint encoded by pymavlink,
+    a turn draining up to 4,096 datagrams), the baseline measured in the same run."""
     from gcs.link import GcsLink
     from gcs.mission import Mission, MissionConfig, Phase
     from gcs.station import Station
@@ -81,15 +83,27 @@ def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=tim
     swarm = FakeSwarm(vehicles, gcs_addr, spawn_ned_m=plan.spawn_ned_m)
     m = Mission(st, spec, MissionConfig(control_hz=rate_hz, telemetry_hz=telemetry_hz, wait_timeout_s=60.0,
                                         setup_timeout_s=60.0))
+    if not lean:
+        from gcs.link import POLL_MAX_DATAGRAMS
+
+        link.batch_min_datagrams = None
+        st.turn_max_datagrams = POLL_MAX_DATAGRAMS
+        m.commander.batch_min_setpoints = None
     sent_at: dict[int, float] = {}
-    orig_send = link.send
+    orig_send, orig_batch = link.send, link.send_batch
 
     def send(msg, target=0):
         if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
             sent_at[target] = time.perf_counter()
         return orig_send(msg, target)
 
-    link.send = send
+    def send_batch(name, targets, **fields):
+        orig_batch(name, targets, **fields)
+        t = time.perf_counter()  # the batch's frames leave together
+        for target in targets:
+            sent_at[target] = t
+
+    link.send, link.send_batch = send, send_batch
     dt = 1.0 / rate_hz
     detach = None
     try:
@@ -98,6 +112,8 @@ def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=tim
             swarm.step(dt)
             clock[0] = swarm.t_s
             m.step(st.poll())
+            while st.link.backlog:  # the turns that read the rest of the tick's datagrams
+                m.step(st.poll())
             if m.phase == Phase.FLY and m.mission_time() > 0.5 or m.finished:
                 break
         if m.phase != Phase.FLY:
@@ -114,12 +130,15 @@ def fleet_load(n: int, rate_hz: float, ticks: int, *, attach=None, cpu_clock=tim
             sent_at.clear()
             t_burst = time.perf_counter()
             c0 = cpu_clock()
-            fresh = st.poll()
-            m.step(fresh)
-            if tick is not None:
-                tick()
+            while True:  # one tick's telemetry: as many turns of the loop as it takes to read it
+                fresh = st.poll()
+                m.step(fresh)
+                if tick is not None:
+                    tick()
+                updates += len(fresh)
+                if not st.link.backlog:
+                    break
             cpu += cpu_clock() - c0
-            updates += len(fresh)
             lat.extend(t - t_burst for t in sent_at.values())
         lat_a = np.array(lat) if lat else np.array([np.nan])
         per_tick = cpu / ticks
@@ -205,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("bench/results/gcs.json"))
     p.add_argument("--quick", action="store_true", help="fewer ticks, N = 3, 50, 200 only, no speedup runs")
     p.add_argument("--speedups", default="10,20,40", help="paper-s1 speedups to try over UDP ('' for none)")
+    p.add_argument("--sizes", default=None, help="fleet sizes (default 3,50,100,200,250; --quick 3,50,200)")
+    p.add_argument("--rates", default="50,200", help="control rates, Hz")
     args = p.parse_args(argv)
     ticks = 100 if args.quick else 300
     result: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
@@ -212,16 +233,27 @@ def main(argv: list[str] | None = None) -> int:
     decode = raw_decode_rate(0.5 if args.quick else 1.0)
     result["pymavlink_raw_decode_msgs_per_s"] = decode
     rows = []
-    sizes = [3, 50, 200] if args.quick else [3, 50, 100, 200, 250]
-    for rate in (50.0, 200.0):
+    sizes = ([int(x) for x in args.sizes.split(",")] if args.sizes else [3, 50, 200] if args.quick
+             else [3, 50, 100, 200, 250])
+    rates = [float(x) for x in args.rates.split(",")]
+    before = []  # the same fleet before the lean loop (pymavlink every frame, 4,096-datagram turns), same run
+    for rate in rates:
         for n in sizes:
-            r = fleet_load(n, rate, ticks if n <= 50 else max(60, ticks // 3))
+            k = ticks if n <= 50 else max(60, ticks // 3)
+            b = fleet_load(n, rate, k, lean=False)
+            r = fleet_load(n, rate, k)
             if "cpu_us_per_vehicle_update" in r:
                 r["vs_raw_decode"] = (1e6 / r["cpu_us_per_vehicle_update"]) / decode
+                if "cpu_us_per_vehicle_update" in b:
+                    r["before_cpu_us_per_vehicle_update"] = b["cpu_us_per_vehicle_update"]
+                    r["before_latency_p99_ms"] = b["latency_p99_ms"]
+                    r["cpu_ratio_to_before"] = r["cpu_us_per_vehicle_update"] / b["cpu_us_per_vehicle_update"]
             rows.append(r)
+            before.append(b)
             print(json.dumps(r), flush=True)
     result["fleet"] = rows
-    for rate in (50.0, 200.0):
+    result["fleet_before_lean_loop"] = before
+    for rate in rates:
         held = [r["n"] for r in rows if r["rate_hz"] == rate and r.get("real_time")]
         result[f"largest_real_time_n_at_{rate:g}hz"] = max(held) if held else 0
     speedups = [float(s) for s in args.speedups.split(",") if s.strip()] if not args.quick else []
@@ -237,18 +269,23 @@ def main(argv: list[str] | None = None) -> int:
 
     print()
     print(f"pymavlink raw decode: {decode / 1e3:.0f} k msgs/s (one core)")
-    print(f"{'N':>4} {'Hz':>4} {'us/vehicle-update':>18} {'updates/s':>10} {'x raw decode':>12} {'ms/tick':>8} "
-          f"{'period':>6} {'RT':>3} {'lat p50 ms':>10} {'p99 ms':>7}")
+    print(f"{'N':>4} {'Hz':>4} {'us/vehicle-update':>18} {'before':>7} {'ratio':>6} {'updates/s':>10} "
+          f"{'x raw decode':>12} {'ms/tick':>8} {'period':>6} {'RT':>3} {'lat p50 ms':>10} {'p99 ms':>7} {'before':>7}")
+    nan = float("nan")
     for r in rows:
         if "error" in r:
             print(f"{r['n']:>4} {r['rate_hz']:>4.0f}  error: {r['error']}")
             continue
         ups = 1e6 / r["cpu_us_per_vehicle_update"]
-        print(f"{r['n']:>4} {r['rate_hz']:>4.0f} {r['cpu_us_per_vehicle_update']:>18.1f} {ups:>10.0f} "
-              f"{r['vs_raw_decode']:>12.3f} {r['cpu_ms_per_tick']:>8.2f} {r['period_ms']:>6.1f} "
-              f"{'yes' if r['real_time'] else 'no':>3} {r['latency_p50_ms']:>10.2f} {r['latency_p99_ms']:>7.2f}")
-    print(f"largest N in real time: {result['largest_real_time_n_at_50hz']} at 50 Hz, "
-          f"{result['largest_real_time_n_at_200hz']} at 200 Hz (of those measured)")
+        print(f"{r['n']:>4} {r['rate_hz']:>4.0f} {r['cpu_us_per_vehicle_update']:>18.1f} "
+              f"{r.get('before_cpu_us_per_vehicle_update', nan):>7.1f} {r.get('cpu_ratio_to_before', nan):>6.2f} "
+              f"{ups:>10.0f} {r['vs_raw_decode']:>12.3f} {r['cpu_ms_per_tick']:>8.2f} {r['period_ms']:>6.1f} "
+              f"{'yes' if r['real_time'] else 'no':>3} {r['latency_p50_ms']:>10.2f} {r['latency_p99_ms']:>7.2f} "
+              f"{r.get('before_latency_p99_ms', nan):>7.2f}")
+    print("(before: the same fleet in the same run before the lean loop: pymavlink for every frame and setpoint, "
+          "turns of up to 4,096 datagrams; ratio: lean / before)")
+    print("largest N in real time: " + ", ".join(f"{result[f'largest_real_time_n_at_{r:g}hz']} at {r:g} Hz"
+                                                 for r in rates) + " (of those measured)")
     for r in runs:
         print(f"paper-s1 at {r['speedup']:g}x requested over UDP: {'held' if r['held'] else 'NOT held'}  "
               + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()

@@ -35,6 +35,13 @@ from model import quaternion as quat
 from model.airframe import Airframe
 from scenarios.spec import ScenarioSpec
 
+BATCH_MIN_SETPOINTS = 16
+"""A turn that commands at least this many vehicles encodes their SET_ATTITUDE_TARGETs in one batch
+(GcsLink.send_batch: link.batch_codec, byte-identical to pymavlink's); fewer, or a signed link, pymavlink each
+(numpy's call overhead: bench/bench_codec.py, 0.3x at 3 vehicles, 4x at 100)."""
+_SAT_FIELDS = ("time_boot_ms", "target_system", "target_component", "type_mask", "q", "body_roll_rate",
+               "body_pitch_rate", "body_yaw_rate", "thrust")
+"""SET_ATTITUDE_TARGET's fields in pymavlink's argument order (Profile.attitude_target_fields)."""
 IDLE_THRUST_FRACTION = 0.05
 GCS_TILT_MAX_RAD = math.radians(30.0)
 """The inversion's tilt limit: within ArduPilot's default ANGLE_MAX (30 deg; PX4 allows 45): a steeper target is
@@ -63,6 +70,9 @@ class Commander:
         self.form_err_m: dict[int, float] = {}
         self.lead_err_m = math.nan
         self._flying = False
+        self.batch_min_setpoints: int | None = BATCH_MIN_SETPOINTS
+        """The batch encode's threshold (None: pymavlink for every setpoint)."""
+        self._pending: list[tuple] | None = None  # this turn's setpoints' fields, while batching
 
     def airborne(self, v: Vehicle) -> bool:
         """Armed and above its home (or, with no position, not reported on the ground): never idle thrust."""
@@ -80,7 +90,33 @@ class Commander:
     def command(self, fresh: list[int], participants: list[Vehicle], taken_out, *, flying: bool,
                 on_back: Callable[[Vehicle], None]) -> None:
         """Command the participants among the fresh slots (not taken out, recent enough); `flying`: the
-        formation flight (else idle or hold); `on_back(v)` for an airborne participant out of the formation."""
+        formation flight (else idle or hold); `on_back(v)` for an airborne participant out of the formation.
+        With many fresh slots on an unsigned link, the setpoints leave together at the end, in the order they
+        were computed, encoded in one batch (`BATCH_MIN_SETPOINTS`)."""
+        n = self.batch_min_setpoints
+        if n is not None and len(fresh) >= n and self.st.link.batch_send_ok:
+            self._pending = []
+        try:
+            self._command(fresh, participants, taken_out, flying=flying, on_back=on_back)
+        finally:
+            self._flush()
+
+    def _flush(self, keep_batching: bool = False) -> None:
+        """Send the setpoints kept for the batch, in order (each vehicle's route, the GCS's next sequence numbers)."""
+        rows = self._pending
+        self._pending = [] if keep_batching and rows is not None else None
+        if not rows:
+            return
+        if len(rows) < self.batch_min_setpoints:  # fewer than planned (stale, taken out): one by one
+            for r in rows:
+                self.st.link.send(self.st.mav.set_attitude_target_encode(*r), r[1])
+            return
+        cols = dict(zip(_SAT_FIELDS, zip(*rows)))
+        self.st.link.send_batch("SET_ATTITUDE_TARGET", list(cols["target_system"]),
+                                **{f: np.array(c, dtype=float if f == "q" else None) for f, c in cols.items()})
+
+    def _command(self, fresh: list[int], participants: list[Vehicle], taken_out, *, flying: bool,
+                 on_back: Callable[[Vehicle], None]) -> None:
         fleet = self.st.fleet
         if flying:  # a flying vehicle whose sample the uplink lost: commanded from its last, carried to now
             fm = self.formation
@@ -114,6 +150,7 @@ class Commander:
                 if not self.airborne(v):
                     self._idle(v, fleet.pos_t_s[v.slot])
                     continue
+                self._flush(keep_batching=True)  # what on_back sends goes after the setpoints so far
                 on_back(v)
                 if not self._in_land_mode(v):
                     self._hold(v, fleet.pos_t_s[v.slot])
@@ -122,14 +159,18 @@ class Commander:
     def _send(self, v: Vehicle, t_fleet_s: float, q_wxyz, thrust_n: float) -> None:
         prof = self.profiles[v.sysid]
         tb = int(round((t_fleet_s + (v.clock_offset_s or 0.0)) * 1000.0))
-        msg = prof.attitude_target(self.st, v, tb, q_wxyz, float(prof.thrust_normalised(thrust_n)))
-        self.st.link.send(msg, v.sysid)
+        fields = prof.attitude_target_fields(v, tb, q_wxyz, float(prof.thrust_normalised(thrust_n)))
+        if self._pending is not None:
+            self._pending.append(fields)
+        else:
+            self.st.link.send(self.st.mav.set_attitude_target_encode(*fields), v.sysid)
+        q = fields[4]
         self.commands_sent += 1
-        self.comp.sent(v.sysid, t_fleet_s, msg.q, thrust_n)
+        self.comp.sent(v.sysid, t_fleet_s, q, thrust_n)
         w = self.watch.get(v.sysid)
         if w is None:
             w = self.watch[v.sysid] = AttitudeWatch()
-        w.commanded(t_fleet_s, msg.q)
+        w.commanded(t_fleet_s, q)
         if self.rec is not None and self._flying:
             # how far the fleet's clock had run past the sample when its command left: the GCS's lag in
             # the vehicles' time (grows when the SITL runs faster than the GCS can follow)

@@ -70,7 +70,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs.trust import SeqWindow
-from link.batch_codec import DECODED as BATCH_DECODED, LAYOUTS as BATCH_LAYOUTS, decode_at
+from link.batch_codec import DECODED as BATCH_DECODED, LAYOUTS as BATCH_LAYOUTS, FleetEncoder, decode_at
 from link.counts import Counts
 from link.impair import ImpairedTransport, Impairment, impaired
 from link.signing import (MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningError, frame_msg_id, key_file_warning,
@@ -849,6 +849,38 @@ class GcsLink:
             seen = set(dests)
             dests += [r for r in dict.fromkeys(self.routes.values()) if not r[0].keyed and r not in seen]
         return self._transmit(buf, dests)
+
+    @property
+    def batch_send_ok(self) -> bool:
+        """Whether `send_batch` may be used: the batch encoder makes unsigned frames only."""
+        return self.signing is None or not self.signing.active
+
+    def send_batch(self, name: str, targets: list[int], **fields) -> None:
+        """Message `name` for each vehicle of `targets` (field arrays of shape (len(targets), ...), by pymavlink
+        name, MAVLink units) encoded at once by link.batch_codec.FleetEncoder with this GCS's sysid, compid and
+        sequence numbers, each frame sent on its vehicle's route: the same bytes, counts and tlog records as
+        `send` of each message in turn (an unroutable target is counted and takes no sequence number, as
+        there).  Unsigned links only (`batch_send_ok`)."""
+        if not self.batch_send_ok:
+            raise LinkError("send_batch makes unsigned frames: with signing on, send each message")
+        routes = [self.routes.get(t) for t in targets]
+        keep = [i for i, r in enumerate(routes) if r is not None]
+        for _ in range(len(targets) - len(keep)):
+            self.counters.not_sent.add("unroutable")
+        k = len(keep)
+        if not k:
+            return
+        if k < len(targets):
+            fields = {f: np.asarray(a)[keep] for f, a in fields.items()}
+        mav = self.mav
+        enc = FleetEncoder(np.full(k, self.sysid), self.compid)
+        enc.seq[:] = (mav.seq + np.arange(k)) % 256
+        frames = enc.encode(name, **fields).split()
+        mav.seq = (mav.seq + k) % 256  # as k calls of mav.send
+        mav.total_packets_sent += k
+        for i, buf in zip(keep, frames):
+            mav.total_bytes_sent += len(buf)
+            self._transmit(buf, [routes[i]])
 
     def _transmit(self, buf: bytes, dests: list[tuple[Channel, Address]]) -> bool:
         if not dests:  # nobody to send to (no peer heard yet): not traffic, not logged

@@ -189,6 +189,14 @@ class Profile:
 
     def attitude_target(self, st: Station, v: Vehicle, time_boot_ms: int, q_wxyz, thrust_norm: float,
                         omega_frd_rad_s=None) -> mavlink.MAVLink_set_attitude_target_message:
+        return st.mav.set_attitude_target_encode(*self.attitude_target_fields(v, time_boot_ms, q_wxyz, thrust_norm,
+                                                                              omega_frd_rad_s))
+
+    def attitude_target_fields(self, v: Vehicle, time_boot_ms: int, q_wxyz, thrust_norm: float,
+                               omega_frd_rad_s=None) -> tuple:
+        """SET_ATTITUDE_TARGET's fields in pymavlink's argument order (time_boot_ms, target_system,
+        target_component, type_mask, q, the three body rates, thrust): the quaternion made unit, the body rates
+        ignored unless given."""
         q = [float(c) for c in q_wxyz]
         n = math.sqrt(sum(c * c for c in q))
         q = [c / n for c in q]
@@ -196,8 +204,8 @@ class Profile:
             mask, rates = IGNORE_BODY_RATES, (0.0, 0.0, 0.0)
         else:
             mask, rates = 0, tuple(float(w) for w in omega_frd_rad_s)
-        return st.mav.set_attitude_target_encode(int(time_boot_ms) & 0xFFFFFFFF, v.sysid, v.compid, mask, q,
-                                                 rates[0], rates[1], rates[2], float(thrust_norm))
+        return (int(time_boot_ms) & 0xFFFFFFFF, v.sysid, v.compid, mask, q, rates[0], rates[1], rates[2],
+                float(thrust_norm))
 
 
 RESULTS_ANY = (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_DENIED,

@@ -232,3 +232,43 @@ def test_a_turn_reads_at_most_its_limit_and_the_starved_channel_goes_first_next(
     a_ = st.accounting()
     assert a_["datagrams"] == n + 5 == a_["clean_datagrams"] and not st.link.backlog
     st.close()
+
+
+@pytest.mark.timeout(20)
+def test_setpoints_sent_in_one_batch_are_pymavlinks_frames_counts_and_tlog(tmp_path):
+    """GcsLink.send_batch (link.batch_codec.FleetEncoder) against `send` of each pymavlink message in turn: the
+    same bytes to the same vehicles, the same tlog, counters and sequence numbers (across their wrap at 256);
+    an unroutable target is counted and takes no sequence number in both."""
+    import random
+
+    import numpy as np
+
+    from gcs.commander import _SAT_FIELDS
+    from gcs.link import TlogWriter
+
+    rng = random.Random(3)
+    targets = [rng.choice((1, 2, 3, 9)) for _ in range(300)]  # 9: no route
+    rows = [(rng.randrange(2**32), t, 1, rng.randrange(256),
+             [rng.uniform(-1, 1) for _ in range(4)], rng.uniform(-9, 9), 0.0, rng.choice((0.0, -0.0, 1e-40)),
+             rng.random()) for t in targets]
+    got = []
+    for batch in (False, True):
+        net = MemoryNetwork()
+        link = GcsLink.open(["mem:gcs:1"], network=net)
+        link.tlog = TlogWriter(tmp_path / f"{batch}.tlog", wall_clock=lambda: 1.0)
+        link.mav.seq = 200
+        vehicles = {s: net.endpoint(("veh", s)) for s in (1, 2, 3)}
+        for s in vehicles:
+            link.bind(s, 0, ("veh", s))
+        if batch:
+            cols = dict(zip(_SAT_FIELDS, zip(*rows)))
+            link.send_batch("SET_ATTITUDE_TARGET", targets,
+                            **{f: np.array(c, dtype=float if f == "q" else None) for f, c in cols.items()})
+        else:
+            for r in rows:
+                link.send(link.mav.set_attitude_target_encode(*r), r[1])
+        link.close()
+        got.append(({s: [d for d, _ in v.receive(1000)] for s, v in vehicles.items()}, link.mav.seq,
+                    link.counters, (tmp_path / f"{batch}.tlog").read_bytes()))
+    assert got[0] == got[1]
+    assert sum(map(len, got[0][0].values())) == 300 - targets.count(9) and got[0][2].not_sent["unroutable"] > 0
