@@ -151,13 +151,14 @@ def ring_capacity(k: int) -> int:
 def _rings(n: int, d: float) -> np.ndarray:
     # Ring k at radius k d, filled inside out; the outermost (partial) ring spreads its slots evenly.  Rings d
     # apart radially and neighbours on a ring at least d apart: every pair, the leader included, at least d.
-    out, k = [], 1
-    while len(out) < n:
-        m = min(ring_capacity(k), n - len(out))
+    rings, left, k = [np.zeros((0, 2))], n, 1
+    while left > 0:
+        m = min(ring_capacity(k), left)
         bearing = math.pi + 2.0 * math.pi * np.arange(m) / m  # from straight behind, clockwise
-        out.extend(zip(k * d * np.cos(bearing), k * d * np.sin(bearing)))
+        rings.append(k * d * np.column_stack((np.cos(bearing), np.sin(bearing))))
+        left -= m
         k += 1
-    return np.array(out, dtype=float).reshape(n, 2)
+    return np.concatenate(rings)
 
 
 _BUILDERS = {"triangle": _triangle, "line": _line, "v": _v, "diamond": _diamond, "circle": _circle, "hex": _hex,
