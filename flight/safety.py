@@ -71,12 +71,19 @@ class SafetyConfig:
     sqrt(2 alpha (radius - D_s)) (about 4 m/s for two vehicles with the defaults)."""
     right_hand_acc_m_s2: float = 2.0
     """The sideways deadlock-breaking term added to a nominal command that violates a constraint."""
-    lost_growth_m_s: float = 0.5
-    """An uncontrolled vehicle's uncertainty radius grows this fast from its last report..."""
-    lost_growth_max_m: float = 2.0
-    """...up to this radius."""
+    lost_growth_m_s: float = 1.0
+    """An uncontrolled vehicle's uncertainty radius grows this fast from its last report (what its predicted
+    failsafe flight, `UncontrolledVehicles`, leaves out: drag, the attitude loop, its own braking)..."""
+    lost_growth_max_m: float = 0.1
+    """...up to this radius (docs/safety.md: the prediction's error, measured through the real firmware)."""
     lost_carry_s: float = 1.0
-    """Its last velocity is carried forward this long, then it is taken as stopped (its failsafe brakes)."""
+    """An uncontrolled vehicle whose failsafe is not known keeps its last velocity this long, then brakes."""
+    lost_acc_uncertainty_m_s2: float = 0.01
+    """How far the acceleration an uncontrolled vehicle holds may be from the one the ground station last heard
+    it asked for (its attitude target's echo, some commands before its last), m/s^2."""
+    lost_brake_m_s2: float = 6.0
+    """How hard an uncontrolled vehicle's failsafe brakes it to a stop (hold, land: the firmware's position
+    loop), m/s^2."""
     tilt_max_rad: float = math.radians(30.0)
     """A changed command is kept within this tilt, |a_h| <= (g - a_z) tan(tilt): ArduPilot's default ANGLE_MAX
     (below the inversion's 35 degrees): a firmware would clip a steeper target, and the ground station's
@@ -90,11 +97,12 @@ class SafetyConfig:
 
     def __post_init__(self) -> None:
         for name in ("r_safe_m", "brake_acc_m_s2", "gamma_s", "neighbour_radius_m", "tilt_max_rad", "gravity_m_s2",
-                     "reaction_s"):
+                     "reaction_s", "lost_brake_m_s2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"safety {name} must be a positive number, got {v!r}")
-        for name in ("margin_m", "right_hand_acc_m_s2", "lost_growth_m_s", "lost_growth_max_m", "lost_carry_s"):
+        for name in ("margin_m", "right_hand_acc_m_s2", "lost_growth_m_s", "lost_growth_max_m", "lost_carry_s",
+                     "lost_acc_uncertainty_m_s2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"safety {name} must be >= 0, got {v!r}")
@@ -124,11 +132,28 @@ class Box:
 @dataclasses.dataclass
 class UncontrolledVehicles:
     """Vehicles the ground station does not command (lost, silent, on their own failsafe, not in the mission):
-    their last known state and its age (s) at the time of the commands being filtered."""
+    their last known state and its age (s) at the time of the commands being filtered, and what their own
+    failsafe does with them from then on, as far as the ground station knows it (`SafetyFilter.predict`):
+    the last commanded acceleration held for `acc_hold_s` (the firmware keeps its last attitude target until its
+    setpoint timeout), the velocity then kept until `coast_s` (ArduPilot levels and keeps its speed until its
+    GCS failsafe lands it), then a brake to a stop.  None: no acceleration, and `SafetyConfig.lost_carry_s`."""
 
     pos_ned_m: np.ndarray
     vel_ned_m_s: np.ndarray
     age_s: np.ndarray
+    acc_ned_m_s2: np.ndarray | None = None
+    """(U, 3) the acceleration its last command asks for (NED, m/s^2)."""
+    acc_hold_s: np.ndarray | None = None
+    """(U,) how long after its last report it keeps that acceleration (its setpoint timeout), s."""
+    coast_s: np.ndarray | None = None
+    """(U,) how long after its last report it keeps its velocity before its failsafe brakes it, s (at the latest)."""
+    coast_spread_s: np.ndarray | None = None
+    """(U,) the failsafe may brake it up to this much earlier (it counts from the last HEARTBEAT it heard)."""
+    land_s: np.ndarray | None = None
+    """(U,) from this age on its failsafe may be landing it: it is anywhere between its height and the ground
+    below it (`ground_z_ned_m`), a vertical segment; None or inf: it stays at its height."""
+    ground_z_ned_m: np.ndarray | None = None
+    """(U,) the ground below it (NED z of its home)."""
 
     @classmethod
     def none(cls) -> "UncontrolledVehicles":
@@ -145,6 +170,22 @@ class SafetyOutput:
     """(K,) |u - u0|."""
     constraints: int
     """Constraints (neighbour pairs and obstacles in range) seen in this update."""
+
+
+def held_acceleration_ned_m_s2(q_wxyz: np.ndarray, gravity_m_s2: float = 9.80665) -> np.ndarray:
+    """(U, 3) the acceleration an attitude target holds a vehicle at (its thrust holding its height: the
+    vertical part balances gravity), NED; zero where the attitude is unknown (not finite) or past 60 degrees."""
+    q = np.asarray(q_wxyz, float).reshape(-1, 4)
+    ok = np.isfinite(q).all(axis=1)
+    qn = np.where(ok[:, None], q, [1.0, 0.0, 0.0, 0.0])
+    qn = qn / np.linalg.norm(qn, axis=1, keepdims=True)
+    w, x, y, z = qn.T
+    zb = np.column_stack((2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)))  # body z in NED
+    ok &= zb[:, 2] > 0.5
+    acc = np.zeros((q.shape[0], 3))
+    acc[:, :2] = -gravity_m_s2 * zb[:, :2] / np.where(ok, zb[:, 2], 1.0)[:, None]
+    acc[~ok] = 0.0
+    return acc
 
 
 def nearest_on_obstacles(pos_ned_m: np.ndarray, cylinders: tuple[Cylinder, ...], boxes: tuple[Box, ...]):
@@ -193,15 +234,44 @@ class SafetyFilter:
                            np.array([[1.0, 0.0, 0.0]]), np.array([1.0]), 1)
 
     def predict(self, others: UncontrolledVehicles):
-        """Uncontrolled vehicles carried forward: positions, velocities and uncertainty radii now."""
+        """Uncontrolled vehicles carried forward by their failsafe (`UncontrolledVehicles`): positions, velocities,
+        uncertainty radii and their growth rates now.  From the last report (p0, v0) and age t: the acceleration a0
+        held for t_a, the velocity then kept until the failsafe brakes it (at `lost_brake_m_s2`, to a stop) at
+        t_c, or up to `coast_spread_s` earlier: the centre is the middle of the two flights, and the radius half
+        the distance between them plus the growth (`lost_growth_m_s`, up to `lost_growth_max_m`)."""
         c = self.config
         age = np.maximum(np.asarray(others.age_s, float), 0.0)
-        carry = np.minimum(age, c.lost_carry_s)[:, None]
-        pos = others.pos_ned_m + others.vel_ned_m_s * carry
-        vel = np.where((age < c.lost_carry_s)[:, None], others.vel_ned_m_s, 0.0)
+        u = age.size
+        a0 = np.zeros((u, 3)) if others.acc_ned_m_s2 is None else np.asarray(others.acc_ned_m_s2, float)
+        t_a = np.zeros(u) if others.acc_hold_s is None else np.maximum(np.asarray(others.acc_hold_s, float), 0.0)
+        t_c = np.full(u, c.lost_carry_s) if others.coast_s is None else np.asarray(others.coast_s, float)
+        t_c = np.maximum(t_c, t_a)
+        spread = np.zeros(u) if others.coast_spread_s is None else np.asarray(others.coast_spread_s, float)
+        p_late, v_late = self._fly(others, age, a0, t_a, t_c)
+        p_early, v_early = self._fly(others, age, a0, t_a, np.maximum(t_c - np.maximum(spread, 0.0), t_a))
+        pos, vel = 0.5 * (p_late + p_early), 0.5 * (v_late + v_early)
+        apart = 0.5 * np.linalg.norm(p_late - p_early, axis=1)
         radius = np.minimum(c.lost_growth_m_s * age, c.lost_growth_max_m)
         growing = np.where(c.lost_growth_m_s * age < c.lost_growth_max_m, c.lost_growth_m_s, 0.0)
-        return pos, vel, radius, growing
+        # the held acceleration known to within da: off by da t while it is held, da t_a after, until it brakes
+        da = c.lost_acc_uncertainty_m_s2
+        held = np.minimum(age, t_a)
+        kept = np.clip(age - t_a, 0.0, t_c - t_a)
+        radius = radius + da * (0.5 * held * held + t_a * kept)
+        growing = growing + da * np.where(age < t_a, age, np.where(age < t_c, t_a, 0.0))
+        return pos, vel, radius + apart, growing + 0.5 * np.linalg.norm(v_late - v_early, axis=1)
+
+    def _fly(self, others: UncontrolledVehicles, age, a0, t_a, t_c):
+        """One failsafe flight (`predict`): position and velocity at `age`."""
+        brake = self.config.lost_brake_m_s2
+        t1 = np.minimum(age, t_a)[:, None]
+        vel = others.vel_ned_m_s + a0 * t1
+        pos = others.pos_ned_m + others.vel_ned_m_s * t1 + 0.5 * a0 * t1 * t1
+        pos = pos + vel * np.clip(age - t_a, 0.0, t_c - t_a)[:, None]
+        speed = np.linalg.norm(vel, axis=1)
+        t3 = np.minimum(np.maximum(age - t_c, 0.0), speed / brake)
+        unit = vel / np.maximum(speed, 1e-12)[:, None]
+        return pos + unit * (speed * t3 - 0.5 * brake * t3 * t3)[:, None], unit * (speed - brake * t3)[:, None]
 
     def filter(self, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, acc_ned_m_s2: np.ndarray,
                rows: np.ndarray | None = None, others: UncontrolledVehicles | None = None, *,
@@ -235,7 +305,14 @@ class SafetyFilter:
         if others is not None and len(others.pos_ned_m):
             opos, ovel, orad, ogrow = self.predict(others)
             ok = np.isfinite(opos).all(axis=1) & np.isfinite(ovel).all(axis=1)
-            dp = pos[rows][:, None] - opos[None]  # (K, U, 3)
+            low = opos[:, 2].copy()  # the lowest it may be: the ground once its failsafe may be landing it
+            if others.land_s is not None and others.ground_z_ned_m is not None:
+                ground = np.asarray(others.ground_z_ned_m, float)
+                landing = (np.asarray(others.age_s, float) >= np.asarray(others.land_s, float)) & np.isfinite(ground)
+                low = np.where(landing, np.maximum(low, ground), low)
+            near = np.broadcast_to(opos[None], (k, len(opos), 3)).copy()  # nearest point of each: on its segment
+            near[..., 2] = np.clip(pos[rows][:, None, 2], opos[None, :, 2], low[None])
+            dp = pos[rows][:, None] - near  # (K, U, 3)
             dist = np.linalg.norm(dp, axis=-1)
             ri, oj = np.nonzero((dist < c.neighbour_radius_m + orad[None]) & ok[None])
             if ri.size:
@@ -247,7 +324,7 @@ class SafetyFilter:
                 ds_parts.append(c.d_s_m + orad[oj])
                 al_parts.append(np.full(ri.size, a))
                 sh_parts.append(np.ones(ri.size))
-                pt_parts.append(np.ones(ri.size, bool))
+                pt_parts.append(low[oj] <= opos[oj, 2])  # a segment: its curvature term dropped (conservative)
         if self.cylinders or self.boxes:
             q, dist = nearest_on_obstacles(pos[rows], self.cylinders, self.boxes)
             ri, oj = np.nonzero(dist < c.neighbour_radius_m)

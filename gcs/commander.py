@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from flight.fleet_control import FleetController, SafetyScene, leader_at
 from flight.formation import LeaderState, SlotReference
 from flight.position import ThrustLimits
-from flight.safety import UncontrolledVehicles
+from flight.safety import UncontrolledVehicles, held_acceleration_ned_m_s2
 from gcs.compensation import Compensation
 from gcs.fleet import Vehicle
 from gcs.profiles import Profile
@@ -46,6 +46,19 @@ IDLE_THRUST_FRACTION = 0.05
 GCS_TILT_MAX_RAD = math.radians(30.0)
 """The inversion's tilt limit: within ArduPilot's default ANGLE_MAX (30 deg; PX4 allows 45): a steeper target is
 clipped by the firmware, and the clipped echo would read as another sender's (trust.AttitudeWatch)."""
+
+
+SETPOINT_TIMEOUT = {"ArduPilot": ("GUID_TIMEOUT", 3.0), "PX4": ("COM_OF_LOSS_T", 1.0), "generic": ("", 0.0)}
+"""Per firmware: the parameter after which a vehicle stops flying its last attitude target, and its default (s)."""
+
+
+def _param_or(prof: Profile, v: Vehicle, name: str, default: float) -> float:
+    """A parameter's echoed value if the station has read it, else the firmware's default."""
+    if name and name in v.params:
+        value = prof.param_value(v, name)
+        if math.isfinite(value) and value >= 0.0:
+            return value
+    return default
 
 
 class Commander:
@@ -278,16 +291,58 @@ class Commander:
             return None
         fleet = self.st.fleet
         fm = self.formation
-        flying = [v.slot for v in ([fm.leader] if fm.leader is not None else []) + fm.followers if not v.lost]
+        # a member whose latest sample is older than stale_s is not being commanded (silent, not yet lost): an
+        # obstacle flown by its failsafe like a lost one, not a vehicle carried on at its last velocity
+        flying = [v.slot for v in ([fm.leader] if fm.leader is not None else []) + fm.followers
+                  if not v.lost and t_s - fleet.pos_t_s[v.slot] <= self.stale_s]
         flying += [s for s in slots if s not in flying]
         idx = np.array(flying, dtype=int)
         dt = (t_s - fleet.pos_t_s[idx])[:, None]
         pos = fleet.pos_ned_m[idx] + fleet.vel_ned_m_s[idx] * np.where(np.isfinite(dt), dt, 0.0)
         other = np.array(sorted(v.slot for v in fleet.vehicles.values() if v.slot not in set(flying)), dtype=int)
-        others = UncontrolledVehicles(fleet.pos_ned_m[other], fleet.vel_ned_m_s[other], t_s - fleet.pos_t_s[other])
+        others = self._uncontrolled(other, t_s)
         rows = np.array([flying.index(s) for s in slots], dtype=int)
         delay = self.safety_link_delay_s + max(fleet.t_s - t_s, 0.0)
         return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others, delay)
+
+    def _uncontrolled(self, slots: np.ndarray, t_s: float) -> UncontrolledVehicles:
+        """The vehicles in `slots` as obstacles: their last state, its age, and what their own failsafe does with
+        them (flight.safety.UncontrolledVehicles), as this station set it up: one of the mission's vehicles keeps
+        its last attitude target (the echo heard) until its setpoint timeout (ArduPilot GUID_TIMEOUT, PX4
+        COM_OF_LOSS_T); then ArduPilot levels and keeps its speed until its GCS failsafe (FS_GCS_TIMEOUT) lands it,
+        PX4 holds (brakes) at once.  A vehicle not ours: no acceleration, its speed kept `lost_carry_s`."""
+        fleet = self.st.fleet
+        by_slot = fleet.by_slot
+        carry = self.ctrl.safety.config.lost_carry_s
+        acc = held_acceleration_ned_m_s2(fleet.target_q_wxyz[slots], self.ctrl.safety.config.gravity_m_s2)
+        hold, coast, spread = np.zeros(len(slots)), np.full(len(slots), carry), np.zeros(len(slots))
+        land = np.zeros(len(slots))  # a vehicle not ours may land at any time
+        for k, s in enumerate(slots):
+            v = by_slot[s]
+            prof = self.profiles.get(v.sysid)
+            if prof is None or not math.isfinite(fleet.pos_t_s[s]):
+                acc[k] = 0.0
+                continue
+            hist = self.comp.history.get(v.sysid)
+            last = hist.segments(float(fleet.pos_t_s[s]), 0.0, 1e-9) if hist is not None else []
+            if last:  # the command made for its last sample: the latest it can have flown (not its echo, older)
+                acc[k] = last[0][1]
+            elif not math.isfinite(fleet.target_t_s[s]):
+                acc[k] = 0.0
+            acc[k, 2] = 0.0  # the failsafes hold its height
+            t_a = _param_or(prof, v, *SETPOINT_TIMEOUT[prof.name])
+            hold[k] = t_a
+            gcs_loss = prof.gcs_loss_timeout_s if math.isfinite(prof.gcs_loss_timeout_s) else math.inf
+            hb = self.st.heartbeat_period_s or 0.0
+            if prof.name == "ArduPilot":  # its GCS failsafe counts from the last of our HEARTBEATs it heard
+                coast[k] = max(t_a, gcs_loss)
+                spread[k] = hb
+                land[k] = max(gcs_loss - hb, 0.0)
+            else:  # PX4: HOLD, then LAND QS_OFL_LAND_T later, or its GCS failsafe's LAND if that comes first
+                coast[k] = t_a
+                land[k] = max(min(t_a + _param_or(prof, v, "QS_OFL_LAND_T", 5.0), gcs_loss - hb), 0.0)
+        return UncontrolledVehicles(fleet.pos_ned_m[slots], fleet.vel_ned_m_s[slots], t_s - fleet.pos_t_s[slots],
+                                    acc, hold, coast, spread, land, fleet.origin_ned_m[slots, 2])
 
     def _note_safety(self, t_s: float, vehicles: list[Vehicle]) -> None:
         if self.rec is not None and self.ctrl.last_changed.any():

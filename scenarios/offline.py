@@ -163,7 +163,8 @@ class OfflineSwarm:
         n = self.fleet.n
         acc_sp = AttitudeThrustSetpoint(np.zeros((n, 4)), np.zeros(n), None)
         live = np.array([sil.leader] + sil.followers)
-        others = UncontrolledVehicles(sil.pos_ned_m[None], sil.vel_ned_m_s[None], np.array([t - sil.t_s]))
+        others = UncontrolledVehicles(sil.pos_ned_m[None], sil.vel_ned_m_s[None], np.array([t - sil.t_s]),
+                                      land_s=np.array([sil.land_after_s]), ground_z_ned_m=np.zeros(1))
         scene = SafetyScene(st.pos_ned_m[live], st.vel_ned_m_s[live], np.array([0]), others)
         l = sil.leader
         yaw_l = float(quat.yaw_of(st.q_wxyz[l]))

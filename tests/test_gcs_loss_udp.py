@@ -31,10 +31,11 @@ def sitl(tmp_path, name, pads, sysid_base, gcs_port, speedup):
     return subprocess.Popen(cmd, cwd=ROOT, stdout=open(tmp_path / f"{name}.log", "w"), stderr=subprocess.STDOUT)
 
 
-def run(tmp_path, scenario, split, kill_at_s, kill, speedup=5.0, safety=True):
+def run(tmp_path, scenario, split, kill_at_s, kill, speedup=5.0):
     """Vehicles [0, split) in process A, [split, n) in process B; `kill` (0: A, 1: B) is killed at mission
-    time kill_at_s."""
-    spec = load(scenario).replace(safety=safety)
+    time kill_at_s.  The safety filter is on: a killed vehicle is an obstacle where its own failsafe would fly
+    it (docs/safety.md, lost vehicles)."""
+    spec = load(scenario)
     pads = build_plan(spec).spawn_ned_m.tolist()
     port = free_udp_port()
     procs = [sitl(tmp_path, "a", pads[:split], 1, port, speedup),
@@ -57,9 +58,7 @@ def run(tmp_path, scenario, split, kill_at_s, kill, speedup=5.0, safety=True):
 
 @pytest.mark.timeout(120)
 def test_follower_silent_is_reported_within_3_s_and_the_others_keep_formation(tmp_path):
-    # safety filter off: at d = 1 m it would (rightly) move the others away from the lost follower, an obstacle of
-    # growing uncertainty (tests/test_safety.py); here the others must keep their own slots
-    m, state = run(tmp_path, "paper-s1-d1", split=2, kill_at_s=14.0, kill=1, safety=False)
+    m, state = run(tmp_path, "paper-s1-d1", split=2, kill_at_s=14.0, kill=1)
     assert m.phase == Phase.DONE, m.error
     assert state["reported"] - state["killed"] < 3.0
     assert [f.sysid for f in m.followers] == [2] and m.leader.sysid == 1
@@ -81,9 +80,7 @@ def test_follower_silent_is_reported_within_3_s_and_the_others_keep_formation(tm
 @pytest.mark.timeout(120)
 def test_leader_silent_a_follower_is_promoted_and_the_formation_reforms_within_10_s(tmp_path):
     kill_at = 6.0
-    # safety filter off, as for the follower: at d = 1 m the silent leader (an obstacle of growing uncertainty) sits
-    # where the re-formed pair wants to be, and the filter (rightly) keeps them away (tests/test_safety.py)
-    m, state = run(tmp_path, "paper-s1-d1", split=1, kill_at_s=kill_at, kill=0, safety=False)
+    m, state = run(tmp_path, "paper-s1-d1", split=1, kill_at_s=kill_at, kill=0)
     assert m.promotions, m.events
     t_promo, lost, new = m.promotions[0]
     assert lost == 1 and new in (2, 3)

@@ -54,9 +54,9 @@ def test_paper_s1_mixed_ardupilot_px4_meets_thresholds(tmp_path):
 
 @pytest.mark.timeout(60)
 def test_follower_loss_reported_and_others_keep_formation():
-    # safety filter off: at d = 1 m it would (rightly) move the others away from the lost follower, an obstacle
-    # of growing uncertainty (tests/test_safety.py); here the others must keep their own slots
-    spec = load("paper-s1-d1").replace(safety=False)
+    # the safety filter on: the lost follower is an obstacle where its own failsafe flies it (flight.safety's
+    # UncontrolledVehicles, docs/safety.md); the others keep their own slots
+    spec = load("paper-s1-d1")
     h = harness.build(spec, personalities=["px4", "ardupilot", "ardupilot"])
     state = {}
 

@@ -148,6 +148,41 @@ def test_an_uncontrolled_vehicle_is_kept_clear_of_with_its_growing_uncertainty()
     assert worst >= R_SAFE
 
 
+def test_a_lost_vehicle_is_predicted_by_its_own_failsafe():
+    """UncontrolledVehicles with a failsafe (the ground station's view of a lost ArduPilot vehicle): its last
+    acceleration held 3 s, its speed kept until 5 s (or 1 s earlier), then a brake to a stop; the closed form of
+    that flight, the radius's growth, and once it may be landing, the ground below it within reach."""
+    cfg = SafetyConfig()
+    filt = SafetyFilter(cfg)
+    p0, v0, a0 = np.array([0.0, 0.0, -3.0]), np.array([0.5, 0.0, 0.0]), np.array([0.2, 0.0, 0.0])
+
+    def lost(age):
+        return UncontrolledVehicles(p0[None], v0[None], np.array([age]), a0[None], np.array([3.0]), np.array([5.0]),
+                                    np.array([1.0]), np.array([4.0]), np.array([0.0]))
+
+    pos, vel, radius, _ = filt.predict(lost(2.0))  # holding its last acceleration
+    np.testing.assert_allclose(pos[0], p0 + v0 * 2.0 + 0.5 * a0 * 4.0)
+    np.testing.assert_allclose(vel[0], v0 + a0 * 2.0)
+    assert radius[0] == pytest.approx(cfg.lost_growth_max_m + cfg.lost_acc_uncertainty_m_s2 * 0.5 * 4.0)
+    v3 = v0 + a0 * 3.0  # 1.1 m/s from 3 s on; braked at 4 s or at 5 s: the centre between the two
+    stop = v3 * (np.linalg.norm(v3) / (2.0 * cfg.lost_brake_m_s2))
+    early, late = p0 + v0 * 3.0 + 0.5 * a0 * 9.0 + v3 + stop, p0 + v0 * 3.0 + 0.5 * a0 * 9.0 + 2.0 * v3 + stop
+    pos, vel, radius, growing = filt.predict(lost(9.0))
+    np.testing.assert_allclose(pos[0], 0.5 * (early + late))
+    np.testing.assert_allclose(vel[0], 0.0, atol=1e-12)
+    assert radius[0] == pytest.approx(0.5 * np.linalg.norm(late - early) + cfg.lost_growth_max_m
+                                      + cfg.lost_acc_uncertainty_m_s2 * (4.5 + 3.0 * 2.0))
+    assert growing[0] == 0.0
+    # landing: a vehicle at ground level below its last height is within reach, before the land time not
+    below = np.array([[pos[0, 0], pos[0, 1], -0.3]])
+    zero = np.zeros((1, 3))
+    nominal = np.array([[0.0, 0.0, 0.0]])
+    assert filt.filter(below, zero, nominal, others=lost(9.0)).changed.all()  # inside its column: pushed out
+    far_up = lost(9.0)
+    far_up.land_s = np.array([20.0])
+    assert not filt.filter(below, zero, nominal, others=far_up).changed.any()  # 2.7 m below a hovering one
+
+
 @pytest.mark.timeout(60)
 def test_the_compiled_dual_ascent_matches_its_numpy_oracle():
     """flight.safety_kernel.hildreth against hildreth_numpy on seeded random QPs (feasible and not, up to 12
