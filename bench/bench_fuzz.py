@@ -73,7 +73,7 @@ def _gcs_rate(data: list[bytes]) -> float:
     net = MemoryNetwork()
     st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=SimClock())
     try:
-        return _rate(data, ("gcs", 14550), net, lambda k: st.poll())
+        return _rate(data, ("gcs", 14550), net, lambda k: st.drain())
     finally:
         st.close()
 

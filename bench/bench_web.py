@@ -220,7 +220,8 @@ def _paced(swarm, dt: float, seconds: float, out_fd: int) -> None:
     os.write(out_fd, json.dumps({"steps": k, "seconds": time.monotonic() - t0, "behind": behind}).encode())
 
 
-def real_time(n: int, rate_hz: float, seconds: float, page: str | None, telemetry_hz: float = 25.0) -> dict:
+def real_time(n: int, rate_hz: float, seconds: float, page: str | None, telemetry_hz: float = 25.0,
+              lean: bool = True) -> dict:
     """The GCS loop as swarm-gcs run turns it (event-driven, real wall clock) against N fake vehicles paced at
     wall time in their own process, with or without a page: vehicle-updates handled per second, GCS-thread CPU
     per vehicle-update, the command lag, and the page's updates per second.
@@ -228,9 +229,10 @@ def real_time(n: int, rate_hz: float, seconds: float, page: str | None, telemetr
     The set-up (discovery, parameters, arming, take-off) runs in lockstep in this process, as in fleet_load (at
     N = 250 over real time it overflows the GCS's socket and times out on a loaded machine); once the swarm
     flies, the process forks: the child steps the fake vehicles at wall time, the parent is the GCS."""
-    r = fleet_load(n, rate_hz, 0, cpu_clock=time.thread_time, telemetry_hz=telemetry_hz,
+    r = fleet_load(n, rate_hz, 0, cpu_clock=time.thread_time, telemetry_hz=telemetry_hz, lean=lean,
                    handover=lambda st, m, swarm, clock: _real_time(st, m, swarm, clock, seconds, page))
     r.setdefault("n", n)
+    r["lean"] = lean
     return r
 
 
@@ -317,6 +319,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--page-hz", type=float, default=30.0, help="snapshots per second published in the page-alone part")
     p.add_argument("--realtime-n", type=int, default=250, help="N of the real-time part (0: skip it)")
     p.add_argument("--realtime-s", type=float, default=10.0, help="wall seconds of each real-time run")
+    p.add_argument("--realtime-before", action="store_true",
+                   help="also run the real-time part with the ground station as before its lean loop (bench_gcs)")
     p.add_argument("--realtime-telemetry-hz", type=float, default=25.0,
                    help="position and attitude stream rate the real-time part's mission asks for (swarm-gcs run: 25)")
     args = p.parse_args(argv)
@@ -360,16 +364,20 @@ def main(argv: list[str] | None = None) -> int:
                   f"{alone['bytes_per_update']} bytes per update")
     rt = []
     if args.realtime_n:
-        for page in (None, args.client, None, args.client):
-            r = real_time(args.realtime_n, args.rate, args.realtime_s, page, args.realtime_telemetry_hz)
+        variants = [(page, True) for page in (None, args.client, None, args.client)]
+        if args.realtime_before:
+            variants = [v for page in (None, args.client) for v in ((page, False), (page, True))]
+        for page, lean in variants:
+            r = real_time(args.realtime_n, args.rate, args.realtime_s, page, args.realtime_telemetry_hz, lean)
             rt.append(r)
             print(json.dumps(r), flush=True)
         print(f"\nreal time, N = {args.realtime_n} fake vehicles in another process at {args.rate:g} Hz "
               f"(telemetry {args.realtime_telemetry_hz:g} Hz), "
               f"{args.realtime_s:g} s each (ratio: GCS-thread CPU per vehicle-update / the mean without a page):")
-        print(f"{'page':>9} {'veh-upd/s':>10} {'us/upd':>7} {'ratio':>6} {'hook us/upd':>11} {'GCS CPU':>8} {'server us/upd':>13} "
+        print(f"{'page':>18} {'veh-upd/s':>10} {'us/upd':>7} {'ratio':>6} {'hook us/upd':>11} {'GCS CPU':>8} {'server us/upd':>13} "
               f"{'lag p50 ms':>10} {'p99 ms':>7} {'turns/s':>7} {'page upd/s':>10} {'page ms/upd':>11}")
-        base = [r["cpu_us_per_vehicle_update"] for r in rt if r.get("page") is None and "error" not in r]
+        base = [r["cpu_us_per_vehicle_update"] for r in rt if r.get("page") is None and "error" not in r
+                and r.get("lean", True)]
         base_us = sum(base) / len(base) if base else float("nan")
         nan = float("nan")
         for r in rt:
@@ -377,7 +385,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  error: {r['error']}")
                 continue
             r["gcs_thread_ratio"] = r["cpu_us_per_vehicle_update"] / base_us
-            print(f"{r['page'] or 'none':>9} {r['vehicle_updates_per_s']:>10.0f} {r['cpu_us_per_vehicle_update']:>7.1f} "
+            print(f"{(r['page'] or 'none') + ('' if r.get('lean', True) else ' (before)'):>18} {r['vehicle_updates_per_s']:>10.0f} {r['cpu_us_per_vehicle_update']:>7.1f} "
                   f"{r['gcs_thread_ratio']:>6.2f} {r.get('view_hook_cpu_us_per_vehicle_update', nan):>11.1f} "
                   f"{100 * r['gcs_thread_cpu_share']:>7.0f}% "
                   f"{r.get('server_cpu_us_per_vehicle_update', nan):>13.1f} {r['command_lag_p50_ms']:>10.1f} "

@@ -117,6 +117,14 @@ class Station:
         self.tasks.step(fleet.t_s, wall)
         return fleet.take_fresh()
 
+    def drain(self) -> list[int]:
+        """Turns of the loop (`poll`) until everything that had arrived is read (a turn reads at most
+        `turn_max_datagrams`); the fresh slots of them all.  For tests and benchmarks that deliver a burst."""
+        fresh = self.poll()
+        while self.link.backlog:
+            fresh += self.poll()
+        return fresh
+
     def dropped(self) -> dict[str, int]:
         """Drops by reason: duplicates and the decoders' faults (link: datagrams dropped whole, bad frames of a
         stream; `gcs.link.DATAGRAM_FAULTS`), and the fleet's trust and content checks (frames)."""

@@ -239,13 +239,6 @@ def test_the_batch_decode_and_pymavlink_make_the_same_frames_counts_drops_fleet_
 
 
 # ---- floods: memory stays bounded -----------------------------------------------------------------------------
-def _drain(st: Station) -> None:
-    """Turns of the loop until everything that arrived is read (a turn reads at most TURN_MAX_DATAGRAMS)."""
-    st.poll()
-    while st.link.backlog:
-        st.poll()
-
-
 @pytest.mark.timeout(120)
 def test_a_flood_of_100000_source_addresses_and_every_sysid_keeps_the_gcs_tables_bounded():
     """100,000 distinct source addresses, each sending a vehicle HEARTBEAT of one of 250 sysids (so every sysid
@@ -266,8 +259,8 @@ def test_a_flood_of_100000_source_addresses_and_every_sysid_keeps_the_gcs_tables
         net._deliver(hb[1 + i % 250], ("flood", i), GCS)
         if i % 1000 == 999:
             clock.t += 0.01
-            _drain(st)
-    _drain(st)
+            st.drain()
+    st.drain()
     f, link = st.fleet, st.link
     assert len(f.vehicles) == 250  # one per sysid: the first source of each is its binding
     peers = link.channels[0].learned_peers
@@ -290,8 +283,8 @@ def test_a_flood_of_100000_source_addresses_and_every_sysid_keeps_the_gcs_tables
             frames += enc.param_value_encode(f"P{i:014d}".encode(), 1.0, 9, 65535, i).pack(enc)
         net._deliver(frames, src, GCS)
         if i % 1000 == 999:
-            _drain(st)
-    _drain(st)
+            st.drain()
+    st.drain()
     t = f.table_report()
     assert len(v1.params) == MAX_PARAMS and v1.params.evicted == n_params - MAX_PARAMS
     assert len(v1.acks) == MAX_ACKS and v1.acks.evicted == 65536 - MAX_ACKS
