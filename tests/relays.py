@@ -6,7 +6,13 @@ radio pair does (what arrives faster is read later, never more than the rate; a 
 One side's slave is the vehicle's serial device, the other's the ground station's.
 
 `TcpRelay`: listens on a free port and forwards each client to an upstream TCP server; `cut()` resets every
-connection and refuses (accepts and resets) new ones until `restore()`: a link that drops mid-flight."""
+connection and refuses (accepts and resets) new ones until `restore()`: a link that drops mid-flight.
+
+`UdpRelay`: stands between a swarm-sitl process (its `--gcs` is the relay's port) and a ground station's UDP
+port: each vehicle's datagrams go on from a socket of their own (the ground station sees one source per vehicle,
+as without the relay), the answers go back to the vehicle from the relay's port.  `cut(sysid)` drops everything
+from and to that vehicle from then on (silent and deaf to the ground station, it flies on by its own failsafe);
+the relay keeps what it said (`kept[sysid]`, the raw datagrams) for a test's oracle."""
 from __future__ import annotations
 
 import os
@@ -16,6 +22,7 @@ import struct
 import threading
 import time
 import tty
+from collections import defaultdict
 
 
 def _pty() -> tuple[int, int, str]:
@@ -153,3 +160,72 @@ class TcpRelay:
         self._thread.join(5)
         self.cut()
         self._listen.close()
+
+
+def _sysid(datagram: bytes) -> int | None:
+    """The sender's sysid of a datagram's first MAVLink frame (v2: byte 5, v1: byte 3)."""
+    if len(datagram) >= 6 and datagram[0] == 0xFD:
+        return datagram[5]
+    if len(datagram) >= 4 and datagram[0] == 0xFE:
+        return datagram[3]
+    return None
+
+
+class UdpRelay:
+    def __init__(self, gcs: tuple[str, int]) -> None:
+        self.gcs = gcs
+        self._vehicles = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._vehicles.bind(("127.0.0.1", 0))
+        self.port = self._vehicles.getsockname()[1]
+        self._up: dict[tuple, socket.socket] = {}  # vehicle address -> its socket towards the ground station
+        self._down: dict[socket.socket, tuple] = {}
+        self.sysid_of: dict[tuple, int | None] = {}
+        self.cut_sysids: set[int] = set()
+        self.kept: dict[int, list[bytes]] = defaultdict(list)
+        self.dropped = [0, 0]  # vehicle -> GCS, GCS -> vehicle
+        self._stop_r, self._stop_w = os.pipe()
+        self._thread = threading.Thread(target=self._run, name="udp-relay", daemon=True)
+        self._thread.start()
+
+    def cut(self, sysid: int) -> None:
+        self.cut_sysids.add(sysid)
+
+    def _run(self) -> None:
+        while True:
+            r, _, _ = select.select([self._stop_r, self._vehicles, *self._down], [], [], 0.05)
+            if self._stop_r in r:
+                return
+            for s in r:
+                try:
+                    data, src = s.recvfrom(65536)
+                except OSError:
+                    continue
+                if s is self._vehicles:  # a vehicle's datagram, on to the ground station
+                    sysid = self.sysid_of.setdefault(src, _sysid(data))
+                    if sysid in self.cut_sysids:
+                        self.kept[sysid].append(data)
+                        self.dropped[0] += 1
+                        continue
+                    up = self._up.get(src)
+                    if up is None:
+                        up = self._up[src] = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                        up.bind(("127.0.0.1", 0))
+                        self._down[up] = src
+                    up.sendto(data, self.gcs)
+                else:  # the ground station's answer, back to the vehicle
+                    dst = self._down[s]
+                    if self.sysid_of.get(dst) in self.cut_sysids:
+                        self.dropped[1] += 1
+                        continue
+                    try:
+                        self._vehicles.sendto(data, dst)
+                    except OSError:
+                        pass
+
+    def close(self) -> None:
+        os.write(self._stop_w, b"x")
+        self._thread.join(5)
+        for sock in (self._vehicles, *self._down):
+            sock.close()
+        os.close(self._stop_r)
+        os.close(self._stop_w)

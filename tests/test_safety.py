@@ -407,19 +407,17 @@ def _fly_leader_loss(spec, t_loss_s: float, stop_below_m: float | None = None):
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_leader_loss_hover_the_reformed_swarm_keeps_clear_of_the_silent_leader():
-    """leader-loss-hover: a line of three, 1.5 m apart; the leader falls silent while hovering, the ground
-    station promotes the first follower, and the re-formed swarm's path (3 m west, and the other follower's
-    move to its new slot) runs through where the old leader hovers on its own failsafe.  The ground station's
-    filter sees it as an obstacle of growing uncertainty: the real vehicles keep r_safe from it; without the
-    filter they fly into it."""
+def test_leader_loss_hover_without_the_filter_the_reformed_swarm_flies_into_the_silent_leader():
+    """leader-loss-hover through the real firmware and ground station on the harness: a line of three, 1.5 m apart;
+    the leader falls silent while hovering, the ground station promotes the first follower, and the re-formed
+    swarm's path (3 m west, and the other follower's move to its new slot) runs through where the old leader
+    hovers on its own failsafe.  Without the filter they fly into it.  (With the filter the same happens over
+    UDP and they keep r_safe from it: test_leader_loss_hover_over_udp_a_relay_silences_the_leader; this test
+    flew that half on the harness too until it did.)"""
     spec = load("paper-s1-d1").replace(name="leader-loss-hover", shape="line", spacing_m=1.5,
                                        path_ned_m=((0.0, -3.0, -1.0),), hold_after_spread_s=4.0)
-    m, d_on = _fly_leader_loss(spec, 5.0)
-    assert m.phase.value == "done" and m.promotions and m.promotions[0][1:] == (1, 2)
-    assert d_on >= R_SAFE
-    assert m.ctrl.stats.changed > 0
-    _, d_off = _fly_leader_loss(spec.replace(safety=False), 5.0, stop_below_m=R_SAFE)
+    m, d_off = _fly_leader_loss(spec.replace(safety=False), 5.0, stop_below_m=R_SAFE)
+    assert m.promotions and m.promotions[0][1:] == (1, 2)
     assert d_off < R_SAFE
 
 
@@ -476,3 +474,73 @@ def test_conflict_scenario_over_udp_with_the_filter(conflict_runs, tmp_path, cap
 
     m, _ = fly_over_udp(tmp_path, capsys, name, speedup, "ardupilot,px4", LINK_ALLOWANCE)
     _udp_meets_every_criterion(m, conflict_runs(name, False).metrics)
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.timeout(180)
+def test_leader_loss_hover_over_udp_a_relay_silences_the_leader(tmp_path):
+    """leader-loss-hover over real UDP: swarm-sitl (a PX4 leader, ArduPilot and PX4 followers) talks to the ground
+    station through a relay (tests/relays.py UdpRelay), which realises the scenario's [[events]] silence: at its
+    mission time the relay drops everything from and to the leader, which flies on by its own failsafe (PX4's
+    offboard loss: HOLD, then LAND) while the ground station hears nothing of it; the relay keeps its telemetry
+    for the oracle.  The ground station (which knows nothing of the event) promotes the first follower within 3 s,
+    re-forms the line 1.5 m apart on the rest of the path, and keeps both live vehicles >= r_safe from the silent
+    leader at every sample (its true track from what the relay kept) and from each other."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from gcs import report
+    from gcs.link import GcsLink, TlogWriter
+    from gcs.mission import Mission, MissionConfig, Phase
+    from gcs.station import Station
+    from tests.processes import fly_then_stop
+    from tests.relays import UdpRelay
+    from tests.test_gcs_e2e import free_udp_port, start_sitl
+
+    spec = load("leader-loss-hover")
+    (ev,) = spec.events
+    port = free_udp_port()
+    relay = UdpRelay(("127.0.0.1", port))
+    sitl = start_sitl(tmp_path, "leader-loss-hover", relay.port, UDP_SPEEDUP, "px4,ardupilot")
+    st = Station(GcsLink.open([f"udpin:127.0.0.1:{port}"], tlog=TlogWriter(tmp_path / "flight.tlog")))
+    m = Mission(st, spec, MissionConfig(wait_timeout_s=30.0, safety_link_delay_s=float(LINK_ALLOWANCE[1])))
+    cut: dict = {}
+
+    def hook(m):
+        if not cut and m.phase == Phase.FLY and m.mission_time() >= ev.t_s:
+            lead = m.leader
+            cut.update(t=m.mission_time(), sysid=lead.sysid, origin=st.fleet.origin_ned_m[lead.slot].copy(),
+                       offset=lead.clock_offset_s)
+            relay.cut(lead.sysid)
+
+    try:
+        fly_then_stop(st, m, [sitl], max_wall_s=120.0, on_step=hook)
+    finally:
+        relay.close()
+    metrics, _ = report.write_outputs(m, tmp_path / "run", plots=False)
+    assert cut and m.phase == Phase.DONE, (m.error, m.events[-5:])
+    assert relay.dropped[0] > 0 and relay.dropped[1] > 0  # silent and deaf
+    (t_promo, lost, new), = m.promotions
+    assert lost == cut["sysid"] == 1 and new == 2 and t_promo - cut["t"] < 3.0
+    # the silent leader's true track, from what the relay kept (its own clock and frame -> the fleet's)
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    track = np.array([(msg.time_boot_ms / 1000.0 - cut["offset"], msg.x, msg.y, msg.z)
+                      for data in relay.kept[1] for msg in (mav.parse_buffer(data) or [])
+                      if msg.get_type() == "LOCAL_POSITION_NED"])
+    track[:, 1:] += cut["origin"]
+    assert track[-1, 0] - track[0, 0] > 10.0 and track[:, 3].min() < -0.8  # it flew on, hovering, for a while
+    worst = np.inf
+    for sysid in (2, 3):
+        p = np.array(m.rec.pos[sysid])[:, :4]
+        p = p[(p[:, 0] >= track[0, 0]) & (p[:, 0] <= track[-1, 0])]
+        silent = np.column_stack([np.interp(p[:, 0], track[:, 0], track[:, k]) for k in (1, 2, 3)])
+        worst = min(worst, float(np.linalg.norm(p[:, 1:] - silent, axis=1).min()))
+    assert worst >= R_SAFE, worst
+    assert metrics["min_pair_distance_m"] >= R_SAFE, metrics
+    assert m.commander.ctrl.stats.changed > 0
+    # re-formed: at the landing's start the line 1.5 m apart (the other follower 1.5 m east of the new leader)
+    t_land = m.t0_s + m.plan.t_land_start_s
+    p2, p3 = (np.array(m.rec.pos[s])[:, :4] for s in (2, 3))
+    at = [p[np.searchsorted(p[:, 0], t_land), 1:3] for p in (p2, p3)]
+    np.testing.assert_allclose(at[1] - at[0], (0.0, 1.5), atol=0.05)
