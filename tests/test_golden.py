@@ -28,9 +28,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs import report
-from scenarios.spec import load
-from tests import harness
 
 GOLDEN = Path(__file__).parent / "golden" / "harness.json"
 
@@ -71,19 +68,14 @@ def environment() -> dict:
             "scipy": scipy.__version__, "numba": numba.__version__, "llvmlite": llvmlite.__version__}
 
 
-def fly_case(scenario: str, personalities, tmp_path: Path) -> dict:
-    spec = load(scenario)
-    tmp_path.mkdir(parents=True, exist_ok=True)
-    tlog_path = tmp_path / "flight.tlog"
-    h = harness.build(spec, personalities=personalities, tlog_path=tlog_path)
-    pos = h.run(90.0)
-    metrics, _ = report.write_outputs(h.mission, tmp_path, plots=False)
-    h.close()
+def fly_case(scenario: str, personalities, flights) -> dict:
+    f = flights.fly(scenario, personalities)
+    pos = f["positions"]
     return {
-        "metrics": _plain(metrics),
+        "metrics": _plain(f["metrics"]),
         "positions_sha256": hashlib.sha256(np.ascontiguousarray(pos, dtype=np.float64).tobytes()).hexdigest(),
         "positions_sampled": np.asarray(pos, dtype=np.float64)[::SAMPLE_EVERY].round(12).tolist(),
-        "tlog_sha256": hashlib.sha256(tlog_path.read_bytes()).hexdigest(),
+        "tlog_sha256": hashlib.sha256(f["tlog"].read_bytes()).hexdigest(),
     }
 
 
@@ -122,8 +114,8 @@ def test_the_tolerant_comparison_sees_a_change_beyond_its_tolerance_and_none_bel
 
 
 @pytest.mark.timeout(300)
-def test_harness_missions_match_the_golden_record(tmp_path):
-    got = {name: fly_case(scenario, pers, tmp_path / name) for name, scenario, pers in CASES}
+def test_harness_missions_match_the_golden_record(harness_flights):
+    got = {name: fly_case(scenario, pers, harness_flights) for name, scenario, pers in CASES}
     env = environment()
     if os.environ.get("QS_UPDATE_GOLDEN") == "1":
         GOLDEN.parent.mkdir(exist_ok=True)

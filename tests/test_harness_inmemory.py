@@ -9,9 +9,6 @@ from scenarios.metrics import pair_distances
 from scenarios.spec import load
 from tests import harness
 
-KEYS = ("leader_tracking_rms_m", "leader_tracking_max_m", "formation_settle_s", "formation_rms_m",
-        "formation_max_m", "min_pair_distance_m", "pwm_hover_us", "energy_ratio", "outcome")
-
 
 def fly(name: str, tmp_path, personalities=None, **build):
     spec = load(name)
@@ -24,10 +21,12 @@ def fly(name: str, tmp_path, personalities=None, **build):
 
 
 @pytest.mark.timeout(240)
-def test_paper_s1_d1_through_the_real_firmware_is_exact_and_meets_thresholds(tmp_path):
-    spec, m1, pos = fly("paper-s1-d1", tmp_path / "a")
-    _, m2, _ = fly("paper-s1-d1", tmp_path / "b")
-    assert {k: m1[k] for k in KEYS} == {k: m2[k] for k in KEYS}  # bit-for-bit the same run
+def test_paper_s1_d1_through_the_real_firmware_meets_thresholds(harness_flights):
+    """The session's paper-s1-d1 harness flight (shared with test_golden, which proves it bit for bit
+    reproducible: a fresh flight matches the record, so two runs agree)."""
+    f = harness_flights.fly("paper-s1-d1")
+    spec, m1, pos = f["spec"], f["metrics"], f["positions"]
+    assert f["mission"].finished and f["mission"].succeeded, (f["mission"].error, f["mission"].events[-3:])
     assert m1["outcome"] == "COMPLETE"
     # issue 4: the core thresholds with at most 2x slack on the error figures
     assert m1["leader_tracking_rms_m"] < 0.02 and m1["leader_tracking_max_m"] < 0.06
