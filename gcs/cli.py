@@ -7,6 +7,7 @@ traceback.  Exit codes: 0 the mission succeeded; 1 it failed or was interrupted;
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
@@ -78,9 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress line")
     web_commands.add_web_option(r)
     add_safety_arguments(r)
-    r.add_argument("--safety-link-delay", type=float, default=0.0, metavar="S",
-                   help="the safety filter's allowance for the link, vehicle seconds (default 0; 0.1 for conflict "
-                        "flights over a network: docs/safety.md)")
+    r.add_argument("--safety-link-delay", default="0", metavar="S",
+                   help="the safety filter's allowance for the link, vehicle seconds, or 'measured' (the latency the "
+                        "ground station measures from each vehicle's ATTITUDE_TARGET echoes); default 0, 0.1 for "
+                        "conflict flights over a network (docs/safety.md)")
 
     c = sub.add_parser("console", help="interactive console (vehicles, arm, mode, formation, param, ...)")
     common(c)
@@ -163,8 +165,14 @@ def run_command(args) -> int:
     spec = with_safety_arguments(load(args.scenario), args)
     if not 1.0 <= args.rate <= 200.0:
         raise UsageError(f"--rate must be within 1..200 Hz, got {args.rate:g}")
-    if not 0.0 <= args.safety_link_delay <= 2.0:  # also refuses nan
-        raise UsageError(f"--safety-link-delay must be within 0..2 s, got {args.safety_link_delay:g}")
+    link_delay = None
+    if args.safety_link_delay != "measured":
+        try:
+            link_delay = float(args.safety_link_delay)
+        except ValueError:
+            link_delay = math.nan
+        if not 0.0 <= link_delay <= 2.0:  # also refuses nan
+            raise UsageError(f"--safety-link-delay must be 'measured' or within 0..2 s, got {args.safety_link_delay}")
     sysids = None
     if args.vehicles:
         try:
@@ -174,7 +182,7 @@ def run_command(args) -> int:
     cfg = MissionConfig(control_hz=args.rate, telemetry_hz=args.telemetry_rate, stale_s=args.stale,
                         wait_timeout_s=args.wait_timeout, max_thrust_n=args.max_thrust_n,
                         leader_sysid=args.leader, sysids=sysids, set_gcs_loss_failsafe=not args.keep_failsafes,
-                        safety_link_delay_s=args.safety_link_delay)
+                        safety_link_delay_s=link_delay)
     out: Path = args.out
     # outputs are opened only once the link is up, and the tlog (kept in memory until then) only once the
     # mission has its vehicles: a start that fails never touches an earlier flight's files in `out`

@@ -64,7 +64,7 @@ def _param_or(prof: Profile, v: Vehicle, name: str, default: float) -> float:
 class Commander:
     def __init__(self, station: Station, spec: ScenarioSpec, airframe: Airframe, formation: Formation,
                  profiles: dict[int, Profile], *, stale_s: float, cross_domain_stale_s: float,
-                 airborne_height_m: float, recording: Recording | None, safety_link_delay_s: float = 0.0,
+                 airborne_height_m: float, recording: Recording | None, safety_link_delay_s: float | None = None,
                  control_hz: float = 50.0) -> None:
         self.st = station
         self.formation = formation
@@ -302,8 +302,17 @@ class Commander:
         other = np.array(sorted(v.slot for v in fleet.vehicles.values() if v.slot not in set(flying)), dtype=int)
         others = self._uncontrolled(other, t_s)
         rows = np.array([flying.index(s) for s in slots], dtype=int)
-        delay = self.safety_link_delay_s + max(fleet.t_s - t_s, 0.0)
+        delay = self._link_delay_s(slots) + max(fleet.t_s - t_s, 0.0)
         return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others, delay)
+
+    def _link_delay_s(self, slots) -> float:
+        """The filter's allowance for the link: the one given, or the largest latency measured (sample to the
+        vehicle flying its command, from the attitude-target echoes) among the vehicles commanded."""
+        if self.safety_link_delay_s is not None:
+            return self.safety_link_delay_s
+        by_slot = self.st.fleet.by_slot
+        taus = [est.tau_s for est in (self.comp.latency.get(by_slot[s].sysid) for s in slots) if est is not None]
+        return max(taus, default=0.0)
 
     def _uncontrolled(self, slots: np.ndarray, t_s: float) -> UncontrolledVehicles:
         """The vehicles in `slots` as obstacles: their last state, its age, and what their own failsafe does with

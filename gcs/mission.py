@@ -99,15 +99,16 @@ class MissionConfig:
     record: bool = True
     set_gcs_loss_failsafe: bool = True
     """During setup, set every vehicle's GCS-loss failsafe to land (False: leave it as it is, --keep-failsafes)."""
-    safety_link_delay_s: float = 0.0
-    """The safety filter's allowance (vehicle time) for the link, sample to command to vehicle (docs/safety.md;
-    0.1 for conflict flights over a network); how far the fleet clock has run past a sample when its command
-    is computed is added."""
+    safety_link_delay_s: float | None = 0.0
+    """The safety filter's allowance (vehicle time) for the link, sample to command to vehicle (docs/safety.md:
+    0.1 for conflict flights over a network); None: the latency the station measures, per vehicle, from its
+    ATTITUDE_TARGET echoes (gcs.compensation), 0 until measured.  How far the fleet clock has run past a sample
+    when its command is computed is added."""
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.control_hz <= 400.0:
             raise MissionError(f"control rate must be within 1..400 Hz, got {self.control_hz:g}")
-        if not 0.0 <= self.safety_link_delay_s <= 2.0:  # also refuses nan
+        if self.safety_link_delay_s is not None and not 0.0 <= self.safety_link_delay_s <= 2.0:  # refuses nan
             raise MissionError(f"safety link delay must be within 0..2 s, got {self.safety_link_delay_s:g}")
 
 

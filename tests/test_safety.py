@@ -544,3 +544,12 @@ def test_leader_loss_hover_over_udp_a_relay_silences_the_leader(tmp_path):
     p2, p3 = (np.array(m.rec.pos[s])[:, :4] for s in (2, 3))
     at = [p[np.searchsorted(p[:, 0], t_land), 1:3] for p in (p2, p3)]
     np.testing.assert_allclose(at[1] - at[0], (0.0, 1.5), atol=0.05)
+
+
+@pytest.mark.parametrize("value", ["soon", "-0.1", "nan", "3"])
+def test_the_ground_stations_link_allowance_is_seconds_or_measured(tmp_path, capsys, value):
+    from gcs.cli import main
+
+    assert main(["run", "swap-4", "--out", str(tmp_path), "--safety-link-delay", value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--safety-link-delay must be 'measured' or within 0..2 s" in err and "\n" not in err
