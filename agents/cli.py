@@ -57,6 +57,16 @@ def _nonneg_float(text: str) -> float:
     return v
 
 
+def _epoch(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds since 1970, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds since 1970, got {text!r}")
+    return v
+
+
 def _triple(text: str) -> tuple[float, float, float]:
     try:
         vals = tuple(float(x) for x in text.split(","))
@@ -137,7 +147,13 @@ def make_parser() -> argparse.ArgumentParser:
                    help="initial parameter value (repeatable)")
     p.add_argument("--peer-timeout", type=_positive(float), default=30.0,
                    help="simulated seconds a silent client keeps receiving telemetry (default 30)")
-    p.add_argument("--processes", type=_positive(int), default=1, help="shard the swarm over K processes")
+    p.add_argument("--processes", type=_positive(int), default=1,
+                   help="shard the swarm over K processes (they share one world clock: --world-epoch)")
+    p.add_argument("--world-epoch", type=_epoch, default=None, metavar="UNIX_S",
+                   help="keep the simulated time of a world that started at this CLOCK_REALTIME instant "
+                        "(seconds since 1970, e.g. $(date +%%s.%%N)): simulated time = (now - epoch) x speedup, "
+                        "the same in every process given the same epoch, on hosts whose clocks are synchronised "
+                        "(NTP, PTP); --processes K picks one for its shards when not given")
     p.add_argument("--status-interval", type=_nonneg_float, default=1.0, help="wall s between status lines")
     p.add_argument("--quiet", action="store_true", help="no table and no status line")
     g = p.add_argument_group("MAVLink 2 signing (docs/signing.md)")
@@ -296,7 +312,9 @@ def open_transports(args, n: int) -> list:
     return out
 
 
-def build_swarm(args):
+def build_swarm(args, world=None):
+    """The swarm of `args`; with `world` (an agents.world_clock.WorldClock) it begins at the world's current
+    time, not 0 (a process joining a world that is already running)."""
     names = [s.strip().lower() for s in args.personality.split(",") if s.strip()]
     bad = [s for s in names if s not in P.PERSONALITIES]
     if not names or bad:
@@ -389,6 +407,8 @@ def build_swarm(args):
             built.append(swarm)
         finally:
             boot.stop()
+        if world is not None:
+            swarm.start_at(world.ticks_due() * swarm.fleet.dt_s)
         swarm.take_over_boot(boot.peers, boot.held)
         swarm.signing_persistence = (SigningPersistence(state_path, swarm, file_key) if state_path is not None
                                      else None)
@@ -422,31 +442,37 @@ def vehicle_table(swarm) -> str:
     return "\n".join(lines)
 
 
-def status_line(swarm, rtf: float) -> str:
+def status_line(swarm, rtf: float, world=None) -> str:
     t = swarm.link_totals()
     armed, flying = sum(v.armed for v in swarm.vehicles), sum(v.flying for v in swarm.vehicles)
     return (f"t={swarm.t_s:9.2f} s  x{rtf:5.2f}  armed {armed}/{swarm.n}  flying {flying}  "
             f"rx {t.rx_messages}  tx {t.tx_messages}  rejected {t.rejected} "
             f"(crc {t.bad['crc']}, trunc {t.bad['truncated']}, id {t.bad['unknown_id']}, "
             f"refused {t.refused.total}, signing {t.signing_rejected}, not-for-us {t.not_for_us})"
-            + (f"  handler errors {swarm.handler_errors}: {swarm.last_handler_error}" if swarm.handler_errors else ""))
+            + (f"  handler errors {swarm.handler_errors}: {swarm.last_handler_error}" if swarm.handler_errors else "")
+            + (f"  {world.summary()}" if world is not None else ""))
 
 
 def run(swarm, *, speedup: float, duration_s: float = 0.0, should_stop: Callable[[], bool] = lambda: False,
         clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
         status: Callable[[str], None] | None = None, status_interval_s: float = 1.0,
-        after_step: Callable[[], None] | None = None) -> float:
+        after_step: Callable[[], None] | None = None, world=None) -> float:
     """Step the swarm, paced at `speedup` simulated seconds per wall second (0 = unpaced), until `should_stop()`
     or `duration_s` of simulated time (0 = forever); `after_step()` after each step (the signing state's saver).
-    Returns the achieved real-time factor."""
+    With `world` (an `agents.world_clock.WorldClock`, whose clock replaces `clock`) the swarm keeps the world's
+    time: it joins it at the first step and catches up by stepping when behind.  Returns the achieved real-time
+    factor."""
     with RealtimeGc():
         return _run_paced(swarm, speedup=speedup, duration_s=duration_s, should_stop=should_stop, clock=clock,
-                          sleep=sleep, status=status, status_interval_s=status_interval_s, after_step=after_step)
+                          sleep=sleep, status=status, status_interval_s=status_interval_s, after_step=after_step,
+                          world=world)
 
 
 def _run_paced(swarm, *, speedup, duration_s, should_stop, clock, sleep, status, status_interval_s,
-               after_step=None) -> float:
+               after_step=None, world=None) -> float:
     dt = swarm.fleet.dt_s
+    if world is not None:
+        clock = world.clock
     max_lag_s = max(0.02, 4.0 * dt / speedup) if speedup > 0 else 0.0
     w0, s0 = clock(), swarm.t_s
     last_status = w0
@@ -455,7 +481,17 @@ def _run_paced(swarm, *, speedup, duration_s, should_stop, clock, sleep, status,
     while not should_stop():
         if duration_s and swarm.t_s >= duration_s - 1e-9:
             break
-        if speedup > 0:
+        if world is not None:
+            # the world's time: tick k at its wall instant or, when behind (late start, stalled host), at once,
+            # back to back until caught up; never before (agents/world_clock.py)
+            k = round(swarm.t_s / dt) + 1
+            now = clock()
+            due = world.wall_of_tick(k)
+            if now < due:
+                sleep(min(due - now, 0.05))
+                continue
+            world.note_step(k, now)
+        elif speedup > 0:
             target = w0 + (swarm.t_s + dt - s0) / speedup
             now = clock()
             if now < target:
@@ -473,7 +509,7 @@ def _run_paced(swarm, *, speedup, duration_s, should_stop, clock, sleep, status,
             now = clock()
             if now - last_status >= status_interval_s:
                 rtf = (swarm.t_s - st0_s) / max(now - st0_w, 1e-9)
-                status(status_line(swarm, rtf))
+                status(status_line(swarm, rtf, world))
                 last_status, st0_w, st0_s = now, now, swarm.t_s
     now = clock()
     return (swarm.t_s - s0) / max(now - w0, 1e-9)
@@ -486,8 +522,11 @@ def _run_sharded(args, argv) -> int:
     children = []
     off = 0
     base = [a for a in argv if a]
+    # one world clock for every shard (agents/world_clock.py): the epoch is picked once, here
+    epoch = args.world_epoch if args.world_epoch is not None else time.time()
+    world = ["--world-epoch", repr(epoch)] if args.speedup > 0 else []
     for j, size in enumerate(sizes):
-        cmd = [sys.executable, "-m", "agents.cli", *base, "--processes", "1", "--count", str(size),
+        cmd = [sys.executable, "-m", "agents.cli", *base, *world, "--processes", "1", "--count", str(size),
                "--sysid-base", str(args.sysid_base + off), "--base-port", str(args.base_port + off),
                "--index-offset", str(args.index_offset + off)]
         if args.tcp:
@@ -527,7 +566,13 @@ def main(argv: list[str] | None = None) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}  # also during the build
     try:
-        swarm = build_swarm(args)
+        world = None
+        if args.world_epoch is not None:
+            if args.speedup <= 0:
+                raise ValueError("--world-epoch needs a paced run (--speedup > 0)")
+            from agents.world_clock import WorldClock
+            world = WorldClock(args.world_epoch, args.speedup, 1.0 / args.control_hz)
+        swarm = build_swarm(args, world)
     except (ValueError, TransportError) as exc:
         # a bad argument value (ValueError) exits 2, as argparse does; a setup error (a port in use) exits 1
         print(f"swarm-sitl: error: {exc}", file=sys.stderr)
@@ -551,9 +596,9 @@ def main(argv: list[str] | None = None) -> int:
         persist = swarm.signing_persistence
         rtf = run(swarm, speedup=args.speedup, duration_s=args.duration, should_stop=lambda: stop["flag"],
                   status=None if args.quiet else status, status_interval_s=args.status_interval or 1.0,
-                  after_step=persist.poll if persist is not None else None)
+                  after_step=persist.poll if persist is not None else None, world=world)
         if not args.quiet:
-            out.write(("\n" if tty else "") + status_line(swarm, rtf) + "\n")
+            out.write(("\n" if tty else "") + status_line(swarm, rtf, world) + "\n")
             out.flush()
     finally:
         try:

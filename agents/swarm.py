@@ -203,6 +203,13 @@ class SwarmSitl:
     def t_s(self) -> float:
         return self.fleet.t_s
 
+    def start_at(self, t_s: float) -> None:
+        """Begin at simulated time `t_s` (a multiple of the control period) instead of 0: a process joining a
+        world clock that already runs (agents/world_clock.py).  Only before the first step."""
+        if self.ticks:
+            raise RuntimeError("start_at: the swarm has already stepped")
+        self.fleet.steps = round(t_s / self.fleet.dt_s)
+
     def step(self) -> None:
         t = self.fleet.t_s
         if self._poller is not None:

@@ -46,18 +46,41 @@ def test_every_bad_argument_value_exits_2_and_a_busy_port_exits_1():
 
 
 @pytest.mark.timeout(30)
-def test_sigint_ends_cleanly_and_shards_run_as_processes(tmp_path):
+def test_sigint_ends_cleanly_and_shards_run_as_processes_on_one_world_clock(tmp_path):
+    """Two shards of a world that began 3 s before they were started (--world-epoch): each joins at the world's
+    time (its first stamps are past 3 s, not 0), no stamp is ever ahead of the world's time at its receipt, and
+    the two shards' least lag behind the world (their clocks' offsets) agree within one control step."""
     import signal
-    s = Sitl(2, "--processes", "2", speedup=1.0, log_dir=tmp_path)
+    import time
+    epoch = time.time() - 3.0
+    s = Sitl(2, "--processes", "2", "--world-epoch", repr(epoch), speedup=1.0, log_dir=tmp_path)
     try:
-        import time
         end = time.monotonic() + 15
         while len([h for h in s.heartbeats.values() if h.system_status == mavlink.MAV_STATE_STANDBY]) < 2:
             assert time.monotonic() < end and s.proc.poll() is None, s.output()
             s.poll(0.05)
+        for sysid in (1, 2):  # LOCAL_POSITION_NED at 50 Hz
+            s.send(sysid, s.enc.command_long_encode(sysid, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 32, 20000,
+                                                    0, 0, 0, 0, 0))
+        lags: dict[int, list[float]] = {1: [], 2: []}
+        stop_at = None
+        while stop_at is None or time.monotonic() < stop_at:
+            assert time.monotonic() < end and s.proc.poll() is None, s.output()
+            msgs = s.poll(0.05)
+            wall = time.time()  # at or after every receipt of this batch
+            for m in msgs:
+                if m.get_type() == "LOCAL_POSITION_NED":
+                    lags[m.get_srcSystem()].append((wall - epoch) - m.time_boot_ms * 1e-3)
+            if stop_at is None and all(len(v) >= 5 for v in lags.values()):
+                stop_at = time.monotonic() + 1.0
+        assert all(min(v) >= 0.0 for v in lags.values()), lags  # never ahead of the world
+        least = [min(v) for v in lags.values()]
+        assert max(least) < 3.0, least  # joined at the world's time (a clock of its own would lag 3 s + boot)
+        assert abs(least[0] - least[1]) < 0.005, least  # within one control step at 200 Hz
         s.proc.send_signal(signal.SIGINT)
         assert s.proc.wait(15) == 0, s.output()
-        assert s.output().count("rejected") >= 2  # each shard's final status line
+        out = s.output()
+        assert out.count("rejected") >= 2 and out.count(f"world clock: epoch {epoch:.6f} x1") >= 2, out[-2000:]
     finally:
         s.stop()
 
