@@ -35,36 +35,27 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"swarm-sitl: error: {message}\n")
 
 
-def _positive(kind):
+def _number(kind, ok, rule: str, expected: str = "a number"):
+    """An argparse type: `kind(text)`, finite and `ok(value)`, else one line: 'expected {expected}' or
+    '{rule}'."""
     def conv(text: str):
         try:
             v = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if not (math.isfinite(v) and ok(v)):
+            raise argparse.ArgumentTypeError(f"{rule}, got {text!r}")
         return v
     return conv
 
 
-def _nonneg_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return v
+def _positive(kind):
+    return _number(kind, lambda v: v > 0, "must be > 0")
 
 
-def _epoch(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds since 1970, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds since 1970, got {text!r}")
-    return v
+_nonneg_float = _number(float, lambda v: v >= 0, "must be >= 0")
+_epoch = _number(float, lambda v: v > 0, "must be a positive number of seconds since 1970",
+                 expected="seconds since 1970")
 
 
 def _triple(text: str) -> tuple[float, float, float]:
