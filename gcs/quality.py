@@ -15,7 +15,10 @@ so the station takes it to be the uplink's (radios are close to symmetric) and s
   traffic unchanged);
 * `patience`: a factor on the time a procedure resends a command or request before it gives up, so that an
   exchange (request and answer, each lost with the loss rate) fails in a whole wait with probability at most
-  `miss`: 1 at no loss, 2.3 at 20 %, 5.2 at 40 % for the 3 s / 0.5 s command waits.
+  `miss`: 1 at no loss, 2.3 at 20 %, 5.2 at 40 % for the 3 s / 0.5 s command waits.  A wait for a state shown
+  by a periodic message (the mode in the 1 Hz HEARTBEAT: 4 s) is stretched alike: unstretched, 40 % loss
+  missed 4 HEARTBEATs in a row 2.6 % of the time, and failed the setup of one flight in 8 (seeds 0-3, two
+  impaired targets).
 
 `RoundTrip` measures a vehicle's round trip from the procedures' own exchanges (a command and its
 COMMAND_ACK, a parameter request and its PARAM_VALUE), as TCP does (Jacobson and Karels' smoothed mean and

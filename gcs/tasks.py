@@ -58,7 +58,9 @@ class TaskRunner:
         self._factor = wall_backstop_factor
         self._extra = wall_backstop_extra_s
         self.patience = 1.0
-        """A factor on the timeout of every wait that resends (a lossy link: gcs.quality.patience)."""
+        """A factor on the timeout of every wait (a lossy link: gcs.quality.patience): one that resends loses
+        requests and answers, one that waits for a periodic message (a mode or armed state in the 1 Hz HEARTBEAT)
+        loses those messages."""
 
     def start(self, key: object, gen: Procedure, t_s: float, wall_s: float) -> None:
         self.failed.pop(key, None)
@@ -126,7 +128,7 @@ class TaskRunner:
                     continue
                 fleet_elapsed = t_s - task.t0_s
                 wall_elapsed = wall_s - task.wall0_s
-                timeout_s = w.timeout_s * self.patience if w.resend is not None else w.timeout_s
+                timeout_s = w.timeout_s * self.patience
                 if w.round_trip is not None:  # as many attempts as at the base interval
                     timeout_s *= self._every_s(w) / w.resend_every_s
                 if fleet_elapsed > timeout_s or wall_elapsed > self._factor * timeout_s + self._extra:
