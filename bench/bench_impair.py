@@ -10,6 +10,12 @@ where it breaks (the first cell of each delay that is not COMPLETE, or whose for
 the JSON and a heat map (PNG) of the formation RMS.
 
     python -m bench.bench_impair [--out bench/results/impair.json] [--seed 0] [--compare] [--quick]
+    python -m bench.bench_impair --targets [--seeds 0-3]
+
+`--targets` flies instead the issue's two impaired targets over several seeds (20 % loss + 50 ms + 10 ms jitter:
+formation RMS <= 1 cm, max <= 3 cm, leader RMS <= 0.5 cm; 40 % + 100 ms + 20 ms with 1 % duplication and 5 %
+reordering: formation RMS <= 3 cm; both COMPLETE with no vehicle lost) and prints each figure against its bound
+(tests/test_link_impair_flight.py asserts them on seed 0).
 """
 from __future__ import annotations
 
@@ -29,10 +35,17 @@ DELAYS_MS = (0, 50, 100, 200, 300)
 BREAK_RMS_M = 0.03
 
 
-def fly(loss: float, delay_ms: int, seed: int, compensate: bool) -> dict:
+TARGETS = (  # (spec, bounds on the truth in m: formation RMS, formation max, leader RMS; None: no bound)
+    ("loss=0.2,delay=50ms,jitter=10ms", (0.010, 0.03, 0.005)),
+    ("loss=0.4,delay=100ms,jitter=20ms,dup=0.01,reorder=0.05", (0.03, None, None)),
+)
+FIGURES = ("formation_rms_m", "formation_max_m", "leader_tracking_rms_m")
+
+
+def fly(loss: float | None, delay_ms: int | None, seed: int, compensate: bool, spec_text: str | None = None) -> dict:
     from tests import harness
 
-    spec_text = f"loss={loss:g},delay={delay_ms}ms,jitter={delay_ms / 5:g}ms"
+    spec_text = spec_text or f"loss={loss:g},delay={delay_ms}ms,jitter={delay_ms / 5:g}ms"
     imp = parse_spec(spec_text)
     h = harness.build(load("paper-s1"), link_impair=(imp, imp), impair_seed=seed)
     h.mission.commander.comp.enabled = compensate
@@ -90,13 +103,42 @@ def heat_map(rows: list[dict], losses, delays, path: Path, title: str) -> None:
     print(f"wrote {path}")
 
 
+def targets(seeds: list[int], out: Path) -> int:
+    """The issue's targets over `seeds` (module docstring); 1 when one is missed."""
+    rows, missed = [], 0
+    for spec_text, bounds in TARGETS:
+        for seed in seeds:
+            r = fly(None, None, seed, True, spec_text)
+            ok = r["outcome"] == "COMPLETE" and not r["lost"] and all(
+                b is None or (r[k] is not None and r[k] <= b) for k, b in zip(FIGURES, bounds))
+            missed += not ok
+            rows.append({**r, "seed": seed, "bounds_m": bounds, "met": ok})
+            print(f"  {spec_text} seed {seed}: {r['outcome']}, lost {r['lost']}; formation RMS "
+                  f"{_cm(r['formation_rms_m'])} / max {_cm(r['formation_max_m'])} cm, leader "
+                  f"{_cm(r['leader_tracking_rms_m'])} cm (bounds " + " / ".join(
+                      "-" if b is None else f"{100 * b:g}" for b in bounds) + f" cm): {'met' if ok else 'MISSED'}",
+                  flush=True)
+    write_json(out, {"seeds": seeds, "targets": rows})
+    print(f"{len(rows) - missed} of {len(rows)} flights meet their target")
+    return 1 if missed else 0
+
+
+def _seeds(text: str) -> list[int]:
+    a, _, b = text.partition("-")
+    return list(range(int(a), int(b or a) + 1))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.bench_impair")
     p.add_argument("--out", type=Path, default=Path("bench/results/impair.json"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--compare", action="store_true", help="every cell also without the compensation")
     p.add_argument("--quick", action="store_true", help="loss 0/20/40 %%, delay 0/100/300 ms only")
+    p.add_argument("--targets", action="store_true", help="the issue's targets over --seeds instead of the sweep")
+    p.add_argument("--seeds", type=_seeds, default=[0, 1, 2, 3], help="for --targets: a seed or a range, e.g. 0-3")
     args = p.parse_args(argv)
+    if args.targets:
+        return targets(args.seeds, args.out.with_name("impair_targets.json"))
     losses = (0.0, 0.2, 0.4) if args.quick else LOSSES
     delays = (0, 100, 300) if args.quick else DELAYS_MS
     modes = (True, False) if args.compare else (True,)

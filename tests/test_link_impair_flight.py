@@ -69,7 +69,7 @@ def test_20_percent_loss_50_ms_and_10_ms_jitter_both_ways():
     assert all(0.09 <= e.tau_s <= 0.13 for e in m.commander.comp.latency.values()), {s: e.tau_s for s, e in
                                                                           m.commander.comp.latency.items()}
     assert truth["formation_rms_m"] <= 0.010 and truth["formation_max_m"] <= 0.03
-    assert truth["leader_tracking_rms_m"] <= 0.005  # the target (seeds 0..7 checked: docs/links.md)
+    assert truth["leader_tracking_rms_m"] <= 0.005  # the target (seeds 0..3: bench_impair --targets)
     h.close()
 
 
