@@ -399,6 +399,7 @@ def build_swarm(args, world=None):
         finally:
             boot.stop()
         if world is not None:
+            swarm.warm_up()
             swarm.start_at(world.ticks_due() * swarm.fleet.dt_s)
         swarm.take_over_boot(boot.peers, boot.held)
         swarm.signing_persistence = (SigningPersistence(state_path, swarm, file_key) if state_path is not None

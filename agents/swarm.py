@@ -203,6 +203,17 @@ class SwarmSitl:
     def t_s(self) -> float:
         return self.fleet.t_s
 
+    def warm_up(self) -> None:
+        """Load (or compile) the fleet's and the attitude loop's kernels now, on a throwaway one-vehicle fleet,
+        so that the first real step is no slower than the others (it would otherwise take the kernels' load:
+        about a second on a loaded machine, a backlog for a process that keeps a world clock)."""
+        c = self.config
+        f = Fleet(1, self.airframe, physics_hz=c.physics_hz, control_hz=c.control_hz)
+        st = f.state
+        pwm = self._groups[0][0].update(st.q_wxyz, st.omega_frd_rad_s,
+                                        AttitudeThrustSetpoint(st.q_wxyz.copy(), np.zeros(1), np.zeros((1, 3))))
+        f.step(np.clip(pwm, 1000.0, 1000.0))
+
     def start_at(self, t_s: float) -> None:
         """Begin at simulated time `t_s` (a multiple of the control period) instead of 0: a process joining a
         world clock that already runs (agents/world_clock.py).  Only before the first step."""

@@ -71,8 +71,11 @@ class WorldClock:
         self.max_lag_s = max(self.max_lag_s, lag_s)
 
     def summary(self) -> str:
-        joined = "not yet" if self.joined_at_s is None else (f"at {self.joined_at_s:.3f} s "
-                                                              f"({self.join_ticks} ticks to catch up)")
+        if self.joined_at_s is None:
+            joined = "not yet"
+        else:
+            joined = (f"at {self.joined_at_s:.3f} s ({self.join_ticks} ticks to catch up"
+                      + ("; still behind: the speedup is not held)" if self._joining else ")"))
         return (f"world clock: epoch {self.epoch_s:.6f} x{self.speedup:g}, joined {joined}, "
                 f"late ticks {self.late_ticks}, max lag {self.max_lag_s * 1e3:.1f} ms")
 
