@@ -31,7 +31,7 @@ def test_every_bad_argument_value_exits_2_and_a_busy_port_exits_1():
 
     bad = [["-n", "300"], ["--personality", "foo"], ["--gcs", "nonsense"], ["--gcs", "127.0.0.1:70000"],
            ["--sysid-base", "0"], ["--layout", "/nonexistent/pads.json"], ["--physics-hz", "333"],
-           ["--noise", "wind:x:1:0.1:0"], ["-n", "two"]]
+           ["--noise", "wind:x:1:0.1:0"], ["-n", "two"], ["--world-epoch", "1e9", "--speedup", "0"]]
     for args in bad:
         r = subprocess.run([sys.executable, "-m", "agents.cli", *args, "--quiet", "--duration", "0.01",
                             "--bind", "127.0.0.1", "--base-port", "0"], cwd=ROOT, capture_output=True, text=True, timeout=20)
