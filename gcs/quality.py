@@ -25,8 +25,8 @@ COMMAND_ACK, a parameter request and its PARAM_VALUE), as TCP does (Jacobson and
 deviation; Karn's rule: only an exchange answered before it was sent again is a sample, since neither answer
 says which request it answers).  A request is resent no sooner than the round trip could bring its answer
 (`interval_s`: the smoothed mean plus four deviations, never under the procedure's own 0.5 s); until the first
-sample it backs off (each resend doubles the interval, up to `max_backoff` times), so that a round trip longer
-than 0.5 s is measured at all.  The waits that resend are stretched by the same factor (as many attempts
+sample, on a clean link, it backs off (each resend doubles the interval, up to twice: round trips to 1 s), so
+that a round trip longer than 0.5 s is measured at all.  The waits that resend are stretched by the same factor (as many attempts
 as at 0.5 s).  On a perfect link every answer comes within a few ticks and nothing changes.
 """
 from __future__ import annotations
@@ -87,12 +87,13 @@ def patience(loss: float, timeout_s: float = 3.0, every_s: float = 0.5, miss: fl
 class RoundTrip:
     """One vehicle's request -> answer round trip, in fleet time (module docstring)."""
 
-    def __init__(self, max_backoff: float = 4.0) -> None:
+    def __init__(self, max_backoff: float = 2.0, clean_loss: float = 0.05) -> None:
         self.srtt_s: float | None = None
         self.rttvar_s = 0.0
         self.samples = 0
         self.backoff = 1.0
         self.max_backoff = max_backoff
+        self.clean_loss = clean_loss
 
     def sample(self, rtt_s: float) -> None:
         """An exchange answered `rtt_s` after its only request (RFC 6298's gains 1/8 and 1/4)."""
@@ -105,9 +106,12 @@ class RoundTrip:
         self.samples += 1
         self.backoff = 1.0
 
-    def resent(self) -> None:
-        """A request went again before its answer came: with no sample yet, wait twice as long next time."""
-        if self.srtt_s is None:
+    def resent(self, loss: float = 0.0) -> None:
+        """A request went again before its answer came.  With no sample yet, on a link that loses less than
+        `clean_loss` (where a loss does not explain it: a round trip longer than the interval does), wait twice as
+        long next time.  On a lossy link the exchanges that lost nothing are samples soon enough, and a backoff
+        would only cut the attempts that the loss needs (40 % loss: setups past their 30 s)."""
+        if self.srtt_s is None and loss < self.clean_loss:
             self.backoff = min(self.max_backoff, 2.0 * self.backoff)
 
     def interval_s(self, base_s: float) -> float:

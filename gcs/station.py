@@ -70,8 +70,9 @@ class Station:
         self.round_trips: dict[int, quality.RoundTrip] = {}
         """Each vehicle's request -> answer round trip (gcs.quality.RoundTrip), from its procedures' exchanges."""
         self._param_asked: dict[tuple[int, str], list] = {}
-        """(sysid, name) -> [fleet time of the last PARAM_REQUEST_READ sent, the answers it may still bring] (a
-        read resent before its answer came is answered twice: param_set takes the second for a late answer)."""
+        """(sysid, name) -> the last read's [first request, last request, answers it may still bring, first answer]
+        in fleet time (a read resent before its answer came is answered twice: param_set takes the second for a
+        late answer)."""
 
     # ---- the loop --------------------------------------------------------------------------------
     def link_loss(self) -> float:
@@ -107,6 +108,7 @@ class Station:
         wall = self._wall()
         loss = self.link_loss()
         self.tasks.patience = quality.patience(loss)
+        self.tasks.loss = loss
         hb = None if self.heartbeat_period_s is None else quality.heartbeat_period_s(self.heartbeat_period_s, loss)
         if hb is not None and (fleet.t_s - self._hb_t_s >= hb or wall - self._hb_wall_s >= hb):
             self.send_heartbeat()
@@ -207,21 +209,26 @@ class Station:
             e = v.params.get(name)
             return e is not None and e.seq > seq0
 
-        asked = self._param_asked[(v.sysid, name)] = [-math.inf, -1]  # its first answer ends the read
+        # [first send, last send, the answers still to come (its first ends the read), the first answer]
+        asked = self._param_asked[(v.sysid, name)] = [math.nan, -math.inf, -1, math.nan]
 
         def ask() -> None:
-            asked[0] = self.fleet.t_s
-            asked[1] += 1
+            if asked[2] < 0:
+                asked[0] = self.fleet.t_s
+            asked[1] = self.fleet.t_s
+            asked[2] += 1
             self.link.send(self.mav.param_request_read_encode(v.sysid, v.compid, name.encode(), -1), v.sysid)
 
         yield Wait(done, timeout_s, f"vehicle {v.sysid} parameter {name}", ask, 0.5, self.round_trip(v))
+        asked[3] = self.fleet.t_s
 
     def param_set(self, v: Vehicle, name: str, value: float, param_type: int, *, timeout_s: float = 3.0,
                   tol: float = 1e-6):
         """PARAM_SET, then check the PARAM_VALUE echo carries the new value (a refused set echoes the old).
-        An old value that comes within a round trip of a read of the same parameter sent more than once is
-        taken for that read's late answer (a request resent before its first answer came is answered twice),
-        not for a refusal, and the set goes on (a refusal echoes the old value again to the next PARAM_SET)."""
+        A read of the same parameter sent more than once may be answered more than once: an old value that comes
+        within 1.5 times that read's own wait (first request to first answer: at least its round trip) of its last
+        request is taken for such a late answer, one per resend, not for a refusal, and the set goes on (a refusal
+        echoes the old value again to the next PARAM_SET)."""
         seq0 = self.fleet._ack_seq
         rt = self.round_trip(v)
 
@@ -234,9 +241,9 @@ class Station:
             if e is None or e.seq <= seq0:
                 return False
             asked = self._param_asked.get((v.sysid, name))
-            if (not matches(e.value) and asked is not None and asked[1] > 0
-                    and self.fleet.t_s - asked[0] < rt.interval_s(0.5)):
-                asked[1] -= 1
+            if (not matches(e.value) and asked is not None and asked[2] > 0
+                    and self.fleet.t_s - asked[1] < 1.5 * (asked[3] - asked[0])):
+                asked[2] -= 1
                 seq0 = e.seq  # the read's late answer: wait for the set's
                 return False
             return True

@@ -57,6 +57,9 @@ class TaskRunner:
         self.finished: set[object] = set()
         self._factor = wall_backstop_factor
         self._extra = wall_backstop_extra_s
+        self.loss = 0.0
+        """The link's loss rate (gcs.quality.SeqLoss, the worst live vehicle's): a resend it explains is no
+        reason to back off (gcs.quality.RoundTrip.resent)."""
         self.patience = 1.0
         """A factor on the timeout of every wait (a lossy link: gcs.quality.patience): one that resends loses
         requests and answers, one that waits for a periodic message (a mode or armed state in the 1 Hz HEARTBEAT)
@@ -109,7 +112,7 @@ class TaskRunner:
         every = self._every_s(w)
         if t_s - task.last_send_t_s >= every or wall_s - task.last_send_wall_s >= every:
             if task.sends and w.round_trip is not None:
-                w.round_trip.resent()
+                w.round_trip.resent(self.loss)
             w.resend()
             task.sends += 1
             task.last_send_t_s, task.last_send_wall_s = t_s, wall_s
