@@ -291,10 +291,11 @@ class Commander:
             return None
         fleet = self.st.fleet
         fm = self.formation
-        # a member whose latest sample is older than stale_s is not being commanded (silent, not yet lost): an
-        # obstacle flown by its failsafe like a lost one, not a vehicle carried on at its last velocity
+        # a member whose latest sample is older than cross_domain_stale_s (the bound on a sample's lag behind the
+        # fleet time) has fallen silent (not yet lost): an obstacle flown by its failsafe like a lost one, not a
+        # vehicle carried on at its last velocity; a sample only late by the link's jitter keeps it a member
         flying = [v.slot for v in ([fm.leader] if fm.leader is not None else []) + fm.followers
-                  if not v.lost and t_s - fleet.pos_t_s[v.slot] <= self.stale_s]
+                  if not v.lost and t_s - fleet.pos_t_s[v.slot] <= self.cross_domain_stale_s]
         flying += [s for s in slots if s not in flying]
         idx = np.array(flying, dtype=int)
         dt = (t_s - fleet.pos_t_s[idx])[:, None]
