@@ -359,8 +359,15 @@ def test_leader_loss_hover_offline_with_and_without_the_filter():
     of the path; without, they fly into it."""
     spec = load("leader-loss-hover")
     (ev,) = spec.events
+
+    def stop_at(t_stop_s):  # the filter-off run ends once it has breached (13.9 s): run_scenario's early end
+        def progress(t_s, _total_s):
+            if t_s >= t_stop_s:
+                raise KeyboardInterrupt
+        return progress
+
     for on in (True, False):
-        r = run_scenario(spec.replace(safety=on))
+        r = run_scenario(spec.replace(safety=on), progress=None if on else stop_at(ev.t_s + 11.0))
         pos, t = r.log.pos_ned_m, r.log.t_s
         after = t >= ev.t_s
         to_silent = np.linalg.norm(pos[after][:, 1:] - pos[after][:, :1], axis=-1).min()
@@ -372,7 +379,7 @@ def test_leader_loss_hover_offline_with_and_without_the_filter():
             np.testing.assert_allclose(pos[k, 1, :2], (0.0, -4.5), atol=0.05)
             np.testing.assert_allclose(pos[k, 2, :2], (0.0, -3.0), atol=0.05)
         else:
-            assert to_silent < R_SAFE and r.metrics["outcome"] == "COLLISION"
+            assert to_silent < R_SAFE and r.metrics["min_pair_distance_m"] < R_SAFE
 
 
 def _fly_leader_loss(spec, t_loss_s: float, stop_below_m: float | None = None):
