@@ -237,7 +237,12 @@ class Vehicle:
             self.streams.set_group_hz(msgids, self.params[pname])
 
     def _on_timesync(self, req: D.TimesyncRequest) -> None:
-        self.send(E.timesync(self.t_s, req.ts1))
+        # tc1 is the vehicle's time when the answer leaves (as an autopilot's clock at the reply): messages are
+        # handled at the start of a step, before update() (self.t_s is still the previous step's time), and the
+        # answer goes out in this step's flush with the telemetry stamped at the step's end, two periods on.
+        # Answering self.t_s biased a ground station's TIMESYNC estimate by -1.7 control periods (-8.4 ms at
+        # 200 Hz, python -m bench.bench_clock).
+        self.send(E.timesync(self.t_s + 2.0 / self.control_hz, req.ts1))
 
     def _on_file_transfer_protocol(self, req: D.FileTransferRequest) -> None:
         self.send(E.ftp_nak(req))  # MAVFTP is not implemented: the clients fall back to PARAM_*

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import select
@@ -34,19 +35,27 @@ from bench import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 WINDOW_WALL_S = 0.5
+TICK_S = 0.005
+"""swarm-sitl's default control period (200 Hz): a TIMESYNC answer is quantised to it."""
 
 
-def listen(sock: socket.socket, wall_s: float, k: int, base_port: int) -> list[tuple[float, int, float]]:
+def listen(sock: socket.socket, wall_s: float, k: int, base_port: int, syncs: list | None = None
+           ) -> list[tuple[float, int, float]]:
     """(receipt time.time(), sysid, stamp s) of every LOCAL_POSITION_NED for `wall_s` after all k are heard;
-    asks each vehicle for 50 Hz until it sends."""
+    asks each vehicle for 50 Hz until it sends.  Once all are heard, a TIMESYNC request to each every 0.1 s;
+    each answer appended to `syncs` as (sysid, sent wall s, received wall s, the vehicle's tc1 in s)."""
     mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     ask = mav.command_long_encode(0, 0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 32, 20000, 0, 0, 0, 0, 0)
     out: list[tuple[float, int, float]] = []
     heard: set[int] = set()
-    asked = 0.0
+    asked = synced = 0.0
     end = time.time() + 60.0
     while time.time() < end:
         now = time.time()
+        if syncs is not None and len(heard) == k and now - synced > 0.1:
+            for i in range(k):
+                sock.sendto(mav.timesync_encode(0, time.time_ns()).pack(mav), ("127.0.0.1", base_port + i))
+            synced = now
         if len(heard) < k and now - asked > 0.5:
             for i in range(k):
                 ask.target_system = i + 1
@@ -60,6 +69,8 @@ def listen(sock: socket.socket, wall_s: float, k: int, base_port: int) -> list[t
             except mavlink.MAVError:
                 continue
             for m in msgs:
+                if m.get_type() == "TIMESYNC" and m.tc1 != 0 and syncs is not None:
+                    syncs.append((m.get_srcSystem(), m.ts1 * 1e-9, wall, m.tc1 * 1e-9))
                 if m.get_type() == "LOCAL_POSITION_NED":
                     s = m.get_srcSystem()
                     if s not in heard:
@@ -70,6 +81,8 @@ def listen(sock: socket.socket, wall_s: float, k: int, base_port: int) -> list[t
     if len(heard) < k:
         raise RuntimeError(f"heard {len(heard)} of {k} shards")
     t_all = end - wall_s
+    if syncs is not None:
+        syncs[:] = [x for x in syncs if x[1] >= t_all]  # not while a shard joins
     return [r for r in out if r[0] >= t_all]
 
 
@@ -91,6 +104,22 @@ def disagreement(rows, epoch: float, speedup: float) -> dict:
             "lag_max_ms": float(np.max(least) * 1e3), "frames": int(len(a))}
 
 
+def timesync(syncs, epoch: float, speedup: float) -> dict:
+    """How good a TIMESYNC estimate of a vehicle's clock is, against the world clock's truth: the estimate of
+    the vehicle's time at the round trip's wall midpoint is its tc1, with the bound speedup x RTT / 2 (plus the
+    tick its answer is quantised to); its error = tc1 - speedup x (midpoint - epoch), simulated ms."""
+    if not syncs:
+        return {"timesync_answers": 0}
+    a = np.array(syncs)
+    rtt = a[:, 2] - a[:, 1]
+    err = a[:, 3] - speedup * ((a[:, 1] + a[:, 2]) / 2 - epoch)
+    return {"timesync_answers": int(len(a)), "timesync_rtt_p50_ms": float(np.median(rtt) * 1e3),
+            "timesync_err_p50_ms": float(np.median(np.abs(err)) * 1e3),
+            "timesync_err_max_ms": float(np.max(np.abs(err)) * 1e3),
+            "timesync_bound_p50_ms": float(np.median(speedup * rtt / 2) * 1e3),
+            "timesync_within_bound": float(np.mean(np.abs(err) <= speedup * rtt / 2 + TICK_S))}
+
+
 def measure(k: int, speedup: float, world: bool, wall_s: float) -> dict:
     from link.transport import free_udp_port_block
 
@@ -110,8 +139,9 @@ def measure(k: int, speedup: float, world: bool, wall_s: float) -> dict:
                  "--base-port", str(base + i), "--index-offset", str(i), *common] for i in range(k)]
     procs = [subprocess.Popen(c, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               env=dict(os.environ)) for c in cmds]
+    syncs: list = []
     try:
-        rows = listen(sock, wall_s, k, base)
+        rows = listen(sock, wall_s, k, base, syncs if world else None)
     finally:
         sock.close()
         outs = []
@@ -131,6 +161,7 @@ def measure(k: int, speedup: float, world: bool, wall_s: float) -> dict:
         epoch = rows[0][0] - rows[0][2] / speedup
     r = {"k": k, "speedup": speedup, "clock": "world" if world else "independent", **disagreement(rows, epoch, speedup)}
     if world:
+        r.update(timesync(syncs, epoch, speedup))
         r["late_ticks"] = [int(x) for x in late]
         r["held"] = len(finals) == k and not any("still behind" in line for line in finals)
         r["shards"] = finals
@@ -210,6 +241,13 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(r)
                 print(f"{k:>2} {speedup:>7g} {r['clock']:<11} {r['median_ms']:>9.2f} {r['max_ms']:>8.2f} "
                       f"{r['lag_min_ms']:>7.1f}..{r['lag_max_ms']:<7.1f} {str(r.get('held', '')):<5} {r.get('late_ticks', '')}", flush=True)
+                if world:
+                    print(f"      TIMESYNC: {r['timesync_answers']} answers, RTT p50 "
+                          f"{r.get('timesync_rtt_p50_ms', math.nan):.2f} ms wall, estimate error p50 / max "
+                          f"{r.get('timesync_err_p50_ms', math.nan):.2f} / {r.get('timesync_err_max_ms', math.nan):.2f}"
+                          f" ms simulated (bound speedup x RTT/2 p50 {r.get('timesync_bound_p50_ms', math.nan):.2f}; within it + "
+                          f"1 tick: {r.get('timesync_within_bound', math.nan):.0%})",
+                          flush=True)
     write_json(args.out, {"bench": "clock", "host": platform.node(), "load": os.getloadavg(),
                           "window_wall_s": WINDOW_WALL_S, "runs": rows})
     return 0

@@ -63,20 +63,29 @@ def test_sigint_ends_cleanly_and_shards_run_as_processes_on_one_world_clock(tmp_
             s.send(sysid, s.enc.command_long_encode(sysid, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 32, 20000,
                                                     0, 0, 0, 0, 0))
         lags: dict[int, list[float]] = {1: [], 2: []}
+        syncs: list[tuple[float, float, float]] = []  # TIMESYNC: sent, received (wall), tc1 (vehicle s)
         stop_at = None
         while stop_at is None or time.monotonic() < stop_at:
             assert time.monotonic() < end and s.proc.poll() is None, s.output()
+            if stop_at is not None and len(syncs) < 20:
+                s.send(1 + len(syncs) % 2, s.enc.timesync_encode(0, time.time_ns()))
             msgs = s.poll(0.05)
             wall = time.time()  # at or after every receipt of this batch
             for m in msgs:
                 if m.get_type() == "LOCAL_POSITION_NED":
                     lags[m.get_srcSystem()].append((wall - epoch) - m.time_boot_ms * 1e-3)
+                elif m.get_type() == "TIMESYNC" and m.tc1 != 0:
+                    syncs.append((m.ts1 * 1e-9, wall, m.tc1 * 1e-9))
             if stop_at is None and all(len(v) >= 5 for v in lags.values()):
                 stop_at = time.monotonic() + 1.0
         assert all(min(v) >= 0.0 for v in lags.values()), lags  # never ahead of the world
         least = [min(v) for v in lags.values()]
         assert max(least) < 3.0, least  # joined at the world's time (a clock of its own would lag 3 s + boot)
         assert abs(least[0] - least[1]) < 0.005, least  # within one control step at 200 Hz
+        # TIMESYNC answers carry the time they leave at: never ahead of the world at their receipt, and the best
+        # estimate (tc1 against the world at the round trip's midpoint) within half the round trip + one tick
+        assert syncs and all(tc1 <= t4 - epoch for _t1, t4, tc1 in syncs), syncs
+        assert min(abs(tc1 - ((t1 + t4) / 2 - epoch)) - (t4 - t1) / 2 for t1, t4, tc1 in syncs) <= 0.005, syncs
         s.proc.send_signal(signal.SIGINT)
         assert s.proc.wait(15) == 0, s.output()
         out = s.output()
