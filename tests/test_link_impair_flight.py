@@ -15,10 +15,13 @@ from agents.personality import PERSONALITIES
 from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
 from gcs import report
 from link.impair import Impairment, parse_spec
+from link.signing import Signing, timestamp_at
 from scenarios.metrics import formation_targets
 from scenarios.mission import build_plan
 from scenarios.spec import load
 from tests import harness
+
+REJOIN_KEY = bytes(range(32))
 
 TARGET_1 = "loss=0.2,delay=50ms,jitter=10ms"
 TARGET_2 = "loss=0.4,delay=100ms,jitter=20ms,dup=0.01,reorder=0.05"
@@ -131,9 +134,12 @@ def test_a_half_second_total_outage_mid_path():
 def test_a_killed_follower_restarted_with_its_sysid_rejoins_with_a_new_slot():
     """Vehicle 3 dies at mission time 5 s (its link cut for good: its ghost flies on, unheard), and a new
     process (a one-vehicle SwarmSitl on another address, its own clock from 0, on its pad) comes up with sysid 3
-    two seconds later; the mission flies on, sets it up, arms it and gives it a slot of a new assignment."""
+    two seconds later; the mission flies on, sets it up, arms it and gives it a slot of a new assignment.  The
+    swarm and the ground station sign (issue 11: "with signing, the right key"): the new process has the key and
+    continues its timestamp as swarm-sitl's signing state does after a crash (the last one saved, + 60 s); the
+    unsigned rejoin is flown over UDP (tests/test_link_impair_udp.py)."""
     spec = load("paper-s1")
-    h = harness.build(spec, link_impair=(Impairment(), Impairment()))
+    h = harness.build(spec, link_impair=(Impairment(), Impairment()), signing_key=REJOIN_KEY)
     m = h.mission
     pads = build_plan(spec).spawn_ned_m
     state: dict = {}
@@ -141,10 +147,13 @@ def test_a_killed_follower_restarted_with_its_sysid_rejoins_with_a_new_slot():
     def before(k):
         if m.phase.value == "fly" and "kill" not in state and m.mission_time() >= 5.0:
             state["kill"] = m.mission_time()
+            state["kill_t_s"] = h.swarm.t_s
             h.swarm.vehicles[2].endpoint.transport.outage(float("inf"))
         if "kill" in state and "new" not in state and m.mission_time() >= state["kill"] + 2.0:
+            signing = Signing(REJOIN_KEY, clock=lambda: harness.SIGNING_EPOCH_UNIX_S + h.swarm.t_s,
+                              timestamp=timestamp_at(harness.SIGNING_EPOCH_UNIX_S + state["kill_t_s"] + 60.0))
             state["new"] = SwarmSitl([VehicleSpec(sysid=3, personality=PERSONALITIES["ardupilot"],
-                                                  transport=h.network.endpoint(("veh2", 18600)))],
+                                                  transport=h.network.endpoint(("veh2", 18600)), signing=signing)],
                                      config=SwarmConfig(control_hz=spec.control_hz, physics_hz=spec.physics_hz,
                                                         gcs_address=harness.GCS_ADDRESS), pos0_ned_m=pads[2:3])
         if "new" in state:
@@ -162,5 +171,9 @@ def test_a_killed_follower_restarted_with_its_sysid_rejoins_with_a_new_slot():
                                                                    m.plan.slot_end_frd_m), axis=2)
     settled = (log.t_s >= m.transition.t0_s + m.transition.duration_s) & (log.t_s < m.plan.t_land_start_s)
     assert settled.any() and err[settled].max() < 0.02  # both followers in their (new) slots before the landing
+    # every frame the ground station took was signed with the key: none refused, the new vehicle's included
+    gcs_counts, new_counts = h.station.link.signing.counters, state["new"].vehicles[0].endpoint.signing.counters
+    assert gcs_counts["accepted"] > 0 and gcs_counts.rejected == 0, gcs_counts.as_dict()
+    assert new_counts["accepted"] > 0 and new_counts.rejected == 0, new_counts.as_dict()
     state["new"].close()
     h.close()
