@@ -29,7 +29,8 @@ class HarnessFlights:
         self._flights: dict = {}
 
     def fly(self, scenario: str, personalities=None, t_max_s: float = 90.0) -> dict:
-        """{'spec', 'metrics' (metrics.json's dict), 'positions' (K, N, 3), 'tlog' (its path), 'mission'}."""
+        """{'spec', 'metrics' (metrics.json's dict), 'positions' (K, N, 3: every control period), 'tlog' (its
+        path), 'mission', 'armed' (each vehicle's own firmware at the end), 'out' (the outputs' folder)}."""
         from gcs import report
         from scenarios.spec import load
         from tests import harness
@@ -41,11 +42,12 @@ class HarnessFlights:
             spec = load(scenario)
             tlog = out / "flight.tlog"
             h = harness.build(spec, personalities=personalities, tlog_path=tlog)
-            pos = h.run(t_max_s)
+            pos = h.run(t_max_s, record_every=1)
+            armed = h.armed()
             metrics, _ = report.write_outputs(h.mission, out, plots=False)
             h.close()
             self._flights[key] = {"spec": spec, "metrics": metrics, "positions": pos, "tlog": tlog,
-                                  "mission": h.mission}
+                                  "mission": h.mission, "armed": armed, "out": out}
         return self._flights[key]
 
 

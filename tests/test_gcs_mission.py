@@ -25,20 +25,14 @@ def pos(h: harness.Harness) -> np.ndarray:
     return h.swarm.fleet.state.pos_ned_m
 
 
-@pytest.mark.timeout(60)
-def test_paper_s1_mixed_ardupilot_px4_meets_thresholds(tmp_path):
-    """The harness's mixed-personality paper-s1 flight (tests/test_harness_inmemory.py flew the same deterministic
-    run with 2x-slack thresholds and the failsafe and hover checks: folded here), with the core issue's thresholds."""
-    spec = load("paper-s1")
-    h = harness.build(spec, personalities=["ardupilot", "px4", "ardupilot"], tlog_path=tmp_path / "flight.tlog")
-    try:
-        p = fly(h, 60.0)
-        m = h.mission
-        assert m.phase == Phase.DONE, (m.error, m.events[-3:])
-        assert m.succeeded and not any(h.armed())
-        metrics, written = report.write_outputs(m, tmp_path, plots=False)
-    finally:
-        h.close()
+@pytest.mark.timeout(240)
+def test_paper_s1_mixed_ardupilot_px4_meets_thresholds(harness_flights):
+    """The harness's mixed-personality paper-s1 flight (the session's, shared with tests/test_golden.py: the same
+    deterministic run), with the core issue's thresholds and the failsafe and hover checks."""
+    f = harness_flights.fly("paper-s1", ["ardupilot", "px4", "ardupilot"])
+    spec, m, metrics, p = f["spec"], f["mission"], f["metrics"], f["positions"]
+    assert m.phase == Phase.DONE, (m.error, m.events[-3:])
+    assert m.succeeded and not any(f["armed"])
     assert metrics["outcome"] == "COMPLETE"
     # the failsafe timeouts as read from each firmware's typed parameters (PX4's COM_DL_LOSS_T is an INT32)
     assert any("FS_GCS_ENABLE=5 after 5 s" in e and "NAV_DLL_ACT=3 after 10 s" in e for e in metrics["events"])
@@ -48,7 +42,7 @@ def test_paper_s1_mixed_ardupilot_px4_meets_thresholds(tmp_path):
     assert metrics["formation_rms_m"] < 0.01 and metrics["formation_max_m"] < 0.05
     assert metrics["min_pair_distance_after_settle_m"] > spec.spacing_m - 0.15
     assert pair_distances(p).min() > 0.5  # co-located start (pads 0.8 m) included
-    saved = json.loads((tmp_path / "metrics.json").read_text())
+    saved = json.loads((f["out"] / "metrics.json").read_text())
     assert sorted(saved["vehicles"]) == [1, 2, 3]
 
 

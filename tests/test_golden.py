@@ -70,7 +70,7 @@ def environment() -> dict:
 
 def fly_case(scenario: str, personalities, flights) -> dict:
     f = flights.fly(scenario, personalities)
-    pos = f["positions"]
+    pos = f["positions"][::4]  # the record's positions: every 4th control period (the harness's default)
     return {
         "metrics": _plain(f["metrics"]),
         "positions_sha256": hashlib.sha256(np.ascontiguousarray(pos, dtype=np.float64).tobytes()).hexdigest(),

@@ -326,21 +326,17 @@ def test_obstacles_and_reshapes_from_toml(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(240)
-def test_swap_4_through_the_real_firmware_and_ground_station(conflict_runs, tmp_path):
+def test_swap_4_through_the_real_firmware_and_ground_station(conflict_runs, harness_flights, tmp_path):
     """swap-4 flown by the real SITL firmware and the real GCS (its filter hook in gcs.mission / controller) on
-    the in-memory MAVLink link: separation at every recorded sample, COMPLETE, steady formation, on time."""
+    the in-memory MAVLink link (the session's flight, shared with tests/test_golden.py): separation at every
+    control period, COMPLETE, steady formation, on time."""
     from gcs import report
     from scenarios.metrics import pair_distances
-    from tests import harness
 
-    spec = load("swap-4")
-    h = harness.build(spec)
-    try:
-        pos = h.run(60.0, record_every=1)
-        assert h.mission.finished and h.mission.succeeded, (h.mission.error, h.mission.events[-3:])
-        m, _ = report.write_outputs(h.mission, tmp_path, plots=True)
-    finally:
-        h.close()
+    f = harness_flights.fly("swap-4")
+    pos, mission = f["positions"], f["mission"]
+    assert mission.finished and mission.succeeded, (mission.error, mission.events[-3:])
+    m, _ = report.write_outputs(mission, tmp_path, plots=True)
     assert pair_distances(pos).min() >= R_SAFE  # the SITL's own state, every control period
     assert m["outcome"] == "COMPLETE" and m["min_pair_distance_m"] >= R_SAFE
     assert m["formation_rms_m"] < 0.01
