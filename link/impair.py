@@ -99,27 +99,21 @@ class Impairment:
         return bad + (1.0 - bad) * self.loss
 
     def describe(self) -> str:
-        """The spec back, canonical (`parse_spec(x.describe()) == x`)."""
-        parts = []
-        if self.loss:
-            parts.append(f"loss={self.loss:g}")
-        if self.burst_p:
-            parts.append(f"burst={self.burst_p:g}:{self.burst_r:g}")
-        if self.delay_s:
-            parts.append(f"delay={self.delay_s * 1e3:g}ms")
-        if self.jitter_s:
-            parts.append(f"jitter={self.jitter_s * 1e3:g}ms")
-        if self.dup:
-            parts.append(f"dup={self.dup:g}")
-        if self.reorder:
-            parts.append(f"reorder={self.reorder:g}")
-        if self.rate_bit_s is not None:
-            parts.append(f"rate={self.rate_bit_s:g}bit")
-        if self.limit != 1000:
-            parts.append(f"limit={self.limit}")
-        if self.seed:
-            parts.append(f"seed={self.seed}")
-        return ",".join(parts) or "none"
+        """The spec back, canonical (`parse_spec(x.describe()) == x`): each key of `SPEC_KEYS` that is set."""
+        shown = ((self.loss, lambda: f"{self.loss:g}"),
+                 (self.burst_p, lambda: f"{self.burst_p:g}:{self.burst_r:g}"),
+                 (self.delay_s, lambda: f"{self.delay_s * 1e3:g}ms"),
+                 (self.jitter_s, lambda: f"{self.jitter_s * 1e3:g}ms"),
+                 (self.dup, lambda: f"{self.dup:g}"),
+                 (self.reorder, lambda: f"{self.reorder:g}"),
+                 (self.rate_bit_s is not None, lambda: f"{self.rate_bit_s:g}bit"),
+                 (self.limit != 1000, lambda: f"{self.limit}"),
+                 (self.seed, lambda: f"{self.seed}"))
+        return ",".join(f"{key}={text()}" for key, (on, text) in zip(SPEC_KEYS, shown) if on) or "none"
+
+
+SPEC_KEYS = ("loss", "burst", "delay", "jitter", "dup", "reorder", "rate", "limit", "seed")
+"""The keys of a `--link-impair` spec, in `describe`'s canonical order."""
 
 
 _TIME_UNITS = {"": 1.0, "s": 1.0, "ms": 1e-3, "us": 1e-6}
@@ -165,8 +159,7 @@ def parse_spec(text: str) -> Impairment:
         key, sep, value = item.partition("=")
         key = key.strip().lower()
         if not sep or not value.strip():
-            raise ImpairError(f"expected key=value in {item.strip()!r} (keys: loss, burst, delay, jitter, dup, "
-                              "reorder, rate, limit, seed)")
+            raise ImpairError(f"expected key=value in {item.strip()!r} (keys: {', '.join(SPEC_KEYS)})")
         if key in kw or (key == "burst" and "burst_p" in kw):
             raise ImpairError(f"{key} given twice")
         if key in ("loss", "dup", "reorder"):
@@ -188,8 +181,7 @@ def parse_spec(text: str) -> Impairment:
             except ValueError:
                 raise ImpairError(f"{key}: expected an integer, got {value!r}") from None
         else:
-            raise ImpairError(f"unknown key {key!r} (keys: loss, burst, delay, jitter, dup, reorder, rate, limit, "
-                              "seed)")
+            raise ImpairError(f"unknown key {key!r} (keys: {', '.join(SPEC_KEYS)})")
     return Impairment(**kw)
 
 
