@@ -35,7 +35,7 @@ a frame whose number was delivered in it with the same checksum (a duplicating l
 counted (`LinkCounters.refused["duplicate"]`) and dropped by `is_duplicate`; `delivered` records a frame the fleet
 accepted.
 
-Hostile input (docs/gcs.md, "Hostile input").  On a datagram channel (UDP, in-memory) a datagram is one sender's
+Hostile input (docs/gcs.md, "Hostile input").  On a datagram channel (UDP, in-memory, Zenoh) a datagram is one sender's
 unit of whole frames: it is decoded on its own (a frame never spans datagrams), and a datagram with any fault is
 dropped whole and counted once, by its first fault, in `LinkCounters.dropped` (`DATAGRAM_FAULTS`): empty,
 oversize (over `MAX_DATAGRAM_BYTES`, never parsed), garbage (bytes where a frame must begin, before or
@@ -90,7 +90,7 @@ up to about 1,400 per datagram)."""
 MAX_LEARNED_PEERS = 1024
 """Source addresses a udpin/tcpin channel remembers as peers (broadcasts also reach every routed vehicle)."""
 MAX_PARSERS = 1024
-"""Byte-stream parsers kept (one per connection or Zenoh key); datagram channels need none per address."""
+"""Byte-stream parsers kept (one per connection); datagram channels (UDP, in-memory, Zenoh) need none per address."""
 MAX_SEQ_WINDOWS = 4096
 """Sequence windows kept (one per channel, address, sysid and compid)."""
 BATCH_MIN_DATAGRAMS = 24
@@ -189,9 +189,9 @@ class Channel:
         """One key per vehicle (Zenoh): the address is (group prefix, sysid), fixed_peers the group's broadcast."""
         if self.keyed:
             self.fixed_peers = [transport.local_address]
-        self.datagram = spec.kind in ("udpin", "udpout", "mem")
-        """Whole frames in every datagram (UDP, in-memory); other transports are byte streams (a frame may span
-        reads), whose parser keeps a partial frame for the next read."""
+        self.datagram = spec.kind in ("udpin", "udpout", "mem", "zenoh")
+        """Whole frames in every datagram (UDP, in-memory, a Zenoh sample: link.zenoh_transport); other transports
+        are byte streams (a frame may span reads), whose parser keeps a partial frame for the next read."""
         self.learned_peers: BoundedTable[Address, None] = BoundedTable(MAX_LEARNED_PEERS)
         self.meter = BandwidthMeter(spec.budget_bytes_s, clock)
 

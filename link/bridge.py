@@ -406,8 +406,8 @@ class Bridge:
             c.dropped.add("bad_keys")
             return
         splitter = self._splitters.get(key)
-        if splitter is None:
-            splitter = self._splitters[key] = FrameSplitter(self._table, self._crc, c.dropped, stream=True)
+        if splitter is None:  # a sample is whole frames, never joined to the next (link.zenoh_transport)
+            splitter = self._splitters[key] = FrameSplitter(self._table, self._crc, c.dropped, stream=False)
         frames = splitter.split(data)
         if self.mode == "gcs":
             good = [f for s, _t, f in frames if s == sysid]

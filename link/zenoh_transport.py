@@ -8,8 +8,11 @@ Key layout (one Zenoh key space per swarm; `<group>` is one MAVLink network, `<s
     quadswarm/<group>/<sysid>        liveliness token of a vehicle (while its process and session live)
     quadswarm/<group>/gcs/<sysid>    liveliness token of a ground station
 
-Receivers parse samples as a byte stream (a sample may carry a tick's worth of frames).  The key is the
-binding: the ground station drops (and counts) a frame on `<sysid>/up` whose MAVLink sysid is another.
+A sample is a datagram: whole frames (a tick's worth of a vehicle's telemetry, a ground station's command), each
+sample parsed on its own (`stream = False`).  Not a byte stream: anyone who can put on a key shares it, so on a
+stream one hostile sample ending inside a frame would eat the next genuine one (a denial of service that signing
+does not stop); as a datagram it is counted (`truncated`) and dropped alone.  The key is the binding: the ground
+station drops (and counts) a frame on `<sysid>/up` whose MAVLink sysid is another.
 
 Addresses: the seam speaks `(host, port)`; here the host is the group's prefix `quadswarm/<group>` and the
 port is the vehicle's sysid (0: the whole group), so the ground station's routing by address is routing by key.
@@ -211,14 +214,14 @@ ring drops the oldest (it does not say how many)."""
 
 class ZenohVehicleTransport(CountedTransport):
     """A vehicle's end: sends on `<sysid>/up` (whatever the address), receives `<sysid>/down` and the group's
-    broadcasts, holds the vehicle's liveliness token.  `stream`: a sample may end inside a frame.
+    broadcasts, holds the vehicle's liveliness token.  Each sample is a datagram of whole frames (module docstring).
 
     Reception goes through Zenoh's own ring buffer, drained by `receive()` on the simulation's thread: no Python
     callback, so a SITL loop that computes flat out never makes Zenoh's threads queue for the GIL (with a
     callback per sample, each waits up to the interpreter's switch interval, and a busy process's setpoints
     fall behind)."""
 
-    stream = True
+    stream = False  # a sample is whole frames: never joined to the next (module docstring)
 
     def __init__(self, shared: _Shared, group: str, sysid: int, gcs_address: Address) -> None:
         s = shared.session
@@ -281,7 +284,7 @@ class ZenohGroupTransport(CountedTransport):
     is no descriptor to select on: `fileno()` is None and `poll_interval_s` tells the event loop how long it
     may sleep between two looks."""
 
-    stream = True
+    stream = False
     poll_interval_s = 0.001
 
     def __init__(self, opts: ZenohOptions, group: str, gcs_sysid: int = 255) -> None:

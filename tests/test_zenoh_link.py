@@ -1,5 +1,5 @@
 """The Zenoh link (link.zenoh_transport) in one process: safe config defaults, the key layout, routing by key
-(one vehicle, the whole group), samples parsed as a byte stream on both sides, the key as the binding,
+(one vehicle, the whole group), each sample parsed as a datagram on both sides, the key as the binding,
 liveliness loss, and a one-line error (never a hang) when the endpoint is unreachable.
 
 Sessions meet over tcp on 127.0.0.1 (a listening peer; no router needed in one process); every session is
@@ -89,7 +89,7 @@ def pair():
 
 
 @pytest.mark.timeout(30)
-def test_routing_by_key_stream_parsing_and_the_key_as_binding(pair):
+def test_routing_by_key_samples_as_datagrams_and_the_key_as_binding(pair):
     from agents.mavlink_endpoint import MavlinkEndpoint
 
     vlink, gcs = pair
@@ -97,17 +97,20 @@ def test_routing_by_key_stream_parsing_and_the_key_as_binding(pair):
     ch = gcs.channels[0]
     tr = ch.transport
     _wait(lambda: tr.alive >= {1, 2}, "both liveliness tokens", tr)
-    # one sample with three frames, then one frame split over two samples: parsed as a byte stream
-    f1 = _frames(1, 4)
+    # one sample with three frames; then one frame split over two samples: each sample is a datagram, so the two
+    # halves are two faults (counted, dropped), and the next whole frame is intact, not eaten by the first half
+    f1 = _frames(1, 5)
     assert v1.send(b"".join(f1[:3]), vlink.gcs_address)
     v1.send(f1[3][:7], vlink.gcs_address)
     v1.send(f1[3][7:], vlink.gcs_address)
+    v1.send(f1[4], vlink.gcs_address)
     # a frame of sysid 9 on vehicle 2's key: counted and dropped, vehicle 2's own frame kept
     v2.send(_frames(9, 1)[0] + _frames(2, 1)[0], vlink.gcs_address)
     got: list = []
     _wait(lambda: got.extend(gcs.receive()) or len(got) >= 5, "five frames", tr)
-    assert sorted((m.get_srcSystem(), m.custom_mode) for m, _c, _a in got) == [(1, 0), (1, 1), (1, 2), (1, 3), (2, 0)]
-    assert gcs.counters.refused["wrong_key"] == 1 and gcs.counters.dropped.total == 0
+    assert sorted((m.get_srcSystem(), m.custom_mode) for m, _c, _a in got) == [(1, 0), (1, 1), (1, 2), (1, 4), (2, 0)]
+    assert gcs.counters.refused["wrong_key"] == 1 and gcs.counters.dropped.total == 2
+    assert gcs.counters.dropped["truncated"] == 1, gcs.counters.dropped.nonzero()
     assert gcs.routes[1] == (ch, ("quadswarm/g", 1)) and 9 not in gcs.routes
     # garbage keys and oversized samples are counted and dropped before they reach a queue
     s = vlink._shared.session
@@ -125,17 +128,18 @@ def test_routing_by_key_stream_parsing_and_the_key_as_binding(pair):
     assert [m.get_type() for m, _ in rx1] == ["HEARTBEAT"]
     assert sorted(m.get_type() for m, _ in rx2) == ["COMMAND_LONG", "HEARTBEAT"]
     assert e1.counters.bad.total == 0 and e2.counters.bad.total == 0
-    # the vehicle side parses a stream too: a frame split over two samples is one frame, not two bad halves
+    # the vehicle side too: a sample that ends inside a frame (anyone can put on a vehicle's key) is a truncated
+    # datagram, and the ground station's next frame is not eaten by it
     frame = gcs.pack(gcs.mav.heartbeat_encode(6, 8, 0, 0, 4))
     tr.send(frame[:5], ("quadswarm/g", 1))
-    tr.send(frame[5:], ("quadswarm/g", 1))
+    tr.send(frame, ("quadswarm/g", 1))
     rx1.clear()
-    _wait(lambda: rx1.extend(e1.receive(0.0)) or rx1, "the split frame")
-    assert len(rx1) == 1 and e1.counters.bad["truncated"] == 0
+    _wait(lambda: rx1.extend(e1.receive(0.0)) or rx1, "the whole frame")
+    assert len(rx1) == 1 and e1.counters.bad["truncated"] == 1
     # the endpoint sends to the one group address: one put per flush
     e1.send(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
     e1.flush(0.0)
-    assert v1.sent == 4
+    assert v1.sent == 5
 
 
 @pytest.mark.timeout(30)
