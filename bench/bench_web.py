@@ -221,7 +221,7 @@ def _paced(swarm, dt: float, seconds: float, out_fd: int) -> None:
 
 
 def real_time(n: int, rate_hz: float, seconds: float, page: str | None, telemetry_hz: float = 25.0,
-              lean: bool = True) -> dict:
+              lean: bool = True, view_hz: float | None = None) -> dict:
     """The GCS loop as swarm-gcs run turns it (event-driven, real wall clock) against N fake vehicles paced at
     wall time in their own process, with or without a page: vehicle-updates handled per second, GCS-thread CPU
     per vehicle-update, the command lag, and the page's updates per second.
@@ -230,13 +230,13 @@ def real_time(n: int, rate_hz: float, seconds: float, page: str | None, telemetr
     N = 250 over real time it overflows the GCS's socket and times out on a loaded machine); once the swarm
     flies, the process forks: the child steps the fake vehicles at wall time, the parent is the GCS."""
     r = fleet_load(n, rate_hz, 0, cpu_clock=time.thread_time, telemetry_hz=telemetry_hz, lean=lean,
-                   handover=lambda st, m, swarm, clock: _real_time(st, m, swarm, clock, seconds, page))
+                   handover=lambda st, m, swarm, clock: _real_time(st, m, swarm, clock, seconds, page, view_hz))
     r.setdefault("n", n)
     r["lean"] = lean
     return r
 
 
-def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None) -> dict:
+def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None, view_hz: float | None = None) -> dict:
     import numpy as np
 
     rate_hz = m.cfg.control_hz
@@ -255,7 +255,7 @@ def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None) -> d
     view = client = None
     try:
         if page is not None:
-            view = WebView(st, mission=lambda: m).start(out=lambda s: None)
+            view = WebView(st, mission=lambda: m, rate_hz=view_hz).start(out=lambda s: None)
             view.tick()
             client = _Client(page, view.server.url)
             srv0 = _thread_cpu_s(view)
@@ -319,6 +319,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--page-hz", type=float, default=30.0, help="snapshots per second published in the page-alone part")
     p.add_argument("--realtime-n", type=int, default=250, help="N of the real-time part (0: skip it)")
     p.add_argument("--realtime-s", type=float, default=10.0, help="wall seconds of each real-time run")
+    p.add_argument("--view-hz", type=float, default=None,
+                   help="the view's snapshot rate in the real-time part (default: the view's own, by fleet size)")
     p.add_argument("--realtime-before", action="store_true",
                    help="also run the real-time part with the ground station as before its lean loop (bench_gcs)")
     p.add_argument("--realtime-telemetry-hz", type=float, default=25.0,
@@ -368,7 +370,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.realtime_before:
             variants = [v for page in (None, args.client) for v in ((page, False), (page, True))]
         for page, lean in variants:
-            r = real_time(args.realtime_n, args.rate, args.realtime_s, page, args.realtime_telemetry_hz, lean)
+            r = real_time(args.realtime_n, args.rate, args.realtime_s, page, args.realtime_telemetry_hz, lean,
+                          args.view_hz)
             rt.append(r)
             print(json.dumps(r), flush=True)
         print(f"\nreal time, N = {args.realtime_n} fake vehicles in another process at {args.rate:g} Hz "

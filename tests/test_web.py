@@ -532,3 +532,49 @@ def test_tlog_reader_skips_and_counts_what_is_not_a_frame(tmp_path):
     assert main(["replay", str(tmp_path / "empty.tlog"), "--web", "0"]) == 2
     assert main(["replay", str(tmp_path / "missing.tlog"), "--web", "0"]) == 2
     assert main(["watch", "--web", "nope"]) == 2
+
+
+def test_view_builds_one_snapshot_per_period_whatever_the_turn_rate():
+    """The view's own wall-clock schedule (gcs.web.view.Pacer) on a fake clock, through WebView.tick with the
+    server not started: at most one snapshot per period, built on the first turn of it a page wants one in
+    (even when the page did not at the period's first turn), and none skipped while the loop turns at least
+    once a period, whether it turns 140 times a period or less often than once."""
+    from types import SimpleNamespace
+
+    from gcs.fleet import Fleet
+
+    wall = [0.0]
+    st = SimpleNamespace(fleet=Fleet(), on_message=[], wall=lambda: wall[0])
+    view = WebView(st, rate_hz=20.0)
+    srv = view.server
+    built: list[float] = []
+    srv.publish = lambda snap: (built.append(wall[0]), srv.slot.put(snap))
+
+    def turns(times, hungry=lambda t: True):
+        for t in times:
+            wall[0] = t
+            srv._hungry = {1} if hungry(t) else set()
+            view.tick()
+
+    turns(np.arange(0.0, 1.0, 0.00037))  # 135 turns a period: one snapshot in each of the 20 periods
+    assert len(built) == 20 and np.allclose(np.diff(built), 0.05, atol=0.001)
+    built.clear()
+    turns(np.arange(1.0, 3.0, 0.13))  # a turn less often than a period: one snapshot per turn
+    assert len(built) == 16
+    built.clear()
+    rng = np.random.default_rng(1)
+    ts = 3.0 + np.cumsum(rng.exponential(0.02, 500))
+    turns(ts)  # irregular turns: one snapshot in every period that had a turn
+    k = np.floor(np.array(built) / 0.05 + 1e-9)
+    assert len(set(k)) == len(k) == len(set(np.floor(ts / 0.05 + 1e-9)))
+    built.clear()
+    t0 = np.ceil(ts[-1] / 0.05) * 0.05
+    # the page takes the last one only late in each period: built then, not a period later
+    def phase(t):
+        return (t - t0) / 0.05 % 1.0
+
+    turns(t0 + np.arange(0.0, 1.0, 0.005), hungry=lambda t: phase(t) > 0.62)  # turns at phase 0.1, 0.2, ...
+    assert len(built) == 20 and all(0.65 < phase(t) < 0.75 for t in built)
+    built.clear()
+    turns(t0 + 1.0 + np.arange(0.0, 1.0, 0.005), hungry=lambda t: False)  # no page wants one: none
+    assert built == [] and view.errors == 0

@@ -120,8 +120,9 @@ class SnapshotBuilder:
         self._event_id = 0
         self._mission_seen: tuple[int, int] | None = None  # (id(mission), events consumed)
         self._lost: dict[int, bool] = {}
-        self._frames: dict[int, tuple[float, int]] = {}
-        self._rate: dict[int, float] = {}
+        self._rate_w0 = np.zeros(0)  # by slot: the wall time and frame count its rate window started at
+        self._rate_f0 = np.zeros(0)
+        self._rate = np.zeros(0)
         self._hist: list = []
         self._ref: tuple[object, int, np.ndarray | None] = (None, 0, None)
         self._mode_names: dict[tuple[int, int], str] = {}
@@ -181,7 +182,8 @@ class SnapshotBuilder:
         mission = self._mission()
         self._collect_events(mission)
         if mission is not None and mission.phase.value == "fly" and mission.plan is not None:
-            fe = [mission.form_err_m.get(f.sysid, math.nan) for f in mission.followers]
+            form_err = mission.form_err_m
+            fe = [form_err.get(f.sysid, math.nan) for f in mission.followers]
             fe = [e for e in fe if math.isfinite(e)]
             self._push_hist((self._now(), max(fe) if fe else math.nan, mission.lead_err_m))
 
@@ -194,24 +196,14 @@ class SnapshotBuilder:
         n = len(vs)
         pos = fleet.pos_ned_m[:n].copy()
         yaw = yaw_deg_of(fleet.q_wxyz[:n])
-        wall = st.wall()
-        rates = []
-        for v in vs:
-            prev = self._frames.get(v.sysid)
-            if prev is None:
-                self._frames[v.sysid] = (wall, v.frames)
-            elif wall - prev[0] >= RATE_WINDOW_S:
-                self._rate[v.sysid] = (v.frames - prev[1]) / (wall - prev[0])
-                self._frames[v.sysid] = (wall, v.frames)
-            rates.append(0.0 if v.lost else self._rate.get(v.sysid, math.nan))
-        modes = []
-        for v in vs:
-            key = (v.autopilot, v.custom_mode)
-            name = self._mode_names.get(key)
-            if name is None:
-                name = self._mode_names[key] = profile_for(v, 1.0, 1.0).mode_name(v)
-            modes.append(name)
-        last_seen = np.array([v.last_seen_t_s for v in vs], dtype=float)
+        # one pass over the vehicles' own fields, the rest on arrays by slot (by_slot only grows)
+        cols = [(v.sysid, v.autopilot, v.custom_mode, v.armed, v.battery_remaining_pct, v.lost, v.last_seen_t_s,
+                 v.frames) for v in vs]
+        sysid, autopilot, custom, armed, battery, lost, last_seen, frames = (
+            map(list, zip(*cols)) if n else ([] for _ in range(8)))
+        rates = self._rates(st.wall(), np.array(frames, dtype=float), np.array(lost, dtype=bool))
+        names = self._mode_names
+        modes = [names.get(key) or self._mode_name(v, key) for v, key in zip(vs, zip(autopilot, custom))]
         leader = None
         roles = [""] * n
         errs = [math.nan] * n
@@ -228,16 +220,17 @@ class SnapshotBuilder:
             part = {v.sysid for v in mission.participants}
             fol = {f.sysid for f in mission.followers}
             fly = mission.phase.value == "fly"
-            for i, v in enumerate(vs):
-                if v.sysid == leader:
+            form_err, dropped = mission.form_err_m, mission.dropped
+            for i, sid in enumerate(sysid):
+                if sid == leader:
                     roles[i] = "leader"
                     errs[i] = mission.lead_err_m if fly else math.nan
-                elif v.sysid in fol:
+                elif sid in fol:
                     roles[i] = "follower"
-                    errs[i] = mission.form_err_m.get(v.sysid, math.nan) if fly else math.nan
-                elif v.sysid in mission.dropped:
+                    errs[i] = form_err.get(sid, math.nan) if fly else math.nan
+                elif sid in dropped:
                     roles[i] = "dropped"
-                elif v.sysid in part:
+                elif sid in part:
                     roles[i] = "participant"
             if fly and mission.plan is not None:
                 slots = self._slots(mission, t_show)
@@ -246,12 +239,32 @@ class SnapshotBuilder:
                 self._obstacles = (mission.spec, _obstacles(mission.spec))
         return Snapshot(
             kind=self.kind, t_s=t_show, fleet_t_s=fleet.t_s, phase=phase, scenario=scenario, leader=leader,
-            sysid=[v.sysid for v in vs], pos_ned_m=pos, yaw_deg=yaw,
-            autopilot=[self._autopilot(v.autopilot) for v in vs], mode=modes, armed=[v.armed for v in vs],
-            battery_pct=[v.battery_remaining_pct for v in vs], link_age_s=fleet.t_s - last_seen, rate_hz=rates,
-            err_m=errs, role=roles, lost=[v.lost for v in vs], slots_ned_m=slots, ref_version=self._ref[1],
+            sysid=sysid, pos_ned_m=pos, yaw_deg=yaw, autopilot=[self._autopilot(a) for a in autopilot], mode=modes,
+            armed=armed, battery_pct=battery, link_age_s=fleet.t_s - np.array(last_seen, dtype=float),
+            rate_hz=rates, err_m=errs, role=roles, lost=lost, slots_ned_m=slots, ref_version=self._ref[1],
             ref_path_ne_m=self._ref[2], obstacles=self._obstacles[1], events=tuple(self.events)[-EVENTS_SENT:],
             hist=self._hist, hist_len=len(self._hist), extra=dict(extra or {}))
+
+    def _rates(self, wall: float, frames: np.ndarray, lost: np.ndarray) -> np.ndarray:
+        """Each vehicle's frames per second of wall time, over windows of at least RATE_WINDOW_S (NaN until its
+        first window ends; 0 when lost), by slot."""
+        n = len(frames)
+        if len(self._rate_w0) < n:  # new vehicles: their first window starts now
+            grow = n - len(self._rate_w0)
+            self._rate_w0 = np.concatenate((self._rate_w0, np.full(grow, wall)))
+            self._rate_f0 = np.concatenate((self._rate_f0, frames[-grow:]))
+            self._rate = np.concatenate((self._rate, np.full(grow, math.nan)))
+        dt = wall - self._rate_w0
+        due = dt >= RATE_WINDOW_S
+        if due.any():
+            self._rate[due] = (frames[due] - self._rate_f0[due]) / dt[due]
+            self._rate_w0[due] = wall
+            self._rate_f0[due] = frames[due]
+        return np.where(lost, 0.0, self._rate)
+
+    def _mode_name(self, v, key: tuple[int, int]) -> str:
+        name = self._mode_names[key] = profile_for(v, 1.0, 1.0).mode_name(v)
+        return name
 
     def _autopilot(self, code: int) -> str:
         name = self._autopilots.get(code)

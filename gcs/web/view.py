@@ -1,10 +1,14 @@
 """The web view of a running ground station: a snapshot builder, the server, and the page's commands.
 
-`WebView.tick()` is the one hook in the GCS's event loop (swarm-gcs run, console, watch): `rate_hz` times a
-second of wall time (20; 12 above 100 vehicles, where each snapshot costs more) it samples the event log and
-the error history and, when a page waits for one (none open, or all still busy drawing the last: none built),
-builds a snapshot and puts it in the server's latest-value slot, and it runs the commands the page sent (they were queued by the server thread; here they run on the GCS thread, the only one
-that touches the station).  It never blocks: no lock, no socket, no wait.
+`WebView.tick()` is the one hook in the GCS's event loop (swarm-gcs run, console, watch).  The view keeps its
+own wall-clock schedule (`Pacer`): `rate_hz` periods a second (20; 12 above 100 vehicles, where each snapshot
+costs the server more to send), phase-locked to the wall clock.  On the first loop turn of each period it
+samples the event log and the error history; on the first turn of that period in which a page waits for a
+snapshot (it has taken the last), it builds one and puts it in the server's latest-value slot: one snapshot per
+period at most, whatever the loop's turn rate, and none built with no page open.  A period in which no turn comes
+(a stalled loop) is skipped, never made up for by a burst.  It also runs the commands the page sent (queued by
+the server thread; here they run on the GCS thread, the only one that touches the station).  It never blocks: no
+lock, no socket, no wait.
 
 Commands (only with the token printed at start; `watch` and `replay` have none):
 
@@ -14,6 +18,7 @@ Commands (only with the token printed at start; `watch` and `replay` have none):
 """
 from __future__ import annotations
 
+import math
 import secrets
 import sys
 from collections.abc import Callable
@@ -29,18 +34,45 @@ LARGE_FLEET_RATE_HZ = 12.0  # above LARGE_FLEET vehicles: a snapshot costs ~1 ms
 MAX_ERRORS = 20
 
 
+class Pacer:
+    """One snapshot per period of wall time at most, from the first turn of the period a page wants one in.
+
+    `turn(wall)` at every loop turn: True on the first turn of a new period (the periods are the wall clock's
+    multiples of `period_s`, so the rate holds whatever the turns' rate or phase; after a stall the next turn
+    starts one new period, not a burst of the ones missed).  `may_build()`: no snapshot built yet in this period;
+    `built()` says one was."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self._next_s = -math.inf
+        self._built = True
+
+    def turn(self, wall_s: float) -> bool:
+        if wall_s < self._next_s:
+            return False
+        self._next_s = (math.floor(wall_s / self.period_s) + 1.0) * self.period_s
+        self._built = False
+        return True
+
+    def may_build(self) -> bool:
+        return not self._built
+
+    def built(self) -> None:
+        self._built = True
+
+
 class WebView:
     def __init__(self, station, *, host: str = "127.0.0.1", port: int = 0,
                  mission: Callable[[], object] | None = None, kind: str = "live", commands: bool = True,
-                 rate_hz: float = DEFAULT_RATE_HZ, token: str | None = None, wall_clock=None) -> None:
+                 rate_hz: float | None = None, token: str | None = None, wall_clock=None) -> None:
         self.st = station
         self._wall = wall_clock or station.wall  # what paces the snapshots (the station's wall clock)
         self._mission = mission or (lambda: None)
         self.builder = SnapshotBuilder(station, self._mission, kind=kind)
         self.token = (token or secrets.token_urlsafe(12)) if commands else None
-        self.server = WebServer(host, port, encode=Encoder(), token=self.token, rate_hz=rate_hz)
-        self.period_s = 1.0 / rate_hz
-        self._next_wall = -1e18
+        self.rate_hz = rate_hz  # None: DEFAULT_RATE_HZ, LARGE_FLEET_RATE_HZ above LARGE_FLEET vehicles
+        self.server = WebServer(host, port, encode=Encoder(), token=self.token, rate_hz=rate_hz or DEFAULT_RATE_HZ)
+        self.pacer = Pacer(1.0 / (rate_hz or DEFAULT_RATE_HZ))
         self._refused_seen = 0
         self._seq = 0
         self.snapshots = 0
@@ -84,17 +116,16 @@ class WebView:
         if refused != self._refused_seen:
             self.builder.event("refusal", f"web: {refused - self._refused_seen} command(s) refused (no token)")
             self._refused_seen = refused
-        wall = self._wall()
-        if wall >= self._next_wall:
-            # in phase (20 Hz on average whatever the loop's turn rate), never bursting after a stall
-            period = self.period_s if len(self.st.fleet.by_slot) <= LARGE_FLEET else max(
-                self.period_s, 1.0 / LARGE_FLEET_RATE_HZ)
-            due = self._next_wall + period
-            self._next_wall = due if due > wall else wall + period
+        pacer = self.pacer
+        if self.rate_hz is None:
+            large = len(self.st.fleet.by_slot) > LARGE_FLEET
+            pacer.period_s = 1.0 / (LARGE_FLEET_RATE_HZ if large else DEFAULT_RATE_HZ)
+        if pacer.turn(self._wall()):
             self.builder.sample()
-            if srv.wants_snapshot() or srv.slot.get()[1] is None:  # (the first: for a page still loading)
-                srv.publish(self.builder.build())
-                self.snapshots += 1
+        if pacer.may_build() and (srv.wants_snapshot() or srv.slot.get()[1] is None):  # (None: a page loading)
+            pacer.built()
+            srv.publish(self.builder.build())
+            self.snapshots += 1
 
     def busy(self) -> bool:
         """A command's procedure still runs (swarm-gcs run keeps polling for it after the mission ends)."""
