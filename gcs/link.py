@@ -395,40 +395,55 @@ def _hot_entry(name: str) -> tuple:
     return layout.width, cls, name, fixed
 
 
-_HOT = {BATCH_LAYOUTS[name].msgid: _hot_entry(name) for name in BATCH_DECODED}
+HOT_MESSAGES = BATCH_DECODED + ("ATTITUDE", "GLOBAL_POSITION_INT", "ATTITUDE_TARGET")
+"""The messages `decode_batch` decodes in one batch: the batch codec's own four and the three others every
+vehicle streams at 10-50 Hz (swarm-sitl, ArduPilot and PX4 alike: ATTITUDE and GLOBAL_POSITION_INT in their
+default streams, ATTITUDE_TARGET the echo the latency estimate reads)."""
+_HOT = {BATCH_LAYOUTS[name].msgid: _hot_entry(name) for name in HOT_MESSAGES}
 
 
 def _hot_frames(data: bytes) -> list[tuple[int, int, int]] | None:
-    """(start, msgid, end) of every frame of a datagram that holds nothing but whole hot frames (unsigned MAVLink 2
-    frames of the batch codec's DECODED messages, no longer than their message, back to back from its first byte
-    to its last); None for any other datagram (empty, oversize, garbage, cut, signed, MAVLink 1, another
-    message).  Reads the headers only: the CRCs are the batch's."""
+    """(start, msgid, end) of every frame of a datagram of whole unsigned MAVLink 2 frames back to back from its
+    first byte to its last, at least one of them hot (a `HOT_MESSAGES` frame no longer than its message); msgid
+    is -1 for a frame of another message, which pymavlink decodes.  None for any other datagram (empty,
+    oversize, garbage, cut, signed, MAVLink 1, nothing hot).  Reads the headers only: the CRCs are the batch's
+    and pymavlink's."""
     n = len(data)
     if not 0 < n <= MAX_DATAGRAM_BYTES:
         return None
     out = []
     i = 0
     hot = _HOT
+    any_hot = False
     while i < n:
         if n - i < 12 or data[i] != 0xFD or data[i + 2] or data[i + 3]:
             return None
         msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
         h = hot.get(msgid)
         end = i + 12 + data[i + 1]
-        if h is None or data[i + 1] > h[0] or end > n:
+        if end > n:
             return None
+        if h is None or data[i + 1] > h[0]:
+            msgid = -1
+        else:
+            any_hot = True
         out.append((i, msgid, end))
         i = end
-    return out
+    return out if any_hot else None
 
 
-def decode_batch(datagrams: list[bytes]) -> list[list[mavlink.MAVLink_message] | None]:
-    """The frames of each datagram that holds nothing but hot frames whose CRCs check, decoded together by
+def decode_batch(datagrams: list[bytes], parser: mavlink.MAVLink | None = None
+                 ) -> list[list[mavlink.MAVLink_message] | None]:
+    """The frames of each datagram of whole frames with a hot one among them, the hot ones decoded together by
     link.batch_codec into the very pymavlink message objects (class, fields, header, CRC, frame bytes) that
-    `decode_datagram` makes of them; None for every other datagram, which the caller decodes with
-    `decode_datagram` (so every fault is found, named and counted by the one decoder as before:
-    tests/test_gcs_link.py proves the two agree on hostile datagrams)."""
+    `decode_datagram` makes of them, the others (with `parser`; without it such a datagram is not taken) by
+    `decode_datagram` one frame at a time, in their order; None for every other datagram, and for one with a
+    CRC or any other fault in any frame, which the caller decodes whole with `decode_datagram` (so every fault
+    is found, named and counted by the one decoder as before: tests/test_fuzz_gcs.py proves the two agree on
+    hostile datagrams)."""
     frames = [_hot_frames(d) for d in datagrams]
+    if parser is None:
+        frames = [None if fr is None or any(msgid < 0 for _, msgid, _ in fr) else fr for fr in frames]
     starts: dict[int, list[int]] = {}
     parts = []
     base = 0
@@ -436,6 +451,8 @@ def decode_batch(datagrams: list[bytes]) -> list[list[mavlink.MAVLink_message] |
         if fr is None:
             continue
         for a, msgid, _ in fr:
+            if msgid < 0:
+                continue
             lst = starts.get(msgid)
             if lst is None:
                 lst = starts[msgid] = []
@@ -463,6 +480,14 @@ def decode_batch(datagrams: list[bytes]) -> list[list[mavlink.MAVLink_message] |
             continue
         msgs = []
         for a, msgid, end in fr:
+            if msgid < 0:  # another message: pymavlink's, one frame; a fault sends the datagram whole to it
+                if msgs is not None:
+                    one, fault = decode_datagram(parser, d[a:end])
+                    if fault is None and len(one) == 1:
+                        msgs.append(one[0])
+                    else:
+                        msgs = None
+                continue
             if good and base + a not in good[msgid]:
                 msgs = None  # a bad CRC: pymavlink decodes it, and counts the fault (its good frames consumed here)
                 continue
@@ -759,7 +784,7 @@ class GcsLink:
             if left <= 0 and not self.backlog:
                 self.backlog = True
                 self._first_channel = (first + j + 1) % len(chans)
-            batch = (decode_batch([d for d, _ in got]) if batch_min is not None and ch.datagram
+            batch = (decode_batch([d for d, _ in got], self._datagram_parser) if batch_min is not None and ch.datagram
                      and len(got) >= batch_min else None)
             for k, (data, addr) in enumerate(got):
                 msgs = batch[k] if batch is not None else None

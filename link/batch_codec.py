@@ -125,6 +125,8 @@ class Layout:
 LAYOUTS: dict[str, Layout] = {name: Layout.of(name) for name in ENCODED}
 _BY_MSGID: dict[int, Layout] = {LAYOUTS[name].msgid: LAYOUTS[name] for name in DECODED}
 _WIDTH_BY_MSGID: dict[int, int] = {msgid: layout.width for msgid, layout in _BY_MSGID.items()}
+_ANY_BY_MSGID: dict[int, Layout] = {layout.msgid: layout for layout in LAYOUTS.values()}
+"""decode_at's layouts: any ENCODED message whose frames the caller found (decode_buffer finds DECODED's)."""
 
 
 def _truncated_lengths(payload: np.ndarray) -> np.ndarray:
@@ -293,7 +295,7 @@ def decode_buffer(buf: bytes) -> Decoded:
 
 def decode_at(buf: bytes, starts: dict[int, list[int]], *, rest: bool = True) -> Decoded:
     """Decode the hot frames that start at the given offsets of `buf` (by message id, each list ascending; the
-    caller has checked each header: unsigned MAVLink 2, a hot message id, a payload no longer than the message's,
+    caller has checked each header: unsigned MAVLink 2, an ENCODED message's id, a payload no longer than its,
     the frame inside `buf`).  Frames whose CRC fails are counted in `bad_crc` and left in `rest` (with
     rest=False, `rest` is not computed: empty)."""
     arr = np.frombuffer(buf, dtype=np.uint8)
@@ -301,7 +303,7 @@ def decode_at(buf: bytes, starts: dict[int, list[int]], *, rest: bool = True) ->
     bad = 0
     spans = []
     for msgid, lst in starts.items():
-        layout = _BY_MSGID[msgid]
+        layout = _ANY_BY_MSGID[msgid]
         rec, ends, n_bad = _decode_group(buf, arr, np.asarray(lst, dtype=np.int64), layout)
         messages[layout.name] = rec
         bad += n_bad

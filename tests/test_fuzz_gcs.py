@@ -180,15 +180,19 @@ def test_any_datagrams_decode_without_raising_and_every_one_is_accounted_for(dat
     st.close()
 
 
-_HOT_VALID = FrameSource(VEHICLE_MESSAGES[:3] + [
+_HOT_VALID = FrameSource(VEHICLE_MESSAGES[:5] + [VEHICLE_MESSAGES[11]] + [
     lambda r, e: e.servo_output_raw_encode(r.randrange(2**32), r.randrange(256), *[r.randrange(65536) for _ in range(8)]),
-    lambda r, e: e.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)])
+    lambda r, e: e.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4),
+    VEHICLE_MESSAGES[6], VEHICLE_MESSAGES[12], VEHICLE_MESSAGES[13]])
+"""gcs.link.HOT_MESSAGES (HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE_QUATERNION, ATTITUDE, ATTITUDE_TARGET,
+GLOBAL_POSITION_INT, SERVO_OUTPUT_RAW) and three others (COMMAND_ACK, EXTENDED_SYS_STATE, SYSTEM_TIME) that share
+a datagram with them (pymavlink's part of the batch)."""
 
 
 @st_.composite
 def _hot_datagram(draw):
-    """A datagram of the batch decoder's hot frames (HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE_QUATERNION,
-    SERVO_OUTPUT_RAW; vehicles 1-3 mostly, hostile values), whole, or flipped, cut, or joined to other bytes."""
+    """A datagram of the batch decoder's hot frames and others beside them (_HOT_VALID; vehicles 1-3 mostly,
+    hostile values), whole, or flipped, cut, or joined to other bytes."""
     rng = random.Random(draw(st_.integers(0, 2**32 - 1)))
     frames = [_HOT_VALID.frame(rng, draw(st_.sampled_from((1, 2, 3, 3, 255, 7))), draw(st_.sampled_from((1, 1, 0))))
               for _ in range(draw(st_.integers(1, 4)))]
