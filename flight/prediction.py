@@ -87,6 +87,16 @@ class LatencyEstimator:
         self.tau_s = 0.0
 
 
+def commanded_acc_ned_m_s2(q_wxyz: np.ndarray, thrust_n: np.ndarray, mass_kg: float,
+                           gravity_m_s2: float) -> np.ndarray:
+    """(..., 3) the acceleration (NED, m/s^2) attitude targets q_wxyz (..., 4) with collective thrusts
+    thrust_n (...) ask for: the thrust along body -z, rotated into NED, plus gravity (the same numbers for one
+    command or a fleet's: each row on its own)."""
+    f = -thrust_n / mass_kg
+    body = np.stack((np.zeros_like(f), np.zeros_like(f), f), axis=-1)
+    return quat.rotate(q_wxyz, body) + np.array([0.0, 0.0, gravity_m_s2])
+
+
 @dataclasses.dataclass
 class CommandHistory:
     """The commands sent to one vehicle: (sample time, commanded acceleration NED), oldest first."""
@@ -100,8 +110,11 @@ class CommandHistory:
         self._acc: collections.deque = collections.deque()
 
     def sent(self, t_sample_s: float, q_wxyz, thrust_n: float) -> None:
-        acc = quat.rotate(np.asarray(q_wxyz, float), np.array([0.0, 0.0, -float(thrust_n) / self.mass_kg]))
-        acc = acc + np.array([0.0, 0.0, self.gravity_m_s2])
+        self.record(t_sample_s, commanded_acc_ned_m_s2(np.asarray(q_wxyz, float), np.asarray(float(thrust_n)),
+                                                       self.mass_kg, self.gravity_m_s2))
+
+    def record(self, t_sample_s: float, acc: np.ndarray) -> None:
+        """A command sent, as the acceleration it asks for (`commanded_acc_ned_m_s2`)."""
         self._t.append(float(t_sample_s))
         self._acc.append(acc)
         while self._t and self._t[0] < t_sample_s - self.keep_s:

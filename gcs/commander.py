@@ -86,6 +86,9 @@ class Commander:
         self.batch_min_setpoints: int | None = BATCH_MIN_SETPOINTS
         """The batch encode's threshold (None: pymavlink for every setpoint)."""
         self._pending: list[tuple] | None = None  # this turn's setpoints' fields, while batching
+        self._uncontrolled_rows: dict[int, tuple] = {}
+        """slot -> what `_uncontrolled` found of that vehicle this turn (cleared each turn and when it is
+        commanded: it reads the fleet, which a turn does not change, and the vehicle's own commands)."""
 
     def airborne(self, v: Vehicle) -> bool:
         """Armed and above its home (or, with no position, not reported on the ground): never idle thrust."""
@@ -106,6 +109,7 @@ class Commander:
         formation flight (else idle or hold); `on_back(v)` for an airborne participant out of the formation.
         With many fresh slots on an unsigned link, the setpoints leave together at the end, in the order they
         were computed, encoded in one batch (`BATCH_MIN_SETPOINTS`)."""
+        self._uncontrolled_rows.clear()
         n = self.batch_min_setpoints
         if n is not None and len(fresh) >= n and self.st.link.batch_send_ok:
             self._pending = []
@@ -170,24 +174,38 @@ class Commander:
 
     # ---- the commands ----------------------------------------------------------------------------
     def _send(self, v: Vehicle, t_fleet_s: float, q_wxyz, thrust_n: float) -> None:
-        prof = self.profiles[v.sysid]
-        tb = int(round((t_fleet_s + (v.clock_offset_s or 0.0)) * 1000.0))
-        fields = prof.attitude_target_fields(v, tb, q_wxyz, float(prof.thrust_normalised(thrust_n)))
-        if self._pending is not None:
-            self._pending.append(fields)
-        else:
-            self.st.link.send(self.st.mav.set_attitude_target_encode(*fields), v.sysid)
-        q = fields[4]
-        self.commands_sent += 1
-        self.comp.sent(v.sysid, t_fleet_s, q, thrust_n)
-        w = self.watch.get(v.sysid)
-        if w is None:
-            w = self.watch[v.sysid] = AttitudeWatch()
-        w.commanded(t_fleet_s, q)
-        if self.rec is not None and self._flying:
-            # how far the fleet's clock had run past the sample when its command left: the GCS's lag in
-            # the vehicles' time (grows when the SITL runs faster than the GCS can follow)
-            self.rec.latency_s.append(self.st.fleet.t_s - t_fleet_s)
+        self._send_many([v], [t_fleet_s], [q_wxyz], [thrust_n])
+
+    def _send_many(self, vehicles: list[Vehicle], t_fleet_s, q_wxyz, thrust_n) -> None:
+        """One SET_ATTITUDE_TARGET to each vehicle (its sample time, attitude target, collective thrust), in order;
+        the latency compensation's bookkeeping of the batch in one call."""
+        sent_q, sent_t, sent_thrust = [], [], []
+        pending = self._pending
+        rec = self.rec if self._flying else None
+        t_now = self.st.fleet.t_s
+        for v, t, q, thrust in zip(vehicles, t_fleet_s, q_wxyz, thrust_n):
+            prof = self.profiles[v.sysid]
+            tb = int(round((t + (v.clock_offset_s or 0.0)) * 1000.0))
+            fields = prof.attitude_target_fields(v, tb, q, float(prof.thrust_normalised(thrust)))
+            if pending is not None:
+                pending.append(fields)
+            else:
+                self.st.link.send(self.st.mav.set_attitude_target_encode(*fields), v.sysid)
+            q = fields[4]
+            self._uncontrolled_rows.pop(v.slot, None)
+            self.commands_sent += 1
+            sent_q.append(q)
+            sent_t.append(t)
+            sent_thrust.append(thrust)
+            w = self.watch.get(v.sysid)
+            if w is None:
+                w = self.watch[v.sysid] = AttitudeWatch()
+            w.commanded(t, q)
+            if rec is not None:
+                # how far the fleet's clock had run past the sample when its command left: the GCS's lag in
+                # the vehicles' time (grows when the SITL runs faster than the GCS can follow)
+                rec.latency_s.append(t_now - t)
+        self.comp.sent_many([v.sysid for v in vehicles], sent_t, sent_q, sent_thrust)
 
     def _idle(self, v: Vehicle, t_fleet_s: float) -> None:
         """Level at the current heading; zero thrust, or a spin-up idle (IDLE_THRUST_FRACTION) when armed,
@@ -266,9 +284,9 @@ class Commander:
                                        sref, scene=self._safety_scene(t, fs))
             self._note_safety(t, [fol[j] for j in g])
             err = np.linalg.norm(out.error_frd_m, axis=1)
-            for n_, j in enumerate(g):
-                v = fol[j]
-                self._send(v, t_b[j], sp.q_wxyz[n_], sp.thrust_n[n_])
+            vs = [fol[j] for j in g]
+            self._send_many(vs, t_b[g], sp.q_wxyz, sp.thrust_n)
+            for n_, v in enumerate(vs):
                 self.form_err_m[v.sysid] = float(err[n_])
 
     def forget(self, sysid: int) -> None:
@@ -294,15 +312,20 @@ class Commander:
         # a member whose latest sample is older than cross_domain_stale_s (the bound on a sample's lag behind the
         # fleet time) has fallen silent (not yet lost): an obstacle flown by its failsafe like a lost one, not a
         # vehicle carried on at its last velocity; a sample only late by the link's jitter keeps it a member
-        flying = [v.slot for v in ([fm.leader] if fm.leader is not None else []) + fm.followers
-                  if not v.lost and t_s - fleet.pos_t_s[v.slot] <= self.cross_domain_stale_s]
-        flying += [s for s in slots if s not in flying]
+        members = np.array([v.slot for v in ([fm.leader] if fm.leader is not None else []) + fm.followers
+                            if not v.lost], dtype=int)
+        flying = members[t_s - fleet.pos_t_s[members] <= self.cross_domain_stale_s].tolist()
+        row_of = {s: k for k, s in enumerate(flying)}
+        for s in slots:
+            if s not in row_of:
+                row_of[s] = len(flying)
+                flying.append(s)
         idx = np.array(flying, dtype=int)
         dt = (t_s - fleet.pos_t_s[idx])[:, None]
         pos = fleet.pos_ned_m[idx] + fleet.vel_ned_m_s[idx] * np.where(np.isfinite(dt), dt, 0.0)
-        other = np.array(sorted(v.slot for v in fleet.vehicles.values() if v.slot not in set(flying)), dtype=int)
+        other = np.array(sorted(v.slot for v in fleet.vehicles.values() if v.slot not in row_of), dtype=int)
         others = self._uncontrolled(other, t_s)
-        rows = np.array([flying.index(s) for s in slots], dtype=int)
+        rows = np.array([row_of[s] for s in slots], dtype=int)
         delay = self._link_delay_s(slots) + max(fleet.t_s - t_s, 0.0)
         return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others, delay)
 
@@ -322,6 +345,11 @@ class Commander:
         COM_OF_LOSS_T); then ArduPilot levels and keeps its speed until its GCS failsafe (FS_GCS_TIMEOUT) lands it,
         PX4 holds (brakes) at once.  A vehicle not ours: no acceleration, its speed kept `lost_carry_s`."""
         fleet = self.st.fleet
+        age = t_s - fleet.pos_t_s[slots]
+        if not len(slots):  # nothing uncontrolled: the arrays as the loop below would leave them, empty
+            z = np.zeros(0)
+            return UncontrolledVehicles(fleet.pos_ned_m[slots], fleet.vel_ned_m_s[slots], age, np.zeros((0, 3)),
+                                        z, z.copy(), z.copy(), z.copy(), fleet.origin_ned_m[slots, 2])
         by_slot = fleet.by_slot
         carry = self.ctrl.safety.config.lost_carry_s
         acc = held_acceleration_ned_m_s2(fleet.target_q_wxyz[slots], self.ctrl.safety.config.gravity_m_s2)
@@ -329,29 +357,34 @@ class Commander:
         land = np.zeros(len(slots))  # a vehicle not ours may land at any time
         for k, s in enumerate(slots):
             v = by_slot[s]
+            known = self._uncontrolled_rows.get(s)  # this turn's (the fleet and its commands unchanged since)
+            if known is not None:
+                acc[k], hold[k], coast[k], spread[k], land[k] = known
+                continue
             prof = self.profiles.get(v.sysid)
             if prof is None or not math.isfinite(fleet.pos_t_s[s]):
                 acc[k] = 0.0
-                continue
-            hist = self.comp.history.get(v.sysid)
-            last = hist.segments(float(fleet.pos_t_s[s]), 0.0, 1e-9) if hist is not None else []
-            if last:  # the command made for its last sample: the latest it can have flown (not its echo, older)
-                acc[k] = last[0][1]
-            elif not math.isfinite(fleet.target_t_s[s]):
-                acc[k] = 0.0
-            acc[k, 2] = 0.0  # the failsafes hold its height
-            t_a = _param_or(prof, v, *SETPOINT_TIMEOUT[prof.name])
-            hold[k] = t_a
-            gcs_loss = prof.gcs_loss_timeout_s if math.isfinite(prof.gcs_loss_timeout_s) else math.inf
-            hb = self.st.heartbeat_period_s or 0.0
-            if prof.name == "ArduPilot":  # its GCS failsafe counts from the last of our HEARTBEATs it heard
-                coast[k] = max(t_a, gcs_loss)
-                spread[k] = hb
-                land[k] = max(gcs_loss - hb, 0.0)
-            else:  # PX4: HOLD, then LAND QS_OFL_LAND_T later, or its GCS failsafe's LAND if that comes first
-                coast[k] = t_a
-                land[k] = max(min(t_a + _param_or(prof, v, "QS_OFL_LAND_T", 5.0), gcs_loss - hb), 0.0)
-        return UncontrolledVehicles(fleet.pos_ned_m[slots], fleet.vel_ned_m_s[slots], t_s - fleet.pos_t_s[slots],
+            else:
+                hist = self.comp.history.get(v.sysid)
+                last = hist.segments(float(fleet.pos_t_s[s]), 0.0, 1e-9) if hist is not None else []
+                if last:  # the command made for its last sample: the latest it can have flown (not its echo, older)
+                    acc[k] = last[0][1]
+                elif not math.isfinite(fleet.target_t_s[s]):
+                    acc[k] = 0.0
+                acc[k, 2] = 0.0  # the failsafes hold its height
+                t_a = _param_or(prof, v, *SETPOINT_TIMEOUT[prof.name])
+                hold[k] = t_a
+                gcs_loss = prof.gcs_loss_timeout_s if math.isfinite(prof.gcs_loss_timeout_s) else math.inf
+                hb = self.st.heartbeat_period_s or 0.0
+                if prof.name == "ArduPilot":  # its GCS failsafe counts from the last of our HEARTBEATs it heard
+                    coast[k] = max(t_a, gcs_loss)
+                    spread[k] = hb
+                    land[k] = max(gcs_loss - hb, 0.0)
+                else:  # PX4: HOLD, then LAND QS_OFL_LAND_T later, or its GCS failsafe's LAND if that comes first
+                    coast[k] = t_a
+                    land[k] = max(min(t_a + _param_or(prof, v, "QS_OFL_LAND_T", 5.0), gcs_loss - hb), 0.0)
+            self._uncontrolled_rows[s] = (acc[k].copy(), hold[k], coast[k], spread[k], land[k])
+        return UncontrolledVehicles(fleet.pos_ned_m[slots], fleet.vel_ned_m_s[slots], age,
                                     acc, hold, coast, spread, land, fleet.origin_ned_m[slots, 2])
 
     def _note_safety(self, t_s: float, vehicles: list[Vehicle]) -> None:

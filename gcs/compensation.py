@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from flight.prediction import CommandHistory, LatencyEstimator, predict
+from flight.prediction import CommandHistory, LatencyEstimator, commanded_acc_ned_m_s2, predict
 from model.airframe import Airframe
 
 
@@ -43,15 +43,24 @@ class Compensation:
         self._bridged: dict[int, float] = {}
 
     def sent(self, sysid: int, t_s: float, q_wxyz, thrust_n: float) -> None:
-        if not self.enabled:
+        self.sent_many([sysid], [t_s], [q_wxyz], [thrust_n])
+
+    def sent_many(self, sysids: list[int], t_s: list[float], q_wxyz: list, thrust_n: list[float]) -> None:
+        """`sent` for a batch of commands (one to each of `sysids`), their accelerations computed together."""
+        if not self.enabled or not sysids:
             return
-        est = self.latency.get(sysid)
-        if est is None:
-            est = self.latency[sysid] = LatencyEstimator(command_period_s=self.period_s)
-            self.history[sysid] = CommandHistory(self.airframe.mass_kg, self.airframe.gravity_m_s2)
-        est.commanded(t_s, q_wxyz)
-        self.history[sysid].sent(t_s, q_wxyz, thrust_n)
-        self._sent_at[sysid] = t_s
+        af = self.airframe
+        acc = commanded_acc_ned_m_s2(np.array(q_wxyz, dtype=float), np.array(thrust_n, dtype=float), af.mass_kg,
+                                     af.gravity_m_s2)
+        latency, history, sent_at = self.latency, self.history, self._sent_at
+        for k, sysid in enumerate(sysids):
+            est = latency.get(sysid)
+            if est is None:
+                est = latency[sysid] = LatencyEstimator(command_period_s=self.period_s)
+                history[sysid] = CommandHistory(af.mass_kg, af.gravity_m_s2)
+            est.commanded(t_s[k], q_wxyz[k])
+            history[sysid].record(t_s[k], acc[k])
+            sent_at[sysid] = t_s[k]
 
     def _observe(self, fleet, v) -> None:
         est = self.latency.get(v.sysid)
