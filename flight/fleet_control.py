@@ -52,6 +52,8 @@ class SafetyScene:
     others: UncontrolledVehicles
     delay_s: float = 0.0
     """How much later than the states' time the commands act (the link's delay, added to the barrier's)."""
+    grounded: np.ndarray | None = None
+    """(N,) bool: on the ground or lifting off (below `SafetyConfig.ground_height_m`): never tilted by the filter."""
 
 
 @dataclasses.dataclass
@@ -83,7 +85,7 @@ class FleetController:
             self.last_changed = np.zeros(len(acc_ned_m_s2), dtype=bool)
             return acc_ned_m_s2
         out = self.safety.filter(scene.pos_ned_m, scene.vel_ned_m_s, acc_ned_m_s2, scene.rows, scene.others,
-                                 delay_s=scene.delay_s)
+                                 delay_s=scene.delay_s, grounded=scene.grounded)
         self.stats.updates += len(acc_ned_m_s2)
         self.stats.changed += int(out.changed.sum())
         if out.changed.any():

@@ -71,11 +71,16 @@ class SafetyConfig:
     sqrt(2 alpha (radius - D_s)) (about 4 m/s for two vehicles with the defaults)."""
     right_hand_acc_m_s2: float = 2.0
     """The sideways deadlock-breaking term added to a nominal command that violates a constraint."""
-    lost_growth_m_s: float = 1.0
-    """An uncontrolled vehicle's uncertainty radius grows this fast from its last report (what its predicted
-    failsafe flight, `UncontrolledVehicles`, leaves out: drag, the attitude loop, its own braking)..."""
     lost_growth_max_m: float = 0.1
-    """...up to this radius (docs/safety.md: the prediction's error, measured through the real firmware)."""
+    """An uncontrolled vehicle's uncertainty radius from its last report on (what its predicted failsafe flight,
+    `UncontrolledVehicles`, leaves out: drag, the attitude loop, its own braking; docs/safety.md: the prediction's
+    error, measured through the real firmware).  Whole from age 0, not grown to: a radius growing from each report
+    enters the barrier as a surface closing at its growth rate, and a vehicle heard at the control rate (every
+    report younger than the ramp) would look like one approaching at that rate for ever."""
+    ground_height_m: float = 0.3
+    """Below this height above its home (`filter(grounded=...)`, the ground station's take-off height) a vehicle
+    is on the ground or lifting off: the filter never tilts it, it only holds back its climb, and its neighbours
+    give way to it (docs/safety.md, grounded vehicles)."""
     lost_carry_s: float = 1.0
     """An uncontrolled vehicle whose failsafe is not known keeps its last velocity this long, then brakes."""
     lost_acc_uncertainty_m_s2: float = 0.01
@@ -101,8 +106,8 @@ class SafetyConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"safety {name} must be a positive number, got {v!r}")
-        for name in ("margin_m", "right_hand_acc_m_s2", "lost_growth_m_s", "lost_growth_max_m", "lost_carry_s",
-                     "lost_acc_uncertainty_m_s2"):
+        for name in ("margin_m", "right_hand_acc_m_s2", "lost_growth_max_m", "lost_carry_s",
+                     "lost_acc_uncertainty_m_s2", "ground_height_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"safety {name} must be >= 0, got {v!r}")
@@ -238,7 +243,7 @@ class SafetyFilter:
         uncertainty radii and their growth rates now.  From the last report (p0, v0) and age t: the acceleration a0
         held for t_a, the velocity then kept until the failsafe brakes it (at `lost_brake_m_s2`, to a stop) at
         t_c, or up to `coast_spread_s` earlier: the centre is the middle of the two flights, and the radius half
-        the distance between them plus the growth (`lost_growth_m_s`, up to `lost_growth_max_m`)."""
+        the distance between them plus `lost_growth_max_m`, and the held acceleration's uncertainty."""
         c = self.config
         age = np.maximum(np.asarray(others.age_s, float), 0.0)
         u = age.size
@@ -251,8 +256,8 @@ class SafetyFilter:
         p_early, v_early = self._fly(others, age, a0, t_a, np.maximum(t_c - np.maximum(spread, 0.0), t_a))
         pos, vel = 0.5 * (p_late + p_early), 0.5 * (v_late + v_early)
         apart = 0.5 * np.linalg.norm(p_late - p_early, axis=1)
-        radius = np.minimum(c.lost_growth_m_s * age, c.lost_growth_max_m)
-        growing = np.where(c.lost_growth_m_s * age < c.lost_growth_max_m, c.lost_growth_m_s, 0.0)
+        radius = np.full(u, c.lost_growth_max_m)
+        growing = np.zeros(u)
         # the held acceleration known to within da: off by da t while it is held, da t_a after, until it brakes
         da = c.lost_acc_uncertainty_m_s2
         held = np.minimum(age, t_a)
@@ -275,12 +280,19 @@ class SafetyFilter:
 
     def filter(self, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, acc_ned_m_s2: np.ndarray,
                rows: np.ndarray | None = None, others: UncontrolledVehicles | None = None, *,
-               delay_s: float = 0.0) -> SafetyOutput:
+               delay_s: float = 0.0, grounded: np.ndarray | None = None) -> SafetyOutput:
         """Filter the nominal commands `acc_ned_m_s2` (K, 3) of vehicles `rows` (K,) of the controlled fleet
         (pos, vel (N, 3): every vehicle the ground station commands, at the commands' time); `rows` None: all N.
         Neighbours are the other controlled vehicles (half of each pair's constraint), `others` and the
         static obstacles (the whole constraint).  `delay_s`: the commands act this much later than the states
-        given (a ground station's link), added to the barrier's reaction time."""
+        given (a ground station's link), added to the barrier's reaction time.
+
+        `grounded` (N,) bool: vehicles on the ground or lifting off (below `ground_height_m` above their home).
+        Such a vehicle is never tilted by the filter: its horizontal command stays the nominal's, bit for bit, and
+        it keeps its half of each constraint only by holding back its climb (down to no more than hover thrust);
+        a constraint it cannot keep that way (a neighbour level with it, an obstacle beside it) is its
+        neighbours': every vehicle that is not grounded takes the whole of its constraint with a grounded one,
+        as with an obstacle (docs/safety.md, grounded vehicles)."""
         c = self.config
         pos = np.asarray(pos_ned_m, float)
         vel = np.asarray(vel_ned_m_s, float)
@@ -292,6 +304,7 @@ class SafetyFilter:
         own, nrm_parts, dv_parts, ds_parts, al_parts, sh_parts, pt_parts = [], [], [], [], [], [], []
         a = c.brake_acc_m_s2
         fin = np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
+        on_ground = np.zeros(n_all, bool) if grounded is None else np.asarray(grounded, bool).reshape(n_all)
         ii, jj = self._pairs(pos, rows, fin)
         if ii.size:
             own.append(ii)
@@ -299,8 +312,11 @@ class SafetyFilter:
             nrm_parts.append(dp)
             dv_parts.append(vel[rows[ii]] - vel[jj])
             ds_parts.append(np.full(ii.size, c.d_s_m))
-            al_parts.append(np.full(ii.size, 2.0 * a))
-            sh_parts.append(np.full(ii.size, 0.5))
+            # a grounded neighbour cannot give way sideways: the other takes the whole constraint, as with an
+            # obstacle (its own braking only); between two vehicles in the air, or for the grounded one, half
+            give_way = on_ground[jj] & ~on_ground[rows[ii]]
+            al_parts.append(np.where(give_way, a, 2.0 * a))
+            sh_parts.append(np.where(give_way, 1.0, 0.5))
             pt_parts.append(np.ones(ii.size, bool))
         if others is not None and len(others.pos_ned_m):
             opos, ovel, orad, ogrow = self.predict(others)
@@ -359,6 +375,40 @@ class SafetyFilter:
         act = np.unique(owner[bad_rows])
         keep = np.isin(owner, act)
         owner, g, b, n = owner[keep], g[keep], b[keep], n[keep]
+        out = u0.copy()
+        changed = np.zeros(k, bool)
+        low = on_ground[rows[act]]  # grounded: no tilt, only its climb held back (`_climb_held`); the QP for the others
+        mine = low[np.searchsorted(act, owner)]
+        if low.any():
+            out[act[low]] = self._climb_held(u0[act[low]], act[low], owner[mine], g[mine], b[mine])
+            changed[act[low]] = (out[act[low]] != u0[act[low]]).any(axis=1)
+        if not low.all():
+            air = act[~low]
+            out[air] = self._solve(u0, air, owner[~mine], g[~mine], b[~mine], n[~mine], viol[keep][~mine])
+            changed[air] = True
+        change = np.linalg.norm(out - u0, axis=1)
+        return SafetyOutput(out, changed, change, n_constraints)
+
+    @staticmethod
+    def _climb_held(u0: np.ndarray, act: np.ndarray, owner: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Grounded vehicles `act` (sorted; nominal commands u0 (A, 3)): the horizontal command kept, and each row
+        g . u <= b kept by the vertical alone where it bounds the climb (g_z < 0: a neighbour above): u_z raised
+        to the largest of those bounds, never above max(u0_z, 0) (hover thrust: it waits on the ground, it is not
+        pressed into it).  Rows it cannot keep so (g_z >= 0) are its neighbours', who take them whole."""
+        u = u0.copy()
+        loc = np.searchsorted(act, owner)
+        gz = g[:, 2]
+        up = gz < -1e-9
+        bound = np.full(act.size, -np.inf)
+        rhs = b - g[:, 0] * u0[loc, 0] - g[:, 1] * u0[loc, 1]
+        np.maximum.at(bound, loc[up], rhs[up] / gz[up])
+        u[:, 2] = np.minimum(np.maximum(u0[:, 2], bound), np.maximum(u0[:, 2], 0.0))
+        return u
+
+    def _solve(self, u0: np.ndarray, act: np.ndarray, owner: np.ndarray, g: np.ndarray, b: np.ndarray,
+               n: np.ndarray, viol: np.ndarray) -> np.ndarray:
+        """The QP of the vehicles `act` (sorted) over their rows: the right-hand bias, never down, the tilt limit."""
+        c = self.config
         start = u0[act].copy()
         if c.right_hand_acc_m_s2 > 0.0:
             # the vehicle's right of its approach (-n): (n_e, -n_n); summed over its violated constraints
@@ -366,7 +416,7 @@ class SafetyFilter:
             hn = np.hypot(side[:, 0], side[:, 1])
             # weighted by how far the nominal breaks the row (full at 1 m/s^2), so the bias grows continuously
             # from zero: a step in the command would be a step in the attitude target
-            weight = np.clip(viol[keep] / 1.0, 0.0, 1.0)
+            weight = np.clip(viol / 1.0, 0.0, 1.0)
             side = side / np.maximum(hn, 1e-9)[:, None] * weight[:, None]
             loc = np.searchsorted(act, owner)
             push = np.zeros((act.size, 3))
@@ -384,13 +434,7 @@ class SafetyFilter:
         steep = h_norm > h_max
         if steep.any():
             u[steep, :2] *= (h_max[steep] / h_norm[steep])[:, None]
-        out = u0.copy()
-        out[act] = u
-        change = np.zeros(k)
-        change[act] = np.linalg.norm(u - u0[act], axis=1)
-        changed = np.zeros(k, bool)
-        changed[act] = True
-        return SafetyOutput(out, changed, change, n_constraints)
+        return u
 
     def _pairs(self, pos: np.ndarray, rows: np.ndarray, fin: np.ndarray):
         """(row index into `rows`, neighbour index into pos) for every neighbour within range."""

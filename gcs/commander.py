@@ -327,7 +327,8 @@ class Commander:
         others = self._uncontrolled(other, t_s)
         rows = np.array([row_of[s] for s in slots], dtype=int)
         delay = self._link_delay_s(slots) + max(fleet.t_s - t_s, 0.0)
-        return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others, delay)
+        grounded = -fleet.local_ned_m[idx, 2] < self.ctrl.safety.config.ground_height_m  # (nan: not known, not)
+        return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others, delay, grounded)
 
     def _link_delay_s(self, slots) -> float:
         """The filter's allowance for the link: the one given, or the largest latency measured (sample to the

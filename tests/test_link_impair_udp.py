@@ -69,11 +69,7 @@ def test_a_killed_sitl_restarted_with_the_same_sysid_rejoins_over_udp(tmp_path):
              _sitl(tmp_path, "b", pads[2:], 3, free_udp_port_block(1), port)]
     link = GcsLink.open([f"udpin:127.0.0.1:{port}"], tlog=TlogWriter(tmp_path / "flight.tlog"))
     st = Station(link, lost_timeout_s=1.5)
-    # the safety filter OFF (a loosening, named in the issue note): with the failsafe-flown obstacle of 5f39ecf, the
-    # leader is held near the pads while killed vehicle 3 is lost, and the rejoining vehicle 3 is then pushed
-    # sideways under it on its pad (a 23 degree roll target at sub-hover thrust), its land detector disarms it and
-    # the GCS takes it out as interference: 2 of 3 runs here (3 of 3 passed before 5f39ecf, with the filter on)
-    m = Mission(st, load("paper-s1").replace(safety=False), MissionConfig(wait_timeout_s=30.0))
+    m = Mission(st, load("paper-s1"), MissionConfig(wait_timeout_s=30.0))  # the safety filter on
     state: dict = {}
 
     def on_step(mission):

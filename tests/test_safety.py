@@ -126,9 +126,9 @@ def test_a_vehicle_stops_short_of_a_pillar_and_goes_round_it():
     assert np.abs(pos - goal).max() < 0.05  # the right-hand rule took it round
 
 
-def test_an_uncontrolled_vehicle_is_kept_clear_of_with_its_growing_uncertainty():
+def test_an_uncontrolled_vehicle_is_kept_clear_of_with_its_uncertainty():
     """A lost vehicle last seen hovering at (2, 0): a vehicle flying through its spot keeps r_safe plus the
-    uncertainty radius (growing from the report) from it."""
+    uncertainty radius from it."""
     cfg = SafetyConfig()
     filt = SafetyFilter(cfg)
     pos = np.array([[0.0, 0.0, -1.0]])
@@ -143,7 +143,7 @@ def test_an_uncontrolled_vehicle_is_kept_clear_of_with_its_growing_uncertainty()
         u = filt.filter(pos, vel, u0, others=others).acc_ned_m_s2
         vel = vel + u * 0.01
         pos = pos + vel * 0.01
-        radius = min(cfg.lost_growth_m_s * age, cfg.lost_growth_max_m)
+        radius = cfg.lost_growth_max_m
         worst = min(worst, float(np.linalg.norm(pos[0] - lost)) - radius)
     assert worst >= R_SAFE
 
@@ -181,6 +181,92 @@ def test_a_lost_vehicle_is_predicted_by_its_own_failsafe():
     far_up = lost(9.0)
     far_up.land_s = np.array([20.0])
     assert not filt.filter(below, zero, nominal, others=far_up).changed.any()  # 2.7 m below a hovering one
+
+
+def test_a_grounded_vehicle_under_a_descending_neighbour_is_not_tilted_and_the_neighbour_gives_way():
+    """Vehicle 0 on its pad, about to climb (with a sideways nominal), vehicle 1 above and beside it descending
+    towards it: both nominals break the barrier.  Grounded, vehicle 0 keeps its horizontal command bit for bit
+    and only its climb is held back (u_z raised to its half of the constraint's bound, at most hover thrust);
+    vehicle 1 takes the whole constraint, as with an obstacle (its own braking: the closed-form projection).
+    Not grounded (as before), vehicle 0 would be pushed sideways on its pad."""
+    cfg = SafetyConfig(right_hand_acc_m_s2=0.0)
+    filt = SafetyFilter(cfg)
+    pos = np.array([[0.0, 0.0, 0.0], [0.5, 0.3, -0.9]])
+    vel = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.8]])
+    u0 = np.array([[0.4, -0.3, -2.0], [0.0, 0.0, 0.0]])
+    out = filt.filter(pos, vel, u0, grounded=np.array([True, False]))
+    dp = pos[0] - pos[1]
+    d = np.linalg.norm(dp)
+    n = dp / d  # from vehicle 1 to vehicle 0
+    dv = vel[0] - vel[1]
+    closing = -(n @ dv)
+    tangential = (dv @ dv - closing ** 2) / d
+
+    def bound(alpha):
+        h = d - cfg.d_s_m - cfg.reaction_s * closing - closing ** 2 / (2 * alpha)
+        return (cfg.gamma_s * h - closing) / (cfg.reaction_s + closing / alpha) + tangential
+
+    half, whole = 0.5 * bound(2 * cfg.brake_acc_m_s2), bound(cfg.brake_acc_m_s2)
+    assert -n @ u0[0] > half and n @ u0[1] > whole  # both nominals break it
+    assert out.changed.all()
+    assert out.acc_ned_m_s2[0, 0] == u0[0, 0] and out.acc_ned_m_s2[0, 1] == u0[0, 1]  # no tilt from the filter
+    climb = (half + n[0] * u0[0, 0] + n[1] * u0[0, 1]) / -n[2]  # -n . u <= half by u_z alone
+    assert out.acc_ned_m_s2[0, 2] == pytest.approx(min(max(u0[0, 2], climb), 0.0))
+    assert u0[0, 2] < out.acc_ned_m_s2[0, 2] <= 0.0  # the climb held back, never pressed into the ground
+    g = n  # vehicle 1's row: -n1 . u <= whole, n1 = -n
+    np.testing.assert_allclose(out.acc_ned_m_s2[1], u0[1] - max(0.0, g @ u0[1] - whole) * g, atol=1e-9)
+    before = filt.filter(pos, vel, u0)  # nobody grounded: vehicle 0 pushed sideways on its pad
+    assert np.abs(before.acc_ned_m_s2[0, :2] - u0[0, :2]).max() > 0.1
+
+
+def test_a_vehicle_heard_on_its_pad_does_not_push_a_hovering_neighbour():
+    """A vehicle the ground station does not command, heard at the control rate on its pad (every report 10 ms
+    old), 1.28 m below and beside a hovering one at rest: its uncertainty radius is whole from its report on,
+    not grown towards the neighbour at 1 m/s (which made a barrier push the hoverer 2.3 m/s^2 away)."""
+    cfg = SafetyConfig()
+    filt = SafetyFilter(cfg)
+    heard = UncontrolledVehicles(np.zeros((1, 3)), np.zeros((1, 3)), np.array([0.01]))
+    _, _, radius, growing = filt.predict(heard)
+    assert radius[0] == cfg.lost_growth_max_m and growing[0] == 0.0
+    u0 = np.zeros((1, 3))
+    out = filt.filter(np.array([[0.69, -0.4, -1.0]]), np.zeros((1, 3)), u0, others=heard)
+    assert out.constraints == 1 and not out.changed.any() and out.acc_ned_m_s2 is u0
+
+
+def test_a_rejoined_vehicle_is_a_member_of_the_scene_never_its_own_ghost():
+    """The ground station's scene (gcs.commander): vehicle 3 lost and heard again from a new process on its pad.
+    Out of the formation (being set up) it is an obstacle for the others, at its latest report; back in the
+    formation it is a member (one slot per sysid: its state is the new process's), never an obstacle to itself,
+    and grounded on its pad; the hovering leader is not."""
+    from types import SimpleNamespace
+
+    from gcs.commander import Commander
+    from gcs.fleet import Fleet
+    from gcs.roles import Formation
+
+    fleet = Fleet()
+    v1, v2, v3 = (fleet._add(s, 1, 3, 2) for s in (1, 2, 3))
+    fleet.t_s = 10.0
+    fleet.local_ned_m[:3] = [[0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 0.0]]
+    fleet.origin_ned_m[:3] = [[0.69, -0.4, 0.0], [-7.0, -5.0, 0.0], [0.0, 0.0, 0.0]]
+    fleet.pos_ned_m[:3] = fleet.local_ned_m[:3] + fleet.origin_ned_m[:3]
+    fleet.vel_ned_m_s[:3] = 0.0
+    fleet.pos_t_s[:3] = 10.0
+    fm = Formation()
+    fm.leader, fm.followers = v1, [v2]
+    spec = load("paper-s1")
+    cmd = Commander(SimpleNamespace(fleet=fleet, heartbeat_period_s=1.0), spec, Airframe(), fm, {}, stale_s=0.1,
+                    cross_domain_stale_s=0.5, airborne_height_m=0.15, recording=None)
+    setting_up = cmd._safety_scene(10.0, [v1.slot])
+    np.testing.assert_allclose(setting_up.others.pos_ned_m, [[0.0, 0.0, 0.0]])  # vehicle 3, where it now is
+    assert not cmd.ctrl.safety.filter(setting_up.pos_ned_m, setting_up.vel_ned_m_s, np.zeros((1, 3)),
+                                      setting_up.rows, setting_up.others, grounded=setting_up.grounded).changed.any()
+    fm.followers = [v2, v3]  # rejoined
+    for slots in ([v3.slot], [v1.slot], [v2.slot, v3.slot]):
+        scene = cmd._safety_scene(10.0, slots)
+        assert len(scene.others.pos_ned_m) == 0  # every vehicle heard is a member: no ghost
+        np.testing.assert_allclose(scene.pos_ned_m, fleet.pos_ned_m[[v1.slot, v2.slot, v3.slot]])
+        assert scene.grounded.tolist() == [False, False, True]
 
 
 @pytest.mark.timeout(60)
