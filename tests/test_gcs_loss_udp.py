@@ -62,7 +62,8 @@ def test_follower_silent_is_reported_within_3_s_and_the_others_keep_formation(tm
     # attitude for GUID_TIMEOUT and fly back towards the leader; the filter (rightly) moves the leader for it (the
     # same loss on the harness: 2.9 cm of formation error), and over UDP on a loaded machine (load 8-10) that came
     # to 5.6 cm in one of six runs (filter off: 3 of 3 within 5 cm), over this test's 5 cm.  test_gcs_mission's
-    # follower-loss test (another follower, at 12 s) flies with the filter on.
+    # follower-loss test (another follower, at 12 s) flies with the filter on.  Tried on again after the rejoin fix
+    # (docs/safety.md): 1 of 4 runs within 5 cm at load 7-10 (13.5 cm in one), so it stays off.
     m, state = run(tmp_path, "paper-s1-d1", split=2, kill_at_s=14.0, kill=1, safety=False)
     assert m.phase == Phase.DONE, m.error
     assert state["reported"] - state["killed"] < 3.0
