@@ -5,9 +5,10 @@
 For each N the fleet load of bench_gcs (N fake vehicles over UDP on 127.0.0.1, the GCS's real code path, stepped
 in turn, as fast as the machine goes) runs twice in the same process: without the web view, and with it and
 one page open (a headless Chromium on the page, or with --client ws a WebSocket client in another process).
-Timed is the GCS thread only (time.thread_time around poll + mission step + the view's hook, which builds the
-snapshots); the server thread's CPU (encoding, sending) is read from its own thread clock.  The snapshots
-are paced by the wall clock at the view's 20 Hz.  Reported:
+Timed is the GCS thread only (time.thread_time around poll + mission step + the view's hook, which samples and
+builds the snapshots and times that itself: WebView.cpu_s); the server thread's CPU (encoding, sending) is read
+from its own thread clock.  The snapshots are paced by the wall clock at the view's rate (20 Hz, 15 above 100
+vehicles; --view-hz for the real-time part).  Reported:
 
 * GCS-thread CPU per vehicle-update with and without the page, and their ratio (the control loop's own cost);
 * server-thread CPU per vehicle-update, and the ratio (GCS + server) / GCS without the page: the whole cost
@@ -111,6 +112,7 @@ def with_web(n: int, rate_hz: float, ticks: int, client: str) -> dict:
             c.before_close()
             state["counters"] = dict(view.server.counters)
             state["snapshots_built"] = view.snapshots
+            state["view_cpu_s"] = view.cpu_s
             view.close()
             c.after_close()
             state["rate"] = c.result
@@ -129,6 +131,8 @@ def with_web(n: int, rate_hz: float, ticks: int, client: str) -> dict:
     r.update({"server_cpu_us_per_vehicle_update": 1e6 * state["srv_cpu"] / max(r["vehicle_updates"], 1),
               "view_hook_cpu_us_per_vehicle_update": 1e6 * state.get("tick_cpu", 0.0) / max(r["vehicle_updates"], 1),
               "view_hook_cpu_us_per_snapshot": 1e6 * state.get("tick_cpu", 0.0) / max(state["snapshots_built"], 1),
+              # sampling and building (the view's own thread clock)
+              "view_cpu_us_per_snapshot": 1e6 * state["view_cpu_s"] / max(state["snapshots_built"], 1),
               "page_updates_per_s": ups, "page_updates": got, "snapshots_built": state["snapshots_built"],
               "snapshots_dropped": state["counters"]["dropped"], "loop_wall_s": state["wall_s"],
               # the page can get at most one update per loop turn: here the fake vehicles are stepped in the
@@ -288,9 +292,13 @@ def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None, view
                "loop_turns_per_s": turns / wall_s}
         if client is not None:
             out["view_hook_cpu_us_per_vehicle_update"] = 1e6 * hook / max(updates, 1)  # of the GCS thread's
+            # sampling and building (view.cpu_s: its own thread clock)
+            out["view_cpu_us_per_vehicle_update"] = 1e6 * view.cpu_s / max(updates, 1)
+            out["view_cpu_ms_per_snapshot"] = 1e3 * view.cpu_s / max(view.snapshots, 1)
             out["server_cpu_us_per_vehicle_update"] = 1e6 * (_thread_cpu_s(view) - srv0) / max(updates, 1)
             client.before_close()
             out["snapshots_built"] = view.snapshots
+            out["view_periods"] = view.periods
             out["snapshots_dropped"] = view.server.counters["dropped"]
             view.close()
             view = None
@@ -344,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         print(json.dumps(row), flush=True)
     print()
-    print(f"{'N':>4} {'us/upd no page':>15} {'us/upd page':>12} {'ratio':>6} {'hook us/snap':>12} "
+    print(f"{'N':>4} {'us/upd no page':>15} {'us/upd page':>12} {'ratio':>6} {'view us/snap':>12} "
           f"{'server us/upd':>14} {'total ratio':>11} {'page upd/s':>10} {'turns/s':>8} {'dropped':>8}")
     for r in rows:
         if "gcs_thread_ratio" not in r:
@@ -352,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         w = r["with"]
         print(f"{r['n']:>4} {r['without']['cpu_us_per_vehicle_update']:>15.1f} {w['cpu_us_per_vehicle_update']:>12.1f} "
-              f"{r['gcs_thread_ratio']:>6.2f} {w['view_hook_cpu_us_per_snapshot']:>12.0f} "
+              f"{r['gcs_thread_ratio']:>6.2f} {w['view_cpu_us_per_snapshot']:>12.0f} "
               f"{w['server_cpu_us_per_vehicle_update']:>14.1f} {r['total_ratio']:>11.2f} "
               f"{w['page_updates_per_s']:>10.1f} {w['loop_turns_per_s']:>8.1f} {w['snapshots_dropped']:>8}")
     alone = None
@@ -377,7 +385,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nreal time, N = {args.realtime_n} fake vehicles in another process at {args.rate:g} Hz "
               f"(telemetry {args.realtime_telemetry_hz:g} Hz), "
               f"{args.realtime_s:g} s each (ratio: GCS-thread CPU per vehicle-update / the mean without a page):")
-        print(f"{'page':>18} {'veh-upd/s':>10} {'us/upd':>7} {'ratio':>6} {'hook us/upd':>11} {'GCS CPU':>8} {'server us/upd':>13} "
+        print(f"{'page':>18} {'veh-upd/s':>10} {'us/upd':>7} {'ratio':>6} {'view us/upd':>11} {'view ms/snap':>12} {'GCS CPU':>8} {'server us/upd':>13} "
               f"{'lag p50 ms':>10} {'p99 ms':>7} {'turns/s':>7} {'page upd/s':>10} {'page ms/upd':>11}")
         base = [r["cpu_us_per_vehicle_update"] for r in rt if r.get("page") is None and "error" not in r
                 and r.get("lean", True)]
@@ -389,7 +397,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             r["gcs_thread_ratio"] = r["cpu_us_per_vehicle_update"] / base_us
             print(f"{(r['page'] or 'none') + ('' if r.get('lean', True) else ' (before)'):>18} {r['vehicle_updates_per_s']:>10.0f} {r['cpu_us_per_vehicle_update']:>7.1f} "
-                  f"{r['gcs_thread_ratio']:>6.2f} {r.get('view_hook_cpu_us_per_vehicle_update', nan):>11.1f} "
+                  f"{r['gcs_thread_ratio']:>6.2f} {r.get('view_cpu_us_per_vehicle_update', nan):>11.1f} "
+                  f"{r.get('view_cpu_ms_per_snapshot', nan):>12.2f} "
                   f"{100 * r['gcs_thread_cpu_share']:>7.0f}% "
                   f"{r.get('server_cpu_us_per_vehicle_update', nan):>13.1f} {r['command_lag_p50_ms']:>10.1f} "
                   f"{r['command_lag_p99_ms']:>7.1f} {r['loop_turns_per_s']:>7.1f} {r.get('page_updates_per_s', nan):>10.1f} "

@@ -1,7 +1,7 @@
 """The web view of a running ground station: a snapshot builder, the server, and the page's commands.
 
 `WebView.tick()` is the one hook in the GCS's event loop (swarm-gcs run, console, watch).  The view keeps its
-own wall-clock schedule (`Pacer`): `rate_hz` periods a second (20; 12 above 100 vehicles, where each snapshot
+own wall-clock schedule (`Pacer`): `rate_hz` periods a second (20; 15 above 100 vehicles, where each snapshot
 costs the server more to send), phase-locked to the wall clock.  On the first loop turn of each period it
 samples the event log and the error history; on the first turn of that period in which a page waits for a
 snapshot (it has taken the last), it builds one and puts it in the server's latest-value slot: one snapshot per
@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import secrets
 import sys
+import time
 from collections.abc import Callable
 
 from gcs.profiles import profile_for
@@ -30,7 +31,7 @@ from gcs.web.snapshot import Encoder, SnapshotBuilder
 
 DEFAULT_RATE_HZ = 20.0
 LARGE_FLEET = 100
-LARGE_FLEET_RATE_HZ = 12.0  # above LARGE_FLEET vehicles: a snapshot costs ~1 ms to build and ~4 ms to send
+LARGE_FLEET_RATE_HZ = 15.0  # above LARGE_FLEET vehicles: a snapshot costs ~1 ms to build and ~2 ms to send
 MAX_ERRORS = 20
 
 
@@ -76,8 +77,11 @@ class WebView:
         self._refused_seen = 0
         self._seq = 0
         self.snapshots = 0
+        self.periods = 0  # periods the schedule ran in (a page that did not want a snapshot in one got none)
         self.errors = 0
         self.last_error = ""
+        self.cpu_s = 0.0
+        """The GCS thread's CPU seconds in sampling and building snapshots (its thread clock; bench_web)."""
 
     def start(self, out=None) -> "WebView":
         self.server.start()
@@ -95,7 +99,9 @@ class WebView:
 
     # ---- the hook ----------------------------------------------------------------------------------
     def tick(self, *_args) -> None:
-        """Never raises into the GCS loop: a failure of the view (a bug of ours) is counted, and after
+        """The hook at the end of each loop turn: the page's commands, then the schedule (`_when_due`).
+
+        Never raises into the GCS loop: a failure of the view (a bug of ours) is counted, and after
         MAX_ERRORS the view stops building snapshots (the page then shows the last one); flying goes on."""
         if self.errors >= MAX_ERRORS:
             return
@@ -116,15 +122,26 @@ class WebView:
         if refused != self._refused_seen:
             self.builder.event("refusal", f"web: {refused - self._refused_seen} command(s) refused (no token)")
             self._refused_seen = refused
+        self._when_due()
+
+    def _when_due(self) -> None:
+        """The schedule: sample on the first turn of each period, build on the first turn of it a page wants a
+        snapshot in (or none has been published yet, for a page still loading)."""
+        srv = self.server
         pacer = self.pacer
         if self.rate_hz is None:
             large = len(self.st.fleet.by_slot) > LARGE_FLEET
             pacer.period_s = 1.0 / (LARGE_FLEET_RATE_HZ if large else DEFAULT_RATE_HZ)
         if pacer.turn(self._wall()):
+            self.periods += 1
+            c0 = time.thread_time()
             self.builder.sample()
-        if pacer.may_build() and (srv.wants_snapshot() or srv.slot.get()[1] is None):  # (None: a page loading)
+            self.cpu_s += time.thread_time() - c0
+        if pacer.may_build() and (srv.wants_snapshot() or srv.slot.get()[1] is None):
             pacer.built()
+            c0 = time.thread_time()
             srv.publish(self.builder.build())
+            self.cpu_s += time.thread_time() - c0
             self.snapshots += 1
 
     def busy(self) -> bool:
