@@ -16,7 +16,7 @@ from pathlib import Path
 from gcs.events import NOTABLE, EventKind
 from gcs.link import DEFAULT_CONNECTION, GcsLink, LinkError, TlogWriter, open_signing
 from gcs.mission import Mission, MissionConfig, MissionError, Phase
-from gcs.station import Station
+from gcs.station import DRAIN_MAX_TURNS, Station
 from gcs.web import WebError
 from gcs.web import commands as web_commands
 from gcs.web.sidecar import ViewRecorder
@@ -281,7 +281,7 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
         handled = 0
         while not mission.finished:
             try:
-                fresh = station.poll()
+                fresh = station.drain(DRAIN_MAX_TURNS)  # behind its socket: the backlog's latest samples
                 mission.step(fresh)
                 if on_step is not None:
                     on_step(mission)

@@ -26,6 +26,13 @@ the control, the commands and the web view get their turn at a steady rate (at N
 datagrams, the loop turned 1.5-1.9 times a second); the rest waits in the socket for the next turn, which comes
 at once (`GcsLink.backlog`)."""
 
+DRAIN_MAX_TURNS = 8
+"""The most turns (`Station.poll`) `swarm-gcs run` reads before it commands: a ground station behind its socket
+(a host that starves it, a burst) commands once from the latest samples of the backlog, not once per turn of
+256 datagrams from samples already superseded in its socket (the commander's work per turn is much the same
+for one vehicle-update per vehicle or ten: colocated-20 over UDP at load 7 ran 13-14 turns a second of 20
+vehicles each, 0.1-0.27 s behind).  With nothing waiting a turn is read and commanded as before."""
+
 RESULT_NAMES = {
     mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
     mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
@@ -119,13 +126,23 @@ class Station:
         self.tasks.step(fleet.t_s, wall)
         return fleet.take_fresh()
 
-    def drain(self) -> list[int]:
+    def drain(self, max_turns: int | None = None) -> list[int]:
         """Turns of the loop (`poll`) until everything that had arrived is read (a turn reads at most
-        `turn_max_datagrams`); the fresh slots of them all.  For tests and benchmarks that deliver a burst."""
+        `turn_max_datagrams`), or `max_turns` of them; the fresh slots of them all, each once (first come
+        first), and `newly_lost` of them all.  For a ground station that has fallen behind its socket
+        (`DRAIN_MAX_TURNS`), and for tests and benchmarks that deliver a burst."""
         fresh = self.poll()
-        while self.link.backlog:
-            fresh += self.poll()
-        return fresh
+        lost = self.newly_lost
+        turns = 1
+        while self.link.backlog and (max_turns is None or turns < max_turns):
+            more = self.poll()
+            turns += 1
+            if more:
+                fresh += more
+            if self.newly_lost:
+                lost = lost + self.newly_lost
+        self.newly_lost = lost
+        return list(dict.fromkeys(fresh)) if turns > 1 else fresh
 
     def dropped(self) -> dict[str, int]:
         """Drops by reason: duplicates and the decoders' faults (link: datagrams dropped whole, bad frames of a
