@@ -1,7 +1,7 @@
 """swarm-gcs benchmark: CPU per vehicle-update, telemetry-to-setpoint latency, the largest real-time fleet and
 the highest speedup of paper-s1, each against pymavlink's raw decode throughput measured in the same run.
 
-    python -m bench.bench_gcs --out bench/results/gcs.json [--quick] [--speedups 10,20,40]
+    python -m bench.bench_gcs --out bench/results/gcs.json [--quick] [--speedups 10,20,40] [--against REV]
 
 1. Fleet load (N = 3, 50, 200, and more up to 250 for the real-time search), at 50 and 200 Hz: N fake
    vehicles (tests.fake_swarm.FakeSwarm, each on its own UDP socket on 127.0.0.1) flying the scenario's formation
@@ -14,6 +14,9 @@ the highest speedup of paper-s1, each against pymavlink's raw decode throughput 
      the GCS's own processing delay (the kernel's loopback hop is not included).
    - real time: the GCS holds N at a rate when its CPU per tick is below the period (20 ms at 50 Hz, 5 ms at
      200 Hz); reported is the largest N measured that does (sysids limit N to 250).
+   - --against REV: the same fleet loads, alternated with these, by the code of git revision REV (a temporary
+     worktree, this bench's `--sizes` run there in its own process for each N): the ratio of this code's CPU
+     per vehicle-update to REV's, measured in the same run.
 2. pymavlink raw decode: parse_buffer of pre-encoded LOCAL_POSITION_NED frames, one per call, msgs/s.
 3. The highest speedup of paper-s1 with 3 vehicles over UDP: swarm-sitl (its own process) and swarm-gcs run at
    each speedup of --speedups; a speedup is held when the mission completes within the core issue's thresholds
@@ -219,6 +222,20 @@ def achieved_speedup(tlog: Path) -> float | None:
     return (last[0] - first[0]) * 1e-3 / (last[1] - first[1])
 
 
+def fleet_load_at(rev_tree: Path, n: int, rate_hz: float) -> dict:
+    """This bench's fleet load of N at rate_hz by the code checked out in rev_tree (its own process)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "r.json"
+        subprocess.run([sys.executable, "-m", "bench.bench_gcs", "--sizes", str(n), "--rates", f"{rate_hz:g}",
+                        "--speedups", "", "--out", str(out)], cwd=rev_tree, capture_output=True, text=True,
+                       timeout=900, env=dict(os.environ, PYTHONPATH=str(rev_tree)))
+        try:
+            rows = json.loads(out.read_text())["fleet"]
+        except (OSError, ValueError, KeyError):
+            return {"n": n, "rate_hz": rate_hz, "error": "the revision's bench did not run"}
+    return rows[0]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_gcs")
     p.add_argument("--out", type=Path, default=Path("bench/results/gcs.json"))
@@ -226,7 +243,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speedups", default="10,20,40", help="paper-s1 speedups to try over UDP ('' for none)")
     p.add_argument("--sizes", default=None, help="fleet sizes (default 3,50,100,200,250; --quick 3,50,200)")
     p.add_argument("--rates", default="50,200", help="control rates, Hz")
+    p.add_argument("--against", default=None, metavar="REV",
+                   help="also run each fleet load by git revision REV (a temporary worktree), alternated")
     args = p.parse_args(argv)
+    rev_tree = None
+    if args.against:
+        rev_tree = Path(tempfile.mkdtemp(prefix="bench_gcs_rev_"))
+        subprocess.run(["git", "worktree", "add", "--detach", str(rev_tree), args.against], cwd=ROOT, check=True,
+                       capture_output=True)
     ticks = 100 if args.quick else 300
     result: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                                 "load_avg": os.getloadavg()}}
@@ -240,8 +264,12 @@ def main(argv: list[str] | None = None) -> int:
     for rate in rates:
         for n in sizes:
             k = ticks if n <= 50 else max(60, ticks // 3)
+            rev = fleet_load_at(rev_tree, n, rate) if rev_tree is not None else None
             b = fleet_load(n, rate, k, lean=False)
             r = fleet_load(n, rate, k)
+            if rev is not None and "cpu_us_per_vehicle_update" in rev and "cpu_us_per_vehicle_update" in r:
+                r["against_cpu_us_per_vehicle_update"] = rev["cpu_us_per_vehicle_update"]
+                r["cpu_ratio_to_against"] = r["cpu_us_per_vehicle_update"] / rev["cpu_us_per_vehicle_update"]
             if "cpu_us_per_vehicle_update" in r:
                 r["vs_raw_decode"] = (1e6 / r["cpu_us_per_vehicle_update"]) / decode
                 if "cpu_us_per_vehicle_update" in b:
@@ -253,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(r), flush=True)
     result["fleet"] = rows
     result["fleet_before_lean_loop"] = before
+    if rev_tree is not None:
+        result["against"] = args.against
+        subprocess.run(["git", "worktree", "remove", "--force", str(rev_tree)], cwd=ROOT, capture_output=True)
     for rate in rates:
         held = [r["n"] for r in rows if r["rate_hz"] == rate and r.get("real_time")]
         result[f"largest_real_time_n_at_{rate:g}hz"] = max(held) if held else 0
@@ -284,6 +315,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{r.get('before_latency_p99_ms', nan):>7.2f}")
     print("(before: the same fleet in the same run before the lean loop: pymavlink for every frame and setpoint, "
           "turns of up to 4,096 datagrams; ratio: lean / before)")
+    for r in rows:
+        if "cpu_ratio_to_against" in r:
+            print(f"N = {r['n']:>3} at {r['rate_hz']:g} Hz: {r['cpu_us_per_vehicle_update']:.1f} us per vehicle-update, "
+                  f"{args.against}: {r['against_cpu_us_per_vehicle_update']:.1f} (ratio {r['cpu_ratio_to_against']:.2f})")
     print("largest N in real time: " + ", ".join(f"{result[f'largest_real_time_n_at_{r:g}hz']} at {r:g} Hz"
                                                  for r in rates) + " (of those measured)")
     for r in runs:
