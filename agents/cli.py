@@ -591,7 +591,13 @@ def main(argv: list[str] | None = None) -> int:
                   after_step=persist.poll if persist is not None else None, world=world)
         if not args.quiet:
             out.write(("\n" if tty else "") + status_line(swarm, rtf, world) + "\n")
-            out.flush()
+            refused = swarm.link_totals().refused.nonzero()
+            if refused:
+                out.write("swarm-sitl: refused by reason: " + ", ".join(f"{k} {n}" for k, n in refused.items()) + "\n")
+        impaired = impair.summary([v.endpoint.transport for v in swarm.vehicles], vehicle_side=True)
+        if impaired is not None:  # what --link-impair did, even with --quiet: the proof it reached the links
+            out.write(f"swarm-sitl: {impaired}\n")
+        out.flush()
     finally:
         try:
             if swarm.signing_persistence is not None:

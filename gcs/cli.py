@@ -237,6 +237,8 @@ def run_command(args) -> int:
         print(report.summary_table(metrics))
         if signing is not None:
             print(f"  signing: {signing_summary(link)}")
+        if (impaired := impair.summary([ch.transport for ch in link.channels], vehicle_side=False)) is not None:
+            print(f"  {impaired}")
         print(f"  log {tlog_path}  metrics {out / 'metrics.json'}"
               + (f"  plots {out}/*.png" if any(p.suffix == '.png' for p in written) else ""))
     ok = code == 0 and mission.succeeded and metrics.get("outcome") == RunOutcome.COMPLETE

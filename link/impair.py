@@ -202,7 +202,16 @@ class ImpairCounters:
     """second copies made"""
     reordered: int = 0
     """datagrams that skipped the delay (overtaking those queued before them)"""
+    delayed: int = 0
+    """datagrams (copies included) held to a later time than they were offered at (delay, jitter, the cap)"""
     lost: Counts = dataclasses.field(default_factory=lambda: Counts(LOSSES))
+
+    def line(self) -> str:
+        """'offered 100 delivered 80 delayed 80 lost 20 (random 20)': for a command line's summary."""
+        lost = ", ".join(f"{k} {n}" for k, n in self.lost.nonzero().items())
+        return (f"offered {self.offered} delivered {self.delivered} delayed {self.delayed} lost {self.lost.total}"
+                + (f" ({lost})" if lost else "") + (f" duplicated {self.duplicated}" if self.duplicated else "")
+                + (f" reordered {self.reordered}" if self.reordered else ""))
 
 
 class ImpairedPath:
@@ -253,19 +262,21 @@ class ImpairedPath:
         c.duplicated += copies - 1
         if u[3] < imp.reorder:
             c.reordered += 1
-            self._push(t, data, meta)
+            self._push(t, data, meta, now_s)
             if copies == 2:
-                self._push(t + self._delay(u[5]), data, meta)
+                self._push(t + self._delay(u[5]), data, meta, now_s)
             return
-        self._push(t + self._delay(u[4]), data, meta)
+        self._push(t + self._delay(u[4]), data, meta, now_s)
         if copies == 2:
-            self._push(t + self._delay(u[5]), data, meta)
+            self._push(t + self._delay(u[5]), data, meta, now_s)
 
     def _delay(self, u: float) -> float:
         imp = self.imp
         return max(0.0, imp.delay_s + (2.0 * u - 1.0) * imp.jitter_s)
 
-    def _push(self, t_s: float, data: bytes, meta: object) -> None:
+    def _push(self, t_s: float, data: bytes, meta: object, now_s: float | None = None) -> None:
+        if now_s is not None and t_s > now_s + TIME_EPS_S:
+            self.counters.delayed += 1
         heapq.heappush(self._heap, (t_s, self._n, data, meta))
         self._n += 1
 
@@ -378,6 +389,25 @@ def impaired(inner: DatagramTransport, up: Impairment | None, down: Impairment |
         return inner
     send, receive = (up, down) if vehicle_side else (down, up)
     return ImpairedTransport(inner, send=send, receive=receive, clock=clock, seed=seed, stream=stream)
+
+
+def summary(transports, *, vehicle_side: bool) -> str | None:
+    """One line of what the impairment did on the impaired ones of `transports`, both directions summed (None
+    when none is impaired): the proof a command line's --link-impair reached its links, whatever the transport."""
+    imp = [t for t in transports if isinstance(t, ImpairedTransport)]
+    if not imp:
+        return None
+    total = {"up": ImpairCounters(), "down": ImpairCounters()}
+    for t in imp:
+        for name, path in (("up", t.tx if vehicle_side else t.rx), ("down", t.rx if vehicle_side else t.tx)):
+            c, s = total[name], path.counters
+            for f in ("offered", "delivered", "duplicated", "reordered", "delayed"):
+                setattr(c, f, getattr(c, f) + getattr(s, f))
+            for k, n in s.lost.nonzero().items():
+                c.lost.add(k, n)
+    kind = type(imp[0].inner).__name__
+    return (f"link impairment ({len(imp)} {kind} link{'s' if len(imp) > 1 else ''}): up {total['up'].line()}; "
+            f"down {total['down'].line()}")
 
 
 # ---- the command lines' options (swarm-sitl and swarm-gcs share them) ----------------------------------------
