@@ -234,6 +234,42 @@ def test_a_turn_reads_at_most_its_limit_and_the_starved_channel_goes_first_next(
     st.close()
 
 
+@pytest.mark.timeout(10)
+def test_a_drain_reads_the_backlog_and_gives_each_fresh_vehicle_once_and_every_loss_of_its_turns():
+    """Station.drain(max_turns) (what `swarm-gcs run` reads before it commands): turns of the loop until the
+    socket is read, or max_turns of them; the fresh slots of them all, each once, and the vehicles lost in any of
+    its turns (one turn's poll keeps only its own)."""
+    from gcs.station import TURN_MAX_DATAGRAMS
+
+    net = MemoryNetwork()
+    clock = SimClock()
+    clock.t = 10.0
+    st = Station(GcsLink.open(["mem:gcs:1"], network=net), wall_clock=clock, heartbeat_period_s=None,
+                 wall_timeout_s=5.0)
+    enc = {s: mavlink.MAVLink(None, srcSystem=s, srcComponent=1) for s in (1, 2, 3)}
+    src = {s: net.endpoint(("veh", s)) for s in (1, 2, 3)}
+
+    def send(s, msg):
+        src[s].send(bytes(msg.pack(enc[s])), ("gcs", 1))
+
+    for s in (1, 2, 3):
+        send(s, enc[s].heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 3))
+        send(s, enc[s].local_position_ned_encode(0, 0.0, float(s), -1.0, 0.0, 0.0, 0.0))
+    assert sorted(st.drain()) == [0, 1, 2] and st.newly_lost == []
+    clock.t += 6.0  # vehicle 3 stays silent past the wall timeout: lost in the next turn
+    n = 3 * TURN_MAX_DATAGRAMS
+    for k in range(n):
+        s = 1 + k % 2
+        send(s, enc[s].local_position_ned_encode(10 * (k // 2 + 1), 0.0, float(s), -1.0, 0.0, 0.0, 0.0))
+    fresh = st.drain(2)
+    assert st.accounting()["datagrams"] == 6 + 2 * TURN_MAX_DATAGRAMS and st.link.backlog
+    assert sorted(fresh) == [st.fleet.vehicles[1].slot, st.fleet.vehicles[2].slot]
+    assert [v.sysid for v in st.newly_lost] == [3]  # lost in its first turn, kept through its second
+    assert sorted(st.drain()) == sorted(fresh) and st.newly_lost == []
+    assert st.accounting()["datagrams"] == 6 + n and not st.link.backlog
+    st.close()
+
+
 @pytest.mark.timeout(20)
 def test_setpoints_sent_in_one_batch_are_pymavlinks_frames_counts_and_tlog(tmp_path):
     """GcsLink.send_batch (link.batch_codec.FleetEncoder) against `send` of each pymavlink message in turn: the
