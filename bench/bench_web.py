@@ -117,10 +117,11 @@ def with_web(n: int, rate_hz: float, ticks: int, client: str) -> dict:
             c.after_close()
             state["rate"] = c.result
 
-        def tick():
+        def tick():  # (once per turn of the loop: fleet_load turns it until a tick's telemetry is read)
             c0 = time.thread_time()
             view.tick()
             state["tick_cpu"] = state.get("tick_cpu", 0.0) + time.thread_time() - c0
+            state["turns"] = state.get("turns", 0) + 1
 
         return tick, detach
 
@@ -136,8 +137,9 @@ def with_web(n: int, rate_hz: float, ticks: int, client: str) -> dict:
               "page_updates_per_s": ups, "page_updates": got, "snapshots_built": state["snapshots_built"],
               "snapshots_dropped": state["counters"]["dropped"], "loop_wall_s": state["wall_s"],
               # the page can get at most one update per loop turn: here the fake vehicles are stepped in the
-              # same loop, so a turn takes far longer than the GCS's own (see real_time for the GCS alone)
-              "loop_turns_per_s": r["ticks"] / state["wall_s"]})
+              # same loop, so the turns come far less often than the GCS's own (see real_time for the GCS alone)
+              "loop_turns_per_s": state.get("turns", 0) / state["wall_s"],
+              "ticks_per_s": r["ticks"] / state["wall_s"]})
     return r
 
 
