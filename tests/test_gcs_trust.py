@@ -344,7 +344,12 @@ def test_foreign_disarm_and_mode_change_take_vehicles_out_and_the_rest_fly_on(tm
     found = {sid: (t, what) for t, sid, what in m.interference}
     assert set(found) == {dis, land}
     assert "disarmed" in found[dis][1] and found[dis][0] - t_dis <= 2.05
-    assert "mode LAND" in found[land][1] and found[land][0] - t_land <= 2.05
+    # the leader in LAND is found by whichever comes first: its mode in a heartbeat (1.8 s after the command), or
+    # its attitude departing from the commands (LAND levels it while the commands keep the path's tilt): 14-16
+    # degrees held 0.5 s, found 1.4 s after the command with the filter off, and with it on since c65e054 (before,
+    # the filter's commands kept the departure under the threshold): a race of two true findings
+    assert ("mode LAND" in found[land][1] or "its attitude target not the GCS's" in found[land][1]), found
+    assert found[land][0] - t_land <= 2.05
     assert m.promotions and m.promotions[0][1] == land
     assert m.phase == Phase.DONE and not m.succeeded
     metrics, _ = report.write_outputs(m, tmp_path, plots=False)
