@@ -227,3 +227,49 @@ def test_ctrl_c_closes_the_sessions_and_exits_zero(tmp_path):
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.wait()
+
+
+@pytest.mark.timeout(60)
+def test_a_flood_of_every_key_sysid_and_compid_keeps_the_ground_stations_tables_bounded(pair):
+    """What the Zenoh side keys by source is the key, `(quadswarm/<group>, sysid)`, sysid 1..250.  Three times
+    over, a flood of 16,000 HEARTBEATs (every sysid on its own key from 64 compids each, other compids each time:
+    the key as binding holds, all taken by the link), 25,000 frames of other sysids on those keys (wrong_key) and
+    samples on 1,000 keys that are no sysid: no parser (a sample is a datagram), at most MAX_SEQ_WINDOWS sequence
+    windows (the rest evicted, counted), one fleet vehicle per sysid, and the third flood grows RSS by less than
+    10 MB (1 KB kept for each of its 16,000 new sources would be 16 MB; the first flood, which builds the tables to
+    their limits, grew it by 22.5 MB here, the second and third by 3.7 and 3.4; four floods of 128 compids by
+    26.9, 2.7, 2.0 and 0.5 MB).  (Over UDP the 100,000-source flood: tests/test_fuzz_gcs.py.)"""
+    from gcs.link import MAX_SEQ_WINDOWS
+    from gcs.station import Station
+    from tests.fuzz_frames import rss_bytes
+
+    vlink, gcs = pair
+    st = Station(gcs)
+    s = vlink._shared.session
+    tr = gcs.channels[0].transport
+    v = vlink.transport(1)
+    _wait(lambda: 1 in tr.alive, "the token", tr)
+    n_compids = 64
+    rss = [rss_bytes()]
+    for flood in (1, 2, 3):
+        for sysid in range(1, 251):
+            frames = [_frames(sysid, 1, (compid + n_compids * (flood - 1)) % 256)[0] for compid in range(n_compids)]
+            s.put(up_key("g", sysid), b"".join(frames))
+            s.put(up_key("g", sysid), b"".join(_frames(1 + sysid % 250, 100)))  # another sysid's: wrong_key
+            for k in range(4):
+                s.put(f"quadswarm/g/x{sysid}-{k}/up", frames[0])
+            if sysid % 25 == 0:
+                st.drain()
+        _wait(lambda: st.drain() is not None and tr.bad_keys == 1000 * flood
+              and gcs.counters.refused["wrong_key"] == 25_000 * flood and gcs.counters.rx_datagrams >= 500 * flood,
+              "the flood", tr, 30.0)
+        rss.append(rss_bytes())
+    t = gcs.table_report()
+    assert t["parsers"]["size"] == 0
+    assert t["seq_windows"] == {"size": MAX_SEQ_WINDOWS, "limit": MAX_SEQ_WINDOWS,
+                                "evicted": 3 * 250 * n_compids - MAX_SEQ_WINDOWS}, t
+    assert len(st.fleet.vehicles) == 250 and tr.dropped == 0 and gcs.counters.dropped.total == 0
+    v.close()
+    grown = [round((b - a) / 1e6, 1) for a, b in zip(rss, rss[1:])]
+    print(f"\nRSS growth per flood: {grown} MB")
+    assert rss[3] - rss[2] < 10e6, grown
