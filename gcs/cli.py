@@ -283,7 +283,8 @@ def fly(station: Station, mission: Mission, *, quiet: bool = False, max_wall_s: 
         handled = 0
         while not mission.finished:
             try:
-                fresh = station.drain(DRAIN_MAX_TURNS)  # behind its socket: the backlog's latest samples
+                # behind its socket: the backlog's latest samples (the outputs' and the view's turns between)
+                fresh = station.drain(DRAIN_MAX_TURNS, None if on_step is None else lambda: on_step(mission))
                 mission.step(fresh)
                 if on_step is not None:
                     on_step(mission)

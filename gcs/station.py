@@ -126,15 +126,18 @@ class Station:
         self.tasks.step(fleet.t_s, wall)
         return fleet.take_fresh()
 
-    def drain(self, max_turns: int | None = None) -> list[int]:
+    def drain(self, max_turns: int | None = None, between: Callable[[], None] | None = None) -> list[int]:
         """Turns of the loop (`poll`) until everything that had arrived is read (a turn reads at most
         `turn_max_datagrams`), or `max_turns` of them; the fresh slots of them all, each once (first come
-        first), and `newly_lost` of them all.  For a ground station that has fallen behind its socket
+        first), and `newly_lost` of them all.  `between()`, if given, runs between two turns (the web view's
+        turn: a drain does not starve it).  For a ground station that has fallen behind its socket
         (`DRAIN_MAX_TURNS`), and for tests and benchmarks that deliver a burst."""
         fresh = self.poll()
         lost = self.newly_lost
         turns = 1
         while self.link.backlog and (max_turns is None or turns < max_turns):
+            if between is not None:
+                between()
             more = self.poll()
             turns += 1
             if more:

@@ -236,9 +236,9 @@ def test_a_turn_reads_at_most_its_limit_and_the_starved_channel_goes_first_next(
 
 @pytest.mark.timeout(10)
 def test_a_drain_reads_the_backlog_and_gives_each_fresh_vehicle_once_and_every_loss_of_its_turns():
-    """Station.drain(max_turns) (what `swarm-gcs run` reads before it commands): turns of the loop until the
-    socket is read, or max_turns of them; the fresh slots of them all, each once, and the vehicles lost in any of
-    its turns (one turn's poll keeps only its own)."""
+    """Station.drain(max_turns, between) (what `swarm-gcs run` reads before it commands): turns of the loop until
+    the socket is read, or max_turns of them, `between` run between two of them; the fresh slots of them all, each
+    once, and the vehicles lost in any of its turns (one turn's poll keeps only its own)."""
     from gcs.station import TURN_MAX_DATAGRAMS
 
     net = MemoryNetwork()
@@ -261,7 +261,9 @@ def test_a_drain_reads_the_backlog_and_gives_each_fresh_vehicle_once_and_every_l
     for k in range(n):
         s = 1 + k % 2
         send(s, enc[s].local_position_ned_encode(10 * (k // 2 + 1), 0.0, float(s), -1.0, 0.0, 0.0, 0.0))
-    fresh = st.drain(2)
+    between = []  # what had been read when the turn between ran (the web view's, in swarm-gcs run)
+    fresh = st.drain(2, lambda: between.append(st.accounting()["datagrams"]))
+    assert between == [6 + TURN_MAX_DATAGRAMS]
     assert st.accounting()["datagrams"] == 6 + 2 * TURN_MAX_DATAGRAMS and st.link.backlog
     assert sorted(fresh) == [st.fleet.vehicles[1].slot, st.fleet.vehicles[2].slot]
     assert [v.sysid for v in st.newly_lost] == [3]  # lost in its first turn, kept through its second
