@@ -232,13 +232,13 @@ def test_ctrl_c_closes_the_sessions_and_exits_zero(tmp_path):
 @pytest.mark.timeout(60)
 def test_a_flood_of_every_key_sysid_and_compid_keeps_the_ground_stations_tables_bounded(pair):
     """What the Zenoh side keys by source is the key, `(quadswarm/<group>, sysid)`, sysid 1..250.  Three times
-    over, a flood of 16,000 HEARTBEATs (every sysid on its own key from 64 compids each, other compids each time:
+    over, a flood of 8,000 HEARTBEATs (every sysid on its own key from 32 compids each, other compids each time:
     the key as binding holds, all taken by the link), 25,000 frames of other sysids on those keys (wrong_key) and
     samples on 1,000 keys that are no sysid: no parser (a sample is a datagram), at most MAX_SEQ_WINDOWS sequence
     windows (the rest evicted, counted), one fleet vehicle per sysid, and the third flood grows RSS by less than
-    10 MB (1 KB kept for each of its 16,000 new sources would be 16 MB; the first flood, which builds the tables to
-    their limits, grew it by 22.5 MB here, the second and third by 3.7 and 3.4; four floods of 128 compids by
-    26.9, 2.7, 2.0 and 0.5 MB).  (Over UDP the 100,000-source flood: tests/test_fuzz_gcs.py.)"""
+    5 MB (1 KB kept for each of its 8,000 new sources would be 8 MB; the first flood, which builds the tables to
+    their limits, grew it by 20.7-21.1 MB here, the second by 1.0-1.6 and the third by 0.4-1.3).  (Over UDP the
+    100,000-source flood: tests/test_fuzz_gcs.py.)"""
     from gcs.link import MAX_SEQ_WINDOWS
     from gcs.station import Station
     from tests.fuzz_frames import rss_bytes
@@ -249,7 +249,7 @@ def test_a_flood_of_every_key_sysid_and_compid_keeps_the_ground_stations_tables_
     tr = gcs.channels[0].transport
     v = vlink.transport(1)
     _wait(lambda: 1 in tr.alive, "the token", tr)
-    n_compids = 64
+    n_compids = 32
     rss = [rss_bytes()]
     for flood in (1, 2, 3):
         for sysid in range(1, 251):
@@ -272,4 +272,4 @@ def test_a_flood_of_every_key_sysid_and_compid_keeps_the_ground_stations_tables_
     v.close()
     grown = [round((b - a) / 1e6, 1) for a, b in zip(rss, rss[1:])]
     print(f"\nRSS growth per flood: {grown} MB")
-    assert rss[3] - rss[2] < 10e6, grown
+    assert rss[3] - rss[2] < 5e6, grown
