@@ -1,7 +1,62 @@
-"""Session set-up shared by every test module."""
+"""Session set-up shared by every test module, and the split of the suite into what may run side by side.
+
+`make test` runs the suite in two parts.  First every test marked `offline` (in process, deterministic, in
+simulated time: no socket, no process, no wall-clock pacing) on both of the machine's cores (pytest-xdist);
+then every other test (real processes on real sockets, paced by the wall clock, a browser) one at a time, as
+before, so that no real-time flight ever shares the machine with another test.  A test is `offline` when its
+module is listed in OFFLINE_MODULES and it is not marked `network`; an offline test that opens a socket or starts
+a process fails at once, saying so (the guard below), so a misfiled test cannot make the real-time part flaky.
+"""
 from __future__ import annotations
 
+import socket
+import subprocess
+
 import pytest
+
+OFFLINE_MODULES = frozenset({
+    "test_batch_codec", "test_fleet_control", "test_formation", "test_gcs_console", "test_geometry", "test_golden",
+    "test_kernels", "test_link_impair_flight", "test_metrics", "test_model", "test_modes", "test_onboard",
+    "test_planner", "test_prediction", "test_shapes", "test_signing_flight", "test_sim_dynamics",
+    "test_world_clock", "test_scenarios", "test_agents_sitl", "test_fuzz_gcs", "test_fuzz_vehicle",
+    "test_link_counts", "test_signing", "test_sim_disturbances", "test_link_impair", "test_gcs_mission",
+    "test_harness_inmemory", "test_agents_unit", "test_gcs_failure", "test_flight_control", "test_safety",
+    "test_gcs_trust",
+})
+"""Modules whose tests (but those marked `network`) run in the parallel, offline part of `make test`."""
+
+SHARED_FIXTURES = ("harness_flights", "conflict_runs")
+"""Fixtures whose flights are shared within one process: their tests run on one worker (xdist_group)."""
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "offline: in process and in simulated time: may run beside another test "
+                                       "(set by tests/conftest.py from OFFLINE_MODULES)")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+        if module in OFFLINE_MODULES and item.get_closest_marker("network") is None:
+            item.add_marker(pytest.mark.offline)
+            for name in SHARED_FIXTURES:
+                if name in item.fixturenames:
+                    item.add_marker(pytest.mark.xdist_group(name))
+                    break
+
+
+@pytest.fixture(autouse=True)
+def offline_guard(request, monkeypatch):
+    """An `offline` test may not open a socket or start a process (it may run beside a real-time one)."""
+    if request.node.get_closest_marker("offline") is not None:
+        def refuse(what):
+            def refused(*_a, **_k):
+                raise RuntimeError(f"{request.node.nodeid} is an offline test (tests/conftest.py) but {what}: "
+                                   "mark it network (or take its module out of OFFLINE_MODULES)")
+            return refused
+        monkeypatch.setattr(socket.socket, "__init__", refuse("opened a socket"))
+        monkeypatch.setattr(subprocess.Popen, "__init__", refuse("started a process"))
+    yield
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -82,6 +82,7 @@ def _heavy_modules_after(setup: str) -> list[str]:
     return ast.literal_eval(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.network
 @pytest.mark.timeout(60)
 def test_start_up_does_not_import_python_control():
     """The vehicles', the ground station's and the offline runner's start-up designs come from the cache.  (The

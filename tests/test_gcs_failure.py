@@ -221,6 +221,7 @@ def test_tlog_holds_whole_records_up_to_25_ms_before_any_instant_and_a_deferred_
     d.close()
 
 
+@pytest.mark.network
 @pytest.mark.timeout(30)
 def test_a_failed_start_never_touches_an_earlier_flights_files(tmp_path, capsys):
     """A --connect that cannot bind, or a run that finds no vehicle, leaves the output folder as it was."""

@@ -4,6 +4,9 @@ on and off; one of them through the real firmware and ground station (tests/harn
 from __future__ import annotations
 
 import json
+import os
+import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -314,12 +317,21 @@ def test_the_kd_tree_finds_the_same_neighbours_as_all_pairs(monkeypatch):
 # ---- the built-in conflict scenarios, offline --------------------------------------------------------------
 @pytest.fixture(scope="module")
 def conflict_runs():
+    """The offline runs of the conflict scenarios, each flown once.  Under `make test` (QS_SHARED_RUNS, a
+    folder of that run only) their metrics are kept there too, so that the real-time part's UDP tests read the
+    runs the parallel offline part flew instead of flying them again."""
     cache: dict = {}
+    shared = os.environ.get("QS_SHARED_RUNS")
 
     def get(name: str, on: bool):
         if (name, on) not in cache:
-            spec = load(name).replace(safety=on)
-            cache[(name, on)] = run_scenario(spec)
+            path = Path(shared) / f"conflict-{name}-{'on' if on else 'off'}.json" if shared else None
+            if path is not None and path.exists():
+                cache[(name, on)] = types.SimpleNamespace(metrics=json.loads(path.read_text()))
+            else:
+                cache[(name, on)] = run_scenario(load(name).replace(safety=on))
+                if path is not None:
+                    path.write_text(json.dumps(cache[(name, on)].metrics, default=float))
         return cache[(name, on)]
 
     return get
