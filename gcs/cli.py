@@ -90,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     impair.add_arguments(c)
     c.add_argument("--rate", type=float, default=50.0, help="control rate, Hz")
     web_commands.add_web_option(c)
-    web_commands.add_subcommands(sub, common)
+    web_commands.add_subcommands(sub, common, signing)
     return p
 
 

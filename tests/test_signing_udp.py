@@ -37,6 +37,14 @@ def test_signed_paper_s1_over_udp_and_a_wrong_key_gets_nothing(tmp_path, capsys)
         assert "no vehicle heard" in lines[0] and "signing refused" in lines[0] and "bad_signature" in lines[0]
         assert "a wrong key?" in lines[0]
         assert not (tmp_path / "wrong" / "flight.tlog").exists()  # nothing accepted, nothing committed
+        # `swarm-gcs watch` of the signed swarm: with the wrong key it shows nothing and says what it refused,
+        # with the right one every vehicle (1.5 wall seconds each, listen-only)
+        watch = ["watch", "--connect", f"udpin:127.0.0.1:{gcs_port}", "--web", "127.0.0.1:0", "--duration", "1.5"]
+        for k, heard in ((wrong, 0), (key, 3)):
+            assert main([*watch, "--signing-key", str(k)]) == 0
+            text = capsys.readouterr().out
+            assert f"watch: {heard} vehicles heard" in text, text
+            assert ("refused 0 " in text) == (heard == 3) and "signing: on (key " in text, text
 
         out = tmp_path / "run"
         code = main(["run", "paper-s1", "--out", str(out), *connect, "--wait-timeout", "30",

@@ -24,9 +24,11 @@ def start_view(station, address: str, *, mission=None, kind: str = "live", comma
     return WebView(station, host=host, port=port, mission=mission, kind=kind, commands=commands).start()
 
 
-def add_subcommands(sub, common) -> None:
+def add_subcommands(sub, common, signing=None) -> None:
     w = sub.add_parser("watch", help="serve the web view of any MAVLink swarm, sending nothing (listen-only)")
     common(w)
+    if signing is not None:
+        signing(w)  # a signed swarm is watched through its key: forged and unsigned telemetry is never shown
     add_web_option(w, required=True)
     w.add_argument("--request-streams", type=float, default=0.0, metavar="HZ",
                    help="ask each vehicle once for LOCAL_POSITION_NED and ATTITUDE_QUATERNION at HZ, SYS_STATUS "
@@ -54,12 +56,13 @@ class _Stop:
 
 def watch_command(args, stop=None) -> int:
     """Listen-only: discover, decode and show; send only what --request-streams / --heartbeat ask for."""
-    from gcs.link import DEFAULT_CONNECTION, GcsLink
+    from gcs.link import DEFAULT_CONNECTION, GcsLink, open_signing
     from gcs.station import Station
 
     if args.request_streams < 0 or args.request_streams > 400:
         raise WebError(f"--request-streams must be within 0..400 Hz, got {args.request_streams:g}")
-    link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid)
+    signing = open_signing(getattr(args, "signing_key", None), allow_unsigned=getattr(args, "allow_unsigned", False))
+    link = GcsLink.open(args.connect or [DEFAULT_CONNECTION], sysid=args.sysid, signing=signing)
     st = Station(link, lost_timeout_s=args.lost_timeout, heartbeat_period_s=1.0 if args.heartbeat else None)
     stop = stop or _Stop(args.duration)
     try:
@@ -89,6 +92,10 @@ def watch_command(args, stop=None) -> int:
     c = link.counters
     print(f"swarm-gcs watch: {len(st.fleet)} vehicles heard, {c.frames_received} frames received, "
           f"{c.frames_sent} sent", flush=True)
+    if signing is not None:
+        from gcs.cli import signing_summary
+
+        print(f"  signing: {signing_summary(link)}", flush=True)
     return 0
 
 
