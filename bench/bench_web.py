@@ -52,6 +52,37 @@ print(json.dumps({"snapshots": n, "seconds": time.monotonic() - t0 if n else 0.0
 """
 
 
+def _chromium_cpu_s() -> float:
+    """CPU seconds so far (user + system) of this process's descendants named chrom* (the browser's processes:
+    browser, renderer, GPU/compositor, utility), from /proc; 0 where there is none."""
+    tick = os.sysconf("SC_CLK_TCK")
+    parent, cpu, name = {}, {}, {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                st = f.read()
+        except OSError:
+            continue
+        head, rest = st.rsplit(")", 1)
+        fields = rest.split()
+        pid = int(d)
+        name[pid] = head.split("(", 1)[1]
+        parent[pid] = int(fields[1])
+        cpu[pid] = (int(fields[11]) + int(fields[12])) / tick
+    me = os.getpid()
+
+    def ours(pid: int) -> bool:
+        while pid > 1:
+            pid = parent.get(pid, 0)
+            if pid == me:
+                return True
+        return False
+
+    return sum(c for pid, c in cpu.items() if name[pid].startswith("chrom") and ours(pid))
+
+
 class _Client:
     """One page on the view: Chromium (the real thing) or a WebSocket client process."""
 
@@ -265,6 +296,7 @@ def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None, view
             view.tick()
             client = _Client(page, view.server.url)
             srv0 = _thread_cpu_s(view)
+            chrome0 = _chromium_cpu_s()
         lag0 = len(m.rec.latency_s)
         cpu = hook = 0.0
         updates = turns = 0
@@ -298,6 +330,7 @@ def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None, view
             out["view_cpu_us_per_vehicle_update"] = 1e6 * view.cpu_s / max(updates, 1)
             out["view_cpu_ms_per_snapshot"] = 1e3 * view.cpu_s / max(view.snapshots, 1)
             out["server_cpu_us_per_vehicle_update"] = 1e6 * (_thread_cpu_s(view) - srv0) / max(updates, 1)
+            out["chromium_cpu_share"] = (_chromium_cpu_s() - chrome0) / wall_s  # of one core, all its processes
             client.before_close()
             out["snapshots_built"] = view.snapshots
             out["view_periods"] = view.periods
@@ -307,6 +340,7 @@ def _real_time(st, m, swarm, clock: list, seconds: float, page: str | None, view
             client.after_close()
             out["page_updates_per_s"], out["page_updates"] = client.result
             out["page_ms_per_update"] = client.busy_ms / max(client.result[1], 1)
+            out["chromium_cpu_ms_per_update"] = 1e3 * out["chromium_cpu_share"] * wall_s / max(client.result[1], 1)
         return out
     finally:
         if view is not None:
@@ -388,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
               f"(telemetry {args.realtime_telemetry_hz:g} Hz), "
               f"{args.realtime_s:g} s each (ratio: GCS-thread CPU per vehicle-update / the mean without a page):")
         print(f"{'page':>18} {'veh-upd/s':>10} {'us/upd':>7} {'ratio':>6} {'view us/upd':>11} {'view ms/snap':>12} {'GCS CPU':>8} {'server us/upd':>13} "
-              f"{'lag p50 ms':>10} {'p99 ms':>7} {'turns/s':>7} {'page upd/s':>10} {'page ms/upd':>11}")
+              f"{'lag p50 ms':>10} {'p99 ms':>7} {'turns/s':>7} {'page upd/s':>10} {'page ms/upd':>11} {'chromium CPU':>12}")
         base = [r["cpu_us_per_vehicle_update"] for r in rt if r.get("page") is None and "error" not in r
                 and r.get("lean", True)]
         base_us = sum(base) / len(base) if base else float("nan")
@@ -404,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{100 * r['gcs_thread_cpu_share']:>7.0f}% "
                   f"{r.get('server_cpu_us_per_vehicle_update', nan):>13.1f} {r['command_lag_p50_ms']:>10.1f} "
                   f"{r['command_lag_p99_ms']:>7.1f} {r['loop_turns_per_s']:>7.1f} {r.get('page_updates_per_s', nan):>10.1f} "
-                  f"{r.get('page_ms_per_update', nan):>11.1f}")
+                  f"{r.get('page_ms_per_update', nan):>11.1f} {100 * r.get('chromium_cpu_share', nan):>11.0f}%")
     result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_avg": os.getloadavg(),
                           "load_avg_at_start": load0},
               "rows": rows, "page_alone": alone, "real_time": rt}
