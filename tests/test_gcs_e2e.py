@@ -129,11 +129,24 @@ def paper_s1_checks(m: dict) -> dict[str, bool]:
 def test_paper_s1_d1_over_udp_meets_thresholds(tmp_path, capsys, speedup):
     m, out = fly_over_udp(tmp_path, capsys, "paper-s1-d1", speedup, "px4,ardupilot")
     assert m["min_pair_distance_m"] > 0.5
-    check_thresholds(m, out / "flight.tlog", {
+    check_thresholds(m, out / "flight.tlog", paper_s1_d1_checks(m))
+
+
+def paper_s1_d1_checks(m: dict) -> dict[str, bool]:
+    """paper-s1-d1's thresholds (its 1 m formation), with the acceptance's 2x slack."""
+    return {
         "leader RMS": m["leader_tracking_rms_m"] < 2 * 0.01, "leader max": m["leader_tracking_max_m"] < 2 * 0.03,
         "settle": (m["formation_settle_s"] or 99) < 2 * 5.0,
         "formation RMS": (m["formation_rms_m"] or 1) < 2 * 0.01, "formation max": (m["formation_max_m"] or 1) < 2 * 0.05,
-        "pairs after settling": (m["min_pair_distance_after_settle_m"] or 0) > 1.0 - 0.15})
+        "pairs after settling": (m["min_pair_distance_after_settle_m"] or 0) > 1.0 - 0.15}
+
+
+def paper_s2_checks(m: dict) -> dict[str, bool]:
+    """paper-s2's thresholds (its documented default noise), with the acceptance's 2x slack."""
+    return {
+        "leader RMS": m["leader_tracking_rms_m"] < 2 * 0.02, "leader max": m["leader_tracking_max_m"] < 2 * 0.05,
+        "formation RMS": (m["formation_rms_m"] or 1) < 2 * 0.03,
+        "formation max": (m["formation_max_m"] or 1) < 2 * 0.10}
 
 
 @pytest.mark.timeout(90)
@@ -172,8 +185,4 @@ def test_paper_s2_with_its_noise_over_udp_meets_thresholds(tmp_path, capsys):
     # 2x: the noisiest scenario, flown where a host hiccup costs the least simulated time
     m, out = fly_over_udp(tmp_path, capsys, "paper-s2", 2.0, "ardupilot,px4")
     assert m["min_pair_distance_m"] > 0.5
-    # paper-s2 thresholds (documented default noise) with 2x slack
-    check_thresholds(m, out / "flight.tlog", {
-        "leader RMS": m["leader_tracking_rms_m"] < 2 * 0.02, "leader max": m["leader_tracking_max_m"] < 2 * 0.05,
-        "formation RMS": (m["formation_rms_m"] or 1) < 2 * 0.03,
-        "formation max": (m["formation_max_m"] or 1) < 2 * 0.10})
+    check_thresholds(m, out / "flight.tlog", paper_s2_checks(m))

@@ -46,6 +46,8 @@ def sitl(tmp_path: Path, name: str, scenario: str, first: int, count: int, link_
            "--index-offset", str(first), "--layout", str(pads), "--speedup", str(speedup),
            "--personality", personality, *(["--quiet"] if quiet else ["--status-interval", "60"]),
            "--duration", "400", *link_args]
+    for nz in load(scenario).noise:  # the scenario's disturbance happens in the SITL's world
+        cmd += ["--noise", nz.sitl_arg(), "--seed", str(nz.seed)]
     return subprocess.Popen(cmd, cwd=ROOT, stdout=open(tmp_path / f"{name}.log", "w"), stderr=subprocess.STDOUT)
 
 
