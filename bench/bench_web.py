@@ -210,7 +210,9 @@ def page_alone(n: int, rate_hz: float, seconds: float, client: str) -> dict:
     th.start()
     try:
         c = _Client(client, srv.url)
+        chrome0, t0 = _chromium_cpu_s(), time.monotonic()
         time.sleep(seconds)  # the page runs on its own meanwhile (a benchmark, not a test)
+        chrome_s, wall_s = _chromium_cpu_s() - chrome0, time.monotonic() - t0
         c.before_close()
         cpu_s = _thread_cpu_s(srv)
     finally:
@@ -221,6 +223,8 @@ def page_alone(n: int, rate_hz: float, seconds: float, client: str) -> dict:
     return {"n": n, "published_hz": rate_hz, "snapshots": len(snaps), "page_updates_per_s": c.result[0],
             "page_updates": c.result[1], "page_ms_per_update": c.busy_ms / max(c.result[1], 1),
             "server_cpu_ms_per_update": 1e3 * cpu_s / max(srv.counters["sent"], 1),
+            "chromium_cpu_share": chrome_s / wall_s,  # of one core, all its processes
+            "chromium_cpu_ms_per_update": 1e3 * chrome_s / max(c.result[1], 1),
             "bytes_per_update": _steady_bytes(snaps[-1])}
 
 
