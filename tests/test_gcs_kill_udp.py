@@ -115,7 +115,10 @@ class Listener:
 
 
 @pytest.mark.timeout(150)
-@pytest.mark.parametrize("personality", ["ardupilot", "px4", "ardupilot,px4"], ids=["ardupilot", "px4", "mixed"])
+# a mixed swarm only (vehicles 1 and 3 ArduPilot, 2 PX4): each personality's GCS-loss failsafe (FS_GCS_ENABLE,
+# NAV_DLL_ACT), its landing and its disarm are checked vehicle by vehicle in it, so the all-ArduPilot and all-PX4
+# flights this test also flew checked nothing more (about 25 s of the suite)
+@pytest.mark.parametrize("personality", ["ardupilot,px4"], ids=["mixed"])
 def test_sigkill_of_the_gcs_mid_path_lands_and_disarms_the_swarm_and_the_tlog_survives(tmp_path, personality):
     spec = load(SCENARIO)
     n = spec.n_vehicles
@@ -142,6 +145,7 @@ def test_sigkill_of_the_gcs_mid_path_lands_and_disarms_the_swarm_and_the_tlog_su
         ears.read_failsafe_params(sysids)
         assert all(s in ears.gcs_loss and ears.gcs_loss[s][1] == LAND_VALUE[ears.gcs_loss[s][0]] for s in sysids), \
             ears.gcs_loss
+        assert {name for name, _ in ears.gcs_loss.values()} == set(LAND_VALUE), ears.gcs_loss  # both personalities
         ears.wait(lambda: ears.t_ms[1] - t_armed >= KILL_AFTER_ARMED_S * 1000, 60.0, "mid-path")
         assert gcs.poll() is None, (tmp_path / "gcs.log").read_text()[-2000:]
         t_kill_unix = time.time()

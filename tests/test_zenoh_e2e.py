@@ -83,16 +83,15 @@ def fly_run(tmp_path: Path, capsys, scenario: str, connects: list[str], procs, e
     return m, out
 
 
-N_HOSTILE = 10_000
-"""Hostile datagrams put during the TLS flight (half at the vehicles, half at the ground station): not the in-memory
-tests' 100,000 (tests/test_fuzz_*.py): in real time on this machine's two cores the ground station, the SITL and
-the attacker share the CPU with the flight, so the count is what a few seconds of wall time carry."""
-UNCHECKED_WHILE_FUZZED = "leader max"
-"""A loosening, named: with load average 5.5-10.5 on the shared machine the fuzzed flight missed the leader's max
-error in 10 of 13 runs (6.3-12 cm against the 2x slack's 6; met in 3, 4.8-5.3 cm), where unattacked ones met it
-(3.7, 5.7 cm); in the deterministic harness either attack (10,000 datagrams) changes no figure (paper-s1
-leader max 0.52 cm with and without): what the hostile datagrams cost is CPU time in real time.  The
-leader's RMS and every other figure are checked."""
+N_HOSTILE = 100_000
+"""Hostile datagrams put during the TLS flight (half at the vehicles, half at the ground station), as many as the
+in-memory fuzz tests (tests/test_fuzz_*.py)."""
+FUZZ_SPEEDUP = 1.0
+FUZZ_WALL_S = 25.0
+"""The fuzzed flight is flown in real time and the datagrams spread over 25 s of it (4,000 a second): at 5x, with
+10,000 over 5 s, the ground station, the SITL and the attacker shared the two cores with a flight five times as
+fast, and the leader's max error missed its bound in 10 of 13 runs under load 5.5-10.5; at 2x with 100,000 over 12 s
+it missed it too (9.1 cm, load 5.8).  In real time at load 4-6: passed, leader max 3.85 cm (51 s)."""
 
 
 @pytest.mark.timeout(120)
@@ -107,13 +106,14 @@ def test_paper_s1_over_zenoh_tls_meets_the_udp_figures_while_fuzzed(tmp_path, ca
     on the genuine vehicles' `up` keys (only what it must refuse, as forged from a vehicle's address over UDP) and
     on keys of no genuine vehicle (phantom sysids, keys that are no sysid).  No crash, the flight meets the UDP
     figures as if unattacked, every refusal of the vehicles counted by its reason, exactly, and the ground
-    station's drops by reason.  (Its leader's max error is not checked: UNCHECKED_WHILE_FUZZED.)"""
+    station's drops by reason.  Every figure of the unattacked UDP flight is checked, the leader's max error too."""
     listen_cfg, connect_cfg = tls_configs(tmp_path)
     port = free_tcp_port()
     a = sitl(tmp_path, "a", "paper-s1", 0, 3, ["--zenoh-listen", f"tls/127.0.0.1:{port}", "--group", "s1",
-                                               "--zenoh-config", str(listen_cfg)], quiet=False)
+                                               "--zenoh-config", str(listen_cfg)], quiet=False,
+             speedup=FUZZ_SPEEDUP)
     fuzz = subprocess.Popen([sys.executable, "-m", "tests.zenoh_fuzz", f"tls/localhost:{port}", "s1", "3",
-                             str(N_HOSTILE), "5", str(connect_cfg)], cwd=ROOT, stdout=subprocess.PIPE,
+                             str(N_HOSTILE), str(FUZZ_WALL_S), str(connect_cfg)], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     links: list[GcsLink] = []
     real_open = GcsLink.open
@@ -155,8 +155,7 @@ def test_paper_s1_over_zenoh_tls_meets_the_udp_figures_while_fuzzed(tmp_path, ca
           f"not-for-us {v['not_for_us']}, crc {v['crc']}, truncated {v['trunc']}, unknown id {v['id']}; ground "
           f"station bad keys {tr.bad_keys}, drops {d}; leader RMS {m['leader_tracking_rms_m'] * 100:.2f} cm, "
           f"formation RMS {m['formation_rms_m'] * 100:.2f} cm, leader max {m['leader_tracking_max_m'] * 100:.2f} cm")
-    check_thresholds(m, out / "flight.tlog", {k: ok for k, ok in paper_s1_checks(m).items()
-                                              if k != UNCHECKED_WHILE_FUZZED})
+    check_thresholds(m, out / "flight.tlog", paper_s1_checks(m))
 
 
 IMPAIR = "loss=0.1,delay=25ms,jitter=5ms"
