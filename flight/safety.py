@@ -67,8 +67,10 @@ class SafetyConfig:
     gamma_s: float = 1.5
     """Class-K gain of dh/dt >= -gamma h (1/s)."""
     neighbour_radius_m: float = 3.0
-    """Neighbours (and obstacles) farther than this are ignored: safe while closing speeds stay below
-    sqrt(2 alpha (radius - D_s)) (about 4 m/s for two vehicles with the defaults)."""
+    """Neighbours (and obstacles) farther than this are ignored unless they close on a vehicle fast enough to need
+    braking from beyond it: a pair is seen while its distance less its stopping distance with the reaction time,
+    d - tau s+ - s+^2 / (2 alpha_i), is within this range (`in_range`; colocated-20's followers close at up to
+    4-5 m/s while they spread, and a pair first seen at 3 m closing at 4 m/s was already past saving)."""
     right_hand_acc_m_s2: float = 2.0
     """The sideways deadlock-breaking term added to a nominal command that violates a constraint."""
     lost_growth_max_m: float = 0.1
@@ -300,12 +302,13 @@ class SafetyFilter:
         n_all = pos.shape[0]
         rows = np.arange(n_all) if rows is None else np.asarray(rows, int)
         k = rows.size
+        tau = c.reaction_s + (float(delay_s) if math.isfinite(delay_s) and delay_s > 0.0 else 0.0)
         # ---- constraint rows: (owner row, normal n (away from the neighbour), dv, d, D_s, alpha, share, growth)
         own, nrm_parts, dv_parts, ds_parts, al_parts, sh_parts, pt_parts = [], [], [], [], [], [], []
         a = c.brake_acc_m_s2
         fin = np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
         on_ground = np.zeros(n_all, bool) if grounded is None else np.asarray(grounded, bool).reshape(n_all)
-        ii, jj = self._pairs(pos, rows, fin)
+        ii, jj = self._pairs(pos, vel, rows, fin, tau)
         if ii.size:
             own.append(ii)
             dp = pos[rows[ii]] - pos[jj]
@@ -330,7 +333,8 @@ class SafetyFilter:
             near[..., 2] = np.clip(pos[rows][:, None, 2], opos[None, :, 2], low[None])
             dp = pos[rows][:, None] - near  # (K, U, 3)
             dist = np.linalg.norm(dp, axis=-1)
-            ri, oj = np.nonzero((dist < c.neighbour_radius_m + orad[None]) & ok[None])
+            closing = np.einsum("kuj,kuj->ku", dp, ovel[None] - vel[rows][:, None]) / np.maximum(dist, 1e-12)
+            ri, oj = np.nonzero(self.in_range(dist - orad[None], closing + ogrow[None], tau) & ok[None])
             if ri.size:
                 own.append(ri)
                 nn = dp[ri, oj] / np.maximum(dist[ri, oj], 1e-12)[:, None]
@@ -343,7 +347,8 @@ class SafetyFilter:
                 pt_parts.append(low[oj] <= opos[oj, 2])  # a segment: its curvature term dropped (conservative)
         if self.cylinders or self.boxes:
             q, dist = nearest_on_obstacles(pos[rows], self.cylinders, self.boxes)
-            ri, oj = np.nonzero(dist < c.neighbour_radius_m)
+            closing = -np.einsum("kcj,kj->kc", pos[rows][:, None] - q, vel[rows]) / np.maximum(dist, 1e-12)
+            ri, oj = np.nonzero(self.in_range(dist, closing, tau))
             if ri.size:
                 own.append(ri)
                 dp = pos[rows[ri]] - q[ri, oj]
@@ -363,7 +368,6 @@ class SafetyFilter:
         d_s = np.concatenate(ds_parts)
         alpha = np.concatenate(al_parts)
         share = np.concatenate(sh_parts)
-        tau = c.reaction_s + (float(delay_s) if math.isfinite(delay_s) and delay_s > 0.0 else 0.0)
         b = share * barrier_bound(d, n, dv, d_s, alpha, c.gamma_s, tau, np.concatenate(pt_parts))
         g = -n  # constraint g . u_i <= b
         n_constraints = int(owner.size)
@@ -436,29 +440,49 @@ class SafetyFilter:
             u[steep, :2] *= (h_max[steep] / h_norm[steep])[:, None]
         return u
 
-    def _pairs(self, pos: np.ndarray, rows: np.ndarray, fin: np.ndarray):
-        """(row index into `rows`, neighbour index into pos) for every neighbour within range."""
-        r = self.config.neighbour_radius_m
+    def in_range(self, dist: np.ndarray, closing_m_s: np.ndarray, tau_s: float) -> np.ndarray:
+        """Whether a neighbour at `dist` closing at `closing_m_s` is seen: its distance less the stopping distance
+        with the reaction time (one vehicle's braking alone), d - tau s+ - s+^2 / (2 alpha_i), within
+        `neighbour_radius_m`.  Bodies at rest or opening: d < radius, as before."""
+        sp = np.maximum(np.nan_to_num(closing_m_s, nan=0.0), 0.0)
+        return dist - tau_s * sp - sp * sp / (2.0 * self.config.brake_acc_m_s2) < self.config.neighbour_radius_m
+
+    def _pairs(self, pos: np.ndarray, vel: np.ndarray, rows: np.ndarray, fin: np.ndarray, tau_s: float):
+        """(row index into `rows`, neighbour index into pos) for every neighbour within range (`in_range`): looked
+        for within the range plus the stopping distance at the fastest closing speed the states allow (the
+        fastest of `rows` plus the fastest of all), then kept by their own closing speed."""
+        c = self.config
         n = pos.shape[0]
         if n < 2:
             return np.zeros(0, int), np.zeros(0, int)
         if n <= ALL_PAIRS_MAX_N:
             dp = pos[rows][:, None] - pos[None]
             dist = np.linalg.norm(dp, axis=-1)
-            close = (dist < r) & (rows[:, None] != np.arange(n)[None]) & fin[rows][:, None] & fin[None]
+            closing = -np.einsum("kjx,kjx->kj", dp, vel[rows][:, None] - vel[None]) / np.maximum(dist, 1e-12)
+            close = (self.in_range(dist, closing, tau_s) & (rows[:, None] != np.arange(n)[None]) & fin[rows][:, None]
+                     & fin[None])
             ii, jj = np.nonzero(close)
             return ii, jj
+        speed = np.where(fin, np.linalg.norm(np.where(fin[:, None], vel, 0.0), axis=1), 0.0)
+        s_max = float(speed[rows].max() + speed.max())
+        r = c.neighbour_radius_m + tau_s * s_max + s_max * s_max / (2.0 * c.brake_acc_m_s2)
         p = np.where(fin[:, None], pos, 1e12 + np.arange(n)[:, None] * 1e6)  # non-finite: far away from all
         tree = cKDTree(p)
         if rows.size == n and np.array_equal(rows, np.arange(n)):
             pairs = tree.query_pairs(r, output_type="ndarray")
             if pairs.size == 0:
                 return np.zeros(0, int), np.zeros(0, int)
-            return np.concatenate((pairs[:, 0], pairs[:, 1])), np.concatenate((pairs[:, 1], pairs[:, 0]))
-        sub = cKDTree(p[rows])
-        m = sub.sparse_distance_matrix(tree, r, output_type="ndarray")
-        ii, jj = m["i"].astype(int), m["j"].astype(int)
-        keep = rows[ii] != jj
+            ii, jj = np.concatenate((pairs[:, 0], pairs[:, 1])), np.concatenate((pairs[:, 1], pairs[:, 0]))
+        else:
+            sub = cKDTree(p[rows])
+            m = sub.sparse_distance_matrix(tree, r, output_type="ndarray")
+            ii, jj = m["i"].astype(int), m["j"].astype(int)
+            keep = rows[ii] != jj
+            ii, jj = ii[keep], jj[keep]
+        dp = pos[rows[ii]] - pos[jj]
+        dist = np.linalg.norm(dp, axis=1)
+        closing = -np.einsum("ij,ij->i", dp, vel[rows[ii]] - vel[jj]) / np.maximum(dist, 1e-12)
+        keep = self.in_range(dist, closing, tau_s)
         return ii[keep], jj[keep]
 
 

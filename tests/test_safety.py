@@ -314,6 +314,24 @@ def test_the_kd_tree_finds_the_same_neighbours_as_all_pairs(monkeypatch):
     np.testing.assert_allclose(sub.acc_ned_m_s2, brute.acc_ned_m_s2[rows], atol=1e-9)
 
 
+
+@pytest.mark.parametrize("n", [2, 40], ids=["all-pairs", "k-d-tree"])
+def test_a_pair_closing_fast_is_seen_before_the_range(n):
+    """A pair 3.5 m apart (beyond neighbour_radius_m = 3 m) closing at 4 m/s needs tau s + s^2 / (2 alpha_i) =
+    0.4 + 4 m to stop: it is seen, and braked, now; at rest, or opening, at the same distance it is not
+    (colocated-20 over UDP: a pair first seen at 2.75 m closing at 3.5 m/s came to 0.43 m)."""
+    pos = np.zeros((n, 3)) - [0.0, 0.0, 1.0]
+    pos[2:, 0] = 20.0 + 4.0 * np.arange(n - 2)  # the others far away (the k-d tree above ALL_PAIRS_MAX_N)
+    pos[1, 1] = 3.5
+    u0 = np.zeros((n, 3))
+    for v_e, seen in ((2.0, True), (0.0, False), (-2.0, False)):
+        vel = np.zeros((n, 3))
+        vel[0, 1], vel[1, 1] = v_e, -v_e
+        out = SafetyFilter().filter(pos, vel, u0)
+        assert (out.constraints == 2) is seen and bool(out.changed[0]) is seen, (v_e, out)
+        if seen:
+            assert out.acc_ned_m_s2[0, 1] < -1.0 and out.acc_ned_m_s2[1, 1] > 1.0  # both brake
+
 # ---- the built-in conflict scenarios, offline --------------------------------------------------------------
 @pytest.fixture(scope="module")
 def conflict_runs():
