@@ -847,6 +847,11 @@ class GcsLink:
     def delivered(self, m: mavlink.MAVLink_message, ch: Channel, addr: Address) -> None:
         self._window(m, ch, addr).mark(m.get_seq(), m.get_crc())
 
+    def forget_streams(self, sysid: int) -> None:
+        """A vehicle restarted (rejoin): the sequence windows of its streams are the dead process's."""
+        for key in [k for k in self._seqs if k[2] == sysid]:
+            del self._seqs[key]
+
     def bind(self, sysid: int, channel_index: int, addr: Address) -> None:
         """Route sysid to where the fleet bound it (its discovery, or a re-binding)."""
         self.routes[sysid] = (self.channels[channel_index], addr)

@@ -22,7 +22,7 @@ Interference: from take-off to touchdown, a participant that is no longer flying
 out of the formation as a lost one is (a follower dropped, a leader replaced by promotion) and never commanded
 again: disarmed, or in another mode than the profile's control mode, in `HEARTBEAT_PERSIST` consecutive
 HEARTBEATs (one frame is not enough); an attitude departing from every recent command (`gcs.trust.AttitudeWatch`:
-tolerance and persistence); a duplicate sysid (two live sources, `gcs.fleet`).  A vehicle still in our control
+tolerance and persistence), in the air only (on the ground the attitude is the ground's); a duplicate sysid (two live sources, `gcs.fleet`).  A vehicle still in our control
 mode (attitude override, duplicate) is switched to its LAND mode; one that another party disarmed or switched
 is left to it.  The mission goes on with the others and its outcome is INTERFERENCE, never COMPLETE.
 
@@ -587,7 +587,7 @@ class Mission:
         fm = self.formation  # (a participant out of the formation, dropped or rejoining, is not checked)
         flying = [v for v in self.participants if v is fm.leader or v in fm.followers]
         self._interference.check(self.st.fleet, flying, self.profiles, self.commander.watch, self.taken_out,
-                                 self._take_out)
+                                 self._take_out, self.commander.airborne)
 
     def _take_out(self, v: Vehicle, why: str) -> None:
         self.interference.append((self.mission_time(), v.sysid, why))
@@ -632,8 +632,7 @@ class Mission:
             return
         max_t = self.cfg.max_thrust_n or self.cfg.airframe.max_collective_thrust_n
         self.profiles[sid] = profile_for(v, max_t, self.cfg.airframe.mass_kg)  # it may have rebooted as another
-        self.commander.forget(sid)
-        self._interference.forget(sid)
+        self._forget_process(v)
         self.rejoining.add(sid)
         self._event(EventKind.REJOIN, f"vehicle {sid} is back on the ground, disarmed: setting it up to rejoin", sid)
 
@@ -642,6 +641,20 @@ class Mission:
             yield from self._engage(v)
 
         tasks.start(sid, rejoin(), self.st.fleet.t_s, self.st.wall())
+
+    def _forget_process(self, v: Vehicle) -> None:
+        """A vehicle restarted: what the ground station kept of the dead process is history, so that nothing
+        of it is held against (or credited to) the new one: the commands sent and the attitude and target
+        samples judged against them, the consecutive HEARTBEAT departures, the hold point, the latency estimate
+        (`Commander.forget`, `InterferenceCheck.forget`), the formation error shown, and the link's sequence
+        windows of its streams (the new process counts from 0 again).  The fleet re-learns its clock itself
+        (gcs.fleet: a re-binding, or a clock that jumped and kept to it); the signing timestamps are not reset
+        (the spec: a restarted sender continues its own, and a replay of the dead process's frames stays refused)."""
+        sid = v.sysid
+        self.commander.forget(sid)
+        self.commander.form_err_m.pop(sid, None)
+        self._interference.forget(sid)
+        self.st.link.forget_streams(sid)
 
     def set_formation(self, shape: str, spacing_m: float) -> None:
         """Move the followers to a new shape/spacing from where they are (console `formation`)."""

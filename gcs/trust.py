@@ -145,6 +145,13 @@ class AttitudeWatch:
             f.popleft()
         return len(f) >= TARGET_COUNT
 
+    def grounded(self) -> None:
+        """The vehicle is on the ground: its attitude is the ground's, and its attitude target its idle's (an
+        armed autopilot on the ground holds its target level until the thrust lifts it), neither another
+        sender's: no departure persists across this, no foreign target echo counts."""
+        self._since = None
+        self._foreign_targets.clear()
+
     def observe(self, t_s: float, q_wxyz) -> float | None:
         """A reported attitude at t_s (same clock as the commands); the departure (rad) once it has persisted
         for persist_s, else None."""

@@ -89,6 +89,48 @@ class Vehicle1:
             self.st.poll()
 
 
+# ---- the attitude check on the ground -----------------------------------------------------------------
+@pytest.mark.timeout(10)
+def test_a_vehicle_on_the_ground_is_not_judged_on_its_attitude_but_in_the_air_it_is():
+    """A rejoined vehicle that touches down short of its slot (or sits armed on its pad before its thrust lifts
+    it) is commanded the tilt limit toward the slot; the ground holds it level and its autopilot echoes a level
+    target (tests/test_link_impair_flight: that took it out as interference, "attitude 30 deg off the commanded,
+    its attitude target not the GCS's").  On the ground it is not judged; in the air the same samples are
+    interference after the persistence, counted from the lift-off, not from the ground."""
+    from types import SimpleNamespace
+
+    from gcs.interference import InterferenceCheck
+    from gcs.trust import ATTITUDE_PERSIST_S, AttitudeWatch
+    from model import quaternion as quat
+
+    level, tilted = np.array([1.0, 0.0, 0.0, 0.0]), quat.from_euler(np.radians(30.0), 0.0, 0.0)
+    fleet = SimpleNamespace(t_s=0.0, att_t_s=np.zeros(1), target_t_s=np.zeros(1), q_wxyz=level[None].copy(),
+                            target_q_wxyz=level[None].copy())
+    v = SimpleNamespace(sysid=1, slot=0, lost=False, duplicate=None, heartbeats=0, armed=True)
+    prof = SimpleNamespace(in_mode=lambda v, mode: True, control_mode="GUIDED_NOGPS")
+
+    def fly(seconds: float, airborne: bool, check: InterferenceCheck, w: AttitudeWatch, out: list) -> None:
+        taken: dict[int, str] = {}
+
+        def take_out(v, why: str) -> None:
+            taken[v.sysid] = why
+            out.append((fleet.t_s, why))
+
+        for _ in range(int(round(seconds * 50))):
+            fleet.t_s += 0.02
+            w.commanded(fleet.t_s, tilted)  # the GCS asks for 30 deg; the vehicle stays level, so does its target
+            fleet.att_t_s[0] = fleet.target_t_s[0] = fleet.t_s
+            check.check(fleet, [v], {1: prof}, {1: w}, taken, take_out, lambda v: airborne)
+
+    check, w, out = InterferenceCheck(50.0), AttitudeWatch(), []
+    fly(3.0, False, check, w, out)
+    assert out == [] and w.worst_rad > np.radians(29.0)  # on the ground: seen (for the record), not judged
+    t_lift = fleet.t_s
+    fly(1.0, True, check, w, out)
+    assert len(out) == 1 and "its attitude target not the GCS's" in out[0][1]
+    assert out[0][0] - t_lift >= ATTITUDE_PERSIST_S  # the persistence counted in the air only
+
+
 # ---- sequence numbers ------------------------------------------------------------------------------
 @pytest.mark.timeout(10)
 def test_seq_window_duplicates_wrap_and_late_frames():
