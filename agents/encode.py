@@ -12,11 +12,12 @@ from __future__ import annotations
 import math
 import struct
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agents import personality as P
 from agents.land_detector import LandedState
-from agents.telemetry import TelemetrySnapshot
+from agents.telemetry import FleetTelemetry, TelemetrySnapshot
 from model.geometry import ned_to_lla
 
 MAV_LANDED_STATE = {LandedState.ON_GROUND: mavlink.MAV_LANDED_STATE_ON_GROUND,
@@ -121,6 +122,13 @@ def ftp_nak(req):
 
 # ---- the vehicle's own state ------------------------------------------------------------------------------
 def heartbeat(autopilot: int, custom_mode: int, *, guided: bool, auto: bool, armed: bool, system_status: int):
+    return mavlink.MAVLink_heartbeat_message(*heartbeat_fields(autopilot, custom_mode, guided=guided, auto=auto,
+                                                               armed=armed, system_status=system_status))
+
+
+def heartbeat_fields(autopilot: int, custom_mode: int, *, guided: bool, auto: bool, armed: bool,
+                     system_status: int) -> tuple:
+    """HEARTBEAT's fields in pymavlink's argument order."""
     base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
     if guided:
         base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
@@ -128,23 +136,27 @@ def heartbeat(autopilot: int, custom_mode: int, *, guided: bool, auto: bool, arm
         base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
     if armed:
         base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, autopilot, base, custom_mode,
-                                             system_status, 3)
+    return (mavlink.MAV_TYPE_QUADROTOR, autopilot, base, custom_mode, system_status, 3)
 
 
 def sys_status(snap: TelemetrySnapshot, i: int, counters, prearm_ok: bool):
     """Pre-arm checks present and enabled, healthy while they pass (or armed), as both firmwares report; the
     link's drop rate and error counts from its counters."""
+    vt = snap.vehicles[i]
+    return mavlink.MAVLink_sys_status_message(*sys_status_fields(vt.battery_v, vt.battery_a,
+                                                                 vt.battery_remaining_pct, counters, prearm_ok))
+
+
+def sys_status_fields(battery_v: float, battery_a: float, remaining_pct: float, counters, prearm_ok: bool) -> tuple:
+    """SYS_STATUS's fields in pymavlink's argument order (mV, cA, %, the link's counts)."""
     present = SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK
     health = SENSORS | (mavlink.MAV_SYS_STATUS_PREARM_CHECK if prearm_ok else 0)
     c = counters
-    vt = snap.vehicles[i]
     drop = int(min(10000, 10000 * c.rejected / max(1, c.rx_messages + c.rejected)))
-    return mavlink.MAVLink_sys_status_message(
-        present, present, health, 0, int(min(65535, max(0, vt.battery_v * 1000))),
-        int(min(32767, max(-1, vt.battery_a * 100))), int(max(0, min(100, vt.battery_remaining_pct))),
-        drop, min(65535, c.rejected), min(65535, c.bad["crc"]), min(65535, c.bad.sum(("truncated", "garbage"))),
-        min(65535, c.bad["unknown_id"]), min(65535, c.refused.total), 0, 0, 0)
+    return (present, present, health, 0, int(min(65535, max(0, battery_v * 1000))),
+            int(min(32767, max(-1, battery_a * 100))), int(max(0, min(100, remaining_pct))),
+            drop, min(65535, c.rejected), min(65535, c.bad["crc"]), min(65535, c.bad.sum(("truncated", "garbage"))),
+            min(65535, c.bad["unknown_id"]), min(65535, c.refused.total), 0, 0, 0)
 
 
 def home_position_wire(origin_lat_lon_alt, home_ned_m) -> tuple[int, int, int]:
@@ -255,3 +267,112 @@ def stream_message(msgid: int, snap: TelemetrySnapshot, i: int, vehicle):
     if msgid == P.MSG_AUTOPILOT_VERSION:
         return vehicle.autopilot_version_message()
     return None
+
+
+# ---- streamed telemetry, the whole fleet at once (link.batch_codec) ---------------------------------------------
+BATCHED = {P.MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION", P.MSG_ATTITUDE: "ATTITUDE",
+           P.MSG_LOCAL_POSITION_NED: "LOCAL_POSITION_NED", P.MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW",
+           P.MSG_GLOBAL_POSITION_INT: "GLOBAL_POSITION_INT", P.MSG_ATTITUDE_TARGET: "ATTITUDE_TARGET",
+           P.MSG_HEARTBEAT: "HEARTBEAT", P.MSG_SYS_STATUS: "SYS_STATUS"}
+"""The streamed messages `stream_columns` builds for many vehicles at once (msgid -> name), each the same fields
+as `stream_message` gives pymavlink."""
+
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _clamp_rows(x: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """`_clamp_i` over an array (NaN -> 0, round half to even, then clamped); an infinity, on which `_clamp_i`
+    raises, is the caller's to refuse."""
+    return np.where(np.isnan(x), 0.0, np.clip(np.rint(x), lo, hi)).astype(np.int64)
+
+
+def _fits_float32(*arrays) -> np.ndarray:
+    """Rows whose every value packs as a float32 as struct.pack packs it (pymavlink raises on a finite value
+    beyond float32's range; numpy would write an infinity)."""
+    ok = None
+    for a in arrays:
+        a = np.asarray(a, dtype=np.float64)
+        bad = np.isfinite(a) & (np.abs(a) > _FLOAT32_MAX)
+        row = ~(bad.reshape(len(a), -1).any(axis=1))
+        ok = row if ok is None else ok & row
+    return ok
+
+
+def stream_columns(msgid: int, tel: FleetTelemetry, rows: np.ndarray, vehicles) -> tuple[dict, np.ndarray]:
+    """Message `msgid` (one of `BATCHED`) for the vehicles of `rows` (indices into the fleet's arrays;
+    `vehicles`: their `agents.vehicle.Vehicle`s, in the same order), as `link.batch_codec.FleetEncoder` fields
+    (pymavlink names, MAVLink units: the scaled integers are made here), and which rows may be encoded so: a
+    row that is not (a value pymavlink would refuse) goes to `stream_message`, to be packed (or refused) by
+    pymavlink as before."""
+    k = len(rows)
+    ms = np.full(k, int(tel.t_s * 1000.0) & 0xFFFFFFFF, dtype=np.int64)
+    if msgid == P.MSG_ATTITUDE_QUATERNION:
+        q, w = tel.q_wxyz[rows], tel.omega_frd_rad_s[rows]
+        return ({"time_boot_ms": ms, "q1": q[:, 0], "q2": q[:, 1], "q3": q[:, 2], "q4": q[:, 3],
+                 "rollspeed": w[:, 0], "pitchspeed": w[:, 1], "yawspeed": w[:, 2],
+                 "repr_offset_q": np.zeros((k, 4))}, _fits_float32(q, w))
+    if msgid == P.MSG_ATTITUDE:
+        e, w = tel.euler_rad[rows], tel.omega_frd_rad_s[rows]
+        return ({"time_boot_ms": ms, "roll": e[:, 0], "pitch": e[:, 1], "yaw": e[:, 2], "rollspeed": w[:, 0],
+                 "pitchspeed": w[:, 1], "yawspeed": w[:, 2]}, _fits_float32(e, w))
+    if msgid == P.MSG_LOCAL_POSITION_NED:
+        x, v = tel.pos_local_ned_m[rows], tel.vel_ned_m_s[rows]
+        return ({"time_boot_ms": ms, "x": x[:, 0], "y": x[:, 1], "z": x[:, 2], "vx": v[:, 0], "vy": v[:, 1],
+                 "vz": v[:, 2]}, _fits_float32(x, v))
+    if msgid == P.MSG_SERVO_OUTPUT_RAW:
+        s = tel.servo_pwm_us[rows]
+        zero = np.zeros(k, dtype=np.int64)
+        fields = {"time_usec": np.full(k, int(tel.t_s * 1e6) & 0xFFFFFFFF, dtype=np.int64), "port": zero}
+        for j in range(16):
+            fields[f"servo{j + 1}_raw"] = s[:, j] if j < 4 else zero
+        return fields, ((s >= 0) & (s <= 65535)).all(axis=1)
+    if msgid == P.MSG_GLOBAL_POSITION_INT:
+        v = tel.vel_ned_m_s[rows]
+        lat, lon, alt = tel.lat_deg[rows], tel.lon_deg[rows], tel.alt_amsl_m[rows]
+        rel = -tel.pos_local_ned_m[rows, 2]
+        yaw_deg = np.mod(np.degrees(tel.euler_rad[rows, 2]), 360.0)
+        scaled = (lat * 1e7, lon * 1e7, alt * 1000.0, rel * 1000.0, v[:, 0] * 100, v[:, 1] * 100, v[:, 2] * 100,
+                  yaw_deg * 100)
+        ok = ~np.isinf(np.stack(scaled, axis=1)).any(axis=1)
+        bounds = ((-900000000, 900000000), (-1800000000, 1800000000), (-2**31, 2**31 - 1), (-2**31, 2**31 - 1),
+                  (-32768, 32767), (-32768, 32767), (-32768, 32767), (0, 35999))
+        names = ("lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg")
+        fields = {"time_boot_ms": ms}
+        for name, x, (lo, hi) in zip(names, scaled, bounds):
+            fields[name] = _clamp_rows(np.where(np.isinf(x), 0.0, x), lo, hi)
+        return fields, ok
+    if msgid == P.MSG_ATTITUDE_TARGET:
+        q, r, thr = tel.att_target_q[rows], tel.att_target_rates[rows], tel.att_target_thrust[rows]
+        return ({"time_boot_ms": ms, "type_mask": np.zeros(k, dtype=np.int64), "q": q, "body_roll_rate": r[:, 0],
+                 "body_pitch_rate": r[:, 1], "body_yaw_rate": r[:, 2], "thrust": thr}, _fits_float32(q, r, thr))
+    if msgid == P.MSG_HEARTBEAT:
+        return _per_vehicle("HEARTBEAT", [v.heartbeat_fields() for v in vehicles])
+    if msgid == P.MSG_SYS_STATUS:
+        bv, ba, bp = (getattr(tel, f)[rows].tolist() for f in ("battery_v", "battery_a", "battery_remaining_pct"))
+        return _per_vehicle("SYS_STATUS", [sys_status_fields(bv[j], ba[j], bp[j], v.link_counters, v.prearm_ok())
+                                           for j, v in enumerate(vehicles)])
+    raise ValueError(f"stream_columns: message {msgid} is not batched")
+
+
+def _per_vehicle(name: str, records: list[tuple]) -> tuple[dict, np.ndarray]:
+    """Fields made one vehicle at a time (its own state), in pymavlink's argument order, as columns; a row with a
+    value outside its field's integer range goes to pymavlink."""
+    klass = mavlink.mavlink_map[getattr(mavlink, f"MAVLINK_MSG_ID_{name}")]
+    cols = np.array(records, dtype=np.int64).reshape(len(records), len(klass.fieldnames))
+    ok = np.ones(len(records), dtype=bool)
+    fields = {}
+    for j, (f, code) in enumerate(zip(klass.fieldnames, _codes(klass))):
+        info = np.iinfo(_INT_CODES[code])
+        ok &= (cols[:, j] >= info.min) & (cols[:, j] <= info.max)
+        fields[f] = cols[:, j]
+    return fields, ok
+
+
+_INT_CODES = {"B": np.uint8, "b": np.int8, "H": np.uint16, "h": np.int16, "I": np.uint32, "i": np.int32,
+              "Q": np.uint64, "q": np.int64}
+
+
+def _codes(klass) -> list[str]:
+    """Each field's struct code, in pymavlink's argument (not wire) order."""
+    wire = dict(zip(klass.ordered_fieldnames, (c for c in klass.native_format.decode() if c != "<")))
+    return [wire[f] for f in klass.fieldnames]

@@ -250,6 +250,34 @@ class MavlinkEndpoint:
         on); sent at `flush`."""
         self.signing.send(self.mav, msg)
 
+    def reserve(self) -> tuple[int, int]:
+        """A place in this tick's frames for a frame packed elsewhere (the swarm's batch encoder) and its sequence
+        number, taken from pymavlink's counter as ``MAVLink.send`` takes it (one sequence for every frame this
+        vehicle sends, however it is packed).  Unsigned frames only: `place` the frame before `flush`."""
+        mav = self.mav
+        seq = mav.seq
+        mav.seq = (seq + 1) % 256
+        mav.total_packets_sent += 1
+        frames = self._encoder.frames
+        frames.append(b"")
+        return len(frames) - 1, seq
+
+    def place(self, slot: int, frame: bytes) -> None:
+        """Put the frame of a `reserve`d place."""
+        self._encoder.frames[slot] = frame
+        self.mav.total_bytes_sent += len(frame)
+
+    def pack_at(self, msg: mavlink.MAVLink_message, seq: int) -> bytes:
+        """What ``MAVLink.send`` would have packed for `msg` with sequence number `seq` (unsigned): the frame of a
+        `reserve`d place that the batch encoder left to pymavlink."""
+        mav = self.mav
+        saved = mav.seq
+        mav.seq = seq
+        try:
+            return self.signing.pack(mav, msg)
+        finally:
+            mav.seq = saved
+
     def pending(self) -> int:
         return len(self._encoder.frames)
 

@@ -22,15 +22,17 @@ from typing import Callable, Sequence
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agents import encode as E
 from agents.encode import stream_message
 from agents.mavlink_endpoint import LinkCounters, MavlinkEndpoint
 from agents.personality import ParamSpec, Personality
 from agents.setpoints import ControlDemand, DemandKind
-from agents.telemetry import TelemetrySnapshot
+from agents.telemetry import FleetTelemetry, TelemetrySnapshot
 from agents.vehicle import PlantView, Vehicle
 from flight.attitude import AttitudeLqr, AttitudeLqrWeights, AttitudeThrustSetpoint
 from flight.onboard import ClimbRateLoop, ReferenceShaper
 from flight.position import PositionLqr
+from link.batch_codec import FleetEncoder
 from link.signing import Signing
 from link.transport import Address, DatagramTransport
 from model.airframe import Airframe
@@ -75,7 +77,7 @@ class SwarmSitl:
 
     def __init__(self, specs: Sequence[VehicleSpec], *, airframe: Airframe | None = None,
                  config: SwarmConfig = SwarmConfig(), pos0_ned_m=None, yaw0_rad=None, disturbances=(),
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None, batch_telemetry: bool = True) -> None:
         if not specs:
             raise ValueError("a swarm needs at least one vehicle")
         sysids = [s.sysid for s in specs]
@@ -131,6 +133,12 @@ class SwarmSitl:
         self.last_handler_error = ""
         """The last exception a message handler raised (a firmware bug: counted, logged, never fatal)."""
         self.ticks = 0
+        self.batch_telemetry = batch_telemetry
+        """Streamed telemetry of unsigned vehicles encoded per message type for the fleet (`_telemetry`); False:
+        every message by pymavlink, one at a time (the same bytes: for tests/test_agents_batch_telemetry.py and
+        bench/bench_sitl.py, which compare the two)."""
+        self._batch_encoder = FleetEncoder(np.array(sysids), np.array([v.endpoint.mav.srcComponent
+                                                                       for v in self.vehicles]))
         self.signing_persistence = None
         """Set by swarm-sitl when the vehicles' signing state persists (agents.cli.SigningPersistence)."""
         self._boot_backlog: dict[int, list] = {}
@@ -292,30 +300,85 @@ class SwarmSitl:
         self.att_target_rates = rates
 
     def _telemetry(self, t: float) -> None:
-        snap = None
+        """Every vehicle's telemetry due at `t`, in the order its scheduler gives, then each vehicle's flush.  The
+        `agents.encode.BATCHED` messages of unsigned vehicles are encoded per message type for all the vehicles
+        due, by `link.batch_codec.FleetEncoder` (the frames pymavlink would pack, each with the sequence number
+        its place in the vehicle's frames takes from the vehicle's own counter); everything else, and every
+        message of a signed vehicle, one at a time by pymavlink (`stream_message`)."""
+        tel = snap = None
+        batch = self.batch_telemetry
+        batched = E.BATCHED
+        plan: dict[int, tuple[list, list, list]] = {}   # msgid -> (rows, sequence numbers, slots)
+        flush = []
         for i, v in enumerate(self.vehicles):
             due = v.streams.due(t)
             if v.once:
                 due = due + v.once
                 v.once = []
+            ep = v.endpoint
             if due:
-                if snap is None:
-                    snap = self.snapshot(t)
+                fast = batch and not ep.signing.active
                 for msgid in due:
+                    if fast and msgid in batched:
+                        p = plan.get(msgid)
+                        if p is None:
+                            p = plan[msgid] = ([], [], [])
+                        slot, seq = ep.reserve()
+                        p[0].append(i)
+                        p[1].append(seq)
+                        p[2].append(slot)
+                        continue
+                    if snap is None:
+                        tel = tel or self.fleet_telemetry(t)
+                        snap = tel.snapshot()
                     msg = stream_message(msgid, snap, i, v)
                     if msg is not None:
-                        v.endpoint.send(msg)
-            if v.endpoint.pending():
-                v.endpoint.flush(t)
+                        ep.send(msg)
+            if ep.pending():
+                flush.append(ep)
+        if plan:
+            tel = tel or self.fleet_telemetry(t)
+            for msgid, (rows, seqs, slots) in plan.items():
+                snap = self._encode_batch(msgid, tel, snap, rows, seqs, slots)
+        for ep in flush:
+            ep.flush(t)
 
-    def snapshot(self, t: float | None = None) -> TelemetrySnapshot:
+    def _encode_batch(self, msgid: int, tel: FleetTelemetry, snap, rows, seqs, slots):
+        """One message type for the vehicles of `rows` at once, each frame put in its vehicle's reserved place; a
+        row the batch encoder may not take (E.stream_columns says which) is packed by pymavlink in the same place
+        with the same sequence number.  Returns the snapshot (built if a row needed it)."""
+        vehicles = self.vehicles
+        idx = np.asarray(rows, dtype=np.int64)
+        fields, ok = E.stream_columns(msgid, tel, idx, [vehicles[i] for i in rows])
+        if ok.all():
+            frames = self._batch_encoder.encode_rows(E.BATCHED[msgid], idx, np.asarray(seqs), **fields).split()
+            for i, slot, frame in zip(rows, slots, frames):
+                vehicles[i].endpoint.place(slot, frame)
+            return snap
+        keep = np.flatnonzero(ok)
+        if len(keep):
+            sub = {f: a[keep] for f, a in fields.items()}
+            frames = self._batch_encoder.encode_rows(E.BATCHED[msgid], idx[keep], np.asarray(seqs)[keep],
+                                                     **sub).split()
+            for j, frame in zip(keep.tolist(), frames):
+                vehicles[rows[j]].endpoint.place(slots[j], frame)
+        snap = snap or tel.snapshot()
+        for j in np.flatnonzero(~ok).tolist():
+            v = vehicles[rows[j]]
+            v.endpoint.place(slots[j], v.endpoint.pack_at(stream_message(msgid, snap, rows[j], v), seqs[j]))
+        return snap
+
+    def fleet_telemetry(self, t: float | None = None) -> FleetTelemetry:
         st = self.fleet.state
-        return TelemetrySnapshot.build(
+        return FleetTelemetry.build(
             self.fleet.t_s if t is None else t, st.pos_ned_m, self.home_ned_m, st.vel_ned_m_s,
             self.fleet.acc_ned_m_s2, st.q_wxyz, st.omega_frd_rad_s, self.fleet.pwm_us,
             self.config.home_lat_lon_alt, self.att_target_q, self.att_target_thrust, self.att_target_rates,
             self.battery.voltage_v, self.battery.current_a, self.battery.used_mah, self.battery.remaining_pct,
             self.battery.energy_j)
+
+    def snapshot(self, t: float | None = None) -> TelemetrySnapshot:
+        return self.fleet_telemetry(t).snapshot()
 
     # ---- reporting -------------------------------------------------------------------------------------
     def link_totals(self) -> LinkCounters:

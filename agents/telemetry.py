@@ -42,27 +42,60 @@ class VehicleTelemetry(NamedTuple):
 
 
 @dataclasses.dataclass(frozen=True)
-class TelemetrySnapshot:
-    """The fleet's state at one tick: its time and one `VehicleTelemetry` per vehicle (built from one ``tolist``
-    per fleet array, not one per vehicle).  Built lazily once per tick by the swarm when any vehicle has a message
-    due."""
+class FleetTelemetry:
+    """The fleet's telemetry at one tick as arrays (row i: vehicle i), SI: what `TelemetrySnapshot` holds as
+    Python numbers, and what the batch encoder (`agents.encode.stream_columns`) reads.  Fields as
+    `VehicleTelemetry`'s, each of shape (N,) or (N, k)."""
 
     t_s: float
-    vehicles: tuple[VehicleTelemetry, ...]
+    pos_local_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    acc_ned_m_s2: np.ndarray
+    q_wxyz: np.ndarray
+    euler_rad: np.ndarray
+    omega_frd_rad_s: np.ndarray
+    servo_pwm_us: np.ndarray
+    lat_deg: np.ndarray
+    lon_deg: np.ndarray
+    alt_amsl_m: np.ndarray
+    att_target_q: np.ndarray
+    att_target_thrust: np.ndarray
+    att_target_rates: np.ndarray
+    battery_v: np.ndarray
+    battery_a: np.ndarray
+    battery_used_mah: np.ndarray
+    battery_remaining_pct: np.ndarray
+    battery_energy_j: np.ndarray
 
     @classmethod
     def build(cls, t_s, pos_ned_m, home_ned_m, vel, acc, q, omega, pwm_us, origin_lat_lon_alt,
               att_target_q, att_target_thrust, att_target_rates, batt_v, batt_a, batt_used_mah, batt_pct,
-              batt_energy_j) -> "TelemetrySnapshot":
+              batt_energy_j) -> "FleetTelemetry":
         from model import quaternion as Q
 
         local = pos_ned_m - home_ned_m
         roll, pitch, yaw = Q.to_euler(q)
         lat, lon, alt = ned_to_lla(pos_ned_m, origin_lat_lon_alt)
-        servo = np.asarray(pwm_us)[:, SERVO_FROM_MOTOR]
-        columns = (local.tolist(), vel.tolist(), acc.tolist(), q.tolist(),
-                   np.stack((roll, pitch, yaw), axis=1).tolist(), omega.tolist(),
-                   np.rint(servo).astype(int).tolist(), lat.tolist(), lon.tolist(), alt.tolist(),
-                   att_target_q.tolist(), att_target_thrust.tolist(), att_target_rates.tolist(), batt_v.tolist(),
-                   batt_a.tolist(), batt_used_mah.tolist(), batt_pct.tolist(), batt_energy_j.tolist())
-        return cls(t_s, tuple(map(VehicleTelemetry._make, zip(*columns))))
+        servo = np.rint(np.asarray(pwm_us)[:, SERVO_FROM_MOTOR]).astype(int)
+        return cls(t_s, local, vel, acc, q, np.stack((roll, pitch, yaw), axis=1), omega, servo, lat, lon, alt,
+                   att_target_q, att_target_thrust, att_target_rates, batt_v, batt_a, batt_used_mah, batt_pct,
+                   batt_energy_j)
+
+    def snapshot(self) -> "TelemetrySnapshot":
+        columns = [getattr(self, f).tolist() for f in VehicleTelemetry._fields]
+        return TelemetrySnapshot(self.t_s, tuple(map(VehicleTelemetry._make, zip(*columns))))
+
+
+@dataclasses.dataclass(frozen=True)
+class TelemetrySnapshot:
+    """The fleet's state at one tick: its time and one `VehicleTelemetry` per vehicle (built from one ``tolist``
+    per fleet array, not one per vehicle).  Built lazily once per tick by the swarm when any vehicle has a message
+    due that the batch encoder does not encode."""
+
+    t_s: float
+    vehicles: tuple[VehicleTelemetry, ...]
+
+    @classmethod
+    def build(cls, *args) -> "TelemetrySnapshot":
+        """`FleetTelemetry.build`'s arguments."""
+        return FleetTelemetry.build(*args).snapshot()

@@ -158,11 +158,15 @@ class Vehicle:
         self.send(E.statustext(severity, text))
 
     def heartbeat_message(self):
+        return mavlink.MAVLink_heartbeat_message(*self.heartbeat_fields())
+
+    def heartbeat_fields(self) -> tuple:
+        """HEARTBEAT's fields (pymavlink's argument order): what `heartbeat_message` holds."""
         p, mode = self.personality, self.modes.mode
         b = p.behaviour[mode]
-        return E.heartbeat(p.autopilot, p.custom_mode(mode), guided=b in GUIDED_FLAG_BEHAVIOURS,
-                           auto=b in AUTO_FLAG_BEHAVIOURS or mode in p.auto_flag_modes, armed=self.modes.armed,
-                           system_status=self.modes.system_status)
+        return E.heartbeat_fields(p.autopilot, p.custom_mode(mode), guided=b in GUIDED_FLAG_BEHAVIOURS,
+                                  auto=b in AUTO_FLAG_BEHAVIOURS or mode in p.auto_flag_modes,
+                                  armed=self.modes.armed, system_status=self.modes.system_status)
 
     def prearm_ok(self) -> bool:
         """SYS_STATUS's pre-arm health: the checks pass (or the vehicle is armed)."""

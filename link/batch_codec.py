@@ -198,6 +198,19 @@ class FleetEncoder:
         self.seq += np.uint8(1)     # wraps at 256, as pymavlink's (seq + 1) % 256
         return frames
 
+    def encode_rows(self, name: str, rows, seq, **fields) -> Frames:
+        """Message `name` for the senders `rows` only (indices, in the order wanted), with the sequence numbers
+        `seq` (one per row) given by the caller, who keeps each sender's counter (a pymavlink ``MAVLink``'s
+        ``seq``, shared with the frames it packs itself: one sequence, not two); ``self.seq`` is left as it is.
+        Fields as `encode`'s, of shape (len(rows), ...)."""
+        layout = LAYOUTS[name]
+        rows = np.asarray(rows, dtype=np.int64)
+        seq = np.asarray(seq)
+        if seq.shape != rows.shape or seq.dtype.kind not in "ui" or seq.size and (seq.min() < 0 or seq.max() > 255):
+            raise ValueError("FleetEncoder.encode_rows: one sequence number 0..255 per row")
+        payload = _payload(layout, len(rows), fields)
+        return encode_frames(layout, payload, seq.astype(np.uint8), self.sysid[rows], self.compid[rows])
+
 
 def encode_frames(layout: Layout, payload: np.ndarray, seq: np.ndarray, sysid: np.ndarray,
                   compid: np.ndarray) -> Frames:
