@@ -1,16 +1,24 @@
-"""swarm-sitl benchmark: CPU per vehicle-step with telemetry, the largest real-time swarm, pymavlink's raw encode.
+"""swarm-sitl benchmark: CPU per vehicle-tick with telemetry, batch-encoded against pymavlink in the same run; the
+largest real-time swarm; pymavlink's raw encode.
 
 Every vehicle is an ArduPilot personality hovering at 1 m in GUIDED (armed, taken off before measuring), on its
 own UDP socket on 127.0.0.1, sending ATTITUDE_QUATERNION, LOCAL_POSITION_NED and SERVO_OUTPUT_RAW at the
 telemetry rate (plus its 1 Hz HEARTBEAT) to one ground-station port, where a separate drain process receives
-everything (its CPU is not counted; on this 2-core machine it competes for the second core).  The swarm runs the
-same loop as the swarm-sitl CLI (`agents.cli.run`), unpaced.  Physics 200 Hz and control 200 Hz by default.
+everything (its CPU is not counted; on this 2-core machine it competes for the second core).  Physics 200 Hz and
+control 200 Hz by default.  N above 250 (the sysids of one MAVLink network) runs as ceil(N / 250) groups of at
+most 250 vehicles in one process, each a `SwarmSitl` with sysids 1.., stepped in turn (as swarm-sitl's step loop,
+unpaced, in `link.transport.RealtimeGc`).
+
+Each fleet is built once; after the take-off its telemetry is encoded alternately by the batch path
+(`SwarmSitl.batch_telemetry`: `link.batch_codec.FleetEncoder`, one call per message type per tick) and by
+pymavlink (one call per message), in REPEATS slices of each, so that both are measured on the same vehicles in
+the same minutes.
 
     python -m bench.bench_sitl --out bench/results/sitl.json [--quick]
 
-Reported: CPU us per vehicle-step (process time / (ticks x N)) at 50 and 200 Hz telemetry; real-time factor
-per N and the largest N measured at or above real time; pymavlink's raw encode throughput (pack of one
-ATTITUDE_QUATERNION per call, msgs/s) and encode+sendto, in the same run, against the swarm's own telemetry rate.
+Reported per N, telemetry rate and path: CPU us per vehicle-tick (process time / (ticks x N)); the one-core
+real-time factor (simulated s per CPU s: >= 1 holds real time on one core whatever the neighbours do) and the
+wall-clock one; the ratio pymavlink / batch; the largest N at or above real time (one core) per path.
 """
 from __future__ import annotations
 
@@ -76,44 +84,81 @@ class Drain:
         return json.loads(out.strip().splitlines()[-1])
 
 
+GROUP = 250
+"""Sysids in one MAVLink network: a larger N runs as several groups."""
+REPEATS = 2
+
+
 def build(n: int, telemetry_hz: float, gcs_port: int, physics_hz: float, control_hz: float):
+    """ceil(n / GROUP) swarms of at most GROUP vehicles (sysids 1..), n in all."""
     from agents import personality as P
     from agents.swarm import SwarmConfig, SwarmSitl, build_specs
     from link.transport import UdpTransport
 
-    pos = np.stack((np.zeros(n), np.arange(n) * 2.0, np.zeros(n)), axis=1)
-    swarm = SwarmSitl(build_specs(n, [P.ARDUPILOT], 1, lambda i: UdpTransport(("127.0.0.1", 0))),
-                      config=SwarmConfig(control_hz=control_hz, physics_hz=physics_hz,
-                                         gcs_address=("127.0.0.1", gcs_port)), pos0_ned_m=pos)
+    swarms = []
     ids = [getattr(P, "MSG_" + m) for m in TELEMETRY]
-    for v in swarm.vehicles:
-        for m in ids:
-            v.streams.set_interval_us(m, 1e6 / telemetry_hz)  # what SET_MESSAGE_INTERVAL does
-        v.modes.set_mode("GUIDED", announce=False)
-        v.modes.arm()
-        v.modes.takeoff(1.0)
-    return swarm
+    for g in range(0, n, GROUP):
+        k = min(GROUP, n - g)
+        pos = np.stack((np.full(k, 3.0 * (g // GROUP)), np.arange(k) * 2.0, np.zeros(k)), axis=1)
+        swarm = SwarmSitl(build_specs(k, [P.ARDUPILOT], 1, lambda i: UdpTransport(("127.0.0.1", 0))),
+                          config=SwarmConfig(control_hz=control_hz, physics_hz=physics_hz,
+                                             gcs_address=("127.0.0.1", gcs_port)), pos0_ned_m=pos)
+        for v in swarm.vehicles:
+            for m in ids:
+                v.streams.set_interval_us(m, 1e6 / telemetry_hz)  # what SET_MESSAGE_INTERVAL does
+            v.modes.set_mode("GUIDED", announce=False)
+            v.modes.arm()
+            v.modes.takeoff(1.0)
+        swarms.append(swarm)
+    return swarms
 
 
-def measure(n: int, telemetry_hz: float, gcs_port: int, sim_s: float, physics_hz: float, control_hz: float) -> dict:
-    from agents.cli import run
+def _step(swarms, sim_s: float) -> None:
+    from link.transport import RealtimeGc
 
-    swarm = build(n, telemetry_hz, gcs_port, physics_hz, control_hz)
+    ticks = round(sim_s / swarms[0].fleet.dt_s)
+    with RealtimeGc():
+        for _ in range(ticks):
+            for s in swarms:
+                s.step()
+
+
+def measure(n: int, telemetry_hz: float, gcs_port: int, sim_s: float, physics_hz: float, control_hz: float) -> list:
+    """One fleet, both paths: [batch row, pymavlink row]."""
+    swarms = build(n, telemetry_hz, gcs_port, physics_hz, control_hz)
+    acc = {True: dict(cpu_s=0.0, wall_s=0.0, sim_s=0.0, ticks=0, tx=0), False: dict(cpu_s=0.0, wall_s=0.0, sim_s=0.0,
+                                                                                       ticks=0, tx=0)}
     try:
-        run(swarm, speedup=0.0, duration_s=1.5)  # take off, settle
-        tx0 = swarm.link_totals().tx_messages
-        t0, c0, w0 = swarm.t_s, time.process_time(), time.perf_counter()
-        rtf = run(swarm, speedup=0.0, duration_s=1.5 + sim_s)
-        c1, w1 = time.process_time(), time.perf_counter()
-        ticks = round((swarm.t_s - t0) / swarm.fleet.dt_s)
-        tx = swarm.link_totals().tx_messages - tx0
-        z = swarm.fleet.state.pos_ned_m[:, 2]
-        return {"n": n, "telemetry_hz": telemetry_hz, "sim_s": swarm.t_s - t0, "wall_s": w1 - w0,
-                "cpu_s": c1 - c0, "real_time_factor": (swarm.t_s - t0) / (w1 - w0), "rtf_run": rtf,
-                "cpu_us_per_vehicle_step": (c1 - c0) / (ticks * n) * 1e6, "tx_messages": tx,
-                "tx_messages_per_cpu_s": tx / (c1 - c0), "hovering": bool(np.all(np.abs(z + 1.0) < 0.2))}
+        _step(swarms, 1.5)  # take off, settle
+        for _ in range(REPEATS):
+            for batch in (True, False):
+                for s in swarms:
+                    s.batch_telemetry = batch
+                a = acc[batch]
+                tx0 = sum(s.link_totals().tx_messages for s in swarms)
+                t0, c0, w0 = swarms[0].t_s, time.process_time(), time.perf_counter()
+                _step(swarms, sim_s / REPEATS)
+                c1, w1 = time.process_time(), time.perf_counter()
+                a["cpu_s"] += c1 - c0
+                a["wall_s"] += w1 - w0
+                a["sim_s"] += swarms[0].t_s - t0
+                a["ticks"] += round((swarms[0].t_s - t0) / swarms[0].fleet.dt_s)
+                a["tx"] += sum(s.link_totals().tx_messages for s in swarms) - tx0
+        z = np.concatenate([s.fleet.state.pos_ned_m[:, 2] for s in swarms])
+        hovering = bool(np.all(np.abs(z + 1.0) < 0.2))
     finally:
-        swarm.close()
+        for s in swarms:
+            s.close()
+    rows = []
+    for batch in (True, False):
+        a = acc[batch]
+        rows.append({"n": n, "groups": len(swarms), "telemetry_hz": telemetry_hz,
+                     "path": "batch" if batch else "pymavlink", "sim_s": a["sim_s"], "wall_s": a["wall_s"],
+                     "cpu_s": a["cpu_s"], "real_time_factor_cpu": a["sim_s"] / a["cpu_s"],
+                     "real_time_factor_wall": a["sim_s"] / a["wall_s"],
+                     "cpu_us_per_vehicle_tick": a["cpu_s"] / (a["ticks"] * n) * 1e6, "tx_messages": a["tx"],
+                     "tx_messages_per_cpu_s": a["tx"] / a["cpu_s"], "hovering": hovering})
+    return rows
 
 
 def pymavlink_raw(seconds: float = 1.0) -> dict:
@@ -163,7 +208,9 @@ def pymavlink_raw(seconds: float = 1.0) -> dict:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_sitl")
     p.add_argument("--out", type=Path, default=Path("bench/results/sitl.json"))
-    p.add_argument("--quick", action="store_true", help="fewer sizes, shorter runs")
+    p.add_argument("--quick", action="store_true", help="shorter runs")
+    p.add_argument("--sizes", default="100,250,1000", help="fleet sizes (comma-separated)")
+    p.add_argument("--rates", default="50,200", help="telemetry rates, Hz (comma-separated)")
     p.add_argument("--physics-hz", type=float, default=200.0)
     p.add_argument("--control-hz", type=float, default=200.0)
     p.add_argument("--drain", default=None, help=argparse.SUPPRESS)
@@ -172,50 +219,53 @@ def main(argv: list[str] | None = None) -> int:
         return drain(args.drain)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     sim_s = 1.0 if args.quick else 2.0
-    sizes = [50, 200, 250] if args.quick else [25, 50, 100, 200, 250]  # 250: MAVLink's vehicle sysid space
+    sizes = [int(x) for x in args.sizes.split(",") if x]
+    rates = [float(x) for x in args.rates.split(",") if x]
+    load0 = os.getloadavg()[0]
     drain_proc = Drain(args.out.parent)
     rows = []
-    best: dict[float, int] = {}
     try:
         raw = pymavlink_raw(0.5 if args.quick else 1.0)
-        for hz in (50.0, 200.0):
+        for hz in rates:
             for n in sizes:
-                r = measure(n, hz, drain_proc.port, sim_s, args.physics_hz, args.control_hz)
-                rows.append(r)
-                print(f"  N={n:4d}  telemetry {hz:5.0f} Hz  {r['cpu_us_per_vehicle_step']:7.1f} us/vehicle-step  "
-                      f"x{r['real_time_factor']:5.2f} real time  hover={r['hovering']}", flush=True)
-                if r["real_time_factor"] >= 1.0:
-                    best[hz] = max(best.get(hz, 0), n)
-                elif n > 100:
-                    break  # larger swarms are slower still
+                pair = measure(n, hz, drain_proc.port, sim_s, args.physics_hz, args.control_hz)
+                rows += pair
+                b, m = pair
+                print(f"  N={n:5d}  telemetry {hz:4.0f} Hz  batch {b['cpu_us_per_vehicle_tick']:6.1f}  pymavlink "
+                      f"{m['cpu_us_per_vehicle_tick']:6.1f} us/vehicle-tick  "
+                      f"x{m['cpu_us_per_vehicle_tick'] / b['cpu_us_per_vehicle_tick']:.2f}  hover={b['hovering']}",
+                      flush=True)
     finally:
         drained = drain_proc.close()
-    # beyond 250 vehicles there are no distinct sysids left: the CPU bound of one core, 1 / (control rate x CPU
-    # per vehicle-step of the largest run), estimates how far the loop itself would go
-    extrapolated = {}
-    for hz in (50.0, 200.0):
-        rs = [r for r in rows if r["telemetry_hz"] == hz]
-        if rs:
-            big = max(rs, key=lambda r: r["n"])
-            extrapolated[str(int(hz))] = int(1e6 / (args.control_hz * big["cpu_us_per_vehicle_step"]))
+    best = {}
+    for hz in rates:
+        for path in ("batch", "pymavlink"):
+            ok = [r["n"] for r in rows if r["telemetry_hz"] == hz and r["path"] == path
+                  and r["real_time_factor_cpu"] >= 1.0]
+            best[f"{int(hz)}/{path}"] = max(ok, default=0)
     result = {
-        "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
-        "physics_hz": args.physics_hz, "control_hz": args.control_hz, "telemetry": TELEMETRY,
-        "runs": rows, "largest_real_time_n": {str(int(k)): v for k, v in best.items()},
-        "one_core_cpu_bound_n": extrapolated,
-        "pymavlink_raw": raw, "drained": drained,
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform(),
+                    "load_before": load0, "load_after": os.getloadavg()[0]},
+        "physics_hz": args.physics_hz, "control_hz": args.control_hz, "telemetry": TELEMETRY, "group": GROUP,
+        "runs": rows, "largest_real_time_n_one_core": best, "pymavlink_raw": raw, "drained": drained,
     }
     print()
-    print(f"{'N':>5} {'telem Hz':>8} {'us/veh-step':>12} {'x real time':>12} {'tx msg/s CPU':>13}")
+    print(f"{'N':>5} {'groups':>6} {'telem Hz':>8} {'path':>10} {'us/veh-tick':>12} {'x pymavlink':>11} "
+          f"{'RT one core':>11} {'RT wall':>8} {'tx msg/s CPU':>13}")
     for r in rows:
-        print(f"{r['n']:>5} {r['telemetry_hz']:>8.0f} {r['cpu_us_per_vehicle_step']:>12.1f} "
-              f"{r['real_time_factor']:>12.2f} {r['tx_messages_per_cpu_s']:>13.0f}")
-    for hz in (50.0, 200.0):
-        print(f"largest N measured in real time, telemetry {hz:.0f} Hz: {best.get(hz, 0)}  "
-              f"(one-core CPU bound: {extrapolated.get(str(int(hz)), 0)})")
+        ref = next(x for x in rows if x["n"] == r["n"] and x["telemetry_hz"] == r["telemetry_hz"]
+                   and x["path"] == "pymavlink")
+        print(f"{r['n']:>5} {r['groups']:>6} {r['telemetry_hz']:>8.0f} {r['path']:>10} "
+              f"{r['cpu_us_per_vehicle_tick']:>12.1f} "
+              f"{ref['cpu_us_per_vehicle_tick'] / r['cpu_us_per_vehicle_tick']:>11.2f} "
+              f"{r['real_time_factor_cpu']:>11.2f} {r['real_time_factor_wall']:>8.2f} "
+              f"{r['tx_messages_per_cpu_s']:>13.0f}")
+    for k, v in best.items():
+        print(f"largest N measured in real time on one core (CPU), telemetry {k}: {v}")
     print(f"pymavlink raw encode ({raw['crc']}): {raw['encode_msgs_per_s']:.0f} msgs/s; "
           f"encode+sendto {raw['encode_sendto_msgs_per_s']:.0f} msgs/s (one core)")
-    print(f"drain client received {drained['datagrams']} datagrams, {drained['bytes']} bytes")
+    print(f"drain client received {drained['datagrams']} datagrams, {drained['bytes']} bytes; "
+          f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}")
     write_json(args.out, result)
     return 0
 
