@@ -311,6 +311,10 @@ class Fleet:
         self._forget_clock(v)
         return True
 
+    def forget_clock(self, v: Vehicle) -> None:
+        """A vehicle restarted (rejoin, gcs.mission): its clock is learnt afresh from its next stamp."""
+        self._forget_clock(v)
+
     def _forget_clock(self, v: Vehicle) -> None:
         v.domain = None
         v.last_vehicle_stamp_s = v.last_stamp_wall_s = -math.inf

@@ -636,9 +636,14 @@ class Mission:
         self.rejoining.add(sid)
         self._event(EventKind.REJOIN, f"vehicle {sid} is back on the ground, disarmed: setting it up to rejoin", sid)
 
+        fleet, t_back = self.st.fleet, self.st.fleet.t_s
+
         def rejoin():
             yield from self._setup(v)
             yield from self._engage(v)
+            # a slot is assigned from where it stands: from a position of the new process, not the dead one's
+            yield from self.st.wait_for(lambda: fleet.pos_t_s[v.slot] > t_back, self.cfg.setup_timeout_s,
+                                        f"a position of vehicle {sid} since it came back")
 
         tasks.start(sid, rejoin(), self.st.fleet.t_s, self.st.wall())
 
@@ -647,14 +652,17 @@ class Mission:
         of it is held against (or credited to) the new one: the commands sent and the attitude and target
         samples judged against them, the consecutive HEARTBEAT departures, the hold point, the latency estimate
         (`Commander.forget`, `InterferenceCheck.forget`), the formation error shown, and the link's sequence
-        windows of its streams (the new process counts from 0 again).  The fleet re-learns its clock itself
-        (gcs.fleet: a re-binding, or a clock that jumped and kept to it); the signing timestamps are not reset
-        (the spec: a restarted sender continues its own, and a replay of the dead process's frames stays refused)."""
+        windows of its streams (the new process counts from 0 again), and its clock mapping (`Fleet.forget_clock`:
+        learnt afresh from the next stamp; the fleet would re-learn it only after RESYNC_FRAMES consistent
+        stamps, and over Zenoh the rejoin was seen to complete before that, its slot assigned from the dead
+        process's last position).  The signing timestamps are not reset (the spec: a restarted sender continues
+        its own, and a replay of the dead process's frames stays refused)."""
         sid = v.sysid
         self.commander.forget(sid)
         self.commander.form_err_m.pop(sid, None)
         self._interference.forget(sid)
         self.st.link.forget_streams(sid)
+        self.st.fleet.forget_clock(v)
 
     def set_formation(self, shape: str, spacing_m: float) -> None:
         """Move the followers to a new shape/spacing from where they are (console `formation`)."""

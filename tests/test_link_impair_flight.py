@@ -159,22 +159,25 @@ def test_a_killed_follower_restarted_with_its_sysid_rejoins_with_a_new_slot():
         if "new" in state:
             state["new"].step()
         if 3 in m.rejoining and "reset" not in state:  # the step that began the rejoin has just run
-            w, old_w, old_latency = m.watch.get(3), *state["dead"]
+            w, old_w, old_latency, old_clock = m.watch.get(3), *state["dead"]
             state["reset"] = {
                 "watch kept": w is not None and w is old_w,
                 "commands before": 0 if w is None else int(np.sum(w._t < state["rejoin_t_s"])),
                 "latency kept": old_latency is not None and m.commander.comp.latency.get(3) is old_latency,
-                "old streams": [k for k in h.station.link._seqs if k[2] == 3 and k[1] == ("veh", 18572)]}
+                "old streams": [k for k in h.station.link._seqs if k[2] == 3 and k[1] == ("veh", 18572)],
+                "clock kept": h.station.fleet.vehicles[3].domain is old_clock}
         if "kill" in state and "reset" not in state:
-            state["dead"] = (m.watch.get(3), m.commander.comp.latency.get(3))  # what the dead process left
+            state["dead"] = (m.watch.get(3), m.commander.comp.latency.get(3),  # what the dead process left
+                             h.station.fleet.vehicles[3].domain)
         state["rejoin_t_s"] = h.station.fleet.t_s  # (the fleet time when the step ran)
 
     h.run(150.0, before_step=before)
     # the rule: what the GCS kept of the dead process (its commands and the samples judged against them, its
-    # latency estimate, its streams' sequence windows) is gone when its rejoin begins (Mission._forget_process)
-    assert state["dead"][0] is not None and state["dead"][1] is not None  # (there was something to forget)
-    assert state["reset"] == {"watch kept": False, "commands before": 0, "latency kept": False, "old streams": []}, \
-        state["reset"]
+    # latency estimate, its streams' sequence windows, its clock mapping) is gone when its rejoin begins
+    # (Mission._forget_process)
+    assert all(x is not None for x in state["dead"])  # (there was something to forget)
+    assert state["reset"] == {"watch kept": False, "commands before": 0, "latency kept": False, "old streams": [],
+                              "clock kept": False}, state["reset"]
     assert m.phase.value == "done" and m.lost_ever == [3] and m.rejoined == [3]
     assert [f.sysid for f in m.followers] == [2, 3] and set(m.end_state.values()) == {"disarmed"}
     assert any(e.kind.value == "rejoin" and "vehicle 3 rejoined the formation" in e.text for e in m.events)

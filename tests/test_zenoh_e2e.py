@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import signal
 import subprocess
@@ -223,15 +224,17 @@ REJOIN_SPEEDUP = 4.0
 """The restarted process boots in 2-5 s of wall time here; its rejoin must start 8 s of flight before the landing
 (gcs.mission.REJOIN_MARGIN_S).  Over UDP the rejoin flies at 2x (tests/test_link_impair_udp.py), but there the
 loss itself waits 1.5 s of silence; here it is the liveliness token's, within milliseconds."""
-REJOIN_LATE = """In 2 of the 3 flights here at load average 8-10 where vehicle 1 rejoined (at 13.9-15.4 s), it was
-taken out as interference later (at 24.3 and 31.7 s; the landing starts at 28.5 s: "attitude 29-30 deg off the
-commanded for 0.5 s, its attitude target not the GCS's"), its transition to the new slot (12.7 and 33.1 s long) not
-ended.  Not chased here (the ground station's); so the test asserts the rejoin and a mission that ends with every
-vehicle disarmed, not a vehicle still in the formation at the end."""
 REJOIN_SITL = {"speedup": REJOIN_SPEEDUP, "personality": "ardupilot"}
-"""ArduPilot only, as the UDP rejoin flies: with a PX4 follower (vehicle 2), 2 of 6 flights here at load average
-8-10 saw it switch to HOLD within 20 ms of the leader's process being killed, taken out by the ground station as
-interference ("mode HOLD set by another sender"): not a rejoin matter, reported, not chased here."""
+"""ArduPilot only: with a PX4 follower (vehicle 2), 1 of 6 flights here at load 4-7 (2 of 6 at 8-10 before) saw it
+switch to HOLD and be taken out ("mode HOLD set by another sender", at 2.38 s, before the kill at 3.02 s: not the
+kill's doing; its STATUSTEXT "Failsafe: offboard lost, hold" 0.87 s of wall time after it armed).  Measured: the
+ground station sent vehicle 2 no setpoint from the take-off on; its samples were 0.46 s behind the fleet time just
+before, the commander's bound being cross_domain_stale_s (0.5 s).  At take-off the fleet's reference clock becomes
+the leader's process (A); process B's clock runs at another rate under load (2.2-2.7 vehicle s per wall s against
+A's 1.3-1.7, at 4x, in two logged flights), and the fleet's offset tracking (gcs.fleet, CLOCK_TRACK_GAIN 0.02 per
+contemporary sample) trails it by 0.2-0.46 s; PX4's offboard failsafe (COM_OF_LOSS_T, 1 s) then switches to HOLD,
+where ArduPilot's GUID_TIMEOUT (3 s) outlasts the gap until the kill makes B the reference again.  The clock
+mapping is gcs/fleet.py's and gcs/timesync.py's: not fixed here."""
 
 
 @pytest.mark.timeout(150)
@@ -240,8 +243,9 @@ def test_killed_sitl_is_lost_within_50_ms_a_follower_is_promoted_and_it_rejoins_
     within 50 ms of wall time (the MAVLink silence timeout is 1.5 s) and promotes a follower of process B.  A new
     process with sysid 1 (`swarm-sitl -n 1 --sysid-base 1`, on its pad) is started at once: its token comes back
     on the same key, it is set up, armed and given a follower's slot while the mission flies on (issue 11,
-    section 4, over Zenoh), and the mission ends, every vehicle disarmed (REJOIN_LATE: not asserted in the
-    formation at the end).
+    section 4, over Zenoh), still in the formation at the end, and the mission completes (a rejoined vehicle
+    that touched down short of its slot used to be taken out as interference: gcs.interference judges the
+    attitude in the air only).
 
     The safety filter OFF, as the UDP rejoin flies it meanwhile (a loosening, named there: the rejoining vehicle
     pushed over on its pad under a leader held near the pads)."""
@@ -275,11 +279,11 @@ def test_killed_sitl_is_lost_within_50_ms_a_follower_is_promoted_and_it_rejoins_
     assert any("vehicle 1 rejoined the formation" in e for e in events), events
     assert m.formation.leader.sysid == m.promotions[0][2] and m.lost_for_good == [], " | ".join(events)
     assert set(m.end_state.values()) == {"disarmed"}, (m.error, events)
-    # (not asserted, a loosening: that it is still in the formation at the end; REJOIN_LATE)
+    assert 1 in [f.sysid for f in m.followers] and not m.interference and m.succeeded, " | ".join(events)
     print(f"\nkill -> lost: {1e3 * (state['lost'] - state['killed']):.1f} ms wall; "
           f"killed at {state['killed_tm']:.1f} s, "
           f"restarted at {state['restarted_tm']:.1f} s; " + "; ".join(e for e in events if "vehicle 1" in e)
-          + f"; in the formation at the end: {1 in [f.sysid for f in m.followers]}")
+          + f"; in the formation at the end: {1 in [f.sysid for f in m.followers]}, load {os.getloadavg()[0]:.1f}")
     assert state["lost"] - state["killed"] < 0.050, f"reported lost {1e3 * (state['lost'] - state['killed']):.1f} ms"
 
 
