@@ -250,17 +250,19 @@ class MavlinkEndpoint:
         on); sent at `flush`."""
         self.signing.send(self.mav, msg)
 
-    def reserve(self) -> tuple[int, int]:
-        """A place in this tick's frames for a frame packed elsewhere (the swarm's batch encoder) and its sequence
-        number, taken from pymavlink's counter as ``MAVLink.send`` takes it (one sequence for every frame this
-        vehicle sends, however it is packed).  Unsigned frames only: `place` the frame before `flush`."""
+    def reserve(self, k: int = 1) -> tuple[int, int]:
+        """`k` places in this tick's frames for frames packed elsewhere (the swarm's batch encoder), and the
+        sequence number of the first (the others follow), taken from pymavlink's counter as k ``MAVLink.send``
+        take them: one sequence for every frame this vehicle sends, however it is packed.  Unsigned frames only:
+        `place` each frame before `flush`.  Returns (first place, first sequence number)."""
         mav = self.mav
         seq = mav.seq
-        mav.seq = (seq + 1) % 256
-        mav.total_packets_sent += 1
+        mav.seq = (seq + k) % 256
+        mav.total_packets_sent += k
         frames = self._encoder.frames
-        frames.append(b"")
-        return len(frames) - 1, seq
+        slot = len(frames)
+        frames.extend([b""] * k)
+        return slot, seq
 
     def place(self, slot: int, frame: bytes) -> None:
         """Put the frame of a `reserve`d place."""

@@ -305,10 +305,12 @@ class SwarmSitl:
         due, by `link.batch_codec.FleetEncoder` (the frames pymavlink would pack, each with the sequence number
         its place in the vehicle's frames takes from the vehicle's own counter); everything else, and every
         message of a signed vehicle, one at a time by pymavlink (`stream_message`)."""
-        tel = snap = None
+        snap = None
         batch = self.batch_telemetry
         batched = E.BATCHED
-        plan: dict[int, tuple[list, list, list]] = {}   # msgid -> (rows, sequence numbers, slots)
+        # the vehicles whose due messages are all batched, by their due list (at a fleet's usual rates, one or two
+        # lists): (rows, first sequence number, first place); a message alone under the key (msgid,)
+        plan: dict[tuple, tuple[list, list, list]] = {}
         flush = []
         for i, v in enumerate(self.vehicles):
             due = v.streams.due(t)
@@ -318,54 +320,70 @@ class SwarmSitl:
             ep = v.endpoint
             if due:
                 fast = batch and not ep.signing.active
-                for msgid in due:
-                    if fast and msgid in batched:
-                        p = plan.get(msgid)
-                        if p is None:
-                            p = plan[msgid] = ([], [], [])
-                        slot, seq = ep.reserve()
-                        p[0].append(i)
-                        p[1].append(seq)
-                        p[2].append(slot)
-                        continue
-                    if snap is None:
-                        tel = tel or self.fleet_telemetry(t)
-                        snap = tel.snapshot()
-                    msg = stream_message(msgid, snap, i, v)
-                    if msg is not None:
-                        ep.send(msg)
+                if fast and batched.keys() >= set(due):
+                    key = tuple(due)
+                    slot, seq = ep.reserve(len(due))
+                    p = plan.get(key)
+                    if p is None:
+                        p = plan[key] = ([], [], [])
+                    p[0].append(i)
+                    p[1].append(seq)
+                    p[2].append(slot)
+                else:
+                    for msgid in due:
+                        if fast and msgid in batched:
+                            slot, seq = ep.reserve()
+                            p = plan.get((msgid,))
+                            if p is None:
+                                p = plan[(msgid,)] = ([], [], [])
+                            p[0].append(i)
+                            p[1].append(seq)
+                            p[2].append(slot)
+                            continue
+                        if snap is None:
+                            snap = self.snapshot(t)
+                        msg = stream_message(msgid, snap, i, v)
+                        if msg is not None:
+                            ep.send(msg)
             if ep.pending():
                 flush.append(ep)
         if plan:
-            tel = tel or self.fleet_telemetry(t)
-            for msgid, (rows, seqs, slots) in plan.items():
+            tel = self.fleet_telemetry(t)
+            per_msg: dict[int, list] = {}
+            for key, (rows, seq0, slot0) in plan.items():
+                rows, seq0, slot0 = (np.asarray(a, dtype=np.int64) for a in (rows, seq0, slot0))
+                for j, msgid in enumerate(key):
+                    per_msg.setdefault(msgid, []).append((rows, (seq0 + j) % 256, slot0 + j))
+            for msgid, parts in per_msg.items():
+                rows, seqs, slots = (np.concatenate(a) if len(parts) > 1 else a[0] for a in zip(*parts))
                 snap = self._encode_batch(msgid, tel, snap, rows, seqs, slots)
         for ep in flush:
             ep.flush(t)
 
-    def _encode_batch(self, msgid: int, tel: FleetTelemetry, snap, rows, seqs, slots):
-        """One message type for the vehicles of `rows` at once, each frame put in its vehicle's reserved place; a
-        row the batch encoder may not take (E.stream_columns says which) is packed by pymavlink in the same place
-        with the same sequence number.  Returns the snapshot (built if a row needed it)."""
+    def _encode_batch(self, msgid: int, tel: FleetTelemetry, snap, rows: np.ndarray, seqs: np.ndarray,
+                      slots: np.ndarray):
+        """One message type for the vehicles of `rows` at once, each frame put in its vehicle's reserved place
+        (`slots`) with its sequence number (`seqs`); a row the batch encoder may not take (E.stream_columns says
+        which) is packed by pymavlink in the same place with the same sequence number.  Returns the snapshot
+        (built if a row needed it)."""
         vehicles = self.vehicles
-        idx = np.asarray(rows, dtype=np.int64)
-        fields, ok = E.stream_columns(msgid, tel, idx, [vehicles[i] for i in rows])
-        if ok.all():
-            frames = self._batch_encoder.encode_rows(E.BATCHED[msgid], idx, np.asarray(seqs), **fields).split()
-            for i, slot, frame in zip(rows, slots, frames):
-                vehicles[i].endpoint.place(slot, frame)
-            return snap
-        keep = np.flatnonzero(ok)
-        if len(keep):
-            sub = {f: a[keep] for f, a in fields.items()}
-            frames = self._batch_encoder.encode_rows(E.BATCHED[msgid], idx[keep], np.asarray(seqs)[keep],
-                                                     **sub).split()
-            for j, frame in zip(keep.tolist(), frames):
-                vehicles[rows[j]].endpoint.place(slots[j], frame)
-        snap = snap or tel.snapshot()
-        for j in np.flatnonzero(~ok).tolist():
-            v = vehicles[rows[j]]
-            v.endpoint.place(slots[j], v.endpoint.pack_at(stream_message(msgid, snap, rows[j], v), seqs[j]))
+        row_list = rows.tolist()
+        fields, ok = E.stream_columns(msgid, tel, rows, [vehicles[i] for i in row_list])
+        keep = None if ok.all() else np.flatnonzero(ok)
+        if keep is None or len(keep):
+            sub = fields if keep is None else {f: a[keep] for f, a in fields.items()}
+            frames = self._batch_encoder.encode_rows(E.BATCHED[msgid], rows if keep is None else rows[keep],
+                                                     seqs if keep is None else seqs[keep], **sub).split()
+            idx = range(len(row_list)) if keep is None else keep.tolist()
+            slot_list = slots.tolist()
+            for j, frame in zip(idx, frames):
+                vehicles[row_list[j]].endpoint.place(slot_list[j], frame)
+        if keep is not None:
+            snap = snap or self.snapshot(tel.t_s)
+            for j in np.flatnonzero(~ok).tolist():
+                v = vehicles[row_list[j]]
+                v.endpoint.place(int(slots[j]), v.endpoint.pack_at(stream_message(msgid, snap, row_list[j], v),
+                                                                   int(seqs[j])))
         return snap
 
     def fleet_telemetry(self, t: float | None = None) -> FleetTelemetry:
