@@ -243,11 +243,19 @@ def main(argv: list[str] | None = None) -> int:
             ok = [r["n"] for r in rows if r["telemetry_hz"] == hz and r["path"] == path
                   and r["real_time_factor_cpu"] >= 1.0]
             best[f"{int(hz)}/{path}"] = max(ok, default=0)
+    # the N one core would hold at the CPU per vehicle-tick of the largest fleet measured (an estimate between
+    # the sizes measured: 1 / (control rate x CPU per vehicle-tick))
+    bound = {}
+    for r in rows:
+        key = f"{int(r['telemetry_hz'])}/{r['path']}"
+        if r["n"] == max(x["n"] for x in rows):
+            bound[key] = int(1e6 / (args.control_hz * r["cpu_us_per_vehicle_tick"]))
     result = {
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform(),
                     "load_before": load0, "load_after": os.getloadavg()[0]},
         "physics_hz": args.physics_hz, "control_hz": args.control_hz, "telemetry": TELEMETRY, "group": GROUP,
-        "runs": rows, "largest_real_time_n_one_core": best, "pymavlink_raw": raw, "drained": drained,
+        "runs": rows, "largest_real_time_n_one_core": best,
+        "one_core_cpu_bound_n": bound, "pymavlink_raw": raw, "drained": drained,
     }
     print()
     print(f"{'N':>5} {'groups':>6} {'telem Hz':>8} {'path':>10} {'us/veh-tick':>12} {'x pymavlink':>11} "
@@ -261,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['real_time_factor_cpu']:>11.2f} {r['real_time_factor_wall']:>8.2f} "
               f"{r['tx_messages_per_cpu_s']:>13.0f}")
     for k, v in best.items():
-        print(f"largest N measured in real time on one core (CPU), telemetry {k}: {v}")
+        print(f"largest N measured in real time on one core (CPU), telemetry {k}: {v}  "
+              f"(one-core CPU bound at the largest N: {bound.get(k, 0)})")
     print(f"pymavlink raw encode ({raw['crc']}): {raw['encode_msgs_per_s']:.0f} msgs/s; "
           f"encode+sendto {raw['encode_sendto_msgs_per_s']:.0f} msgs/s (one core)")
     print(f"drain client received {drained['datagrams']} datagrams, {drained['bytes']} bytes; "
