@@ -121,11 +121,6 @@ def ftp_nak(req):
 
 
 # ---- the vehicle's own state ------------------------------------------------------------------------------
-def heartbeat(autopilot: int, custom_mode: int, *, guided: bool, auto: bool, armed: bool, system_status: int):
-    return mavlink.MAVLink_heartbeat_message(*heartbeat_fields(autopilot, custom_mode, guided=guided, auto=auto,
-                                                               armed=armed, system_status=system_status))
-
-
 def heartbeat_fields(autopilot: int, custom_mode: int, *, guided: bool, auto: bool, armed: bool,
                      system_status: int) -> tuple:
     """HEARTBEAT's fields in pymavlink's argument order."""
