@@ -4,7 +4,7 @@ that sample's own time by flight.fleet_control.FleetController.
 * Staleness gate: telemetry older than `stale_s` in its own clock, or more than `cross_domain_stale_s` behind
   the fleet time, never commands.
 * In flight: the leader on its reference (`Formation.leader_sample`, position LQR); the followers by the
-  sliding-mode law, grouped by sample time (one vectorised call per simulator process), against the leader's
+  sliding-mode law, grouped by act time (one vectorised call per ACT_GROUP_SPAN_S of them), against the leader's
   latest sample carried to their time (`leader_at`), which must be as recent as theirs (`stale_s` in one clock,
   `cross_domain_stale_s` across clocks), else they hold where they are; the others (a vehicle lost and heard
   again) idle on the ground, or hold in the air until their LAND mode shows (`on_back` starts that landing).
@@ -46,6 +46,24 @@ IDLE_THRUST_FRACTION = 0.05
 GCS_TILT_MAX_RAD = math.radians(30.0)
 """The inversion's tilt limit: within ArduPilot's default ANGLE_MAX (30 deg; PX4 allows 45): a steeper target is
 clipped by the firmware, and the clipped echo would read as another sender's (trust.AttitudeWatch)."""
+
+
+ACT_GROUP_SPAN_S = 0.05
+"""Followers whose commands act within this span of each other (sample time + latency horizon) are commanded in
+one vectorised call, for the span's latest act time (their states carried to it).  Once the station is behind,
+each vehicle's latency estimate differs by a few tens of ms: one call per distinct act time was five or ten calls
+a turn (colocated-20 over UDP), the cost that kept it behind."""
+
+
+def _spans(idx: np.ndarray, t: np.ndarray, span_s: float) -> list[np.ndarray]:
+    """`idx` split into groups whose times t[idx] lie within `span_s` of the group's earliest (sorted by time)."""
+    order = idx[np.argsort(t[idx], kind="stable")]
+    groups, start = [], 0
+    for k in range(1, order.size + 1):
+        if k == order.size or t[order[k]] - t[order[start]] > span_s:
+            groups.append(np.sort(order[start:k]))
+            start = k
+    return groups
 
 
 SETPOINT_TIMEOUT = {"ArduPilot": ("GUID_TIMEOUT", 3.0), "PX4": ("COM_OF_LOSS_T", 1.0), "generic": ("", 0.0)}
@@ -262,10 +280,13 @@ class Commander:
         rows_map = fm.rows
         ls = lead.slot
         t_b = np.array([self.comp.base_t(fleet, v) for v in fol])  # the samples' times, or now for a bridged gap
-        t_act = t_b + np.array([self.comp.horizon_s(v.sysid) for v in fol])  # the time the commands act for
-        # group by that time (followers of one SITL share it): one vectorised call per group
-        for t in np.unique(t_act[idx]):
-            g = idx[t_act[idx] == t]
+        horizon = np.array([self.comp.horizon_s(v.sysid) for v in fol])
+        t_act = t_b + horizon  # the time each command acts for
+        # one vectorised call per span of ACT_GROUP_SPAN_S of act times, at the span's latest: every follower's state
+        # carried to it (its own sample and the commands on their way), the law and the filter on one snapshot
+        # (docs/safety.md, "One snapshot a turn"); followers of one SITL on a perfect link share one act time
+        for g in _spans(idx, t_act, ACT_GROUP_SPAN_S):
+            t = float(t_act[g].max())
             tm = t - fm.t0_s
             lp, lv, la, yaw, yaw_rate, yaw_acc = fm.leader_sample(tm)
             dt = np.full(g.size, t - fleet.pos_t_s[ls])
@@ -279,7 +300,7 @@ class Commander:
                                  None if ref.rate_frd_m_s is None else np.broadcast_to(ref.rate_frd_m_s, ref.offset_frd_m.shape)[rows],
                                  None if ref.acc_frd_m_s2 is None else np.broadcast_to(ref.acc_frd_m_s2, ref.offset_frd_m.shape)[rows])
             fs = slots[g]
-            states = [self.comp.state(fleet, fol[j], t_b[j]) for j in g]
+            states = [self.comp.state(fleet, fol[j], t_b[j] if t_act[j] == t else t - horizon[j]) for j in g]
             sp, out = self.ctrl.follow(leader, np.array([x[0] for x in states]), np.array([x[1] for x in states]),
                                        sref, scene=self._safety_scene(t, fs))
             self._note_safety(t, [fol[j] for j in g])
