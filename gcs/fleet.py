@@ -9,7 +9,10 @@ time_usec) is in the vehicle's own clock, which runs at the SITL's speedup.  The
 onto one *fleet time* ``t_s`` (0 when the first timestamp arrives, then running with the first vehicle's clock)
 by an offset fixed when the vehicle is first heard with a timestamp (vehicles whose
 clocks agree within `SAME_CLOCK_TOL_S`, such as those of one swarm-sitl process, share the offset exactly), and
-the fleet time is the latest mapped stamp of any live vehicle.
+the fleet time is the latest mapped stamp of any live vehicle.  With two clock domains or more, each domain is
+asked TIMESYNC at 2 Hz (`timesync_requests`, gcs.timesync), and an independent domain's offset becomes TIMESYNC's
+once its estimate and the reference's have converged and disagree with the arrival alignment (docs/gcs.md, Clock
+alignment by TIMESYNC).
 
 Space.  Every vehicle reports LOCAL_POSITION_NED about its own origin (its EKF origin, its home: a real
 ArduPilot or PX4 instance does, and so does swarm-sitl), so the fleet puts every vehicle into one common NED
@@ -57,6 +60,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from gcs.timesync import TimesyncEstimator
 from link.tables import BoundedTable
 from model import geometry
 from model import quaternion as quat
@@ -78,6 +82,12 @@ REFERENCE_SILENT_WALL_S = 0.25
 CONTEMPORARY_WALL_S = 0.003
 SAME_CLOCK_WINDOW_S = 0.025
 DOMAIN_SPLIT_S = 0.1
+TIMESYNC_PERIOD_S = 0.5
+"""Wall seconds between two TIMESYNC requests to one clock domain (2 Hz per domain, whatever its size)."""
+TIMESYNC_GIVE_UP = 5
+"""Requests in a row a vehicle leaves unanswered before it is taken for one that does not answer TIMESYNC."""
+TIMESYNC_PENDING_WALL_S = 2.0
+"""Wall seconds a request waits for its answer (a later one is counted unasked)."""
 
 
 class ClockDomain:
@@ -91,6 +101,12 @@ class ClockDomain:
         self.rate = 1.0
         self._anchor: tuple[float, float] | None = None
         self._rated = False
+        self.sync: TimesyncEstimator | None = None
+        """Its TIMESYNC estimate (gcs.timesync), once the fleet has independent clocks to align."""
+        self.sync_next_wall_s = -math.inf
+        self.sync_sysid = 0  # the member last asked
+        self.timesync_aligned = False
+        """Its offset is TIMESYNC's (Fleet._align_by_timesync), no longer the arrival alignment's."""
 
     def observe(self, stamp_s: float, wall_s: float) -> None:
         self.latest_stamp_s, self.latest_wall_s = stamp_s, wall_s
@@ -181,6 +197,8 @@ class Vehicle:
     statustext: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20))
     frames: int = 0
     home_lla: tuple[float, float, float] | None = None  # deg, deg, m AMSL (HOME_POSITION)
+    timesync_unanswered: int = 0  # TIMESYNC requests sent to it since its last answer
+    timesync_deaf: bool = False  # it left TIMESYNC_GIVE_UP requests in a row unanswered: not asked again
 
     @property
     def clock_offset_s(self) -> float | None:
@@ -226,6 +244,12 @@ class Fleet:
         self.events: deque[str] = deque(maxlen=200)
         self._link_lost: list[Vehicle] = []
         self.warnings: list[str] = []  # trust events (second sources, clock re-synchronisations), all kept
+        self._ts_pending: dict[tuple[int, int], tuple[float, ClockDomain]] = {}  # (sysid, ts1) -> sent, domain
+        self.timesync_sent = 0
+        self.timesync_sysids: frozenset[int] = frozenset()
+        """The vehicles whose clocks are aligned by TIMESYNC: the ones the GCS flies (gcs.mission sets them)."""
+        self.timesync_results: Counter[str] = Counter()
+        """TIMESYNC answers by what became of them (gcs.timesync's results, and `unasked`: no request of ours)."""
         self._alloc(capacity)
 
     # ---- storage ---------------------------------------------------------------------------------
@@ -320,6 +344,7 @@ class Fleet:
         v.last_vehicle_stamp_s = v.last_stamp_wall_s = -math.inf
         v.type_stamps.clear()
         v.clock_candidate = None
+        v.timesync_unanswered, v.timesync_deaf = 0, False
 
     def _stamp(self, v: Vehicle, vehicle_t_s: float, mid: int) -> float | None:
         """Map a vehicle-clock stamp to fleet time (and advance the fleet time); None for a stamp dropped by
@@ -349,7 +374,9 @@ class Fleet:
             self._reference = d  # the reference clock went silent (its process died): this one leads now
         if vehicle_t_s > d.latest_stamp_s:
             r = self._reference
-            if (d is not r and r is not None and d.latest_stamp_s > -math.inf
+            if d is not r and r is not None and self._synced(d, r) and self._align_by_timesync(v, d, r, wall):
+                pass
+            elif (d is not r and r is not None and d.latest_stamp_s > -math.inf
                     and wall - r.latest_wall_s <= CONTEMPORARY_WALL_S):
                 # track an independent clock's drift against the reference (speedups of two SITL processes
                 # differ under load), from samples that arrived together with the reference's latest
@@ -366,6 +393,108 @@ class Fleet:
         elif t > self.t_s:
             self.t_s = t
         return t
+
+    @staticmethod
+    def _synced(d: ClockDomain, r: ClockDomain) -> bool:
+        return d.sync is not None and r.sync is not None and d.sync.converged and r.sync.converged
+
+    def _align_by_timesync(self, v: Vehicle, d: ClockDomain, r: ClockDomain, wall: float) -> bool:
+        """d's offset from the two TIMESYNC estimates at this instant, once they show the arrival alignment wrong
+        by more than their own uncertainty (`timesync_tolerance_s`); from then on for good.  False (the arrival
+        alignment stays) while they agree with it: the vehicles of one process whose streams started a tick
+        apart, which the arrival heuristic maps exactly."""
+        ts_offset_s = r.offset_s + d.sync.vehicle_time_s(wall) - r.sync.vehicle_time_s(wall)
+        if not d.timesync_aligned:
+            if abs(ts_offset_s - d.offset_s) <= timesync_tolerance_s(d, r):
+                return False
+            d.timesync_aligned = True
+            self.events.append(f"vehicle {v.sysid}: clock aligned by TIMESYNC (the arrival alignment was "
+                               f"{(d.offset_s - ts_offset_s) * 1e3:+.1f} ms off)")
+        d.offset_s = ts_offset_s
+        return True
+
+    # ---- TIMESYNC --------------------------------------------------------------------------------
+    def timesync_requests(self) -> list[tuple[int, int]]:
+        """The TIMESYNC requests due now, as (sysid, ts1 in ns of the wall clock): one per clock domain every
+        TIMESYNC_PERIOD_S, to a member that answers, and only while the live vehicles have two clocks or more
+        (one clock needs no alignment: the vehicles of one process are mapped exactly, and send nothing more).
+        Only the vehicles of `timesync_sysids` (the mission's) are counted and asked, not every sysid a frame names:
+        a spoofer's phantoms make no TIMESYNC traffic."""
+        wall = self._wall()
+        domains: dict[int, ClockDomain] = {}
+        for v in self.by_slot:
+            if not v.lost and v.domain is not None and v.sysid in self.timesync_sysids:
+                domains.setdefault(id(v.domain), v.domain)
+        if len(domains) < 2:
+            return []
+        if self._ts_pending:
+            self._ts_pending = {k: p for k, p in self._ts_pending.items() if wall - p[0] <= TIMESYNC_PENDING_WALL_S}
+        out = []
+        for d in domains.values():
+            if wall < d.sync_next_wall_s:
+                continue
+            v = self._timesync_member(d)
+            if v is None:
+                continue
+            d.sync_next_wall_s = wall + TIMESYNC_PERIOD_S
+            if d.sync is None:
+                d.sync = TimesyncEstimator()
+            ts1 = int(wall * 1e9)
+            self._ts_pending[(v.sysid, ts1)] = (wall, d)
+            v.timesync_unanswered += 1
+            d.sync_sysid = v.sysid
+            self.timesync_sent += 1
+            out.append((v.sysid, ts1))
+        return out
+
+    def _timesync_member(self, d: ClockDomain) -> Vehicle | None:
+        """The member of d to ask: the one asked last while it answers, else the first live one not deaf."""
+        last = self.vehicles.get(d.sync_sysid)
+        for v in ([last] if last is not None else []) + self.by_slot:
+            if v.domain is not d or v.lost or v.timesync_deaf or v.sysid not in self.timesync_sysids:
+                continue
+            if v.timesync_unanswered < TIMESYNC_GIVE_UP:
+                return v
+            v.timesync_deaf = True
+            self.events.append(f"vehicle {v.sysid}: no TIMESYNC answer to {TIMESYNC_GIVE_UP} requests: its clock "
+                               "stays aligned by arrival")
+        return None
+
+    def _timesync_answer(self, v: Vehicle, m: mavlink.MAVLink_message) -> None:
+        p = self._ts_pending.pop((v.sysid, m.ts1), None)
+        if p is None or p[1] is not v.domain:
+            self.timesync_results["unasked"] += 1  # another's request, a late or a forged answer: not used
+            return
+        v.timesync_unanswered = 0
+        d = p[1]
+        result = d.sync.observe(p[0], m.tc1 * 1e-9, self._wall())
+        self.timesync_results[result] += 1
+        if result == "jump":
+            self.events.append(f"vehicle {v.sysid}: TIMESYNC: its clock jumped, the estimate restarts")
+
+    def clock_report(self) -> list[dict]:
+        """Every clock domain of the live and lost vehicles: members, how it is aligned (the reference, by
+        TIMESYNC or by arrival), its offset and its TIMESYNC figures (gcs.timesync.quality); empty while no
+        TIMESYNC was sent (one clock)."""
+        if not self.timesync_sent:
+            return []
+        domains: dict[int, tuple[ClockDomain, list[int]]] = {}
+        for v in self.by_slot:
+            if v.domain is not None:
+                domains.setdefault(id(v.domain), (v.domain, []))[1].append(v.sysid)
+        r = self._reference
+        out = []
+        for d, sysids in domains.values():
+            how = "reference" if d is r else ("timesync" if d.timesync_aligned else "arrival")
+            row = {"vehicles": sysids, "aligned_by": how, "offset_s": d.offset_s, "rate": d.rate,
+                   "timesync": d.sync.quality() if d.sync is not None else None,
+                   "timesync_deaf": [s for s in sysids if self.vehicles[s].timesync_deaf]}
+            if d is not r and r is not None and self._synced(d, r):
+                w = self._wall()
+                row["timesync_offset_s"] = r.offset_s + d.sync.vehicle_time_s(w) - r.sync.vehicle_time_s(w)
+                row["timesync_tolerance_s"] = timesync_tolerance_s(d, r)
+            out.append(row)
+        return out
 
     def speedup(self) -> float:
         """The vehicles' seconds per wall second: the reference clock's measured rate (1 before it is)."""
@@ -485,6 +614,9 @@ class Fleet:
             if t >= self.target_t_s[s]:
                 self.target_q_wxyz[s] = m.q
                 self.target_t_s[s] = t
+        elif mid == mavlink.MAVLINK_MSG_ID_TIMESYNC:
+            if m.tc1 != 0:  # an answer (a request, tc1 = 0, is not answered: the GCS aligns, it is not aligned)
+                self._timesync_answer(v, m)
         elif mid in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME):
             if self._stamp(v, m.time_boot_ms * 1e-3, mid) is None:
                 return None
@@ -658,6 +790,15 @@ def _quaternion_fault(q) -> str | None:
     if abs(math.sqrt(sum(c * c for c in q)) - 1.0) > QUAT_NORM_TOL:
         return "bad_quaternion"
     return None
+
+
+def timesync_tolerance_s(d: ClockDomain, r: ClockDomain) -> float:
+    """How far (vehicle s) the arrival alignment of d on r may be from their TIMESYNC estimates and stay: three
+    times the two estimates' residual RMS (their jitter), and at least SAME_CLOCK_TOL_S, the tolerance below
+    which the fleet takes two stamps for one clock.  Not their path-asymmetry bound (rate x RTT / 2): that is a
+    worst case, and arrival alignment errs by the whole one-way delay (TIMESYNC by half its asymmetry)."""
+    rms = d.sync.quality()["residual_rms_s"] + r.sync.quality()["residual_rms_s"]
+    return max(SAME_CLOCK_TOL_S, 3.0 * rms)
 
 
 def source_name(source: tuple | None) -> str:

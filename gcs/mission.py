@@ -418,6 +418,7 @@ class Mission:
                 self.fail(str(e))
                 return
             self.participants = chosen
+            fleet.timesync_sysids = frozenset(v.sysid for v in chosen)  # their clocks: aligned by TIMESYNC
             max_t = self.cfg.max_thrust_n or self.cfg.airframe.max_collective_thrust_n
             for v in chosen:
                 self.profiles[v.sysid] = profile_for(v, max_t, self.cfg.airframe.mass_kg)

@@ -141,6 +141,9 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
     metrics["interference"] = [{"t_s": t, "sysid": sid, "what": what} for t, sid, what in m.interference]
     metrics["dropped"] = m.st.dropped()
     metrics["trust_warnings"] = list(m.st.fleet.warnings)
+    clocks = m.st.fleet.clock_report()
+    if clocks:  # (only once TIMESYNC was sent: two clocks or more)
+        metrics["clock_domains"] = clocks
     kept = [w for sid, w in m.watch.items() if sid not in m.taken_out]
     att = [w.worst_rad for w in kept]
     tgt = [w.worst_target_rad for w in kept if w.has_target]

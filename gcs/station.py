@@ -120,6 +120,9 @@ class Station:
         if hb is not None and (fleet.t_s - self._hb_t_s >= hb or wall - self._hb_wall_s >= hb):
             self.send_heartbeat()
             self._hb_t_s, self._hb_wall_s = fleet.t_s, wall
+        if self.heartbeat_period_s is not None:  # (listen-only, swarm-gcs watch, sends no TIMESYNC either)
+            for sysid, ts1 in fleet.timesync_requests():  # independent clocks: aligned by TIMESYNC (gcs.fleet)
+                self.link.send(self.mav.timesync_encode(0, ts1), sysid)
         for sysid in self.link.take_lost():
             fleet.mark_lost(sysid, "its liveliness token went")
         self.newly_lost = fleet.check_lost()

@@ -131,3 +131,117 @@ def test_a_single_wild_answer_is_held_not_followed():
     assert round_trip(est, 10.5, 7.0, 1.0, 0.002, 0.002) == "accepted"
     assert est.offset_s(11.0) == pytest.approx(7.0, abs=1e-9)
     assert est.jumps == 0
+
+
+# ---- end to end: the ground station and two simulator processes with independent clocks ----------------------
+# Two agents.SwarmSitl (two swarm-sitl processes: vehicles 1-2 and vehicle 3) on the deterministic in-memory
+# network with the real gcs Station, stepped in turn in simulated time (tests/harness.py's way, no sockets).  The
+# second starts B_START_S later (its clock reads B_START_S less), behind a link of B_DELAY_S each way (a radio, a
+# remote host), so aligning its clock by the arrival of its stamps errs by the whole one-way delay.
+
+CONTROL_HZ = 200.0
+B_START_S = 3.7
+B_DELAY_S = 0.04
+GCS_ADDRESS = ("gcs", 14550)
+
+
+def fly_two_clocks(t_s: float, *, b_deaf: bool = False, b_runs: bool = True, flown: bool = True):
+    from agents.personality import PERSONALITIES
+    from agents.swarm import SwarmConfig, SwarmSitl, VehicleSpec
+    from gcs.link import GcsLink
+    from gcs.station import Station
+    from link.impair import Impairment, ImpairedTransport
+    from link.transport import MemoryNetwork
+    from tests.clock import SimClock
+
+    net, clock = MemoryNetwork(), SimClock()
+
+    def swarm(sysids, delay_s):
+        specs = []
+        for s in sysids:
+            t = net.endpoint(("veh", 18570 + s - 1))
+            if delay_s:
+                imp = Impairment(delay_s=delay_s)
+                t = ImpairedTransport(t, send=imp, receive=imp, clock=lambda: clock.t, stream=s)
+            specs.append(VehicleSpec(sysid=s, personality=PERSONALITIES["ardupilot"], transport=t))
+        return SwarmSitl(specs, config=SwarmConfig(control_hz=CONTROL_HZ, physics_hz=1000.0, gcs_address=GCS_ADDRESS),
+                         pos0_ned_m=np.array([[2.0 * s, 0.0, 0.0] for s in sysids]))
+
+    if b_deaf:  # vehicle 3 never hears a TIMESYNC (a vehicle that does not answer it)
+        deliver = net._deliver
+
+        def no_timesync(data, src, dst):
+            timesync_frame = data[:1] == b"\xfd" and int.from_bytes(data[7:10], "little") == 111
+            return True if dst == ("veh", 18572) and timesync_frame else deliver(data, src, dst)
+
+        net._deliver = no_timesync
+    a, b = swarm([1, 2], 0.0), swarm([3], B_DELAY_S)
+    station = Station(GcsLink.open([f"mem:{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"], network=net), wall_clock=clock)
+    if flown:  # (as gcs.mission does for the vehicles it chose)
+        station.fleet.timesync_sysids = frozenset({1, 2, 3})
+    sent_at, asked = [], []
+    for k in range(int(t_s * CONTROL_HZ)):
+        a.step()
+        if b_runs and a.t_s > B_START_S:
+            b.step()
+        clock.t = a.t_s
+        n0 = station.fleet.timesync_sent
+        station.poll()
+        sent_at += [clock.t] * (station.fleet.timesync_sent - n0)
+        for v in station.fleet.by_slot[len(asked):]:  # (no mission here: ask for positions on discovery)
+            station.send_message_interval(v, 32, 50.0)
+            asked.append(v)
+    return station.fleet, a, b, sent_at
+
+
+def test_the_ground_station_measures_two_processes_clock_difference_by_timesync():
+    """The TIMESYNC offset between the two processes' clocks, as the fleet maps them, is the true difference
+    (-B_START_S: b's clock started that much later) within 0.5 ms (measured: 1e-15 s; the harness delivers on
+    ticks, and both processes answer with the same tick convention); the arrival alignment it replaced was off
+    by the one-way delay, 40 ms."""
+    fleet, a, b, sent_at = fly_two_clocks(12.0)
+    assert a.t_s - b.t_s == pytest.approx(B_START_S, abs=1e-9)  # the truth
+    va, vb = fleet.vehicles[1], fleet.vehicles[3]
+    assert vb.domain is not va.domain and fleet.vehicles[2].domain is va.domain
+    measured = vb.clock_offset_s - va.clock_offset_s  # b's clock - a's clock, by the fleet's mapping
+    assert abs(measured - (-B_START_S)) <= 0.5e-3
+    assert vb.domain.timesync_aligned
+    assert any("vehicle 3: clock aligned by TIMESYNC (the arrival alignment was -40.0 ms off)" in e
+               for e in fleet.events)
+    report = {tuple(r["vehicles"]): r for r in fleet.clock_report()}
+    assert report[(1, 2)]["aligned_by"] == "reference" and report[(3,)]["aligned_by"] == "timesync"
+    q = report[(3,)]["timesync"]
+    assert q["converged"] and q["rtt_s"] == pytest.approx(2 * B_DELAY_S + 1 / CONTROL_HZ, abs=2 / CONTROL_HZ)
+    assert q["asymmetry_bound_s"] == pytest.approx(q["rtt_s"] / 2)
+    # one request per clock domain every TIMESYNC_PERIOD_S, not one per vehicle
+    from gcs.fleet import TIMESYNC_PERIOD_S
+    span = sent_at[-1] - sent_at[0]
+    assert len(sent_at) <= 2 * (span / TIMESYNC_PERIOD_S + 1)
+    assert fleet.timesync_results["accepted"] >= len(sent_at) - 4  # (the last ones may still be on their way)
+
+
+def test_a_vehicle_that_never_answers_keeps_the_arrival_alignment():
+    fleet, a, b, sent_at = fly_two_clocks(8.0, b_deaf=True)
+    from gcs.fleet import TIMESYNC_GIVE_UP
+    v3 = fleet.vehicles[3]
+    assert v3.timesync_deaf and not v3.domain.timesync_aligned
+    assert any(f"vehicle 3: no TIMESYNC answer to {TIMESYNC_GIVE_UP} requests" in e for e in fleet.events)
+    report = {tuple(r["vehicles"]): r for r in fleet.clock_report()}
+    assert report[(3,)]["aligned_by"] == "arrival" and report[(3,)]["timesync_deaf"] == [3]
+    # the arrival alignment: off by the one-way delay (and a tick of delivery), as before TIMESYNC
+    assert abs((v3.clock_offset_s - fleet.vehicles[1].clock_offset_s) + B_START_S + B_DELAY_S) <= 2 / CONTROL_HZ
+
+
+def test_one_clock_sends_no_timesync():
+    """The vehicles of one process share one clock, mapped exactly: nothing to align, nothing sent (so the
+    golden record's one-process flights keep every frame)."""
+    fleet, a, b, sent_at = fly_two_clocks(3.0, b_runs=False)
+    assert len(fleet.vehicles) == 2 and fleet.timesync_sent == 0 and fleet.clock_report() == []
+
+
+def test_vehicles_not_set_up_are_not_asked():
+    """Two clocks, but neither flown (`Fleet.timesync_sysids` empty: phantoms a spoofer's heartbeats made, vehicles
+    the mission did not choose): no TIMESYNC traffic."""
+    fleet, a, b, sent_at = fly_two_clocks(6.0, flown=False)
+    assert len(fleet.vehicles) == 3 and fleet.vehicles[3].domain is not fleet.vehicles[1].domain
+    assert fleet.timesync_sent == 0
