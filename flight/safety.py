@@ -448,42 +448,52 @@ class SafetyFilter:
         return dist - tau_s * sp - sp * sp / (2.0 * self.config.brake_acc_m_s2) < self.config.neighbour_radius_m
 
     def _pairs(self, pos: np.ndarray, vel: np.ndarray, rows: np.ndarray, fin: np.ndarray, tau_s: float):
-        """(row index into `rows`, neighbour index into pos) for every neighbour within range (`in_range`): looked
-        for within the range plus the stopping distance at the fastest closing speed the states allow (the
-        fastest of `rows` plus the fastest of all), then kept by their own closing speed."""
+        """(row index into `rows`, neighbour index into pos) for every neighbour within range (`in_range`): those
+        within the range, and those beyond it but within its stopping distance at the fastest closing speed the
+        states allow (the fastest of `rows` plus the fastest of all), kept by their own closing speed."""
         c = self.config
         n = pos.shape[0]
         if n < 2:
             return np.zeros(0, int), np.zeros(0, int)
+        speed = np.linalg.norm(np.where(fin[:, None], vel, 0.0), axis=1)
+        s_max = float(speed[rows].max() + speed.max())
+        r = c.neighbour_radius_m
+        r_far = r + tau_s * s_max + s_max * s_max / (2.0 * c.brake_acc_m_s2)
         if n <= ALL_PAIRS_MAX_N:
             dp = pos[rows][:, None] - pos[None]
             dist = np.linalg.norm(dp, axis=-1)
-            closing = -np.einsum("kjx,kjx->kj", dp, vel[rows][:, None] - vel[None]) / np.maximum(dist, 1e-12)
-            close = (self.in_range(dist, closing, tau_s) & (rows[:, None] != np.arange(n)[None]) & fin[rows][:, None]
-                     & fin[None])
+            ok = (rows[:, None] != np.arange(n)[None]) & fin[rows][:, None] & fin[None]
+            close = (dist < r) & ok
+            far = (dist >= r) & (dist < r_far) & ok
+            if far.any():  # beyond the range: seen only if closing fast enough
+                fi, fj = np.nonzero(far)
+                close[fi, fj] = self.in_range(dist[fi, fj], -np.einsum("ij,ij->i", dp[fi, fj], vel[rows[fi]] - vel[fj])
+                                              / dist[fi, fj], tau_s)
             ii, jj = np.nonzero(close)
             return ii, jj
-        speed = np.where(fin, np.linalg.norm(np.where(fin[:, None], vel, 0.0), axis=1), 0.0)
-        s_max = float(speed[rows].max() + speed.max())
-        r = c.neighbour_radius_m + tau_s * s_max + s_max * s_max / (2.0 * c.brake_acc_m_s2)
         p = np.where(fin[:, None], pos, 1e12 + np.arange(n)[:, None] * 1e6)  # non-finite: far away from all
         tree = cKDTree(p)
         if rows.size == n and np.array_equal(rows, np.arange(n)):
-            pairs = tree.query_pairs(r, output_type="ndarray")
+            pairs = tree.query_pairs(r_far, output_type="ndarray")
             if pairs.size == 0:
                 return np.zeros(0, int), np.zeros(0, int)
             ii, jj = np.concatenate((pairs[:, 0], pairs[:, 1])), np.concatenate((pairs[:, 1], pairs[:, 0]))
         else:
             sub = cKDTree(p[rows])
-            m = sub.sparse_distance_matrix(tree, r, output_type="ndarray")
+            m = sub.sparse_distance_matrix(tree, r_far, output_type="ndarray")
             ii, jj = m["i"].astype(int), m["j"].astype(int)
             keep = rows[ii] != jj
             ii, jj = ii[keep], jj[keep]
-        dp = pos[rows[ii]] - pos[jj]
-        dist = np.linalg.norm(dp, axis=1)
-        closing = -np.einsum("ij,ij->i", dp, vel[rows[ii]] - vel[jj]) / np.maximum(dist, 1e-12)
-        keep = self.in_range(dist, closing, tau_s)
-        return ii[keep], jj[keep]
+        if r_far > r:
+            dp = pos[rows[ii]] - pos[jj]
+            dist = np.linalg.norm(dp, axis=1)
+            keep = dist < r
+            far = ~keep
+            if far.any():
+                keep[far] = self.in_range(dist[far], -np.einsum("ij,ij->i", dp[far], vel[rows[ii[far]]] - vel[jj[far]])
+                                          / dist[far], tau_s)
+            ii, jj = ii[keep], jj[keep]
+        return ii, jj
 
 
 def barrier_bound(d: np.ndarray, n: np.ndarray, dv: np.ndarray, d_s: np.ndarray, alpha: np.ndarray,
