@@ -10,12 +10,15 @@ error of that is at most half the round-trip time (RTT) times the clock's rate, 
 The filter is PX4's (src/modules/mavlink/mavlink_timesync / lib/timesync): a round trip far above the running RTT
 is rejected (`RTT_REJECT_FACTOR`, `RTT_REJECT_FLOOR_S`; `MAX_CONSECUTIVE_HIGH_RTT` in a row mean the link is
 slower now, and the running RTT is re-learnt), the offset is an exponential filter with a skew term whose gains
-fall from `ALPHA_INITIAL` to `ALPHA_FINAL` over a convergence phase of `CONVERGENCE_SAMPLES` samples (PX4's
-curve), and a sample further than `JUMP_S` from the estimate once converged is held back; `MAX_CONSECUTIVE_JUMP`
+fall from `ALPHA_INITIAL` to `ALPHA_FINAL` over `CONVERGENCE_SAMPLES` samples (PX4's curve) after a convergence
+phase of as many, and a sample further than `JUMP_S` from the estimate once converged is held back; `MAX_CONSECUTIVE_JUMP`
 of them in a row are a clock jump (a reboot, a restarted simulator): the filter restarts from them.  Two
 differences, both for a simulator: the skew is a *rate* (vehicle seconds per ground-station second, the SITL's
 speedup; PX4's per-sample skew assumes a fixed request period and a rate near 1), and the gains are scaled to
-1-2 Hz requests (PX4 asks at 10 Hz with a 500-sample window).  The skew gain follows the offset gain as an
+1-2 Hz requests (PX4 asks at 10 Hz with a 500-sample window).  And the convergence phase is a robust line
+(Theil-Sen) through its samples, not the filter with high gains: swarm-sitl over UDP answered its first request
+107 ms off while its process caught up, which set PX4's first-difference skew so wrong that the estimate took a
+clock jump for the truth.  The skew gain follows the offset gain as an
 alpha-beta filter's does (Benedict-Bordner: beta = alpha^2 / (2 - alpha)).
 
 Quality (`quality()`), the figures the ground station shows: the running RTT (ground-station s), the bound
@@ -42,10 +45,16 @@ MAX_CONSECUTIVE_JUMP = 5
 """Residuals above `JUMP_S` in a row that are a clock jump: the filter restarts (PX4: 5)."""
 CONVERGENCE_SAMPLES = 10
 """Accepted samples of the convergence phase (5 s at 2 Hz); the estimate is `converged` after them."""
-ALPHA_INITIAL = 0.5
+ALPHA_INITIAL = 0.2
 ALPHA_FINAL = 0.1
 SPREAD_SAMPLES = 10
 """Accepted samples whose residuals make `residual_rms_s`."""
+
+
+def _median(xs: list[float]) -> float:
+    xs = sorted(xs)
+    n = len(xs)
+    return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
 
 
 class TimesyncEstimator:
@@ -70,6 +79,7 @@ class TimesyncEstimator:
         self._high_rtt = 0
         self._high_dev = 0
         self._residuals: deque[float] = deque(maxlen=SPREAD_SAMPLES)
+        self._phase: list[tuple[float, float]] = []  # the convergence phase's samples (GCS s, vehicle s)
 
     @property
     def converged(self) -> bool:
@@ -116,12 +126,11 @@ class TimesyncEstimator:
             return "jump"
         self._high_dev = 0
         dt = t - self._t0_s
-        if self._n == 1:
-            if dt > 0:
-                self.rate = (vehicle_s - self._tau0_s) / dt  # the first difference: the rate's first estimate
-            self._tau0_s, self._t0_s = vehicle_s, t
+        if self._n < CONVERGENCE_SAMPLES:
+            self._phase.append((t, vehicle_s))
+            self._fit(t)
         else:
-            progress = min(1.0, (self._n - 2) / max(1, CONVERGENCE_SAMPLES - 2))
+            progress = min(1.0, (self._n - CONVERGENCE_SAMPLES) / CONVERGENCE_SAMPLES)
             p = 1.0 if progress >= 1.0 else 1.0 - math.exp(0.5 * (1.0 - 1.0 / (1.0 - progress)))
             alpha = p * ALPHA_FINAL + (1.0 - p) * ALPHA_INITIAL
             beta = alpha * alpha / (2.0 - alpha)
@@ -135,7 +144,24 @@ class TimesyncEstimator:
         self.accepted += 1
         return "accepted"
 
+    def _fit(self, t: float) -> None:
+        """The convergence phase's line through its samples, robustly (Theil-Sen: the median of the pairwise
+        slopes, the median intercept), so that one wild early answer (a simulator still catching up its clock)
+        cannot set the rate; at its end the residuals against it seed `residual_rms_s` (those within 5 median
+        absolute residuals)."""
+        ph = self._phase
+        slopes = sorted((v2 - v1) / (t2 - t1) for i, (t1, v1) in enumerate(ph) for t2, v2 in ph[i + 1:] if t2 > t1)
+        if slopes:
+            self.rate = _median(slopes)
+        self._t0_s = t
+        self._tau0_s = _median([v + self.rate * (t - ti) for ti, v in ph])
+        if len(ph) >= CONVERGENCE_SAMPLES:
+            res = [v - self.vehicle_time_s(ti) for ti, v in ph]
+            mad = _median([abs(r) for r in res])
+            self._residuals.extend(r for r in res if abs(r) <= 5.0 * mad)
+
     def _start(self, t: float, vehicle_s: float, rtt: float) -> None:
+        self._phase = [(t, vehicle_s)]
         self._t0_s, self._tau0_s = t, vehicle_s
         self.rtt_s = rtt
         self._n = 1

@@ -245,3 +245,15 @@ def test_vehicles_not_set_up_are_not_asked():
     fleet, a, b, sent_at = fly_two_clocks(6.0, flown=False)
     assert len(fleet.vehicles) == 3 and fleet.vehicles[3].domain is not fleet.vehicles[1].domain
     assert fleet.timesync_sent == 0
+
+
+def test_a_wild_first_answer_does_not_set_the_rate():
+    """A simulator still catching up its clock answers 107 ms off once, first (measured on swarm-sitl over UDP):
+    the convergence phase's robust line ignores it."""
+    est = TimesyncEstimator()
+    round_trip(est, 0.0, 5.0 - 0.107, 1.0, 0.002, 0.002)
+    for k in range(1, 12):
+        round_trip(est, 0.5 * k, 5.0, 1.0, 0.002, 0.002)
+    assert est.converged and est.jumps == 0 and est.held == 0
+    assert est.rate == pytest.approx(1.0, abs=1e-9)
+    assert est.offset_s(6.0) == pytest.approx(5.0, abs=1e-9)
