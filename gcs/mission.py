@@ -132,6 +132,7 @@ class Mission:
         self.lost_ever: list[int] = []
         self.rejoining: set[int] = set()
         self.rejoined: list[int] = []
+        self._landing_begun = False  # the plan's landing has begun (slot moves stopped: Formation.hold_slots_at)
         self.rejoin_failed: set[int] = set()
         self._unrecovered: set[int] = set()  # lost, and not rejoined since (lost_for_good)
         self.formation = Formation()
@@ -369,6 +370,13 @@ class Mission:
             self._on_lost(v)
         if self.phase == Phase.FLY:
             self._check_interference()
+            plan, tm = self.formation.plan, self.mission_time()
+            if not self._landing_begun and plan is not None and tm >= plan.t_land_start_s:
+                self._landing_begun = True
+                tr = self.formation.transition
+                if self.formation.hold_slots_at(tm):
+                    self._event(EventKind.FORMATION, f"the landing begins {tr.t0_s + tr.duration_s - tm:.1f} s before "
+                                "the slot move ends: the followers stop where their slots are and land there")
             for v in self.participants:
                 if not v.lost and v is not self.formation.leader and v not in self.formation.followers:
                     self._rejoin_step(v)

@@ -79,6 +79,19 @@ class Formation:
         self.rows = {f.sysid: j for j, f in enumerate(self.followers)}
         return True
 
+    def hold_slots_at(self, tm: float) -> bool:
+        """The landing begins with a slot move unfinished (a rejoin's new assignment can take longer than the
+        flight has left): the followers stop where their slots are at `tm` and come down there, as after Ctrl-C
+        (`land_from`), instead of being flown on towards slots they would reach only on the ground (a vehicle
+        touched down short of its slot, still commanded the tilt limit towards it, is being tipped over).
+        True when a move was stopped."""
+        tr = self.transition
+        if tr is None or not self.followers or tr.t0_s + tr.duration_s <= tm:
+            return False
+        now = tr.reference(tm).offset_frd_m.copy()
+        self.transition = SlotTransition(now, now, tm, 1e-3)
+        return True
+
     def drop(self, v: Vehicle) -> bool:
         """A follower leaves (the others keep their slots); False if `v` is not a follower."""
         if v not in self.followers:

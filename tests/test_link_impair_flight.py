@@ -131,6 +131,46 @@ def test_a_half_second_total_outage_mid_path():
 
 
 @pytest.mark.timeout(120)
+def test_a_rejoin_whose_slot_move_outlasts_the_flight_lands_level_where_the_slots_are():
+    """The leader (vehicle 1) dies at 3 s, a follower is promoted, and vehicle 1's new process rejoins on its pad
+    5 s later: its move to a slot of the new assignment (37.9 s from its pad to the formation on its path) would
+    end 19 s after the landing begins.  The followers stop where their slots are when the landing begins and land
+    there (Formation.hold_slots_at): the rejoined vehicle is never tilted on the ground (before: it touched down
+    short of its slot, still commanded the 30 degree tilt limit towards it, and was tipped to 32 degrees)."""
+    spec = load("paper-s1")
+    h = harness.build(spec, link_impair=(Impairment(), Impairment()))  # (a perfect link that can be cut)
+    m = h.mission
+    pads = build_plan(spec).spawn_ned_m
+    state: dict = {"tilt_deg": 0.0}
+
+    def before(k):
+        if m.phase.value == "fly" and "kill" not in state and m.mission_time() >= 3.0:
+            state["kill"] = m.mission_time()
+            h.swarm.vehicles[0].endpoint.transport.outage(float("inf"))
+        if "kill" in state and "new" not in state and m.mission_time() >= state["kill"] + 5.0:
+            state["new"] = SwarmSitl([VehicleSpec(sysid=1, personality=PERSONALITIES["ardupilot"],
+                                                  transport=h.network.endpoint(("veh0", 18600)))],
+                                     config=SwarmConfig(control_hz=spec.control_hz, physics_hz=spec.physics_hz,
+                                                        gcs_address=harness.GCS_ADDRESS), pos0_ned_m=pads[0:1])
+        if "new" in state:
+            new = state["new"]
+            new.step()
+            q, z = new.fleet.state.q_wxyz[0], new.fleet.state.pos_ned_m[0, 2]
+            if m.mission_time() > m.plan.t_land_start_s and z > pads[0, 2] - 0.1:  # landing: touched down
+                tilt = np.degrees(np.arccos(np.clip(1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2), -1.0, 1.0)))
+                state["tilt_deg"] = max(state["tilt_deg"], float(tilt))
+
+    h.run(150.0, before_step=before)
+    assert m.phase.value == "done" and m.rejoined == [1] and m.succeeded and not m.interference, m.error
+    held = [e.text for e in m.events if "the landing begins" in e.text]
+    assert len(held) == 1 and "before the slot move ends" in held[0], held
+    tr = m.transition
+    assert tr.t0_s == pytest.approx(m.plan.t_land_start_s, abs=0.05) and tr.duration_s < 0.01  # stopped there
+    assert state["tilt_deg"] < 5.0, state  # level on the ground (32 degrees before)
+    assert set(m.end_state.values()) == {"disarmed"}
+
+
+@pytest.mark.timeout(120)
 def test_a_killed_follower_restarted_with_its_sysid_rejoins_with_a_new_slot():
     """Vehicle 3 dies at mission time 5 s (its link cut for good: its ghost flies on, unheard), and a new
     process (a one-vehicle SwarmSitl on another address, its own clock from 0, on its pad) comes up with sysid 3
