@@ -56,10 +56,13 @@ def figures(h) -> tuple[dict, dict]:
 @pytest.mark.timeout(120)
 def test_an_impaired_flight_is_bit_exact_across_runs():
     spec = "loss=0.2,delay=50ms,jitter=10ms,dup=0.01,reorder=0.05,burst=0.02:0.5,rate=250kbit"
-    a, b = fly(spec, seed=3, t_max_s=14.0), fly(spec, seed=3, t_max_s=14.0)
+    # 20 s: under this impairment (seeded: each datagram offered draws its fate) the set-up ended at 5.6 s until
+    # the ground station sent TIMESYNC (75b8fcc); its few more datagrams shift every later draw, and this seed's
+    # set-up now ends at 9.7 s (with no request but the first: 6.8 s), so the flight begins after 14 s
+    a, b = fly(spec, seed=3, t_max_s=20.0), fly(spec, seed=3, t_max_s=20.0)
     assert np.array_equal(np.array(a.positions), np.array(b.positions))
     assert a.mission.events == b.mission.events and a.mission.commands_sent == b.mission.commands_sent
-    assert a.mission.phase.value == "fly" and a.swarm.t_s >= 13.9  # it flew (the seed matters: test_link_impair)
+    assert a.mission.phase.value == "fly" and a.swarm.t_s >= 19.9  # it flew (the seed matters: test_link_impair)
     for h in (a, b):
         h.close()
 
