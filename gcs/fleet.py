@@ -247,6 +247,13 @@ class Fleet:
         self._ts_pending: dict[tuple[int, int], tuple[float, ClockDomain]] = {}  # (sysid, ts1) -> sent, domain
         self.timesync_sent = 0
         self.timesync_sysids: frozenset[int] = frozenset()
+        self.timesync_align = False
+        """Whether a domain's offset may become TIMESYNC's (`_align_by_timesync`).  Off: TIMESYNC is asked,
+        estimated and reported (`clock_report`, metrics.json's clock_domains), and the arrival alignment stays in
+        force.  With it on, one vehicle on a 115200-baud serial radio beside two on UDP missed its formation
+        figures in 2 of 4 flights (never settled), 0 of 3 without TIMESYNC (75b8fcc^), and a Zenoh rejoin flight
+        failed to land one vehicle in 1 of 2: not understood yet (a radio's queued downlink makes the round trip
+        asymmetric, which TIMESYNC's offset assumes it is not), so it stays off outside the tests of it."""
         """The vehicles whose clocks are aligned by TIMESYNC: the ones the GCS flies (gcs.mission sets them)."""
         self.timesync_results: Counter[str] = Counter()
         """TIMESYNC answers by what became of them (gcs.timesync's results, and `unasked`: no request of ours)."""
@@ -374,7 +381,8 @@ class Fleet:
             self._reference = d  # the reference clock went silent (its process died): this one leads now
         if vehicle_t_s > d.latest_stamp_s:
             r = self._reference
-            if d is not r and r is not None and self._synced(d, r) and self._align_by_timesync(v, d, r, wall):
+            if (self.timesync_align and d is not r and r is not None and self._synced(d, r)
+                    and self._align_by_timesync(v, d, r, wall)):
                 pass
             elif (d is not r and r is not None and d.latest_stamp_s > -math.inf
                     and wall - r.latest_wall_s <= CONTEMPORARY_WALL_S):

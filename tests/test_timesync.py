@@ -179,6 +179,7 @@ def fly_two_clocks(t_s: float, *, b_deaf: bool = False, b_runs: bool = True, flo
     station = Station(GcsLink.open([f"mem:{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"], network=net), wall_clock=clock)
     if flown:  # (as gcs.mission does for the vehicles it chose)
         station.fleet.timesync_sysids = frozenset({1, 2, 3})
+        station.fleet.timesync_align = True  # (off by default: gcs.fleet Fleet.timesync_align)
     sent_at, asked = [], []
     for k in range(int(t_s * CONTROL_HZ)):
         a.step()

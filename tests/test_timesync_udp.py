@@ -39,6 +39,7 @@ def test_the_gcs_measures_two_world_clocks_difference_by_timesync(tmp_path):
     st = Station(GcsLink.open([f"udpin:127.0.0.1:{port}"]))
     fleet = st.fleet
     fleet.timesync_sysids = frozenset({1, 2})  # (as gcs.mission does for the vehicles it flies)
+    fleet.timesync_align = True  # (off by default: gcs.fleet Fleet.timesync_align)
     asked: dict[int, float] = {}
     try:
         t_end = time.monotonic() + 30.0
