@@ -76,11 +76,33 @@ def _free_port(kind: int, host: str) -> int:
         return s.getsockname()[1]
 
 
+def _ephemeral_floor() -> int:
+    """The lowest port the kernel hands out for a bind to port 0 (Linux's ip_local_port_range; 32768 when
+    it cannot be read)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+BLOCK_FLOOR_PORT = 20000  # blocks are drawn from here up to just below the kernel's ephemeral range
+
+
 def _free_port_block(kind: int, n: int, step: int, host: str, attempts: int) -> int:
+    """A block is drawn at random *below* the kernel's ephemeral range, so no socket bound to port 0 (a
+    ground station's, a test's, another process's) can take one of its ports between this choice and the
+    vehicles' binds: a block drawn from the ephemeral range once overlapped the ground station's own
+    kernel-chosen port and the SITL could not bind (CI, 2026-12-22).  Where that range leaves no room below
+    it, the kernel's choice is the base, as before."""
+    import secrets
+
     name = "UDP" if kind == socket.SOCK_DGRAM else "TCP"
+    span = step * (n - 1)
+    room = _ephemeral_floor() - span - BLOCK_FLOOR_PORT
     for _ in range(attempts):
-        base = _free_port(kind, host)
-        if base + step * (n - 1) > 65535:
+        base = BLOCK_FLOOR_PORT + secrets.randbelow(room) if room > 1000 else _free_port(kind, host)
+        if base + span > 65535:
             continue
         socks: list[socket.socket] = []
         try:

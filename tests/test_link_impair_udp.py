@@ -65,8 +65,8 @@ def _sitl(tmp_path: Path, name: str, pads, sysid_base: int, port_base: int, gcs_
 def test_a_killed_sitl_restarted_with_the_same_sysid_rejoins_over_udp(tmp_path):
     pads = build_plan(load("paper-s1")).spawn_ned_m.tolist()
     port = free_udp_port()
-    procs = [_sitl(tmp_path, "a", pads[:2], 1, free_udp_port_block(2), port),
-             _sitl(tmp_path, "b", pads[2:], 3, free_udp_port_block(1), port)]
+    base = free_udp_port_block(3)  # one block for both processes: two blocks drawn unbound could overlap
+    procs = [_sitl(tmp_path, "a", pads[:2], 1, base, port), _sitl(tmp_path, "b", pads[2:], 3, base + 2, port)]
     link = GcsLink.open([f"udpin:127.0.0.1:{port}"], tlog=TlogWriter(tmp_path / "flight.tlog"))
     st = Station(link, lost_timeout_s=1.5)
     m = Mission(st, load("paper-s1"), MissionConfig(wait_timeout_s=30.0))  # the safety filter on

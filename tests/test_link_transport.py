@@ -64,3 +64,16 @@ def test_realtime_gc_freezes_the_heap_for_the_loop_and_releases_it():
     with RealtimeGc():
         assert gc.get_freeze_count() > 1000  # everything alive before the loop is out of the collector's way
     assert gc.get_freeze_count() == 0
+
+
+@pytest.mark.timeout(20)
+def test_a_port_block_never_overlaps_a_kernel_chosen_port():
+    """A block is drawn below the kernel's ephemeral range, so a socket bound to port 0 afterwards (the
+    ground station's own port, chosen while the SITL has not bound its block yet) can never land in it."""
+    from link.transport import _ephemeral_floor, free_tcp_port_block
+
+    floor = _ephemeral_floor()
+    for _ in range(100):
+        base = free_udp_port_block(10)
+        assert 1024 <= base and base + 9 < floor
+        assert free_tcp_port_block(5, step=10) + 40 < floor
