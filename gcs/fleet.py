@@ -107,6 +107,8 @@ class ClockDomain:
         self.sync_sysid = 0  # the member last asked
         self.timesync_aligned = False
         """Its offset is TIMESYNC's (Fleet._align_by_timesync), no longer the arrival alignment's."""
+        self.tracked_wall_s = -math.inf
+        """The wall instant of the last correction of its offset against the reference's (Fleet._stamp)."""
 
     def observe(self, stamp_s: float, wall_s: float) -> None:
         self.latest_stamp_s, self.latest_wall_s = stamp_s, wall_s
@@ -389,7 +391,13 @@ class Fleet:
                 # track an independent clock's drift against the reference (speedups of two SITL processes
                 # differ under load), from samples that arrived together with the reference's latest
                 now_ref = r.latest_stamp_s - r.offset_s + r.rate * (wall - r.latest_wall_s)
+                if d.tracked_wall_s > -math.inf:
+                    # the drift since the last correction, at the two clocks' measured rates: a clock that runs
+                    # at another rate for good (a slower process on a loaded machine) is followed without the
+                    # lag of the filter alone (its drift over the filter's time constant, about a second)
+                    d.offset_s += (d.rate - r.rate) * (wall - d.tracked_wall_s)
                 d.offset_s += CLOCK_TRACK_GAIN * ((vehicle_t_s - now_ref) - d.offset_s)
+                d.tracked_wall_s = wall
             d.observe(vehicle_t_s, wall)
         t = vehicle_t_s - d.offset_s
         if not self._has_time:
@@ -398,7 +406,11 @@ class Fleet:
             self.t_s = t
             for other in self.by_slot:
                 other.last_seen_t_s = t
-        elif t > self.t_s:
+        elif t > self.t_s and (d is self._reference or self._reference is None):
+            # the fleet time is the reference clock's (the leader's: `set_reference`): a faster process's
+            # samples, mapped into it, may lie ahead of it, but never drag it on, or every vehicle of a slower
+            # process (a loaded machine; the leader's own) would read as stale against the commander's
+            # cross-domain bound and be sent nothing (a PX4 leader then holds: tests/test_zenoh_e2e.py's rejoin)
             self.t_s = t
         return t
 

@@ -258,3 +258,37 @@ def test_a_wild_first_answer_does_not_set_the_rate():
     assert est.converged and est.jumps == 0 and est.held == 0
     assert est.rate == pytest.approx(1.0, abs=1e-9)
     assert est.offset_s(6.0) == pytest.approx(5.0, abs=1e-9)
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("rate_b", [0.6, 1.6])
+def test_a_clock_at_another_rate_is_followed_and_the_fleet_time_stays_the_references(rate_b):
+    """Process B's clock runs at `rate_b` times the reference's (a slower or a faster SITL process on a loaded
+    machine; 0.6 and 1.6 were measured in the Zenoh rejoin flight, tests/test_zenoh_e2e.py).  Its samples, each
+    arriving as it is made, map to within 10 ms of the reference's own (the offset filter alone trailed a 0.4 s/s
+    drift by about 0.4 s, near the commander's 0.5 s cross-domain bound: a PX4 follower was then sent nothing
+    and held); and the fleet time is the reference's, never dragged on by the faster clock."""
+    from tests.test_gcs_trust import Sender, station_rig
+
+    net, clock, st = station_rig()
+    a, b = Sender(net, ("a", 1), 1), Sender(net, ("b", 1), 2)
+    ta_ms, tb_ms = 5000.0, 80000.0
+    worst_s, ahead_s = 0.0, 0.0
+    for k in range(600):  # 12 s of wall time, 50 Hz from each clock
+        if k % 50 == 0:
+            a.heartbeat(armed=True)
+            b.heartbeat(armed=True)
+        clock.t += 0.02
+        ta_ms += 20.0
+        tb_ms += 20.0 * rate_b
+        a.lpn(ta_ms)
+        b.lpn(tb_ms)
+        st.poll()
+        f = st.fleet
+        ta_s, tb_s = f.pos_t_s[f.vehicles[1].slot], f.pos_t_s[f.vehicles[2].slot]
+        ahead_s = max(ahead_s, f.t_s - ta_s)
+        if k >= 300:  # the rates are measured over 0.5 s windows and smoothed: judged once settled
+            worst_s = max(worst_s, abs(tb_s - ta_s))
+    assert f.vehicles[1].domain is not f.vehicles[2].domain
+    assert ahead_s == 0.0, f"the fleet time ran {ahead_s:.3f} s ahead of the reference clock"
+    assert worst_s < 0.010, f"clock B mapped {worst_s * 1e3:.1f} ms off the reference's"
