@@ -224,17 +224,13 @@ REJOIN_SPEEDUP = 4.0
 """The restarted process boots in 2-5 s of wall time here; its rejoin must start 8 s of flight before the landing
 (gcs.mission.REJOIN_MARGIN_S).  Over UDP the rejoin flies at 2x (tests/test_link_impair_udp.py), but there the
 loss itself waits 1.5 s of silence; here it is the liveliness token's, within milliseconds."""
-REJOIN_SITL = {"speedup": REJOIN_SPEEDUP, "personality": "ardupilot"}
-"""ArduPilot only: with a PX4 follower (vehicle 2), 1 of 6 flights here at load 4-7 (2 of 6 at 8-10 before) saw it
-switch to HOLD and be taken out ("mode HOLD set by another sender", at 2.38 s, before the kill at 3.02 s: not the
-kill's doing; its STATUSTEXT "Failsafe: offboard lost, hold" 0.87 s of wall time after it armed).  Measured: the
-ground station sent vehicle 2 no setpoint from the take-off on; its samples were 0.46 s behind the fleet time just
-before, the commander's bound being cross_domain_stale_s (0.5 s).  At take-off the fleet's reference clock becomes
-the leader's process (A); process B's clock runs at another rate under load (2.2-2.7 vehicle s per wall s against
-A's 1.3-1.7, at 4x, in two logged flights), and the fleet's offset tracking (gcs.fleet, CLOCK_TRACK_GAIN 0.02 per
-contemporary sample) trails it by 0.2-0.46 s; PX4's offboard failsafe (COM_OF_LOSS_T, 1 s) then switches to HOLD,
-where ArduPilot's GUID_TIMEOUT (3 s) outlasts the gap until the kill makes B the reference again.  The clock
-mapping is gcs/fleet.py's and gcs/timesync.py's: not fixed here."""
+REJOIN_SITL = {"speedup": REJOIN_SPEEDUP, "personality": "ardupilot,px4"}
+"""A PX4 follower (vehicle 2) in the second process: the three processes share one world clock (--world-epoch,
+agents/world_clock.py), so a process that the loaded machine slows catches up by stepping instead of drifting.
+Without it, process B's clock ran at 2.2-2.7 vehicle s per wall s against A's 1.3-1.7 (at 4x, two logged
+flights); the fleet's offset tracking (gcs.fleet) trailed it by up to 0.46 s against the commander's 0.5 s
+cross-domain bound, the PX4 follower was sent no setpoint from take-off on in 1 of 6 flights and its offboard
+failsafe (COM_OF_LOSS_T, 1 s) switched it to HOLD; the test flew ArduPilot only until then."""
 
 
 @pytest.mark.timeout(150)
@@ -245,13 +241,10 @@ def test_killed_sitl_is_lost_within_50_ms_a_follower_is_promoted_and_it_rejoins_
     on the same key, it is set up, armed and given a follower's slot while the mission flies on (issue 11,
     section 4, over Zenoh), still in the formation at the end, and the mission completes (a rejoined vehicle
     that touched down short of its slot used to be taken out as interference: gcs.interference judges the
-    attitude in the air only).
-
-    The safety filter OFF, as the UDP rejoin flies it meanwhile (a loosening, named there: the rejoining vehicle
-    pushed over on its pad under a leader held near the pads)."""
-    spec = load("paper-s1").replace(safety=False)
+    attitude in the air only).  The safety filter on (the scenario's default), as over UDP."""
+    spec = load("paper-s1")
     with router() as ep:
-        link = ["--zenoh", ep, "--group", "k"]
+        link = ["--zenoh", ep, "--group", "k", "--world-epoch", repr(time.time())]
         procs = [sitl(tmp_path, "a", "paper-s1", 0, 1, link, **REJOIN_SITL),
                  sitl(tmp_path, "b", "paper-s1", 1, 2, link, **REJOIN_SITL)]
         st = Station(GcsLink.open([f"zenoh:k@{ep}"], tlog=TlogWriter(tmp_path / "flight.tlog")))
