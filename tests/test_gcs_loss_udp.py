@@ -58,12 +58,12 @@ def run(tmp_path, scenario, split, kill_at_s, kill, speedup=5.0, safety=True):
 
 @pytest.mark.timeout(120)
 def test_follower_silent_is_reported_within_3_s_and_the_others_keep_formation(tmp_path):
-    # safety filter off: killed mid-leg while the formation brakes, the follower (ArduPilot) would hold that braking
-    # attitude for GUID_TIMEOUT and fly back towards the leader; the filter (rightly) moves the leader for it (the
-    # same loss on the harness: 2.9 cm of formation error), and over UDP on a loaded machine (load 8-10) that came
-    # to 5.6 cm in one of six runs (filter off: 3 of 3 within 5 cm), over this test's 5 cm.  test_gcs_mission's
-    # follower-loss test (another follower, at 12 s) flies with the filter on.  Tried on again after the rejoin fix
-    # (docs/safety.md): 1 of 4 runs within 5 cm at load 7-10 (13.5 cm in one), so it stays off.
+    # the safety filter OFF (a loosening, named): killed mid-leg while the formation brakes, the follower
+    # (ArduPilot) holds that braking attitude for GUID_TIMEOUT and flies back towards the leader; the filter
+    # (rightly) moves the leader for it (the same loss on the harness: 2.9 cm of formation error), which this 5 cm
+    # bound on the formation counts against it.  Filter on, after the fleet's clock tracking followed the second
+    # process's drift (gcs/fleet.py): 6 of 6 runs within 5 cm at load 2.3-3.2 (0.63, 4.12, 4.85 cm in the three
+    # printed), too near the bound for CI; before it, 1 of 4 at load 7-10 (13.5 cm in one).
     m, state = run(tmp_path, "paper-s1-d1", split=2, kill_at_s=14.0, kill=1, safety=False)
     assert m.phase == Phase.DONE, m.error
     assert state["reported"] - state["killed"] < 3.0
@@ -80,6 +80,8 @@ def test_follower_silent_is_reported_within_3_s_and_the_others_keep_formation(tm
     d = fol[w, 1:3] - lead[np.clip(idx, 0, len(lead) - 1), 1:3]
     slot = m.plan.slot_final_frd_m[m.formation.rows[2], :2]
     err = float(np.max(np.linalg.norm(d - slot, axis=1)))
+    print(f"\nformation max after the loss {100 * err:.2f} cm; reported lost {state['reported'] - state['killed']:.2f} s "
+          f"after the kill")
     check_thresholds({"formation_max_after_loss_m": err}, tmp_path / "flight.tlog", {"formation max": err < 0.05})
 
 
