@@ -53,7 +53,8 @@ class SafetyScene:
     delay_s: float = 0.0
     """How much later than the states' time the commands act (the link's delay, added to the barrier's)."""
     grounded: np.ndarray | None = None
-    """(N,) bool: on the ground or lifting off (below `SafetyConfig.ground_height_m`): never tilted by the filter."""
+    """(N,) bool: on the ground (the ground station's: not in the air by its one predicate, gcs.fleet's
+    `Fleet.airborne`): never tilted by the filter (`SafetyFilter.filter(grounded=...)`)."""
 
 
 @dataclasses.dataclass

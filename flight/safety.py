@@ -79,10 +79,6 @@ class SafetyConfig:
     error, measured through the real firmware).  Whole from age 0, not grown to: a radius growing from each report
     enters the barrier as a surface closing at its growth rate, and a vehicle heard at the control rate (every
     report younger than the ramp) would look like one approaching at that rate for ever."""
-    ground_height_m: float = 0.3
-    """Below this height above its home (`filter(grounded=...)`, the ground station's take-off height) a vehicle
-    is on the ground or lifting off: the filter never tilts it, it only holds back its climb, and its neighbours
-    give way to it (docs/safety.md, grounded vehicles)."""
     lost_carry_s: float = 1.0
     """An uncontrolled vehicle whose failsafe is not known keeps its last velocity this long, then brakes."""
     lost_acc_uncertainty_m_s2: float = 0.01
@@ -109,7 +105,7 @@ class SafetyConfig:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"safety {name} must be a positive number, got {v!r}")
         for name in ("margin_m", "right_hand_acc_m_s2", "lost_growth_max_m", "lost_carry_s",
-                     "lost_acc_uncertainty_m_s2", "ground_height_m"):
+                     "lost_acc_uncertainty_m_s2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"safety {name} must be >= 0, got {v!r}")
@@ -289,7 +285,8 @@ class SafetyFilter:
         static obstacles (the whole constraint).  `delay_s`: the commands act this much later than the states
         given (a ground station's link), added to the barrier's reaction time.
 
-        `grounded` (N,) bool: vehicles on the ground or lifting off (below `ground_height_m` above their home).
+        `grounded` (N,) bool: vehicles on the ground, not yet lifted off or touched down (the ground station's:
+        not `gcs.fleet.Fleet.airborne`, disarmed or 0.3 m above their home at most).
         Such a vehicle is never tilted by the filter: its horizontal command stays the nominal's, bit for bit, and
         it keeps its half of each constraint only by holding back its climb (down to no more than hover thrust);
         a constraint it cannot keep that way (a neighbour level with it, an obstacle beside it) is its

@@ -18,7 +18,6 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from flight.fleet_control import FleetController, SafetyScene, leader_at
 from flight.formation import LeaderState, SlotReference
@@ -82,14 +81,13 @@ def _param_or(prof: Profile, v: Vehicle, name: str, default: float) -> float:
 class Commander:
     def __init__(self, station: Station, spec: ScenarioSpec, airframe: Airframe, formation: Formation,
                  profiles: dict[int, Profile], *, stale_s: float, cross_domain_stale_s: float,
-                 airborne_height_m: float, recording: Recording | None, safety_link_delay_s: float | None = None,
+                 recording: Recording | None, safety_link_delay_s: float | None = None,
                  control_hz: float = 50.0) -> None:
         self.st = station
         self.formation = formation
         self.profiles = profiles  # the mission's: sysid -> profile, read here
         self.stale_s = stale_s
         self.cross_domain_stale_s = cross_domain_stale_s
-        self.airborne_height_m = airborne_height_m
         self.rec = recording
         self.ctrl = FleetController(airframe, safety=spec.safety_filter(airframe),
                                     limits=ThrustLimits(tilt_max_rad=GCS_TILT_MAX_RAD))
@@ -107,15 +105,6 @@ class Commander:
         self._uncontrolled_rows: dict[int, tuple] = {}
         """slot -> what `_uncontrolled` found of that vehicle this turn (cleared each turn and when it is
         commanded: it reads the fleet, which a turn does not change, and the vehicle's own commands)."""
-
-    def airborne(self, v: Vehicle) -> bool:
-        """Armed and above its home (or, with no position, not reported on the ground): never idle thrust."""
-        if not v.armed:
-            return False
-        h = -float(self.st.fleet.local_ned_m[v.slot, 2])
-        if math.isfinite(h):
-            return h > self.airborne_height_m
-        return v.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
 
     def _in_land_mode(self, v: Vehicle) -> bool:
         prof = self.profiles[v.sysid]
@@ -167,7 +156,7 @@ class Commander:
         self._flying = flying
         if not flying:
             for v in fresh_v:
-                if not self.airborne(v):
+                if not fleet.is_airborne(v):
                     self._idle(v, fleet.pos_t_s[v.slot])
                 elif not self._in_land_mode(v):
                     self._hold(v, fleet.pos_t_s[v.slot])  # until its LAND mode shows: hold where it is
@@ -182,7 +171,7 @@ class Commander:
             self._command_followers(fol)
         for v in fresh_v:  # participants out of the formation (one lost and found again): idle on the ground,
             if v is not lead and v not in followers:  # landed by their LAND mode in the air (never idle thrust)
-                if not self.airborne(v):
+                if not fleet.is_airborne(v):
                     self._idle(v, fleet.pos_t_s[v.slot])
                     continue
                 self._flush(keep_batching=True)  # what on_back sends goes after the setpoints so far
@@ -348,8 +337,7 @@ class Commander:
         others = self._uncontrolled(other, t_s)
         rows = np.array([row_of[s] for s in slots], dtype=int)
         delay = self._link_delay_s(slots) + max(fleet.t_s - t_s, 0.0)
-        grounded = -fleet.local_ned_m[idx, 2] < self.ctrl.safety.config.ground_height_m  # (nan: not known, not)
-        return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others, delay, grounded)
+        return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others, delay, ~fleet.airborne(idx))
 
     def _link_delay_s(self, slots) -> float:
         """The filter's allowance for the link: the one given, or the largest latency measured (sample to the

@@ -88,6 +88,10 @@ TIMESYNC_GIVE_UP = 5
 """Requests in a row a vehicle leaves unanswered before it is taken for one that does not answer TIMESYNC."""
 TIMESYNC_PENDING_WALL_S = 2.0
 """Wall seconds a request waits for its answer (a later one is counted unasked)."""
+AIRBORNE_HEIGHT_M = 0.3
+"""Higher than this above its home (LOCAL_POSITION_NED), an armed vehicle is in the air (`Fleet.airborne`): the
+station's one "on the ground" for everything that asks it (docs/gcs.md, On the ground, says why this height:
+the safety filter lets go of a landing vehicle here, and needs the height to do it gently)."""
 
 
 class ClockDomain:
@@ -259,6 +263,7 @@ class Fleet:
         """The vehicles whose clocks are aligned by TIMESYNC: the ones the GCS flies (gcs.mission sets them)."""
         self.timesync_results: Counter[str] = Counter()
         """TIMESYNC answers by what became of them (gcs.timesync's results, and `unasked`: no request of ours)."""
+        self.airborne_height_m = AIRBORNE_HEIGHT_M
         self._alloc(capacity)
 
     # ---- storage ---------------------------------------------------------------------------------
@@ -765,6 +770,23 @@ class Fleet:
 
     def position_age_s(self, slots) -> np.ndarray:
         return self.t_s - self.pos_t_s[slots]
+
+    def airborne(self, slots) -> np.ndarray:
+        """(K,) bool, the vehicles in `slots` in the air: armed and higher than `airborne_height_m` above their home
+        (or, with no position, armed and not reported on the ground by EXTENDED_SYS_STATE).  The one predicate of
+        the station: the commander never gives a vehicle in the air zero or idle thrust, nor disarms it; the
+        safety filter never tilts one that is not (`SafetyScene.grounded`); the interference check judges the
+        attitude only of one that is."""
+        slots = np.asarray(slots, dtype=int).reshape(-1)
+        vs = [self.by_slot[s] for s in slots]
+        armed = np.fromiter((v.armed for v in vs), bool, len(vs))
+        reported = np.fromiter((v.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND for v in vs), bool, len(vs))
+        h = -self.local_ned_m[slots, 2]
+        return armed & np.where(np.isfinite(h), h > self.airborne_height_m, reported)
+
+    def is_airborne(self, v: Vehicle) -> bool:
+        """`airborne` of one vehicle."""
+        return bool(self.airborne([v.slot])[0])
 
 
 _FINITE_FIELDS = {

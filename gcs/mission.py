@@ -85,9 +85,6 @@ class MissionConfig:
     disarm_timeout_s: float = 10.0
     land_timeout_s: float = 120.0
     """After a failure: fleet seconds (twice as many wall seconds at most) for every vehicle to land and disarm."""
-    airborne_height_m: float = 0.15
-    """Higher than this above its home (LOCAL_POSITION_NED), a vehicle is airborne: it never gets zero or idle
-    thrust, only its own LAND mode."""
     max_thrust_n: float | None = None
     """Collective maximum thrust (N) for normalisation; None: the airframe's (or the vehicle's hover param)."""
     airframe: Airframe = dataclasses.field(default_factory=Airframe)
@@ -139,7 +136,6 @@ class Mission:
         self.rec = Recording()
         self.commander = Commander(station, spec, cfg.airframe, self.formation, self.profiles, stale_s=cfg.stale_s,
                                    cross_domain_stale_s=cfg.cross_domain_stale_s,
-                                   airborne_height_m=cfg.airborne_height_m,
                                    recording=self.rec if cfg.record else None,
                                    safety_link_delay_s=cfg.safety_link_delay_s, control_hz=cfg.control_hz)
         self.t_end_s = math.nan
@@ -232,8 +228,8 @@ class Mission:
         self._step_land()
 
     def airborne(self, v: Vehicle) -> bool:
-        """Armed and above its home (or, with no position, not reported on the ground): never idle thrust."""
-        return self.commander.airborne(v)
+        """In the air (gcs.fleet.Fleet.airborne, the station's one predicate): never idle thrust, never disarmed."""
+        return self.st.fleet.is_airborne(v)
 
     def _land_by_firmware(self, v: Vehicle, until_disarmed: bool = True):
         """LAND mode, re-sent until the vehicle's HEARTBEAT shows it; then (until_disarmed) wait for it to touch
@@ -596,7 +592,7 @@ class Mission:
         fm = self.formation  # (a participant out of the formation, dropped or rejoining, is not checked)
         flying = [v for v in self.participants if v is fm.leader or v in fm.followers]
         self._interference.check(self.st.fleet, flying, self.profiles, self.commander.watch, self.taken_out,
-                                 self._take_out, self.commander.airborne)
+                                 self._take_out, self.airborne)
 
     def _take_out(self, v: Vehicle, why: str) -> None:
         self.interference.append((self.mission_time(), v.sysid, why))

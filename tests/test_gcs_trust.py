@@ -131,6 +131,40 @@ def test_a_vehicle_on_the_ground_is_not_judged_on_its_attitude_but_in_the_air_it
     assert out[0][0] - t_lift >= ATTITUDE_PERSIST_S  # the persistence counted in the air only
 
 
+@pytest.mark.timeout(10)
+def test_one_on_the_ground_for_the_safety_filter_the_interference_check_and_the_idle():
+    """The station's one predicate (gcs.fleet.Fleet.airborne): at every height, a vehicle the safety filter takes
+    for grounded (never tilted, its neighbours give way) is the one the mission takes for not airborne (idle
+    thrust, disarmed, not judged on its attitude by the interference check), and the other way round.  Two
+    heights disagreed before: 0.3 m for the filter, 0.15 m for the rest, so a vehicle at 0.2 m was grounded for
+    one and in the air for the other.  Disarmed, it is on the ground for both, at any height."""
+    from gcs.mission import Mission, MissionConfig
+
+    net = MemoryNetwork()
+    st = Station(GcsLink.open(["mem:gcs:14550"], network=net), wall_clock=SimClock())
+    m = Mission(st, load("paper-s1"), MissionConfig(control_hz=50.0))
+    fleet = st.fleet
+    lead, fol = (fleet._add(s, 1, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_TYPE_QUADROTOR) for s in (1, 2))
+    m.formation.leader, m.formation.followers = lead, [fol]
+    fleet.t_s = 10.0
+    fleet.local_ned_m[:2] = [[0.0, 0.0, -1.0], [0.0, 0.0, 0.0]]
+    fleet.origin_ned_m[:2] = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]
+    fleet.vel_ned_m_s[:2] = 0.0
+    fleet.pos_t_s[:2] = 10.0
+    lead.armed = True
+    judged = []
+    for armed in (True, False):
+        fol.armed = armed
+        for h in (0.0, 0.1, 0.2, 0.25, 0.4, 1.0):
+            fleet.local_ned_m[fol.slot, 2] = -h
+            fleet.pos_ned_m[:2] = fleet.local_ned_m[:2] + fleet.origin_ned_m[:2]
+            scene = m.commander._safety_scene(10.0, [fol.slot])
+            grounded_for_filter = bool(scene.grounded[scene.rows[0]])
+            assert grounded_for_filter is not m.airborne(fol), (armed, h)
+            judged.append(m.airborne(fol))
+    assert judged == [False, False, False, False, True, True] + [False] * 6  # 0.3 m above its home, armed
+
+
 # ---- sequence numbers ------------------------------------------------------------------------------
 @pytest.mark.timeout(10)
 def test_seq_window_duplicates_wrap_and_late_frames():

@@ -249,6 +249,8 @@ def test_a_rejoined_vehicle_is_a_member_of_the_scene_never_its_own_ghost():
 
     fleet = Fleet()
     v1, v2, v3 = (fleet._add(s, 1, 3, 2) for s in (1, 2, 3))
+    for v in (v1, v2, v3):  # armed (the hovering two are; vehicle 3 armed on its pad, about to lift off)
+        v.armed = True
     fleet.t_s = 10.0
     fleet.local_ned_m[:3] = [[0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 0.0]]
     fleet.origin_ned_m[:3] = [[0.69, -0.4, 0.0], [-7.0, -5.0, 0.0], [0.0, 0.0, 0.0]]
@@ -259,7 +261,7 @@ def test_a_rejoined_vehicle_is_a_member_of_the_scene_never_its_own_ghost():
     fm.leader, fm.followers = v1, [v2]
     spec = load("paper-s1")
     cmd = Commander(SimpleNamespace(fleet=fleet, heartbeat_period_s=1.0), spec, Airframe(), fm, {}, stale_s=0.1,
-                    cross_domain_stale_s=0.5, airborne_height_m=0.15, recording=None)
+                    cross_domain_stale_s=0.5, recording=None)
     setting_up = cmd._safety_scene(10.0, [v1.slot])
     np.testing.assert_allclose(setting_up.others.pos_ned_m, [[0.0, 0.0, 0.0]])  # vehicle 3, where it now is
     assert not cmd.ctrl.safety.filter(setting_up.pos_ned_m, setting_up.vel_ned_m_s, np.zeros((1, 3)),
