@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 
 from gcs.cli import main
-from gcs.link import GcsLink, TlogWriter
+from gcs.link import GcsLink, TlogWriter, open_signing
 from gcs.mission import Mission, MissionConfig, Phase
 from gcs.station import Station
 from link.transport import free_udp_port
@@ -241,13 +241,17 @@ def test_killed_sitl_is_lost_within_50_ms_a_follower_is_promoted_and_it_rejoins_
     on the same key, it is set up, armed and given a follower's slot while the mission flies on (issue 11,
     section 4, over Zenoh), still in the formation at the end, and the mission completes (a rejoined vehicle
     that touched down short of its slot used to be taken out as interference: gcs.interference judges the
-    attitude in the air only).  The safety filter on (the scenario's default), as over UDP."""
+    attitude in the air only).  The safety filter on (the scenario's default), as over UDP; every process and the
+    ground station sign (issue 11: "with signing, the right key"), as the harness's rejoin does."""
     spec = load("paper-s1")
+    key = tmp_path / "swarm.key"
+    key.write_text("rejoin over zenoh\n")  # a passphrase, as MAVProxy's `signing setup`
     with router() as ep:
-        link = ["--zenoh", ep, "--group", "k", "--world-epoch", repr(time.time())]
+        link = ["--zenoh", ep, "--group", "k", "--world-epoch", repr(time.time()), "--signing-key", str(key)]
         procs = [sitl(tmp_path, "a", "paper-s1", 0, 1, link, **REJOIN_SITL),
                  sitl(tmp_path, "b", "paper-s1", 1, 2, link, **REJOIN_SITL)]
-        st = Station(GcsLink.open([f"zenoh:k@{ep}"], tlog=TlogWriter(tmp_path / "flight.tlog")))
+        st = Station(GcsLink.open([f"zenoh:k@{ep}"], tlog=TlogWriter(tmp_path / "flight.tlog"),
+                                  signing=open_signing(str(key))))
         m = Mission(st, spec, MissionConfig(wait_timeout_s=30.0))
         state: dict = {}
 
@@ -273,6 +277,10 @@ def test_killed_sitl_is_lost_within_50_ms_a_follower_is_promoted_and_it_rejoins_
     assert m.formation.leader.sysid == m.promotions[0][2] and m.lost_for_good == [], " | ".join(events)
     assert set(m.end_state.values()) == {"disarmed"}, (m.error, events)
     assert 1 in [f.sysid for f in m.followers] and not m.interference and m.succeeded, " | ".join(events)
+    # signed throughout: the restarted process continued its stream (swarm-sitl's persisted timestamp), the ground
+    # station refused nothing of it
+    sig = st.link.signing_report()
+    assert sig["accepted"] > 1000 and sig["rejected"] == 0 and sig["signed_vehicles"] == [1, 2, 3], sig
     print(f"\nkill -> lost: {1e3 * (state['lost'] - state['killed']):.1f} ms wall; "
           f"killed at {state['killed_tm']:.1f} s, "
           f"restarted at {state['restarted_tm']:.1f} s; " + "; ".join(e for e in events if "vehicle 1" in e)
