@@ -72,8 +72,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from gcs.trust import SeqWindow
 from link.batch_codec import DECODED as BATCH_DECODED, LAYOUTS as BATCH_LAYOUTS, FleetEncoder, decode_at
 from link.counts import Counts
+from link.framing import (COMPID_AT_V2, LEN_AT, SEQ_AT_V2, SIGNATURE_LEN, SYSID_AT_V2, frame_msg_id,
+                          split_frames)
 from link.impair import ImpairedTransport, Impairment, impaired
-from link.signing import (MSG_ID_SETUP_SIGNING, SIGNATURE_LEN, Signing, SigningError, frame_msg_id, key_file_warning,
+from link.signing import (MSG_ID_SETUP_SIGNING, Signing, SigningError, key_file_warning,
                           key_id, load_key)
 from link.stream import (Pacer, SerialTransport, TcpClientTransport, TcpServerTransport, line_rate_bytes_s,
                          parse_serial_device)
@@ -400,36 +402,25 @@ HOT_MESSAGES = BATCH_DECODED + ("ATTITUDE", "GLOBAL_POSITION_INT", "ATTITUDE_TAR
 vehicle streams at 10-50 Hz (swarm-sitl, ArduPilot and PX4 alike: ATTITUDE and GLOBAL_POSITION_INT in their
 default streams, ATTITUDE_TARGET the echo the latency estimate reads)."""
 _HOT = {BATCH_LAYOUTS[name].msgid: _hot_entry(name) for name in HOT_MESSAGES}
+_HOT_WIDTH = {msgid: entry[0] for msgid, entry in _HOT.items()}
 
 
 def _hot_frames(data: bytes) -> list[tuple[int, int, int]] | None:
-    """(start, msgid, end) of every frame of a datagram of whole unsigned MAVLink 2 frames back to back from its
+    """(start, end, msgid) of every frame of a datagram of whole unsigned MAVLink 2 frames back to back from its
     first byte to its last, at least one of them hot (a `HOT_MESSAGES` frame no longer than its message); msgid
     is -1 for a frame of another message, which pymavlink decodes.  None for any other datagram (empty,
-    oversize, garbage, cut, signed, MAVLink 1, nothing hot).  Reads the headers only: the CRCs are the batch's
-    and pymavlink's."""
-    n = len(data)
-    if not 0 < n <= MAX_DATAGRAM_BYTES:
+    oversize, garbage, cut, signed, MAVLink 1, nothing hot).  Reads the headers only (`link.framing`): the CRCs
+    are the batch's and pymavlink's."""
+    if not 0 < len(data) <= MAX_DATAGRAM_BYTES:
         return None
-    out = []
-    i = 0
-    hot = _HOT
-    any_hot = False
-    while i < n:
-        if n - i < 12 or data[i] != 0xFD or data[i + 2] or data[i + 3]:
-            return None
-        msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-        h = hot.get(msgid)
-        end = i + 12 + data[i + 1]
-        if end > n:
-            return None
-        if h is None or data[i + 1] > h[0]:
-            msgid = -1
-        else:
-            any_hot = True
-        out.append((i, msgid, end))
-        i = end
-    return out if any_hot else None
+    found = split_frames(data, hot=_HOT_WIDTH, plain=True)
+    if found is None:
+        return None
+    frames = found[0]
+    for f in frames:
+        if f[2] >= 0:
+            return frames
+    return None
 
 
 def decode_batch(datagrams: list[bytes], parser: mavlink.MAVLink | None = None
@@ -443,14 +434,14 @@ def decode_batch(datagrams: list[bytes], parser: mavlink.MAVLink | None = None
     hostile datagrams)."""
     frames = [_hot_frames(d) for d in datagrams]
     if parser is None:
-        frames = [None if fr is None or any(msgid < 0 for _, msgid, _ in fr) else fr for fr in frames]
+        frames = [None if fr is None or any(msgid < 0 for _, _, msgid in fr) else fr for fr in frames]
     starts: dict[int, list[int]] = {}
     parts = []
     base = 0
     for d, fr in zip(datagrams, frames):
         if fr is None:
             continue
-        for a, msgid, _ in fr:
+        for a, _, msgid in fr:
             if msgid < 0:
                 continue
             lst = starts.get(msgid)
@@ -479,7 +470,7 @@ def decode_batch(datagrams: list[bytes], parser: mavlink.MAVLink | None = None
         if fr is None:
             continue
         msgs = []
-        for a, msgid, end in fr:
+        for a, end, msgid in fr:
             if msgid < 0:  # another message: pymavlink's, one frame; a fault sends the datagram whole to it
                 if msgs is not None:
                     one, fault = decode_datagram(parser, d[a:end])
@@ -497,8 +488,8 @@ def decode_batch(datagrams: list[bytes], parser: mavlink.MAVLink | None = None
             _, cls, _, fixed = _HOT[msgid]
             buf = bytearray(d) if a == 0 and end == len(d) else bytearray(d[a:end])
             h = new(header)
-            h.__dict__ = {"mlen": buf[1], "seq": buf[4], "srcSystem": buf[5], "srcComponent": buf[6], "msgId": msgid,
-                          "incompat_flags": 0, "compat_flags": 0}
+            h.__dict__ = {"mlen": buf[LEN_AT], "seq": buf[SEQ_AT_V2], "srcSystem": buf[SYSID_AT_V2],
+                          "srcComponent": buf[COMPID_AT_V2], "msgId": msgid, "incompat_flags": 0, "compat_flags": 0}
             attrs = dict(fixed)
             attrs.update(zip(cls.fieldnames, values))
             attrs["_header"] = h

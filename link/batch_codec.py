@@ -29,12 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-STX_V2 = 0xFD
-STX_V1 = 0xFE
-HEADER_LEN = 10          # STX, len, incompat, compat, seq, sysid, compid, msgid (3 bytes)
-CRC_LEN = 2
-SIGNATURE_LEN = 13
-IFLAG_SIGNED = 0x01
+from link.framing import (COMPID_AT_V2, CRC_LEN, HEADER_LEN_V2 as HEADER_LEN, LEN_AT, MSGID_AT_V2, SEQ_AT_V2,
+                          STX_V2, SYSID_AT_V2, split_frames)
 
 ENCODED = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATTITUDE", "SERVO_OUTPUT_RAW", "HEARTBEAT",
            "GLOBAL_POSITION_INT", "ATTITUDE_TARGET", "SYS_STATUS", "SET_ATTITUDE_TARGET")
@@ -219,13 +215,13 @@ def encode_frames(layout: Layout, payload: np.ndarray, seq: np.ndarray, sysid: n
     plen = _truncated_lengths(payload) if n else np.zeros(0, dtype=np.int64)
     out = np.zeros((n, HEADER_LEN + width + CRC_LEN), dtype=np.uint8)
     out[:, 0] = STX_V2
-    out[:, 1] = plen
-    out[:, 4] = seq
-    out[:, 5] = sysid
-    out[:, 6] = compid
-    out[:, 7] = layout.msgid & 0xFF
-    out[:, 8] = (layout.msgid >> 8) & 0xFF
-    out[:, 9] = layout.msgid >> 16
+    out[:, LEN_AT] = plen
+    out[:, SEQ_AT_V2] = seq
+    out[:, SYSID_AT_V2] = sysid
+    out[:, COMPID_AT_V2] = compid
+    out[:, MSGID_AT_V2] = layout.msgid & 0xFF
+    out[:, MSGID_AT_V2 + 1] = (layout.msgid >> 8) & 0xFF
+    out[:, MSGID_AT_V2 + 2] = layout.msgid >> 16
     out[:, HEADER_LEN:HEADER_LEN + width] = payload      # the bytes past plen are zeros
     crc = crc_rows(out[:, 1:HEADER_LEN + width], plen + (HEADER_LEN - 1), layout.crc_extra)
     rows = np.arange(n)
@@ -259,50 +255,15 @@ class Decoded:
         return sum(len(a) for a in self.messages.values())
 
 
-def _known_frame_len(buf: bytes, i: int, n: int) -> int:
-    """The length of a well-formed frame of a message the dialect knows starting at i (0 if none): MAVLink 1 or
-    2, signed or not.  Its CRC is not checked: pymavlink will, from `rest`."""
-    stx = buf[i]
-    if stx == STX_V2:
-        if i + HEADER_LEN > n:
-            return 0
-        msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
-        if msgid not in mavlink.mavlink_map or buf[i + 2] & ~IFLAG_SIGNED:
-            return 0
-        size = HEADER_LEN + buf[i + 1] + CRC_LEN + (SIGNATURE_LEN if buf[i + 2] & IFLAG_SIGNED else 0)
-    else:
-        if i + 6 > n or buf[i + 5] not in mavlink.mavlink_map:
-            return 0
-        size = 6 + buf[i + 1] + CRC_LEN
-    return size if i + size <= n else 0
-
-
 def decode_buffer(buf: bytes) -> Decoded:
     """Decode the hot frames of `buf` (concatenated frames, possibly with other bytes); the rest is handed back."""
-    n = len(buf)
     starts: dict[int, list[int]] = {msgid: [] for msgid in _BY_MSGID}
-    width = _WIDTH_BY_MSGID
-    i = 0
-    find = buf.find
-    while i < n:
-        b = buf[i]
-        if b == STX_V2:
-            if i + HEADER_LEN <= n and not buf[i + 2] and not buf[i + 3]:
-                msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
-                w = width.get(msgid)
-                if w is not None:
-                    plen = buf[i + 1]
-                    end = i + HEADER_LEN + CRC_LEN + plen
-                    if plen <= w and end <= n:
-                        starts[msgid].append(i)
-                        i = end
-                        continue
-        elif b != STX_V1:
-            j2, j1 = find(b"\xfd", i), find(b"\xfe", i)
-            i = min(j for j in (j2, j1, n) if j >= 0)
-            continue
-        size = _known_frame_len(buf, i, n)
-        i += size if size else 1
+    # a frame of an unknown message, or one cut at the end, is refused a byte at a time: its length is not trusted
+    frames, _stop, _skipped, _bad = split_frames(buf, known=mavlink.mavlink_map, unknown_whole=False,
+                                                 hot=_WIDTH_BY_MSGID)
+    for a, _end, msgid in frames:
+        if msgid >= 0:
+            starts[msgid].append(a)
     return decode_at(buf, starts)
 
 
@@ -340,7 +301,7 @@ def _decode_group(buf: bytes, arr: np.ndarray, starts: np.ndarray, layout: Layou
     width = layout.width
     if len(starts) == 0:
         return np.zeros(0, dtype=decoded_dtype(layout)), starts, 0
-    plen = arr[starts + 1].astype(np.int64)
+    plen = arr[starts + LEN_AT].astype(np.int64)
     cols = np.arange(HEADER_LEN + width + CRC_LEN)
     rows = arr[np.minimum(starts[:, None] + cols[None, :], len(arr) - 1)]
     frame_len = HEADER_LEN + plen
@@ -353,9 +314,9 @@ def _decode_group(buf: bytes, arr: np.ndarray, starts: np.ndarray, layout: Layou
     payload[cols[None, :width] >= plen[ok, None]] = 0          # the CRC bytes of a truncated payload
     fields = np.ascontiguousarray(payload).view(layout.dtype).reshape(-1)
     out = np.zeros(len(fields), dtype=decoded_dtype(layout))
-    out["sysid"] = good[:, 5]
-    out["compid"] = good[:, 6]
-    out["seq"] = good[:, 4]
+    out["sysid"] = good[:, SYSID_AT_V2]
+    out["compid"] = good[:, COMPID_AT_V2]
+    out["seq"] = good[:, SEQ_AT_V2]
     out["offset"] = starts[ok]
     for f in layout.fields:
         out[f] = fields[f]

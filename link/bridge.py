@@ -24,141 +24,26 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import re
 import select
 import signal
-import struct
 import sys
 import time
 from collections import deque
 
 from link.counts import Counts
-from link.signing import IFLAG_SIGNED, MAVLINK2_MAGIC, SIGNATURE_LEN
+from link.framing import FRAME_FAULTS, FrameSplitter
+from link.framing import crc_function as _crc_function, dialect_table as _dialect_table  # the names tests use
 from link.tables import BoundedTable
 from link.transport import Address, TransportError, UdpTransport, parse_host_port
 from link.zenoh_transport import (MAX_SAMPLE_BYTES, ZenohOptions, check_group, down_key, gcs_token, group_prefix,
                                   open_session, parse_endpoints, up_key, vehicle_token)
 
-MAVLINK1_MAGIC = 0xFE
 QUEUE_SAMPLES = 65536
 """Zenoh samples held between two turns of the loop; beyond, dropped and counted (`queue_full`)."""
 MAX_DATAGRAM_BYTES = 1472
 """Frames bound for UDP are packed into datagrams of at most this (an Ethernet MTU: no IP fragments)."""
 MAX_PEERS = 16
 """UDP peers a `udpin:` side remembers (least recently heard evicted)."""
-MAX_PENDING_BYTES = 300
-"""A stream's unfinished frame kept between samples (a MAVLink 2 frame is at most 280 bytes)."""
-
-
-# -- frames: header, CRC and target, never decoded -------------------------------------------------------------
-
-@dataclasses.dataclass(frozen=True)
-class _MsgInfo:
-    crc_extra: int
-    target_offset: int  # of target_system in the payload, -1 when the message has none
-
-
-def _dialect_table() -> dict[int, _MsgInfo]:
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink
-
-    table = {}
-    for msgid, cls in mavlink.mavlink_map.items():
-        fmt = cls.unpacker.format
-        fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
-        tokens = re.findall(r"(\d*)([a-zA-Z])", fmt.lstrip("<"))
-        offset = -1
-        if "target_system" in cls.ordered_fieldnames:
-            i = list(cls.ordered_fieldnames).index("target_system")
-            offset = struct.calcsize("<" + "".join(n + c for n, c in tokens[:i]))
-        table[msgid] = _MsgInfo(cls.crc_extra, offset)
-    return table
-
-
-def _crc_function():
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink
-
-    fast = getattr(mavlink, "mcrf4xx", None)
-    if fast is not None:
-        return lambda data: fast(data, 0xFFFF)
-    return lambda data: mavlink.x25crc(data).crc
-
-
-FRAME_FAULTS = ("bad_crc", "garbage_bytes")
-"""What a `FrameSplitter` throws away: candidate frames of a known message whose CRC is wrong (their sysid cannot
-be trusted), and bytes that start no frame (skipped to the next magic byte; an unfinished frame at a datagram's
-end).  A `Counts` holding these reasons (and maybe more) is the splitter's `counts`."""
-
-
-class FrameSplitter:
-    """Whole MAVLink 1 and 2 frames (signed or not) out of datagrams or a byte stream, unchanged.
-
-    `split(data)` -> [(sysid, target_system, frame bytes)]: target 0 for a broadcast or a message without a
-    target, and for a target field cut off by MAVLink 2's payload truncation (it was zero).  A frame of a message
-    the dialect knows has its CRC checked (a bad one is counted and skipped a byte at a time, as pymavlink
-    resynchronises); one of an unknown message is passed on unchecked, as a router does.  `stream=True` keeps an
-    unfinished frame for the next call (Zenoh samples may end inside one), `False` counts it as garbage (a UDP
-    datagram holds whole frames)."""
-
-    def __init__(self, table: dict[int, _MsgInfo], crc, counts: Counts, *, stream: bool) -> None:
-        self._table = table
-        self._crc = crc
-        self.counts = counts
-        self._stream = stream
-        self._pending = b""
-
-    def split(self, data: bytes) -> list[tuple[int, int, bytes]]:
-        buf = self._pending + data if self._pending else data
-        self._pending = b""
-        out = []
-        n, i = len(buf), 0
-        table, crc, add = self._table, self._crc, self.counts.add
-        while i < n:
-            stx = buf[i]
-            if stx == MAVLINK2_MAGIC:
-                head, sysid_at, msgid_at = 10, 5, 7
-            elif stx == MAVLINK1_MAGIC:
-                head, sysid_at, msgid_at = 6, 3, 5
-            else:
-                j = min((k for k in (buf.find(b"\xfd", i), buf.find(b"\xfe", i)) if k >= 0), default=n)
-                add("garbage_bytes", j - i)
-                i = j
-                continue
-            if i + head > n:
-                break
-            plen = buf[i + 1]
-            size = head + plen + 2
-            if stx == MAVLINK2_MAGIC:
-                if buf[i + 2] & ~IFLAG_SIGNED:  # an incompatibility flag nobody defines: not a frame
-                    add("garbage_bytes")
-                    i += 1
-                    continue
-                size += SIGNATURE_LEN if buf[i + 2] & IFLAG_SIGNED else 0
-                msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
-            else:
-                msgid = buf[i + msgid_at]
-            if i + size > n:
-                break
-            info = table.get(msgid)
-            end_payload = i + head + plen
-            if info is not None:
-                got = buf[end_payload] | buf[end_payload + 1] << 8
-                if crc(buf[i + 1:end_payload] + bytes((info.crc_extra,))) != got:
-                    add("bad_crc")
-                    add("garbage_bytes")
-                    i += 1
-                    continue
-            target = 0
-            if info is not None and 0 <= info.target_offset < plen:
-                target = buf[i + head + info.target_offset]
-            out.append((buf[i + sysid_at], target, buf[i:i + size]))
-            i += size
-        if i < n:
-            rest = buf[i:]
-            if self._stream and len(rest) <= MAX_PENDING_BYTES:
-                self._pending = rest
-            else:
-                add("garbage_bytes", len(rest))
-        return out
 
 
 def pack_datagrams(frames: list[bytes]) -> list[bytes]:

@@ -46,6 +46,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from link.counts import Counts
+from link.framing import CRC_LEN, HEADER_LEN_V2, SIGNATURE_LEN, STX_V2 as MAVLINK2_MAGIC, frame_is_signed, frame_msg_id
 
 KEY_LEN = 32
 EPOCH_2015_UNIX_S = 1_420_070_400
@@ -57,9 +58,6 @@ NEW_STREAM_WINDOW = 60 * UNITS_PER_S
 """A new stream's first timestamp may be at most one minute behind the local timestamp."""
 RESUME_MARGIN = 60 * UNITS_PER_S
 """A timestamp reloaded from storage is advanced by one minute (ArduPilot), past anything sent since the save."""
-SIGNATURE_LEN = 13
-MAVLINK2_MAGIC = 0xFD
-IFLAG_SIGNED = 0x01
 MSG_ID_RADIO_STATUS = 109
 MSG_ID_RADIO = 166
 MSG_ID_SETUP_SIGNING = 256
@@ -175,17 +173,6 @@ class SigningCounters(Counts):
         return ", ".join(parts) or "none"
 
 
-def frame_is_signed(frame: bytes | bytearray) -> bool:
-    return len(frame) > 2 and frame[0] == MAVLINK2_MAGIC and bool(frame[2] & IFLAG_SIGNED)
-
-
-def frame_msg_id(frame: bytes | bytearray) -> int:
-    """The message id of a whole MAVLink 1 or 2 frame (-1 if too short)."""
-    if frame and frame[0] == MAVLINK2_MAGIC:
-        return frame[7] | frame[8] << 8 | frame[9] << 16 if len(frame) >= 10 else -1
-    return frame[5] if len(frame) >= 6 else -1
-
-
 class Signing:
     """One MAVLink system's signing: its key, its local timestamp, the streams it has accepted, its counters.
 
@@ -257,7 +244,7 @@ class Signing:
             return Verdict.ACCEPTED
         signed = frame_is_signed(frame)
         n = len(frame)
-        if signed and n < 10 + 2 + SIGNATURE_LEN:  # flagged signed, too short to hold a signature
+        if signed and n < HEADER_LEN_V2 + CRC_LEN + SIGNATURE_LEN:  # flagged signed, too short to hold a signature
             return Verdict.BAD_SIGNATURE
         if not signed:
             if (frame_msg_id(frame) if msg_id is None else msg_id) in self.unsigned_ok:

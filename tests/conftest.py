@@ -21,7 +21,7 @@ OFFLINE_MODULES = frozenset({
     "test_world_clock", "test_scenarios", "test_agents_sitl", "test_fuzz_gcs", "test_fuzz_vehicle",
     "test_link_counts", "test_signing", "test_sim_disturbances", "test_link_impair", "test_gcs_mission",
     "test_harness_inmemory", "test_agents_unit", "test_gcs_failure", "test_flight_control", "test_safety",
-    "test_gcs_trust", "test_timesync", "test_agents_batch_telemetry",
+    "test_gcs_trust", "test_timesync", "test_agents_batch_telemetry", "test_link_framing",
 })
 """Modules whose tests (but those marked `network`) run in the parallel, offline part of `make test`."""
 

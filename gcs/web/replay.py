@@ -28,6 +28,7 @@ from gcs.web import WebError
 from gcs.web.server import WebServer
 from gcs.web.sidecar import load_sidecar, sidecar_path
 from gcs.web.snapshot import Encoder, Snapshot, SnapshotBuilder
+from link.framing import frame_size_at
 
 KEYFRAME_S = 0.1
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
@@ -50,13 +51,7 @@ def read_tlog(path: Path) -> tuple[list[tuple[float, object]], int]:
     out: list[tuple[float, object]] = []
     i, n, bad = 0, len(data), 0
     while i + 10 <= n:
-        magic = data[i + 8]
-        if magic == 0xFD:  # MAVLink 2: 10 header + payload + 2 crc (+ 13 signature)
-            size = 12 + data[i + 9] + (13 if i + 10 < n and data[i + 10] & 0x01 else 0)
-        elif magic == 0xFE:  # MAVLink 1: 6 header + payload + 2 crc
-            size = 8 + data[i + 9]
-        else:
-            size = 0
+        size = frame_size_at(data, i + 8)  # after the 8-byte stamp; 0: no frame starts there
         m = None
         if size and i + 8 + size <= n:
             try:
