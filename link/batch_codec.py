@@ -259,11 +259,7 @@ def decode_buffer(buf: bytes) -> Decoded:
     """Decode the hot frames of `buf` (concatenated frames, possibly with other bytes); the rest is handed back."""
     starts: dict[int, list[int]] = {msgid: [] for msgid in _BY_MSGID}
     # a frame of an unknown message, or one cut at the end, is refused a byte at a time: its length is not trusted
-    frames, _stop, _skipped, _bad = split_frames(buf, known=mavlink.mavlink_map, unknown_whole=False,
-                                                 hot=_WIDTH_BY_MSGID)
-    for a, _end, msgid in frames:
-        if msgid >= 0:
-            starts[msgid].append(a)
+    split_frames(buf, known=mavlink.mavlink_map, unknown_whole=False, hot=_WIDTH_BY_MSGID, hot_starts=starts)
     return decode_at(buf, starts)
 
 

@@ -111,7 +111,8 @@ _BYTES = tuple(bytes((b,)) for b in range(256))
 
 def split_frames(buf: bytes, *, known: Mapping | None = None, crc: Callable[[bytes], int] | None = None,
                  unknown_whole: bool = True, tail_stops: bool = False, hot: Mapping[int, int] | None = None,
-                 plain: bool = False, route: bool = False) -> tuple[list[tuple], int, int, int] | None:
+                 hot_starts: dict[int, list[int]] | None = None, plain: bool = False,
+                 route: bool = False) -> tuple[list[tuple], int, int, int] | None:
     """(frames, stop, skipped, bad_crc): the whole MAVLink 1 and 2 frames of `buf`, walked as pymavlink
     resynchronises (a refused candidate costs one byte and the walk goes on from the next).
 
@@ -132,7 +133,10 @@ def split_frames(buf: bytes, *, known: Mapping | None = None, crc: Callable[[byt
     tail_stops     an unfinished frame at the end (header or body cut) stops the walk (`stop`: where it begins);
                    False: refused like any other candidate, one byte skipped
     hot            msgid -> the message's full payload length: a frame is hot (keeps its msgid) when it is a
-                   plain frame (unsigned MAVLink 2, no flags) of one of these, no longer than its message
+                   plain frame (unsigned MAVLink 2, no flags) of one of these, no longer than its message; it is
+                   taken before `known` and `crc` are asked (its CRC is the caller's)
+    hot_starts     (with `hot`: a list for each of its msgids) a hot frame's start is appended to its msgid's list
+                   instead of to `frames` (the batch decoder's input, without a pass over the records)
     plain          `buf` must be nothing but whole plain frames back to back: None at anything else (garbage,
                    MAVLink 1, signed or flagged, cut)
     route          (with `known` a `dialect_table()`) each frame as a router needs it: its sender's sysid, its
@@ -191,6 +195,16 @@ def split_frames(buf: bytes, *, known: Mapping | None = None, crc: Callable[[byt
             skipped += 1
             i += 1
             continue
+        if hot is not None:  # taken before `known`'s checks: its CRC is the caller's
+            w = hot.get(msgid)
+            if w is not None and plen <= w and (plain or stx == STX_V2 and not buf[i + INCOMPAT_AT_V2]
+                                                and not buf[i + COMPAT_AT_V2]):
+                if hot_starts is None:
+                    append((i, end, msgid))
+                else:
+                    hot_starts[msgid].append(i)
+                i = end
+                continue
         if known is not None:
             info = known.get(msgid)
             if info is None:
@@ -215,12 +229,7 @@ def split_frames(buf: bytes, *, known: Mapping | None = None, crc: Callable[[byt
                     append((buf[i + SYSID_AT_V1], target, buf[i:end]))
                 i = end
                 continue
-        if hot is not None:
-            w = hot.get(msgid)
-            if w is None or plen > w or not plain and (
-                    stx != STX_V2 or buf[i + INCOMPAT_AT_V2] or buf[i + COMPAT_AT_V2]):
-                msgid = -1
-        append((i, end, msgid))
+        append((i, end, msgid if hot is None else -1))
         i = end
     return out, i, skipped, bad
 
