@@ -5,6 +5,11 @@ per vehicle (4N frames) - by ``FleetEncoder.encode`` (split into each vehicle's 
 against N pymavlink ``MAVLink`` objects' ``*_encode`` + ``send``; then the GCS's SET_ATTITUDE_TARGET to N vehicles.
 Decode: a buffer of one tick of the GCS's hot telemetry from N vehicles (LOCAL_POSITION_NED, ATTITUDE_QUATERNION,
 SERVO_OUTPUT_RAW, HEARTBEAT: 4N frames) by ``decode_buffer`` against pymavlink's ``parse_buffer``.
+The frame walks (link/framing.py), on the same tick as N datagrams (one per vehicle, its four frames and an
+ATTITUDE): the GCS's whole batch decode of a poll (``gcs.link.decode_batch``: the walk, the batch, the pymavlink
+objects) against ``decode_datagram`` of each datagram (pymavlink, what the GCS does below 24 datagrams); the
+bridge's ``FrameSplitter`` (CRC checked, sysid and target read) of each datagram, and of the same bytes as a
+stream cut into 100-byte samples, against pymavlink's ``parse_buffer`` of each.
 
 Each figure is the median of REPEATS runs, in CPU microseconds (``time.process_time``: on a shared machine wall
 time measures the neighbours) per frame; `x pymavlink` is pymavlink's time over the batch codec's for the same
@@ -20,7 +25,10 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from bench import write_json
+from gcs.link import decode_batch, decode_datagram
 from link.batch_codec import LAYOUTS, FleetEncoder, decode_buffer
+from link.bridge import FRAME_FAULTS, FrameSplitter, _crc_function, _dialect_table
+from link.counts import Counts
 from link.transport import LastWrite
 
 REPEATS = 5
@@ -90,6 +98,35 @@ def measure_decode(n: int, rng: np.random.Generator) -> dict:
     return _row(n, frames, lambda: decode_buffer(buf), lambda: parser.parse_buffer(buf))
 
 
+def _tick_datagrams(n: int, rng: np.random.Generator) -> list[bytes]:
+    enc = FleetEncoder(np.arange(1, n + 1) % 256, 1)
+    per = [enc.encode(name, **_fields(name, n, rng)).split() for name in GCS_HOT + ("ATTITUDE",)]
+    return [b"".join(p[i] for p in per) for i in range(n)]
+
+
+def measure_walk_gcs(n: int, rng: np.random.Generator) -> dict:
+    datagrams = _tick_datagrams(n, rng)
+    parser = mavlink.MAVLink(None)
+    frames = 5 * n
+    got = decode_batch(datagrams, parser)
+    assert all(m is not None and len(m) == 5 for m in got)      # every datagram taken by the batch: it was measured
+    return _row(n, frames, lambda: decode_batch(datagrams, parser),
+                lambda: [decode_datagram(parser, d) for d in datagrams])
+
+
+def measure_walk_bridge(n: int, rng: np.random.Generator, stream: bool) -> dict:
+    datagrams = _tick_datagrams(n, rng)
+    if stream:
+        buf = b"".join(datagrams)
+        datagrams = [buf[i:i + 100] for i in range(0, len(buf), 100)]
+    splitter = FrameSplitter(_dialect_table(), _crc_function(), Counts(FRAME_FAULTS), stream=stream)
+    parser = mavlink.MAVLink(None)
+    frames = 5 * n
+    assert sum(len(splitter.split(d)) for d in datagrams) == frames and splitter.counts.total == 0
+    return _row(n, frames, lambda: [splitter.split(d) for d in datagrams],
+                lambda: [parser.parse_buffer(d) for d in datagrams])
+
+
 def _row(n: int, frames: int, batch, pymav) -> dict:
     batch_us = _median_us(batch, frames)
     pymav_us = _median_us(pymav, frames)
@@ -102,7 +139,10 @@ def measure(sizes=SIZES) -> dict:
     rng = np.random.default_rng(13)
     return {"encode telemetry": [measure_encode(n, TELEMETRY, rng) for n in sizes],
             "encode SET_ATTITUDE_TARGET": [measure_encode(n, ("SET_ATTITUDE_TARGET",), rng) for n in sizes],
-            "decode GCS hot": [measure_decode(n, rng) for n in sizes]}
+            "decode GCS hot": [measure_decode(n, rng) for n in sizes],
+            "walk: GCS decode_batch": [measure_walk_gcs(n, rng) for n in sizes],
+            "walk: bridge datagrams": [measure_walk_bridge(n, rng, False) for n in sizes],
+            "walk: bridge stream": [measure_walk_bridge(n, rng, True) for n in sizes]}
 
 
 def main(argv: list[str] | None = None) -> int:
