@@ -174,6 +174,32 @@ def write_outputs(m: Mission, out_dir: Path, *, plots: bool = True, extra: dict 
     return metrics, written
 
 
+def clock_lines(report: list[dict]) -> list[str]:
+    """One line per clock domain of `Fleet.clock_report()` (empty with one clock): how it is aligned, its rate,
+    and how good its TIMESYNC estimate is (docs/gcs.md, Clock alignment by TIMESYNC)."""
+    lines = []
+    for row in report:
+        who = ", ".join(map(str, row["vehicles"]))
+        text = f"clock of {who}: {row['aligned_by']}, rate {row['rate']:.2f}"
+        if row["aligned_by"] != "reference":
+            text += f", offset {row['offset_s']:+.4f} s"
+        if "timesync_offset_s" in row:
+            text += (f" (TIMESYNC: {row['timesync_offset_s']:+.4f} s, differs by "
+                     f"{1e3 * (row['offset_s'] - row['timesync_offset_s']):+.1f} ms; tolerance "
+                     f"{1e3 * row['timesync_tolerance_s']:.1f} ms)")
+        q = row.get("timesync")
+        if q is None or not q["samples"]:
+            text += "; TIMESYNC: no answer yet"
+        else:
+            text += (f"; TIMESYNC {q['samples']} samples, {'converged' if q['converged'] else 'converging'}, RTT "
+                     f"{1e3 * q['rtt_s']:.1f} ms, error bound {1e3 * q['asymmetry_bound_s']:.1f} ms, residual RMS "
+                     f"{1e3 * q['residual_rms_s']:.2f} ms")
+        if row["timesync_deaf"]:
+            text += f"; never answered: {', '.join(map(str, row['timesync_deaf']))}"
+        lines.append(text)
+    return lines
+
+
 def summary_table(metrics: dict) -> str:
     """The run's figures (scenarios.outputs.summary_rows), then what the link dropped and the interference."""
     rows = summary_rows(metrics)
@@ -183,4 +209,5 @@ def summary_table(metrics: dict) -> str:
                     + ("  " + ", ".join(f"{k} {n}" for k, n in sorted(dropped.items())) if dropped else ""))
     for item in metrics.get("interference") or []:
         rows.append(f"  interference: vehicle {item['sysid']} at t={item['t_s']:.1f} s: {item['what']}")
+    rows += ["  " + line for line in clock_lines(metrics.get("clock_domains") or [])]
     return "\n".join(rows)

@@ -292,3 +292,25 @@ def test_a_clock_at_another_rate_is_followed_and_the_fleet_time_stays_the_refere
     assert f.vehicles[1].domain is not f.vehicles[2].domain
     assert ahead_s == 0.0, f"the fleet time ran {ahead_s:.3f} s ahead of the reference clock"
     assert worst_s < 0.010, f"clock B mapped {worst_s * 1e3:.1f} ms off the reference's"
+
+
+@pytest.mark.timeout(60)
+def test_the_run_summary_says_how_good_each_clocks_estimate_is():
+    """issue 10, section 4: the GCS "says how good the estimate is" where an operator looks, not only in
+    metrics.json: one line per clock domain in the run's summary (`swarm-gcs run`; the console flies no mission
+    and sends no TIMESYNC)."""
+    from gcs.report import clock_lines, summary_table
+
+    fleet, _, _, _ = fly_two_clocks(12.0)
+    lines = clock_lines(fleet.clock_report())
+    assert len(lines) == 2 and lines[0].startswith("clock of 1, 2: reference, rate 1.00"), lines
+    ref, other = lines
+    assert "TIMESYNC" in ref and "converged" in ref and "RTT" in ref
+    # (-3.69 s: the true -3.7 s plus the reference's own offset onto the fleet time, a tick)
+    assert other.startswith("clock of 3: timesync, rate 1.00, offset -3.6900 s (TIMESYNC: -3.6900 s, differs by "
+                            "+0.0 ms"), other
+    assert "error bound" in other and "residual RMS" in other
+    assert [ln.strip() for ln in summary_table({"clock_domains": fleet.clock_report()}).splitlines()
+            if ln.strip().startswith("clock of")] == lines
+    deaf, _, _, _ = fly_two_clocks(12.0, b_deaf=True)
+    assert clock_lines(deaf.clock_report())[1].endswith("never answered: 3"), clock_lines(deaf.clock_report())
