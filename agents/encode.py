@@ -41,9 +41,46 @@ SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR
 
 
 def _clamp_i(x: float, lo: int, hi: int) -> int:
+    """A scaled value as its integer field: NaN -> 0, round half to even, clamped (`_clamp_rows` over arrays)."""
     if x != x:
         return 0
-    return int(max(lo, min(hi, round(x))))
+    r = round(x)  # an int (OverflowError on an infinity: pymavlink's path refuses it)
+    return lo if r < lo else hi if r > hi else r
+
+
+# ---- the scaled integers of the streamed telemetry, written once for both paths -----------------------------
+RAD_TO_DEG = 180.0 / math.pi
+"""math.degrees' and numpy.degrees' own factor: x * RAD_TO_DEG is bit for bit either of them."""
+
+
+def time_boot_ms(t_s: float) -> int:
+    """The vehicle's clock as time_boot_ms (uint32 ms, wrapping)."""
+    return int(t_s * 1000.0) & 0xFFFFFFFF
+
+
+def time_usec_u32(t_s: float) -> int:
+    """SERVO_OUTPUT_RAW's time_usec (a uint32 of us, wrapping)."""
+    return int(t_s * 1e6) & 0xFFFFFFFF
+
+
+LAT_E7 = (1e7, -900000000, 900000000)
+LON_E7 = (1e7, -1800000000, 1800000000)
+ALT_MM = (1000.0, -2**31, 2**31 - 1)
+SPEED_CM_S = (100.0, -32768, 32767)
+HDG_CDEG = (100.0, 0, 35999)
+GLOBAL_POSITION_INT_SCALED = (("lat", LAT_E7), ("lon", LON_E7), ("alt", ALT_MM), ("relative_alt", ALT_MM),
+                              ("vx", SPEED_CM_S), ("vy", SPEED_CM_S), ("vz", SPEED_CM_S), ("hdg", HDG_CDEG))
+"""GLOBAL_POSITION_INT's integer fields after time_boot_ms, in pymavlink's argument order: (name, (the factor
+from `global_position_int_values`' unit, the field's bounds))."""
+_GPI_SCALES = tuple(scaling for _, scaling in GLOBAL_POSITION_INT_SCALED)
+
+
+def global_position_int_values(lat_deg, lon_deg, alt_amsl_m, pos_down_m, vel_n_m_s, vel_e_m_s, vel_d_m_s,
+                               yaw_rad) -> tuple:
+    """GLOBAL_POSITION_INT's values before scaling (deg, deg, m AMSL, m above home, m/s NED, heading deg in
+    [0, 360)), in the order of `GLOBAL_POSITION_INT_SCALED`: for one vehicle (floats) or many (arrays) alike."""
+    return (lat_deg, lon_deg, alt_amsl_m, -pos_down_m, vel_n_m_s, vel_e_m_s, vel_d_m_s,
+            (yaw_rad * RAD_TO_DEG) % 360.0)
 
 
 # ---- replies -----------------------------------------------------------------------------------------------
@@ -175,7 +212,7 @@ def autopilot_version(flight_sw_version: int, sysid: int, bytewise: bool):
 
 
 def system_time(unix_epoch_s: float, t_s: float):
-    return mavlink.MAVLink_system_time_message(int((unix_epoch_s + t_s) * 1e6), int(t_s * 1000.0) & 0xFFFFFFFF)
+    return mavlink.MAVLink_system_time_message(int((unix_epoch_s + t_s) * 1e6), time_boot_ms(t_s))
 
 
 def extended_sys_state(landed_state: LandedState):
@@ -186,7 +223,7 @@ def extended_sys_state(landed_state: LandedState):
 # ---- streamed telemetry -----------------------------------------------------------------------------------
 def stream_message(msgid: int, snap: TelemetrySnapshot, i: int, vehicle):
     """The MAVLink message `msgid` for vehicle row `i` (None: not one we stream)."""
-    ms = int(snap.t_s * 1000.0) & 0xFFFFFFFF
+    ms = time_boot_ms(snap.t_s)
     vt = snap.vehicles[i]
     if msgid == P.MSG_ATTITUDE_QUATERNION:
         w, x, y, z = vt.q_wxyz
@@ -202,18 +239,13 @@ def stream_message(msgid: int, snap: TelemetrySnapshot, i: int, vehicle):
         return mavlink.MAVLink_local_position_ned_message(ms, x, y, z, vx, vy, vz)
     if msgid == P.MSG_SERVO_OUTPUT_RAW:
         s = vt.servo_pwm_us
-        return mavlink.MAVLink_servo_output_raw_message(int(snap.t_s * 1e6) & 0xFFFFFFFF, 0, s[0], s[1], s[2], s[3],
+        return mavlink.MAVLink_servo_output_raw_message(time_usec_u32(snap.t_s), 0, s[0], s[1], s[2], s[3],
                                                         0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     if msgid == P.MSG_GLOBAL_POSITION_INT:
-        vx, vy, vz = vt.vel_ned_m_s
-        yaw_deg = math.degrees(vt.euler_rad[2]) % 360.0
-        rel = -vt.pos_local_ned_m[2]
+        values = global_position_int_values(vt.lat_deg, vt.lon_deg, vt.alt_amsl_m, vt.pos_local_ned_m[2],
+                                            *vt.vel_ned_m_s, vt.euler_rad[2])
         return mavlink.MAVLink_global_position_int_message(
-            ms, _clamp_i(vt.lat_deg * 1e7, -900000000, 900000000),
-            _clamp_i(vt.lon_deg * 1e7, -1800000000, 1800000000),
-            _clamp_i(vt.alt_amsl_m * 1000.0, -2**31, 2**31 - 1), _clamp_i(rel * 1000.0, -2**31, 2**31 - 1),
-            _clamp_i(vx * 100, -32768, 32767), _clamp_i(vy * 100, -32768, 32767), _clamp_i(vz * 100, -32768, 32767),
-            _clamp_i(yaw_deg * 100, 0, 35999))
+            ms, *[_clamp_i(x * k, lo, hi) for x, (k, lo, hi) in zip(values, _GPI_SCALES)])
     if msgid == P.MSG_ATTITUDE_TARGET:
         w, x, y, z = vt.att_target_q
         p, q, r = vt.att_target_rates
@@ -228,11 +260,10 @@ def stream_message(msgid: int, snap: TelemetrySnapshot, i: int, vehicle):
         vx, vy, _vz = vt.vel_ned_m_s
         cog = math.degrees(math.atan2(vy, vx)) % 360.0 if math.hypot(vx, vy) > 0.05 else 0.0
         return mavlink.MAVLink_gps_raw_int_message(
-            int(snap.t_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, _clamp_i(vt.lat_deg * 1e7, -900000000, 900000000),
-            _clamp_i(vt.lon_deg * 1e7, -1800000000, 1800000000),
-            _clamp_i(vt.alt_amsl_m * 1000.0, -2**31, 2**31 - 1), 80, 120,
-            _clamp_i(math.hypot(vx, vy) * 100.0, 0, 65534), _clamp_i(cog * 100.0, 0, 35999), 12,
-            _clamp_i(vt.alt_amsl_m * 1000.0, -2**31, 2**31 - 1), 300, 500, 100, 0, 0)
+            int(snap.t_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, _clamp_i(vt.lat_deg * LAT_E7[0], *LAT_E7[1:]),
+            _clamp_i(vt.lon_deg * LON_E7[0], *LON_E7[1:]), _clamp_i(vt.alt_amsl_m * ALT_MM[0], *ALT_MM[1:]), 80, 120,
+            _clamp_i(math.hypot(vx, vy) * 100.0, 0, 65534), _clamp_i(cog * HDG_CDEG[0], *HDG_CDEG[1:]), 12,
+            _clamp_i(vt.alt_amsl_m * ALT_MM[0], *ALT_MM[1:]), 300, 500, 100, 0, 0)
     if msgid == P.MSG_EKF_STATUS_REPORT:
         flags = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT
                  | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS
@@ -300,7 +331,7 @@ def stream_columns(msgid: int, tel: FleetTelemetry, rows: np.ndarray, vehicles) 
     row that is not (a value pymavlink would refuse) goes to `stream_message`, to be packed (or refused) by
     pymavlink as before."""
     k = len(rows)
-    ms = np.full(k, int(tel.t_s * 1000.0) & 0xFFFFFFFF, dtype=np.int64)
+    ms = np.full(k, time_boot_ms(tel.t_s), dtype=np.int64)
     if msgid == P.MSG_ATTITUDE_QUATERNION:
         q, w = tel.q_wxyz[rows], tel.omega_frd_rad_s[rows]
         return ({"time_boot_ms": ms, "q1": q[:, 0], "q2": q[:, 1], "q3": q[:, 2], "q4": q[:, 3],
@@ -317,24 +348,21 @@ def stream_columns(msgid: int, tel: FleetTelemetry, rows: np.ndarray, vehicles) 
     if msgid == P.MSG_SERVO_OUTPUT_RAW:
         s = tel.servo_pwm_us[rows]
         zero = np.zeros(k, dtype=np.int64)
-        fields = {"time_usec": np.full(k, int(tel.t_s * 1e6) & 0xFFFFFFFF, dtype=np.int64), "port": zero}
+        fields = {"time_usec": np.full(k, time_usec_u32(tel.t_s), dtype=np.int64), "port": zero}
         for j in range(16):
             fields[f"servo{j + 1}_raw"] = s[:, j] if j < 4 else zero
         return fields, ((s >= 0) & (s <= 65535)).all(axis=1)
     if msgid == P.MSG_GLOBAL_POSITION_INT:
-        v = tel.vel_ned_m_s[rows]
-        lat, lon, alt = tel.lat_deg[rows], tel.lon_deg[rows], tel.alt_amsl_m[rows]
-        rel = -tel.pos_local_ned_m[rows, 2]
-        yaw_deg = np.mod(np.degrees(tel.euler_rad[rows, 2]), 360.0)
-        scaled = (lat * 1e7, lon * 1e7, alt * 1000.0, rel * 1000.0, v[:, 0] * 100, v[:, 1] * 100, v[:, 2] * 100,
-                  yaw_deg * 100)
-        ok = ~np.isinf(np.stack(scaled, axis=1)).any(axis=1)
-        bounds = ((-900000000, 900000000), (-1800000000, 1800000000), (-2**31, 2**31 - 1), (-2**31, 2**31 - 1),
-                  (-32768, 32767), (-32768, 32767), (-32768, 32767), (0, 35999))
-        names = ("lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg")
+        values = global_position_int_values(tel.lat_deg[rows], tel.lon_deg[rows], tel.alt_amsl_m[rows],
+                                            tel.pos_local_ned_m[rows, 2], *tel.vel_ned_m_s[rows].T,
+                                            tel.euler_rad[rows, 2])
+        ok = np.ones(k, dtype=bool)
         fields = {"time_boot_ms": ms}
-        for name, x, (lo, hi) in zip(names, scaled, bounds):
-            fields[name] = _clamp_rows(np.where(np.isinf(x), 0.0, x), lo, hi)
+        for x, (name, (scale, lo, hi)) in zip(values, GLOBAL_POSITION_INT_SCALED):
+            x = x * scale
+            inf = np.isinf(x)
+            ok &= ~inf
+            fields[name] = _clamp_rows(np.where(inf, 0.0, x), lo, hi)
         return fields, ok
     if msgid == P.MSG_ATTITUDE_TARGET:
         q, r, thr = tel.att_target_q[rows], tel.att_target_rates[rows], tel.att_target_thrust[rows]

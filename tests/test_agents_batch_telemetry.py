@@ -167,3 +167,32 @@ def test_stream_columns_refuses_what_pymavlink_would_refuse():
     assert E.stream_columns(P.MSG_ATTITUDE_QUATERNION, tel, rows, swarm.vehicles)[1].tolist() == [True, True, False]
     assert E.stream_columns(P.MSG_SERVO_OUTPUT_RAW, tel, rows, swarm.vehicles)[1].tolist() == [False, True, True]
     swarm.close()
+
+
+def test_global_position_ints_scaled_integers_are_the_same_on_both_paths():
+    """GLOBAL_POSITION_INT's scaled integers (1e7 degrees, mm, cm/s, cdeg; NaN -> 0, half to even, clamped) for one
+    vehicle (`stream_message`) and for many (`stream_columns`), from one table (`GLOBAL_POSITION_INT_SCALED`):
+    equal on every row the batch takes, over values from 1e-4 to 1e12, halves, NaNs and the fields' bounds."""
+    swarm = SwarmSitl([VehicleSpec(1, P.ARDUPILOT, Capture(("sitl", 0)))], config=SwarmConfig(gcs_address=GCS))
+    tel0 = swarm.fleet_telemetry(4294967.2951)  # time_boot_ms wraps
+    swarm.close()
+    rng = np.random.default_rng(3)
+    n = 400
+    mag = rng.choice([1e-4, 1.0, 1e3, 1e5, 1e8, 1e12], size=(n, 1))
+    special = np.array([np.nan, 0.5, 1.5, -2.5, 0.00005, 0.000015, 359.995, -0.0, 2**31, -(2**31) - 1.0])
+
+    def values(k):
+        a = rng.normal(size=(n, k)) * mag
+        pick = rng.random(a.shape) < 0.1
+        a[pick] = rng.choice(special, size=int(pick.sum()))
+        return a
+    cols = {f: getattr(tel0, f)[[0] * n].copy() for f in tel0.__dataclass_fields__ if f != "t_s"}
+    cols.update(lat_deg=values(1)[:, 0], lon_deg=values(1)[:, 0], alt_amsl_m=values(1)[:, 0],
+                pos_local_ned_m=values(3), vel_ned_m_s=values(3), euler_rad=values(3))
+    tel = type(tel0)(t_s=tel0.t_s, **cols)
+    fields, ok = E.stream_columns(P.MSG_GLOBAL_POSITION_INT, tel, np.arange(n), [None] * n)
+    snap = tel.snapshot()
+    assert ok.all()
+    for i in range(n):
+        m = E.stream_message(P.MSG_GLOBAL_POSITION_INT, snap, i, None)
+        assert [getattr(m, f) for f in fields] == [int(a[i]) for a in fields.values()], i
