@@ -78,6 +78,10 @@ NON_VEHICLE_TYPES = frozenset(
 )
 SAME_CLOCK_TOL_S = 0.0015
 CLOCK_TRACK_GAIN = 0.02
+RATE_DIFFERENCE_TOL = 0.05
+"""Two clocks' measured rates (0.5 s windows of arrival-jittered stamps, smoothed) that differ by less than this
+fraction of the reference's are taken for one rate: the offset filter alone follows them (a jitter-sized rate
+error, integrated, would only add noise); beyond it the drift is predicted (Fleet._stamp)."""
 REFERENCE_SILENT_WALL_S = 0.25
 CONTEMPORARY_WALL_S = 0.003
 SAME_CLOCK_WINDOW_S = 0.025
@@ -396,11 +400,12 @@ class Fleet:
                 # track an independent clock's drift against the reference (speedups of two SITL processes
                 # differ under load), from samples that arrived together with the reference's latest
                 now_ref = r.latest_stamp_s - r.offset_s + r.rate * (wall - r.latest_wall_s)
-                if d.tracked_wall_s > -math.inf:
+                drift = d.rate - r.rate
+                if d.tracked_wall_s > -math.inf and abs(drift) > RATE_DIFFERENCE_TOL * r.rate:
                     # the drift since the last correction, at the two clocks' measured rates: a clock that runs
                     # at another rate for good (a slower process on a loaded machine) is followed without the
                     # lag of the filter alone (its drift over the filter's time constant, about a second)
-                    d.offset_s += (d.rate - r.rate) * (wall - d.tracked_wall_s)
+                    d.offset_s += drift * (wall - d.tracked_wall_s)
                 d.offset_s += CLOCK_TRACK_GAIN * ((vehicle_t_s - now_ref) - d.offset_s)
                 d.tracked_wall_s = wall
             d.observe(vehicle_t_s, wall)
