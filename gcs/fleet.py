@@ -78,10 +78,16 @@ NON_VEHICLE_TYPES = frozenset(
 )
 SAME_CLOCK_TOL_S = 0.0015
 CLOCK_TRACK_GAIN = 0.02
-RATE_DIFFERENCE_TOL = 0.05
-"""Two clocks' measured rates (0.5 s windows of arrival-jittered stamps, smoothed) that differ by less than this
-fraction of the reference's are taken for one rate: the offset filter alone follows them (a jitter-sized rate
-error, integrated, would only add noise); beyond it the drift is predicted (Fleet._stamp)."""
+RATE_DIFFERENCE_TOL = 0.2
+"""Two clocks whose long-window rates (`ClockDomain.rate_long`) differ by less than this fraction of the
+reference's are taken for one rate: the offset filter alone follows them, for a rate error the size of the jitter,
+integrated, would only add noise; beyond it the drift is predicted (Fleet._stamp).  A domain split off by a late
+frame (reordered over a bad link) read 11.5 % in its first 2 s window, which is therefore not used.  The slower process of a loaded
+machine ran at 0.6 of the other's (tests/test_zenoh_e2e.py's rejoin)."""
+LONG_RATE_WINDOW_S = 2.0
+"""Wall seconds of a long rate window: over 40 % loss and 100 +- 20 ms each way a 0.5 s window read one process's
+clocks up to 24 % apart, and a drift predicted from it (a freshly split domain's) moved an offset by 77 ms at once:
+tests/test_link_impair_flight.py's 40 % flight then no longer finished its set-up in 30 s."""
 REFERENCE_SILENT_WALL_S = 0.25
 CONTEMPORARY_WALL_S = 0.003
 SAME_CLOCK_WINDOW_S = 0.025
@@ -117,9 +123,20 @@ class ClockDomain:
         """Its offset is TIMESYNC's (Fleet._align_by_timesync), no longer the arrival alignment's."""
         self.tracked_wall_s = -math.inf
         """The wall instant of the last correction of its offset against the reference's (Fleet._stamp)."""
+        self.rate_long: float | None = None
+        """Its rate over the last whole LONG_RATE_WINDOW_S of wall time (None before one): the drift's."""
+        self._long_anchor: tuple[float, float] | None = None
+        self._long_windows = 0
 
     def observe(self, stamp_s: float, wall_s: float) -> None:
         self.latest_stamp_s, self.latest_wall_s = stamp_s, wall_s
+        if self._long_anchor is None:
+            self._long_anchor = (stamp_s, wall_s)
+        elif wall_s - self._long_anchor[1] >= LONG_RATE_WINDOW_S:
+            if self._long_windows:  # not the first: it starts at the domain's first stamp, a split's outlier
+                self.rate_long = (stamp_s - self._long_anchor[0]) / (wall_s - self._long_anchor[1])
+            self._long_windows += 1
+            self._long_anchor = (stamp_s, wall_s)
         if self._anchor is None:
             self._anchor = (stamp_s, wall_s)
             return
@@ -400,8 +417,8 @@ class Fleet:
                 # track an independent clock's drift against the reference (speedups of two SITL processes
                 # differ under load), from samples that arrived together with the reference's latest
                 now_ref = r.latest_stamp_s - r.offset_s + r.rate * (wall - r.latest_wall_s)
-                drift = d.rate - r.rate
-                if d.tracked_wall_s > -math.inf and abs(drift) > RATE_DIFFERENCE_TOL * r.rate:
+                drift = (d.rate_long - r.rate_long) if d.rate_long and r.rate_long else 0.0
+                if d.tracked_wall_s > -math.inf and drift and abs(drift) > RATE_DIFFERENCE_TOL * r.rate_long:
                     # the drift since the last correction, at the two clocks' measured rates: a clock that runs
                     # at another rate for good (a slower process on a loaded machine) is followed without the
                     # lag of the filter alone (its drift over the filter's time constant, about a second)

@@ -274,7 +274,7 @@ def test_a_clock_at_another_rate_is_followed_and_the_fleet_time_stays_the_refere
     a, b = Sender(net, ("a", 1), 1), Sender(net, ("b", 1), 2)
     ta_ms, tb_ms = 5000.0, 80000.0
     worst_s, ahead_s = 0.0, 0.0
-    for k in range(600):  # 12 s of wall time, 50 Hz from each clock
+    for k in range(1000):  # 20 s of wall time, 50 Hz from each clock
         if k % 50 == 0:
             a.heartbeat(armed=True)
             b.heartbeat(armed=True)
@@ -287,7 +287,7 @@ def test_a_clock_at_another_rate_is_followed_and_the_fleet_time_stays_the_refere
         f = st.fleet
         ta_s, tb_s = f.pos_t_s[f.vehicles[1].slot], f.pos_t_s[f.vehicles[2].slot]
         ahead_s = max(ahead_s, f.t_s - ta_s)
-        if k >= 300:  # the rates are measured over 0.5 s windows and smoothed: judged once settled
+        if k >= 750:  # the drift is predicted from the second 2 s rate window on (4 s), then the filter settles
             worst_s = max(worst_s, abs(tb_s - ta_s))
     assert f.vehicles[1].domain is not f.vehicles[2].domain
     assert ahead_s == 0.0, f"the fleet time ran {ahead_s:.3f} s ahead of the reference clock"
