@@ -82,8 +82,8 @@ RATE_DIFFERENCE_TOL = 0.2
 """Two clocks whose long-window rates (`ClockDomain.rate_long`) differ by less than this fraction of the
 reference's are taken for one rate: the offset filter alone follows them, for a rate error the size of the jitter,
 integrated, would only add noise; beyond it the drift is predicted (Fleet._stamp).  A domain split off by a late
-frame (reordered over a bad link) read 11.5 % in its first 2 s window, which is therefore not used.  The slower process of a loaded
-machine ran at 0.6 of the other's (tests/test_zenoh_e2e.py's rejoin)."""
+frame (reordered over a bad link) read 11.5 % in its first 2 s window, which is therefore not used.  The slower
+process of a loaded machine ran at 0.6 of the other's (tests/test_zenoh_e2e.py's rejoin)."""
 LONG_RATE_WINDOW_S = 2.0
 """Wall seconds of a long rate window: over 40 % loss and 100 +- 20 ms each way a 0.5 s window read one process's
 clocks up to 24 % apart, and a drift predicted from it (a freshly split domain's) moved an offset by 77 ms at once:
@@ -419,9 +419,9 @@ class Fleet:
                 now_ref = r.latest_stamp_s - r.offset_s + r.rate * (wall - r.latest_wall_s)
                 drift = (d.rate_long - r.rate_long) if d.rate_long and r.rate_long else 0.0
                 if d.tracked_wall_s > -math.inf and drift and abs(drift) > RATE_DIFFERENCE_TOL * r.rate_long:
-                    # the drift since the last correction, at the two clocks' measured rates: a clock that runs
-                    # at another rate for good (a slower process on a loaded machine) is followed without the
-                    # lag of the filter alone (its drift over the filter's time constant, about a second)
+                    # the drift since the last correction, at the two clocks' long-window rates: a clock that
+                    # runs at another rate for good (a slower process on a loaded machine) is followed without
+                    # the lag of the filter alone (its drift over the filter's time constant, about a second)
                     d.offset_s += drift * (wall - d.tracked_wall_s)
                 d.offset_s += CLOCK_TRACK_GAIN * ((vehicle_t_s - now_ref) - d.offset_s)
                 d.tracked_wall_s = wall

@@ -80,8 +80,8 @@ def test_follower_silent_is_reported_within_3_s_and_the_others_keep_formation(tm
     d = fol[w, 1:3] - lead[np.clip(idx, 0, len(lead) - 1), 1:3]
     slot = m.plan.slot_final_frd_m[m.formation.rows[2], :2]
     err = float(np.max(np.linalg.norm(d - slot, axis=1)))
-    print(f"\nformation max after the loss {100 * err:.2f} cm; reported lost {state['reported'] - state['killed']:.2f} s "
-          f"after the kill")
+    print(f"\nformation max after the loss {100 * err:.2f} cm; reported lost "
+          f"{state['reported'] - state['killed']:.2f} s after the kill")
     check_thresholds({"formation_max_after_loss_m": err}, tmp_path / "flight.tlog", {"formation max": err < 0.05})
 
 
