@@ -74,6 +74,15 @@ def compiled_kernels():
                          AttitudeThrustSetpoint(np.array([[1.0, 0.0, 0.0, 0.0]]), np.array([5.0])))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def font_cache():
+    """Build matplotlib's font cache (python-control imports matplotlib) before any test, outside the offline
+    guard: on a machine that has none, matplotlib runs fc-list to make it, which the guard would refuse inside
+    whichever offline test imported it first (6 failed so on a fresh machine: the LQR design, a PARAM_SET of LQR
+    weights, the plots)."""
+    import matplotlib.font_manager  # noqa: F401  (the import builds or loads the cache)
+
+
 class HarnessFlights:
     """Whole harness missions flown once per session and shared: tests/test_golden.py and
     tests/test_harness_inmemory.py read the same paper-s1-d1 flight instead of flying it three times (the
