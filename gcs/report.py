@@ -30,6 +30,7 @@ class GcsLog:
     armed: np.ndarray  # (K, N)
     leader_ref_ned_m: np.ndarray  # (K, 3)
     leader_yaw_rad: np.ndarray  # (K,)
+    pos_age_s: np.ndarray | None = None  # (K, N): how old the held position sample is at each instant (inf: none)
 
 
 def _zoh(samples: list, grid: np.ndarray, width: int, t0: float, fill=np.nan) -> np.ndarray:
@@ -42,6 +43,42 @@ def _zoh(samples: list, grid: np.ndarray, width: int, t0: float, fill=np.nan) ->
     idx = np.searchsorted(ts, grid, side="right") - 1
     idx = np.clip(idx, 0, len(ts) - 1)  # before the first sample: the first (the vehicle on its pad)
     return a[idx, 1:1 + width]
+
+
+def _zoh_age(samples: list, grid: np.ndarray, t0: float) -> np.ndarray:
+    """(K,) the age at each grid instant of the sample `_zoh` holds there (inf before the first, or with none)."""
+    if not samples:
+        return np.full(grid.size, np.inf)
+    ts = np.sort(np.asarray([r[0] for r in samples], dtype=float)) - t0
+    idx = np.searchsorted(ts, grid, side="right") - 1
+    return np.where(idx >= 0, grid - ts[np.clip(idx, 0, len(ts) - 1)], np.inf)
+
+
+FRESH_PERIODS = 1.5
+"""A position sample at most this many grid periods old is fresh (the telemetry rate is the grid's); an older one
+is held over a lost or late sample (`fresh_formation_figures`)."""
+
+
+def fresh_formation_figures(log: GcsLog, m: Mission, settle_s: float | None) -> dict:
+    """formation_rms_fresh_m / formation_max_fresh_m: formation_rms_m and _max_m (scenarios.metrics: the worst
+    follower's RMS and the max, from settle + 2 s to the landing start), over only the instants at which the
+    leader's and that follower's positions are both fresh samples.  Over a lossy link the held samples' error (a
+    vehicle's motion since its lost sample) is the telemetry's, not the formation's: the harness shows both
+    (tests/test_link_impair_flight.py)."""
+    out = {"formation_rms_fresh_m": None, "formation_max_fresh_m": None}
+    if settle_s is None or log.pos_age_s is None or len(log.sysids) < 2:
+        return out
+    period = float(log.t_s[1] - log.t_s[0]) if log.t_s.size > 1 else 0.0
+    w = (log.t_s >= settle_s + 2.0 - 1e-9) & (log.t_s <= m.plan.t_land_start_s + 1e-9)  # scenarios.metrics' window
+    fresh = log.pos_age_s[w] <= FRESH_PERIODS * period
+    target = formation_targets(log.pos_ned_m[w, 0], log.leader_yaw_rad[w], m.plan.slot_end_frd_m)
+    err = np.linalg.norm(log.pos_ned_m[w, 1:] - target, axis=2)  # (K', N - 1)
+    ok = fresh[:, 1:] & fresh[:, :1]
+    if not ok.any():
+        return out
+    rms = [float(np.sqrt(np.mean(err[ok[:, j], j] ** 2))) for j in range(err.shape[1]) if ok[:, j].any()]
+    out["formation_rms_fresh_m"], out["formation_max_fresh_m"] = max(rms), float(err[ok].max())
+    return out
 
 
 def build_log(m: Mission, rate_hz: float | None = None) -> GcsLog | None:
@@ -65,7 +102,8 @@ def build_log(m: Mission, rate_hz: float | None = None) -> GcsLog | None:
     else:
         s = m.plan.leader_trajectory.sample_many(grid)
         ref = np.column_stack((s["pos_ned_m"], s["yaw_rad"]))
-    return GcsLog(grid, list(ids), pos, q, pwm, armed, ref[:, :3], ref[:, 3])
+    age = np.stack([_zoh_age(m.rec.pos.get(s, []), grid, t0) for s in ids], axis=1)
+    return GcsLog(grid, list(ids), pos, q, pwm, armed, ref[:, :3], ref[:, 3], age)
 
 
 def compute(m: Mission, log: GcsLog) -> dict:
@@ -103,6 +141,7 @@ def compute(m: Mission, log: GcsLog) -> dict:
     obstacle_m = (float(nearest_on_obstacles(pos.reshape(-1, 3), cylinders, boxes)[1].min())
                   if cylinders or boxes else None)
     st = m.ctrl.stats
+    out.update(fresh_formation_figures(log, m, out.get("formation_settle_s")))
     out.update(safety_figures(enabled=m.ctrl.safety is not None, r_safe_m=spec.r_safe_for(af), updates=st.updates,
                               changed=st.changed, max_change_m_s2=st.max_change_m_s2,
                               min_obstacle_distance_m=obstacle_m))

@@ -44,6 +44,19 @@ def test_paper_s1_mixed_ardupilot_px4_meets_thresholds(harness_flights):
     assert pair_distances(p).min() > 0.5  # co-located start (pads 0.8 m) included
     saved = json.loads((f["out"] / "metrics.json").read_text())
     assert sorted(saved["vehicles"]) == [1, 2, 3]
+    # a perfect link: every position sample is fresh at every instant, so the figures over fresh samples only
+    # are the figures (the lossy link's are in tests/test_link_impair_flight.py)
+    assert metrics["formation_rms_fresh_m"] == metrics["formation_rms_m"]
+    assert metrics["formation_max_fresh_m"] == metrics["formation_max_m"]
+
+
+@pytest.mark.timeout(10)
+def test_the_age_of_a_held_sample_is_the_time_since_it_was_taken():
+    samples = [(10.5, 1.0), (10.25, 0.0), (10.625, 2.0)]  # (receive time, value), in any order: t0 = 10.0
+    grid = np.array([0.0, 0.25, 0.375, 0.5, 0.625, 0.75, 1.0])  # (binary fractions: exact)
+    age = report._zoh_age(samples, grid, 10.0)
+    assert np.isinf(age[0]) and list(age[1:]) == [0.0, 0.125, 0.0, 0.0, 0.125, 0.375]
+    assert np.all(np.isinf(report._zoh_age([], grid, 10.0)))
 
 
 @pytest.mark.timeout(60)

@@ -35,12 +35,12 @@ def fly(spec_text: str, seed: int = 0, t_max_s: float = 120.0, before_step=None,
 
 
 def fly_complete(spec_text: str):
-    """A whole flight that must COMPLETE with no vehicle lost; (harness, truth figures)."""
+    """A whole flight that must COMPLETE with no vehicle lost; (harness, truth figures, telemetry figures)."""
     h = fly(spec_text)
     truth, telemetry = figures(h)
     m = h.mission
     assert m.succeeded and telemetry["outcome"] == "COMPLETE" and m.lost_ever == [], (m.error, m.events[-4:])
-    return h, truth
+    return h, truth, telemetry
 
 
 def figures(h) -> tuple[dict, dict]:
@@ -49,7 +49,9 @@ def figures(h) -> tuple[dict, dict]:
     cm = {k: round(100 * (truth[k] or np.nan), 2) for k in ("formation_rms_m", "formation_max_m",
                                                           "leader_tracking_rms_m")}
     tcm = {k: round(100 * (telemetry[k] or np.nan), 2) for k in cm}
-    print(f"\ntruth (cm) {cm}; the GCS's telemetry (cm) {tcm}; outcome {telemetry['outcome']}")
+    fcm = {k: round(100 * (telemetry[k] or np.nan), 2) for k in ("formation_rms_fresh_m", "formation_max_fresh_m")}
+    print(f"\ntruth (cm) {cm}; the GCS's telemetry (cm) {tcm}, at fresh samples only {fcm}; outcome "
+          f"{telemetry['outcome']}")
     return truth, telemetry
 
 
@@ -69,19 +71,24 @@ def test_an_impaired_flight_is_bit_exact_across_runs():
 
 @pytest.mark.timeout(120)
 def test_20_percent_loss_50_ms_and_10_ms_jitter_both_ways():
-    h, truth = fly_complete(TARGET_1)
+    h, truth, telemetry = fly_complete(TARGET_1)
     m = h.mission
     # the latency was measured from the attitude-target echoes: 50 ms each way and a firmware tick
     assert all(0.09 <= e.tau_s <= 0.13 for e in m.commander.comp.latency.values()), {s: e.tau_s for s, e in
                                                                           m.commander.comp.latency.items()}
     assert truth["formation_rms_m"] <= 0.010 and truth["formation_max_m"] <= 0.03
     assert truth["leader_tracking_rms_m"] <= 0.005  # the issue's target (seeds 0..3: bench_impair --targets)
+    # the ground station's own figures, at the instants its leader's and follower's samples are fresh (its held
+    # samples count the motion since the lost one as error: 0.69 / 3.42 cm here): within the target too, which
+    # the real processes' flights can be read against (bench/bench_impair_realtime.py)
+    assert telemetry["formation_rms_fresh_m"] <= 0.010 and telemetry["formation_max_fresh_m"] <= 0.03
+    assert telemetry["formation_max_fresh_m"] < telemetry["formation_max_m"]
     h.close()
 
 
 @pytest.mark.timeout(120)
 def test_40_percent_loss_100_ms_20_ms_jitter_duplication_and_reordering():
-    h, truth = fly_complete(TARGET_2)
+    h, truth, _ = fly_complete(TARGET_2)
     assert truth["formation_rms_m"] <= 0.03
     assert h.station.link_loss() > 0.3  # the ground station saw the loss, and beat and waited accordingly
     h.close()
