@@ -81,7 +81,7 @@ class Compensation:
         self._bridged.clear()
         if not self.enabled:
             return []
-        now = fleet.t_s
+        now = fleet.now_s()
         out = []
         for v in flying:
             if v.lost or v.slot in fresh:

@@ -543,6 +543,15 @@ class Fleet:
             out.append(row)
         return out
 
+    def now_s(self) -> float:
+        """The fleet time now: `t_s`, or, where the reference clock's samples stopped coming (lost on the way; the
+        fleet time advances with its samples only: `_stamp`), its latest carried on at its rate to this wall
+        instant."""
+        r = self._reference
+        if r is None or r.latest_stamp_s == -math.inf:
+            return self.t_s
+        return max(self.t_s, r.latest_stamp_s - r.offset_s + r.rate * (self._wall() - r.latest_wall_s))
+
     def speedup(self) -> float:
         """The vehicles' seconds per wall second: the reference clock's measured rate (1 before it is)."""
         r = self._reference

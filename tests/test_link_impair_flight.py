@@ -79,7 +79,7 @@ def test_20_percent_loss_50_ms_and_10_ms_jitter_both_ways():
     assert truth["formation_rms_m"] <= 0.010 and truth["formation_max_m"] <= 0.03
     assert truth["leader_tracking_rms_m"] <= 0.005  # the issue's target (seeds 0..3: bench_impair --targets)
     # the ground station's own figures, at the instants its leader's and follower's samples are fresh (its held
-    # samples count the motion since the lost one as error: 0.69 / 3.42 cm here): within the target too, which
+    # samples count the motion since the lost one as error: 0.63 / 4.18 cm here): within the target too, which
     # the real processes' flights can be read against (bench/bench_impair_realtime.py)
     assert telemetry["formation_rms_fresh_m"] <= 0.010 and telemetry["formation_max_fresh_m"] <= 0.03
     assert telemetry["formation_max_fresh_m"] < telemetry["formation_max_m"]
@@ -90,6 +90,10 @@ def test_20_percent_loss_50_ms_and_10_ms_jitter_both_ways():
 def test_40_percent_loss_100_ms_20_ms_jitter_duplication_and_reordering():
     h, truth, _ = fly_complete(TARGET_2)
     assert truth["formation_rms_m"] <= 0.03
+    # not the issue's target but a regression bound: with the leader's lost samples not bridged (the fleet time
+    # stood still through them, gcs.fleet.Fleet.now_s) its height swung by 14 cm, leader RMS 10.5 cm on this seed
+    # (0.82-2.67 cm over seeds 0-3 since: python -m bench.bench_impair --targets)
+    assert truth["leader_tracking_rms_m"] <= 0.02
     assert h.station.link_loss() > 0.3  # the ground station saw the loss, and beat and waited accordingly
     h.close()
 
