@@ -33,6 +33,11 @@ DRAIN_MAX_TURNS = 8
 for one vehicle-update per vehicle or ten: colocated-20 over UDP at load 7 ran 13-14 turns a second of 20
 vehicles each, 0.1-0.27 s behind).  With nothing waiting a turn is read and commanded as before."""
 
+REFUSAL_ECHOES = 3
+"""PARAM_SETs answered by the old value before the set is taken for refused (`Station.param_set`): under 40 % loss
+with 1 % duplication and 5 % reordering one old value (a duplicated, reordered or late answer) failed a set-up in
+the harness ("refused GUID_OPTIONS=8 (echoed 0)"); a firmware that refuses echoes the old value to every set."""
+
 RESULT_NAMES = {
     mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
     mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
@@ -76,10 +81,6 @@ class Station:
         procedures' patience follow the worst live one."""
         self.round_trips: dict[int, quality.RoundTrip] = {}
         """Each vehicle's request -> answer round trip (gcs.quality.RoundTrip), from its procedures' exchanges."""
-        self._param_asked: dict[tuple[int, str], list] = {}
-        """(sysid, name) -> the last read's [first request, last request, answers it may still bring, first answer]
-        in fleet time (a read resent before its answer came is answered twice: param_set takes the second for a
-        late answer)."""
 
     # ---- the loop --------------------------------------------------------------------------------
     def link_loss(self) -> float:
@@ -232,48 +233,44 @@ class Station:
             e = v.params.get(name)
             return e is not None and e.seq > seq0
 
-        # [first send, last send, the answers still to come (its first ends the read), the first answer]
-        asked = self._param_asked[(v.sysid, name)] = [math.nan, -math.inf, -1, math.nan]
-
         def ask() -> None:
-            if asked[2] < 0:
-                asked[0] = self.fleet.t_s
-            asked[1] = self.fleet.t_s
-            asked[2] += 1
             self.link.send(self.mav.param_request_read_encode(v.sysid, v.compid, name.encode(), -1), v.sysid)
 
         yield Wait(done, timeout_s, f"vehicle {v.sysid} parameter {name}", ask, 0.5, self.round_trip(v))
-        asked[3] = self.fleet.t_s
 
     def param_set(self, v: Vehicle, name: str, value: float, param_type: int, *, timeout_s: float = 3.0,
                   tol: float = 1e-6):
         """PARAM_SET, then check the PARAM_VALUE echo carries the new value (a refused set echoes the old).
-        A read of the same parameter sent more than once may be answered more than once: an old value that comes
-        within 1.5 times that read's own wait (first request to first answer: at least its round trip) of its last
-        request is taken for such a late answer, one per resend, not for a refusal, and the set goes on (a refusal
-        echoes the old value again to the next PARAM_SET)."""
+        A PARAM_VALUE with the old value is not always the set's echo: a read answered late (sent more than once),
+        a duplicated or a reordered datagram look the same.  So the set is refused only when the old value came
+        back to REFUSAL_ECHOES of its sends (one counted per send: the resends go on meanwhile); the new value
+        ends it at once."""
         seq0 = self.fleet._ack_seq
         rt = self.round_trip(v)
+        sends = [0, 0, 0]  # sets sent; the send the last old value was counted for; old values counted
 
         def matches(got: float) -> bool:
             return abs(got - value) <= tol * max(1.0, abs(value))
+
+        def send() -> None:
+            sends[0] += 1
+            self.link.send(self.mav.param_set_encode(v.sysid, v.compid, name.encode(), float(value), param_type),
+                           v.sysid)
 
         def done() -> bool:
             nonlocal seq0
             e = v.params.get(name)
             if e is None or e.seq <= seq0:
                 return False
-            asked = self._param_asked.get((v.sysid, name))
-            if (not matches(e.value) and asked is not None and asked[2] > 0
-                    and self.fleet.t_s - asked[1] < 1.5 * (asked[3] - asked[0])):
-                asked[2] -= 1
-                seq0 = e.seq  # the read's late answer: wait for the set's
-                return False
-            return True
+            if matches(e.value):
+                return True
+            seq0 = e.seq  # an old value: wait for the next one
+            if sends[0] > sends[1]:
+                sends[1] = sends[0]
+                sends[2] += 1
+            return sends[2] >= REFUSAL_ECHOES
 
-        yield Wait(done, timeout_s, f"vehicle {v.sysid} to echo {name}",
-                   lambda: self.link.send(self.mav.param_set_encode(v.sysid, v.compid, name.encode(),
-                                                                    float(value), param_type), v.sysid), 0.5, rt)
+        yield Wait(done, timeout_s, f"vehicle {v.sysid} to echo {name}", send, 0.5, rt)
         got = v.params[name].value
         if not matches(got):
             raise ProcedureFailed(f"vehicle {v.sysid} refused {name}={value:g} (echoed {got:g})")

@@ -80,6 +80,10 @@ class FakeSwarm:
         self.params = [{"GUID_OPTIONS": 0.0, "SYSID_THISMAV": float(s), "FS_GCS_ENABLE": 0.0, "FS_GCS_TIMEOUT": 5.0,
                         "NAV_DLL_ACT": 0.0, "COM_DL_LOSS_T": 10.0} for s in self.sysids]
         self.refuse = set(refuse_params)
+        self.stale_echo: set[str] = set()
+        """Parameters whose PARAM_SET is answered by the old value first, then, a step later, the echo: what a
+        duplicated or reordered answer of an earlier read looks like to the ground station."""
+        self._echo_next: list[tuple[int, str]] = []
         self.silent = np.zeros(n, dtype=bool)
         self.deaf = np.zeros(n, dtype=bool)
         self.last_setpoint_t = np.full(n, -math.inf)
@@ -150,9 +154,14 @@ class FakeSwarm:
                 self._param_value(i, name)
         elif t == "PARAM_SET":
             name = m.param_id
+            stale = name in self.stale_echo and name in self.params[i]
+            if stale:
+                self._param_value(i, name)
             if name in self.params[i] and name not in self.refuse:
                 self.params[i][name] = float(m.param_value)
-            if name in self.params[i]:
+            if stale:
+                self._echo_next.append((i, name))
+            elif name in self.params[i]:
                 self._param_value(i, name)
         elif t == "SET_ATTITUDE_TARGET":
             q = np.array(m.q, dtype=float)
@@ -213,6 +222,9 @@ class FakeSwarm:
     # ---- physics and telemetry -------------------------------------------------------------------
     def step(self, dt_s: float) -> None:
         """Handle what has arrived, advance every vehicle by dt_s, send the telemetry that falls due."""
+        echoes, self._echo_next = self._echo_next, []
+        for i, name in echoes:
+            self._param_value(i, name)
         self._receive()
         a = min(1.0, dt_s / self.tau)
         qc = np.where(np.sum(self.q * self.q_cmd, axis=1, keepdims=True) < 0, -self.q_cmd, self.q_cmd)

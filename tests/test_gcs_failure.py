@@ -322,3 +322,24 @@ def test_a_refused_gcs_loss_failsafe_stops_the_setup_with_one_line():
             break
     assert m.phase == Phase.FAILED and m.error == "vehicle 1 refused FS_GCS_ENABLE=5 (echoed 0)", m.error
     st.close()
+
+
+@pytest.mark.timeout(30)
+def test_an_old_value_before_the_echo_is_no_refusal():
+    """A PARAM_VALUE with the old value arriving after a PARAM_SET is not always the set's echo: a duplicated or
+    reordered answer of an earlier read looks the same (40 % loss, 1 % duplication and 5 % reordering: a setup
+    failed on "refused GUID_OPTIONS=8 (echoed 0)").  Refused means the old value echoed to REFUSAL_ECHOES sets in
+    a row; one old value, then the new one, is a set done."""
+    from tests.fake_swarm import fake_rig
+
+    st, swarm, clock, m = fake_rig(load("paper-s1-d1"))
+    swarm.stale_echo = {"FS_GCS_ENABLE", "GUID_OPTIONS"}
+    for _ in range(4000):
+        swarm.step(0.005)
+        clock.t = swarm.t_s
+        m.step(st.poll())
+        if m.phase in (Phase.ENGAGE, Phase.FAILED, Phase.LAND) or m.finished:
+            break
+    assert m.phase == Phase.ENGAGE and m.error is None, (m.phase, m.error)
+    assert swarm.params[0]["FS_GCS_ENABLE"] == 5.0 and swarm.params[0]["GUID_OPTIONS"] == 8.0
+    st.close()
