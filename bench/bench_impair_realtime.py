@@ -4,7 +4,10 @@ each measured in the same run.  A real flight has only the ground station's tele
 sample, held, counts its motion as error; so the same SPEC is also flown in the deterministic harness
 (tests/harness.py), where both the telemetry figures and those of the simulated truth are known: the real
 flights' telemetry figures are to be read against the harness's telemetry figures, and the harness's truth
-against issue 11's targets (formation RMS <= 1 cm, max <= 3 cm, leader RMS <= 0.5 cm).
+against issue 11's targets (formation RMS <= 1 cm, max <= 3 cm, leader RMS <= 0.5 cm).  Both kinds of flight also
+print the ground station's formation figures at fresh samples only (gcs.report.fresh_formation_figures: the
+instants at which the leader's and the follower's position samples are both at most 1.5 periods old), which a
+held sample does not inflate.
 
     python -m bench.bench_impair_realtime [--out bench/results/impair_realtime.json] [--spec SPEC]
                                           [--seeds 1-2] [--links udp,zenoh]
@@ -29,6 +32,7 @@ from bench import write_json
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = "loss=0.2,delay=50ms,jitter=10ms"
 FIGURES = ("formation_rms_m", "formation_max_m", "leader_tracking_rms_m")
+FRESH = ("formation_rms_fresh_m", "formation_max_fresh_m")  # the formation at fresh samples only (gcs.report)
 
 
 def _stop(p: subprocess.Popen) -> None:
@@ -92,7 +96,7 @@ def fly_real(link: str, spec: str | None, seed: int, work: Path) -> dict:
     f = work / "run" / "metrics.json"
     m = json.loads(f.read_text()) if f.exists() else {}
     return {"link": link, "spec": spec, "seed": seed, "exit": code, "outcome": m.get("outcome"),
-            "lost": m.get("lost"), "wall_s": wall, **{k: m.get(k) for k in FIGURES}}
+            "lost": m.get("lost"), "wall_s": wall, **{k: m.get(k) for k in FIGURES + FRESH}}
 
 
 def fly_harness(spec: str, seed: int) -> dict:
@@ -111,7 +115,7 @@ def fly_harness(spec: str, seed: int) -> dict:
     finally:
         h.close()
     return {"spec": spec, "seed": seed, "outcome": tel.get("outcome"),
-            "telemetry": {k: tel.get(k) for k in FIGURES}, "truth": {k: truth.get(k) for k in FIGURES}}
+            "telemetry": {k: tel.get(k) for k in FIGURES + FRESH}, "truth": {k: truth.get(k) for k in FIGURES}}
 
 
 def _cm(x) -> str:
@@ -142,14 +146,17 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(r)
                 print(f"  {link:<5} {spec or 'perfect link':<34} seed {seed}: {r['outcome']}, lost {r['lost']}; "
                       f"telemetry formation RMS {_cm(r['formation_rms_m'])} / max {_cm(r['formation_max_m'])} cm, "
-                      f"leader RMS {_cm(r['leader_tracking_rms_m'])} cm ({r['wall_s']:.0f} s)", flush=True)
+                      f"leader RMS {_cm(r['leader_tracking_rms_m'])} cm; at fresh samples "
+                      f"{_cm(r['formation_rms_fresh_m'])} / {_cm(r['formation_max_fresh_m'])} cm ({r['wall_s']:.0f} s)",
+                      flush=True)
     for r in rows:  # each impaired flight as a ratio to the perfect link over the same link, in this run
         base = next(x for x in rows if x["link"] == r["link"] and x["spec"] is None)
         r["x_perfect"] = {k: (r[k] / base[k]) if r[k] and base[k] else None for k in FIGURES}
     ref = [fly_harness(args.spec, s) for s in args.seeds]
     for h in ref:
         print(f"  harness {args.spec} seed {h['seed']}: {h['outcome']}; telemetry "
-              + " / ".join(_cm(h["telemetry"][k]) for k in FIGURES) + " cm; truth "
+              + " / ".join(_cm(h["telemetry"][k]) for k in FIGURES) + " cm (at fresh samples "
+              + " / ".join(_cm(h["telemetry"][k]) for k in FRESH) + " cm); truth "
               + " / ".join(_cm(h["truth"][k]) for k in FIGURES) + " cm (formation RMS / max / leader RMS)")
     write_json(args.out, {"spec": args.spec, "seeds": args.seeds, "real": rows, "harness": ref})
     bad = [r for r in rows if r["exit"] != 0 or r["outcome"] != "COMPLETE" or r["lost"]]
