@@ -16,6 +16,8 @@ SUMMARY_ROWS = (  # (metrics key, label, unit, scale from the key's SI unit)
     ("formation_settle_s", "formation settles", "s", 1.0),
     ("formation_rms_m", "formation RMS", "cm", 100.0),
     ("formation_max_m", "formation max", "cm", 100.0),
+    ("formation_rms_fresh_m", "formation RMS at fresh samples", "cm", 100.0),  # the ground station's (gcs.report)
+    ("formation_max_fresh_m", "formation max at fresh samples", "cm", 100.0),
     ("recovery_s", "recovery", "s", 1.0),
     ("min_pair_distance_m", "min pair distance", "m", 1.0),
     ("min_pair_distance_after_settle_m", "min pair distance after settling", "m", 1.0),

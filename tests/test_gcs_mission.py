@@ -48,6 +48,7 @@ def test_paper_s1_mixed_ardupilot_px4_meets_thresholds(harness_flights):
     # are the figures (the lossy link's are in tests/test_link_impair_flight.py)
     assert metrics["formation_rms_fresh_m"] == metrics["formation_rms_m"]
     assert metrics["formation_max_fresh_m"] == metrics["formation_max_m"]
+    assert "formation max at fresh samples" in report.summary_table(metrics)  # (swarm-sim's have no such key)
 
 
 @pytest.mark.timeout(10)
