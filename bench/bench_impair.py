@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import write_json
+from bench import seeds_arg, write_json
 from link.impair import parse_spec
 from scenarios.spec import load
 
@@ -123,11 +123,6 @@ def targets(seeds: list[int], out: Path) -> int:
     return 1 if missed else 0
 
 
-def _seeds(text: str) -> list[int]:
-    a, _, b = text.partition("-")
-    return list(range(int(a), int(b or a) + 1))
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.bench_impair")
     p.add_argument("--out", type=Path, default=Path("bench/results/impair.json"))
@@ -135,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compare", action="store_true", help="every cell also without the compensation")
     p.add_argument("--quick", action="store_true", help="loss 0/20/40 %%, delay 0/100/300 ms only")
     p.add_argument("--targets", action="store_true", help="the issue's targets over --seeds instead of the sweep")
-    p.add_argument("--seeds", type=_seeds, default=[0, 1, 2, 3], help="for --targets: a seed or a range, e.g. 0-3")
+    p.add_argument("--seeds", type=seeds_arg, default=[0, 1, 2, 3], help="for --targets: a seed or a range, e.g. 0-3")
     args = p.parse_args(argv)
     if args.targets:
         return targets(args.seeds, args.out.with_name("impair_targets.json"))

@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench import write_json
+from bench import seeds_arg, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = "loss=0.2,delay=50ms,jitter=10ms"
@@ -122,16 +122,11 @@ def _cm(x) -> str:
     return "-" if x is None else f"{100 * x:.2f}"
 
 
-def _seeds(text: str) -> list[int]:
-    a, _, b = text.partition("-")
-    return list(range(int(a), int(b or a) + 1))
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.bench_impair_realtime")
     p.add_argument("--out", type=Path, default=Path("bench/results/impair_realtime.json"))
     p.add_argument("--spec", default=SPEC, help=f"the impairment (link.impair syntax; default {SPEC})")
-    p.add_argument("--seeds", type=_seeds, default=[1], help="a seed or a range, e.g. 1-2 (default 1)")
+    p.add_argument("--seeds", type=seeds_arg, default=[1], help="a seed or a range, e.g. 1-2 (default 1)")
     p.add_argument("--links", default="udp,zenoh", help="udp, zenoh or both (default udp,zenoh)")
     args = p.parse_args(argv)
     links = [x for x in args.links.split(",") if x]
