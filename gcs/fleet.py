@@ -128,6 +128,11 @@ class ClockDomain:
         self._long_anchor: tuple[float, float] | None = None
         self._long_windows = 0
 
+    def fleet_now_s(self, wall_s: float, max_carry_s: float = math.inf) -> float:
+        """Its latest stamp in fleet time, carried on at its rate to the wall instant `wall_s` (over at most
+        `max_carry_s` of wall time): where this clock is now, as far as its samples tell."""
+        return self.latest_stamp_s - self.offset_s + self.rate * min(wall_s - self.latest_wall_s, max_carry_s)
+
     def observe(self, stamp_s: float, wall_s: float) -> None:
         self.latest_stamp_s, self.latest_wall_s = stamp_s, wall_s
         if self._long_anchor is None:
@@ -402,7 +407,7 @@ class Fleet:
             # not the same clock after all (two simulator processes whose clocks once agreed): split it off
             self.events.append(f"vehicle {v.sysid}: clock left its domain by {vehicle_t_s - d.latest_stamp_s:+.3f} s")
             r = self._reference
-            now_ref = r.latest_stamp_s - r.offset_s + r.rate * (wall - r.latest_wall_s)
+            now_ref = r.fleet_now_s(wall)
             d = v.domain = ClockDomain(vehicle_t_s - now_ref)
         v.last_vehicle_stamp_s = max(v.last_vehicle_stamp_s, vehicle_t_s)
         if self._reference is not None and wall - self._reference.latest_wall_s > REFERENCE_SILENT_WALL_S:
@@ -416,7 +421,7 @@ class Fleet:
                     and wall - r.latest_wall_s <= CONTEMPORARY_WALL_S):
                 # track an independent clock's drift against the reference (speedups of two SITL processes
                 # differ under load), from samples that arrived together with the reference's latest
-                now_ref = r.latest_stamp_s - r.offset_s + r.rate * (wall - r.latest_wall_s)
+                now_ref = r.fleet_now_s(wall)
                 drift = (d.rate_long - r.rate_long) if d.rate_long and r.rate_long else 0.0
                 if d.tracked_wall_s > -math.inf and drift and abs(drift) > RATE_DIFFERENCE_TOL * r.rate_long:
                     # the drift since the last correction, at the two clocks' long-window rates: a clock that
@@ -550,7 +555,7 @@ class Fleet:
         r = self._reference
         if r is None or r.latest_stamp_s == -math.inf:
             return self.t_s
-        return max(self.t_s, r.latest_stamp_s - r.offset_s + r.rate * (self._wall() - r.latest_wall_s))
+        return max(self.t_s, r.fleet_now_s(self._wall()))
 
     def speedup(self) -> float:
         """The vehicles' seconds per wall second: the reference clock's measured rate (1 before it is)."""
@@ -577,7 +582,7 @@ class Fleet:
             return d
         # an independent clock: aligned on arrival, then tracked (`_stamp`)
         r = self._reference
-        now_ref = r.latest_stamp_s - r.offset_s + r.rate * min(self._wall() - r.latest_wall_s, 0.1)
+        now_ref = r.fleet_now_s(self._wall(), 0.1)
         return ClockDomain(vehicle_t_s - now_ref)
 
     # ---- message handling ------------------------------------------------------------------------

@@ -7,6 +7,7 @@ or use `fileno()` with `selectors` to sleep until data arrives.
 from __future__ import annotations
 
 import errno
+import secrets
 import socket
 from collections import deque
 from typing import Protocol
@@ -95,8 +96,6 @@ def _free_port_block(kind: int, n: int, step: int, host: str, attempts: int) -> 
     vehicles' binds: a block drawn from the ephemeral range once overlapped the ground station's own
     kernel-chosen port and the SITL could not bind (CI, 2026-12-22).  Where that range leaves no room below
     it, the kernel's choice is the base, as before."""
-    import secrets
-
     name = "UDP" if kind == socket.SOCK_DGRAM else "TCP"
     span = step * (n - 1)
     room = _ephemeral_floor() - span - BLOCK_FLOOR_PORT
