@@ -22,7 +22,6 @@ adds tens to hundreds of milliseconds, and the loop then acts on old news.  The 
 """
 from __future__ import annotations
 
-import bisect
 import collections
 import dataclasses
 import math
@@ -99,15 +98,21 @@ def commanded_acc_ned_m_s2(q_wxyz: np.ndarray, thrust_n: np.ndarray, mass_kg: fl
 
 @dataclasses.dataclass
 class CommandHistory:
-    """The commands sent to one vehicle: (sample time, commanded acceleration NED), oldest first."""
+    """The commands sent to one vehicle: (sample time, commanded acceleration NED), oldest first, kept for
+    `keep_s` seconds of sample time in two arrays (appended in place, compacted when full: no per-command
+    allocation; a fleet's GCS records one per vehicle per control period)."""
 
     mass_kg: float
     gravity_m_s2: float
     keep_s: float = 2.0
 
     def __post_init__(self) -> None:
-        self._t: collections.deque = collections.deque()
-        self._acc: collections.deque = collections.deque()
+        self._t_s = np.empty(128)
+        self._acc = np.empty((128, 3))
+        self._lo = self._hi = 0  # the commands kept: rows [_lo, _hi)
+
+    def __len__(self) -> int:
+        return self._hi - self._lo
 
     def sent(self, t_sample_s: float, q_wxyz, thrust_n: float) -> None:
         self.record(t_sample_s, commanded_acc_ned_m_s2(np.asarray(q_wxyz, float), np.asarray(float(thrust_n)),
@@ -115,43 +120,62 @@ class CommandHistory:
 
     def record(self, t_sample_s: float, acc: np.ndarray) -> None:
         """A command sent, as the acceleration it asks for (`commanded_acc_ned_m_s2`)."""
-        self._t.append(float(t_sample_s))
-        self._acc.append(acc)
-        while self._t and self._t[0] < t_sample_s - self.keep_s:
-            self._t.popleft()
-            self._acc.popleft()
+        t = float(t_sample_s)
+        if self._hi == self._t_s.size:  # full: move the kept rows to the front (twice the room if they fill half)
+            n = self._hi - self._lo
+            size = self._t_s.size * (2 if 2 * n > self._t_s.size else 1)
+            ts, acc_old = np.empty(size), np.empty((size, 3))
+            ts[:n], acc_old[:n] = self._t_s[self._lo:self._hi], self._acc[self._lo:self._hi]
+            self._t_s, self._acc, self._lo, self._hi = ts, acc_old, 0, n
+        self._t_s[self._hi] = t
+        self._acc[self._hi] = acc
+        self._hi += 1
+        if self._t_s[self._lo] < t - self.keep_s:  # drop those older than keep_s
+            self._lo += int(np.searchsorted(self._t_s[self._lo:self._hi], t - self.keep_s, side="left"))
 
     def segments(self, t_s: float, tau_s: float, horizon_s: float) -> list[tuple[float, np.ndarray]]:
         """(duration, acceleration) pieces over [t_s, t_s + horizon_s]: at time u the command of the latest
         sample time <= u - tau_s acts (before any: none, zero acceleration beyond gravity's balance)."""
-        if horizon_s <= 0.0:
+        if not horizon_s > 1e-12:
             return []
+        ts = self._t_s[self._lo:self._hi]
+        end = t_s + horizon_s
+        k = int(np.searchsorted(ts, t_s - tau_s + 1e-12, side="right")) - 1  # the command acting at t_s
+        # where the later ones take over (sample times never decrease; one of an equal time replaces it at once)
+        j = int(np.searchsorted(ts, end - tau_s - 1e-12, side="left"))
         out = []
         u = t_s
-        end = t_s + horizon_s
-        ts, accs = list(self._t), list(self._acc)
-        while u < end - 1e-12:
-            # the command acting at u, and when the next one takes over
-            k = bisect.bisect_right(ts, u - tau_s + 1e-12) - 1  # sample times never decrease
-            nxt = ts[k + 1] + tau_s if k + 1 < len(ts) else math.inf
-            stop = min(end, max(nxt, u + 1e-9))
-            out.append((stop - u, accs[k] if k >= 0 else np.zeros(3)))
-            u = stop
+        for m in range(k + 1, j):
+            stop = float(ts[m]) + tau_s
+            if stop > u:
+                out.append((stop - u, self._acc[self._lo + k] if k >= 0 else np.zeros(3)))
+                u = stop
+            k = m
+        out.append((end - u, self._acc[self._lo + k] if k >= 0 else np.zeros(3)))
         return out
 
     def achieved_acc(self, t_s: float, tau_s: float, lag_s: float) -> np.ndarray:
         """The acceleration the vehicle has reached at t_s: the commands (each acting from its sample time +
-        tau_s) through a first-order lag of lag_s (the onboard attitude loop), from the oldest one kept."""
-        if lag_s <= 0.0 or not self._t:
+        tau_s) through a first-order lag of lag_s (the onboard attitude loop), from rest at the oldest one kept.
+
+        In closed form: a command acting over [s_k, e_k) (clipped at t_s) weighs
+        exp(-(t_s - e_k) / lag) - exp(-(t_s - s_k) / lag), its share of the lag's step response at t_s: one
+        array expression over the commands kept, equal to the segment-by-segment recursion (to rounding; the
+        test's oracle)."""
+        ts = self._t_s[self._lo:self._hi]
+        if lag_s <= 0.0 or ts.size == 0:
             segs = self.segments(t_s, tau_s, 1e-9)
-            return segs[0][1] if segs else np.zeros(3)
-        a = np.zeros(3)
-        t0 = self._t[0] + tau_s
-        if t0 >= t_s:
-            return a
-        for dt, ac in self.segments(t0, tau_s, t_s - t0):
-            a = ac + (a - ac) * math.exp(-dt / lag_s)
-        return a
+            return np.array(segs[0][1]) if segs else np.zeros(3)
+        start = ts + tau_s
+        n = int(np.searchsorted(start, t_s - 1e-12, side="left"))  # those acting before t_s (by more than 1 ps)
+        if n == 0:
+            return np.zeros(3)
+        start = start[:n]
+        stop = np.empty(n)
+        stop[:-1] = start[1:]
+        stop[-1] = t_s
+        w = np.exp((stop - t_s) / lag_s) - np.exp((start - t_s) / lag_s)
+        return w @ self._acc[self._lo:self._lo + n]
 
 
 def predict(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, segments, lag_s: float = 0.0,

@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from flight.prediction import CommandHistory, LatencyEstimator, predict
 from gcs import quality
@@ -150,3 +152,67 @@ def test_the_round_trip_paces_resends_and_a_perfect_link_keeps_half_a_second():
     for _ in range(5):
         lossy.resent()
     assert lossy.interval_s(0.5) == 0.5
+
+
+def _reference_segments(ts, accs, t_s, tau_s, horizon_s):
+    """The recursion CommandHistory.segments was first written as (the oracle of its array form)."""
+    import bisect
+    if horizon_s <= 0.0:
+        return []
+    out, u, end = [], t_s, t_s + horizon_s
+    while u < end - 1e-12:
+        k = bisect.bisect_right(ts, u - tau_s + 1e-12) - 1
+        nxt = ts[k + 1] + tau_s if k + 1 < len(ts) else math.inf
+        stop = min(end, max(nxt, u + 1e-9))
+        out.append((stop - u, accs[k] if k >= 0 else np.zeros(3)))
+        u = stop
+    return out
+
+
+def _reference_achieved(ts, accs, t_s, tau_s, lag_s):
+    """The segment-by-segment lag filter from rest at the oldest command kept (the oracle of the closed form)."""
+    if lag_s <= 0.0 or not ts:
+        segs = _reference_segments(ts, accs, t_s, tau_s, 1e-9)
+        return segs[0][1] if segs else np.zeros(3)
+    a = np.zeros(3)
+    t0 = ts[0] + tau_s
+    if t0 >= t_s:
+        return a
+    for dt, ac in _reference_segments(ts, accs, t0, tau_s, t_s - t0):
+        a = ac + (a - ac) * math.exp(-dt / lag_s)
+    return a
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 400), tau=st.floats(0.0, 0.3),
+       lag=st.sampled_from([0.0, 0.01, 0.05, 0.1, 0.3]), horizon=st.floats(0.0, 0.5), ahead=st.floats(-0.5, 0.5))
+def test_the_array_history_is_the_recursion_it_replaced(seed, n, tau, lag, horizon, ahead):
+    """CommandHistory's arrays (trimmed to keep_s, compacted when full) against the deque-and-bisect recursion
+    over random command streams: irregular periods, repeated sample times, gaps; every query from before the
+    first command to past the last."""
+    rng = np.random.default_rng(seed)
+    h = CommandHistory(mass_kg=1.0, gravity_m_s2=G, keep_s=1.0)
+    ts, accs = [], []
+    t = float(rng.uniform(-5.0, 5.0))
+    for _ in range(n):
+        t += float(rng.choice([0.0, 0.02, 0.02, 0.02, 0.013, 0.3]))
+        acc = rng.normal(0.0, 3.0, 3)
+        h.record(t, acc)
+        ts.append(t)
+        accs.append(acc)
+        while ts and ts[0] < t - h.keep_s:
+            ts.pop(0)
+            accs.pop(0)
+    assert len(h) == len(ts)
+    q = (ts[0] if ts else 0.0) + ahead * (1.0 + (ts[-1] - ts[0] if ts else 0.0))
+    # the same pieces, but for slivers the two cut differently (the recursion's least step is 1e-9 s, and both
+    # place a boundary to within 1e-12 s)
+    solid = lambda segs: [(d, a) for d, a in segs if d > 2e-9]  # noqa: E731
+    got, want = h.segments(q, tau, horizon), _reference_segments(ts, accs, q, tau, horizon)
+    assert len(solid(got)) == len(solid(want))
+    for (dg, ag), (dw, aw) in zip(solid(got), solid(want)):
+        assert abs(dg - dw) <= 2e-9 and np.array_equal(ag, aw)
+    assert sum(d for d, _ in got) == pytest.approx(sum(d for d, _ in want), abs=1e-9)
+    # a sliver of 1e-9 s at the shortest lag (0.01 s) weighs 1e-7 of an acceleration of about 10 m/s^2; a command
+    # missed or misplaced by a period would be off by the acceleration itself
+    assert np.allclose(h.achieved_acc(q, tau, lag), _reference_achieved(ts, accs, q, tau, lag), rtol=0, atol=2e-6)
