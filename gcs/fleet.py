@@ -821,8 +821,11 @@ class Fleet:
         return armed & np.where(np.isfinite(h), h > self.airborne_height_m, reported)
 
     def is_airborne(self, v: Vehicle) -> bool:
-        """`airborne` of one vehicle."""
-        return bool(self.airborne([v.slot])[0])
+        """`airborne` of one vehicle (the same predicate in scalars: it is asked once per vehicle per turn)."""
+        if not v.armed:
+            return False
+        h = -float(self.local_ned_m[v.slot, 2])
+        return h > self.airborne_height_m if math.isfinite(h) else v.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
 
 
 _FINITE_FIELDS = {

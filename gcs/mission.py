@@ -590,7 +590,8 @@ class Mission:
         if self.formation.plan is None or tm > self.t_end_s - self.spec.ground_hold_s:
             return  # on the ground again: disarming (or the firmware's own auto-disarm) is expected
         fm = self.formation  # (a participant out of the formation, dropped or rejoining, is not checked)
-        flying = [v for v in self.participants if v is fm.leader or v in fm.followers]
+        followers = set(fm.followers)
+        flying = [v for v in self.participants if v is fm.leader or v in followers]
         self._interference.check(self.st.fleet, flying, self.profiles, self.commander.watch, self.taken_out,
                                  self._take_out, self.airborne)
 

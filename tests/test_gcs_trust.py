@@ -5,6 +5,7 @@ real firmware (agents.SwarmSitl on the in-memory link of tests/harness.py) under
 and with a foreign sender disarming a follower and switching the leader to LAND."""
 from __future__ import annotations
 
+import math
 import random
 
 import numpy as np
@@ -163,6 +164,28 @@ def test_one_on_the_ground_for_the_safety_filter_the_interference_check_and_the_
             assert grounded_for_filter is not m.airborne(fol), (armed, h)
             judged.append(m.airborne(fol))
     assert judged == [False, False, False, False, True, True] + [False] * 6  # 0.3 m above its home, armed
+
+
+@pytest.mark.timeout(10)
+def test_the_scalar_airborne_is_the_fleet_predicate():
+    """Fleet.is_airborne (scalars, asked once per vehicle per turn) equals Fleet.airborne (the arrays) over every
+    combination: armed or not, every height around the threshold, no position (NaN: EXTENDED_SYS_STATE's
+    landed state decides), each landed state."""
+    from gcs.fleet import Fleet
+
+    fleet = Fleet()
+    v = fleet._add(1, 1, mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_TYPE_QUADROTOR)
+    seen = set()
+    for armed in (True, False):
+        for z in (0.0, -0.1, -fleet.airborne_height_m, -0.3000001, -2.0, 1.0, math.nan):
+            for landed in (mavlink.MAV_LANDED_STATE_UNDEFINED, mavlink.MAV_LANDED_STATE_ON_GROUND,
+                           mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_LANDING):
+                v.armed, v.landed_state = armed, landed
+                fleet.local_ned_m[v.slot, 2] = z
+                want = bool(fleet.airborne([v.slot])[0])
+                assert fleet.is_airborne(v) is want, (armed, z, landed)
+                seen.add(want)
+    assert seen == {True, False}
 
 
 # ---- sequence numbers ------------------------------------------------------------------------------
