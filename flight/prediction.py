@@ -114,13 +114,22 @@ class CommandHistory:
     def __len__(self) -> int:
         return self._hi - self._lo
 
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(sample times (M,), commanded accelerations NED (M, 3)) of the commands kept, oldest first (views)."""
+        return self._t_s[self._lo:self._hi], self._acc[self._lo:self._hi]
+
     def sent(self, t_sample_s: float, q_wxyz, thrust_n: float) -> None:
         self.record(t_sample_s, commanded_acc_ned_m_s2(np.asarray(q_wxyz, float), np.asarray(float(thrust_n)),
                                                        self.mass_kg, self.gravity_m_s2))
 
     def record(self, t_sample_s: float, acc: np.ndarray) -> None:
-        """A command sent, as the acceleration it asks for (`commanded_acc_ned_m_s2`)."""
+        """A command sent, as the acceleration it asks for (`commanded_acc_ned_m_s2`).  Kept in the order sent, at
+        no earlier a time than the one before it: a vehicle flies the last command it received, so one sent
+        after another made for a later instant (a gap bridged from the fleet's "now", then the late sample's own
+        command) replaces it at once (equal times: the later acts)."""
         t = float(t_sample_s)
+        if self._hi > self._lo and t < self._t_s[self._hi - 1]:
+            t = float(self._t_s[self._hi - 1])
         if self._hi == self._t_s.size:  # full: move the kept rows to the front (twice the room if they fill half)
             n = self._hi - self._lo
             size = self._t_s.size * (2 if 2 * n > self._t_s.size else 1)
@@ -197,3 +206,56 @@ def predict(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, segments, lag_s: flo
         v = v + ac * dt + d * lag_s * (1.0 - e)
         a = ac + d * e
     return p, v
+
+
+def _lag_p(tau: np.ndarray, lag_s: float) -> np.ndarray:
+    """Position gained over tau by a unit step of commanded acceleration through the lag (tau^2/2 unlagged)."""
+    if lag_s <= 0.0:
+        return 0.5 * tau * tau
+    return 0.5 * tau * tau - lag_s * (tau - lag_s * -np.expm1(-tau / lag_s))
+
+
+def _lag_v(tau: np.ndarray, lag_s: float) -> np.ndarray:
+    """Velocity gained over tau by a unit step of commanded acceleration through the lag (tau unlagged)."""
+    if lag_s <= 0.0:
+        return tau
+    return tau - lag_s * -np.expm1(-tau / lag_s)
+
+
+def carry_fleet(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, t_sample_s: np.ndarray, span_s: np.ndarray,
+                tau_s: np.ndarray, lag_s: float, cmd_t_s: np.ndarray, cmd_acc_ned_m_s2: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """K vehicles' sampled states (K, 3) carried span_s (K,) on from their sample times by the commands sent to
+    them, in one array expression: what `predict(p, v, history.segments(t, tau, span), lag,
+    history.achieved_acc(t, tau, lag))` gives one vehicle (the recursion, kept as the oracle: equal within the
+    slivers the recursion cuts, tests/test_prediction.py).
+
+    cmd_t_s (K, M) and cmd_acc_ned_m_s2 (K, M, 3): each vehicle's commands kept (`CommandHistory.arrays`), padded
+    with +inf times (and any accelerations).  Command k of a vehicle acts over [t_k + tau, t_{k+1} + tau).  The
+    acceleration reached follows the commanded one through a first-order lag (linear, time-invariant), so a
+    command is a box of two unit steps and the state at the end of the span is the sample's, plus the lag's
+    response to the acceleration reached at the sample (from rest at the oldest command kept), plus each box's
+    share: a step at s adds P(T - s) of position and V(T - s) of velocity at T (`_lag_p`, `_lag_v`)."""
+    t0 = np.asarray(t_sample_s, dtype=float)[:, None]
+    span = np.maximum(np.asarray(span_s, dtype=float), 0.0)
+    start = cmd_t_s + np.asarray(tau_s, dtype=float)[:, None]
+    stop = np.empty_like(start)
+    stop[:, :-1] = start[:, 1:]
+    stop[:, -1] = np.inf
+    acc = np.where(np.isfinite(start)[..., None], cmd_acc_ned_m_s2, 0.0)
+    pos = np.array(pos_ned_m, dtype=float)
+    vel = np.array(vel_ned_m_s, dtype=float)
+    if lag_s > 0.0:  # the acceleration reached at the sample: the commands acting before it, from rest
+        acting = start < t0 - 1e-12
+        with np.errstate(invalid="ignore"):
+            w = np.exp((np.minimum(stop, t0) - t0) / lag_s) - np.exp((np.minimum(start, t0) - t0) / lag_s)
+        a0 = np.einsum("km,kmi->ki", np.where(acting, w, 0.0), acc)
+        decay = -np.expm1(-span / lag_s)
+        pos += a0 * (lag_s * (span - lag_s * decay))[:, None]
+        vel += a0 * (lag_s * decay)[:, None]
+    end = t0 + span[:, None]
+    s0 = np.clip(start, t0, end)  # each command's piece of [t0, t0 + span] (none: a point)
+    s1 = np.clip(stop, t0, end)
+    pos += vel_ned_m_s * span[:, None] + np.einsum("km,kmi->ki", _lag_p(end - s0, lag_s) - _lag_p(end - s1, lag_s), acc)
+    vel += np.einsum("km,kmi->ki", _lag_v(end - s0, lag_s) - _lag_v(end - s1, lag_s), acc)
+    return pos, vel

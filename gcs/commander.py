@@ -289,9 +289,9 @@ class Commander:
                                  None if ref.rate_frd_m_s is None else np.broadcast_to(ref.rate_frd_m_s, ref.offset_frd_m.shape)[rows],
                                  None if ref.acc_frd_m_s2 is None else np.broadcast_to(ref.acc_frd_m_s2, ref.offset_frd_m.shape)[rows])
             fs = slots[g]
-            states = [self.comp.state(fleet, fol[j], t_b[j] if t_act[j] == t else t - horizon[j]) for j in g]
-            sp, out = self.ctrl.follow(leader, np.array([x[0] for x in states]), np.array([x[1] for x in states]),
-                                       sref, scene=self._safety_scene(t, fs))
+            t_base = np.where(t_act[g] == t, t_b[g], t - horizon[g])
+            pos_f, vel_f, _ = self.comp.states(fleet, [fol[j] for j in g], t_base)
+            sp, out = self.ctrl.follow(leader, pos_f, vel_f, sref, scene=self._safety_scene(t, fs))
             self._note_safety(t, [fol[j] for j in g])
             err = np.linalg.norm(out.error_frd_m, axis=1)
             vs = [fol[j] for j in g]

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from flight.prediction import CommandHistory, LatencyEstimator, commanded_acc_ned_m_s2, predict
+from flight.prediction import CommandHistory, LatencyEstimator, carry_fleet, commanded_acc_ned_m_s2
 from model.airframe import Airframe
 
 
@@ -100,22 +100,38 @@ class Compensation:
 
     def state(self, fleet, v, t_base_s: float) -> tuple[np.ndarray, np.ndarray, float]:
         """(position, velocity, h): v's sample carried to t_base_s + h by the commands on their way."""
-        s = v.slot
-        h = self.horizon_s(v.sysid)
-        t_sample = float(fleet.pos_t_s[s])
-        span = t_base_s - t_sample + h
-        if span <= 0.0:
-            return fleet.pos_ned_m[s], fleet.vel_ned_m_s[s], h
-        est = self.latency.get(v.sysid)
-        tau = est.tau_s if est is not None else 0.0
-        hist = self.history[v.sysid]
-        segs = hist.segments(t_sample, tau, span)
-        p, vel = predict(fleet.pos_ned_m[s], fleet.vel_ned_m_s[s], segs, self.lag_s,
-                         hist.achieved_acc(t_sample, tau, self.lag_s))
-        ground_z = float(fleet.origin_ned_m[s][2])  # its home (LOCAL_POSITION_NED's origin): never below it
-        if p[2] > ground_z:
-            p[2], vel[2] = ground_z, min(float(vel[2]), 0.0)
-        return p, vel, h
+        pos, vel, h = self.states(fleet, [v], [t_base_s])
+        return pos[0], vel[0], float(h[0])
+
+    def states(self, fleet, vehicles: list, t_base_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(positions (K, 3), velocities (K, 3), h (K,)): each vehicle's sample carried to its t_base_s + h by the
+        commands on their way (flight.prediction.carry_fleet, one array expression for them all); never below
+        its home (LOCAL_POSITION_NED's origin).  A vehicle with nothing to carry (h = 0, its own sample's time:
+        a perfect link) keeps its sample, bit for bit."""
+        slots = np.fromiter((v.slot for v in vehicles), int, len(vehicles))
+        h = np.fromiter((self.horizon_s(v.sysid) for v in vehicles), float, len(vehicles))
+        t0 = fleet.pos_t_s[slots]
+        span = np.asarray(t_base_s, dtype=float) - t0 + h
+        pos, vel = fleet.pos_ned_m[slots], fleet.vel_ned_m_s[slots]  # (copies: fancy indexing)
+        go = np.flatnonzero(span > 0.0)
+        if go.size == 0:
+            return pos, vel, h
+        hists = [self.history[vehicles[j].sysid].arrays() for j in go]
+        m = max(1, max(len(t) for t, _ in hists))
+        cmd_t = np.full((go.size, m), np.inf)
+        cmd_acc = np.zeros((go.size, m, 3))
+        for r, (t, acc) in enumerate(hists):
+            cmd_t[r, :t.size] = t
+            cmd_acc[r, :t.size] = acc
+        tau = np.fromiter((est.tau_s if (est := self.latency.get(vehicles[j].sysid)) is not None else 0.0
+                           for j in go), float, go.size)
+        p, vel_c = carry_fleet(pos[go], vel[go], t0[go], span[go], tau, self.lag_s, cmd_t, cmd_acc)
+        ground_z = fleet.origin_ned_m[slots[go], 2]  # its home: never below it
+        below = p[:, 2] > ground_z
+        p[below, 2] = ground_z[below]
+        vel_c[below, 2] = np.minimum(vel_c[below, 2], 0.0)
+        pos[go], vel[go] = p, vel_c
+        return pos, vel, h
 
     def forget(self, sysid: int) -> None:
         """A vehicle that comes back (restarted): its latency and commands are learnt afresh."""

@@ -195,10 +195,11 @@ def test_the_array_history_is_the_recursion_it_replaced(seed, n, tau, lag, horiz
     ts, accs = [], []
     t = float(rng.uniform(-5.0, 5.0))
     for _ in range(n):
-        t += float(rng.choice([0.0, 0.02, 0.02, 0.02, 0.013, 0.3]))
+        # (-0.015: a command made for an earlier instant than the one sent before it, recorded at that one's time)
+        t += float(rng.choice([0.0, 0.02, 0.02, 0.02, 0.013, 0.3, -0.015]))
         acc = rng.normal(0.0, 3.0, 3)
         h.record(t, acc)
-        ts.append(t)
+        ts.append(max(t, ts[-1]) if ts else t)
         accs.append(acc)
         while ts and ts[0] < t - h.keep_s:
             ts.pop(0)
@@ -216,3 +217,57 @@ def test_the_array_history_is_the_recursion_it_replaced(seed, n, tau, lag, horiz
     # a sliver of 1e-9 s at the shortest lag (0.01 s) weighs 1e-7 of an acceleration of about 10 m/s^2; a command
     # missed or misplaced by a period would be off by the acceleration itself
     assert np.allclose(h.achieved_acc(q, tau, lag), _reference_achieved(ts, accs, q, tau, lag), rtol=0, atol=2e-6)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**32 - 1), k=st.integers(1, 6), lag=st.sampled_from([0.0, 0.01, 0.1, 0.3]))
+def test_carrying_a_fleet_at_once_is_predicting_each_vehicle_by_its_segments(seed, k, lag):
+    """carry_fleet (one array expression for K vehicles, histories padded to one width) against the recursion per
+    vehicle: predict() over history.segments() from history.achieved_acc(), for random command streams, latencies,
+    sample times (before, inside and after the commands) and spans (0 to 0.5 s)."""
+    from flight.prediction import carry_fleet
+
+    rng = np.random.default_rng(seed)
+    hists, p0, v0, t0, span, tau = [], [], [], [], [], []
+    for _ in range(k):
+        h = CommandHistory(mass_kg=1.0, gravity_m_s2=G, keep_s=1.0)
+        t = float(rng.uniform(-3.0, 3.0))
+        for _ in range(int(rng.integers(0, 120))):
+            t += float(rng.choice([0.0, 0.02, 0.02, 0.013, 0.2, -0.015]))
+            h.record(t, rng.normal(0.0, 3.0, 3))
+        ts, _ = h.arrays()
+        lo, hi = (ts[0], ts[-1]) if ts.size else (0.0, 0.0)
+        hists.append(h)
+        t0.append(float(rng.uniform(lo - 0.3, hi + 0.3)))
+        span.append(float(rng.choice([0.0, rng.uniform(0.0, 0.5)])))
+        tau.append(float(rng.uniform(0.0, 0.25)))
+        p0.append(rng.normal(0.0, 5.0, 3))
+        v0.append(rng.normal(0.0, 2.0, 3))
+    m = max(1, max(len(h) for h in hists))
+    cmd_t, cmd_acc = np.full((k, m), np.inf), np.full((k, m, 3), 7.0)  # (the padding's accelerations never count)
+    for r, h in enumerate(hists):
+        ts, acc = h.arrays()
+        cmd_t[r, :ts.size], cmd_acc[r, :ts.size] = ts, acc
+    pos, vel = carry_fleet(np.array(p0), np.array(v0), np.array(t0), np.array(span), np.array(tau), lag, cmd_t,
+                           cmd_acc)
+    for r, h in enumerate(hists):
+        want_p, want_v = predict(p0[r], v0[r], h.segments(t0[r], tau[r], span[r]), lag,
+                                 h.achieved_acc(t0[r], tau[r], lag))
+        # the recursion's slivers (at most 1e-9 s of an acceleration of about 10 m/s^2) over a span of 0.5 s
+        assert np.allclose(pos[r], want_p, rtol=0, atol=1e-7) and np.allclose(vel[r], want_v, rtol=0, atol=1e-7)
+
+
+def test_a_command_sent_after_one_made_for_a_later_instant_replaces_it_at_once():
+    """The vehicle flies the last command it received: one sent after a command made for a later instant (a gap
+    bridged from the fleet's now, then the late sample's own command) is kept at that command's time, so it acts
+    from there on, and the history's times never decrease."""
+    h = CommandHistory(mass_kg=1.0, gravity_m_s2=G)
+    a, b, c = (np.array([x, 0.0, 0.0]) for x in (1.0, 2.0, 3.0))
+    h.record(1.00, a)
+    h.record(1.05, b)  # bridged: made for now
+    h.record(1.02, c)  # the late sample's command, sent after it
+    ts, _ = h.arrays()
+    assert ts.tolist() == [1.00, 1.05, 1.05]
+    segs = h.segments(1.00, 0.0, 0.1)
+    assert [round(d, 9) for d, _ in segs] == [0.05, 0.05]
+    assert np.array_equal(segs[0][1], a) and np.array_equal(segs[1][1], c)  # b never acts
