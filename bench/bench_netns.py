@@ -53,9 +53,7 @@ def fly(tmp: Path, kill_at_s: float | None, split: int = 50) -> dict:
     t0 = time.monotonic()
     with Hosts() as hosts:
         try:
-            eps = [f"tcp/{hosts.gw(i)}:7447" for i in (1, 2)]
-            router = hosts.popen("g", ["-m", "link.zenoh_router", "--listen", ",".join(eps)],
-                                 stdout=subprocess.PIPE, text=True)
+            router, eps = hosts.router()
             procs.append(router)
             if not router.stdout.readline().startswith("swarm-router: listening on"):
                 return {"error": "swarm-router did not start"}

@@ -75,6 +75,13 @@ class Hosts:
     def popen(self, host: str, args: list[str], **kw) -> subprocess.Popen:
         return subprocess.Popen(["ip", "netns", "exec", self.ns(host), sys.executable, *args], cwd=ROOT, **kw)
 
+    def router(self) -> tuple[subprocess.Popen, list[str]]:
+        """swarm-router in the ground station's namespace on its two veth addresses: (the process, whose first
+        line says it listens; the endpoints, host A's first)."""
+        eps = [f"tcp/{self.gw(i)}:7447" for i in (1, 2)]
+        return self.popen("g", ["-m", "link.zenoh_router", "--listen", ",".join(eps)], stdout=subprocess.PIPE,
+                          text=True), eps
+
 
 @pytest.mark.timeout(120)
 @pytest.mark.skipif(os.geteuid() != 0, reason="network namespaces need root")
@@ -85,9 +92,7 @@ def test_two_sitl_hosts_and_a_gcs_host_through_swarm_router(tmp_path):
     procs: list[subprocess.Popen] = []
     with Hosts() as hosts:
         try:
-            eps = [f"tcp/{hosts.gw(i)}:7447" for i in (1, 2)]
-            router = hosts.popen("g", ["-m", "link.zenoh_router", "--listen", ",".join(eps)],
-                                 stdout=subprocess.PIPE, text=True)
+            router, eps = hosts.router()
             procs.append(router)
             assert router.stdout.readline().startswith("swarm-router: listening on")
             for host, first, count, ep in (("a", 0, 1, eps[0]), ("b", 1, 2, eps[1])):
