@@ -131,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
             r["checks_failed"] = [k for k, ok in paper_s1_checks(r).items() if not ok]
         rows.append(r)
         print(json.dumps(r), flush=True)
-    print(f"\n{SCENARIO} over Zenoh across three namespaces (two SITL hosts of 50, the GCS and swarm-router on a third):")
+    print(f"\n{SCENARIO} over Zenoh across three namespaces (two SITL hosts of 50, the GCS and swarm-router on a "
+          "third):")
     for r in rows:
         cm = lambda k: "-" if r.get(k) is None else f"{100 * r[k]:.2f}"  # noqa: E731
         extra = (f"; host A killed: {r.get('killed_reported')}/50 reported lost, kill -> last lost "

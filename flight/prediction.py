@@ -247,8 +247,7 @@ def carry_fleet(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, t_sample_s: np.n
     vel = np.array(vel_ned_m_s, dtype=float)
     if lag_s > 0.0:  # the acceleration reached at the sample: the commands acting before it, from rest
         acting = start < t0 - 1e-12
-        with np.errstate(invalid="ignore"):
-            w = np.exp((np.minimum(stop, t0) - t0) / lag_s) - np.exp((np.minimum(start, t0) - t0) / lag_s)
+        w = np.exp((np.minimum(stop, t0) - t0) / lag_s) - np.exp((np.minimum(start, t0) - t0) / lag_s)
         a0 = np.einsum("km,kmi->ki", np.where(acting, w, 0.0), acc)
         decay = -np.expm1(-span / lag_s)
         pos += a0 * (lag_s * (span - lag_s * decay))[:, None]
