@@ -12,10 +12,10 @@ adds tens to hundreds of milliseconds, and the loop then acts on old news.  The 
   vehicle flies at the echo (commands come faster than echoes: uniform over a command period, half of which
   is taken off; a command echoed twice counts once).  A robust running estimate (the median of the last
   `window` samples) follows the link.
-* `CommandHistory` keeps the commands sent to a vehicle (sample time, attitude, thrust) and `predict` carries
-  the vehicle's sampled state over the horizon with the accelerations those commands ask for, each acting
-  from its own sample time + tau (a Smith predictor on the double integrator: the attitude loop onboard is
-  taken as fast).  The commander then computes the command for the predicted state at t + horizon, and
+* `CommandHistory` keeps the commands sent to a vehicle (sample time, attitude, thrust) and `carry_fleet`
+  carries the vehicles' sampled states over the horizon with the accelerations those commands ask for, each
+  acting from its own sample time + tau, reached through a first-order lag (a Smith predictor on the double
+  integrator: the attitude loop onboard as that lag).  The commander then computes the command for the predicted state at t + horizon, and
   samples the leader's reference and the formation slots at that time too.
 * `horizon_s` is the latency when it exceeds the perfect link's (`baseline_s`, one control period), else
   zero: on a perfect link the commands are exactly those without compensation.
@@ -163,50 +163,6 @@ class CommandHistory:
         out.append((end - u, self._acc[self._lo + k] if k >= 0 else np.zeros(3)))
         return out
 
-    def achieved_acc(self, t_s: float, tau_s: float, lag_s: float) -> np.ndarray:
-        """The acceleration the vehicle has reached at t_s: the commands (each acting from its sample time +
-        tau_s) through a first-order lag of lag_s (the onboard attitude loop), from rest at the oldest one kept.
-
-        In closed form: a command acting over [s_k, e_k) (clipped at t_s) weighs
-        exp(-(t_s - e_k) / lag) - exp(-(t_s - s_k) / lag), its share of the lag's step response at t_s: one
-        array expression over the commands kept, equal to the segment-by-segment recursion (to rounding; the
-        test's oracle)."""
-        ts = self._t_s[self._lo:self._hi]
-        if lag_s <= 0.0 or ts.size == 0:
-            segs = self.segments(t_s, tau_s, 1e-9)
-            return np.array(segs[0][1]) if segs else np.zeros(3)
-        start = ts + tau_s
-        n = int(np.searchsorted(start, t_s - 1e-12, side="left"))  # those acting before t_s (by more than 1 ps)
-        if n == 0:
-            return np.zeros(3)
-        start = start[:n]
-        stop = np.empty(n)
-        stop[:-1] = start[1:]
-        stop[-1] = t_s
-        w = np.exp((stop - t_s) / lag_s) - np.exp((start - t_s) / lag_s)
-        return w @ self._acc[self._lo:self._lo + n]
-
-
-def predict(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, segments, lag_s: float = 0.0,
-            acc0_ned_m_s2: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """A state (3,) carried over (duration, commanded acceleration) pieces, exactly: with lag_s > 0 the
-    acceleration reached follows the commanded one through a first-order lag (time constant lag_s) from
-    acc0_ned_m_s2; with lag_s = 0 it is the commanded one (piecewise constant)."""
-    p = np.array(pos_ned_m, dtype=float)
-    v = np.array(vel_ned_m_s, dtype=float)
-    a = np.zeros(3) if acc0_ned_m_s2 is None else np.array(acc0_ned_m_s2, dtype=float)
-    for dt, ac in segments:
-        if lag_s <= 0.0:
-            p = p + v * dt + 0.5 * ac * dt * dt
-            v = v + ac * dt
-            continue
-        e = math.exp(-dt / lag_s)
-        d = a - ac
-        p = p + v * dt + 0.5 * ac * dt * dt + d * lag_s * (dt - lag_s * (1.0 - e))
-        v = v + ac * dt + d * lag_s * (1.0 - e)
-        a = ac + d * e
-    return p, v
-
 
 def _lag_p(tau: np.ndarray, lag_s: float) -> np.ndarray:
     """Position gained over tau by a unit step of commanded acceleration through the lag (tau^2/2 unlagged)."""
@@ -226,9 +182,8 @@ def carry_fleet(pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, t_sample_s: np.n
                 tau_s: np.ndarray, lag_s: float, cmd_t_s: np.ndarray, cmd_acc_ned_m_s2: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
     """K vehicles' sampled states (K, 3) carried span_s (K,) on from their sample times by the commands sent to
-    them, in one array expression: what `predict(p, v, history.segments(t, tau, span), lag,
-    history.achieved_acc(t, tau, lag))` gives one vehicle (the recursion, kept as the oracle: equal within the
-    slivers the recursion cuts, tests/test_prediction.py).
+    them, in one array expression (the segment-by-segment recursion it replaced is tests/test_prediction.py's
+    oracle: equal within the slivers the recursion cuts; analytic values and a fine integration there too).
 
     cmd_t_s (K, M) and cmd_acc_ned_m_s2 (K, M, 3): each vehicle's commands kept (`CommandHistory.arrays`), padded
     with +inf times (and any accelerations).  Command k of a vehicle acts over [t_k + tau, t_{k+1} + tau).  The

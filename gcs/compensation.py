@@ -18,7 +18,7 @@ from model.airframe import Airframe
 
 LAG_S = 0.1
 """The onboard attitude loop's response, as a first-order lag of the acceleration reached behind the one
-commanded (flight.prediction.predict), chosen in the harness (paper-s1 through the real firmware, seeds 0 and 1):
+commanded (flight.prediction.carry_fleet), chosen in the harness (paper-s1 through the real firmware, seeds 0 and 1):
 with 20 % loss, 50 ms and 10 ms jitter the formation RMS is 0.38-0.44 cm at a lag of 0.05 s, 0.24-0.29 cm at
 0.1 s and 0.29-0.32 cm at 0.15 s (leader 0.62-0.69, 0.54-0.63, 0.49-0.58 cm against the reference held
 between commands; against the reference at each instant, Harness.true_log, 0.26-0.28 cm at 0.1 s); with 40 %

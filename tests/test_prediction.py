@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flight.prediction import CommandHistory, LatencyEstimator, predict
+from flight.prediction import CommandHistory, LatencyEstimator, carry_fleet
 from gcs import quality
 from gcs.tasks import TaskRunner, Wait
 from model import quaternion as quat
@@ -22,30 +22,51 @@ def level(yaw: float = 0.0) -> np.ndarray:
     return quat.from_euler(0.0, 0.0, yaw)
 
 
-def test_predict_is_exact_for_piecewise_constant_acceleration():
+def _carry(commands, t0_s, span_s, lag_s, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), tau_s=0.0):
+    """carry_fleet for one vehicle whose history holds `commands` [(sample time, acceleration)]."""
+    h = CommandHistory(mass_kg=1.0, gravity_m_s2=G, keep_s=100.0)
+    for t, a in commands:
+        h.record(t, np.asarray(a, dtype=float))
+    ts, acc = h.arrays()
+    m = max(1, ts.size)
+    cmd_t, cmd_acc = np.full((1, m), np.inf), np.zeros((1, m, 3))
+    cmd_t[0, :ts.size], cmd_acc[0, :ts.size] = ts, acc
+    p, v = carry_fleet(np.array([pos], dtype=float), np.array([vel], dtype=float), np.array([t0_s]),
+                       np.array([span_s]), np.array([tau_s]), lag_s, cmd_t, cmd_acc)
+    return p[0], v[0]
+
+
+def test_the_carry_is_exact_for_piecewise_constant_acceleration():
     a1, a2 = np.array([1.0, 0.0, -0.5]), np.array([-2.0, 1.0, 0.0])
-    p, v = predict(np.zeros(3), np.array([0.5, 0.0, 0.0]), [(0.1, a1), (0.2, a2)])
+    p, v = _carry([(0.0, a1), (0.1, a2)], 0.0, 0.3, 0.0, vel=(0.5, 0.0, 0.0))
     v1 = np.array([0.5, 0, 0]) + a1 * 0.1
     p1 = np.array([0.5, 0, 0]) * 0.1 + 0.5 * a1 * 0.01
     assert np.allclose(v, v1 + a2 * 0.2) and np.allclose(p, p1 + v1 * 0.2 + 0.5 * a2 * 0.04)
-    assert np.allclose(predict(np.ones(3), np.ones(3), []), 1.0)
+    # nothing to carry: the sample itself; no command yet: the sample's own motion
+    assert np.array_equal(_carry([(0.0, a1)], 0.0, 0.0, 0.1, pos=(1, 1, 1), vel=(1, 1, 1)), np.ones((2, 3)))
+    assert np.allclose(_carry([(5.0, a1)], 0.0, 0.3, 0.1, pos=(1, 1, 1), vel=(1, 1, 1)), [[1.3] * 3, [1.0] * 3])
 
 
-def test_the_lagged_prediction_matches_a_fine_integration():
-    lag, a0 = 0.1, np.array([0.3, -0.2, 0.1])
-    segs = [(0.05, np.array([1.0, 0.0, 0.0])), (0.13, np.array([0.0, -1.0, 0.5]))]
-    p, v = predict(np.zeros(3), np.array([1.0, 0.0, 0.0]), segs, lag, a0)
-    pe, ve, ae = np.zeros(3), np.array([1.0, 0.0, 0.0]), a0.copy()
+def test_the_lagged_carry_matches_a_fine_integration():
+    """The acceleration reached follows the commanded one through the lag, from rest at the oldest command kept:
+    a command acting since before the sample (its acceleration partly reached), two more after it, and a latency;
+    the closed form against an Euler integration of a' = (c - a) / lag, v' = a, p' = v at 10 us."""
+    lag, tau = 0.1, 0.03
+    cmds = [(-0.25, np.array([0.3, -0.2, 0.1])), (0.02, np.array([1.0, 0.0, 0.0])),
+            (0.07, np.array([0.0, -1.0, 0.5]))]
+    p, v = _carry(cmds, 0.0, 0.18, lag, vel=(1.0, 0.0, 0.0), tau_s=tau)
     dt = 1e-5
-    for d, ac in segs:
-        for _ in range(int(round(d / dt))):
-            ae = ae + (ac - ae) * dt / lag
+    ae, ve, pe = np.zeros(3), np.array([1.0, 0.0, 0.0]), np.zeros(3)
+    for k in range(int(round(0.43 / dt))):
+        u = -0.25 + k * dt
+        c = next((a for t, a in reversed(cmds) if t + tau <= u + 1e-12), np.zeros(3))
+        ae = ae + (c - ae) * dt / lag
+        if u >= 0.0:  # the state is the sample's from the sample time on
             ve = ve + ae * dt
             pe = pe + ve * dt
     assert np.allclose(p, pe, atol=1e-6) and np.allclose(v, ve, atol=1e-5)
-    # a tiny lag is the unlagged prediction
-    q, w = predict(np.zeros(3), np.zeros(3), segs, 1e-9, np.zeros(3))
-    assert np.allclose((q, w), predict(np.zeros(3), np.zeros(3), segs), atol=1e-9)
+    # a tiny lag is the unlagged carry
+    assert np.allclose(_carry(cmds, 0.0, 0.18, 1e-9, tau_s=tau), _carry(cmds, 0.0, 0.18, 0.0, tau_s=tau), atol=1e-9)
 
 
 def test_command_history_acts_each_command_from_its_time_plus_tau():
@@ -58,8 +79,6 @@ def test_command_history_acts_each_command_from_its_time_plus_tau():
     assert [round(d, 9) for d, _ in segs] == [0.03, 0.02, 0.03]
     assert np.allclose(segs[0][1], 0.0) and np.allclose(segs[1][1], 0.0, atol=1e-12)
     assert segs[2][1][0] == pytest.approx(G * math.tan(0.1)) and abs(segs[2][1][2]) < 1e-12
-    assert np.allclose(h.achieved_acc(0.02, 0.05, 0.0), 0.0)
-    assert h.achieved_acc(0.2, 0.05, 1e-6)[0] == pytest.approx(G * math.tan(0.1))
 
 
 def test_latency_from_echoes_is_the_delay_and_ambiguous_echoes_are_skipped():
@@ -169,6 +188,26 @@ def _reference_segments(ts, accs, t_s, tau_s, horizon_s):
     return out
 
 
+def _reference_predict(pos_ned_m, vel_ned_m_s, segments, lag_s=0.0, acc0_ned_m_s2=None):
+    """The segment-by-segment predictor the ground station used before carry_fleet (its oracle): a state carried
+    over (duration, commanded acceleration) pieces, the acceleration reached following the commanded one through
+    a first-order lag from acc0 (with lag_s = 0 the commanded one, piecewise constant)."""
+    p = np.array(pos_ned_m, dtype=float)
+    v = np.array(vel_ned_m_s, dtype=float)
+    a = np.zeros(3) if acc0_ned_m_s2 is None else np.array(acc0_ned_m_s2, dtype=float)
+    for dt, ac in segments:
+        if lag_s <= 0.0:
+            p = p + v * dt + 0.5 * ac * dt * dt
+            v = v + ac * dt
+            continue
+        e = math.exp(-dt / lag_s)
+        d = a - ac
+        p = p + v * dt + 0.5 * ac * dt * dt + d * lag_s * (dt - lag_s * (1.0 - e))
+        v = v + ac * dt + d * lag_s * (1.0 - e)
+        a = ac + d * e
+    return p, v
+
+
 def _reference_achieved(ts, accs, t_s, tau_s, lag_s):
     """The segment-by-segment lag filter from rest at the oldest command kept (the oracle of the closed form)."""
     if lag_s <= 0.0 or not ts:
@@ -184,9 +223,9 @@ def _reference_achieved(ts, accs, t_s, tau_s, lag_s):
 
 
 @settings(max_examples=300, deadline=None, derandomize=True)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 400), tau=st.floats(0.0, 0.3),
-       lag=st.sampled_from([0.0, 0.01, 0.05, 0.1, 0.3]), horizon=st.floats(0.0, 0.5), ahead=st.floats(-0.5, 0.5))
-def test_the_array_history_is_the_recursion_it_replaced(seed, n, tau, lag, horizon, ahead):
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 400), tau=st.floats(0.0, 0.3), horizon=st.floats(0.0, 0.5),
+       ahead=st.floats(-0.5, 0.5))
+def test_the_array_history_is_the_recursion_it_replaced(seed, n, tau, horizon, ahead):
     """CommandHistory's arrays (trimmed to keep_s, compacted when full) against the deque-and-bisect recursion
     over random command streams: irregular periods, repeated sample times, gaps; every query from before the
     first command to past the last."""
@@ -214,19 +253,15 @@ def test_the_array_history_is_the_recursion_it_replaced(seed, n, tau, lag, horiz
     for (dg, ag), (dw, aw) in zip(solid(got), solid(want)):
         assert abs(dg - dw) <= 2e-9 and np.array_equal(ag, aw)
     assert sum(d for d, _ in got) == pytest.approx(sum(d for d, _ in want), abs=1e-9)
-    # a sliver of 1e-9 s at the shortest lag (0.01 s) weighs 1e-7 of an acceleration of about 10 m/s^2; a command
-    # missed or misplaced by a period would be off by the acceleration itself
-    assert np.allclose(h.achieved_acc(q, tau, lag), _reference_achieved(ts, accs, q, tau, lag), rtol=0, atol=2e-6)
 
 
 @settings(max_examples=150, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**32 - 1), k=st.integers(1, 6), lag=st.sampled_from([0.0, 0.01, 0.1, 0.3]))
 def test_carrying_a_fleet_at_once_is_predicting_each_vehicle_by_its_segments(seed, k, lag):
     """carry_fleet (one array expression for K vehicles, histories padded to one width) against the recursion per
-    vehicle: predict() over history.segments() from history.achieved_acc(), for random command streams, latencies,
+    vehicle (the reference predictor over the reference segments from the reference acceleration reached), for
+    random command streams, latencies,
     sample times (before, inside and after the commands) and spans (0 to 0.5 s)."""
-    from flight.prediction import carry_fleet
-
     rng = np.random.default_rng(seed)
     hists, p0, v0, t0, span, tau = [], [], [], [], [], []
     for _ in range(k):
@@ -251,8 +286,10 @@ def test_carrying_a_fleet_at_once_is_predicting_each_vehicle_by_its_segments(see
     pos, vel = carry_fleet(np.array(p0), np.array(v0), np.array(t0), np.array(span), np.array(tau), lag, cmd_t,
                            cmd_acc)
     for r, h in enumerate(hists):
-        want_p, want_v = predict(p0[r], v0[r], h.segments(t0[r], tau[r], span[r]), lag,
-                                 h.achieved_acc(t0[r], tau[r], lag))
+        ts, acc = h.arrays()
+        ts, acc = ts.tolist(), list(acc)
+        want_p, want_v = _reference_predict(p0[r], v0[r], _reference_segments(ts, acc, t0[r], tau[r], span[r]), lag,
+                                            _reference_achieved(ts, acc, t0[r], tau[r], lag))
         # the recursion's slivers (at most 1e-9 s of an acceleration of about 10 m/s^2) over a span of 0.5 s
         assert np.allclose(pos[r], want_p, rtol=0, atol=1e-7) and np.allclose(vel[r], want_v, rtol=0, atol=1e-7)
 
