@@ -33,25 +33,21 @@ class GcsLog:
     pos_age_s: np.ndarray | None = None  # (K, N): how old the held position sample is at each instant (inf: none)
 
 
-def _zoh(samples: list, grid: np.ndarray, width: int, t0: float, fill=np.nan) -> np.ndarray:
+def _zoh(samples: list, grid: np.ndarray, width: int, t0: float, fill=np.nan, *, with_age: bool = False):
+    """(K, width) the samples [(t, values...)] held at each grid instant (before the first: the first, the vehicle
+    on its pad; none: `fill`); with_age, also (K,) how old the held sample is there (inf before the first, or
+    with none)."""
     out = np.full((grid.size, width), fill, dtype=float)
     if not samples:
-        return out
+        return (out, np.full(grid.size, np.inf)) if with_age else out
     a = np.asarray(samples, dtype=float)
     a = a[np.argsort(a[:, 0], kind="stable")]
     ts = a[:, 0] - t0
     idx = np.searchsorted(ts, grid, side="right") - 1
-    idx = np.clip(idx, 0, len(ts) - 1)  # before the first sample: the first (the vehicle on its pad)
-    return a[idx, 1:1 + width]
-
-
-def _zoh_age(samples: list, grid: np.ndarray, t0: float) -> np.ndarray:
-    """(K,) the age at each grid instant of the sample `_zoh` holds there (inf before the first, or with none)."""
-    if not samples:
-        return np.full(grid.size, np.inf)
-    ts = np.sort(np.asarray([r[0] for r in samples], dtype=float)) - t0
-    idx = np.searchsorted(ts, grid, side="right") - 1
-    return np.where(idx >= 0, grid - ts[np.clip(idx, 0, len(ts) - 1)], np.inf)
+    held = np.clip(idx, 0, len(ts) - 1)
+    if not with_age:
+        return a[held, 1:1 + width]
+    return a[held, 1:1 + width], np.where(idx >= 0, grid - ts[held], np.inf)
 
 
 FRESH_PERIODS = 1.5
@@ -89,7 +85,9 @@ def build_log(m: Mission, rate_hz: float | None = None) -> GcsLog | None:
     grid = np.arange(0.0, t_end + 1e-9, 1.0 / rate)
     t0 = m.t0_s
     ids = m.initial_order
-    pos = np.stack([_zoh(m.rec.pos.get(s, []), grid, 3, t0) for s in ids], axis=1)
+    held = [_zoh(m.rec.pos.get(s, []), grid, 3, t0, with_age=True) for s in ids]
+    pos = np.stack([p for p, _ in held], axis=1)
+    age = np.stack([a for _, a in held], axis=1)
     q = np.stack([_zoh(m.rec.att.get(s, []), grid, 4, t0) for s in ids], axis=1)
     pwm = np.stack([_zoh(m.rec.pwm.get(s, []), grid, 4, t0) for s in ids], axis=1)
     armed = np.stack([_zoh(m.rec.armed.get(s, []), grid, 1, t0, 0.0)[:, 0] > 0.5 for s in ids], axis=1)
@@ -102,7 +100,6 @@ def build_log(m: Mission, rate_hz: float | None = None) -> GcsLog | None:
     else:
         s = m.plan.leader_trajectory.sample_many(grid)
         ref = np.column_stack((s["pos_ned_m"], s["yaw_rad"]))
-    age = np.stack([_zoh_age(m.rec.pos.get(s, []), grid, t0) for s in ids], axis=1)
     return GcsLog(grid, list(ids), pos, q, pwm, armed, ref[:, :3], ref[:, 3], age)
 
 

@@ -55,9 +55,11 @@ def test_paper_s1_mixed_ardupilot_px4_meets_thresholds(harness_flights):
 def test_the_age_of_a_held_sample_is_the_time_since_it_was_taken():
     samples = [(10.5, 1.0), (10.25, 0.0), (10.625, 2.0)]  # (receive time, value), in any order: t0 = 10.0
     grid = np.array([0.0, 0.25, 0.375, 0.5, 0.625, 0.75, 1.0])  # (binary fractions: exact)
-    age = report._zoh_age(samples, grid, 10.0)
+    held, age = report._zoh(samples, grid, 1, 10.0, with_age=True)
     assert np.isinf(age[0]) and list(age[1:]) == [0.0, 0.125, 0.0, 0.0, 0.125, 0.375]
-    assert np.all(np.isinf(report._zoh_age([], grid, 10.0)))
+    assert list(held[:, 0]) == [0.0, 0.0, 0.0, 1.0, 2.0, 2.0, 2.0]  # the same hold (before the first: the first)
+    assert np.array_equal(held, report._zoh(samples, grid, 1, 10.0))
+    assert np.all(np.isinf(report._zoh([], grid, 1, 10.0, with_age=True)[1]))
 
 
 @pytest.mark.timeout(60)
