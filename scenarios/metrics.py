@@ -9,7 +9,9 @@ Definitions (times in seconds from the mission start):
 - recovery_s: with a burst, from its onset until the leader's tracking error and every formation error are
   below 5 cm for good (to the landing start); null without a burst.
 - min_pair_distance_m: the smallest 3-D distance between any two vehicles over the whole run;
-  min_pair_distance_after_settle_m: the same from formation_settle_s to the landing start.
+  min_pair_distance_after_settle_m: the same from formation_settle_s to the landing start.  Where a runner
+  says which vehicles are present at each sample (`present`: the ground station leaves out a vehicle it has
+  declared lost until it hears it again), only pairs of present vehicles count.
 - pwm_min_us / pwm_max_us over armed samples; pwm_hover_us: the mean of all motors of all vehicles during
   the hold after the path; pwm_saturated_fraction: armed samples at 1000 or 2000 us (within 0.5 us).
 - t_complete_s: the first time after the plan's last motion (path or reshape) ends from which the leader's
@@ -71,11 +73,11 @@ def settle_time(t: np.ndarray, err: np.ndarray, threshold: float, t_from: float,
     return float(tw[above[-1] + 1])
 
 
-def pair_distances(pos: np.ndarray) -> np.ndarray:
+def pair_distances(pos: np.ndarray, present: np.ndarray | None = None) -> np.ndarray:
     """(K, N, 3) -> (K,) smallest pairwise distance at each sample (inf for one vehicle), O(N) memory per
-    sample (`PairMinimum`)."""
+    sample (`PairMinimum`); with `present` (K, N), over the present vehicles' pairs only."""
     pos = np.asarray(pos, dtype=float)
-    return PairMinimum(pos.shape[1]).add(pos)
+    return PairMinimum(pos.shape[1]).add(pos, present)
 
 
 class PairMinimum:
@@ -88,9 +90,16 @@ class PairMinimum:
     than d0 + m and the closest candidate nearer than that, so the minimum over the candidates is the
     minimum over all pairs; past that the candidates are rebuilt.  A sample with a non-finite position gives
     NaN, as the all-pairs minimum would.  Both ways measure a pair the same way (bit for bit).
+
+    With `present` (B, N) bool, a vehicle absent at a sample takes no part in it: it is moved to a place of
+    its own, `ABSENT_FAR_M` away and `ABSENT_STEP_M` from every other absent one, so that no pair with it can
+    be the closest while two vehicles are present (a sample with fewer gives inf); a present pair is measured
+    from the same coordinates as without the mask, so its distance is the same bit for bit.
     """
 
     DIRECT_MAX_N = 32
+    ABSENT_FAR_M = 1e9
+    ABSENT_STEP_M = 1e7
 
     def __init__(self, n: int, margin_m: float = 1.0, direct: bool | None = None) -> None:
         self.n = n
@@ -100,15 +109,26 @@ class PairMinimum:
         self._ref: np.ndarray | None = None  # positions at the last rebuild
         self._i = self._j = None
 
-    def add(self, pos: np.ndarray) -> np.ndarray:
-        """(B, N, 3) -> (B,)."""
+    def add(self, pos: np.ndarray, present: np.ndarray | None = None) -> np.ndarray:
+        """(B, N, 3) [, (B, N) bool] -> (B,)."""
         b = pos.shape[0]
         if self.n < 2:
             return np.full(b, np.inf)
+        few = None
+        if present is not None and not np.all(present):
+            present = np.asarray(present, dtype=bool)
+            away = np.zeros((self.n, 3))
+            away[:, 0] = self.ABSENT_FAR_M + self.ABSENT_STEP_M * np.arange(self.n)
+            pos = np.where(present[:, :, None], pos, away[None])
+            few = np.count_nonzero(present, axis=1) < 2
         if self.direct:
             rows = max(1, 1_000_000 // (self.n * self.n))
-            return np.concatenate([self._direct(pos[k:k + rows]) for k in range(0, b, rows)]) if b else np.zeros(0)
-        return self._indexed(pos)
+            out = np.concatenate([self._direct(pos[k:k + rows]) for k in range(0, b, rows)]) if b else np.zeros(0)
+        else:
+            out = self._indexed(pos)
+        if few is not None:
+            out[few] = np.inf
+        return out
 
     def _direct(self, pos: np.ndarray) -> np.ndarray:
         d = pos[:, :, None, :] - pos[:, None, :, :]
@@ -196,9 +216,10 @@ class MetricsStream:
         self._energy_integral: np.ndarray | None = None
 
     def add(self, *, t: np.ndarray, pos_ned_m: np.ndarray, leader_ref_ned_m: np.ndarray, leader_yaw_rad: np.ndarray,
-            pwm_us: np.ndarray, armed: np.ndarray, rotor_thrust_n: np.ndarray) -> None:
+            pwm_us: np.ndarray, armed: np.ndarray, rotor_thrust_n: np.ndarray,
+            present: np.ndarray | None = None) -> None:
         """A chunk of B samples: t (B,), pos (B, N, 3), leader reference (B, 3), leader yaw (B,), pwm (B, N, 4),
-        armed (B, N), rotor thrusts (B, N, 4)."""
+        armed (B, N), rotor thrusts (B, N, 4); present (B, N), the vehicles the pair distances count (all)."""
         k0, k1 = self.k, self.k + t.shape[0]
         if k1 > self.t.shape[0]:
             raise ValueError(f"more samples than the stream's capacity ({self.t.shape[0]})")
@@ -209,7 +230,7 @@ class MetricsStream:
         if self.followers:
             target = formation_targets(leader, leader_yaw_rad, self.slots_frd_m)
             ferr = np.linalg.norm(pos_ned_m[:, self.followers] - target, axis=2)
-        pd = self.pairs.add(pos_ned_m)
+        pd = self.pairs.add(pos_ned_m, present)
         armed_pwm = pwm_us[armed]
         lo = hi = None
         saturated = 0
@@ -316,8 +337,9 @@ def compute_metrics(*, t: np.ndarray, pos_ned_m: np.ndarray, leader_ref_ned_m: n
                     hover_rotor_thrust_n: float, t_takeoff_end_s: float, t_land_start_s: float,
                     t_land_end_s: float, t_hover_window_s: tuple[float, float], burst_onset_s: float | None,
                     leader_index: int = 0, outcome: RunOutcome | None = None,
-                    t_motion_end_s: float | None = None) -> dict:
-    """Every figure of metrics.json (module docstring) from whole arrays sampled at times t (K,)."""
+                    t_motion_end_s: float | None = None, present: np.ndarray | None = None) -> dict:
+    """Every figure of metrics.json (module docstring) from whole arrays sampled at times t (K,); `present`
+    (K, N): the vehicles the pair distances count at each sample (all when None)."""
     stream = MetricsStream(capacity=t.shape[0], n_vehicles=pos_ned_m.shape[1], slots_frd_m=slots_frd_m,
                            hover_rotor_thrust_n=hover_rotor_thrust_n, t_takeoff_end_s=t_takeoff_end_s,
                            t_land_start_s=t_land_start_s, t_land_end_s=t_land_end_s,
@@ -326,7 +348,8 @@ def compute_metrics(*, t: np.ndarray, pos_ned_m: np.ndarray, leader_ref_ned_m: n
     for k in range(0, t.shape[0], CHUNK_SAMPLES):
         s = slice(k, k + CHUNK_SAMPLES)
         stream.add(t=t[s], pos_ned_m=pos_ned_m[s], leader_ref_ned_m=leader_ref_ned_m[s],
-                   leader_yaw_rad=leader_yaw_rad[s], pwm_us=pwm_us[s], armed=armed[s], rotor_thrust_n=rotor_thrust_n[s])
+                   leader_yaw_rad=leader_yaw_rad[s], pwm_us=pwm_us[s], armed=armed[s], rotor_thrust_n=rotor_thrust_n[s],
+                   present=None if present is None else present[s])
     return stream.result(outcome)
 
 

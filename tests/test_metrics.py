@@ -62,6 +62,38 @@ def test_indexed_pair_minimum_equals_all_pairs():
     assert PairMinimum(1).add(pos[:, :1]).tolist() == [np.inf] * k
 
 
+def _present_oracle(pos: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """Sample by sample, every pair of the vehicles present there (inf with fewer than two)."""
+    return np.array([all_pair_distances(pos[k:k + 1, present[k]])[0] for k in range(pos.shape[0])])
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("direct", [True, False], ids=["direct", "indexed"])
+def test_pair_minimum_over_the_present_vehicles_equals_their_pairs_alone(direct):
+    """Vehicles absent over random stretches (a lost vehicle's held sample, a NaN one among them): the minimum
+    is every present pair's, bit for bit, inf where fewer than two are present; the absent are never nearest,
+    even where they sit on a present vehicle."""
+    rng = np.random.default_rng(11)
+    k, n = 300, 40
+    pos = np.cumsum(rng.normal(scale=0.15, size=(k, n, 3)), axis=0) + rng.uniform(-6, 6, size=(1, n, 3))
+    present = np.ones((k, n), dtype=bool)
+    for i in rng.choice(n, size=12, replace=False):
+        a = int(rng.integers(0, k - 10))
+        present[a:a + int(rng.integers(5, 120)), i] = False
+    absent = np.argwhere(~present)
+    pos[absent[:, 0], absent[:, 1]] = pos[absent[:, 0], (absent[:, 1] + 1) % n]  # on a neighbour's place
+    pos[absent[0, 0], absent[0, 1], 2] = np.nan
+    present[250:260] = False
+    present[250:255, 3] = True  # one vehicle alone: no pair
+    present[255:260, 3:5] = True
+    expected = _present_oracle(pos, present)
+    pm = PairMinimum(n, direct=direct)
+    got = np.concatenate([pm.add(pos[i:i + 37], present[i:i + 37]) for i in range(0, k, 37)])
+    np.testing.assert_array_equal(got, expected)
+    assert np.all(np.isinf(got[250:255])) and np.all(np.isfinite(got[255:260]))
+    assert np.all(got[present.all(axis=1)] == all_pair_distances(pos[present.all(axis=1)]))
+
+
 @pytest.mark.timeout(60)
 def test_metrics_memory_is_o_n_per_sample():
     """K = 2000 samples of N = 200 vehicles: all pairs at once would take 1.9 GB; the stream keeps
