@@ -25,6 +25,11 @@ reassigned to the new slots by the assignment that minimises the sum of squared 
 with one common minimum-jerk timing, in polar form about the leader (`SlotTransition`): a follower never
 comes closer to the leader than its start or goal radius, and the optimal assignment keeps the followers'
 paths from crossing in the cases we fly (tests check every pair stays > 0.5 m apart).
+
+After a leader's loss (`reform_after_promotion`) the followers re-form in the mission's shape about the new
+leader when that move ends `REFORM_STEADY_S` before the landing begins; when it would not (a large lattice
+that lost a whole side: half a hex of 50 needs 15-18 s to become a hex about one of them), they keep their
+places, the old formation's slots taken about the new leader's, a move of no more than their tracking errors.
 """
 from __future__ import annotations
 
@@ -218,3 +223,25 @@ class SlotTransition:
 
     def done(self, t_s: float) -> bool:
         return t_s >= self.t0_s + self.duration_s
+
+
+REFORM_STEADY_S = 3.0
+"""A re-formation after a leader's loss takes the mission's shape only if it ends at least this long before the
+landing begins: the formation law settles within about 2 s of a move's end, and a second of steady formation is
+the least worth moving for.  (A move still running when the landing begins is stopped where it is:
+gcs.roles.Formation.hold_slots_at.)"""
+
+
+def reform_after_promotion(current_frd_m: np.ndarray, kept_frd_m: np.ndarray, shape_frd_m: np.ndarray, t_s: float,
+                           v_max_m_s: float, a_max_m_s2: float, t_land_start_s: float
+                           ) -> tuple[SlotTransition, SlotTransition]:
+    """The followers' slots after a promotion, all (M, 3) in the new leader's heading frame: `current` where they
+    are from it, `kept` their slots before the loss less the new leader's (the old formation with its holes),
+    `shape` the mission's shape for M followers (K >= M slots).  Returns (the move chosen, the move to the
+    shape): the move to the shape (optimal assignment, one minimum-jerk timing) if it ends `REFORM_STEADY_S`
+    before `t_land_start_s`, otherwise the move to the kept places."""
+    perm = assign_slots(current_frd_m, shape_frd_m)
+    to_shape = SlotTransition.plan(current_frd_m, shape_frd_m[perm], t_s, v_max_m_s, a_max_m_s2)
+    if to_shape.t0_s + to_shape.duration_s <= t_land_start_s - REFORM_STEADY_S:
+        return to_shape, to_shape
+    return SlotTransition.plan(current_frd_m, kept_frd_m, t_s, v_max_m_s, a_max_m_s2), to_shape

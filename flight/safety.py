@@ -493,6 +493,33 @@ class SafetyFilter:
         return ii, jj
 
 
+def clear_landing_shift(live_ne_m: np.ndarray, rest_ne_m: np.ndarray, clearance_m: np.ndarray, *,
+                        max_shift_m: float = 15.0, step_m: float = 0.25, directions: int = 32) -> np.ndarray | None:
+    """The smallest horizontal shift (2,) of a formation's landing spots `live_ne_m` (L, 2) (north, east) that puts
+    every one at least `clearance_m` (U,) from each place `rest_ne_m` (U, 2) where a vehicle it does not command may
+    be at rest on the ground: zero if they are clear already; else the first clear one of `directions` headings at
+    radii `step_m`, 2 `step_m`, ... up to `max_shift_m` (the nearest on that grid); None when none is.
+
+    A vertical descent above such a place is a constraint the filter cannot resolve sideways: its least change
+    to a descent blocked by a vehicle's column below is to stop descending, and the formation would hover above it
+    until the landing ran out (docs/safety.md, "Landing clear of the lost")."""
+    live = np.asarray(live_ne_m, float).reshape(-1, 2)
+    rest = np.asarray(rest_ne_m, float).reshape(-1, 2)
+    need = np.asarray(clearance_m, float).reshape(-1)
+    if not live.size or not rest.size:
+        return np.zeros(2)
+    ang = 2.0 * np.pi * np.arange(directions) / directions
+    radii = np.arange(1, int(np.floor(max_shift_m / step_m + 1e-9)) + 1) * step_m
+    shifts = np.vstack([np.zeros((1, 2)), (radii[:, None, None] * np.stack((np.cos(ang), np.sin(ang)), -1)[None])
+                        .reshape(-1, 2)])  # by radius: the first clear one is the smallest on the grid
+    for k in range(0, shifts.shape[0], 256):  # (bounded temporaries: 256 x L x U distances at a time)
+        d = shifts[k:k + 256, None, None, :] + live[None, :, None, :] - rest[None, None, :, :]
+        clear = np.all(np.hypot(d[..., 0], d[..., 1]) >= need[None, None, :], axis=(1, 2))
+        if clear.any():
+            return shifts[k + int(np.argmax(clear))].copy()
+    return None
+
+
 def barrier_bound(d: np.ndarray, n: np.ndarray, dv: np.ndarray, d_s: np.ndarray, alpha: np.ndarray,
                   gamma_s: float, tau_s: float, point: np.ndarray) -> np.ndarray:
     """b of -n . (a_i - a_j) <= b (module docstring), vectorised over pairs: with s = -n . dv, s+ = max(s, 0),

@@ -14,6 +14,7 @@ that sample's own time by flight.fleet_control.FleetController.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 
@@ -33,6 +34,10 @@ from gcs.trust import AttitudeWatch
 from model import quaternion as quat
 from model.airframe import Airframe
 from scenarios.spec import ScenarioSpec
+
+REST_AFTER_S = 60.0
+"""`resting_places` carries an uncontrolled vehicle's failsafe flight this much past its last report: every
+failsafe we model has braked it to a stop long before (it keeps its speed for its GCS-loss timeout, a few s)."""
 
 BATCH_MIN_SETPOINTS = 16
 """A turn that commands at least this many vehicles encodes their SET_ATTITUDE_TARGETs in one batch
@@ -338,6 +343,20 @@ class Commander:
         rows = np.array([row_of[s] for s in slots], dtype=int)
         delay = self._link_delay_s(slots) + max(fleet.t_s - t_s, 0.0)
         return SafetyScene(pos, fleet.vel_ned_m_s[idx], rows, others, delay, ~fleet.airborne(idx))
+
+    def resting_places(self, slots: list[int], t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where the vehicles in `slots` (the station does not command them: lost, dropped, taken out) come to
+        rest by their own failsafes, as the safety filter predicts them (`_uncontrolled`, carried on until they
+        must have stopped): (north, east) (U, 2), and the clearance a landing vehicle keeps from each (the
+        filter's D_s plus the prediction's uncertainty radius); None without a filter."""
+        if self.ctrl.safety is None:
+            return None
+        idx = np.array(sorted(slots), dtype=int)
+        now = self._uncontrolled(idx, t_s)
+        others = dataclasses.replace(now, age_s=now.age_s + REST_AFTER_S)  # (braked to a stop long before)
+        pos, _vel, radius, _growing = self.ctrl.safety.predict(others)
+        ok = np.isfinite(pos).all(axis=1) & np.isfinite(radius)
+        return pos[ok, :2], (self.ctrl.safety.config.d_s_m + radius)[ok]
 
     def _link_delay_s(self, slots) -> float:
         """The filter's allowance for the link: the one given, or the largest latency measured (sample to the

@@ -39,6 +39,7 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from flight.safety import clear_landing_shift
 from gcs import display
 from gcs.commander import Commander
 from gcs.events import EventKind, MissionEvent
@@ -47,7 +48,7 @@ from gcs.interference import InterferenceCheck
 from gcs.phase import Phase
 from gcs.profiles import Profile, profile_for
 from gcs.recording import Recorder, Recording
-from gcs.roles import Formation
+from gcs.roles import LAND_WHERE_HELD_M, Formation
 from gcs.selection import SelectionError, choose_vehicles, fit_plan
 from gcs.station import Station
 from gcs.tasks import ProcedureFailed, StepTimeout
@@ -343,7 +344,9 @@ class Mission:
             if fm.plan is not None and tm < fm.plan.t_land_start_s and fm.leader is not None:
                 here = self.st.fleet.pos_ned_m[fm.leader.slot].copy()
                 if here[2] < self.ground_ned_m[2] - 0.05:
-                    self.t_end_s = fm.land_from(here, tm, self.spec, self.ground_ned_m[2]) + self.spec.ground_hold_s
+                    self.t_end_s = fm.land_from(here, tm, self.spec, self.ground_ned_m[2],
+                                                self._clear_landing_shift()) + self.spec.ground_hold_s
+                    self._land_where_held(tm)
                 else:
                     self.t_end_s = tm
         elif self.phase in (Phase.WAIT, Phase.SETUP, Phase.ENGAGE):
@@ -373,6 +376,14 @@ class Mission:
                 if self.formation.hold_slots_at(tm):
                     self._event(EventKind.FORMATION, f"the landing begins {tr.t0_s + tr.duration_s - tm:.1f} s before "
                                 "the slot move ends: the followers stop where their slots are and land there")
+                shift = self._clear_landing_shift()
+                lead = self.formation.leader
+                if shift is not None and np.any(shift) and lead is not None:
+                    here = st.fleet.pos_ned_m[lead.slot].copy()
+                    if here[2] < self.ground_ned_m[2] - 0.05:
+                        self.t_end_s = (self.formation.land_from(here, tm, self.spec, self.ground_ned_m[2], shift)
+                                        + self.spec.ground_hold_s)
+                self._land_where_held(tm)
             for v in self.participants:
                 if not v.lost and v is not self.formation.leader and v not in self.formation.followers:
                     self._rejoin_step(v)
@@ -403,6 +414,36 @@ class Mission:
                                                                  Phase.LAND):  # in flight, gaps are bridged
             self.commander.command(fresh, self.participants, self.taken_out, flying=self.phase == Phase.FLY,
                                    on_back=self._land_back)
+
+    def _land_where_held(self, tm: float) -> None:
+        held = self.formation.land_where_held(self.st.fleet, tm)
+        if held:
+            self._event(EventKind.FORMATION, f"followers {', '.join(map(str, held))} are over "
+                        f"{LAND_WHERE_HELD_M:g} m from their slots as the landing begins: they land where they are")
+
+    def _clear_landing_shift(self) -> np.ndarray | None:
+        """The level move (north, east) that puts every landing spot of the formation (where its vehicles are now)
+        clear of where the mission's vehicles out of it (lost, dropped, taken out) may come to rest on their own
+        failsafes (`Commander.resting_places`, flight.safety.clear_landing_shift): zero if clear already; None
+        without a filter, with nobody out, or with no clear place within reach (then the landing is vertical, where
+        the formation is, and the filter holds back whoever it would bring down onto one)."""
+        fm = self.formation
+        if fm.leader is None:
+            return None
+        out = [v.slot for v in self.participants if v is not fm.leader and v not in fm.followers]
+        rest = self.commander.resting_places(out, self.st.fleet.t_s) if out else None
+        if rest is None or not len(rest[0]):
+            return None
+        live = [fm.leader.slot] + [f.slot for f in fm.followers if not f.lost]
+        spots = self.st.fleet.pos_ned_m[live, :2]
+        shift = clear_landing_shift(spots, *rest)
+        if shift is None:
+            self._event(EventKind.LANDING, f"no landing spot clear of the {len(rest[0])} vehicles out of the formation "
+                        "within reach: landing where the formation is")
+        elif np.any(shift):
+            self._event(EventKind.LANDING, f"landing {shift[0]:+.2f} m north, {shift[1]:+.2f} m east of here: clear of "
+                        f"where the {len(rest[0])} vehicles out of the formation may be at rest")
+        return shift
 
     def _land_back(self, v: Vehicle) -> None:
         """A participant heard again in the air, out of the formation: its own LAND mode (once)."""
@@ -582,7 +623,14 @@ class Mission:
                 return
             self._event(EventKind.PROMOTED, f"leader {v.sysid} {why}: follower {new.sysid} promoted to leader",
                         new.sysid)
-            self.set_formation(self.spec.shape, self.spec.spacing_m)
+            to_shape = fm.reform_after_promotion(self.st.fleet, self.mission_time(), self.spec)
+            if to_shape is not None and to_shape is fm.transition:
+                self._event(EventKind.FORMATION, f"formation {self.spec.shape} {self.spec.spacing_m:g} m over "
+                            f"{to_shape.duration_s:.1f} s")
+            elif to_shape is not None:
+                self._event(EventKind.FORMATION, f"the followers keep their places about the new leader: the "
+                            f"{self.spec.shape} would take {to_shape.duration_s:.1f} s, ending "
+                            f"{to_shape.t0_s + to_shape.duration_s - fm.plan.t_land_start_s:+.1f} s from the landing")
 
     def _check_interference(self) -> None:
         """Every flying participant against what the GCS commanded (module docstring, gcs.interference)."""

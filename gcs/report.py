@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs.events import EventKind
 from gcs.mission import Mission
 from flight.safety import nearest_on_obstacles
 from scenarios.metrics import RunOutcome, compute_metrics, formation_targets, safety_figures
@@ -77,6 +78,68 @@ def fresh_formation_figures(log: GcsLog, m: Mission, settle_s: float | None) -> 
     return out
 
 
+def present_mask(log: GcsLog, losses: list[tuple[float, int]]) -> np.ndarray:
+    """(K, N) bool on the log's grid: False where a vehicle's held position is from before the GCS declared it
+    lost, `losses` [(mission time, sysid)]: from its loss until it is heard again (a rejoin) it is not
+    where its last sample says (a killed process's vehicle is nowhere; a silent one flies on by its own
+    failsafe), so the pair distances leave it out and `lost_clearance` measures it apart."""
+    present = np.ones((log.t_s.size, len(log.sysids)), dtype=bool)
+    if log.pos_age_s is None:
+        return present
+    col = {sid: i for i, sid in enumerate(log.sysids)}
+    for sid in {s for _, s in losses if s in col}:
+        i = col[sid]
+        tl = np.sort([t for t, s in losses if s == sid])
+        k = np.searchsorted(tl, log.t_s, side="right") - 1  # the latest loss at or before each instant
+        held_at = log.t_s - log.pos_age_s[:, i]  # when the held sample was taken (-inf: none yet)
+        present[:, i] = (k < 0) | (held_at >= tl[np.clip(k, 0, None)])
+    return present
+
+
+def lost_clearance(pos_ned_m: np.ndarray, present: np.ndarray) -> float | None:
+    """The smallest distance from a present vehicle to a lost one's last reported position (pos (K, N, 3) held,
+    `present_mask`), over every instant at which one is lost; None if none was (or nobody else was there)."""
+    best = math.inf
+    for j in np.flatnonzero(~present.all(axis=0)):
+        w = ~present[:, j]
+        others = present[w].copy()
+        others[:, j] = False
+        d = np.linalg.norm(pos_ned_m[w] - pos_ned_m[w, j][:, None, :], axis=2)
+        if others.any():
+            best = min(best, float(d[others].min()))
+    return best if math.isfinite(best) else None
+
+
+def reformed_figures(log: GcsLog, m: Mission, present: np.ndarray) -> dict | None:
+    """The formation re-formed after the last promotion (gcs.roles.Formation.reformed): every follower's error
+    against its slot about the new leader, from 2 s after the re-forming move ends to the landing's start, at
+    the instants both are present (`present_mask`); the worst follower's RMS and the max, as formation_rms_m and
+    _max_m are for the planned formation.  None without a promotion, or with no such instant."""
+    fm = m.formation
+    if not fm.reformed or fm.plan is None:
+        return None
+    t_end, leader, slots = fm.reformed[-1]
+    col = {sid: i for i, sid in enumerate(log.sysids)}
+    if leader not in col:
+        return None
+    w = (log.t_s >= t_end + 2.0 - 1e-9) & (log.t_s <= fm.plan.t_land_start_s + 1e-9)
+    out = {"t_s": fm.promotions[-1][0], "leader": leader, "followers": 0, "from_s": t_end + 2.0,
+           "formation_rms_m": None, "formation_max_m": None}
+    fol = [sid for sid in slots if sid in col]
+    if not w.any() or not fol:
+        return out
+    goal = np.array([slots[sid] for sid in fol])
+    li, fi = col[leader], [col[sid] for sid in fol]
+    target = formation_targets(log.pos_ned_m[w, li], log.leader_yaw_rad[w], goal)
+    err = np.linalg.norm(log.pos_ned_m[w][:, fi] - target, axis=2)
+    ok = present[w][:, fi] & present[w][:, li:li + 1]
+    rms = [float(np.sqrt(np.mean(err[ok[:, j], j] ** 2))) for j in range(len(fi)) if ok[:, j].any()]
+    out["followers"] = len(rms)  # (those present in the window: the promotion's list still held the lost)
+    if rms:
+        out["formation_rms_m"], out["formation_max_m"] = max(rms), float(err[ok].max())
+    return out
+
+
 def build_log(m: Mission, rate_hz: float | None = None) -> GcsLog | None:
     if m.plan is None or not m.initial_order:
         return None
@@ -127,18 +190,24 @@ def compute(m: Mission, log: GcsLog) -> dict:
     pos = log.pos_ned_m
     if not np.all(np.isfinite(pos)):
         pos = np.nan_to_num(pos, nan=0.0)
+    present = present_mask(log, [(e.t_s, e.sysid) for e in m.events if e.kind == EventKind.LOST])
     out = compute_metrics(t=log.t_s, pos_ned_m=pos, leader_ref_ned_m=log.leader_ref_ned_m,
                           leader_yaw_rad=log.leader_yaw_rad, slots_frd_m=plan.slot_end_frd_m,
                           pwm_us=log.pwm_us, armed=log.armed, rotor_thrust_n=rotor,
                           hover_rotor_thrust_n=af.hover_rotor_thrust_n, t_takeoff_end_s=plan.t_takeoff_end_s,
                           t_land_start_s=plan.t_land_start_s, t_land_end_s=plan.t_land_end_s,
                           t_hover_window_s=hover_window, burst_onset_s=burst, outcome=outcome,
-                          t_motion_end_s=plan.t_motion_end_s)
+                          t_motion_end_s=plan.t_motion_end_s, present=present)
     cylinders, boxes = m.obstacles
     obstacle_m = (float(nearest_on_obstacles(pos.reshape(-1, 3), cylinders, boxes)[1].min())
                   if cylinders or boxes else None)
     st = m.ctrl.stats
     out.update(fresh_formation_figures(log, m, out.get("formation_settle_s")))
+    if not present.all():  # (only then: the golden record's flights lose nobody)
+        out["min_distance_to_lost_m"] = lost_clearance(pos, present)
+    reformed = reformed_figures(log, m, present)
+    if reformed is not None:
+        out["reformed"] = reformed
     out.update(safety_figures(enabled=m.ctrl.safety is not None, r_safe_m=spec.r_safe_for(af), updates=st.updates,
                               changed=st.changed, max_change_m_s2=st.max_change_m_s2,
                               min_obstacle_distance_m=obstacle_m))

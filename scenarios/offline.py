@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from flight.attitude import AttitudeLqr, AttitudeThrustSetpoint
-from flight.fleet_control import FleetController, SafetyScene, SlotTransition, assign_slots, promoted_shift
+from flight.fleet_control import FleetController, SafetyScene, SlotTransition, promoted_shift, reform_after_promotion
 from flight.formation import LeaderState, SlotReference
 from flight.position import PositionLqr, acceleration_to_attitude_thrust
 from flight.safety import UncontrolledVehicles, nearest_on_obstacles
@@ -144,12 +144,16 @@ class OfflineSwarm:
             m = len(sil.followers)
             if m:
                 slots = formation_slots(self.spec.shape, m, self.spec.spacing_m)
-                goal = np.column_stack((slots.offset_fr_m, slots.dz_m))
+                shape = np.column_stack((slots.offset_fr_m, slots.dz_m))
                 yaw = float(self.ref["yaw_rad"][k])
                 cur = ned_to_heading(yaw, st.pos_ned_m[sil.followers] - st.pos_ned_m[sil.leader])
-                perm = assign_slots(cur, goal)
-                sil.transition = SlotTransition.plan(cur, goal[perm], t_s, self.spec.spread_v_max_m_s,
-                                                     self.spec.spread_a_max_m_s2)
+                was = self.plan.reshape_reference(t_s)  # the slots flown until now (as `setpoints`)
+                if was is None:
+                    was = self.plan.slot_reference_at(self.slot_s[k], self.slot_ds[k], self.slot_dds[k])
+                row = np.array(sil.followers) - 1  # (follower i flies row i - 1)
+                kept = was.offset_frd_m[row] - was.offset_frd_m[sil.leader - 1]
+                sil.transition, _ = reform_after_promotion(cur, kept, shape, t_s, self.spec.spread_v_max_m_s,
+                                                           self.spec.spread_a_max_m_s2, self.plan.t_land_start_s)
         else:
             sil.leader, sil.followers = 0, [i for i in range(1, self.fleet.n) if i != j]
         self.silence = sil

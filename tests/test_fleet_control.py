@@ -56,3 +56,34 @@ def test_leader_extrapolation_is_constant_acceleration():
                      np.array([0.0, 0.2, -0.1]))
     np.testing.assert_allclose(p[1], [1.1, 2.02, -1.0])
     np.testing.assert_allclose(v[2], [0.5, -0.1, 0.0])
+
+
+@pytest.mark.timeout(30)
+def test_after_a_promotion_the_shape_is_taken_only_when_its_move_ends_in_time():
+    """The lattice's lower half (flight.shapes' hex, 2 m) left with one of its own promoted: the move to a hex about
+    it is the optimal assignment's (the same as `SlotTransition.plan` of it), taken when it ends REFORM_STEADY_S
+    before the landing; one second later it is not, and the followers keep their places: a move of their 5 cm
+    offsets from them, in under 1.5 s, every pair as far apart as in the kept lattice."""
+    from flight.fleet_control import REFORM_STEADY_S, reform_after_promotion
+    from flight.shapes import formation_slots
+
+    s = formation_slots("hex", 99, 2.0)
+    lattice = np.vstack([np.zeros(3), np.column_stack((s.offset_fr_m, s.dz_m))])
+    half = lattice[lattice[:, 0] < -1e-9]  # the followers behind the old leader
+    new = int(np.argmin(np.linalg.norm(half, axis=1)))
+    kept = np.delete(half, new, axis=0) - half[new]
+    rng = np.random.default_rng(3)
+    cur = kept + rng.normal(scale=0.05, size=kept.shape)  # where they are: their tracking errors
+    g = formation_slots("hex", kept.shape[0], 2.0)
+    shape = np.column_stack((g.offset_fr_m, g.dz_m))
+    want = SlotTransition.plan(cur, shape[assign_slots(cur, shape)], 10.0, 2.0, 1.0)
+    end = want.t0_s + want.duration_s
+    chosen, to_shape = reform_after_promotion(cur, kept, shape, 10.0, 2.0, 1.0, end + REFORM_STEADY_S)
+    assert chosen is to_shape and to_shape.duration_s == want.duration_s > 5.0
+    np.testing.assert_array_equal(chosen.goal_frd_m, want.goal_frd_m)
+    chosen, to_shape = reform_after_promotion(cur, kept, shape, 10.0, 2.0, 1.0, end + REFORM_STEADY_S - 1.0)
+    assert chosen is not to_shape and to_shape.duration_s == want.duration_s
+    np.testing.assert_array_equal(chosen.goal_frd_m, kept)
+    assert chosen.duration_s < 1.5  # (the least a transition takes is 1 s)
+    d = np.linalg.norm(kept[:, None] - kept[None], axis=2) + np.eye(kept.shape[0]) * 99.0
+    assert d.min() > 2.0 - 1e-9 and np.linalg.norm(kept, axis=1).min() > 2.0 - 1e-9  # and from the new leader

@@ -62,6 +62,33 @@ def test_the_age_of_a_held_sample_is_the_time_since_it_was_taken():
     assert np.all(np.isinf(report._zoh([], grid, 1, 10.0, with_age=True)[1]))
 
 
+@pytest.mark.timeout(10)
+def test_a_lost_vehicle_leaves_the_pair_distances_until_it_is_heard_again():
+    """Vehicle 2 reports from 3 m east of 1 and vehicle 3 from 0.2 m north of 1 until its last sample at 1.0 s;
+    the GCS declares 3 lost at 1.5 s, and 3 reports again at 3.0 s (a rejoin) from 0.5 m north.  The pair distances
+    leave 3 out from its loss until its next sample; min_distance_to_lost_m measures it apart."""
+    grid = np.arange(0.0, 4.01, 0.5)  # mission time
+    k = grid.size
+    age = np.zeros((k, 3))
+    age[:, 2] = np.where(grid < 3.0, grid - np.minimum(grid, 1.0), 0.0)  # held from 1.0 s until 3.0 s
+    pos = np.zeros((k, 3, 3))
+    pos[:, 1, 1] = 3.0
+    pos[:, 2, 0] = np.where(grid < 3.0, 0.2, 0.5)
+    log = report.GcsLog(grid, [1, 2, 3], pos, np.zeros((k, 3, 4)), np.zeros((k, 3, 4)), np.ones((k, 3), bool),
+                        np.zeros((k, 3)), np.zeros(k), age)
+    present = report.present_mask(log, [(1.5, 3), (0.7, 9)])  # (9: not in the log)
+    assert present[:, :2].all()
+    assert present[:, 2].tolist() == [g < 1.5 or g >= 3.0 for g in grid]
+    d = pair_distances(pos, present)
+    assert np.allclose(d[(grid < 1.5)], 0.2) and np.allclose(d[(grid >= 1.5) & (grid < 3.0)], 3.0)
+    assert np.allclose(d[grid >= 3.0], 0.5)
+    assert report.lost_clearance(pos, present) == pytest.approx(0.2)  # 1 to 3's last report
+    assert report.lost_clearance(pos, np.ones((k, 3), bool)) is None
+    age[:, 2] = np.where(grid < 3.0, age[:, 2], grid - np.minimum(grid, 3.0))  # silent again after 3.0 s
+    lost_twice = report.present_mask(log, [(1.5, 3), (3.5, 3)])  # and lost again at 3.5 s
+    assert lost_twice[:, 2].tolist() == [g < 1.5 or 3.0 <= g < 3.5 for g in grid]
+
+
 @pytest.mark.timeout(60)
 def test_follower_loss_reported_and_others_keep_formation():
     # the safety filter on: the lost follower is an obstacle where its own failsafe flies it (flight.safety's
@@ -119,6 +146,60 @@ def test_leader_loss_promotes_follower_and_reforms_within_10_s():
     assert state["formed"] - state["silenced"] < 10.0
     assert state["min_d"] > 0.5
     assert h.mission.phase == Phase.DONE and not any(a for i, a in enumerate(h.armed()) if i != state["victim"] - 1)
+
+
+@pytest.mark.timeout(180)
+def test_half_a_lattice_lost_with_its_leader_the_rest_keep_their_places_and_land_clear_of_it():
+    """examples/hex-100.toml's lattice at 19 vehicles; at 12 s (on the path) vehicles 1-9, the leader among them,
+    fall silent and deaf at once (a host's link gone) and fly on by ArduPilot's own failsafes: their last attitude
+    target, then level at their speed, then LAND, through where the others are.  The ground station promotes
+    vehicle 10 within 3 s; the hex about it would end after the landing has begun, so the others keep their places
+    about it.  The safety filter keeps every live vehicle r_safe from the lost ones' true tracks; the followers it
+    held back land where they are, moving with the leader and not towards their slots (in a flight of 37 losing
+    18, one was flown across the ground to 0.107 m from a landed one: docs/safety.md), the formation's landing
+    moves clear of where the lost ones may rest (3.5 m), and every live vehicle is down and disarmed by the mission
+    (none left to its LAND mode).  metrics.json leaves the lost out of the pair distances from their loss on (their
+    held samples are 10 s old by the end) and has the re-formed formation's figures."""
+    n, k = 19, 9
+    spec = load("examples/hex-100.toml").replace(n_vehicles=n)
+    h = harness.build(spec)
+    state = {}
+
+    def hook(m):
+        if m.phase == Phase.FLY and m.mission_time() > 12.0 and "cut" not in state:
+            state["cut"] = m.mission_time()
+            state["k"] = len(h.positions)
+            for sid in range(1, k + 1):
+                h.cut(sid)
+        if "land" not in state and m.phase == Phase.FLY and m.mission_time() >= m.plan.t_land_start_s:
+            state["land"] = pos(h).copy()  # (the truth as the landing begins)
+
+    try:
+        fly(h, 80.0, hook)
+    finally:
+        h.close()
+    m = h.mission
+    r_safe = spec.r_safe_for(m.cfg.airframe)
+    metrics = report.compute(m, report.build_log(m))
+    events = [e.line() for e in m.events]
+    (t_promo, old, new), = m.promotions
+    assert (old, new) == (1, k + 1) and t_promo - state["cut"] < 3.0, events
+    assert any("keep their places about the new leader" in e for e in events), events
+    assert any(f"clear of where the {k} vehicles" in e for e in events), events
+    held = next(e for e in events if "land where they are" in e)
+    held = [int(s) for s in held.split("followers ")[1].split(" are over")[0].split(", ")]
+    moved = pos(h)[:, :2] - state["land"][:, :2]  # over the landing, the shift included
+    assert len(held) >= 2 and np.abs(moved[np.array(held) - 1] - moved[k]).max() < 0.2, (held, moved)
+    assert m.phase == Phase.DONE and not any("still in the air" in e for e in events), events
+    assert not any(h.armed()) and np.all(pos(h)[k:, 2] > -0.05)  # every live vehicle down, disarmed
+    p = np.array(h.positions[state["k"]:])  # the truth, every 4th step, from the cut on
+    to_lost = np.linalg.norm(p[:, k:, None] - p[:, None, :k], axis=3)
+    live = np.linalg.norm(p[:, k:, None] - p[:, None, k:], axis=3)[:, ~np.eye(n - k, dtype=bool)]
+    assert to_lost.min() >= r_safe and live.min() >= r_safe, (to_lost.min(), live.min())
+    assert np.linalg.norm(p[-1, k:, None, :2] - p[-1, None, :k, :2], axis=2).min() >= r_safe  # landed apart
+    assert metrics["min_pair_distance_m"] >= r_safe and metrics["min_distance_to_lost_m"] is not None
+    ref = metrics["reformed"]
+    assert ref["leader"] == k + 1 and ref["followers"] == n - k - 1 and ref["formation_rms_m"] is not None
 
 
 @pytest.mark.timeout(30)

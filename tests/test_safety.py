@@ -674,3 +674,29 @@ def test_the_ground_stations_link_allowance_is_seconds_or_measured(tmp_path, cap
     assert main(["run", "swap-4", "--out", str(tmp_path), "--safety-link-delay", value]) == 2
     err = capsys.readouterr().err.strip()
     assert "--safety-link-delay must be 'measured' or within 0..2 s" in err and "\n" not in err
+
+
+@pytest.mark.timeout(10)
+def test_the_clear_landing_shift_is_the_smallest_on_its_grid():
+    """flight.safety.clear_landing_shift: zero when every spot is clear; against one resting place 0.5 m north of
+    the only spot, with 1 m clearance, 0.5 m south (the first clear radius, the heading away); the smallest over
+    the grid against random places (brute force); None when the spots are ringed in beyond its reach."""
+    from flight.safety import clear_landing_shift
+
+    assert clear_landing_shift(np.zeros((1, 2)), np.array([[3.0, 0.0]]), np.array([1.0])).tolist() == [0.0, 0.0]
+    np.testing.assert_allclose(clear_landing_shift(np.zeros((1, 2)), np.array([[0.5, 0.0]]), np.array([1.0])),
+                               [-0.5, 0.0], atol=1e-12)
+    rng = np.random.default_rng(5)
+    ang = 2.0 * np.pi * np.arange(32) / 32
+    grid = np.vstack([np.zeros((1, 2))] + [r * np.column_stack((np.cos(ang), np.sin(ang)))
+                                           for r in np.arange(1, 61) * 0.25])
+    for _ in range(20):
+        live = rng.uniform(-3, 3, size=(6, 2))
+        rest = rng.uniform(-3, 3, size=(5, 2))
+        need = rng.uniform(0.5, 1.5, size=5)
+        got = clear_landing_shift(live, rest, need)
+        ok = [np.all(np.linalg.norm(live[:, None] + d - rest[None], axis=2) >= need) for d in grid]
+        want = grid[int(np.argmax(ok))] if any(ok) else None
+        assert (got is None and want is None) or np.array_equal(got, want)
+    ring = 10.0 * np.column_stack((np.cos(ang), np.sin(ang)))  # every point within 15 m is 5.5 m from one
+    assert clear_landing_shift(np.zeros((1, 2)), np.vstack([np.zeros((1, 2)), ring]), np.full(33, 5.5)) is None
