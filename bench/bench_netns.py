@@ -13,7 +13,7 @@ Two flights:
 A bench entry, not a test: each flight takes about a minute of wall time and both cores.  Needs root (network
 namespaces): without it, or where the kernel refuses them, it says so in one line and measures nothing.
 
-    python -m bench.bench_netns --out bench/results/netns.json [--kill-at 14] [--flights whole,kill]
+    python -m bench.bench_netns --out bench/results/netns.json [--kill-at 14] [--flights whole,kill] [--keep DIR]
 """
 from __future__ import annotations
 
@@ -111,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("bench/results/netns.json"))
     p.add_argument("--kill-at", type=float, default=14.0, help="mission time host A is killed at, s")
     p.add_argument("--flights", default="whole,kill")
+    p.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                   help="keep each flight's outputs (metrics.json, log.npz, tlog) under DIR/<flight>-<k>")
     args = p.parse_args(argv)
     if os.geteuid() != 0:
         print("bench_netns: skipped: network namespaces need root; nothing measured", file=sys.stderr)
@@ -120,10 +122,12 @@ def main(argv: list[str] | None = None) -> int:
     from tests.test_gcs_e2e import paper_s1_checks
 
     rows = []
-    for flight in args.flights.split(","):
+    for k, flight in enumerate(args.flights.split(",")):
         with tempfile.TemporaryDirectory() as tmp:
+            where = Path(tmp) if args.keep is None else args.keep / f"{flight}-{k}"
+            where.mkdir(parents=True, exist_ok=True)
             try:
-                r = fly(Path(tmp), args.kill_at if flight == "kill" else None)
+                r = fly(where, args.kill_at if flight == "kill" else None)
             except pytest.skip.Exception as exc:  # (tests' Hosts: the kernel refused the namespaces)
                 print(f"bench_netns: skipped: {exc}; nothing measured", file=sys.stderr)
                 return 0
