@@ -13,9 +13,10 @@ from tests.zenoh_support import free_tcp_port
 
 pytestmark = pytest.mark.network
 
-CASES = {"paper-s1-d1": (3.0, paper_s1_d1_checks), "paper-s2": (2.0, paper_s2_checks)}
-"""Scenario: (speedup, thresholds).  paper-s2, the noisiest, at 2x as over UDP; paper-s1-d1 at 3x, not UDP's 5x:
-at load 5 on this shared machine its leader max came to 6.5 cm at 5x over Zenoh (the 2x slack's bound: 6 cm)."""
+CASES = {"paper-s1-d1": (5.0, paper_s1_d1_checks), "paper-s2": (2.0, paper_s2_checks)}
+"""Scenario: (speedup, thresholds), as over UDP: paper-s2, the noisiest, at 2x; paper-s1-d1 at 5x.  (It flew at 3x
+from stop 16 to stop 20: at load 5 on a shared machine its leader max came to 6.5 cm at 5x, over the 2x slack's
+6 cm.  At 2e2e749, on a quiet machine, three runs at 5x: leader max 0.67-1.39 cm, formation max 0.94-1.00 cm.)"""
 
 
 @pytest.mark.timeout(150)
