@@ -66,16 +66,27 @@ def fresh_formation_figures(log: GcsLog, m: Mission, settle_s: float | None) -> 
     if settle_s is None or log.pos_age_s is None or len(log.sysids) < 2:
         return out
     period = float(log.t_s[1] - log.t_s[0]) if log.t_s.size > 1 else 0.0
-    w = (log.t_s >= settle_s + 2.0 - 1e-9) & (log.t_s <= m.plan.t_land_start_s + 1e-9)  # scenarios.metrics' window
-    fresh = log.pos_age_s[w] <= FRESH_PERIODS * period
-    target = formation_targets(log.pos_ned_m[w, 0], log.leader_yaw_rad[w], m.plan.slot_end_frd_m)
-    err = np.linalg.norm(log.pos_ned_m[w, 1:] - target, axis=2)  # (K', N - 1)
-    ok = fresh[:, 1:] & fresh[:, :1]
-    if not ok.any():
-        return out
-    rms = [float(np.sqrt(np.mean(err[ok[:, j], j] ** 2))) for j in range(err.shape[1]) if ok[:, j].any()]
-    out["formation_rms_fresh_m"], out["formation_max_fresh_m"] = max(rms), float(err[ok].max())
+    fresh = log.pos_age_s <= FRESH_PERIODS * period
+    figures = _formation_where(log, 0, list(range(1, len(log.sysids))), m.plan.slot_end_frd_m, settle_s + 2.0,
+                               m.plan.t_land_start_s, fresh)  # (scenarios.metrics' window)
+    if figures[0] is not None:
+        out["formation_rms_fresh_m"], out["formation_max_fresh_m"] = figures[:2]
     return out
+
+
+def _formation_where(log: GcsLog, leader: int, followers: list[int], slots_frd_m: np.ndarray, t_from_s: float,
+                     t_to_s: float, ok: np.ndarray) -> tuple[float | None, float | None, int]:
+    """The formation errors of log columns `followers` against `slots_frd_m` (one row each) about column `leader`,
+    over the instants from t_from_s to t_to_s at which `ok` (K, N) holds for both vehicles: (the worst follower's
+    RMS, the max, the followers with such an instant); (None, None, 0) without one."""
+    w = (log.t_s >= t_from_s - 1e-9) & (log.t_s <= t_to_s + 1e-9)
+    if not w.any() or not followers:
+        return None, None, 0
+    target = formation_targets(log.pos_ned_m[w, leader], log.leader_yaw_rad[w], slots_frd_m)
+    err = np.linalg.norm(log.pos_ned_m[w][:, followers] - target, axis=2)  # (K', M)
+    both = ok[w][:, followers] & ok[w][:, leader:leader + 1]
+    rms = [float(np.sqrt(np.mean(err[both[:, j], j] ** 2))) for j in range(err.shape[1]) if both[:, j].any()]
+    return (max(rms), float(err[both].max()), len(rms)) if rms else (None, None, 0)
 
 
 def present_mask(log: GcsLog, losses: list[tuple[float, int]]) -> np.ndarray:
@@ -122,22 +133,13 @@ def reformed_figures(log: GcsLog, m: Mission, present: np.ndarray) -> dict | Non
     col = {sid: i for i, sid in enumerate(log.sysids)}
     if leader not in col:
         return None
-    w = (log.t_s >= t_end + 2.0 - 1e-9) & (log.t_s <= fm.plan.t_land_start_s + 1e-9)
-    out = {"t_s": fm.promotions[-1][0], "leader": leader, "followers": 0, "from_s": t_end + 2.0,
-           "formation_rms_m": None, "formation_max_m": None}
     fol = [sid for sid in slots if sid in col]
-    if not w.any() or not fol:
-        return out
-    goal = np.array([slots[sid] for sid in fol])
-    li, fi = col[leader], [col[sid] for sid in fol]
-    target = formation_targets(log.pos_ned_m[w, li], log.leader_yaw_rad[w], goal)
-    err = np.linalg.norm(log.pos_ned_m[w][:, fi] - target, axis=2)
-    ok = present[w][:, fi] & present[w][:, li:li + 1]
-    rms = [float(np.sqrt(np.mean(err[ok[:, j], j] ** 2))) for j in range(len(fi)) if ok[:, j].any()]
-    out["followers"] = len(rms)  # (those present in the window: the promotion's list still held the lost)
-    if rms:
-        out["formation_rms_m"], out["formation_max_m"] = max(rms), float(err[ok].max())
-    return out
+    goal = np.array([slots[sid] for sid in fol]).reshape(-1, 3)
+    rms, worst, present_n = _formation_where(log, col[leader], [col[sid] for sid in fol], goal, t_end + 2.0,
+                                             fm.plan.t_land_start_s, present)
+    # followers: those present in the window (the promotion's list still held the lost)
+    return {"t_s": fm.promotions[-1][0], "leader": leader, "followers": present_n, "from_s": t_end + 2.0,
+            "formation_rms_m": rms, "formation_max_m": worst}
 
 
 def build_log(m: Mission, rate_hz: float | None = None) -> GcsLog | None:
