@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -33,6 +34,14 @@ from bench import write_json
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "examples/hex-100.toml"
 LOST_LINE = re.compile(r"vehicle (\d+) lost")
+
+
+def _copy_lines(stream, path: Path) -> None:
+    """Every line of `stream` into `path` as it comes, flushed (a thread: the watcher's stdout)."""
+    with open(path, "w") as f:
+        for line in stream:
+            f.write(line)
+            f.flush()
 
 
 def fly(tmp: Path, kill_at_s: float | None, split: int = 50) -> dict:
@@ -62,6 +71,14 @@ def fly(tmp: Path, kill_at_s: float | None, split: int = 50) -> dict:
                     "-m", "agents.cli", "-n", str(count), "--sysid-base", str(first + 1), "--index-offset", str(first),
                     "--layout", str(pads), "--quiet", "--duration", "400", "--zenoh", ep, "--group", "hosts"],
                     stdout=open(tmp / f"{out.name}-{host}.log", "w"), stderr=subprocess.STDOUT))
+            watch_log = tmp / f"{out.name}-tokens.log"
+            if kill_at_s is not None:  # a second client of the router beside the GCS: when Zenoh says a token went
+                watcher = hosts.popen("g", ["-m", "bench.liveliness_watch", eps[0], "hosts"], stdout=subprocess.PIPE,
+                                      text=True)
+                procs.append(watcher)
+                if not watcher.stdout.readline().startswith("watching"):
+                    return {"error": "the liveliness watcher did not start"}
+                threading.Thread(target=_copy_lines, args=(watcher.stdout, watch_log), daemon=True).start()
             gcs = hosts.popen("g", ["-m", "gcs.cli", "run", str(ROOT / SCENARIO), "--out", str(out), "--no-plots",
                                     "--connect", f"zenoh:hosts@{eps[0]}", "--wait-timeout", "60"],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -99,6 +116,17 @@ def fly(tmp: Path, kill_at_s: float | None, split: int = 50) -> dict:
         r["kill_to_last_lost_ms"] = 1e3 * max(late) if len(late) == len(victims) else None
         r["kill_to_first_lost_ms"] = 1e3 * min(late) if late else None
         r["false_losses"] = sorted(set(m.get("lost") or []) - victims)
+        seen = {}  # sysid -> when the watcher saw its token go (monotonic, as `killed`)
+        for line in (watch_log.read_text().splitlines() if watch_log.exists() else []):
+            t, _, key = line.partition(" ")
+            tail = key.rsplit("/", 1)[-1]
+            if tail.isdigit() and int(tail) in victims:
+                seen.setdefault(int(tail), float(t))
+        if len(seen) == len(victims):
+            r["kill_to_last_token_gone_ms"] = 1e3 * (max(seen.values()) - killed)
+            r["kill_to_first_token_gone_ms"] = 1e3 * (min(seen.values()) - killed)
+            if len(late) == len(victims):  # the ground station's part: the last token gone to its last "lost"
+                r["token_gone_to_last_lost_ms"] = 1e3 * (max(lost_at[s] for s in victims) - max(seen.values()))
     else:
         r["false_losses"] = sorted(m.get("lost") or [])
     if not m:
@@ -140,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         cm = lambda k: "-" if r.get(k) is None else f"{100 * r[k]:.2f}"  # noqa: E731
         extra = (f"; host A killed: {r.get('killed_reported')}/50 reported lost, kill -> last lost "
-                 f"{r.get('kill_to_last_lost_ms') or float('nan'):.1f} ms, promoted {r.get('promotions')}"
+                 f"{r.get('kill_to_last_lost_ms') or float('nan'):.1f} ms (Zenoh's part: the last token gone "
+                 f"{r.get('kill_to_last_token_gone_ms') or float('nan'):.1f} ms), promoted {r.get('promotions')}"
                  if r["flight"] == "kill" else f"; thresholds missed: {r.get('checks_failed')}")
         print(f"  {r['flight']:5s} {r.get('outcome')} (exit {r['gcs_exit']}), load {r['loadavg_start']:.1f} -> "
               f"{r['loadavg_end']:.1f}, leader {cm('leader_tracking_rms_m')} / {cm('leader_tracking_max_m')} cm, "
