@@ -20,7 +20,9 @@ ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 @pytest.fixture(scope="module")
 def sitl(tmp_path_factory):
-    s = Sitl(5, "--personality", "ardupilot,ardupilot,ardupilot,px4,px4", speedup=4.0,
+    # 2x: the tests stream setpoints from this process, every 0.1 s of the vehicles' time; at 4x a 125 ms stall of
+    # this process on a loaded 2-core machine was a 0.5 s gap (PX4's COM_OF_LOSS_T) and failed the offboard test
+    s = Sitl(5, "--personality", "ardupilot,ardupilot,ardupilot,px4,px4", speedup=2.0,
              log_dir=tmp_path_factory.mktemp("swarm-sitl"))
     try:
         import time
@@ -230,10 +232,15 @@ def test_ardupilot_attitude_target_semantics_pitch_north_servos_and_timeout(sitl
     for k in range(15):  # 10 Hz for 1.5 s of simulated time; the last setpoint is told apart by its pitch
         s.send(v, att_sp(nose_down if k < 14 else last))
         got += s.collect(v, 0.1)
-    servos = [m for m in got if m.get_type() == "SERVO_OUTPUT_RAW"][:40]  # the first 0.2 s: pitching down
+    servos = [m for m in got if m.get_type() == "SERVO_OUTPUT_RAW"][:60]  # the first 0.3 s: pitching down
     rear_minus_front = [(m.servo2_raw + m.servo4_raw) - (m.servo1_raw + m.servo3_raw) for m in servos]
     assert max(rear_minus_front) > 20, rear_minus_front
-    assert sum(d > 0 for d in rear_minus_front[:10]) >= 8, rear_minus_front
+    # from its first sample with the rear motors faster (the setpoint arrived: 3 samples late in a CI run whose
+    # test process stalled 15 ms), the response is the nose-down one, within 0.1 s of simulated time of the
+    # first sample collected after the send
+    onset = next((k for k, d in enumerate(rear_minus_front) if d > 0), None)
+    assert onset is not None and (servos[onset].time_usec - servos[0].time_usec) / 1e6 <= 0.1, rear_minus_front
+    assert sum(d > 0 for d in rear_minus_front[onset:onset + 10]) >= 8, rear_minus_front
     atts = [m for m in got if m.get_type() == "ATTITUDE"]
     assert atts[-1].pitch == pytest.approx(math.radians(-5), abs=math.radians(1))
     pos = [m for m in got if m.get_type() == "LOCAL_POSITION_NED"]
