@@ -142,6 +142,18 @@ def reformed_figures(log: GcsLog, m: Mission, present: np.ndarray) -> dict | Non
             "formation_rms_m": rms, "formation_max_m": worst}
 
 
+def leader_positions(log: GcsLog, m: Mission, pos_ned_m: np.ndarray) -> np.ndarray | None:
+    """(K, 3) the position of the leader of each instant on the log's grid (the one the recorded reference was
+    flown by: a promoted follower after a promotion); None without a promotion (the leader is column 0 then)."""
+    if not m.promotions or not m.rec.leader_ref:
+        return None
+    t0 = m.t0_s
+    who = _zoh([(r[0] + t0, r[5]) for r in m.rec.leader_ref], log.t_s, 1, t0)[:, 0]
+    col = {sid: i for i, sid in enumerate(log.sysids)}
+    idx = np.array([col.get(int(sid), 0) for sid in who])
+    return pos_ned_m[np.arange(log.t_s.size), idx]
+
+
 def build_log(m: Mission, rate_hz: float | None = None) -> GcsLog | None:
     if m.plan is None or not m.initial_order:
         return None
@@ -199,7 +211,8 @@ def compute(m: Mission, log: GcsLog) -> dict:
                           hover_rotor_thrust_n=af.hover_rotor_thrust_n, t_takeoff_end_s=plan.t_takeoff_end_s,
                           t_land_start_s=plan.t_land_start_s, t_land_end_s=plan.t_land_end_s,
                           t_hover_window_s=hover_window, burst_onset_s=burst, outcome=outcome,
-                          t_motion_end_s=plan.t_motion_end_s, present=present)
+                          t_motion_end_s=plan.t_motion_end_s, present=present,
+                          leader_pos_ned_m=leader_positions(log, m, pos))
     cylinders, boxes = m.obstacles
     obstacle_m = (float(nearest_on_obstacles(pos.reshape(-1, 3), cylinders, boxes)[1].min())
                   if cylinders or boxes else None)

@@ -2,7 +2,8 @@
 (from telemetry) report the same figures.  Over followers, each figure is the worst one.
 
 Definitions (times in seconds from the mission start):
-- leader_tracking_rms_m / _max_m: |p_L - p_ref| from the end of the take-off to the end of the landing.
+- leader_tracking_rms_m / _max_m: |p_L - p_ref| from the end of the take-off to the end of the landing, p_L the
+  leader of the moment (a runner gives its positions where a follower was promoted).
 - formation error of a follower: |p_F - (p_L + Rz(psi_L) slot)|, 3-D, against its final slot (so the
   spread-out counts as error).  formation_settle_s: the first time after which every follower's error stays
   below 0.1 m until the landing starts.  formation_rms_m / _max_m: from settle + 2 s to the landing start.
@@ -217,14 +218,15 @@ class MetricsStream:
 
     def add(self, *, t: np.ndarray, pos_ned_m: np.ndarray, leader_ref_ned_m: np.ndarray, leader_yaw_rad: np.ndarray,
             pwm_us: np.ndarray, armed: np.ndarray, rotor_thrust_n: np.ndarray,
-            present: np.ndarray | None = None) -> None:
+            present: np.ndarray | None = None, leader_pos_ned_m: np.ndarray | None = None) -> None:
         """A chunk of B samples: t (B,), pos (B, N, 3), leader reference (B, 3), leader yaw (B,), pwm (B, N, 4),
-        armed (B, N), rotor thrusts (B, N, 4); present (B, N), the vehicles the pair distances count (all)."""
+        armed (B, N), rotor thrusts (B, N, 4); present (B, N), the vehicles the pair distances count (all);
+        leader_pos (B, 3), the leader's position where it is not column `leader_index` throughout (a promotion)."""
         k0, k1 = self.k, self.k + t.shape[0]
         if k1 > self.t.shape[0]:
             raise ValueError(f"more samples than the stream's capacity ({self.t.shape[0]})")
         # everything computed first and committed at the end, so an interrupted call leaves no half-added chunk
-        leader = pos_ned_m[:, self.leader_index]
+        leader = pos_ned_m[:, self.leader_index] if leader_pos_ned_m is None else leader_pos_ned_m
         lerr = np.linalg.norm(leader - leader_ref_ned_m, axis=1)
         ferr = None
         if self.followers:
@@ -337,9 +339,11 @@ def compute_metrics(*, t: np.ndarray, pos_ned_m: np.ndarray, leader_ref_ned_m: n
                     hover_rotor_thrust_n: float, t_takeoff_end_s: float, t_land_start_s: float,
                     t_land_end_s: float, t_hover_window_s: tuple[float, float], burst_onset_s: float | None,
                     leader_index: int = 0, outcome: RunOutcome | None = None,
-                    t_motion_end_s: float | None = None, present: np.ndarray | None = None) -> dict:
+                    t_motion_end_s: float | None = None, present: np.ndarray | None = None,
+                    leader_pos_ned_m: np.ndarray | None = None) -> dict:
     """Every figure of metrics.json (module docstring) from whole arrays sampled at times t (K,); `present`
-    (K, N): the vehicles the pair distances count at each sample (all when None)."""
+    (K, N): the vehicles the pair distances count at each sample (all when None); `leader_pos_ned_m` (K, 3):
+    the leader's position at each sample, where the leader changed (else column `leader_index`)."""
     stream = MetricsStream(capacity=t.shape[0], n_vehicles=pos_ned_m.shape[1], slots_frd_m=slots_frd_m,
                            hover_rotor_thrust_n=hover_rotor_thrust_n, t_takeoff_end_s=t_takeoff_end_s,
                            t_land_start_s=t_land_start_s, t_land_end_s=t_land_end_s,
@@ -349,7 +353,8 @@ def compute_metrics(*, t: np.ndarray, pos_ned_m: np.ndarray, leader_ref_ned_m: n
         s = slice(k, k + CHUNK_SAMPLES)
         stream.add(t=t[s], pos_ned_m=pos_ned_m[s], leader_ref_ned_m=leader_ref_ned_m[s],
                    leader_yaw_rad=leader_yaw_rad[s], pwm_us=pwm_us[s], armed=armed[s], rotor_thrust_n=rotor_thrust_n[s],
-                   present=None if present is None else present[s])
+                   present=None if present is None else present[s],
+                   leader_pos_ned_m=None if leader_pos_ned_m is None else leader_pos_ned_m[s])
     return stream.result(outcome)
 
 

@@ -89,6 +89,27 @@ def test_a_lost_vehicle_leaves_the_pair_distances_until_it_is_heard_again():
     assert lost_twice[:, 2].tolist() == [g < 1.5 or 3.0 <= g < 3.5 for g in grid]
 
 
+@pytest.mark.timeout(10)
+def test_the_leader_of_each_instant_is_the_one_that_flew_the_reference():
+    """Vehicle 1 leads until 1.0 s, vehicle 3 after its promotion: the leader's positions (for the leader's
+    tracking figures) are 1's, then 3's, by the recorded reference's sysid; None without a promotion."""
+    from types import SimpleNamespace
+
+    grid = np.arange(0.0, 2.01, 0.5)
+    k = grid.size
+    pos = np.zeros((k, 3, 3))
+    pos[:, :, 0] = [1.0, 2.0, 3.0]  # north = the sysid
+    log = report.GcsLog(grid, [1, 2, 3], pos, np.zeros((k, 3, 4)), np.zeros((k, 3, 4)), np.ones((k, 3), bool),
+                        np.zeros((k, 3)), np.zeros(k), np.zeros((k, 3)))
+    # (mission time, x, y, z, yaw, the leader's sysid), as gcs.commander records it
+    rec = SimpleNamespace(leader_ref=[(0.25, 0, 0, 0, 0, 1), (0.75, 0, 0, 0, 0, 1), (1.0, 0, 0, 0, 0, 3),
+                                      (1.5, 0, 0, 0, 0, 3)])
+    m = SimpleNamespace(promotions=[(1.0, 1, 3)], rec=rec, t0_s=100.0)
+    lead = report.leader_positions(log, m, pos)
+    assert lead[:, 0].tolist() == [1.0, 1.0, 3.0, 3.0, 3.0]  # (before the first: the first)
+    assert report.leader_positions(log, SimpleNamespace(promotions=[], rec=rec, t0_s=100.0), pos) is None
+
+
 @pytest.mark.timeout(60)
 def test_follower_loss_reported_and_others_keep_formation():
     # the safety filter on: the lost follower is an obstacle where its own failsafe flies it (flight.safety's
@@ -159,7 +180,8 @@ def test_half_a_lattice_lost_with_its_leader_the_rest_keep_their_places_and_land
     18, one was flown across the ground to 0.107 m from a landed one: docs/safety.md), the formation's landing
     moves clear of where the lost ones may rest (3.5 m), and every live vehicle is down and disarmed by the mission
     (none left to its LAND mode).  metrics.json leaves the lost out of the pair distances from their loss on (their
-    held samples are 10 s old by the end) and has the re-formed formation's figures."""
+    held samples are 10 s old by the end), measures the leader's tracking on vehicle 10 once it leads, and has the
+    re-formed formation's figures."""
     n, k = 19, 9
     spec = load("examples/hex-100.toml").replace(n_vehicles=n)
     h = harness.build(spec)
@@ -198,6 +220,7 @@ def test_half_a_lattice_lost_with_its_leader_the_rest_keep_their_places_and_land
     assert to_lost.min() >= r_safe and live.min() >= r_safe, (to_lost.min(), live.min())
     assert np.linalg.norm(p[-1, k:, None, :2] - p[-1, None, :k, :2], axis=2).min() >= r_safe  # landed apart
     assert metrics["min_pair_distance_m"] >= r_safe and metrics["min_distance_to_lost_m"] is not None
+    assert metrics["leader_tracking_max_m"] < 0.1  # the leader of the moment's (4.9 cm; the lost one's: metres)
     ref = metrics["reformed"]
     assert ref["leader"] == k + 1 and ref["followers"] == n - k - 1 and ref["formation_rms_m"] is not None
 
