@@ -59,6 +59,12 @@ class FormationSlots:
     def n(self) -> int:
         return int(self.offset_fr_m.shape[0])
 
+    @property
+    def offset_frd_m(self) -> np.ndarray:
+        """(forward, right, down) offset of each slot from the leader, m, leader heading frame, shape (n, 3)
+        (a new array)."""
+        return np.column_stack((self.offset_fr_m, self.dz_m)).reshape(-1, 3)
+
     def offsets_ned_m(self, leader_yaw_rad: float) -> np.ndarray:
         """Offsets from the leader in NED, m, shape (n, 3), for a leader at yaw ``leader_yaw_rad``."""
         return np.column_stack((heading_to_ned(float(leader_yaw_rad), self.offset_fr_m), self.dz_m))

@@ -71,17 +71,20 @@ class Formation:
             return self.transition.reference(tm)
         return self.plan.slot_reference(tm)
 
+    def offsets_now(self, fleet: Fleet, tm: float) -> np.ndarray:
+        """(M, 3) where each follower is from the leader now, in the leader's heading frame at mission time tm."""
+        lp = fleet.pos_ned_m[self.leader.slot]
+        return ned_to_heading(self.leader_sample(tm)[3],
+                              np.array([fleet.pos_ned_m[f.slot] - lp for f in self.followers]))
+
     def reform(self, fleet: Fleet, tm: float, shape: str, spacing_m: float, spec: ScenarioSpec) -> bool:
         """Move the followers to `shape`/`spacing_m` from where they stand, by the optimal assignment on one
         minimum-jerk timing; False when there is nobody to move."""
         m = len(self.followers)
         if self.leader is None or m == 0:
             return False
-        slots = formation_slots(shape, m, spacing_m)
-        goal = np.column_stack((slots.offset_fr_m, slots.dz_m))
-        lp = fleet.pos_ned_m[self.leader.slot]
-        yaw = self.leader_sample(tm)[3]
-        cur = ned_to_heading(yaw, np.array([fleet.pos_ned_m[f.slot] - lp for f in self.followers]))
+        goal = formation_slots(shape, m, spacing_m).offset_frd_m
+        cur = self.offsets_now(fleet, tm)
         perm = assign_slots(cur, goal)
         self.transition = SlotTransition.plan(cur, goal[perm], tm, spec.spread_v_max_m_s, spec.spread_a_max_m_s2)
         self.rows = {f.sysid: j for j, f in enumerate(self.followers)}
@@ -95,11 +98,8 @@ class Formation:
         m = len(self.followers)
         if self.leader is None or m == 0:
             return None
-        slots = formation_slots(spec.shape, m, spec.spacing_m)
-        shape = np.column_stack((slots.offset_fr_m, slots.dz_m))
-        lp = fleet.pos_ned_m[self.leader.slot]
-        yaw = self.leader_sample(tm)[3]
-        cur = ned_to_heading(yaw, np.array([fleet.pos_ned_m[f.slot] - lp for f in self.followers]))
+        shape = formation_slots(spec.shape, m, spec.spacing_m).offset_frd_m
+        cur = self.offsets_now(fleet, tm)
         kept = np.array([self.kept_frd_m[f.sysid] for f in self.followers])
         self.transition, to_shape = reform_after_promotion(cur, kept, shape, tm, spec.spread_v_max_m_s,
                                                            spec.spread_a_max_m_s2, self.plan.t_land_start_s)
@@ -132,9 +132,7 @@ class Formation:
             return []
         ref = self.slot_ref(tm).offset_frd_m
         rows = np.array([self.rows[f.sysid] for f in self.followers])
-        yaw = self.leader_sample(tm)[3]
-        lp = fleet.pos_ned_m[self.leader.slot]
-        cur = ned_to_heading(yaw, np.array([fleet.pos_ned_m[f.slot] - lp for f in self.followers]))
+        cur = self.offsets_now(fleet, tm)
         far = np.hypot(*(cur[:, :2] - ref[rows, :2]).T) > far_m
         if not far.any():
             return []

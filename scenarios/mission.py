@@ -137,7 +137,7 @@ def spawn_offsets(spec: ScenarioSpec, slots_frd: np.ndarray) -> np.ndarray:
 
 def build_plan(spec: ScenarioSpec, *, ground_ned_m=(0.0, 0.0, 0.0), yaw_rad: float = 0.0) -> MissionPlan:
     slots = formation_slots(spec.shape, spec.n_followers, spec.spacing_m)
-    slot_final = np.column_stack((slots.offset_fr_m, slots.dz_m)) if slots.n else np.zeros((0, 3))
+    slot_final = slots.offset_frd_m
     if spec.slots_frd_m is not None:
         slot_final = np.array(spec.slots_frd_m, float).reshape(-1, 3)
     spawn_off = spawn_offsets(spec, slot_final)
@@ -185,7 +185,7 @@ def _reshapes(spec: ScenarioSpec, slot_final: np.ndarray, legs: list[tuple[float
             goal = np.array(rs.slots_frd_m, float).reshape(-1, 3)
         else:
             sl = formation_slots(rs.shape, spec.n_followers, rs.spacing_m or spec.spacing_m)
-            goal = np.column_stack((sl.offset_fr_m, sl.dz_m)) if sl.n else np.zeros((0, 3))
+            goal = sl.offset_frd_m
         if rs.leg is not None and rs.leg < len(legs):
             t0, t1 = legs[rs.leg]
             duration = t1 - t0

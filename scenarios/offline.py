@@ -143,8 +143,7 @@ class OfflineSwarm:
             self.promotions.append((t_s, j, sil.leader))
             m = len(sil.followers)
             if m:
-                slots = formation_slots(self.spec.shape, m, self.spec.spacing_m)
-                shape = np.column_stack((slots.offset_fr_m, slots.dz_m))
+                shape = formation_slots(self.spec.shape, m, self.spec.spacing_m).offset_frd_m
                 yaw = float(self.ref["yaw_rad"][k])
                 cur = ned_to_heading(yaw, st.pos_ned_m[sil.followers] - st.pos_ned_m[sil.leader])
                 was = self.plan.reshape_reference(t_s)  # the slots flown until now (as `setpoints`)
